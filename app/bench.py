@@ -1,0 +1,202 @@
+"""``trussalign bench``: accuracy and speed of the pipeline on rendered scene sets."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.calibration import Calibration, CalibrationError
+from vision.geometry import angle_between_deg, distance_to_line, unit
+from vision.measure import Pipeline
+from vision.render import Beam, Projector, Sensor, render
+from vision.rigs import (Rig, misaligned_beam, station_rig, thesis_angles_deg, thesis_direction,
+                         thesis_rig)
+
+# The thesis' Table 1 settings (ALPHA, BETA), degrees.
+THESIS_POSES_DEG = ((0, 0), (0, -20), (0, 15), (-10, 0), (5, 0), (5, -8), (-10, -10), (-12, 15), (5, 17))
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A rendered frame and the truth it was rendered from."""
+
+    set_name: str
+    variant: str
+    rig: Rig
+    beams: tuple[Beam, ...]
+    image: np.ndarray
+    dark: np.ndarray | None
+
+
+def thesis_frames(rng: np.random.Generator) -> list[Frame]:
+    rig = thesis_rig()
+    frames = []
+    for alpha, beta in THESIS_POSES_DEG:
+        beams = (rig.beam("L", direction=thesis_direction(alpha, beta)),)
+        frames.append(Frame("thesis", f"A{alpha:+d} B{beta:+d}", rig, beams, render(rig.scene(beams), rng), None))
+    return frames
+
+
+STATION_VARIANTS = (
+    # name, wall behind the beams, ambient radiance, dark frame given
+    ("plain", False, None, False),
+    ("wall", True, None, False),
+    ("ambient+dark", False, 0.45, True),
+    ("wall+ambient+dark", True, 0.45, True),
+)
+
+
+def station_frames(rig: Rig, rng: np.random.Generator, poses: int, *, set_name: str = "station",
+                   variants=STATION_VARIANTS, max_tilt_deg: float = 5.0, max_shift_mm: float = 15.0) -> list[Frame]:
+    """Random misalignments: each beam tilted up to ``max_tilt_deg`` and shifted up to
+    ``max_shift_mm`` on each perpendicular axis, so the two beams differ by up to twice that."""
+    frames = []
+    labels = list(rig.nominal)
+    for name, wall, ambient, dark in variants:
+        for _ in range(poses):
+            beams = tuple(misaligned_beam(rig, lab, rng, max_tilt_deg=max_tilt_deg, max_shift_mm=max_shift_mm)
+                          for lab in labels)
+            scene = rig.scene(beams, wall=wall, ambient=ambient)
+            image = render(scene, rng)
+            dark_img = render(scene, rng, lit=frozenset()) if dark else None
+            frames.append(Frame(set_name, name, rig, beams, image, dark_img))
+    return frames
+
+
+def rig_from_calibration(cal: Calibration, *, radius_mm: float = 25.0) -> Rig:
+    """A rig that poses one beam across each cylinder's light planes of a calibration.
+
+    Each beam's nominal axis runs along its planes' mean normal through the point that
+    the image centre's ray reaches at the planes' mean distance from the camera; each
+    projector sits in its plane, toward the camera from where the axis crosses it.
+    """
+    projectors, labels, nominal = [], [], {}
+    center_ray = unit(np.append(cal.camera.undistort(np.array([[cal.camera.width / 2, cal.camera.height / 2]]))[0], 1.0))
+    for label in cal.cylinders:
+        planes = cal.planes_of(label)
+        n = unit(np.mean([p.normal * np.sign(p.normal @ planes[0].normal) for p in planes], axis=0))
+        offsets = [p.offset_mm for p in planes]
+        depth = float(np.mean([np.linalg.norm(p.point) for p in planes]))
+        x0 = center_ray * depth
+        x0 = x0 + (np.mean([o * np.sign(p.normal @ n) for o, p in zip(offsets, planes)]) - n @ x0) * n
+        nominal[label] = (x0, n)
+        for p in planes:
+            crossing = x0 + (p.offset_mm - p.normal @ x0) / (p.normal @ n) * n
+            toward = -crossing - ((-crossing) @ p.normal) * p.normal
+            projectors.append(Projector(p.name, crossing + 0.6 * toward, p.normal, thickness_mm=1.2, edge_mm=0.5))
+            labels.append(label)
+    span = max(np.ptp([p.offset_mm for p in cal.planes_of(lab)]) for lab in cal.cylinders)
+    return Rig(
+        name="calibration", camera=cal.camera, projectors=tuple(projectors), labels=tuple(labels),
+        beam_radius_mm=radius_mm, beam_length_mm=float(span) + 200.0, nominal=nominal,
+        sensor=Sensor(), ambient=0.08, wall=None,
+    )
+
+
+@dataclass
+class Row:
+    set_name: str
+    variant: str
+    method: str
+    found: int = 0
+    total: int = 0
+    dir_err: list[float] = None
+    axis_err: list[float] = None
+    alpha_err: list[float] = None
+    beta_err: list[float] = None
+    times_ms: list[float] = None
+
+    def __post_init__(self):
+        self.dir_err, self.axis_err, self.alpha_err, self.beta_err, self.times_ms = [], [], [], [], []
+
+
+METHOD_ROWS = (("fit", "fit", False), ("fit+radius", "fit", True), ("corners", "corners", False))
+
+
+def evaluate(frames: list[Frame], repeat: int) -> list[Row]:
+    rows: dict[tuple[str, str], Row] = {}
+    for frame in frames:
+        for row_name, method, give_radius in METHOD_ROWS:
+            pipeline = Pipeline(frame.rig.calibration, method=method,
+                                radius_mm=frame.rig.beam_radius_mm if give_radius else None)
+            times = []
+            for _ in range(max(1, repeat)):
+                t0 = time.perf_counter()
+                m = pipeline.measure(frame.image, frame.dark)
+                times.append((time.perf_counter() - t0) * 1000)
+            for key in ((frame.variant, row_name), ("all", row_name)):
+                row = rows.setdefault(key, Row(frame.set_name, key[0], row_name))
+                row.times_ms.append(float(np.median(times)))
+                for truth in frame.beams:
+                    row.total += 1
+                    got = m.beam(truth.label)
+                    if not got.found:
+                        continue
+                    row.found += 1
+                    row.dir_err.append(angle_between_deg(truth.direction, got.direction))
+                    row.axis_err.extend(distance_to_line(got.axis_points_mm, truth.center_mm, truth.direction).tolist())
+                    if frame.set_name == "thesis":
+                        ta, tb = thesis_angles_deg(truth.direction)
+                        ga, gb = thesis_angles_deg(got.direction)
+                        row.alpha_err.append(abs(ga - ta))
+                        row.beta_err.append(abs(gb - tb))
+    return list(rows.values())
+
+
+def _fmt(values: list[float], how: str, digits: int) -> str:
+    if not values:
+        return "-"
+    v = {"mean": np.mean, "max": np.max, "median": np.median}[how](values)
+    return f"{v:.{digits}f}"
+
+
+def format_table(rows: list[Row]) -> str:
+    thesis = rows and rows[0].set_name == "thesis"
+    head = ["variant", "method", "found", "dir mean", "dir max"]
+    if thesis:
+        head += ["alpha max", "beta max"]
+    head += ["axis mean", "axis max", "ms median"]
+    lines = [head]
+    for r in sorted(rows, key=lambda r: (r.variant == "all", r.variant, [m[0] for m in METHOD_ROWS].index(r.method))):
+        line = [r.variant, r.method, f"{r.found}/{r.total}", _fmt(r.dir_err, "mean", 4), _fmt(r.dir_err, "max", 4)]
+        if thesis:
+            line += [_fmt(r.alpha_err, "max", 4), _fmt(r.beta_err, "max", 4)]
+        line += [_fmt(r.axis_err, "mean", 3), _fmt(r.axis_err, "max", 3), _fmt(r.times_ms, "median", 2)]
+        lines.append(line)
+    widths = [max(len(l[i]) for l in lines) for i in range(len(head))]
+    out = ["  ".join(c.rjust(w) if i >= 2 else c.ljust(w) for i, (c, w) in enumerate(zip(l, widths))) for l in lines]
+    out.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(args.seed)
+    sets = args.sets or (["thesis", "station"] if args.calibration is None else [])
+    groups: list[tuple[str, list[Frame]]] = []
+    if args.calibration is not None:
+        try:
+            cal = Calibration.load(args.calibration)
+        except CalibrationError as exc:
+            print(f"trussalign bench: {exc}", file=sys.stderr)
+            return 2
+        rig = rig_from_calibration(cal)
+        groups.append((f"calibration {args.calibration}",
+                       station_frames(rig, rng, args.poses, set_name="calibration", variants=(("plain", False, None, False),))))
+    for name in sets:
+        print(f"rendering the {name} set ...", file=sys.stderr, flush=True)
+        frames = thesis_frames(rng) if name == "thesis" else station_frames(station_rig(), rng, args.poses)
+        groups.append((name, frames))
+    for name, frames in groups:
+        rows = evaluate(frames, args.repeat)
+        print(f"\n## {name} set: {len(frames)} frames, {frames[0].rig.camera.width}x{frames[0].rig.camera.height}, "
+              f"{frames[0].rig.sensor.grey_levels} grey levels\n")
+        print(format_table(rows))
+    print()
+    return 0

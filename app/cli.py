@@ -1,0 +1,121 @@
+"""The ``trussalign`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from vision.calibration import Calibration, CalibrationError
+from vision.measure import METHODS, ImageError, Pipeline, load_image
+
+
+def _measure(args: argparse.Namespace) -> int:
+    try:
+        calibration = Calibration.load(args.calibration)
+    except CalibrationError as exc:
+        print(f"trussalign measure: {exc}", file=sys.stderr)
+        return 2
+    if args.radius is not None and not args.radius > 0:
+        print(f"trussalign measure: --radius: expected a positive number of mm, got {args.radius}", file=sys.stderr)
+        return 2
+    shape = (calibration.camera.height, calibration.camera.width)
+    dark = None
+    if args.dark is not None:
+        try:
+            dark = load_image(args.dark, shape=shape)
+        except ImageError as exc:
+            print(f"trussalign measure: --dark: {exc}", file=sys.stderr)
+            return 2
+    pipeline = Pipeline(calibration, method=args.method, radius_mm=args.radius)
+    status = 0
+    for path in args.images:
+        try:
+            image = load_image(path, shape=shape)
+        except ImageError as exc:
+            print(json.dumps({"image": path, "error": str(exc)}), flush=True)
+            status = 2
+            continue
+        result = pipeline.measure(image, dark).to_json()
+        print(json.dumps({"image": path, **result}), flush=True)
+    return status
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from app.bench import run_bench
+
+    return run_bench(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="trussalign",
+        description="Structured-light station that brings two cylindrical beams onto one common axis.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser(
+        "measure",
+        help="measure beam axes in images",
+        description=(
+            "Measure every beam of the calibration in each image and print one JSON object per "
+            "image (JSON Lines), in the order given. Exit status 0 when every image was read, 2 otherwise."
+        ),
+    )
+    m.add_argument("--calibration", required=True, metavar="CAL.json", help="calibration file (camera and light planes)")
+    m.add_argument("--dark", metavar="DARK.png", help="the same view with the projectors off; subtracted first")
+    m.add_argument("--method", choices=METHODS, default="fit",
+                   help="fit: robust cylinder fit (default); corners: the 1988 thesis' corner method")
+    m.add_argument("--radius", type=float, metavar="MM", help="the beams' radius when known; the fit then holds it fixed")
+    m.add_argument("images", nargs="+", metavar="IMAGE", help="frames with the projectors on")
+    m.set_defaults(func=_measure)
+
+    b = sub.add_parser(
+        "bench",
+        help="accuracy and speed on rendered scenes",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=BENCH_HELP,
+    )
+    b.add_argument("--set", dest="sets", action="append", choices=("thesis", "station"),
+                   help="scene set to run (repeatable; default: both)")
+    b.add_argument("--calibration", metavar="CAL.json",
+                   help="also bench this rig: beams posed across its light planes, rendered with its camera")
+    b.add_argument("--poses", type=int, default=8, help="random poses per variant of the station set (default 8)")
+    b.add_argument("--seed", type=int, default=2026, help="seed of the random poses and noise")
+    b.add_argument("--repeat", type=int, default=5, help="timed runs per frame; the median is kept (default 5)")
+    b.set_defaults(func=_bench)
+    return parser
+
+
+BENCH_HELP = """\
+Render scene sets with the project's renderer, measure them with each method, and print a
+table per set. The pipeline sees only the images and the calibration, never the truth.
+
+Sets:
+  thesis   the 1988 rig as published: one 50 mm beam, two broad stripes 137 mm apart near
+           940 mm, a 25.4 mm lens with 0.0275 mm pixels at 320x240 and 16 grey levels, the
+           beam at the nine Table 1 (ALPHA, BETA) settings.
+  station  this project's default station (two beams, four stripes, 1280x1024 wide-angle
+           camera with barrel distortion), random misalignments up to 10 deg and 30 mm, in
+           four variants: plain, wall behind the beams, strong ambient light with a dark
+           frame, and both.
+
+Figures, per method (fit with the radius free, fit with the radius given, corners):
+  found      beams measured / beams in the set's frames
+  dir mean/max   angle between the measured and the true axis direction, deg
+  alpha/beta max (thesis set) worst error of the thesis' two angles, deg
+  axis mean/max  distance from each reported axis point to the true axis line, mm
+  time median    per-frame time of the whole pipeline (stripe detection included), ms,
+                 single-threaded (OpenCV limited to one thread), median over the frames
+                 of each frame's median of --repeat runs
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

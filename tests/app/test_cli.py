@@ -1,0 +1,103 @@
+"""``trussalign measure``: the exact interface, run as a real process."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from vision.geometry import angle_between_deg
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "app.cli", *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, station, station_frame):
+    d = tmp_path_factory.mktemp("cli")
+    cal = d / "cal.json"
+    station.calibration.save(cal)
+    image, beams = station_frame
+    img = d / "frame.png"
+    cv2.imwrite(str(img), image)
+    return d, cal, img, beams
+
+
+def test_measure_prints_one_line_per_image_in_order(files):
+    d, cal, img, beams = files
+    out = _run("measure", "--calibration", cal, img, img)
+    assert out.returncode == 0, out.stderr
+    lines = [json.loads(l) for l in out.stdout.splitlines()]
+    assert [l["image"] for l in lines] == [str(img), str(img)]
+    first = lines[0]
+    assert first["elapsed_ms"] > 0
+    assert [c["label"] for c in first["cylinders"]] == ["L", "K"]
+    for c, truth in zip(first["cylinders"], beams):
+        assert c["found"] and c["method"] == "fit"
+        assert set(c) == {"label", "found", "method", "direction", "axis_points", "radius_mm", "rms_mm",
+                          "direction_sigma_deg", "position_sigma_mm"}
+        assert len(c["axis_points"]) == 2 and len(c["axis_points"][0]) == 3
+        assert angle_between_deg(np.array(c["direction"]), truth.direction) < 0.1
+
+
+def test_measure_corners_and_radius(files):
+    d, cal, img, _ = files
+    out = _run("measure", "--calibration", cal, "--method", "corners", img)
+    assert out.returncode == 0
+    assert json.loads(out.stdout)["cylinders"][0]["method"] == "corners"
+    out = _run("measure", "--calibration", cal, "--radius", "25", img)
+    assert json.loads(out.stdout)["cylinders"][0]["radius_mm"] == 25.0
+
+
+def test_bad_images_get_an_error_line_and_the_others_go_on(files):
+    d, cal, img, _ = files
+    small = d / "small.png"
+    cv2.imwrite(str(small), np.zeros((10, 10), np.uint8))
+    junk = d / "junk.png"
+    junk.write_bytes(b"not a png")
+    out = _run("measure", "--calibration", cal, junk, img, small, d / "missing.png")
+    assert out.returncode == 2
+    lines = [json.loads(l) for l in out.stdout.splitlines()]
+    assert len(lines) == 4
+    assert "cannot read image" in lines[0]["error"] and lines[0]["image"] == str(junk)
+    assert lines[1]["cylinders"][0]["found"]
+    assert "10x10" in lines[2]["error"] and "1280x1024" in lines[2]["error"]
+    assert "cannot read image" in lines[3]["error"]
+
+
+def test_bad_calibration_and_arguments(files, tmp_path):
+    d, cal, img, _ = files
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"camera": {}, "planes": []}))
+    out = _run("measure", "--calibration", bad, img)
+    assert out.returncode == 2 and "camera.width" in out.stderr and out.stdout == ""
+    out = _run("measure", "--calibration", cal, "--radius", "-3", img)
+    assert out.returncode == 2 and "--radius" in out.stderr
+    out = _run("measure", "--calibration", cal, "--method", "magic", img)
+    assert out.returncode == 2 and "magic" in out.stderr
+    out = _run("measure", "--calibration", cal, "--dark", tmp_path / "nodark.png", img)
+    assert out.returncode == 2 and "--dark" in out.stderr
+
+
+def test_dark_frame_path(files, station):
+    from vision.render import render
+    from vision.rigs import misaligned_beam
+    d, cal, _, _ = files
+    rng = np.random.default_rng(21)
+    beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
+    scene = station.scene(beams, ambient=0.5)
+    cv2.imwrite(str(d / "lit.png"), render(scene, rng))
+    cv2.imwrite(str(d / "dark.png"), render(scene, rng, lit=frozenset()))
+    out = _run("measure", "--calibration", cal, "--dark", d / "dark.png", "--radius", "25", d / "lit.png")
+    assert out.returncode == 0
+    for c, truth in zip(json.loads(out.stdout)["cylinders"], beams):
+        assert c["found"] and angle_between_deg(np.array(c["direction"]), truth.direction) < 0.1
+
+
+def test_bench_runs_a_small_set():
+    out = _run("bench", "--set", "thesis", "--repeat", "1")
+    assert out.returncode == 0, out.stderr
+    assert "9/9" in out.stdout and "corners" in out.stdout

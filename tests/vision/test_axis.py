@@ -1,0 +1,86 @@
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from vision.axis import find_corners, fit_cylinder
+from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
+
+
+def _cylinder_points(rng, *, p0, d, r, noise=0.0, arc_deg=140, planes=(-80.0, 80.0), n=60):
+    """Points on arcs of the cylinder where planes perpendicular to ~d cut it."""
+    e1, e2 = perpendicular_basis(d)
+    pts = []
+    for s in planes:
+        ang = np.radians(np.linspace(-arc_deg / 2, arc_deg / 2, n)) + 0.3
+        ring = np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2
+        pts.append(p0 + s * d + r * ring + rng.uniform(-1, 1, (n, 1)) * 0.5 * d)
+    pts = np.concatenate(pts)
+    return pts + noise * rng.standard_normal(pts.shape)
+
+
+def test_fit_recovers_exact_cylinder_to_1e6():
+    rng = np.random.default_rng(1)
+    d = unit(np.array([1.0, 0.2, -0.1]))
+    p0 = np.array([-30.0, 12.0, 640.0])
+    pts = _cylinder_points(rng, p0=p0, d=d, r=25.0)
+    start_d = rotation_about(np.array([0.0, 0.0, 1.0]), math.radians(3)) @ d
+    fit = fit_cylinder(pts, p0 + np.array([0, 4.0, -6.0]), start_d, 22.0)
+    assert math.radians(angle_between_deg(fit.direction, d)) < 1e-6
+    assert distance_to_line(fit.point_mm, p0, d) < 1e-6
+    assert abs(fit.radius_mm - 25.0) < 1e-6
+    assert fit.rms_mm < 1e-6
+
+
+def test_fit_with_fixed_radius_and_outliers():
+    rng = np.random.default_rng(2)
+    d = unit(np.array([0.1, 1.0, 0.3]))
+    p0 = np.array([10.0, 500.0, 900.0])
+    pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, noise=0.05)
+    pts[::25] += 8.0  # gross outliers: the robust loss must not follow them
+    fit = fit_cylinder(pts, p0 + 3.0, d, 25.0, radius_fixed=True)
+    assert fit.radius_mm == 25.0
+    assert angle_between_deg(fit.direction, d) < 0.05
+    assert distance_to_line(fit.point_mm, p0, d) < 0.05
+
+
+def test_reported_sigmas_match_the_scatter():
+    """The covariance's standard deviations agree with the spread over noisy repeats."""
+    rng = np.random.default_rng(3)
+    d = unit(np.array([1.0, 0.0, 0.05]))
+    p0 = np.array([0.0, 0.0, 650.0])
+    dir_errs, pos_errs, dir_sig, pos_sig = [], [], [], []
+    for _ in range(60):
+        pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, noise=0.1, planes=(-60.0, 60.0))
+        fit = fit_cylinder(pts, p0, d, 25.0)
+        dir_errs.append(angle_between_deg(fit.direction, d))
+        pos_errs.append(distance_to_line(fit.point_mm, p0, d))
+        dir_sig.append(fit.direction_sigma_deg)
+        pos_sig.append(fit.position_sigma_mm)
+    # RMS of a 2-D error equals sqrt(var1 + var2), which is what is reported.
+    assert np.sqrt(np.mean(np.square(dir_errs))) == pytest.approx(np.mean(dir_sig), rel=0.3)
+    assert np.sqrt(np.mean(np.square(pos_errs))) == pytest.approx(np.mean(pos_sig), rel=0.3)
+
+
+def test_corners_of_a_drawn_quadrilateral():
+    """A broad stripe's quadrilateral: the four corners, their pairing and the centre point.
+
+    Its ends are wider than the 20 suppressed samples, as the thesis' broad stripes were.
+    """
+    quad = np.array([[40.0, 50.0], [160.0, 62.0], [156.0, 101.0], [44.0, 88.0]])
+    img = np.zeros((140, 200), np.uint8)
+    cv2.fillPoly(img, [np.rint(quad).astype(np.int32)], 255)
+    contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    result = find_corners(contours[0].reshape(-1, 2))
+    assert result is not None
+    for corner in quad:
+        assert np.min(np.linalg.norm(result.corners_px - corner, axis=1)) < 1.6
+    ends = sorted(result.pair_midpoints_px.tolist())
+    assert np.allclose(ends[0], (quad[0] + quad[3]) / 2, atol=1.0)
+    assert np.allclose(ends[1], (quad[1] + quad[2]) / 2, atol=1.0)
+    assert np.allclose(result.centre_px, quad.mean(axis=0), atol=1.0)
+
+
+def test_corners_refuse_a_short_contour():
+    assert find_corners(np.array([[0, 0], [1, 0], [1, 1], [0, 1]])) is None

@@ -1,0 +1,90 @@
+import json
+import re
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from vision.calibration import Calibration, CalibrationError, Camera, LightPlane
+
+
+def _doc():
+    return {
+        "units": "mm",
+        "camera": {"width": 640, "height": 480, "matrix": [[800, 0, 320], [0, 810, 240], [0, 0, 1]],
+                   "distortion": [-0.1, 0.02, 0.001, -0.001, 0.0]},
+        "planes": [
+            {"name": "A1", "cylinder": "A", "normal": [2, 0, 0], "point": [-100, 0, 600]},
+            {"name": "A2", "cylinder": "A", "normal": [1, 0, 0], "point": [-250, 5, 600]},
+        ],
+        "operator_notes": {"kept": True},
+    }
+
+
+def test_round_trip_keeps_extra_keys_and_normalises(tmp_path):
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(_doc()))
+    cal = Calibration.load(path)
+    assert cal.cylinders == ["A"]
+    assert np.allclose(cal.planes[0].normal, [1, 0, 0])
+    assert cal.planes[0].offset_mm == pytest.approx(-100)
+    out = tmp_path / "out.json"
+    cal.save(out)
+    again = json.loads(out.read_text())
+    assert again["operator_notes"] == {"kept": True}
+    assert Calibration.load(out).planes[1].point.tolist() == [-250, 5, 600]
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d.pop("camera"), "camera"),
+    (lambda d: d["camera"].update(width=0), "camera.width"),
+    (lambda d: d["camera"].update(matrix=[[1, 0], [0, 1]]), "camera.matrix"),
+    (lambda d: d["camera"].update(distortion=[0, 0, 0, 0]), "camera.distortion"),
+    (lambda d: d["planes"][1].update(normal=[0, 0, 0]), "planes[1].normal"),
+    (lambda d: d["planes"][0].update(point="here"), "planes[0].point"),
+    (lambda d: d["planes"][0].pop("cylinder"), "planes[0].cylinder"),
+    (lambda d: d["planes"].pop(), "planes"),
+    (lambda d: d.update(units="inch"), "units"),
+    (lambda d: d["planes"][1].update(name="A1"), "planes"),
+])
+def test_bad_fields_are_named(mutate, field):
+    doc = _doc()
+    mutate(doc)
+    with pytest.raises(CalibrationError, match=re.escape(f"x.json: field '{field}'")):
+        Calibration.from_dict(doc, source="x.json")
+
+
+def test_unreadable_files_are_named(tmp_path):
+    with pytest.raises(CalibrationError, match="missing.json: cannot read"):
+        Calibration.load(tmp_path / "missing.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(CalibrationError, match="bad.json: not valid JSON"):
+        Calibration.load(bad)
+
+
+def test_triangulation_hand_computed():
+    # Plane z = 500: the ray (0.1, -0.2, 1) meets it at (50, -100, 500).
+    flat = LightPlane("P", "A", np.array([0.0, 0.0, 1.0]), np.array([7.0, 3.0, 500.0]))
+    assert np.allclose(flat.triangulate(np.array([[0.1, -0.2]])), [[50, -100, 500]])
+    # Plane x + z = 400 (normal (1,0,1)/sqrt2): the ray (0.2, 0, 1) meets it at t = 400/1.2.
+    tilted = LightPlane("Q", "A", np.array([1.0, 0.0, 1.0]) / math.sqrt(2), np.array([0.0, 0.0, 400.0]))
+    t = 400 / 1.2
+    assert np.allclose(tilted.triangulate(np.array([[0.2, 0.0]])), [[0.2 * t, 0, t]])
+    assert tilted.collineation.shape == (4, 3)
+    # A ray meeting the plane behind the camera has no point.
+    behind = LightPlane("R", "A", np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -100.0]))
+    assert np.isnan(behind.triangulate(np.array([[0.1, 0.1]]))).all()
+
+
+def test_undistort_inverts_opencv_projection():
+    cam = Camera(1280, 1024, np.array([[700.0, 0, 641.7], [0, 705.0, 509.8], [0, 0, 1]]),
+                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.001]))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([-0.85, -0.7], [0.85, 0.7], size=(500, 2))
+    p = np.ascontiguousarray(np.column_stack([xy, np.ones(len(xy))]))
+    px, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), cam.matrix, cam.distortion)
+    px = px.reshape(-1, 2)
+    assert np.allclose(cam.distort(xy), px, atol=1e-9)
+    assert np.abs(cam.undistort(px) - xy).max() < 1e-10

@@ -1,0 +1,87 @@
+"""Rendered scenes measured end to end; truth comes from the scene, never from the pipeline."""
+
+import numpy as np
+import pytest
+
+from vision.geometry import angle_between_deg, distance_to_line
+from vision.measure import Pipeline
+from vision.render import render
+from vision.rigs import misaligned_beam, thesis_angles_deg
+
+
+def _errors(measurement, beams):
+    out = {}
+    for truth in beams:
+        got = measurement.beam(truth.label)
+        assert got.found, got.reason
+        out[truth.label] = (angle_between_deg(truth.direction, got.direction),
+                            distance_to_line(got.axis_points_mm, truth.center_mm, truth.direction).max())
+    return out
+
+
+def test_station_frame_with_wall(station, station_frame):
+    image, beams = station_frame
+    m = Pipeline(station.calibration).measure(image)
+    for label, (angle, dist) in _errors(m, beams).items():
+        assert angle < 0.08, label
+        assert dist < 0.4, label
+    fixed = Pipeline(station.calibration, radius_mm=25.0).measure(image)
+    for label, (angle, dist) in _errors(fixed, beams).items():
+        assert dist < 0.2, label
+    for beam in m.cylinders:
+        assert len(beam.axis_points_mm) == 2
+        assert beam.radius_mm == pytest.approx(25.0, abs=0.5)
+        assert 0 < beam.direction_sigma_deg < 0.1 and 0 < beam.position_sigma_mm < 0.5
+
+
+def test_thesis_frame_both_methods(thesis, thesis_frame):
+    image, beams = thesis_frame
+    truth_angles = thesis_angles_deg(beams[0].direction)
+    fit = Pipeline(thesis.calibration).measure(image).beam("L")
+    assert np.abs(np.subtract(thesis_angles_deg(fit.direction), truth_angles)).max() < 0.1
+    corners = Pipeline(thesis.calibration, method="corners").measure(image).beam("L")
+    assert corners.found and corners.method == "corners"
+    # The 1988 method's points lie on the lit surface, about a radius in front of the axis.
+    d = distance_to_line(corners.axis_points_mm, beams[0].center_mm, beams[0].direction)
+    assert np.all((d > 10) & (d < 30))
+    assert np.abs(np.subtract(thesis_angles_deg(corners.direction), truth_angles)).max() < 3.0
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_large_tilts_and_shifts_are_assigned(station, seed):
+    """Beams tilted up to 20 deg and shifted up to 30 mm, wall behind: every stripe on its plane."""
+    rng = np.random.default_rng(seed)
+    beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=20, max_shift_mm=30) for lab in ("L", "K"))
+    image = render(station.scene(beams, wall=True), rng)
+    m = Pipeline(station.calibration, radius_mm=25.0).measure(image)
+    for label, (angle, dist) in _errors(m, beams).items():
+        assert angle < 0.15 and dist < 0.5, (label, angle, dist)
+
+
+def test_missing_stripe_is_reported_not_guessed(station):
+    rng = np.random.default_rng(5)
+    beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
+    lit = frozenset({"L1", "L2", "K1"})
+    image = render(station.scene(beams, wall=True), rng, lit=lit)
+    m = Pipeline(station.calibration).measure(image)
+    assert m.beam("L").found
+    k = m.beam("K")
+    assert not k.found and "K2" in k.reason
+
+
+def test_strong_ambient_with_dark_frame(station):
+    rng = np.random.default_rng(6)
+    beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
+    scene = station.scene(beams, ambient=0.6)
+    image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
+    m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
+    for label, (angle, dist) in _errors(m, beams).items():
+        assert angle < 0.08 and dist < 0.2, label
+
+
+def test_no_beams_in_view(station):
+    rng = np.random.default_rng(8)
+    image = render(station.scene((), wall=True), rng)
+    m = Pipeline(station.calibration).measure(image)
+    assert [c.found for c in m.cylinders] == [False, False]
+    assert all("not found" in c.reason for c in m.cylinders)

@@ -1,0 +1,64 @@
+import math
+
+import numpy as np
+import pytest
+
+from vision.stripes import detect_stripes
+
+
+def _line_image(angle_deg, *, width_px=2.5, levels=256, noise=0.01, ambient=0.0, seed=0, shape=(240, 320)):
+    """A straight stripe of Gaussian profile through the image centre; returns image, point, normal."""
+    h, w = shape
+    c = np.array([w / 2 + 0.37, h / 2 - 0.21])
+    t = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
+    n = np.array([-t[1], t[0]])
+    # Integrate each pixel over 4x4 sub-samples.
+    off = (np.arange(4) + 0.5) / 4 - 0.5
+    ys, xs = np.mgrid[0:h, 0:w]
+    acc = np.zeros((h, w))
+    for oy in off:
+        for ox in off:
+            d = (xs + ox - c[0]) * n[0] + (ys + oy - c[1]) * n[1]
+            along = (xs + ox - c[0]) * t[0] + (ys + oy - c[1]) * t[1]
+            acc += np.exp(-0.5 * (d / (width_px / 2.355)) ** 2) * (np.abs(along) < 80)
+    img = 0.8 * acc / 16 + ambient * (0.5 + 0.5 * xs / w)
+    img += noise * np.random.default_rng(seed).standard_normal(img.shape)
+    q = np.clip(np.rint(img * (levels - 1)), 0, levels - 1) * (255 // (levels - 1))
+    return q.astype(np.uint8), c, n
+
+
+@pytest.mark.parametrize("angle", [0.0, 17.0, 45.0, 77.0, 90.0, 133.0])
+def test_centre_line_any_orientation(angle):
+    img, c, n = _line_image(angle)
+    stripes = detect_stripes(img)
+    assert len(stripes) == 1
+    offsets = (stripes[0].centre_px - c) @ n
+    assert abs(np.mean(offsets)) < 0.02
+    assert np.sqrt(np.mean(offsets**2)) < 0.08
+    assert len(stripes[0].centre_px) > 120
+
+
+@pytest.mark.parametrize("angle", [8.0, 61.0])
+def test_centre_line_with_16_grey_levels_and_ambient(angle):
+    img, c, n = _line_image(angle, width_px=4.0, levels=16, noise=0.02, ambient=0.3)
+    stripes = detect_stripes(img)
+    assert len(stripes) == 1
+    offsets = (stripes[0].centre_px - c) @ n
+    assert abs(np.mean(offsets)) < 0.05
+
+
+def test_dark_frame_removes_ambient_structure():
+    img, c, n = _line_image(30.0, noise=0.0)
+    clutter = np.zeros_like(img)
+    clutter[20:60, 20:300:7] = 200  # bright bars that are there with projectors off too
+    lit = np.maximum(img, clutter)
+    assert len(detect_stripes(lit)) > 1
+    stripes = detect_stripes(lit, clutter)
+    assert len(stripes) == 1
+    assert abs(np.mean((stripes[0].centre_px - c) @ n)) < 0.05
+
+
+def test_empty_frame_has_no_stripes():
+    rng = np.random.default_rng(1)
+    img = np.clip(20 + 3 * rng.standard_normal((240, 320)), 0, 255).astype(np.uint8)
+    assert detect_stripes(img) == []

@@ -1,0 +1,211 @@
+"""Beam axes from stripes: the 1988 corner method, and a robust least-squares cylinder fit."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.geometry import perpendicular_basis, unit
+from vision.stripes import Stripe
+
+
+@dataclass(frozen=True)
+class Corners:
+    """The 1988 method's construction on one stripe, in distorted pixel coordinates.
+
+    Attributes:
+        corners_px: (4, 2) the four contour corners.
+        pair_midpoints_px: (2, 2) midpoints of the two closest-corner pairs (the stripe's ends).
+        centre_px: (2,) midpoint of the two pair midpoints: the stripe's centre point.
+    """
+
+    corners_px: np.ndarray
+    pair_midpoints_px: np.ndarray
+    centre_px: np.ndarray
+
+
+def stripe_contour(signal: np.ndarray, stripe: Stripe) -> np.ndarray:
+    """Outer contour of a stripe's thresholded blob, repeated pixels removed.
+
+    The threshold is half the stripe's median peak; the blob is the connected region
+    that holds most of the stripe's centre points.
+
+    Returns:
+        (N, 2) integer pixel coordinates in contour order (full frame).
+    """
+    x0, y0, x1, y1 = stripe.bbox
+    roi = signal[y0:y1, x0:x1]
+    binary = (roi > 0.5 * float(np.median(stripe.peak))).astype(np.uint8)
+    _, lab = cv2.connectedComponents(binary, connectivity=8)
+    cu = np.clip(np.rint(stripe.centre_px[:, 0] - x0).astype(int), 0, roi.shape[1] - 1)
+    cv_ = np.clip(np.rint(stripe.centre_px[:, 1] - y0).astype(int), 0, roi.shape[0] - 1)
+    hits = lab[cv_, cu]
+    hits = hits[hits > 0]
+    if len(hits) == 0:
+        return np.zeros((0, 2), int)
+    blob = (lab == np.bincount(hits).argmax()).astype(np.uint8)
+    contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=len).reshape(-1, 2)
+    # A blob one pixel thin is traced out and back: keep each pixel once, in order.
+    _, first = np.unique(contour, axis=0, return_index=True)
+    return contour[np.sort(first)] + (x0, y0)
+
+
+def find_corners(contour: np.ndarray, *, chord_samples: int = 10, suppress_samples: int = 20) -> Corners | None:
+    """The 1988 thesis' corner finder on a closed contour.
+
+    For every contour point, the perpendicular distance to the chord joining the points
+    ``chord_samples`` before and after it; the highest peak is a corner, the distances
+    ``suppress_samples`` either side of it are zeroed, and so on until four corners.
+    The two closest corners form one pair (one end of the stripe), the other two the
+    other; the stripe's centre point is the midpoint of the two pairs' midpoints.
+
+    Args:
+        contour: (N, 2) closed contour, in order.
+
+    Returns:
+        The construction, or None when the contour is too short for it.
+    """
+    n = len(contour)
+    if n < 4 * suppress_samples // 2 + 4 or n < 2 * chord_samples + 4:
+        return None
+    p = contour.astype(np.float64)
+    a = np.roll(p, chord_samples, axis=0)
+    b = np.roll(p, -chord_samples, axis=0)
+    ab = b - a
+    length = np.linalg.norm(ab, axis=1)
+    cross = np.abs(ab[:, 0] * (p[:, 1] - a[:, 1]) - ab[:, 1] * (p[:, 0] - a[:, 0]))
+    dist = np.where(length > 0, cross / np.where(length > 0, length, 1), 0.0)
+    corners = []
+    for _ in range(4):
+        j = int(np.argmax(dist))
+        corners.append(p[j])
+        dist[(np.arange(j - suppress_samples, j + suppress_samples + 1)) % n] = 0
+    c = np.array(corners)
+    pairs = [((0, 1), (2, 3)), ((0, 2), (1, 3)), ((0, 3), (1, 2))]
+    (i, j), (k, m) = min(pairs, key=lambda pr: min(np.linalg.norm(c[pr[0][0]] - c[pr[0][1]]),
+                                                   np.linalg.norm(c[pr[1][0]] - c[pr[1][1]])))
+    mids = np.array([(c[i] + c[j]) / 2, (c[k] + c[m]) / 2])
+    return Corners(c, mids, mids.mean(axis=0))
+
+
+@dataclass(frozen=True)
+class CylinderFit:
+    """A fitted cylinder and its uncertainty.
+
+    Attributes:
+        point_mm: (3,) the axis point nearest the data's centroid, camera frame.
+        direction: (3,) unit axis direction, camera frame.
+        radius_mm: Radius (the given one when it was held fixed).
+        rms_mm: RMS of the radial residuals of the points kept (robust weight > 0.5).
+        direction_sigma_deg: Standard deviation of the direction (both tilts combined).
+        position_sigma_mm: Standard deviation of ``point_mm`` across the axis.
+        residuals_mm: (N,) signed radial residual of every point.
+    """
+
+    point_mm: np.ndarray
+    direction: np.ndarray
+    radius_mm: float
+    rms_mm: float
+    direction_sigma_deg: float
+    position_sigma_mm: float
+    residuals_mm: np.ndarray
+
+
+def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
+                 radius0_mm: float, *, radius_fixed: bool = False, iterations: int = 30) -> CylinderFit:
+    """Robust least-squares cylinder through 3-D points.
+
+    Gauss-Newton on the radial residuals ``|(x - p) x d| - r`` with Huber weights
+    (iteratively reweighted, scale from the residuals' MAD), re-linearised about the
+    current axis each step: the direction moves by two small rotations, the point by
+    two offsets across the axis, and the radius unless it is fixed. The covariance is
+    ``s^2 (J^T W J)^-1`` at the solution.
+
+    Args:
+        points_mm: (N, 3) points on the surface, camera frame.
+        point0_mm: (3,) a point near the axis to start from.
+        direction0: (3,) a direction near the axis' to start from.
+        radius0_mm: Starting radius, or the radius itself with ``radius_fixed``.
+        radius_fixed: Hold the radius at ``radius0_mm``.
+        iterations: Most Gauss-Newton steps.
+
+    Returns:
+        The fit.
+    """
+    x = np.asarray(points_mm, dtype=np.float64)
+    centroid = x.mean(axis=0)
+    d = unit(direction0)
+    p = np.asarray(point0_mm, dtype=np.float64)
+    r = float(radius0_mm)
+    n_par = 4 if radius_fixed else 5
+    k_huber = None
+    for it in range(iterations):
+        p, res, jac = _linearise(x, centroid, p, d, r, n_par)
+        if it < 3:  # the robust scale settles once the start's gross error is gone
+            mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+            k_huber = 1.345 * max(mad, 1e-6 * max(r, 1.0), 1e-9)
+        w = _huber_weights(res, k_huber)
+        jw = jac * w[:, None]
+        step = np.linalg.solve(jw.T @ jac + 1e-12 * np.eye(n_par), -(jw.T @ res))
+        e1, e2 = perpendicular_basis(d)
+        d = unit(d + step[0] * e1 + step[1] * e2)
+        p = p + step[2] * e1 + step[3] * e2
+        if not radius_fixed:
+            r += step[4]
+        if it >= 3 and max(abs(step[0]), abs(step[1])) < 1e-10 and max(abs(v) for v in step[2:]) < 1e-8:
+            break
+
+    p, res, jac = _linearise(x, centroid, p, d, r, n_par)
+    w = _huber_weights(res, k_huber)
+    dof = max(1, len(x) - n_par)
+    s2 = float(np.sum(w * res * res)) / dof
+    cov = s2 * np.linalg.pinv((jac * w[:, None]).T @ jac)
+    kept = w > 0.5
+    return CylinderFit(
+        point_mm=p,
+        direction=d,
+        radius_mm=r,
+        rms_mm=float(np.sqrt(np.mean(res[kept] ** 2))) if kept.any() else float("nan"),
+        direction_sigma_deg=math.degrees(math.sqrt(max(0.0, cov[0, 0] + cov[1, 1]))),
+        position_sigma_mm=math.sqrt(max(0.0, cov[2, 2] + cov[3, 3])),
+        residuals_mm=res,
+    )
+
+
+def _linearise(x: np.ndarray, centroid: np.ndarray, p: np.ndarray, d: np.ndarray, r: float,
+               n_par: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Radial residuals and their Jacobian about the axis ``(p, d)``.
+
+    ``p`` is first slid along the axis to the foot of the data's centroid, so that the
+    position offsets (and their covariance) refer to the middle of the data. The
+    parameters are two small rotations of ``d`` toward ``e1``, ``e2``, two offsets of
+    ``p`` along ``e1``, ``e2``, and the radius.
+
+    Returns:
+        ``(p, residuals (N,), jacobian (N, n_par))``.
+    """
+    p = p + ((centroid - p) @ d) * d
+    e1, e2 = perpendicular_basis(d)
+    v = x - p
+    along = v @ d
+    q = v - along[:, None] * d
+    rho = np.sqrt(np.einsum("ij,ij->i", q, q))
+    u = q / np.maximum(rho, 1e-12)[:, None]
+    ue1, ue2 = u @ e1, u @ e2
+    jac = np.empty((len(x), n_par))
+    jac[:, 0] = -along * ue1
+    jac[:, 1] = -along * ue2
+    jac[:, 2] = -ue1
+    jac[:, 3] = -ue2
+    if n_par == 5:
+        jac[:, 4] = -1.0
+    return p, rho - r, jac
+
+
+def _huber_weights(res: np.ndarray, k: float) -> np.ndarray:
+    a = np.abs(res)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))

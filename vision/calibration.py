@@ -1,0 +1,301 @@
+"""The calibration model: one camera and its light planes, all in the camera frame.
+
+The file format (JSON, millimetres, OpenCV camera frame: X right, Y down, Z forward,
+pixel centres at integer coordinates)::
+
+    {"units": "mm",
+     "camera": {"width": 1280, "height": 1024,
+                "matrix": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+                "distortion": [k1, k2, p1, p2, k3]},
+     "planes": [{"name": "L1", "cylinder": "L", "normal": [nx, ny, nz],
+                 "point": [px, py, pz]}, ...]}
+
+Unknown extra keys are kept (``Calibration.extra``) and written back unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+class CalibrationError(ValueError):
+    """A calibration file or dictionary that cannot be used, with the field at fault."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera with OpenCV's 5-coefficient distortion model.
+
+    Attributes:
+        width: Image width in pixels.
+        height: Image height in pixels.
+        matrix: (3, 3) intrinsic matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+        distortion: (5,) coefficients ``k1, k2, p1, p2, k3``.
+    """
+
+    width: int
+    height: int
+    matrix: np.ndarray
+    distortion: np.ndarray
+
+    def distort(self, xy_norm: np.ndarray) -> np.ndarray:
+        """Apply the lens: undistorted normalised coordinates to distorted pixels.
+
+        Args:
+            xy_norm: (N, 2) normalised coordinates ``(x/z, y/z)``.
+
+        Returns:
+            (N, 2) pixel coordinates, as ``cv2.projectPoints`` gives them.
+        """
+        xy = np.asarray(xy_norm, dtype=np.float64).reshape(-1, 2)
+        xd, yd = _distort(xy[:, 0], xy[:, 1], self.distortion)
+        k = self.matrix
+        return np.stack([k[0, 0] * xd + k[0, 2], k[1, 1] * yd + k[1, 2]], axis=1)
+
+    def undistort(self, points_px: np.ndarray) -> np.ndarray:
+        """Map distorted pixel coordinates to undistorted normalised coordinates.
+
+        Newton's method on the distortion model, to 1e-13 in normalised units; points that
+        have no inverse (outside the radius where the polynomial folds back) give NaN. (OpenCV's
+        ``undistortPoints`` runs a fixed 5 fixed-point iterations by default, which leaves
+        hundredths of a pixel of error at the corners of a wide-angle lens.)
+
+        Args:
+            points_px: (N, 2) pixel coordinates as seen in the image.
+
+        Returns:
+            (N, 2) normalised coordinates ``(x/z, y/z)`` in the camera frame.
+        """
+        uv = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        k = self.matrix
+        xd = (uv[:, 0] - k[0, 2]) / k[0, 0]
+        yd = (uv[:, 1] - k[1, 2]) / k[1, 1]
+        k1, k2, p1, p2, k3 = self.distortion
+        x, y = xd.copy(), yd.copy()
+        for _ in range(20):
+            fx, fy = _distort(x, y, self.distortion)
+            ex, ey = fx - xd, fy - yd
+            err = np.maximum(np.abs(ex), np.abs(ey))
+            if len(x) == 0 or not err.max() > 1e-13:  # NaN-safe: diverged points stop it too
+                break
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d(radial)/d(r2)
+            a = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+            b = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+            d = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+            det = a * d - b * b
+            x = x - (d * ex - b * ey) / det
+            y = y - (a * ey - b * ex) / det
+        # Beyond the radius where the polynomial folds back there is no inverse.
+        bad = ~(err < 1e-9)
+        x[bad] = np.nan
+        y[bad] = np.nan
+        return np.stack([x, y], axis=1)
+
+    def project(self, p_cam: np.ndarray) -> np.ndarray:
+        """Project camera-frame points (N, 3), mm, z > 0, to distorted pixels (N, 2)."""
+        p_cam = np.asarray(p_cam, dtype=np.float64).reshape(-1, 3)
+        return self.distort(p_cam[:, :2] / p_cam[:, 2:3])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "width": self.width,
+            "height": self.height,
+            "matrix": self.matrix.tolist(),
+            "distortion": self.distortion.tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class LightPlane:
+    """One projector's light plane ``normal . p_cam = offset_mm``.
+
+    Attributes:
+        name: The plane's name, e.g. ``"L1"``.
+        cylinder: Label of the beam this plane's stripe falls on, e.g. ``"L"``.
+        normal: (3,) unit normal in the camera frame.
+        point: (3,) a point on the plane, camera frame, mm.
+    """
+
+    name: str
+    cylinder: str
+    normal: np.ndarray
+    point: np.ndarray
+
+    @property
+    def offset_mm(self) -> float:
+        """Signed distance of the plane from the camera centre along ``normal``."""
+        return float(self.normal @ self.point)
+
+    @property
+    def collineation(self) -> np.ndarray:
+        """(4, 3) matrix taking homogeneous normalised image points to homogeneous 3-D points.
+
+        The 1984 CMU light-stripe sensor maps image points straight to 3-D with one 4x3
+        collineation per light plane. For the ray ``t * (x, y, 1)`` meeting the plane,
+        ``t = offset / (normal . (x, y, 1))``, so ``[offset * I3; normal^T]`` does it.
+        """
+        return np.vstack([self.offset_mm * np.eye(3), self.normal[None, :]])
+
+    def triangulate(self, xy_norm: np.ndarray) -> np.ndarray:
+        """Intersect camera rays with this plane.
+
+        Args:
+            xy_norm: (N, 2) undistorted normalised image coordinates.
+
+        Returns:
+            (N, 3) points in the camera frame, mm. Rays parallel to the plane or meeting
+            it behind the camera give NaN rows.
+        """
+        xy_norm = np.asarray(xy_norm, dtype=np.float64).reshape(-1, 2)
+        h = self.collineation
+        ph = xy_norm @ h[:, :2].T + h[:, 2]
+        w = ph[:, 3:4]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p_cam = ph[:, :3] / w
+        behind = ~(p_cam[:, 2] > 0)
+        p_cam[behind] = np.nan
+        return p_cam
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "cylinder": self.cylinder,
+            "normal": self.normal.tolist(),
+            "point": self.point.tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A camera and its light planes; the planes keep the file's order."""
+
+    camera: Camera
+    planes: tuple[LightPlane, ...]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cylinders(self) -> list[str]:
+        """Beam labels in the order they first appear among the planes."""
+        return list(dict.fromkeys(p.cylinder for p in self.planes))
+
+    def planes_of(self, cylinder: str) -> list[LightPlane]:
+        """The light planes of one beam, in the calibration's order."""
+        return [p for p in self.planes if p.cylinder == cylinder]
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dict(self.extra)
+        out.update(
+            units="mm",
+            camera=self.camera.to_dict(),
+            planes=[p.to_dict() for p in self.planes],
+        )
+        return out
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Calibration":
+        """Read and validate a calibration file.
+
+        Raises:
+            CalibrationError: the file is missing, not JSON, or a field is wrong; the
+                message names the file and the field.
+        """
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except OSError as exc:
+            raise CalibrationError(f"{path}: cannot read calibration file: {exc.strerror}") from exc
+        except json.JSONDecodeError as exc:
+            raise CalibrationError(f"{path}: not valid JSON: {exc}") from exc
+        return cls.from_dict(data, source=str(path))
+
+    @classmethod
+    def from_dict(cls, data: Any, *, source: str = "calibration") -> "Calibration":
+        """Validate a parsed calibration document; see the module docstring for the format."""
+
+        def fail(where: str, what: str) -> CalibrationError:
+            return CalibrationError(f"{source}: field '{where}': {what}")
+
+        if not isinstance(data, dict):
+            raise CalibrationError(f"{source}: expected a JSON object at the top level")
+        if data.get("units", "mm") != "mm":
+            raise fail("units", f"expected \"mm\", got {data.get('units')!r}")
+        cam = data.get("camera")
+        if not isinstance(cam, dict):
+            raise fail("camera", "missing or not an object")
+        width = _positive_int(cam.get("width"), lambda m: fail("camera.width", m))
+        height = _positive_int(cam.get("height"), lambda m: fail("camera.height", m))
+        matrix = _array(cam.get("matrix"), (3, 3), lambda m: fail("camera.matrix", m))
+        fx, fy = matrix[0, 0], matrix[1, 1]
+        if not (fx > 0 and fy > 0) or matrix[0, 1] != 0 or matrix[1, 0] != 0 or matrix[2].tolist() != [0, 0, 1]:
+            raise fail("camera.matrix", "expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+        distortion = _array(cam.get("distortion"), (5,), lambda m: fail("camera.distortion", m))
+        camera = Camera(width, height, matrix, distortion)
+
+        raw_planes = data.get("planes")
+        if not isinstance(raw_planes, list) or not raw_planes:
+            raise fail("planes", "expected a non-empty list of light planes")
+        planes = []
+        for i, raw in enumerate(raw_planes):
+            where = f"planes[{i}]"
+            if not isinstance(raw, dict):
+                raise fail(where, "expected an object")
+            name, cylinder = raw.get("name"), raw.get("cylinder")
+            if not isinstance(name, str) or not name:
+                raise fail(f"{where}.name", "expected a non-empty string")
+            if not isinstance(cylinder, str) or not cylinder:
+                raise fail(f"{where}.cylinder", "expected a non-empty string (the beam's label)")
+            normal = _array(raw.get("normal"), (3,), lambda m: fail(f"{where}.normal", m))
+            norm = float(np.linalg.norm(normal))
+            if not norm > 1e-9:
+                raise fail(f"{where}.normal", "must not be the zero vector")
+            point = _array(raw.get("point"), (3,), lambda m: fail(f"{where}.point", m))
+            plane = LightPlane(name, cylinder, normal / norm, point)
+            if abs(plane.offset_mm) < 1e-6:
+                raise fail(where, "the plane passes through the camera centre; it cannot be triangulated")
+            planes.append(plane)
+        names = [p.name for p in planes]
+        for name in names:
+            if names.count(name) > 1:
+                raise fail("planes", f"plane name {name!r} appears more than once")
+        for label in dict.fromkeys(p.cylinder for p in planes):
+            if sum(p.cylinder == label for p in planes) < 2:
+                raise fail("planes", f"cylinder {label!r} has one light plane; each beam needs two or more")
+        extra = {k: v for k, v in data.items() if k not in ("units", "camera", "planes")}
+        return cls(camera, tuple(planes), extra)
+
+
+def _positive_int(value: Any, fail) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise fail(f"expected a positive integer, got {value!r}")
+    return value
+
+
+def _array(value: Any, shape: tuple[int, ...], fail) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise fail(f"expected numbers of shape {list(shape)}, got {value!r}") from None
+    if arr.shape != shape:
+        raise fail(f"expected shape {list(shape)}, got {value!r}")
+    if not np.all(np.isfinite(arr)):
+        raise fail(f"expected finite numbers, got {value!r}")
+    return arr
+
+
+def _distort(x: np.ndarray, y: np.ndarray, coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's 5-coefficient model on normalised coordinates."""
+    k1, k2, p1, p2, k3 = coeffs
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return xd, yd

@@ -1,0 +1,370 @@
+"""One frame to beam axes: stripes, their light planes, triangulation, axis estimation.
+
+``Pipeline(calibration).measure(image, dark)`` is the one way the station, the CLI, the
+bench and the tests measure a frame. The result's ``to_json()`` is the schema printed by
+``trussalign measure``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
+from vision.calibration import Calibration, LightPlane
+from vision.geometry import line_plane_intersection, perpendicular_basis, unit
+from vision.stripes import Stripe, StripeParams, centroid_along, detect_stripes, stripe_signal
+
+METHODS = ("fit", "corners")
+
+
+class ImageError(ValueError):
+    """An image file that cannot be measured, with the reason."""
+
+
+def load_image(path: str | Path, *, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Read an image file as an 8-bit grey frame.
+
+    Colour images are converted to grey; 16-bit images are scaled to 8 bits.
+
+    Args:
+        path: The file.
+        shape: Expected ``(height, width)``, e.g. the calibration's.
+
+    Raises:
+        ImageError: unreadable, or of another size than ``shape``.
+    """
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageError(f"{path}: cannot read image (missing, or not an image format OpenCV reads)")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ImageError(f"{path}: unsupported pixel type {img.dtype}; expected 8- or 16-bit")
+    if shape is not None and img.shape != tuple(shape):
+        raise ImageError(
+            f"{path}: image is {img.shape[1]}x{img.shape[0]} pixels, the calibration's camera is "
+            f"{shape[1]}x{shape[0]}")
+    return img
+
+
+@dataclass(frozen=True)
+class PlaneStripe:
+    """A stripe assigned to a light plane, with what was derived from it."""
+
+    plane: LightPlane
+    stripe: Stripe
+    points_mm: np.ndarray  # (N, 3) triangulated centre points, camera frame
+    centre_px: np.ndarray  # (N, 2) the centre points those came from, distorted pixels
+    corners: Corners | None
+    corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
+
+
+@dataclass(frozen=True)
+class BeamMeasurement:
+    """The measured axis of one beam, or why it could not be measured."""
+
+    label: str
+    found: bool
+    method: str
+    reason: str | None = None
+    direction: np.ndarray | None = None
+    axis_points_mm: np.ndarray | None = None  # (k, 3), one per light plane, calibration order
+    radius_mm: float | None = None
+    rms_mm: float | None = None
+    direction_sigma_deg: float | None = None
+    position_sigma_mm: float | None = None
+    stripes: tuple[PlaneStripe, ...] = ()
+    fit: CylinderFit | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        if not self.found:
+            return {"label": self.label, "found": False, "reason": self.reason}
+        return {
+            "label": self.label,
+            "found": True,
+            "method": self.method,
+            "direction": _round(self.direction, 7),
+            "axis_points": [_round(p, 4) for p in self.axis_points_mm],
+            "radius_mm": _round(self.radius_mm, 4),
+            "rms_mm": _round(self.rms_mm, 4),
+            "direction_sigma_deg": _round(self.direction_sigma_deg, 5),
+            "position_sigma_mm": _round(self.position_sigma_mm, 5),
+        }
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Every beam of the calibration, measured from one frame."""
+
+    cylinders: tuple[BeamMeasurement, ...]
+    stripes: tuple[Stripe, ...]
+    elapsed_ms: float
+
+    def beam(self, label: str) -> BeamMeasurement:
+        return next(c for c in self.cylinders if c.label == label)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"elapsed_ms": round(self.elapsed_ms, 3), "cylinders": [c.to_json() for c in self.cylinders]}
+
+
+def _round(value, digits: int):
+    if value is None:
+        return None
+    if isinstance(value, np.ndarray):
+        return [round(float(v), digits) for v in value]
+    return round(float(value), digits)
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """One stripe triangulated on one light plane, with a circle fitted in that plane."""
+
+    stripe_index: int
+    points_mm: np.ndarray
+    center_mm: np.ndarray
+    radius_mm: float
+
+
+@dataclass
+class Pipeline:
+    """The measurement pipeline for one calibration.
+
+    Args:
+        calibration: Camera and light planes.
+        method: ``"fit"`` (robust cylinder fit, default) or ``"corners"`` (the 1988 method).
+        radius_mm: The beams' radius when known; the fit then holds it fixed.
+        stripe_params: Stripe detector settings.
+    """
+
+    calibration: Calibration
+    method: str = "fit"
+    radius_mm: float | None = None
+    stripe_params: StripeParams = field(default_factory=StripeParams)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.radius_mm is not None and not self.radius_mm > 0:
+            raise ValueError(f"radius: expected a positive number of mm, got {self.radius_mm!r}")
+        self._f_px = float(np.sqrt(self.calibration.camera.matrix[0, 0] * self.calibration.camera.matrix[1, 1]))
+
+    def measure(self, image: np.ndarray, dark: np.ndarray | None = None) -> Measurement:
+        """Measure every beam of the calibration in one frame.
+
+        Args:
+            image: (H, W) uint8 frame with the projectors on, of the calibration's size.
+            dark: (H, W) uint8 frame with the projectors off, or None.
+        """
+        t0 = time.perf_counter()
+        cam = self.calibration.camera
+        if image.shape != (cam.height, cam.width) or (dark is not None and dark.shape != image.shape):
+            raise ImageError(f"frame is {image.shape[1]}x{image.shape[0]}, the camera is {cam.width}x{cam.height}")
+        stripes = detect_stripes(image, dark, self.stripe_params)
+        xy = [cam.undistort(s.centre_px) for s in stripes]
+        curved = [not self._straight(p) for p in xy]
+        used: set[int] = set()
+        results: dict[str, BeamMeasurement] = {}
+        labels = self.calibration.cylinders
+        # Beams whose best assignment is clearest go first and claim their stripes.
+        pending = list(labels)
+        while pending:
+            best = None
+            for label in pending:
+                choice = self._assign(label, xy, curved, used)
+                if best is None or choice[0] < best[0]:
+                    best = (choice[0], label, choice[1], choice[2])
+            _, label, combo, reason = best
+            pending.remove(label)
+            if combo is None:
+                results[label] = BeamMeasurement(label, False, self.method, reason=reason)
+                continue
+            used.update(c.stripe_index for c in combo)
+            results[label] = self._measure_beam(label, combo, stripes, image, dark)
+        elapsed_ms = (time.perf_counter() - t0) * 1000
+        return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
+
+    def _straight(self, xy: np.ndarray) -> bool:
+        """Whether a stripe is a straight line in the undistorted image.
+
+        A light plane meets a beam in an ellipse, whose image is a conic that is clearly
+        curved unless the camera lies nearly in the light plane (where nothing could be
+        triangulated). Straight stripes fall on flat surfaces, such as a wall.
+        """
+        px = xy * self._f_px
+        mean = px.mean(axis=0)
+        _, _, vt = np.linalg.svd(px - mean, full_matrices=False)
+        along, across = (px - mean) @ vt[0], (px - mean) @ vt[1]
+        length = float(np.ptp(along))
+        spread = 1.4826 * float(np.median(np.abs(across - np.median(across))))
+        return spread < max(0.3, 0.01 * length)
+
+    def _candidate(self, index: int, xy: np.ndarray, plane: LightPlane) -> _Candidate | None:
+        """Triangulate a stripe on a plane and fit a circle in the plane (Kasa)."""
+        pts = plane.triangulate(xy)
+        if np.isnan(pts[:, 0]).any():
+            return None
+        e1, e2 = perpendicular_basis(plane.normal)
+        mean = pts.mean(axis=0)
+        a, b = (pts - mean) @ e1, (pts - mean) @ e2
+        # x^2 + y^2 = 2 cx x + 2 cy y + c: linear in (cx, cy, c).
+        m = np.stack([2 * a, 2 * b, np.ones_like(a)], axis=1)
+        sol, *_ = np.linalg.lstsq(m, a * a + b * b, rcond=None)
+        cx, cy, c = sol
+        r2 = c + cx * cx + cy * cy
+        if not r2 > 0:
+            return None
+        radius = math.sqrt(r2)
+        center = mean + cx * e1 + cy * e2
+        # The camera sees the convex side of a beam: the circle's centre lies beyond the arc.
+        if (center - mean) @ unit(mean) <= 0:
+            return None
+        if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
+            return None
+        return _Candidate(index, pts, center, radius)
+
+    def _assign(self, label: str, xy: list[np.ndarray], curved: list[bool],
+                used: set[int]) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
+        """Choose one stripe per light plane of a beam: the set that best fits one cylinder.
+
+        Returns:
+            ``(score, candidates, reason)``: the RMS of the quick cylinder fit (mm) and the
+            chosen candidates in plane order, or ``(inf, None, reason)``.
+        """
+        planes = self.calibration.planes_of(label)
+        free = [i for i in range(len(xy)) if i not in used and curved[i]]
+        per_plane = []
+        for plane in planes:
+            cands = [c for i in free if (c := self._candidate(i, xy[i], plane)) is not None]
+            if not cands:
+                return math.inf, None, f"stripe of plane {plane.name} not found"
+            per_plane.append(cands)
+        best_score, best = math.inf, None
+        for combo in itertools.product(*per_plane):
+            if len({c.stripe_index for c in combo}) < len(combo):
+                continue
+            radii = [c.radius_mm for c in combo]
+            if max(radii) > 1.6 * min(radii):
+                continue
+            score = self._quick_rms(combo)
+            if score < best_score:
+                best_score, best = score, combo
+        if best is None:
+            names = ", ".join(p.name for p in planes)
+            return math.inf, None, f"no stripes on planes {names} that fit one cylinder"
+        radius = self.radius_mm or float(np.mean([c.radius_mm for c in best]))
+        if best_score > 0.1 * radius:
+            names = ", ".join(p.name for p in planes)
+            return math.inf, None, (f"stripes on planes {names} do not fit one cylinder "
+                                    f"(rms {best_score:.2f} mm)")
+        return best_score, best, None
+
+    def _quick_rms(self, combo: tuple[_Candidate, ...]) -> float:
+        """RMS of a few-step cylinder fit to a subsample of the candidates' points."""
+        pts = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 24)] for c in combo])
+        centers = np.array([c.center_mm for c in combo])
+        direction = centers[-1] - centers[0]
+        if not np.linalg.norm(direction) > 0:
+            return math.inf
+        radius = self.radius_mm or float(np.mean([c.radius_mm for c in combo]))
+        fit = fit_cylinder(pts, centers.mean(axis=0), direction, radius,
+                           radius_fixed=self.radius_mm is not None, iterations=6)
+        return fit.rms_mm if np.isfinite(fit.rms_mm) else math.inf
+
+    def _recentre(self, part: PlaneStripe, direction: np.ndarray, signal: np.ndarray) -> PlaneStripe:
+        """Re-centre a stripe along the image of the beam's generator lines.
+
+        The slab of light is symmetric about its plane along each generator (the line on
+        the surface parallel to the axis, where the surface normal is constant), so its
+        image profile is symmetric along the image of that line, not along the stripe's
+        normal. Centring along the normal pulls the points toward the stripe's centre of
+        curvature by about ``curvature * (half-width * sin(angle))^2 / 2``: 0.5 mm on the
+        thesis rig's 5 mm stripes.
+        """
+        cam = self.calibration.camera
+        stripe = part.stripe
+        x = part.points_mm
+        gen = cam.project(x + direction) - cam.project(x - direction)
+        gen /= np.linalg.norm(gen, axis=1, keepdims=True)
+        cos = max(0.4, float(np.median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px)))))
+        # The profile along the generator spans the stripe's width over cos; reach past it
+        # on both sides so that the baseline is taken off the stripe.
+        half = (1.5 * stripe.width_px + 1.0) / cos
+        x0, y0, x1, y1 = stripe.bbox
+        roi = signal[y0:y1, x0:x1].astype(np.float32)
+        centre_px, _ = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
+        centre_px += (x0, y0)
+        points = part.plane.triangulate(cam.undistort(centre_px))
+        # Near the stripe's ends the sampled profile runs off the stripe: drop them.
+        reach = half * math.sqrt(1 - cos * cos) + 1.0
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stripe.centre_px, axis=0), axis=1))])
+        keep = ~np.isnan(points[:, 0]) & (arc >= reach) & (arc <= arc[-1] - reach)
+        return replace(part, points_mm=points[keep], centre_px=centre_px[keep])
+
+    def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
+                      image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
+        planes = self.calibration.planes_of(label)
+        cam = self.calibration.camera
+        signal = stripe_signal(image, dark)
+        parts = []
+        for plane, cand in zip(planes, combo):
+            stripe = stripes[cand.stripe_index]
+            corners = find_corners(stripe_contour(signal, stripe))
+            corner_point = None
+            if corners is not None:
+                corner_point = plane.triangulate(cam.undistort(corners.centre_px[None, :]))[0]
+                if np.isnan(corner_point).any():
+                    corner_point = None
+            parts.append(PlaneStripe(plane, stripe, cand.points_mm, stripe.centre_px, corners, corner_point))
+
+        corner_points = [p.corner_point_mm for p in parts]
+        have_corners = all(c is not None for c in corner_points)
+        if self.method == "corners":
+            if not have_corners:
+                missing = next(p.plane.name for p in parts if p.corner_point_mm is None)
+                return BeamMeasurement(label, False, self.method, reason=f"corners of the stripe of plane {missing} not found",
+                                       stripes=tuple(parts))
+            pts = np.array(corner_points)
+            # The thesis' radius: half the stripe's end-to-end chord, triangulated.
+            halves = []
+            for p in parts:
+                ends = p.plane.triangulate(cam.undistort(p.corners.pair_midpoints_px))
+                halves.append(0.5 * float(np.linalg.norm(ends[1] - ends[0])))
+            return BeamMeasurement(
+                label, True, self.method, direction=unit(pts[-1] - pts[0]), axis_points_mm=pts,
+                radius_mm=float(np.mean(halves)), stripes=tuple(parts))
+
+        # Start from the corners line, pushed back from the surface by the radius; fall
+        # back on the line through the stripes' circle centres when a corner is missing.
+        r0 = self.radius_mm or float(np.mean([c.radius_mm for c in combo]))
+        if have_corners:
+            pts = np.array(corner_points)
+            d0 = unit(pts[-1] - pts[0])
+            mid = pts.mean(axis=0)
+            view = unit(mid)
+            back = view - (view @ d0) * d0
+            p0 = mid + r0 * unit(back)
+        else:
+            centers = np.array([c.center_mm for c in combo])
+            d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
+        fixed = self.radius_mm is not None
+        fit = fit_cylinder(np.concatenate([c.points_mm for c in combo]), p0, d0, r0, radius_fixed=fixed)
+        parts = [self._recentre(p, fit.direction, signal) for p in parts]
+        fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), fit.point_mm, fit.direction,
+                           fit.radius_mm, radius_fixed=fixed)
+        axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
+                                for p in planes])
+        direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction
+        return BeamMeasurement(
+            label, True, self.method, direction=direction, axis_points_mm=axis_points,
+            radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
+            position_sigma_mm=fit.position_sigma_mm, stripes=tuple(parts), fit=fit)

@@ -1,0 +1,290 @@
+"""The synthetic renderer: finite cylinders lit by light slabs, seen by a distorting camera.
+
+One renderer serves the bench, the tests and the simulated station. It renders a frame
+from a ``Scene`` and nothing else; the measurement pipeline never reads a scene's truth.
+
+Model: rays are cast through ``supersample x supersample`` points of each pixel (the
+anti-aliasing) after inverting the lens distortion. Surfaces are Lambertian solid
+cylinders with flat end caps and an optional flat wall. Each projector emits a slab of
+light about its plane with a flat top of ``thickness_mm`` and soft (logistic) edges;
+irradiance goes with the cosine of incidence, and any beam between a point and the
+projector casts a shadow. Ambient light is uniform with a mild view-dependent term so
+that the beams keep their shape on screen. The sensor adds shot and read noise,
+saturates at full scale and quantises to ``grey_levels`` levels (stored as 8-bit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vision.calibration import Camera
+from vision.geometry import unit
+
+
+@dataclass(frozen=True)
+class Beam:
+    """A solid cylinder.
+
+    Attributes:
+        label: The beam's label, e.g. ``"L"``.
+        center_mm: (3,) midpoint of the beam's axis, camera frame.
+        direction: (3,) unit direction of the axis, camera frame.
+        radius_mm: Radius.
+        length_mm: Length along the axis.
+        albedo: Diffuse reflectance in [0, 1].
+    """
+
+    label: str
+    center_mm: np.ndarray
+    direction: np.ndarray
+    radius_mm: float
+    length_mm: float
+    albedo: float = 0.8
+
+
+@dataclass(frozen=True)
+class Projector:
+    """A light-stripe projector: a slab of light about the plane through ``position_mm``.
+
+    Attributes:
+        name: The light plane's name, e.g. ``"L1"``.
+        position_mm: (3,) the projector's centre, camera frame; the light leaves from here.
+        normal: (3,) unit normal of the light plane.
+        thickness_mm: Width of the slab's flat top.
+        edge_mm: Softness of the slab's edges (logistic scale).
+        power: Radiance of a white surface facing the projector in the slab's middle,
+            as a fraction of the sensor's full scale.
+    """
+
+    name: str
+    position_mm: np.ndarray
+    normal: np.ndarray
+    thickness_mm: float = 1.0
+    edge_mm: float = 0.4
+    power: float = 0.8
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A flat diffuse surface behind the beams (``normal`` points toward the camera)."""
+
+    point_mm: np.ndarray
+    normal: np.ndarray
+    albedo: float = 0.6
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """Noise, quantisation and anti-aliasing of the simulated camera.
+
+    Attributes:
+        read_noise: Standard deviation of the additive noise, fraction of full scale.
+        shot_noise: Signal-dependent noise: standard deviation ``shot_noise * sqrt(value)``.
+        grey_levels: Number of grey levels (256 for 8 bits, 16 for the 1988 digitiser).
+        supersample: Rays per pixel along each image axis.
+    """
+
+    read_noise: float = 0.01
+    shot_noise: float = 0.01
+    grey_levels: int = 256
+    supersample: int = 2
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything the renderer needs to form one frame."""
+
+    camera: Camera
+    beams: tuple[Beam, ...]
+    projectors: tuple[Projector, ...]
+    wall: Wall | None = None
+    ambient: float = 0.08
+    sensor: Sensor = field(default_factory=Sensor)
+
+
+_RAY_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def camera_rays(camera: Camera, supersample: int) -> np.ndarray:
+    """Unit-free ray directions ``(x, y, 1)`` through the sub-pixel sample points.
+
+    Returns:
+        (H * s, W * s, 3) float64 array for ``s = supersample``; sample ``(i, j)`` of pixel
+        ``(u, v)`` is at row ``v * s + i``, column ``u * s + j``. Cached per camera.
+    """
+    key = (camera.width, camera.height, camera.matrix.tobytes(), camera.distortion.tobytes(), supersample)
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        s = supersample
+        offsets = (np.arange(s) + 0.5) / s - 0.5
+        us = (np.arange(camera.width)[:, None] + offsets[None, :]).ravel()
+        vs = (np.arange(camera.height)[:, None] + offsets[None, :]).ravel()
+        uu, vv = np.meshgrid(us, vs)
+        xy = camera.undistort(np.stack([uu.ravel(), vv.ravel()], axis=1))
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1).reshape(len(vs), len(us), 3)
+        if len(_RAY_CACHE) > 4:
+            _RAY_CACHE.clear()
+        _RAY_CACHE[key] = rays
+    return rays
+
+
+def _hit_beam(beam: Beam, origin: np.ndarray, rays: np.ndarray, t_max: np.ndarray) -> np.ndarray:
+    """Nearest positive ray parameter where each ray meets the solid beam (inf: miss).
+
+    Rays are ``origin + t * rays``; ``t_max`` bounds the search (e.g. 1 for shadow segments).
+    """
+    a = unit(beam.direction)
+    o = np.atleast_2d(origin - beam.center_mm)  # (1, 3) or (N, 3): one origin or one per ray
+    o_a = o @ a
+    o_perp = o - o_a[:, None] * a
+    w_a = rays @ a
+    a_q = np.einsum("ij,ij->i", rays, rays) - w_a * w_a
+    b_q = 2 * np.sum(rays * o_perp, axis=1) if len(o) > 1 else 2 * (rays @ o_perp[0])
+    c_q = np.sum(o_perp * o_perp, axis=1) - beam.radius_mm**2
+    half = beam.length_mm / 2
+    t_best = np.full(len(rays), np.inf)
+    disc = b_q * b_q - 4 * a_q * c_q
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_side = (-b_q - np.sqrt(disc)) / (2 * a_q)
+        s_side = o_a + t_side * w_a
+        ok = (disc > 0) & (t_side > 1e-9) & (np.abs(s_side) <= half) & (t_side < t_max)
+        t_best = np.where(ok, t_side, t_best)
+        for sign in (-1.0, 1.0):
+            t_cap = (sign * half - o_a) / w_a
+            rho2 = c_q + beam.radius_mm**2 + t_cap * b_q + t_cap * t_cap * a_q
+            ok = (t_cap > 1e-9) & (rho2 <= beam.radius_mm**2) & (t_cap < t_best) & (t_cap < t_max)
+            t_best = np.where(ok, t_cap, t_best)
+    return t_best
+
+
+def _image_box(beam: Beam, camera: Camera, s: int) -> tuple[int, int, int, int]:
+    """Rows and columns ``(y0, y1, x0, x1)`` of the ray grid that may see ``beam``."""
+    a = unit(beam.direction)
+    e1, e2 = np.linalg.svd(np.eye(3) - np.outer(a, a))[0][:, :2].T
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    ring = (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2) * beam.radius_mm * 1.05
+    along = np.linspace(-0.5, 0.5, 17)[:, None] * beam.length_mm * a
+    hull = (beam.center_mm + along[:, None, :] + ring[None, :, :]).reshape(-1, 3)
+    full = (0, camera.height * s, 0, camera.width * s)
+    if not (hull[:, 2] > 1e-3).all():
+        return full
+    uv = camera.project(hull)
+    if not np.isfinite(uv).all():
+        return full
+    pad = 3
+    x0 = int(np.clip(np.floor(uv[:, 0].min()) - pad, 0, camera.width)) * s
+    x1 = int(np.clip(np.ceil(uv[:, 0].max()) + pad, 0, camera.width)) * s
+    y0 = int(np.clip(np.floor(uv[:, 1].min()) - pad, 0, camera.height)) * s
+    y1 = int(np.clip(np.ceil(uv[:, 1].max()) + pad, 0, camera.height)) * s
+    return y0, max(y0, y1), x0, max(x0, x1)
+
+
+def _beam_normals(beam: Beam, p: np.ndarray) -> np.ndarray:
+    """Outward unit normals at surface points ``p`` (N, 3) of ``beam`` (side or caps)."""
+    a = unit(beam.direction)
+    v = p - beam.center_mm
+    s = v @ a
+    q = v - s[:, None] * a
+    rho = np.linalg.norm(q, axis=1)
+    on_cap = np.abs(np.abs(s) - beam.length_mm / 2) < 1e-6 * max(1.0, beam.length_mm) + 1e-6
+    on_cap &= rho < beam.radius_mm * (1 - 1e-9)
+    normals = q / np.maximum(rho, 1e-12)[:, None]
+    normals[on_cap] = np.sign(s[on_cap])[:, None] * a
+    return normals
+
+
+def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarray:
+    """Noise-free image of the scene, anti-aliased, before saturation.
+
+    Args:
+        scene: What to render.
+        lit: Names of the projectors switched on; ``None`` means all of them.
+
+    Returns:
+        (H, W) float32 radiance as a fraction of the sensor's full scale.
+    """
+    cam, s = scene.camera, scene.sensor.supersample
+    grid = camera_rays(cam, s)
+    rays = grid.reshape(-1, 3)
+    origin = np.zeros(3)
+    t_hit = np.full(grid.shape[:2], np.inf)
+    hit_id = np.full(grid.shape[:2], -1, dtype=np.int32)
+    for i, beam in enumerate(scene.beams):
+        # Only the rays within the beam's image bounding box can meet it.
+        y0, y1, x0, x1 = _image_box(beam, cam, s)
+        block = grid[y0:y1, x0:x1].reshape(-1, 3)
+        t = _hit_beam(beam, origin, block, np.full(len(block), np.inf)).reshape(y1 - y0, x1 - x0)
+        sub_t, sub_id = t_hit[y0:y1, x0:x1], hit_id[y0:y1, x0:x1]
+        closer = t < sub_t
+        sub_t[closer] = t[closer]
+        sub_id[closer] = i
+    t_hit, hit_id = t_hit.ravel(), hit_id.ravel()
+    if scene.wall is not None:
+        n = unit(scene.wall.normal)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (n @ scene.wall.point_mm) / (rays @ n)
+        closer = (t > 0) & (t < t_hit)
+        t_hit[closer] = t[closer]
+        hit_id[closer] = len(scene.beams)
+
+    radiance = np.zeros(len(rays), dtype=np.float64)
+    idx = np.nonzero(hit_id >= 0)[0]
+    p = rays[idx] * t_hit[idx, None]
+    normals = np.empty_like(p)
+    albedo = np.empty(len(idx))
+    ids = hit_id[idx]
+    for i, beam in enumerate(scene.beams):
+        m = ids == i
+        normals[m] = _beam_normals(beam, p[m])
+        albedo[m] = beam.albedo
+    if scene.wall is not None:
+        m = ids == len(scene.beams)
+        normals[m] = unit(scene.wall.normal)
+        albedo[m] = scene.wall.albedo
+    view = -rays[idx] / np.linalg.norm(rays[idx], axis=1)[:, None]
+    facing = np.clip(np.einsum("ij,ij->i", normals, view), 0, 1)
+    radiance[idx] = scene.ambient * albedo * (0.5 + 0.5 * facing)
+
+    for proj in scene.projectors:
+        if lit is not None and proj.name not in lit:
+            continue
+        n = unit(proj.normal)
+        delta = p @ n - n @ proj.position_mm
+        reach = proj.thickness_mm / 2 + 12 * proj.edge_mm
+        m = np.abs(delta) < reach
+        if not m.any():
+            continue
+        pm, nm = p[m], normals[m]
+        profile = 1 / (1 + np.exp((np.abs(delta[m]) - proj.thickness_mm / 2) / proj.edge_mm))
+        to_proj = proj.position_mm - pm
+        cos_in = np.clip(np.einsum("ij,ij->i", nm, to_proj) / np.linalg.norm(to_proj, axis=1), 0, 1)
+        start = pm + 1e-4 * nm
+        seg = proj.position_mm - start
+        for beam in scene.beams:
+            blocked = np.isfinite(_hit_beam(beam, start, seg, np.ones(len(seg))))
+            cos_in[blocked] = 0
+        radiance[idx[m]] += proj.power * albedo[m] * profile * cos_in
+
+    h, w = cam.height, cam.width
+    return radiance.reshape(h, s, w, s).mean(axis=(1, 3)).astype(np.float32)
+
+
+def expose(radiance: np.ndarray, sensor: Sensor, rng: np.random.Generator) -> np.ndarray:
+    """Turn radiance into a sensor frame: noise, saturation, quantisation.
+
+    Returns:
+        (H, W) uint8 image; with ``grey_levels < 256`` the levels are spread over 0..255
+        (16 levels give multiples of 17).
+    """
+    sigma = np.sqrt(sensor.read_noise**2 + sensor.shot_noise**2 * np.maximum(radiance, 0))
+    value = radiance + sigma * rng.standard_normal(radiance.shape, dtype=np.float32)
+    top = sensor.grey_levels - 1
+    q = np.clip(np.rint(value * top), 0, top)
+    return (q * (255 // top)).astype(np.uint8)
+
+
+def render(scene: Scene, rng: np.random.Generator, lit: frozenset[str] | None = None) -> np.ndarray:
+    """Render and expose one frame; ``lit`` as in ``render_radiance`` (empty: a dark frame)."""
+    return expose(render_radiance(scene, lit), scene.sensor, rng)

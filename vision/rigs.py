@@ -1,0 +1,198 @@
+"""Built-in rigs: the 1988 thesis rig as published, and this project's default station.
+
+A rig is the physical design (camera, projectors, beams' size, an optional wall); its
+true calibration follows from it. The bench, the tests and the simulated station pose
+beams in a rig and render them with ``vision.render``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from vision.calibration import Calibration, Camera, LightPlane
+from vision.geometry import perpendicular_basis, rotation_about, unit
+from vision.render import Beam, Projector, Scene, Sensor, Wall
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A station design.
+
+    Attributes:
+        name: ``"thesis"`` or ``"station"``.
+        camera: The true camera.
+        projectors: One per light plane; ``labels[i]`` is the beam plane ``i`` falls on.
+        labels: Beam label of each projector's plane.
+        beam_radius_mm: Radius of the beams.
+        beam_length_mm: Length of the beams.
+        nominal: For each beam label, its aligned pose ``(center_mm, direction)``.
+        sensor: Noise and quantisation of the camera.
+        ambient: Ambient radiance of a white surface (fraction of full scale).
+        wall: The surface behind the beams, when the scene asks for one.
+    """
+
+    name: str
+    camera: Camera
+    projectors: tuple[Projector, ...]
+    labels: tuple[str, ...]
+    beam_radius_mm: float
+    beam_length_mm: float
+    nominal: dict[str, tuple[np.ndarray, np.ndarray]]
+    sensor: Sensor
+    ambient: float
+    wall: Wall | None
+
+    @property
+    def calibration(self) -> Calibration:
+        """The rig's true calibration (what a perfect calibration procedure would find)."""
+        planes = tuple(
+            LightPlane(p.name, label, unit(p.normal), np.array(p.position_mm, dtype=float))
+            for p, label in zip(self.projectors, self.labels)
+        )
+        return Calibration(self.camera, planes)
+
+    def beam(self, label: str, *, center_mm: np.ndarray | None = None,
+             direction: np.ndarray | None = None) -> Beam:
+        """A beam of this rig, at its nominal pose unless given."""
+        c0, d0 = self.nominal[label]
+        return Beam(
+            label,
+            np.asarray(c0 if center_mm is None else center_mm, dtype=float),
+            unit(d0 if direction is None else direction),
+            self.beam_radius_mm,
+            self.beam_length_mm,
+        )
+
+    def scene(self, beams: tuple[Beam, ...], *, wall: bool = False,
+              ambient: float | None = None) -> Scene:
+        """The scene of these beams in this rig."""
+        if wall and self.wall is None:
+            raise ValueError(f"rig {self.name!r} has no wall")
+        return Scene(
+            camera=self.camera,
+            beams=beams,
+            projectors=self.projectors,
+            wall=self.wall if wall else None,
+            ambient=self.ambient if ambient is None else ambient,
+            sensor=self.sensor,
+        )
+
+
+# The thesis rig, in the thesis' frame T: camera centre at the origin, light planes
+# y = 500 and y = 637 mm (the far one 637 mm along the stripe normal), projectors on the
+# y axis, the beam parallel to y. The camera is turned by THESIS_TILT_DEG about x toward
+# the stripes; x stays the image's horizontal.
+THESIS_TILT_DEG = 34.0
+THESIS_PLANES_MM = (500.0, 637.0)
+THESIS_BEAM_Z_MM = 780.0
+
+
+def thesis_R_cam_T() -> np.ndarray:
+    """Rotation taking thesis-frame vectors to camera-frame vectors (rows: camera axes in T)."""
+    phi = math.radians(THESIS_TILT_DEG)
+    return np.array([
+        [1.0, 0.0, 0.0],
+        [0.0, math.cos(phi), -math.sin(phi)],
+        [0.0, math.sin(phi), math.cos(phi)],
+    ])
+
+
+def thesis_rig() -> Rig:
+    """The 1988 rig: 25.4 mm lens, 0.0275 mm pixels, 320x240, 16 grey levels, 50 mm beam."""
+    f_px = 25.4 / 0.0275
+    camera = Camera(320, 240, np.array([[f_px, 0, 159.5], [0, f_px, 119.5], [0, 0, 1.0]]), np.zeros(5))
+    r = thesis_R_cam_T()
+    y_axis_cam = r @ np.array([0.0, 1.0, 0.0])
+    projectors = tuple(
+        Projector(name, r @ np.array([0.0, m, 0.0]), y_axis_cam, thickness_mm=5.0, edge_mm=0.8, power=0.85)
+        for name, m in zip(("L1", "L2"), THESIS_PLANES_MM)
+    )
+    center_T = np.array([0.0, sum(THESIS_PLANES_MM) / 2, THESIS_BEAM_Z_MM])
+    return Rig(
+        name="thesis",
+        camera=camera,
+        projectors=projectors,
+        labels=("L", "L"),
+        beam_radius_mm=25.0,
+        beam_length_mm=400.0,
+        nominal={"L": (r @ center_T, y_axis_cam)},
+        sensor=Sensor(read_noise=0.02, shot_noise=0.01, grey_levels=16, supersample=4),
+        ambient=0.1,
+        wall=None,
+    )
+
+
+def thesis_direction(alpha_deg: float, beta_deg: float) -> np.ndarray:
+    """Beam direction in the camera frame for the thesis' Table 1 angles.
+
+    ALPHA turns the beam about the thesis' x axis (horizontal, perpendicular to the beam),
+    then BETA about its z axis: ``d_T = Rz(BETA) Rx(ALPHA) y``.
+    """
+    a, b = math.radians(alpha_deg), math.radians(beta_deg)
+    d_T = np.array([-math.sin(b) * math.cos(a), math.cos(b) * math.cos(a), math.sin(a)])
+    return thesis_R_cam_T() @ d_T
+
+
+def thesis_angles_deg(direction_cam: np.ndarray) -> tuple[float, float]:
+    """Inverse of ``thesis_direction``: (ALPHA, BETA) in degrees of a camera-frame direction."""
+    d = thesis_R_cam_T().T @ unit(direction_cam)
+    if d[1] < 0:
+        d = -d
+    return math.degrees(math.asin(np.clip(d[2], -1, 1))), math.degrees(math.atan2(-d[0], d[1]))
+
+
+def station_rig() -> Rig:
+    """This project's default station: two beams end to end, four stripes, one camera.
+
+    A 1280x1024 wide-angle camera (f = 700 px, barrel distortion) looks along z at two
+    50 mm beams lying along x at 650 mm, L on the left and K on the right with a 40 mm
+    gap at the joint. Four parallel light planes x = -330, -160, 160, 330 mm come from
+    projectors above and in front of the beams; a wall may stand 250 mm behind them.
+    """
+    camera = Camera(
+        1280, 1024,
+        np.array([[700.0, 0, 641.7], [0, 700.0, 509.8], [0, 0, 1.0]]),
+        np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]),
+    )
+    x_axis = np.array([1.0, 0.0, 0.0])
+    projectors = tuple(
+        Projector(name, np.array([x, -380.0, 120.0]), x_axis, thickness_mm=1.2, edge_mm=0.5, power=0.8)
+        for name, x in (("L1", -330.0), ("L2", -160.0), ("K1", 160.0), ("K2", 330.0))
+    )
+    return Rig(
+        name="station",
+        camera=camera,
+        projectors=projectors,
+        labels=("L", "L", "K", "K"),
+        beam_radius_mm=25.0,
+        beam_length_mm=380.0,
+        nominal={"L": (np.array([-210.0, 0.0, 650.0]), x_axis), "K": (np.array([210.0, 0.0, 650.0]), x_axis)},
+        sensor=Sensor(read_noise=0.01, shot_noise=0.01, grey_levels=256, supersample=2),
+        ambient=0.08,
+        wall=Wall(np.array([0.0, 0.0, 900.0]), np.array([0.0, 0.0, -1.0]), albedo=0.5),
+    )
+
+
+def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
+                    max_tilt_deg: float, max_shift_mm: float) -> Beam:
+    """A beam of ``rig`` tilted and shifted at random from its nominal pose.
+
+    The tilt is about a random axis perpendicular to the nominal direction, through the
+    beam's centre, uniform in [0, max_tilt_deg]; the shift is uniform in
+    [-max_shift_mm, max_shift_mm] along each of the two axes perpendicular to the beam.
+    """
+    c0, d0 = rig.nominal[label]
+    e1, e2 = perpendicular_basis(unit(d0))
+    azimuth = rng.uniform(0, 2 * math.pi)
+    tilt_axis = math.cos(azimuth) * e1 + math.sin(azimuth) * e2
+    direction = rotation_about(tilt_axis, math.radians(rng.uniform(0, max_tilt_deg))) @ d0
+    center = c0 + rng.uniform(-max_shift_mm, max_shift_mm) * e1 + rng.uniform(-max_shift_mm, max_shift_mm) * e2
+    return rig.beam(label, center_mm=center, direction=direction)
+
+
+def with_sensor(rig: Rig, **changes) -> Rig:
+    """The same rig with some sensor settings changed (e.g. ``grey_levels=16``)."""
+    return replace(rig, sensor=replace(rig.sensor, **changes))

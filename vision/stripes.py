@@ -1,0 +1,237 @@
+"""Light-stripe detection and sub-pixel centre lines, for stripes of any orientation.
+
+1. The signal: the frame minus its projectors-off frame when one is given.
+2. Candidate regions: on a reduced image (and, without a dark frame, after a top-hat that
+   removes ambient light on surfaces broader than a stripe), a threshold relative to the
+   noise and to the maximum (as the 2018 pipe-inspection report does); connected
+   components kept by area.
+3. Centre lines (Steger 1998): in each region, the Hessian of the Gaussian-smoothed
+   signal gives each ridge pixel's normal; the sub-pixel centre is the extremum of the
+   second-order Taylor expansion along that normal. The profile across the stripe is
+   then re-centred by its intensity-weighted centroid along the same normal, with a
+   linear baseline removed (``StripeParams.centre``).
+4. Chains: ridge pixels that touch form one stripe; chains are ordered along their length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StripeParams:
+    """Settings of the stripe detector.
+
+    Attributes:
+        max_width_px: Widest stripe expected (full-resolution pixels); the top-hat and the
+            search window follow from it.
+        rel_threshold: Threshold as a fraction of the brightest signal.
+        noise_threshold: Threshold in robust standard deviations of the signal's noise.
+        min_points: Fewest centre points a stripe must have.
+        centre: ``"centroid"`` (Steger's normal, then the weighted centroid across the
+            stripe) or ``"steger"`` (Steger's Taylor extremum alone).
+    """
+
+    max_width_px: float = 12.0
+    rel_threshold: float = 0.12
+    noise_threshold: float = 6.0
+    min_points: int = 8
+    centre: str = "centroid"
+
+
+@dataclass(frozen=True)
+class Stripe:
+    """One detected stripe.
+
+    Attributes:
+        centre_px: (N, 2) sub-pixel centre points ``(u, v)`` in distorted pixel
+            coordinates, ordered along the stripe.
+        normal_px: (N, 2) unit normals across the stripe at those points.
+        peak: (N,) signal at the centre points (grey levels above background).
+        bbox: ``(x0, y0, x1, y1)`` of the region searched, full-resolution pixels.
+        width_px: Median width of the stripe at half its peak, across it.
+    """
+
+    centre_px: np.ndarray
+    normal_px: np.ndarray
+    peak: np.ndarray
+    bbox: tuple[int, int, int, int]
+    width_px: float
+
+
+def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
+    """Stripe light and whatever ambient light remains: ``image - dark``, or ``image``.
+
+    Args:
+        image: (H, W) uint8 frame.
+        dark: (H, W) uint8 projectors-off frame of the same scene, or None.
+    """
+    return image if dark is None else cv2.subtract(image, dark)
+
+
+def _reduction(shape: tuple[int, int]) -> int:
+    """Factor by which candidate regions are searched at reduced resolution."""
+    return max(1, int(round(max(shape) / 640)))
+
+
+def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
+                   params: StripeParams = StripeParams()) -> list[Stripe]:
+    """Find every light stripe in a frame and its sub-pixel centre line.
+
+    Args:
+        image: (H, W) uint8 frame with the projectors on.
+        dark: (H, W) uint8 frame with the projectors off, or None.
+        params: Detector settings.
+
+    Returns:
+        The stripes, largest first. Nothing is assigned to a light plane here.
+    """
+    signal = stripe_signal(image, dark)
+    f = _reduction(signal.shape)
+    small = signal if f == 1 else cv2.resize(
+        signal, (signal.shape[1] // f, signal.shape[0] // f), interpolation=cv2.INTER_AREA)
+    if dark is None:
+        # Top-hat: what is brighter than its surroundings within the widest stripe.
+        k = int(np.ceil(params.max_width_px / f)) + 2 | 1
+        small = cv2.morphologyEx(small, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+    # Noise level from a sparse sample; stripes cover a small part of the frame.
+    sample = small[::4, ::4].astype(np.float32)
+    med = float(np.median(sample))
+    mad = float(np.median(np.abs(sample - med))) * 1.4826
+    top = float(small.max())
+    threshold = max(med + params.noise_threshold * mad, med + params.rel_threshold * (top - med), med + 1.0)
+    binary = (small > threshold).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+    stripes: list[Stripe] = []
+    sigma = max(1.0, params.max_width_px / 8)
+    margin = int(np.ceil(3 * sigma)) + 2
+    for lab in order[:64]:
+        x, y, bw, bh, area = stats[lab]
+        if area * f * f < params.min_points:
+            continue
+        x0, y0 = max(0, x * f - margin), max(0, y * f - margin)
+        x1 = min(signal.shape[1], (x + bw) * f + margin)
+        y1 = min(signal.shape[0], (y + bh) * f + margin)
+        region = labels[y0 // f:(y1 + f - 1) // f, x0 // f:(x1 + f - 1) // f] == lab
+        if f > 1:
+            region = np.repeat(np.repeat(region, f, axis=0), f, axis=1)
+        region = region[y0 % f:y0 % f + (y1 - y0), x0 % f:x0 % f + (x1 - x0)]
+        region = cv2.dilate(region.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=f) > 0
+        roi = signal[y0:y1, x0:x1].astype(np.float32)
+        stripes.extend(_centre_lines(roi, region, (x0, y0, x1, y1), sigma, params))
+    return stripes
+
+
+def _centre_lines(roi: np.ndarray, region: np.ndarray, bbox: tuple[int, int, int, int],
+                  sigma: float, params: StripeParams) -> list[Stripe]:
+    """Steger ridge points of one candidate region, linked into ordered chains."""
+    g = cv2.GaussianBlur(roi, (0, 0), sigma)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1) * 0.5
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    gxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=1)
+    gyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=1)
+    gxy = cv2.Sobel(gx, cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    ys, xs = np.nonzero(region)
+    if len(xs) < params.min_points:
+        return []
+    hxx, hyy, hxy = gxx[ys, xs], gyy[ys, xs], gxy[ys, xs]
+    half_tr = 0.5 * (hxx + hyy)
+    root = np.sqrt(0.25 * (hxx - hyy) ** 2 + hxy * hxy)
+    lam = half_tr - root  # the most negative eigenvalue: curvature across a bright ridge
+    # Eigenvector of lam; take the better-conditioned of the two algebraic forms.
+    v1 = np.stack([hxy, lam - hxx], axis=1)
+    v2 = np.stack([lam - hyy, hxy], axis=1)
+    use2 = np.abs(hxx - lam) < np.abs(hyy - lam)
+    nvec = np.where(use2[:, None], v2, v1)
+    norm = np.linalg.norm(nvec, axis=1)
+    # Line-like, not blob-like: the curvature across dominates the one along (this drops
+    # the rounded ends, where the normal is undefined).
+    ok = (lam < -2 * np.abs(half_tr + root)) & (norm > 0)
+    nvec = nvec / np.where(norm > 0, norm, 1)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -(gx[ys, xs] * nvec[:, 0] + gy[ys, xs] * nvec[:, 1]) / lam
+    ok &= (np.abs(t * nvec[:, 0]) <= 0.5) & (np.abs(t * nvec[:, 1]) <= 0.5)
+    # A ridge must be bright and curve clearly more than the noise does: relative to the
+    # strongest ridge in this region, a fifth of its smoothed signal and of its curvature.
+    if ok.any():
+        g_c = g[ys, xs]
+        ok &= (lam < 0.2 * lam[ok].min()) & (g_c > 0.2 * g_c[ok].max())
+    if ok.sum() < params.min_points:
+        return []
+    xs, ys, t, nvec = xs[ok], ys[ok], t[ok], nvec[ok]
+    cx = xs + t * nvec[:, 0]
+    cy = ys + t * nvec[:, 1]
+    centred, widths = centroid_along(roi, np.stack([cx, cy], axis=1), nvec, max(2.0, 0.5 * params.max_width_px))
+    if params.centre == "centroid":
+        cx, cy = centred.T
+    peak = cv2.remap(roi, cx.astype(np.float32)[:, None], cy.astype(np.float32)[:, None],
+                     cv2.INTER_LINEAR).ravel()
+
+    # Link: ridge pixels that touch (8-neighbours, after closing one-pixel gaps).
+    ridge = np.zeros(roi.shape, np.uint8)
+    ridge[ys, xs] = 1
+    ridge = cv2.dilate(ridge, np.ones((3, 3), np.uint8))
+    n, lab = cv2.connectedComponents(ridge, connectivity=8)
+    chain_of = lab[ys, xs]
+    x0, y0 = bbox[0], bbox[1]
+    out = []
+    for c in range(1, n):
+        m = chain_of == c
+        if m.sum() < params.min_points:
+            continue
+        px = np.stack([cx[m], cy[m]], axis=1)
+        mean = px.mean(axis=0)
+        _, _, vt = np.linalg.svd(px - mean, full_matrices=False)
+        along = (px - mean) @ vt[0]
+        # The smoothing kernel straddles a stripe's ends: drop what lies within its reach.
+        trim = sigma + 1
+        inner = (along > along.min() + trim) & (along < along.max() - trim)
+        order = np.nonzero(inner)[0][np.argsort(along[inner])]
+        if len(order) < params.min_points:
+            continue
+        out.append(Stripe(
+            centre_px=px[order] + (x0, y0),
+            normal_px=nvec[m][order],
+            peak=peak[m][order],
+            bbox=bbox,
+            width_px=float(np.median(widths[m])),
+        ))
+    return out
+
+
+def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
+                   half_width_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Re-centre points by the weighted centroid of the profile along given directions.
+
+    The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
+    straight baseline through its two ends is removed (ambient light that varies across
+    the stripe), and only the part above a quarter of the profile's peak is weighted (a
+    measured compromise: half loses accuracy on stripes two pixels wide, none lets the
+    noise in the wings in), so neighbouring light does not pull the centre.
+
+    Args:
+        signal: (H, W) float32 image the points' coordinates refer to.
+        points_px: (N, 2) starting points.
+        directions: (N, 2) unit sampling directions.
+        half_width_px: Half-length of the sampled profile.
+
+    Returns:
+        ``(points, widths)``: (N, 2) re-centred points, each moved along its own direction
+        only, and (N,) the profiles' widths at half their peak, px along the directions.
+    """
+    steps = np.arange(-half_width_px, half_width_px + 1e-9, 0.5, dtype=np.float32)
+    sx = (points_px[:, 0:1] + steps[None, :] * directions[:, 0:1]).astype(np.float32)
+    sy = (points_px[:, 1:2] + steps[None, :] * directions[:, 1:2]).astype(np.float32)
+    prof = cv2.remap(signal, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    base = prof[:, :1] + (prof[:, -1:] - prof[:, :1]) * (steps - steps[0]) / (steps[-1] - steps[0])
+    prof = prof - base
+    peak = prof.max(axis=1, keepdims=True)
+    wts = np.clip(prof - 0.25 * peak, 0, None)
+    total = wts.sum(axis=1)
+    shift = np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
+    widths = 0.5 * np.count_nonzero(prof > 0.5 * peak, axis=1)
+    return points_px + shift[:, None] * directions, widths
