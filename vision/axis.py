@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vision.geometry import perpendicular_basis, unit
+from vision.geometry import median, perpendicular_basis, unit
 from vision.stripes import Stripe
 
 
@@ -38,8 +38,8 @@ def stripe_contour(signal: np.ndarray, stripe: Stripe) -> np.ndarray:
     """
     x0, y0, x1, y1 = stripe.bbox
     roi = signal[y0:y1, x0:x1]
-    binary = (roi > 0.5 * float(np.median(stripe.peak))).astype(np.uint8)
-    _, lab = cv2.connectedComponents(binary, connectivity=8)
+    binary = (roi > 0.5 * median(stripe.peak)).astype(np.uint8)
+    _, lab = cv2.connectedComponentsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
     cu = np.clip(np.rint(stripe.centre_px[:, 0] - x0).astype(int), 0, roi.shape[1] - 1)
     cv_ = np.clip(np.rint(stripe.centre_px[:, 1] - y0).astype(int), 0, roi.shape[0] - 1)
     hits = lab[cv_, cu]
@@ -145,8 +145,8 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     k_huber = None
     for it in range(iterations):
         p, res, jac = _linearise(x, centroid, p, d, r, n_par)
-        if it < 3:  # the robust scale settles once the start's gross error is gone
-            mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        if it in (0, 2):  # the robust scale settles once the start's gross error is gone
+            mad = 1.4826 * median(np.abs(res - median(res)))
             k_huber = 1.345 * max(mad, 1e-6 * max(r, 1.0), 1e-9)
         w = _huber_weights(res, k_huber)
         jw = jac * w[:, None]
@@ -156,7 +156,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         p = p + step[2] * e1 + step[3] * e2
         if not radius_fixed:
             r += step[4]
-        if it >= 3 and max(abs(step[0]), abs(step[1])) < 1e-10 and max(abs(v) for v in step[2:]) < 1e-8:
+        if it >= 2 and max(abs(step[0]), abs(step[1])) < 1e-7 and max(abs(v) for v in step[2:]) < 1e-5:
             break
 
     p, res, jac = _linearise(x, centroid, p, d, r, n_par)

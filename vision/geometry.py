@@ -1,4 +1,4 @@
-"""Small geometric helpers on lines and directions, camera frame, mm."""
+"""Small geometric helpers on lines and directions (camera frame, mm), and a fast median."""
 
 from __future__ import annotations
 
@@ -53,3 +53,14 @@ def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     x, y, z = unit(axis)
     k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
     return np.eye(3) + math.sin(angle_rad) * k + (1 - math.cos(angle_rad)) * (k @ k)
+
+
+def median(x: np.ndarray) -> float:
+    """Median of a 1-D array (the upper middle for even counts).
+
+    ``np.median`` costs tens of microseconds of overhead on the few hundred values of a
+    stripe; a partition costs a few.
+    """
+    x = np.asarray(x).ravel()
+    k = len(x) // 2
+    return float(np.partition(x, k)[k])

@@ -19,7 +19,7 @@ import numpy as np
 
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.calibration import Calibration, LightPlane
-from vision.geometry import line_plane_intersection, perpendicular_basis, unit
+from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
 from vision.stripes import Stripe, StripeParams, centroid_along, detect_stripes, stripe_signal
 
 METHODS = ("fit", "corners")
@@ -150,6 +150,10 @@ class Pipeline:
     method: str = "fit"
     radius_mm: float | None = None
     stripe_params: StripeParams = field(default_factory=StripeParams)
+    # Stripes whose cylinder fit leaves an RMS above this fraction of the radius do not
+    # belong to one beam (a wrong plane changes the apparent radius by the planes' depth
+    # ratio, tens of per cent).
+    max_rms_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -170,17 +174,21 @@ class Pipeline:
         if image.shape != (cam.height, cam.width) or (dark is not None and dark.shape != image.shape):
             raise ImageError(f"frame is {image.shape[1]}x{image.shape[0]}, the camera is {cam.width}x{cam.height}")
         stripes = detect_stripes(image, dark, self.stripe_params)
-        xy = [cam.undistort(s.centre_px) for s in stripes]
+        # One undistortion for all stripes: its cost is per call more than per point.
+        counts = [len(s.centre_px) for s in stripes]
+        xy = np.split(cam.undistort(np.concatenate([s.centre_px for s in stripes])), np.cumsum(counts)[:-1]) \
+            if stripes else []
         curved = [not self._straight(p) for p in xy]
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.cylinders
+        cache: dict[tuple[int, str], _Candidate | None] = {}
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
             best = None
             for label in pending:
-                choice = self._assign(label, xy, curved, used)
+                choice = self._assign(label, xy, curved, used, cache)
                 if best is None or choice[0] < best[0]:
                     best = (choice[0], label, choice[1], choice[2])
             _, label, combo, reason = best
@@ -205,7 +213,7 @@ class Pipeline:
         _, _, vt = np.linalg.svd(px - mean, full_matrices=False)
         along, across = (px - mean) @ vt[0], (px - mean) @ vt[1]
         length = float(np.ptp(along))
-        spread = 1.4826 * float(np.median(np.abs(across - np.median(across))))
+        spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < max(0.3, 0.01 * length)
 
     def _candidate(self, index: int, xy: np.ndarray, plane: LightPlane) -> _Candidate | None:
@@ -232,40 +240,42 @@ class Pipeline:
             return None
         return _Candidate(index, pts, center, radius)
 
-    def _assign(self, label: str, xy: list[np.ndarray], curved: list[bool],
-                used: set[int]) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
+    def _assign(self, label: str, xy: list[np.ndarray], curved: list[bool], used: set[int],
+                cache: dict[tuple[int, str], _Candidate | None],
+                ) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
         """Choose one stripe per light plane of a beam: the set that best fits one cylinder.
 
         Returns:
-            ``(score, candidates, reason)``: the RMS of the quick cylinder fit (mm) and the
-            chosen candidates in plane order, or ``(inf, None, reason)``.
+            ``(score, candidates, reason)``: the RMS of a quick cylinder fit (mm; 0 when
+            only one set is possible, which the full fit then checks) and the chosen
+            candidates in plane order, or ``(inf, None, reason)``.
         """
         planes = self.calibration.planes_of(label)
         free = [i for i in range(len(xy)) if i not in used and curved[i]]
         per_plane = []
         for plane in planes:
-            cands = [c for i in free if (c := self._candidate(i, xy[i], plane)) is not None]
+            cands = []
+            for i in free:
+                key = (i, plane.name)
+                if key not in cache:
+                    cache[key] = self._candidate(i, xy[i], plane)
+                if cache[key] is not None:
+                    cands.append(cache[key])
             if not cands:
                 return math.inf, None, f"stripe of plane {plane.name} not found"
             per_plane.append(cands)
-        best_score, best = math.inf, None
-        for combo in itertools.product(*per_plane):
-            if len({c.stripe_index for c in combo}) < len(combo):
-                continue
-            radii = [c.radius_mm for c in combo]
-            if max(radii) > 1.6 * min(radii):
-                continue
-            score = self._quick_rms(combo)
-            if score < best_score:
-                best_score, best = score, combo
-        if best is None:
-            names = ", ".join(p.name for p in planes)
+        combos = [combo for combo in itertools.product(*per_plane)
+                  if len({c.stripe_index for c in combo}) == len(combo)
+                  and max(c.radius_mm for c in combo) <= 1.6 * min(c.radius_mm for c in combo)]
+        names = ", ".join(p.name for p in planes)
+        if not combos:
             return math.inf, None, f"no stripes on planes {names} that fit one cylinder"
+        if len(combos) == 1:
+            return 0.0, combos[0], None
+        best_score, best = min(((self._quick_rms(c), c) for c in combos), key=lambda sc: sc[0])
         radius = self.radius_mm or float(np.mean([c.radius_mm for c in best]))
-        if best_score > 0.1 * radius:
-            names = ", ".join(p.name for p in planes)
-            return math.inf, None, (f"stripes on planes {names} do not fit one cylinder "
-                                    f"(rms {best_score:.2f} mm)")
+        if not best_score <= self.max_rms_fraction * radius:
+            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {best_score:.2f} mm)"
         return best_score, best, None
 
     def _quick_rms(self, combo: tuple[_Candidate, ...]) -> float:
@@ -295,7 +305,7 @@ class Pipeline:
         x = part.points_mm
         gen = cam.project(x + direction) - cam.project(x - direction)
         gen /= np.linalg.norm(gen, axis=1, keepdims=True)
-        cos = max(0.4, float(np.median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px)))))
+        cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
         # The profile along the generator spans the stripe's width over cos; reach past it
         # on both sides so that the baseline is taken off the stripe.
         half = (1.5 * stripe.width_px + 1.0) / cos
@@ -357,10 +367,16 @@ class Pipeline:
             centers = np.array([c.center_mm for c in combo])
             d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
         fixed = self.radius_mm is not None
-        fit = fit_cylinder(np.concatenate([c.points_mm for c in combo]), p0, d0, r0, radius_fixed=fixed)
+        # First pass on a subsample: its direction only steers the re-centring below.
+        first = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 48)] for c in combo])
+        fit = fit_cylinder(first, p0, d0, r0, radius_fixed=fixed, iterations=12)
         parts = [self._recentre(p, fit.direction, signal) for p in parts]
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), fit.point_mm, fit.direction,
                            fit.radius_mm, radius_fixed=fixed)
+        if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
+            names = ", ".join(p.name for p in planes)
+            return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
+                f"stripes on planes {names} do not fit one cylinder (rms {fit.rms_mm:.2f} mm)"))
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction

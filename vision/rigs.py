@@ -147,20 +147,22 @@ def thesis_angles_deg(direction_cam: np.ndarray) -> tuple[float, float]:
 def station_rig() -> Rig:
     """This project's default station: two beams end to end, four stripes, one camera.
 
-    A 1280x1024 wide-angle camera (f = 700 px, barrel distortion) looks along z at two
-    50 mm beams lying along x at 650 mm, L on the left and K on the right with a 40 mm
-    gap at the joint. Four parallel light planes x = -330, -160, 160, 330 mm come from
-    projectors above and in front of the beams; a wall may stand 250 mm behind them.
+    A 1280x1024 camera (f = 900 px, barrel distortion) looks along z at two 50 mm beams
+    lying along x at 520 mm, L on the left and K on the right with a 40 mm gap at the
+    joint. Four parallel light planes x = -320, -150, 150, 320 mm come from projectors
+    above and in front of the beams; a wall may stand 380 mm behind them. The planes sit
+    16 to 32 deg off the camera's rays, the triangulation angle that sets depth resolution
+    (pixel footprint / tan(angle), as in the 1984 CMU sensor).
     """
     camera = Camera(
         1280, 1024,
-        np.array([[700.0, 0, 641.7], [0, 700.0, 509.8], [0, 0, 1.0]]),
+        np.array([[900.0, 0, 641.7], [0, 900.0, 509.8], [0, 0, 1.0]]),
         np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]),
     )
     x_axis = np.array([1.0, 0.0, 0.0])
     projectors = tuple(
-        Projector(name, np.array([x, -380.0, 120.0]), x_axis, thickness_mm=1.2, edge_mm=0.5, power=0.8)
-        for name, x in (("L1", -330.0), ("L2", -160.0), ("K1", 160.0), ("K2", 330.0))
+        Projector(name, np.array([x, -330.0, 100.0]), x_axis, thickness_mm=1.0, edge_mm=0.4, power=0.8)
+        for name, x in (("L1", -320.0), ("L2", -150.0), ("K1", 150.0), ("K2", 320.0))
     )
     return Rig(
         name="station",
@@ -169,7 +171,7 @@ def station_rig() -> Rig:
         labels=("L", "L", "K", "K"),
         beam_radius_mm=25.0,
         beam_length_mm=380.0,
-        nominal={"L": (np.array([-210.0, 0.0, 650.0]), x_axis), "K": (np.array([210.0, 0.0, 650.0]), x_axis)},
+        nominal={"L": (np.array([-210.0, 0.0, 520.0]), x_axis), "K": (np.array([210.0, 0.0, 520.0]), x_axis)},
         sensor=Sensor(read_noise=0.01, shot_noise=0.01, grey_levels=256, supersample=2),
         ambient=0.08,
         wall=Wall(np.array([0.0, 0.0, 900.0]), np.array([0.0, 0.0, -1.0]), albedo=0.5),

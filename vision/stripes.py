@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vision.geometry import median
+
 
 @dataclass(frozen=True)
 class StripeParams:
@@ -99,12 +101,13 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         small = cv2.morphologyEx(small, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
     # Noise level from a sparse sample; stripes cover a small part of the frame.
     sample = small[::4, ::4].astype(np.float32)
-    med = float(np.median(sample))
-    mad = float(np.median(np.abs(sample - med))) * 1.4826
+    med = median(sample)
+    mad = median(np.abs(sample - med)) * 1.4826
     top = float(small.max())
     threshold = max(med + params.noise_threshold * mad, med + params.rel_threshold * (top - med), med + 1.0)
     binary = (small > threshold).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    # BBDT: the same labels as the default, three times faster single-threaded here.
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
     stripes: list[Stripe] = []
     sigma = max(1.0, params.max_width_px / 8)
@@ -175,7 +178,7 @@ def _centre_lines(roi: np.ndarray, region: np.ndarray, bbox: tuple[int, int, int
     ridge = np.zeros(roi.shape, np.uint8)
     ridge[ys, xs] = 1
     ridge = cv2.dilate(ridge, np.ones((3, 3), np.uint8))
-    n, lab = cv2.connectedComponents(ridge, connectivity=8)
+    n, lab = cv2.connectedComponentsWithAlgorithm(ridge, 8, cv2.CV_32S, cv2.CCL_BBDT)
     chain_of = lab[ys, xs]
     x0, y0 = bbox[0], bbox[1]
     out = []
@@ -198,7 +201,7 @@ def _centre_lines(roi: np.ndarray, region: np.ndarray, bbox: tuple[int, int, int
             normal_px=nvec[m][order],
             peak=peak[m][order],
             bbox=bbox,
-            width_px=float(np.median(widths[m])),
+            width_px=median(widths[m]),
         ))
     return out
 
