@@ -72,28 +72,44 @@ def station_frames(rig: Rig, rng: np.random.Generator, poses: int, *, set_name: 
 def rig_from_calibration(cal: Calibration, *, radius_mm: float = 25.0) -> Rig:
     """A rig that poses one beam across each cylinder's light planes of a calibration.
 
-    Each beam's nominal axis runs along its planes' mean normal through the point that
-    the image centre's ray reaches at the planes' mean distance from the camera; each
-    projector sits in its plane, toward the camera from where the axis crosses it.
+    Each beam's nominal axis runs along its planes' mean normal, through the ray of the
+    image centre, at the nearest distance (plus 15 %) where every crossing of the axis
+    with its planes is seen in the middle 70 % of the image; each projector sits in its
+    plane, toward the camera from where the axis crosses it.
     """
+    cam = cal.camera
+    center_ray = np.append(cam.undistort(np.array([[cam.width / 2, cam.height / 2]]))[0], 1.0)
+    center_ray = unit(center_ray)
     projectors, labels, nominal = [], [], {}
-    center_ray = unit(np.append(cal.camera.undistort(np.array([[cal.camera.width / 2, cal.camera.height / 2]]))[0], 1.0))
     for label in cal.cylinders:
         planes = cal.planes_of(label)
-        n = unit(np.mean([p.normal * np.sign(p.normal @ planes[0].normal) for p in planes], axis=0))
-        offsets = [p.offset_mm for p in planes]
-        depth = float(np.mean([np.linalg.norm(p.point) for p in planes]))
-        x0 = center_ray * depth
-        x0 = x0 + (np.mean([o * np.sign(p.normal @ n) for o, p in zip(offsets, planes)]) - n @ x0) * n
+        n = unit(np.sum([p.normal * np.sign(p.normal @ planes[0].normal) for p in planes], axis=0))
+
+        def pose(distance_mm: float) -> tuple[np.ndarray, np.ndarray]:
+            x0 = center_ray * distance_mm
+            mid = np.mean([p.offset_mm / (p.normal @ n) for p in planes])  # mean crossing along n
+            x0 = x0 + (mid - n @ x0) * n
+            crossings = np.array([x0 + (p.offset_mm - p.normal @ x0) / (p.normal @ n) * n for p in planes])
+            return x0, crossings
+
+        for distance in np.geomspace(50.0, 20000.0, 400):
+            x0, crossings = pose(distance)
+            if (crossings[:, 2] > 0).all():
+                uv = cam.project(crossings)
+                inside = (np.abs(uv[:, 0] / cam.width - 0.5) < 0.35) & (np.abs(uv[:, 1] / cam.height - 0.5) < 0.35)
+                if inside.all():
+                    break
+        else:
+            raise ValueError(f"cylinder {label!r}: no distance where its light planes' crossings are in view")
+        x0, crossings = pose(1.15 * distance)
         nominal[label] = (x0, n)
-        for p in planes:
-            crossing = x0 + (p.offset_mm - p.normal @ x0) / (p.normal @ n) * n
+        for p, crossing in zip(planes, crossings):
             toward = -crossing - ((-crossing) @ p.normal) * p.normal
-            projectors.append(Projector(p.name, crossing + 0.6 * toward, p.normal, thickness_mm=1.2, edge_mm=0.5))
+            projectors.append(Projector(p.name, crossing + 0.6 * toward, p.normal, thickness_mm=1.0, edge_mm=0.4))
             labels.append(label)
     span = max(np.ptp([p.offset_mm for p in cal.planes_of(lab)]) for lab in cal.cylinders)
     return Rig(
-        name="calibration", camera=cal.camera, projectors=tuple(projectors), labels=tuple(labels),
+        name="calibration", camera=cam, projectors=tuple(projectors), labels=tuple(labels),
         beam_radius_mm=radius_mm, beam_length_mm=float(span) + 200.0, nominal=nominal,
         sensor=Sensor(), ambient=0.08, wall=None,
     )
@@ -186,7 +202,11 @@ def run_bench(args: argparse.Namespace) -> int:
         except CalibrationError as exc:
             print(f"trussalign bench: {exc}", file=sys.stderr)
             return 2
-        rig = rig_from_calibration(cal)
+        try:
+            rig = rig_from_calibration(cal)
+        except ValueError as exc:
+            print(f"trussalign bench: {args.calibration}: {exc}", file=sys.stderr)
+            return 2
         groups.append((f"calibration {args.calibration}",
                        station_frames(rig, rng, args.poses, set_name="calibration", variants=(("plain", False, None, False),))))
     for name in sets:

@@ -101,3 +101,15 @@ def test_bench_runs_a_small_set():
     out = _run("bench", "--set", "thesis", "--repeat", "1")
     assert out.returncode == 0, out.stderr
     assert "9/9" in out.stdout and "corners" in out.stdout
+
+
+def test_bench_on_a_users_calibration(tmp_path, thesis):
+    cal = tmp_path / "rig.json"
+    thesis.calibration.save(cal)
+    out = _run("bench", "--calibration", cal, "--poses", "2", "--repeat", "1")
+    assert out.returncode == 0, out.stderr
+    assert "2/2" in out.stdout
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    out = _run("bench", "--calibration", bad)
+    assert out.returncode == 2 and "bad.json" in out.stderr
