@@ -1,0 +1,111 @@
+"""Rigid transforms of the arms and the simulated beams they hold.
+
+Frames: ``cam`` is the camera frame; ``base_L`` the base frame of arm L; ``beam`` the
+frame of a beam (origin at its middle, x along its axis). ``T_cam_base`` is the pose of an
+arm's base in the camera frame (the hand-eye transform): ``p_cam = R p_base + t``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from vision.geometry import rotation_about, unit
+from vision.render import Beam
+
+
+@dataclass(frozen=True)
+class Transform:
+    """A rigid transform ``p_parent = R @ p_child + t`` (mm)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    @staticmethod
+    def identity() -> "Transform":
+        return Transform(np.eye(3), np.zeros(3))
+
+    @staticmethod
+    def from_rotvec_deg(rotvec_deg, translation_mm) -> "Transform":
+        return Transform(rotation_from_rotvec_deg(rotvec_deg), np.asarray(translation_mm, dtype=float))
+
+    def __matmul__(self, other: "Transform") -> "Transform":
+        return Transform(self.R @ other.R, self.R @ other.t + self.t)
+
+    def inverse(self) -> "Transform":
+        return Transform(self.R.T, -self.R.T @ self.t)
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        return np.asarray(p) @ self.R.T + self.t
+
+    @property
+    def rotvec_deg(self) -> np.ndarray:
+        return rotvec_deg_from_rotation(self.R)
+
+
+def rotation_from_rotvec_deg(rotvec_deg) -> np.ndarray:
+    v = np.asarray(rotvec_deg, dtype=float)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    return rotation_about(v / angle, math.radians(angle))
+
+
+def rotvec_deg_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis times angle, degrees) of a rotation matrix."""
+    c = (np.trace(R) - 1) / 2
+    angle = math.acos(max(-1.0, min(1.0, c)))
+    if angle < 1e-12:
+        return np.zeros(3)
+    if angle > math.pi - 1e-6:
+        # Near 180 deg the antisymmetric part vanishes; take the axis from R + I.
+        m = (R + np.eye(3)) / 2
+        axis = unit(m[:, int(np.argmax(np.diag(m)))])
+        return np.degrees(angle) * axis
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
+    return math.degrees(angle) * axis
+
+
+class SimArms:
+    """The simulated arms' current beam poses, shared by the controller and the camera.
+
+    Attributes:
+        T_cam_base: For each arm label, the pose of its base in the camera frame (truth).
+        version: Increases whenever a pose changes, so that the camera renders anew.
+    """
+
+    def __init__(self, T_cam_base: dict[str, Transform], T_base_beam: dict[str, Transform],
+                 *, radius_mm: float, length_mm: float):
+        self.T_cam_base = dict(T_cam_base)
+        self._T_base_beam = dict(T_base_beam)
+        self.home = dict(T_base_beam)
+        self.radius_mm = radius_mm
+        self.length_mm = length_mm
+        self.version = 0
+        self._lock = threading.Lock()
+
+    @property
+    def labels(self) -> list[str]:
+        return list(self._T_base_beam)
+
+    def pose(self, label: str) -> Transform:
+        with self._lock:
+            return self._T_base_beam[label]
+
+    def set_pose(self, label: str, T_base_beam: Transform) -> None:
+        with self._lock:
+            self._T_base_beam[label] = T_base_beam
+            self.version += 1
+
+    def beams_cam(self) -> tuple[Beam, ...]:
+        """The beams in the camera frame, for the renderer."""
+        with self._lock:
+            poses = dict(self._T_base_beam)
+        out = []
+        for label, T in poses.items():
+            T_cam_beam = self.T_cam_base[label] @ T
+            out.append(Beam(label, T_cam_beam.t.copy(), T_cam_beam.R[:, 0].copy(), self.radius_mm, self.length_mm))
+        return tuple(out)

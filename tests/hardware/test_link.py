@@ -1,0 +1,211 @@
+"""Host link against the simulated controller over a real pseudo-terminal (and TCP).
+
+Every fault ends in the right host state, and the arms make each motion exactly once:
+the controller's record of executed motions is the count.
+"""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hardware.arms import SimArms, Transform
+from hardware.controller import FirmwareLimits, SimController
+from hardware.link import ControllerLink, MoveState
+from hardware.protocol import checksum, frame, unframe, FrameError
+
+
+def _arms():
+    home = {"L": Transform.identity(), "K": Transform.from_rotvec_deg([0, 0, 0], [400.0, 0, 0])}
+    return SimArms({"L": Transform.identity(), "K": Transform.identity()}, home, radius_mm=25, length_mm=380)
+
+
+@pytest.fixture
+def station():
+    arms = _arms()
+    ctl = SimController(arms, speed_mm_s=200.0, speed_deg_s=50.0, seed=1)
+    path = ctl.start_pty()
+    link = ControllerLink(path, reply_timeout_s=0.3)
+    link.connect()
+    yield ctl, link, arms
+    link.close()
+    ctl.close()
+
+
+def _completed(ctl):
+    return [m.seq for m in ctl.executed if m.completed]
+
+
+def test_framing():
+    assert checksum(b"N1 STATUS") == (ord("N") ^ ord("1") ^ ord(" ") ^ ord("S") ^ ord("T") ^ ord("A")
+                                      ^ ord("T") ^ ord("U") ^ ord("S"))
+    assert unframe(frame("N7 MOVE L 1 2 3 4 5 6")) == "N7 MOVE L 1 2 3 4 5 6"
+    bad = bytearray(frame("N7 STOP"))
+    bad[1] ^= 0x01
+    with pytest.raises(FrameError):
+        unframe(bytes(bad))
+
+
+def test_handshake_and_move(station):
+    ctl, link, arms = station
+    assert link.info["protocol"] == "1" and link.info["arms"] == "L,K"
+    move = link.move("L", [0, 0, 2.0], [10.0, -5.0, 0])
+    assert move.state == MoveState.ACCEPTED
+    assert link.wait(move) == MoveState.DONE
+    assert _completed(ctl) == [move.seq]
+    pose = arms.pose("L")
+    # The actuation error is a few per cent of the move.
+    assert np.allclose(pose.t, [10, -5, 0], atol=1.0)
+    assert abs(np.linalg.norm(pose.rotvec_deg) - 2.0) < 0.2
+    status = link.status()
+    assert status["state"] == "idle" and status["done"] == move.seq
+    assert np.allclose(status["poses"]["L"][1], pose.t, atol=1e-5)
+
+
+def test_duplicate_sequence_number_is_acknowledged_not_executed(station):
+    ctl, link, _ = station
+    line = frame("N40 MOVE L 0 0 0 5 0 0")
+    replies = []
+    for _ in range(3):
+        ctl.feed(line)
+    time.sleep(0.5)
+    assert _completed(ctl) == [40]
+
+
+def test_corrupted_and_dropped_lines_both_ways(station):
+    ctl, link, _ = station
+    ctl.faults.corrupt_rx = 0.3
+    ctl.faults.drop_rx = 0.2
+    ctl.faults.corrupt_tx = 0.2
+    ctl.faults.drop_tx = 0.1
+    link.retries = 6
+    moves = [link.move("K", [0, 0, 0], [1.0, 0, 0]) for _ in range(10)]
+    for m in moves:
+        link.wait(m)
+    done = [m.seq for m in moves if m.state == MoveState.DONE]
+    # Every move the host believes done was executed once; none executed twice;
+    # nothing executed that the host does not account for.
+    assert sorted(_completed(ctl)) == sorted(done)
+    assert len(set(_completed(ctl))) == len(_completed(ctl))
+    assert all(m.state in (MoveState.DONE, MoveState.UNKNOWN) for m in moves)
+    assert len(done) >= 7
+
+
+def test_delayed_replies_are_not_resent_blindly(station):
+    ctl, link, _ = station
+    ctl.faults.delay_s = 0.5  # longer than the host's reply timeout
+    move = link.move("L", [0, 0, 0], [3.0, 0, 0])
+    assert move.state in (MoveState.ACCEPTED, MoveState.DONE)  # learned by QUERY
+    assert link.wait(move) == MoveState.DONE
+    ctl.faults.delay_s = 0.0
+    assert _completed(ctl) == [move.seq]
+
+
+def test_lost_done_is_recovered_by_query(station):
+    ctl, link, _ = station
+    ctl.faults.lose_next_done = True
+    move = link.move("L", [0, 0, 0], [4.0, 0, 0])
+    assert link.wait(move) == MoveState.DONE
+    assert _completed(ctl) == [move.seq]
+
+
+def test_stuck_motion_becomes_unknown_with_reason(station):
+    ctl, link, _ = station
+    ctl.faults.stick_next_move = True
+    move = link.move("L", [0, 0, 0], [4.0, 0, 0])
+    assert link.wait(move, timeout_s=1.0) == MoveState.UNKNOWN
+    assert "not finished" in move.reason and "moving" in move.reason
+    link.stop()
+    assert _completed(ctl) == []
+
+
+def test_estop_halts_at_once_and_alarm_needs_reset(station):
+    ctl, link, arms = station
+    ctl.speed_mm_s = 10.0
+    move = link.move("L", [0, 0, 0], [20.0, 0, 0])
+    time.sleep(0.3)
+    link.estop()
+    assert link.wait(move) == MoveState.CANCELLED
+    halted_at = arms.pose("L").t.copy()
+    assert 0 < halted_at[0] < 15
+    time.sleep(0.3)
+    assert np.allclose(arms.pose("L").t, halted_at)  # nothing moves after the stop
+    assert link.alarm == "estop"
+    refused = link.move("L", [0, 0, 0], [1.0, 0, 0])
+    assert refused.state == MoveState.REFUSED and refused.reason.startswith("E6")
+    link.reset()
+    again = link.move("L", [0, 0, 0], [1.0, 0, 0])
+    assert link.wait(again) == MoveState.DONE
+    assert _completed(ctl) == [again.seq]
+
+
+def test_estop_while_a_command_is_in_flight(station):
+    ctl, link, _ = station
+    ctl.faults.delay_s = 0.4
+    ctl.speed_mm_s = 10.0
+    t = threading.Thread(target=lambda: link.move("K", [0, 0, 0], [10.0, 0, 0]))
+    t.start()
+    time.sleep(0.05)
+    link.estop()  # does not wait for the command lock
+    t.join()
+    time.sleep(0.6)
+    assert ctl.state == "alarm"
+    assert _completed(ctl) == []
+
+
+def test_firmware_limits_refuse_whatever_the_host_sent(station):
+    ctl, link, _ = station
+    big = link.move("L", [0, 0, 30.0], [0, 0, 0])
+    assert big.state == MoveState.REFUSED and big.reason.startswith("E4")
+    far = [link.move("L", [0, 0, 0], [45.0, 0, 0]) for _ in range(4)]
+    for m in far:
+        link.wait(m)
+    assert far[-1].state == MoveState.REFUSED and far[-1].reason.startswith("E5")
+    assert [m.state for m in far[:3]] == [MoveState.DONE] * 3
+    assert link.move("Z", [0, 0, 0], [1, 0, 0]).reason.startswith("E3")
+
+
+def test_injected_alarm(station):
+    ctl, link, _ = station
+    ctl.raise_alarm("limit")
+    time.sleep(0.1)
+    assert link.alarm == "limit"
+    assert link.move("K", [0, 0, 0], [1, 0, 0]).reason.startswith("E6")
+
+
+def test_disconnect_mid_move_over_tcp():
+    arms = _arms()
+    ctl = SimController(arms, speed_mm_s=20.0, seed=2)
+    port = ctl.start_tcp()
+    link = ControllerLink(f"socket://127.0.0.1:{port}", reply_timeout_s=0.3)
+    try:
+        link.connect()
+        ctl.faults.disconnect_mid_move = True
+        move = link.move("L", [0, 0, 0], [10.0, 0, 0])
+        assert move.state == MoveState.ACCEPTED
+        assert link.wait(move) == MoveState.DONE
+        assert link.reconnects >= 1
+        assert _completed(ctl) == [move.seq]
+        nxt = link.move("L", [0, 0, 0], [-10.0, 0, 0])
+        assert link.wait(nxt) == MoveState.DONE
+        assert _completed(ctl) == [move.seq, nxt.seq]
+    finally:
+        link.close()
+        ctl.close()
+
+
+def test_restarted_host_continues_after_the_last_sequence_number(station):
+    ctl, link, _ = station
+    first = link.move("L", [0, 0, 0], [2.0, 0, 0])
+    link.wait(first)
+    link.close()
+    fresh = ControllerLink(link.url, reply_timeout_s=0.3)
+    fresh.connect()
+    try:
+        move = fresh.move("L", [0, 0, 0], [2.0, 0, 0])
+        assert move.seq > first.seq
+        assert fresh.wait(move) == MoveState.DONE
+        assert _completed(ctl) == [first.seq, move.seq]
+    finally:
+        fresh.close()
