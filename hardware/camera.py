@@ -1,0 +1,314 @@
+"""Camera sources behind one interface, and recording.
+
+Every source's ``read()`` blocks until the next ``Frame``: a monotonically increasing
+id, the capture time, which projectors were lit, the image, and in background-subtraction
+mode the paired projectors-off image. Sources:
+
+- ``SimCamera``: renders the simulated station from the simulated beams' current poses;
+  renders anew only when the scene changed, with fresh sensor noise in every frame.
+- ``OpenCVCamera``: ``cv2.VideoCapture`` on a device index, ``/dev/video*``, a stream URL
+  or a video file; reconnects with back-off when the device vanishes.
+- ``ReplaySource``: a folder or glob of images (``name.png`` with ``name.dark.png``), or a
+  recording (a folder with ``index.jsonl``), looping or once, at a given rate.
+
+``BackgroundSubtraction`` wraps any source: it switches the projectors on and off between
+frames and pairs each lit frame with the dark one after it. ``Recorder`` writes any
+source's frames (PNG) and an index with their measurements (JSON Lines).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Protocol
+
+import cv2
+import numpy as np
+
+from vision.render import Scene, expose, render_radiance
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One captured frame.
+
+    Attributes:
+        id: Increases by one per frame of a source.
+        timestamp: Capture time, seconds since the epoch.
+        lit: Names of the projectors that were on.
+        image: (H, W) uint8 grey image.
+        dark: (H, W) uint8 image with the projectors off, when paired.
+    """
+
+    id: int
+    timestamp: float
+    lit: frozenset[str]
+    image: np.ndarray
+    dark: np.ndarray | None = None
+
+
+class CameraError(RuntimeError):
+    """A source that cannot deliver frames (with the reason)."""
+
+
+class CameraSource(Protocol):
+    name: str
+
+    def read(self, timeout_s: float = 5.0) -> Frame: ...
+
+    def status(self) -> dict: ...
+
+    def close(self) -> None: ...
+
+
+class _Pacer:
+    """Releases frames at a fixed rate."""
+
+    def __init__(self, rate_hz: float):
+        self.period = 1.0 / rate_hz if rate_hz > 0 else 0.0
+        self.next = time.monotonic()
+
+    def wait(self) -> None:
+        now = time.monotonic()
+        if self.next > now:
+            time.sleep(self.next - now)
+        self.next = max(self.next + self.period, time.monotonic() - self.period)
+
+
+class SimCamera:
+    """The simulated station's camera.
+
+    Args:
+        scene_fn: Returns the current scene (beams at their current poses).
+        version_fn: Returns a number that changes whenever the scene does.
+        lit_fn: Returns the names of the projectors now on.
+        rate_hz: Frames per second.
+        seed: Seed of the sensor noise.
+    """
+
+    name = "sim"
+
+    def __init__(self, scene_fn: Callable[[], Scene], version_fn: Callable[[], int],
+                 lit_fn: Callable[[], frozenset[str]], *, rate_hz: float = 15.0, seed: int = 0):
+        self._scene_fn = scene_fn
+        self._version_fn = version_fn
+        self._lit_fn = lit_fn
+        self._pacer = _Pacer(rate_hz)
+        self._rng = np.random.default_rng(seed)
+        self._key = None
+        self._radiance = None
+        self._next_id = 1
+        self.renders = 0
+
+    def read(self, timeout_s: float = 5.0) -> Frame:
+        self._pacer.wait()
+        lit = frozenset(self._lit_fn())
+        key = (self._version_fn(), lit)
+        scene = None
+        if key != self._key:
+            scene = self._scene_fn()
+            self._radiance = render_radiance(scene, lit)
+            self._key, self._sensor = key, scene.sensor
+            self.renders += 1
+        image = expose(self._radiance, self._sensor, self._rng)
+        frame = Frame(self._next_id, time.time(), lit, image)
+        self._next_id += 1
+        return frame
+
+    def status(self) -> dict:
+        return {"source": self.name, "connected": True, "renders": self.renders}
+
+    def close(self) -> None:
+        pass
+
+
+class OpenCVCamera:
+    """``cv2.VideoCapture`` with reconnection.
+
+    Args:
+        source: Device index, ``/dev/video*`` path, stream URL or video file.
+        lit_fn: Returns the names of the projectors now on (from the controller).
+        width, height, fps, exposure, gain: Passed to the backend where it allows.
+        reconnect_max_s: Longest back-off between reconnection attempts.
+    """
+
+    def __init__(self, source: int | str, lit_fn: Callable[[], frozenset[str]] = frozenset, *,
+                 width: int | None = None, height: int | None = None, fps: float | None = None,
+                 exposure: float | None = None, gain: float | None = None, reconnect_max_s: float = 5.0):
+        self.name = f"opencv:{source}"
+        self._source = source
+        self._lit_fn = lit_fn
+        self._props = {cv2.CAP_PROP_FRAME_WIDTH: width, cv2.CAP_PROP_FRAME_HEIGHT: height,
+                       cv2.CAP_PROP_FPS: fps, cv2.CAP_PROP_EXPOSURE: exposure, cv2.CAP_PROP_GAIN: gain}
+        self._reconnect_max_s = reconnect_max_s
+        self._cap: cv2.VideoCapture | None = None
+        self._next_id = 1
+        self.reconnects = 0
+        self.connected = False
+        self.error = ""
+        self._open()
+
+    def _open(self) -> bool:
+        cap = cv2.VideoCapture(self._source)
+        if not cap.isOpened():
+            self.connected, self.error = False, f"cannot open {self._source!r}"
+            return False
+        for prop, value in self._props.items():
+            if value is not None:
+                cap.set(prop, value)  # backends ignore what they do not support
+        self._cap, self.connected, self.error = cap, True, ""
+        return True
+
+    def read(self, timeout_s: float = 5.0) -> Frame:
+        deadline = time.monotonic() + timeout_s
+        backoff = 0.05
+        while True:
+            if self._cap is not None:
+                ok, img = self._cap.read()
+                if ok and img is not None:
+                    if img.ndim == 3:
+                        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                    frame = Frame(self._next_id, time.time(), frozenset(self._lit_fn()), img)
+                    self._next_id += 1
+                    return frame
+                self._cap.release()
+                self._cap = None
+                self.connected, self.error = False, f"{self._source!r} stopped delivering frames; reconnecting"
+            if time.monotonic() + backoff > deadline:
+                raise CameraError(self.error or f"no frame from {self._source!r}")
+            time.sleep(backoff)
+            backoff = min(2 * backoff, self._reconnect_max_s)
+            if self._open():
+                self.reconnects += 1
+
+    def status(self) -> dict:
+        return {"source": self.name, "connected": self.connected, "reconnects": self.reconnects, "error": self.error}
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+class ReplaySource:
+    """Images from disk, as frames.
+
+    Args:
+        pattern: A recording folder (with ``index.jsonl``), a folder of images, or a glob.
+            Outside recordings, ``name.dark.png`` beside ``name.png`` is its dark frame.
+        loop: Start again after the last frame (else ``read`` raises ``CameraError``).
+        rate_hz: Frames per second (0: as fast as read).
+    """
+
+    def __init__(self, pattern: str | Path, *, loop: bool = True, rate_hz: float = 0.0):
+        self.name = f"replay:{pattern}"
+        path = Path(pattern)
+        index = path / "index.jsonl"
+        self.entries: list[dict] = []
+        if index.is_file():
+            for n, line in enumerate(index.read_text().splitlines(), 1):
+                try:
+                    e = json.loads(line)
+                    self.entries.append({"image": path / e["image"], "dark": path / e["dark"] if e.get("dark") else None,
+                                         "lit": frozenset(e.get("lit", ())), "id": int(e["id"]),
+                                         "timestamp": float(e["timestamp"]), "measurement": e.get("measurement")})
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise CameraError(f"{index}: line {n}: {exc}") from exc
+        else:
+            files = sorted(glob.glob(str(path / "*"))) if path.is_dir() else sorted(glob.glob(str(pattern)))
+            images = [f for f in files if f.lower().endswith((".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"))
+                      and ".dark." not in Path(f).name]
+            for f in images:
+                p = Path(f)
+                dark = p.with_name(p.stem + ".dark" + p.suffix)
+                self.entries.append({"image": p, "dark": dark if dark.exists() else None, "lit": frozenset(),
+                                     "id": None, "timestamp": None, "measurement": None})
+        if not self.entries:
+            raise CameraError(f"{pattern}: no images found")
+        self._loop = loop
+        self._pacer = _Pacer(rate_hz)
+        self._i = 0
+        self._next_id = 1
+
+    def read(self, timeout_s: float = 5.0) -> Frame:
+        if self._i >= len(self.entries):
+            if not self._loop:
+                raise CameraError(f"{self.name}: end of replay")
+            self._i = 0
+        self._pacer.wait()
+        e = self.entries[self._i]
+        self._i += 1
+        image = cv2.imread(str(e["image"]), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise CameraError(f"{e['image']}: cannot read image")
+        dark = cv2.imread(str(e["dark"]), cv2.IMREAD_GRAYSCALE) if e["dark"] else None
+        frame = Frame(e["id"] if e["id"] is not None else self._next_id,
+                      e["timestamp"] if e["timestamp"] is not None else time.time(), e["lit"], image, dark)
+        self._next_id += 1
+        return frame
+
+    def status(self) -> dict:
+        return {"source": self.name, "connected": True, "position": self._i, "frames": len(self.entries)}
+
+    def close(self) -> None:
+        pass
+
+
+class BackgroundSubtraction:
+    """Alternate lit and dark frames and pair them, for the pipeline's dark-frame path.
+
+    Args:
+        source: Any camera source.
+        set_projectors: Switches the named projectors on (and the others off), e.g.
+            through the controller link; called before each capture.
+        projectors: The projectors to light in the lit frames.
+    """
+
+    def __init__(self, source: CameraSource, set_projectors: Callable[[frozenset[str]], None],
+                 projectors: frozenset[str]):
+        self.source = source
+        self.name = f"{source.name}+dark"
+        self._set = set_projectors
+        self._projectors = frozenset(projectors)
+
+    def read(self, timeout_s: float = 5.0) -> Frame:
+        self._set(self._projectors)
+        lit = self.source.read(timeout_s)
+        self._set(frozenset())
+        dark = self.source.read(timeout_s)
+        return replace(lit, dark=dark.image)
+
+    def status(self) -> dict:
+        return {**self.source.status(), "background_subtraction": True}
+
+    def close(self) -> None:
+        self.source.close()
+
+
+class Recorder:
+    """Writes frames as PNG and an ``index.jsonl`` line per frame, with its measurement."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        (self.folder / "frames").mkdir(parents=True, exist_ok=True)
+        self._index = open(self.folder / "index.jsonl", "a")
+        self._lock = threading.Lock()
+
+    def write(self, frame: Frame, measurement: dict | None = None) -> None:
+        name = f"frames/{frame.id:07d}.png"
+        cv2.imwrite(str(self.folder / name), frame.image)
+        entry = {"id": frame.id, "timestamp": frame.timestamp, "lit": sorted(frame.lit), "image": name,
+                 "dark": None, "measurement": measurement}
+        if frame.dark is not None:
+            entry["dark"] = f"frames/{frame.id:07d}.dark.png"
+            cv2.imwrite(str(self.folder / entry["dark"]), frame.dark)
+        with self._lock:
+            self._index.write(json.dumps(entry) + "\n")
+            self._index.flush()
+
+    def close(self) -> None:
+        self._index.close()

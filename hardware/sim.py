@@ -1,0 +1,92 @@
+"""The simulated station: the default rig's beams in two simulated arms, a controller
+behind a real serial device (a pseudo-terminal), and the camera that renders them."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hardware.arms import SimArms, Transform
+from hardware.camera import SimCamera
+from hardware.controller import FirmwareLimits, SimController
+from vision.geometry import perpendicular_basis, rotation_about, unit
+from vision.rigs import Rig, misaligned_beam, station_rig
+
+# Where the simulated arms' bases stand, seen from the camera (the hand-eye truth):
+# L's base up and to the left, turned 90 deg about the camera's x; K's mirrored.
+DEFAULT_T_CAM_BASE = {
+    "L": Transform(rotation_about(np.array([1.0, 0, 0]), math.radians(90)), np.array([-520.0, 300.0, 520.0])),
+    "K": Transform(rotation_about(np.array([0, 1.0, 0]), math.radians(180)) @
+                   rotation_about(np.array([1.0, 0, 0]), math.radians(90)), np.array([520.0, 300.0, 520.0])),
+}
+
+
+def beam_frame(center_mm: np.ndarray, direction: np.ndarray) -> Transform:
+    """``T_cam_beam``: the beam frame's x axis along the beam, origin at its middle."""
+    x = unit(direction)
+    y, z = perpendicular_basis(x)
+    return Transform(np.column_stack([x, y, z]), np.asarray(center_mm, dtype=float))
+
+
+@dataclass
+class SimStation:
+    """Everything simulated, wired together.
+
+    Attributes:
+        rig: The station design (camera, projectors, beams' size).
+        arms: The beams' poses in their arms.
+        controller: The controller, reached at ``port`` (a pty path).
+        camera: The rendering camera.
+    """
+
+    rig: Rig
+    arms: SimArms
+    controller: SimController
+    camera: SimCamera
+    port: str
+    wall: bool
+
+    def close(self) -> None:
+        self.controller.close()
+        self.camera.close()
+
+
+def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.0,
+                      max_tilt_deg: float = 5.0, max_shift_mm: float = 15.0,
+                      T_cam_base: dict[str, Transform] | None = None, supersample: int = 1,
+                      speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
+                      limits: FirmwareLimits = FirmwareLimits(), tcp_port: int | None = None) -> SimStation:
+    """Start the simulated station, visibly misaligned (seeded), and its pty.
+
+    Args:
+        seed: Seeds the starting misalignment, the actuation errors and the sensor noise.
+        wall: Put the wall behind the beams.
+        max_tilt_deg, max_shift_mm: Range of each beam's starting misalignment.
+        tcp_port: Also serve the controller on this TCP port (0: any free port).
+    """
+    from dataclasses import replace
+
+    rig = station_rig()
+    rig = replace(rig, sensor=replace(rig.sensor, supersample=supersample))
+    rng = np.random.default_rng(seed)
+    T_cam_base = dict(DEFAULT_T_CAM_BASE if T_cam_base is None else T_cam_base)
+    start = {}
+    for label in rig.nominal:
+        beam = misaligned_beam(rig, label, rng, max_tilt_deg=max_tilt_deg, max_shift_mm=max_shift_mm)
+        start[label] = T_cam_base[label].inverse() @ beam_frame(beam.center_mm, beam.direction)
+    arms = SimArms(T_cam_base, start, radius_mm=rig.beam_radius_mm, length_mm=rig.beam_length_mm)
+    controller = SimController(arms, limits=limits, speed_mm_s=speed_mm_s, speed_deg_s=speed_deg_s,
+                               actuation_error=actuation_error, seed=seed,
+                               projectors=tuple(p.name for p in rig.projectors))
+    port = controller.start_pty()
+    if tcp_port is not None:
+        controller.start_tcp(tcp_port)
+    camera = SimCamera(
+        scene_fn=lambda: rig.scene(arms.beams_cam(), wall=wall),
+        version_fn=lambda: arms.version,
+        lit_fn=lambda: frozenset(k for k, on in controller.projectors.items() if on),
+        rate_hz=rate_hz, seed=seed + 1,
+    )
+    return SimStation(rig, arms, controller, camera, port, wall)
