@@ -48,6 +48,42 @@ def _bench(args: argparse.Namespace) -> int:
     return run_bench(args)
 
 
+def _sim(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from app.config import ConfigError, load_config
+    from hardware.controller import FirmwareLimits
+    from hardware.sim import start_sim_station
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"trussalign sim: {exc}", file=sys.stderr)
+        return 2
+    station = start_sim_station(
+        seed=config.sim.seed, wall=config.sim.wall, speed_mm_s=config.sim.speed_mm_s,
+        speed_deg_s=config.sim.speed_deg_s, actuation_error=config.sim.actuation_error,
+        tcp_port=args.tcp, T_cam_base={k: a.T_cam_base for k, a in config.arms.items()},
+        limits=FirmwareLimits())
+    faults = station.controller.faults
+    for name in ("drop_rx", "corrupt_rx", "corrupt_tx", "drop_tx", "delay_s"):
+        setattr(faults, name, getattr(args, name))
+    faults.lose_next_done = args.lose_next_done
+    faults.stick_next_move = args.stick_next_move
+    faults.disconnect_mid_move = args.disconnect_mid_move
+    print(f"simulated controller on {station.port}" + (f" and socket://127.0.0.1:{args.tcp}" if args.tcp else ""),
+          flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        stop.wait()
+    except KeyboardInterrupt:
+        pass
+    station.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trussalign",
@@ -84,7 +120,28 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--poses", type=int, default=8, help="random poses per variant of the station set (default 8)")
     b.add_argument("--seed", type=int, default=2026, help="seed of the random poses and noise")
     b.add_argument("--repeat", type=int, default=5, help="timed runs per frame; the median is kept (default 5)")
+    b.add_argument("--camera", action="store_true",
+                   help="bench the simulated camera instead: frame rate while still, first frame after a move")
     b.set_defaults(func=_bench)
+
+    s = sub.add_parser(
+        "sim",
+        help="run the simulated controller on a pseudo-terminal, with optional faults",
+        description=("Start the simulated station's controller (two arms holding beams L and K) on a "
+                     "pseudo-terminal, print its path, and serve until Ctrl-C. Any pyserial client can "
+                     "open the path as it would /dev/ttyUSB0. Faults can be switched on for testing."),
+    )
+    s.add_argument("--config", metavar="STATION.toml", help="station config ([sim] and [arms] are used)")
+    s.add_argument("--tcp", type=int, metavar="PORT", help="also serve on socket://127.0.0.1:PORT")
+    s.add_argument("--drop-rx", type=float, default=0.0, metavar="P", help="probability a received line loses a byte")
+    s.add_argument("--corrupt-rx", type=float, default=0.0, metavar="P", help="probability a received line has a bit flipped")
+    s.add_argument("--corrupt-tx", type=float, default=0.0, metavar="P", help="probability a sent line has a bit flipped")
+    s.add_argument("--drop-tx", type=float, default=0.0, metavar="P", help="probability a sent line is lost")
+    s.add_argument("--delay-s", type=float, default=0.0, metavar="S", help="delay added to every reply")
+    s.add_argument("--lose-next-done", action="store_true", help="drop the first done line")
+    s.add_argument("--stick-next-move", action="store_true", help="the first motion never finishes")
+    s.add_argument("--disconnect-mid-move", action="store_true", help="drop the TCP client halfway through the first motion")
+    s.set_defaults(func=_sim)
     return parser
 
 

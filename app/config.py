@@ -1,0 +1,160 @@
+"""The station config: one TOML file, every key with a default that gives the simulated station.
+
+```toml
+[camera]
+source = "sim"            # "sim"; a device index ("0"); "/dev/video0"; a stream URL; a video
+                          # file; or "replay:<folder or glob>"
+rate_hz = 15.0
+background_subtraction = false   # alternate lit and dark frames, measure with the dark one
+record = ""               # folder to record every frame and its measurement to
+# width, height, exposure, gain: passed to OpenCV where the backend allows
+
+[serial]
+url = "sim"               # "sim": the simulated controller on a pseudo-terminal; else any
+                          # pyserial URL: "/dev/ttyUSB0", "socket://host:port", "loop://"
+reply_timeout_s = 0.5
+retries = 3
+
+[calibration]
+file = ""                 # "": the simulated station's own calibration
+
+[arms.L]                  # the pose of arm L's base in the camera frame (hand-eye)
+rotvec_deg = [90.0, 0.0, 0.0]
+translation_mm = [-520.0, 300.0, 520.0]
+
+[limits]
+max_step_deg = 5.0        # larger steps are split
+max_step_mm = 20.0
+workspace_mm = 150.0      # largest offset of a beam from where it started, per axis
+
+[projectors]
+enabled = ["L1", "L2", "K1", "K2"]
+
+[sim]
+seed = 0
+wall = false
+speed_mm_s = 20.0
+speed_deg_s = 5.0
+actuation_error = 0.02
+```
+
+A bad value is refused at start with a message naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from hardware.arms import Transform
+from hardware.sim import DEFAULT_T_CAM_BASE
+
+
+class ConfigError(ValueError):
+    """A station config that cannot be used; the message names the file and the key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Positive = Annotated[float, Field(gt=0)]
+
+
+class CameraConfig(_Section):
+    source: str = "sim"
+    rate_hz: Positive = 15.0
+    background_subtraction: bool = False
+    record: str = ""
+    width: int | None = Field(default=None, gt=0)
+    height: int | None = Field(default=None, gt=0)
+    exposure: float | None = None
+    gain: float | None = None
+
+
+class SerialConfig(_Section):
+    url: str = "sim"
+    reply_timeout_s: Positive = 0.5
+    retries: int = Field(default=3, ge=0, le=20)
+
+
+class CalibrationConfig(_Section):
+    file: str = ""
+
+
+class ArmConfig(_Section):
+    rotvec_deg: Vec3
+    translation_mm: Vec3
+
+    @property
+    def T_cam_base(self) -> Transform:
+        return Transform.from_rotvec_deg(self.rotvec_deg, self.translation_mm)
+
+
+class LimitsConfig(_Section):
+    max_step_deg: Positive = 5.0
+    max_step_mm: Positive = 20.0
+    workspace_mm: Positive = 150.0
+
+
+class ProjectorsConfig(_Section):
+    enabled: list[str] = ["L1", "L2", "K1", "K2"]
+
+
+class SimConfig(_Section):
+    seed: int = 0
+    wall: bool = False
+    speed_mm_s: Positive = 20.0
+    speed_deg_s: Positive = 5.0
+    actuation_error: float = Field(default=0.02, ge=0, le=0.5)
+
+
+def _default_arms() -> dict[str, ArmConfig]:
+    return {label: ArmConfig(rotvec_deg=T.rotvec_deg.tolist(), translation_mm=T.t.tolist())
+            for label, T in DEFAULT_T_CAM_BASE.items()}
+
+
+class StationConfig(_Section):
+    camera: CameraConfig = CameraConfig()
+    serial: SerialConfig = SerialConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    arms: dict[str, ArmConfig] = Field(default_factory=_default_arms)
+    limits: LimitsConfig = LimitsConfig()
+    projectors: ProjectorsConfig = ProjectorsConfig()
+    sim: SimConfig = SimConfig()
+
+    @property
+    def simulated(self) -> bool:
+        return self.serial.url == "sim"
+
+
+def load_config(path: str | Path | None) -> StationConfig:
+    """Read a station config; ``None`` gives the defaults (the simulated station).
+
+    Raises:
+        ConfigError: unreadable file, bad TOML, or a bad key, named with the file.
+    """
+    if path is None:
+        return StationConfig()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read station config: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        return StationConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"{path}: {problems}") from None
+
+
+def arm_transforms(config: StationConfig) -> dict[str, Transform]:
+    """Each arm's base pose in the camera frame, from the config."""
+    return {label: arm.T_cam_base for label, arm in config.arms.items()}
+

@@ -1,0 +1,66 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from app.config import ConfigError, arm_transforms, load_config
+from hardware.link import ControllerLink, MoveState
+from hardware.sim import DEFAULT_T_CAM_BASE
+
+
+def test_defaults_give_the_simulated_station():
+    config = load_config(None)
+    assert config.simulated and config.camera.source == "sim"
+    assert config.limits.max_step_deg == 5.0 and config.limits.max_step_mm == 20.0
+    for label, T in arm_transforms(config).items():
+        assert np.allclose(T.R, DEFAULT_T_CAM_BASE[label].R) and np.allclose(T.t, DEFAULT_T_CAM_BASE[label].t)
+
+
+def test_a_file_overrides_what_it_names(tmp_path):
+    path = tmp_path / "station.toml"
+    path.write_text('[camera]\nsource = "0"\nrate_hz = 30\n[serial]\nurl = "/dev/ttyUSB0"\n'
+                    '[arms.L]\nrotvec_deg = [0, 0, 0]\ntranslation_mm = [1, 2, 3]\n')
+    config = load_config(path)
+    assert config.camera.rate_hz == 30 and not config.simulated
+    assert arm_transforms(config)["L"].t.tolist() == [1, 2, 3]
+    assert config.sim.seed == 0
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[camera]\nrate_hz = -1\n", "camera.rate_hz"),
+    ("[camera]\nratehz = 10\n", "camera.ratehz"),
+    ("[limits]\nmax_step_mm = \"far\"\n", "limits.max_step_mm"),
+    ("[arms.L]\nrotvec_deg = [0, 0]\ntranslation_mm = [0, 0, 0]\n", "arms.L.rotvec_deg"),
+    ("[serial]\nretries = 100\n", "serial.retries"),
+])
+def test_bad_values_name_the_key(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=f"bad.toml: {key}"):
+        load_config(path)
+
+
+def test_unreadable_config(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "none.toml")
+    bad = tmp_path / "x.toml"
+    bad.write_text("[camera\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_sim_command_serves_a_pty_with_faults_from_the_command_line():
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", "--lose-next-done"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("simulated controller on /dev/pts/")
+        link = ControllerLink(line.split()[3], reply_timeout_s=0.3)
+        link.connect()
+        move = link.move("L", [0, 0, 0], [2.0, 0, 0])
+        assert link.wait(move) == MoveState.DONE  # its done was dropped; QUERY found it
+        link.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=5) == 0
