@@ -42,6 +42,53 @@ def _measure(args: argparse.Namespace) -> int:
     return status
 
 
+def _plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from app.config import ConfigError, arm_transforms, load_config
+    from vision.planner import PlanError, axes_from_measurement, plan, reference_direction
+
+    def fail(msg: str) -> int:
+        print(f"trussalign plan: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        calibration = Calibration.load(args.calibration)
+        config = load_config(args.config)
+    except (CalibrationError, ConfigError) as exc:
+        return fail(str(exc))
+    try:
+        text = Path(args.measurement).read_text().strip().splitlines()
+        measurement = json.loads(text[0]) if text else None
+    except OSError as exc:
+        return fail(f"{args.measurement}: cannot read: {exc.strerror}")
+    except json.JSONDecodeError as exc:
+        return fail(f"{args.measurement}: not a JSON line of trussalign measure: {exc}")
+    if not isinstance(measurement, dict):
+        return fail(f"{args.measurement}: expected one JSON object (a line of trussalign measure)")
+    target = None
+    if args.target is not None:
+        try:
+            target = np.array([float(v) for v in args.target.split(",")])
+            if target.shape != (3,):
+                raise ValueError
+        except ValueError:
+            return fail(f"--target: expected X,Y,Z in mm, got {args.target!r}")
+    align = config.alignment
+    mode = args.mode or align.mode
+    try:
+        axes = axes_from_measurement(measurement)
+        result = plan(axes, mode=mode, hold=args.hold or align.hold,
+                      reference=np.array(align.reference) if align.reference else reference_direction(calibration),
+                      target_mm=target if target is not None else (np.array(align.target_mm) if align.target_mm else None),
+                      limits=config.limits.planner)
+    except PlanError as exc:
+        return fail(f"{args.measurement}: {exc}")
+    T = {k: (v.R, v.t) for k, v in arm_transforms(config).items()}
+    print(json.dumps(result.to_json(T)))
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from app.bench import run_bench
 
@@ -106,6 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--radius", type=float, metavar="MM", help="the beams' radius when known; the fit then holds it fixed")
     m.add_argument("images", nargs="+", metavar="IMAGE", help="frames with the projectors on")
     m.set_defaults(func=_measure)
+
+    p = sub.add_parser(
+        "plan",
+        help="plan the moves that make two measured beams coaxial",
+        description=("Read one line of trussalign measure output and print the plan: "
+                     '{"mode": ..., "steps": [...], "predicted": {"angle_deg": ..., "offset_mm": ...}}. '
+                     "Steps are in the camera frame; each carries the same move in its arm's base frame "
+                     "(from the station config's hand-eye transforms). Exit status 2 when a beam was not found."),
+    )
+    p.add_argument("--calibration", required=True, metavar="CAL.json", help="calibration file (the reference direction is its planes' common normal)")
+    p.add_argument("--measurement", required=True, metavar="M.json", help="one line of trussalign measure output")
+    p.add_argument("--config", metavar="STATION.toml", help="station config: limits, alignment, arms")
+    p.add_argument("--mode", choices=("reference", "hold"), help="reference: the 1988 procedure; hold: one beam stays (default from the config: hold)")
+    p.add_argument("--hold", metavar="LABEL", help="the beam that stays in hold mode (default from the config: K)")
+    p.add_argument("--target", metavar="X,Y,Z", help="a point of the alignment line, mm (reference mode; default halfway between the beams)")
+    p.set_defaults(func=_plan)
 
     b = sub.add_parser(
         "bench",

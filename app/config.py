@@ -25,7 +25,21 @@ translation_mm = [-520.0, 300.0, 520.0]
 [limits]
 max_step_deg = 5.0        # larger steps are split
 max_step_mm = 20.0
-workspace_mm = 150.0      # largest offset of a beam from where it started, per axis
+workspace_min_mm = [-900.0, -500.0, 150.0]   # box (camera frame) a beam's middle stays in
+workspace_max_mm = [900.0, 500.0, 1500.0]
+
+[alignment]
+mode = "hold"             # "hold": one beam stays, the other moves onto it; "reference":
+hold = "K"                #   the 1988 procedure, both beams onto the reference direction
+# reference = [1, 0, 0]   # default: the light planes' common normal
+# target_mm = [0, 0, 520] # a point of the alignment line; default: halfway between the beams
+angle_tol_deg = 0.05      # coaxial when both are below these
+offset_tol_mm = 0.1
+
+[loop]
+stable_frames = 5         # frames averaged before a proposal
+max_auto_steps = 10       # auto mode stops after this many steps
+actuation_tolerance = 0.08
 
 [projectors]
 enabled = ["L1", "L2", "K1", "K2"]
@@ -45,12 +59,13 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from hardware.arms import Transform
 from hardware.sim import DEFAULT_T_CAM_BASE
+from vision.planner import Limits
 
 
 class ConfigError(ValueError):
@@ -98,7 +113,29 @@ class ArmConfig(_Section):
 class LimitsConfig(_Section):
     max_step_deg: Positive = 5.0
     max_step_mm: Positive = 20.0
-    workspace_mm: Positive = 150.0
+    workspace_min_mm: Vec3 = [-900.0, -500.0, 150.0]
+    workspace_max_mm: Vec3 = [900.0, 500.0, 1500.0]
+
+    @property
+    def planner(self) -> Limits:
+        return Limits(self.max_step_deg, self.max_step_mm, tuple(self.workspace_min_mm), tuple(self.workspace_max_mm))
+
+
+class AlignmentConfig(_Section):
+    mode: Literal["reference", "hold"] = "hold"
+    hold: str = "K"
+    reference: Vec3 | None = None  # None: the light planes' common normal
+    target_mm: Vec3 | None = None  # None: halfway between the beams
+    angle_tol_deg: Positive = 0.05
+    offset_tol_mm: Positive = 0.1
+
+
+class LoopConfig(_Section):
+    stable_frames: int = Field(default=5, ge=1, le=100)
+    max_auto_steps: int = Field(default=10, ge=1)
+    # A result counts as expected when within this fraction of the move (the arms'
+    # actuation error, 3 sigma) plus the measurement's uncertainty.
+    actuation_tolerance: float = Field(default=0.08, ge=0, le=1)
 
 
 class ProjectorsConfig(_Section):
@@ -124,6 +161,8 @@ class StationConfig(_Section):
     calibration: CalibrationConfig = CalibrationConfig()
     arms: dict[str, ArmConfig] = Field(default_factory=_default_arms)
     limits: LimitsConfig = LimitsConfig()
+    alignment: AlignmentConfig = AlignmentConfig()
+    loop: LoopConfig = LoopConfig()
     projectors: ProjectorsConfig = ProjectorsConfig()
     sim: SimConfig = SimConfig()
 

@@ -7,13 +7,12 @@ arm's base in the camera frame (the hand-eye transform): ``p_cam = R p_base + t`
 
 from __future__ import annotations
 
-import math
 import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from vision.geometry import rotation_about, unit
+from vision.geometry import rotation_from_rotvec_deg, rotvec_deg_from_rotation
 from vision.render import Beam
 
 
@@ -44,29 +43,6 @@ class Transform:
     @property
     def rotvec_deg(self) -> np.ndarray:
         return rotvec_deg_from_rotation(self.R)
-
-
-def rotation_from_rotvec_deg(rotvec_deg) -> np.ndarray:
-    v = np.asarray(rotvec_deg, dtype=float)
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    return rotation_about(v / angle, math.radians(angle))
-
-
-def rotvec_deg_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis times angle, degrees) of a rotation matrix."""
-    c = (np.trace(R) - 1) / 2
-    angle = math.acos(max(-1.0, min(1.0, c)))
-    if angle < 1e-12:
-        return np.zeros(3)
-    if angle > math.pi - 1e-6:
-        # Near 180 deg the antisymmetric part vanishes; take the axis from R + I.
-        m = (R + np.eye(3)) / 2
-        axis = unit(m[:, int(np.argmax(np.diag(m)))])
-        return np.degrees(angle) * axis
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
-    return math.degrees(angle) * axis
 
 
 class SimArms:

@@ -64,3 +64,26 @@ def median(x: np.ndarray) -> float:
     x = np.asarray(x).ravel()
     k = len(x) // 2
     return float(np.partition(x, k)[k])
+
+
+def rotation_from_rotvec_deg(rotvec_deg) -> np.ndarray:
+    """(3, 3) rotation of a rotation vector (axis times angle, degrees)."""
+    v = np.asarray(rotvec_deg, dtype=float)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    return rotation_about(v / angle, math.radians(angle))
+
+
+def rotvec_deg_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis times angle, degrees) of a rotation matrix."""
+    c = (np.trace(R) - 1) / 2
+    angle = math.acos(max(-1.0, min(1.0, c)))
+    if angle < 1e-12:
+        return np.zeros(3)
+    if angle > math.pi - 1e-6:
+        # Near 180 deg the antisymmetric part vanishes; take the axis from R + I.
+        m = (R + np.eye(3)) / 2
+        return math.degrees(angle) * unit(m[:, int(np.argmax(np.diag(m)))])
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
+    return math.degrees(angle) * axis

@@ -113,3 +113,28 @@ def test_bench_on_a_users_calibration(tmp_path, thesis):
     bad.write_text("[]")
     out = _run("bench", "--calibration", bad)
     assert out.returncode == 2 and "bad.json" in out.stderr
+
+
+def test_plan_from_a_measure_line(files, tmp_path):
+    d, cal, img, beams = files
+    m = tmp_path / "m.json"
+    m.write_text(_run("measure", "--calibration", cal, img).stdout)
+    out = _run("plan", "--calibration", cal, "--measurement", m, "--mode", "reference")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["mode"] == "reference" and result["predicted"]["angle_deg"] < 1e-4
+    assert all("move" in s and s["move"]["frame"] == f"base_{s['cylinder']}" for s in result["steps"])
+    hold = json.loads(_run("plan", "--calibration", cal, "--measurement", m, "--hold", "L").stdout)
+    assert {s["cylinder"] for s in hold["steps"]} == {"K"}
+
+
+def test_plan_refuses_a_measurement_with_a_beam_not_found(files, tmp_path):
+    d, cal, _, _ = files
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps({"image": "x.png", "cylinders": [
+        {"label": "L", "found": False, "reason": "stripe of plane L1 not found"},
+        {"label": "K", "found": True, "direction": [1, 0, 0], "axis_points": [[0, 0, 500], [100, 0, 500]]}]}))
+    out = _run("plan", "--calibration", cal, "--measurement", m)
+    assert out.returncode == 2 and "beam L not found" in out.stderr and out.stdout == ""
+    out = _run("plan", "--calibration", cal, "--measurement", m, "--target", "1,2")
+    assert out.returncode == 2 and "--target" in out.stderr
