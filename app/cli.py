@@ -185,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeat", type=int, default=5, help="timed runs per frame; the median is kept (default 5)")
     b.add_argument("--camera", action="store_true",
                    help="bench the simulated camera instead: frame rate while still, first frame after a move")
+    b.add_argument("--loop", action="store_true",
+                   help="bench the approval loop in auto mode: steps to coaxial from seeded starts, hold and reference modes")
+    b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.set_defaults(func=_bench)
 
     s = sub.add_parser(

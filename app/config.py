@@ -37,7 +37,7 @@ angle_tol_deg = 0.05      # coaxial when both are below these
 offset_tol_mm = 0.1
 
 [loop]
-stable_frames = 5         # frames averaged before a proposal
+stable_frames = 10        # frames averaged before a proposal
 max_auto_steps = 10       # auto mode stops after this many steps
 actuation_tolerance = 0.08
 
@@ -47,6 +47,8 @@ enabled = ["L1", "L2", "K1", "K2"]
 [sim]
 seed = 0
 wall = false
+start_tilt_deg = 5.0      # each beam starts tilted up to this much and shifted up to this
+start_shift_mm = 10.0     #   much on each axis across it (seeded)
 speed_mm_s = 20.0
 speed_deg_s = 5.0
 actuation_error = 0.02
@@ -131,7 +133,7 @@ class AlignmentConfig(_Section):
 
 
 class LoopConfig(_Section):
-    stable_frames: int = Field(default=5, ge=1, le=100)
+    stable_frames: int = Field(default=10, ge=1, le=100)
     max_auto_steps: int = Field(default=10, ge=1)
     # A result counts as expected when within this fraction of the move (the arms'
     # actuation error, 3 sigma) plus the measurement's uncertainty.
@@ -145,6 +147,8 @@ class ProjectorsConfig(_Section):
 class SimConfig(_Section):
     seed: int = 0
     wall: bool = False
+    start_tilt_deg: float = Field(default=5.0, ge=0, le=20)  # each beam's starting misalignment
+    start_shift_mm: float = Field(default=10.0, ge=0, le=50)
     speed_mm_s: Positive = 20.0
     speed_deg_s: Positive = 5.0
     actuation_error: float = Field(default=0.02, ge=0, le=0.5)

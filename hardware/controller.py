@@ -71,6 +71,7 @@ class Motion:
     arm: str
     commanded: Transform
     actual: Transform = None
+    jitter: Transform = None
     start_pose: Transform = None
     started_s: float = 0.0
     duration_s: float = 0.0
@@ -94,19 +95,21 @@ class SimController:
         speed_mm_s: Translation speed.
         speed_deg_s: Rotation speed.
         actuation_error: Relative error of each move (standard deviation, e.g. 0.02 = 2 %).
-        noise_mm: Absolute translation noise per move; ``noise_mm / 10`` deg on rotations.
+        noise_mm, noise_deg: Repeatability: the gripper's noise per move (standard deviation
+            per axis, in the beam's frame).
         seed: Seed of the actuation errors.
     """
 
     def __init__(self, arms: SimArms, *, limits: FirmwareLimits = FirmwareLimits(),
                  speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
-                 noise_mm: float = 0.02, seed: int = 0, projectors: tuple[str, ...] = ("L1", "L2", "K1", "K2")):
+                 noise_mm: float = 0.01, noise_deg: float = 0.001, seed: int = 0, projectors: tuple[str, ...] = ("L1", "L2", "K1", "K2")):
         self.arms = arms
         self.limits = limits
         self.speed_mm_s = speed_mm_s
         self.speed_deg_s = speed_deg_s
         self.actuation_error = actuation_error
         self.noise_mm = noise_mm
+        self.noise_deg = noise_deg
         self.faults = Faults()
         self.projectors = {name: True for name in projectors}
         self.executed: list[ExecutedMotion] = []
@@ -417,8 +420,7 @@ class SimController:
             if m is None:
                 return
             s = 1.0 if m.duration_s <= 0 else min(1.0, (now - m.started_s) / m.duration_s)
-            partial = _interpolate(m.actual, s)
-            self.arms.set_pose(m.arm, partial @ m.start_pose)
+            self.arms.set_pose(m.arm, _interpolate(m.actual, s) @ m.start_pose @ _interpolate(m.jitter, s))
             if self.faults.disconnect_mid_move and s >= 0.5 and self._client is not None:
                 self.faults.disconnect_mid_move = False
                 self._drop_client()
@@ -440,10 +442,10 @@ class SimController:
         # Each move is off by a few per cent, plus a little absolute noise.
         rot_scale = 1 + e * self._rng.standard_normal()
         trans_scale = 1 + e * self._rng.standard_normal()
-        rot_noise = (self.noise_mm / 10) * self._rng.standard_normal(3)
-        actual_rot = rotvec * rot_scale + rot_noise
-        actual_t = m.commanded.t * trans_scale + self.noise_mm * self._rng.standard_normal(3)
-        m.actual = Transform(rotation_from_rotvec_deg(actual_rot), actual_t)
+        m.actual = Transform(rotation_from_rotvec_deg(rotvec * rot_scale), m.commanded.t * trans_scale)
+        # Repeatability: a little noise at the gripper, in the beam's own frame.
+        m.jitter = Transform.from_rotvec_deg(self.noise_deg * self._rng.standard_normal(3),
+                                             self.noise_mm * self._rng.standard_normal(3))
         m.start_pose = self.arms.pose(m.arm)
         m.started_s = now
         m.duration_s = max(float(np.linalg.norm(m.commanded.t)) / self.speed_mm_s, angle / self.speed_deg_s, 0.05)

@@ -161,7 +161,7 @@ def station_rig() -> Rig:
     )
     x_axis = np.array([1.0, 0.0, 0.0])
     projectors = tuple(
-        Projector(name, np.array([x, -330.0, 100.0]), x_axis, thickness_mm=1.0, edge_mm=0.4, power=0.8)
+        Projector(name, np.array([x, -330.0, 100.0]), x_axis, thickness_mm=2.5, edge_mm=0.5, power=0.8)
         for name, x in (("L1", -320.0), ("L2", -150.0), ("K1", 150.0), ("K2", 320.0))
     )
     return Rig(

@@ -1,0 +1,76 @@
+"""The persistent audit log: every proposal, approval, rejection, command, acknowledgement
+and result, in one SQLite file in the station's data folder. It survives restarts."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    ts REAL NOT NULL,            -- seconds since the epoch
+    kind TEXT NOT NULL,          -- proposal, approval, rejection, command, ack, done, result, estop, ...
+    proposal_id TEXT,
+    move_id TEXT,
+    who TEXT,                    -- operator name or token role; "auto" for auto mode
+    detail TEXT NOT NULL         -- JSON
+);
+CREATE INDEX IF NOT EXISTS events_proposal ON events (proposal_id);
+"""
+
+
+class AuditLog:
+    """Append-only event log in ``path`` (created with its folder if missing)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.executescript(_SCHEMA)
+        self._lock = threading.Lock()
+
+    def record(self, kind: str, *, proposal_id: str | None = None, move_id: str | None = None,
+               who: str | None = None, **detail: Any) -> int:
+        """Append one event; returns its id."""
+        with self._lock:
+            cur = self._db.execute(
+                "INSERT INTO events (ts, kind, proposal_id, move_id, who, detail) VALUES (?, ?, ?, ?, ?, ?)",
+                (time.time(), kind, proposal_id, move_id, who, json.dumps(detail, default=_jsonable)))
+            return int(cur.lastrowid)
+
+    def events(self, *, limit: int = 200, kind: str | None = None, proposal_id: str | None = None) -> list[dict]:
+        """The newest events first."""
+        query = "SELECT id, ts, kind, proposal_id, move_id, who, detail FROM events"
+        where, args = [], []
+        if kind is not None:
+            where.append("kind = ?")
+            args.append(kind)
+        if proposal_id is not None:
+            where.append("proposal_id = ?")
+            args.append(proposal_id)
+        if where:
+            query += " WHERE " + " AND ".join(where)
+        query += " ORDER BY id DESC LIMIT ?"
+        args.append(limit)
+        with self._lock:
+            rows = self._db.execute(query, args).fetchall()
+        return [{"id": r[0], "ts": r[1], "kind": r[2], "proposal_id": r[3], "move_id": r[4], "who": r[5],
+                 "detail": json.loads(r[6])} for r in rows]
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+
+def _jsonable(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "value"):
+        return value.value
+    return str(value)

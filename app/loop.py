@@ -1,0 +1,467 @@
+"""The approval loop: measurements in, approved moves out, results checked.
+
+A state machine, independent of HTTP::
+
+    measuring -> proposed -> approved -> executing -> verifying -> proposed | aligned
+    any state -> estopped (e-stop) ; executing -> fault (a refused or unknown move)
+    estopped | fault -> measuring (release, by an operator)
+
+- A proposal is made from a measurement stable over ``stable_frames`` frames (averaged,
+  with its uncertainty). It goes stale when the beams are seen to move or a different
+  measurement arrives; approving a stale or an already approved proposal is refused.
+- Approval executes the proposal's moves once, in order, through the controller link.
+  Two approvals of one proposal, racing or not, give one execution.
+- After the moves, the loop waits for frames captured after the last ``done``, compares
+  the measured misalignment with the prediction, flags a result beyond the expected
+  actuation error and the measurement's uncertainty, and proposes the next step.
+- Auto mode approves by itself while results match predictions; it stops when coaxial,
+  on a surprise, on the e-stop, on a fault, or after ``max_auto_steps``.
+- Everything goes to the audit log.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Callable
+
+import numpy as np
+
+from app.audit import AuditLog
+from hardware.link import ControllerLink, MoveState
+from vision.geometry import angle_between_deg, unit
+from vision.planner import Axis, Limits, Plan, PlanError, axes_from_measurement, coaxial, misalignment, plan
+
+
+class State(str, Enum):
+    MEASURING = "measuring"
+    PROPOSED = "proposed"
+    APPROVED = "approved"
+    EXECUTING = "executing"
+    VERIFYING = "verifying"
+    ALIGNED = "aligned"
+    ESTOPPED = "estopped"
+    FAULT = "fault"
+
+
+class LoopError(RuntimeError):
+    """A request the loop refuses; ``status`` is the HTTP status it maps to."""
+
+    def __init__(self, message: str, status: int):
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass
+class Proposal:
+    id: str
+    frame_id: int
+    plan: Plan
+    plan_json: dict
+    before: dict[str, float]
+    uncertainty: dict[str, float]
+    frame_sigma: dict[str, float]
+    created: float
+    stale: bool = False
+    approved_by: str | None = None
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "frame_id": self.frame_id, **self.plan_json,
+                "measured": self.before, "uncertainty": self.uncertainty}
+
+
+@dataclass
+class MoveRecord:
+    """The execution of one approved proposal (``GET /moves/{id}``)."""
+
+    id: str
+    proposal_id: str
+    state: str = "queued"  # queued | executing | done | failed | cancelled
+    steps_total: int = 0
+    steps_done: int = 0
+    reason: str = ""
+    result: dict | None = None
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "proposal_id": self.proposal_id, "state": self.state,
+                "steps_total": self.steps_total, "steps_done": self.steps_done, "reason": self.reason,
+                "result": self.result}
+
+
+@dataclass
+class LoopSettings:
+    mode: str = "hold"
+    hold: str = "K"
+    reference: np.ndarray | None = None
+    target_mm: np.ndarray | None = None
+    limits: Limits = field(default_factory=Limits)
+    angle_tol_deg: float = 0.05
+    offset_tol_mm: float = 0.1
+    stable_frames: int = 10
+    max_auto_steps: int = 10
+    actuation_tolerance: float = 0.08
+
+
+def _average(window: list[dict[str, Axis]], sigmas: list[dict[str, tuple[float, float]]]):
+    """Mean axes over the window, and the standard deviation of those means."""
+    labels = list(window[0])
+    axes, unc = {}, {}
+    n = len(window)
+    for lab in labels:
+        pts = np.array([w[lab].points_mm for w in window])
+        dirs = np.array([w[lab].direction * np.sign(w[lab].direction @ window[0][lab].direction) for w in window])
+        axes[lab] = Axis(lab, pts.mean(axis=0), unit(dirs.mean(axis=0)))
+        # Scatter between frames and the fits' own sigmas, whichever is larger.
+        spread_dir = math.degrees(float(np.sqrt(np.sum(dirs.var(axis=0))))) if n > 1 else 0.0
+        spread_pos = float(np.sqrt(np.sum(pts.var(axis=0), axis=-1)).max()) if n > 1 else 0.0
+        fit_dir = float(np.mean([s[lab][0] for s in sigmas]))
+        fit_pos = float(np.mean([s[lab][1] for s in sigmas]))
+        unc[lab] = (max(spread_dir, fit_dir) / math.sqrt(n), max(spread_pos, fit_pos) / math.sqrt(n))
+    return axes, unc
+
+
+class ApprovalLoop:
+    """See the module docstring.
+
+    Args:
+        link: The controller link the moves go through.
+        T_cam_base: Each arm's base pose in the camera frame (hand-eye), as ``(R, t)``.
+        settings: Alignment, tolerance and loop settings.
+        audit: The audit log.
+        clock: Wall clock (frame timestamps are compared with it).
+    """
+
+    def __init__(self, link: ControllerLink, T_cam_base: dict[str, tuple[np.ndarray, np.ndarray]],
+                 settings: LoopSettings, audit: AuditLog, *, clock: Callable[[], float] = time.time):
+        self.link = link
+        self.T_cam_base = T_cam_base
+        self.settings = settings
+        self.audit = audit
+        self.clock = clock
+        self.state = State.MEASURING
+        self.reason = ""
+        self.auto = False
+        self.auto_steps = 0
+        self.proposal: Proposal | None = None
+        self.moves: dict[str, MoveRecord] = {}
+        self.history: list[dict] = []
+        self.latest_misalignment: dict[str, float] | None = None
+        self._window: list[dict[str, Axis]] = []
+        self._sigmas: list[dict[str, tuple[float, float]]] = []
+        self._verify_after = 0.0
+        self._executing: MoveRecord | None = None
+        self._lock = threading.RLock()
+        self._worker: threading.Thread | None = None
+        self.changed = threading.Condition(self._lock)
+
+    # ----- measurements ---------------------------------------------------------------
+    def on_measurement(self, frame_id: int, timestamp: float, measurement: dict[str, Any]) -> None:
+        """Feed one frame's measurement (the schema of ``trussalign measure``)."""
+        with self._lock:
+            try:
+                axes = axes_from_measurement(measurement)
+            except PlanError:
+                self._window.clear()
+                self._sigmas.clear()
+                self._stale_if_proposed("a beam is no longer seen")
+                return
+            sig = {c["label"]: (c.get("direction_sigma_deg") or 0.0, c.get("position_sigma_mm") or 0.0)
+                   for c in measurement["cylinders"]}
+            labels = list(axes)
+            if len(labels) == 2:
+                self.latest_misalignment = misalignment(axes[labels[0]], axes[labels[1]])
+            if self.state in (State.APPROVED, State.EXECUTING, State.ESTOPPED, State.FAULT):
+                return
+            if self.state == State.VERIFYING and timestamp <= self._verify_after:
+                return  # captured before the last motion ended
+            if self._window and self._moved(axes, sig):
+                self._window.clear()
+                self._sigmas.clear()
+                self._stale_if_proposed("the beams moved")
+            self._window.append(axes)
+            self._sigmas.append(sig)
+            del self._window[:-self.settings.stable_frames]
+            del self._sigmas[:-self.settings.stable_frames]
+            if len(self._window) < self.settings.stable_frames:
+                return
+            mean, unc = _average(self._window, self._sigmas)
+            if self.state == State.VERIFYING:
+                self._verify(frame_id, mean, unc)
+            elif self.state in (State.MEASURING, State.ALIGNED) or (
+                    self.state == State.PROPOSED and self.proposal is not None and self.proposal.stale):
+                self._propose(frame_id, mean, unc)
+
+    def _moved(self, axes: dict[str, Axis], sig: dict[str, tuple[float, float]]) -> bool:
+        """Whether a frame differs from the window beyond its noise (4 sigma, with floors)."""
+        mean, unc = _average(self._window, self._sigmas)
+        for lab, axis in axes.items():
+            if lab not in mean:
+                return True
+            s_dir = math.hypot(sig[lab][0], unc[lab][0])
+            s_pos = math.hypot(sig[lab][1], unc[lab][1])
+            if angle_between_deg(axis.direction, mean[lab].direction) > 4 * s_dir + 0.02:
+                return True
+            if float(np.linalg.norm(axis.points_mm - mean[lab].points_mm, axis=1).max()) > 4 * s_pos + 0.05:
+                return True
+        return False
+
+    def _stale_if_proposed(self, why: str) -> None:
+        if self.proposal is not None and not self.proposal.stale and self.state == State.PROPOSED:
+            self.proposal.stale = True
+            self.audit.record("stale", proposal_id=self.proposal.id, reason=why)
+            self.changed.notify_all()
+
+    def _propose(self, frame_id: int, mean: dict[str, Axis], unc: dict[str, tuple[float, float]]) -> None:
+        s = self.settings
+        labels = list(mean)
+        before = misalignment(mean[labels[0]], mean[labels[1]])
+        # The offset is read off one beam's axis line carried to the other beam's axis
+        # points: a direction error counts with that lever.
+        lever = max(float(np.linalg.norm(p - mean[other].midpoint_mm)) for lab in labels
+                    for other in labels if other != lab for p in mean[lab].points_mm)
+
+        def spread(per_beam: dict[str, tuple[float, float]]) -> dict[str, float]:
+            return {"angle_deg": math.hypot(per_beam[labels[0]][0], per_beam[labels[1]][0]),
+                    "offset_mm": math.sqrt(sum(per_beam[l][1] ** 2 + (math.radians(per_beam[l][0]) * lever) ** 2
+                                               for l in labels))}
+
+        uncertainty = spread(unc)
+        frame_sigma = spread({l: (float(np.mean([sg[l][0] for sg in self._sigmas])),
+                                  float(np.mean([sg[l][1] for sg in self._sigmas]))) for l in labels})
+        if coaxial(before, angle_tol_deg=s.angle_tol_deg, offset_tol_mm=s.offset_tol_mm):
+            if self.state != State.ALIGNED:
+                self.audit.record("aligned", misalignment=before, uncertainty=uncertainty)
+            self.proposal = None
+            self._set_state(State.ALIGNED, "coaxial within tolerance")
+            if self.auto:
+                self._auto_off("auto mode stopped: coaxial")
+            return
+        try:
+            result = plan(mean, mode=s.mode, hold=s.hold, reference=s.reference, target_mm=s.target_mm,
+                          limits=s.limits)
+        except PlanError as exc:
+            self.proposal = None
+            self._set_state(State.FAULT, f"no plan: {exc}")
+            self.audit.record("fault", reason=str(exc))
+            return
+        if self.proposal is not None and not self.proposal.stale:
+            self.proposal.stale = True
+        proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, result.to_json(self.T_cam_base),
+                            before, uncertainty, frame_sigma, self.clock())
+        self.proposal = proposal
+        self._set_state(State.PROPOSED, "")
+        self.audit.record("proposal", proposal_id=proposal.id, frame_id=frame_id, plan=proposal.plan_json,
+                          measured=before, uncertainty=uncertainty)
+        if self.auto:
+            if self.auto_steps >= s.max_auto_steps:
+                self._auto_off(f"auto mode stopped after {self.auto_steps} steps")
+            else:
+                self._approve_locked(proposal.id, "auto")
+
+    # ----- operator requests ------------------------------------------------------------
+    def approve(self, proposal_id: str, who: str) -> str:
+        """Approve a proposal; returns the id of the move that executes it.
+
+        Raises:
+            LoopError: 423 while e-stopped; 409 when stale, already approved or not current;
+                404 when no such proposal was ever made.
+        """
+        with self._lock:
+            return self._approve_locked(proposal_id, who)
+
+    def _approve_locked(self, proposal_id: str, who: str) -> str:
+        if self.state == State.ESTOPPED:
+            raise LoopError("the emergency stop is engaged; release it first", 423)
+        p = self.proposal
+        if p is None or p.id != proposal_id:
+            known = self.audit.events(kind="proposal", proposal_id=proposal_id, limit=1)
+            if not known:
+                raise LoopError(f"no proposal {proposal_id!r}", 404)
+            raise LoopError(f"proposal {proposal_id} is no longer current", 409)
+        if p.approved_by is not None:
+            raise LoopError(f"proposal {proposal_id} was already approved by {p.approved_by}", 409)
+        if p.stale or self.state != State.PROPOSED:
+            raise LoopError(f"proposal {proposal_id} is stale (the beams moved or a newer measurement came)", 409)
+        p.approved_by = who
+        record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps))
+        self.moves[record.id] = record
+        self._executing = record
+        self.audit.record("approval", proposal_id=p.id, move_id=record.id, who=who)
+        if who == "auto":
+            self.auto_steps += 1
+        self._set_state(State.APPROVED, f"approved by {who}")
+        self._worker = threading.Thread(target=self._execute, args=(p, record), name="approval-loop", daemon=True)
+        self._worker.start()
+        return record.id
+
+    def reject(self, proposal_id: str, who: str) -> None:
+        with self._lock:
+            p = self.proposal
+            if p is None or p.id != proposal_id or p.stale or p.approved_by is not None:
+                raise LoopError(f"proposal {proposal_id} is not the open proposal", 409)
+            p.stale = True
+            self.audit.record("rejection", proposal_id=p.id, who=who)
+            self._window.clear()
+            self._sigmas.clear()
+            self._set_state(State.MEASURING, f"proposal rejected by {who}")
+
+    def set_auto(self, on: bool, who: str) -> None:
+        with self._lock:
+            self.auto = bool(on)
+            self.auto_steps = 0
+            self.audit.record("mode", who=who, auto=self.auto)
+            if self.auto and self.state == State.PROPOSED and self.proposal and not self.proposal.stale:
+                self._approve_locked(self.proposal.id, "auto")
+
+    def set_alignment(self, *, mode: str, hold: str | None, who: str) -> None:
+        with self._lock:
+            self.settings.mode = mode
+            if hold:
+                self.settings.hold = hold
+            self.audit.record("alignment", who=who, mode=mode, hold=self.settings.hold)
+            self._stale_if_proposed("the alignment mode changed")
+            if self.state == State.PROPOSED:
+                self._set_state(State.MEASURING, "alignment mode changed")
+
+    def estop(self, who: str) -> None:
+        """Emergency stop from any state: the realtime byte first, then the bookkeeping."""
+        try:
+            self.link.estop()
+            sent = True
+        except Exception as exc:  # the state changes whatever the link says
+            sent = False
+            self.reason = f"e-stop byte not sent: {exc}"
+        with self._lock:
+            self.auto = False
+            self._set_state(State.ESTOPPED, f"emergency stop by {who}" + ("" if sent else " (link down)"))
+            if self.proposal is not None:
+                self.proposal.stale = True
+            self.audit.record("estop", who=who, sent=sent)
+
+    def release(self, who: str) -> None:
+        """Leave the e-stop or fault state (operator); the controller's alarm is reset."""
+        with self._lock:
+            if self.state not in (State.ESTOPPED, State.FAULT):
+                raise LoopError(f"nothing to release: the station is {self.state.value}", 409)
+            if self._worker is not None and self._worker.is_alive():
+                raise LoopError("a move is still being wound down; try again", 409)
+        self.link.reset()
+        with self._lock:
+            self.audit.record("release", who=who, previous=self.state.value)
+            self._window.clear()
+            self._sigmas.clear()
+            self.proposal = None
+            self._set_state(State.MEASURING, f"released by {who}")
+
+    # ----- execution --------------------------------------------------------------------
+    def _execute(self, proposal: Proposal, record: MoveRecord) -> None:
+        with self._lock:
+            if self.state != State.APPROVED:
+                record.state = "cancelled"
+                return
+            record.state = "executing"
+            self._set_state(State.EXECUTING, f"executing proposal {proposal.id}")
+        for i, step in enumerate(proposal.plan.steps):
+            with self._lock:
+                if self.state != State.EXECUTING:
+                    record.state, record.reason = "cancelled", self.reason
+                    return
+            rotvec, trans = step.in_base(*self.T_cam_base[step.cylinder])
+            self.audit.record("command", proposal_id=proposal.id, move_id=record.id, step=i,
+                              arm=step.cylinder, rotvec_deg=rotvec, translation_mm=trans)
+            move = self.link.move(step.cylinder, rotvec, trans)
+            self.audit.record("ack", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
+                              state=move.state.value, reason=move.reason)
+            if move.state == MoveState.ACCEPTED:
+                self.link.wait(move)
+            self.audit.record("outcome", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
+                              state=move.state.value, reason=move.reason)
+            with self._lock:
+                if move.state != MoveState.DONE:
+                    record.reason = f"step {i + 1} of {len(proposal.plan.steps)} ({step.cylinder} {step.kind}): {move.state.value}" \
+                                    + (f": {move.reason}" if move.reason else "")
+                    if self.state == State.ESTOPPED:
+                        record.state = "cancelled"
+                    else:
+                        record.state = "failed"
+                        self.auto = False
+                        self._set_state(State.FAULT, record.reason)
+                        self.audit.record("fault", proposal_id=proposal.id, move_id=record.id, reason=record.reason)
+                    self.changed.notify_all()
+                    return
+                record.steps_done = i + 1
+                self.changed.notify_all()
+        with self._lock:
+            record.state = "done"
+            self._verify_after = self.clock()
+            self._window.clear()
+            self._sigmas.clear()
+            self._set_state(State.VERIFYING, f"waiting for frames after proposal {proposal.id}")
+
+    def _verify(self, frame_id: int, mean: dict[str, Axis], unc: dict[str, tuple[float, float]]) -> None:
+        p, record = self.proposal, self._executing
+        labels = list(mean)
+        measured = misalignment(mean[labels[0]], mean[labels[1]])
+        before, predicted = p.before, p.plan.predicted
+        # What the arms' actuation error may leave: a fraction of the misalignment removed.
+        s = self.settings
+        # The measurement's part: averaging removes noise, not each pose's own bias, so the
+        # fits' single-frame sigmas bound it from below.
+        sys_angle = math.hypot(p.uncertainty["angle_deg"], p.frame_sigma["angle_deg"])
+        sys_offset = math.hypot(p.uncertainty["offset_mm"], p.frame_sigma["offset_mm"])
+        tol_angle = s.actuation_tolerance * before["angle_deg"] + 3 * sys_angle + 0.01
+        tol_offset = s.actuation_tolerance * (before["offset_mm"] + self._lever_mm(p) * math.radians(before["angle_deg"])) \
+            + 3 * sys_offset + 0.05
+        surprise = (measured["angle_deg"] - predicted["angle_deg"] > tol_angle or
+                    measured["offset_mm"] - predicted["offset_mm"] > tol_offset)
+        result = {"before": before, "predicted": predicted, "measured": measured,
+                  "tolerance": {"angle_deg": tol_angle, "offset_mm": tol_offset}, "surprise": surprise,
+                  "frame_id": frame_id}
+        if record is not None:
+            record.result = result
+        self.history.append({"step": len(self.history) + 1, "proposal_id": p.id, "mode": p.plan.mode, **result})
+        self.audit.record("result", proposal_id=p.id, move_id=record.id if record else None, **result)
+        self._executing = None
+        if surprise:
+            self.reason = "result far from the prediction"
+            if self.auto:
+                self._auto_off("auto mode stopped: the result was far from the prediction")
+        self._propose(frame_id, mean, unc)
+
+    def _lever_mm(self, p: Proposal) -> float:
+        """How far a rotation's error carries: half a beam's axis-point span."""
+        return max(float(np.linalg.norm(a.points_mm[-1] - a.points_mm[0])) / 2 for a in p.plan.axes_after.values())
+
+    def _auto_off(self, why: str) -> None:
+        self.auto = False
+        self.reason = why
+        self.audit.record("mode", who="auto", auto=False, reason=why)
+
+    def _set_state(self, state: State, reason: str) -> None:
+        self.state = state
+        self.reason = reason
+        self.changed.notify_all()
+
+    # ----- views ------------------------------------------------------------------------
+    def status(self) -> dict:
+        with self._lock:
+            return {"state": self.state.value, "reason": self.reason, "auto": self.auto,
+                    "auto_steps": self.auto_steps, "mode": self.settings.mode, "hold": self.settings.hold,
+                    "proposal_id": self.proposal.id if self.proposal and not self.proposal.stale else None,
+                    "misalignment": self.latest_misalignment}
+
+    def current_proposal(self) -> Proposal | None:
+        with self._lock:
+            p = self.proposal
+            if p is None or p.stale or self.state != State.PROPOSED:
+                return None
+            return p
+
+    def wait_for(self, predicate: Callable[["ApprovalLoop"], bool], timeout_s: float) -> bool:
+        """Block until ``predicate(self)`` holds (checked on every change) or the timeout."""
+        with self.changed:
+            return self.changed.wait_for(lambda: predicate(self), timeout_s)
