@@ -1,0 +1,168 @@
+"""The approval loop on the simulated station (real pty, real frames, real SQLite)."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.config import StationConfig
+from app.loop import LoopError, State
+from app.station import Station
+from hardware.arms import Transform
+from hardware.controller import FirmwareLimits
+
+
+def _config(**sim):
+    return StationConfig.model_validate({
+        "sim": {"seed": 5, "speed_mm_s": 100.0, "speed_deg_s": 25.0, **sim},
+        "loop": {"stable_frames": 4}})
+
+
+@pytest.fixture
+def station(tmp_path):
+    st = Station(_config(), tmp_path / "data").start()
+    yield st
+    st.stop()
+
+
+def _proposal(st, timeout=20.0):
+    assert st.loop.wait_for(lambda l: l.current_proposal() is not None, timeout), st.loop.status()
+    return st.loop.current_proposal()
+
+
+def _completed(st):
+    return [m.seq for m in st.sim.controller.executed if m.completed]
+
+
+def test_concurrent_approvals_execute_once(station):
+    p = _proposal(station)
+    results, errors = [], []
+    barrier = threading.Barrier(8)
+
+    def approve():
+        barrier.wait()
+        try:
+            results.append(station.loop.approve(p.id, "op"))
+        except LoopError as exc:
+            errors.append(exc.status)
+
+    threads = [threading.Thread(target=approve) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 1 and errors == [409] * 7
+    move_id = results[0]
+    assert station.loop.wait_for(lambda l: l.moves[move_id].state == "done", 30)
+    assert len(_completed(station)) == len(p.plan.steps)
+    with pytest.raises(LoopError) as err:
+        station.loop.approve(p.id, "op")
+    assert err.value.status == 409
+    approvals = station.audit.events(kind="approval", proposal_id=p.id)
+    assert len(approvals) == 1 and approvals[0]["who"] == "op"
+
+
+def test_result_is_verified_against_the_prediction(station):
+    p = _proposal(station)
+    before = p.before
+    move_id = station.loop.approve(p.id, "op")
+    assert station.loop.wait_for(lambda l: l.moves[move_id].result is not None, 30)
+    result = station.loop.moves[move_id].result
+    assert result["measured"]["angle_deg"] < 0.1 * before["angle_deg"] + 0.05
+    assert result["measured"]["offset_mm"] < 0.1 * before["offset_mm"] + 0.2
+    assert not result["surprise"]
+    kinds = [e["kind"] for e in reversed(station.audit.events(proposal_id=p.id))]
+    assert kinds[:2] == ["proposal", "approval"] and kinds[-1] == "result"
+    assert kinds.count("command") == kinds.count("ack") == kinds.count("outcome") == len(p.plan.steps)
+
+
+def test_a_proposal_goes_stale_when_the_beams_move(station):
+    p = _proposal(station)
+    arms = station.sim.arms
+    pose = arms.pose("L")
+    arms.set_pose("L", Transform(pose.R, pose.t + np.array([0.0, 3.0, 0.0])))  # someone bumps the beam
+    assert station.loop.wait_for(lambda l: l.proposal is None or l.proposal.id != p.id or l.proposal.stale, 10)
+    with pytest.raises(LoopError) as err:
+        station.loop.approve(p.id, "op")
+    assert err.value.status == 409
+    assert _completed(station) == []
+    newer = _proposal(station)
+    assert newer.id != p.id
+
+
+def test_estop_during_a_move(station):
+    station.sim.controller.speed_mm_s = 5.0
+    station.sim.controller.speed_deg_s = 1.0
+    p = _proposal(station)
+    move_id = station.loop.approve(p.id, "op")
+    assert station.loop.wait_for(lambda l: l.state == State.EXECUTING, 10)
+    time.sleep(0.3)
+    station.loop.estop("op")
+    assert station.loop.state == State.ESTOPPED
+    assert station.loop.wait_for(lambda l: l.moves[move_id].state == "cancelled", 10)
+    time.sleep(0.3)
+    still = {lab: station.sim.arms.pose(lab).t.copy() for lab in ("L", "K")}
+    time.sleep(0.5)
+    assert all(np.allclose(station.sim.arms.pose(lab).t, still[lab]) for lab in still)
+    assert station.sim.controller.state == "alarm"
+    assert _completed(station) == []
+    with pytest.raises(LoopError) as err:
+        station.loop.approve(p.id, "op")
+    assert err.value.status == 423
+    station.loop.release("op")
+    assert station.loop.state == State.MEASURING and station.sim.controller.state == "idle"
+    assert _proposal(station).id != p.id
+
+
+def test_a_lost_done_does_not_stop_the_loop(station):
+    station.sim.controller.faults.lose_next_done = True
+    p = _proposal(station)
+    move_id = station.loop.approve(p.id, "op")
+    assert station.loop.wait_for(lambda l: l.moves[move_id].state in ("done", "failed"), 30)
+    assert station.loop.moves[move_id].state == "done"
+    assert len(_completed(station)) == len(p.plan.steps)
+
+
+def test_a_refused_move_stops_the_loop_with_the_reason(station):
+    station.sim.controller.limits = FirmwareLimits(max_step_mm=0.5, max_step_deg=0.1)
+    p = _proposal(station)
+    move_id = station.loop.approve(p.id, "op")
+    assert station.loop.wait_for(lambda l: l.state == State.FAULT, 10)
+    assert "refused" in station.loop.reason and "E4" in station.loop.reason
+    assert station.loop.moves[move_id].state == "failed"
+    assert _completed(station) == []
+    station.sim.controller.limits = FirmwareLimits()
+    station.loop.release("op")
+    assert station.loop.state == State.MEASURING
+
+
+def test_auto_mode_reaches_coaxial_and_stops(station):
+    station.loop.set_auto(True, "op")
+    assert station.loop.wait_for(lambda l: l.state == State.ALIGNED, 60), station.loop.status()
+    assert not station.loop.auto
+    assert all(e["who"] == "auto" for e in station.audit.events(kind="approval"))
+    last = station.loop.history[-1]["measured"]
+    assert last["angle_deg"] < 0.05 and last["offset_mm"] < 0.1
+
+
+def test_audit_log_survives_a_restart(tmp_path):
+    data = tmp_path / "data"
+    first = Station(_config(), data).start()
+    try:
+        p = _proposal(first)
+        first.loop.reject(p.id, "op")
+    finally:
+        first.stop()
+    second = Station(_config(), data).start()
+    try:
+        events = second.audit.events(limit=1000)
+        assert any(e["kind"] == "rejection" and e["proposal_id"] == p.id and e["who"] == "op" for e in events)
+        with pytest.raises(LoopError) as err:
+            second.loop.approve(p.id, "op")  # known, but not current
+        assert err.value.status == 409
+        with pytest.raises(LoopError) as err:
+            second.loop.approve("nosuchid", "op")
+        assert err.value.status == 404
+    finally:
+        second.stop()
