@@ -131,12 +131,31 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    from app.serve import serve
+
+    return serve(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trussalign",
         description="Structured-light station that brings two cylindrical beams onto one common axis.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+
+    v = sub.add_parser(
+        "serve",
+        help="run the station: operator page, REST API and 3-D view (the simulated station by default)",
+        description=("Start the station (with no config: the simulated station, over a real pseudo-terminal), "
+                     "the operator page and REST API on --port, and the 3-D view (viser) on --port + 1. "
+                     "Prints the page's URL with a generated operator token unless one is set. Ctrl-C stops "
+                     "the arms' motion and closes the serial line and the camera."),
+    )
+    v.add_argument("--config", metavar="STATION.toml", help="station config (default: the simulated station)")
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
+    v.add_argument("--port", type=int, default=8000, help="port of the page and API (default 8000; viser: port + 1)")
+    v.set_defaults(func=_serve)
 
     m = sub.add_parser(
         "measure",

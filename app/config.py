@@ -1,6 +1,9 @@
 """The station config: one TOML file, every key with a default that gives the simulated station.
 
 ```toml
+data_dir = "data"         # the audit log (audit.sqlite3) lives here
+beam_radius_mm = 25.0     # the beams' radius, held fixed by the fit
+
 [camera]
 source = "sim"            # "sim"; a device index ("0"); "/dev/video0"; a stream URL; a video
                           # file; or "replay:<folder or glob>"
@@ -43,6 +46,11 @@ actuation_tolerance = 0.08
 
 [projectors]
 enabled = ["L1", "L2", "K1", "K2"]
+
+[auth]                    # bearer tokens; TRUSSALIGN_{VIEWER,OPERATOR,ADMIN}_TOKEN override;
+viewer_token = ""         #   without an operator token one is generated and printed
+operator_token = ""
+admin_token = ""
 
 [sim]
 seed = 0
@@ -159,6 +167,12 @@ def _default_arms() -> dict[str, ArmConfig]:
             for label, T in DEFAULT_T_CAM_BASE.items()}
 
 
+class AuthConfig(_Section):
+    viewer_token: str = ""
+    operator_token: str = ""
+    admin_token: str = ""
+
+
 class StationConfig(_Section):
     camera: CameraConfig = CameraConfig()
     serial: SerialConfig = SerialConfig()
@@ -169,6 +183,9 @@ class StationConfig(_Section):
     loop: LoopConfig = LoopConfig()
     projectors: ProjectorsConfig = ProjectorsConfig()
     sim: SimConfig = SimConfig()
+    auth: AuthConfig = AuthConfig()
+    data_dir: str = "data"
+    beam_radius_mm: float | None = Field(default=25.0, gt=0)  # None: the fit frees the radius
 
     @property
     def simulated(self) -> bool:

@@ -22,7 +22,16 @@ from hardware.link import ControllerLink, LinkError
 from hardware.sim import SimStation, start_sim_station
 from vision.calibration import Calibration
 from vision.measure import Measurement, Pipeline
-from vision.planner import reference_direction
+from vision.planner import Axis, misalignment, reference_direction
+
+
+def measured_misalignment(m: Measurement) -> dict[str, float] | None:
+    """The misalignment of a frame's two beams, or None unless both were found."""
+    found = [c for c in m.cylinders if c.found]
+    if len(found) != 2 or len(m.cylinders) != 2:
+        return None
+    a, b = (Axis(c.label, np.asarray(c.axis_points_mm), np.asarray(c.direction)) for c in found)
+    return misalignment(a, b)
 
 
 @dataclass(frozen=True)
@@ -40,16 +49,14 @@ class Station:
 
     Args:
         config: The station config.
-        data_dir: Folder of the audit log (and recordings).
-        radius_mm: The beams' radius for the fit (None: fitted).
+        data_dir: Folder of the audit log (default: the config's ``data_dir``).
+        method: ``fit`` or ``corners``; the beams' radius comes from the config.
     """
 
-    def __init__(self, config: StationConfig, data_dir: str | Path, *, method: str = "fit",
-                 radius_mm: float | None = 25.0):
+    def __init__(self, config: StationConfig, data_dir: str | Path | None = None, *, method: str = "fit"):
         self.config = config
-        self.data_dir = Path(data_dir)
+        self.data_dir = Path(config.data_dir if data_dir is None else data_dir)
         self.method = method
-        self.radius_mm = radius_mm
         self.sim: SimStation | None = None
         self.link: ControllerLink | None = None
         self.camera: CameraSource | None = None
@@ -87,7 +94,7 @@ class Station:
         for name in c.projectors.enabled:
             self.link.set_projector(name, True)
         self.camera = self._camera()
-        self.pipeline = Pipeline(calibration, method=self.method, radius_mm=self.radius_mm)
+        self.pipeline = Pipeline(calibration, method=self.method, radius_mm=c.beam_radius_mm)
         a = c.alignment
         settings = LoopSettings(
             mode=a.mode, hold=a.hold,
@@ -126,6 +133,27 @@ class Station:
             source = BackgroundSubtraction(source, set_projectors, names)
         return source
 
+    def apply_config(self, config: StationConfig, sections: list[str]) -> None:
+        """Take a new config; of it, ``alignment``, ``limits`` and ``loop`` apply at once."""
+        s = self.loop.settings
+        a, lim, lp = config.alignment, config.limits, config.loop
+        if "alignment" in sections:
+            s.mode, s.hold = a.mode, a.hold
+            s.reference = np.array(a.reference) if a.reference else reference_direction(self.calibration)
+            s.target_mm = np.array(a.target_mm) if a.target_mm else None
+            s.angle_tol_deg, s.offset_tol_mm = a.angle_tol_deg, a.offset_tol_mm
+        if "limits" in sections:
+            s.limits = lim.planner
+        if "loop" in sections:
+            s.stable_frames, s.max_auto_steps, s.actuation_tolerance = \
+                lp.stable_frames, lp.max_auto_steps, lp.actuation_tolerance
+        self.config = config
+
+    def set_method(self, method: str) -> None:
+        """Switch the axis method (``fit`` or ``corners``) from the next frame on."""
+        self.pipeline = Pipeline(self.calibration, method=method, radius_mm=self.config.beam_radius_mm)
+        self.method = method
+
     def _run(self) -> None:
         times: list[float] = []
         while not self._stop.is_set():
@@ -137,7 +165,8 @@ class Station:
                 time.sleep(0.2)
                 continue
             m = self.pipeline.measure(frame.image, frame.dark)
-            js = {"frame_id": frame.id, "timestamp": frame.timestamp, **m.to_json()}
+            js = {"frame_id": frame.id, "timestamp": frame.timestamp, **m.to_json(),
+                  "misalignment": measured_misalignment(m)}
             self.loop.on_measurement(frame.id, frame.timestamp, js)
             if self.recorder is not None:
                 self.recorder.write(frame, js)

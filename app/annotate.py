@@ -1,0 +1,95 @@
+"""The annotated frame the operator sees: stripes, their sub-pixel centre lines, the 1988
+corner construction (as in the thesis' Plate 5), axis points, the fitted beams' outlines
+projected back into the image, and labels."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from vision.calibration import Camera
+from vision.geometry import unit
+from vision.measure import Measurement
+
+_SHIFT = 4  # sub-pixel drawing: coordinates times 16
+_BEAM_COLOURS = [(0, 165, 255), (255, 200, 0), (120, 255, 120), (255, 120, 255)]  # BGR
+_UNASSIGNED = (110, 110, 110)
+_CORNER = (0, 255, 255)
+_CENTRE = (0, 0, 255)
+_AXIS_POINT = (255, 0, 255)
+
+
+def _pts(px: np.ndarray) -> np.ndarray:
+    return np.rint(np.asarray(px) * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+
+
+def beam_outline_px(camera: Camera, point_mm: np.ndarray, direction: np.ndarray, radius_mm: float,
+                    half_length_mm: float, samples: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The two limbs and the axis of a cylinder as seen by the camera, in distorted pixels.
+
+    For a sample ``c`` on the axis, the silhouette lies at ``c +/- r * unit(d x c)`` (the
+    limb points seen from the camera centre at the origin).
+    """
+    d = unit(direction)
+    s = np.linspace(-half_length_mm, half_length_mm, samples)
+    c = point_mm + s[:, None] * d
+    side = np.cross(d, c)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    return camera.project(c + radius_mm * side), camera.project(c - radius_mm * side), camera.project(c)
+
+
+def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
+             misalignment: dict[str, float] | None = None, frame_id: int | None = None) -> np.ndarray:
+    """Draw the measurement onto a copy of the frame.
+
+    Args:
+        image: (H, W) uint8 frame.
+        measurement: What the pipeline found in it.
+        camera: The calibration's camera (to project 3-D results back into the image).
+
+    Returns:
+        (H, W, 3) uint8 BGR image.
+    """
+    out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    assigned = {id(p.stripe) for b in measurement.cylinders for p in b.stripes}
+    for stripe in measurement.stripes:
+        if id(stripe) not in assigned:
+            cv2.polylines(out, [_pts(stripe.centre_px)], False, _UNASSIGNED, 1, cv2.LINE_AA, _SHIFT)
+    scale = max(1.0, image.shape[1] / 640)
+    for k, beam in enumerate(measurement.cylinders):
+        colour = _BEAM_COLOURS[k % len(_BEAM_COLOURS)]
+        for part in beam.stripes:
+            cv2.polylines(out, [_pts(part.centre_px)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+            if part.corners is not None:
+                for c in part.corners.corners_px:
+                    x, y = np.rint(c).astype(int)
+                    cv2.rectangle(out, (x - 2, y - 2), (x + 2, y + 2), _CORNER, 1)
+                x, y = np.rint(part.corners.centre_px).astype(int)
+                cv2.drawMarker(out, (x, y), _CENTRE, cv2.MARKER_CROSS, int(8 * scale), 1)
+            top = part.centre_px[np.argmin(part.centre_px[:, 1])]
+            cv2.putText(out, part.plane.name, (int(top[0]) + 4, int(top[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.4 * scale, colour, 1, cv2.LINE_AA)
+        if not beam.found:
+            continue
+        pts = np.asarray(beam.axis_points_mm)
+        mid = pts.mean(axis=0)
+        half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 40.0
+        left, right, axis = beam_outline_px(camera, mid, beam.direction, beam.radius_mm, half)
+        for line in (left, right):
+            cv2.polylines(out, [_pts(line)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+        cv2.polylines(out, [_pts(axis)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+        for p in camera.project(pts):
+            cv2.circle(out, tuple(np.rint(p * (1 << _SHIFT)).astype(int)), int(4 * scale) << _SHIFT,
+                       _AXIS_POINT, -1, cv2.LINE_AA, _SHIFT)
+        x, y = left[0]
+        cv2.putText(out, beam.label, (int(x), int(y) - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.8 * scale, colour, 2,
+                    cv2.LINE_AA)
+    lines = []
+    if frame_id is not None:
+        lines.append(f"frame {frame_id}")
+    if misalignment is not None:
+        lines.append(f"{misalignment['angle_deg']:.3f} deg  {misalignment['offset_mm']:.2f} mm")
+    for i, text in enumerate(lines):
+        cv2.putText(out, text, (10, int(24 * scale * (i + 1))), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return out

@@ -1,0 +1,58 @@
+import asyncio
+import json
+import time
+
+from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
+
+from app.api.deps import Role, Viewer, ws_principal
+
+router = APIRouter(tags=["frames"])
+
+
+@router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
+def frame_jpg(request: Request, _: Viewer) -> Response:
+    """The latest annotated frame."""
+    pub = request.app.state.hub.latest
+    if pub is None:
+        raise HTTPException(503, "no frame yet")
+    return Response(pub.jpeg, media_type="image/jpeg",
+                    headers={"X-Frame-Id": str(pub.meta["frame_id"]), "Cache-Control": "no-store"})
+
+
+@router.websocket("/stream")
+async def stream(ws: WebSocket) -> None:
+    """Per frame, a JSON text message (frame id, capture time, measurement, station status,
+    open proposal) followed by a binary message: the annotated JPEG. The client answers each
+    JPEG with a text message (``"ack"``) when it has shown it; the next frame is the newest
+    at that moment. ``?token=`` required."""
+    try:
+        ws_principal(ws, Role.VIEWER)
+    except HTTPException as exc:
+        await ws.close(code=4401 if exc.status_code == 401 else 4403, reason=str(exc.detail))
+        return
+    await ws.accept()
+    hub, st = ws.app.state.hub, ws.app.state.station
+    version = 0
+    try:
+        while True:
+            pub = await hub.next(version)
+            version = pub.version
+            proposal = st.loop.current_proposal()
+            status = st.loop.status()
+            meta = {"type": "frame", **pub.meta, "sent_at": time.time(), "status": {
+                **status, "method": st.method, "frame_rate_hz": round(st.frame_rate_hz, 2),
+                "camera": {**st.camera.status(), "error": st.camera_error},
+                "serial": {"connected": st.link.connected, "alarm": st.link.alarm, "last_error": st.link.last_error}},
+                "proposal": proposal.to_json() if proposal else None,
+                "history": st.loop.history[-50:],
+                "moves": [m.to_json() for m in list(st.loop.moves.values())[-5:]]}
+            await ws.send_text(json.dumps(meta, default=float))
+            await ws.send_bytes(pub.jpeg)
+            # Flow control: the next frame goes out when the client has shown this one,
+            # so a slow client gets fewer, fresh frames instead of a growing backlog.
+            try:
+                await asyncio.wait_for(ws.receive_text(), timeout=5.0)
+            except asyncio.TimeoutError:
+                pass
+    except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
+        return

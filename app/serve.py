@@ -1,0 +1,44 @@
+"""``trussalign serve``: the station, its REST API and operator page, and the 3-D view."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from app.config import ConfigError, load_config
+
+
+def serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.api.deps import Tokens
+    from app.api.main import create_app
+    from app.scene3d import LiveScene
+    from app.station import Station
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"trussalign serve: {exc}", file=sys.stderr)
+        return 2
+    tokens = Tokens.from_env(config.auth)
+    station = Station(config).start()
+    scene = LiveScene(station, host=args.host, port=args.port + 1)
+    try:
+        scene.start()
+        app = create_app(station, tokens, scene, viser_port=scene.port)
+        where = f"http://{args.host}:{args.port}/"
+        if tokens.generated_operator:
+            print(f"trussalign: operator page at {where}?token={tokens.generated_operator}", flush=True)
+            print("  (a generated operator token; set TRUSSALIGN_OPERATOR_TOKEN to choose one)", flush=True)
+        else:
+            print(f"trussalign: operator page at {where} (add ?token=<your token>)", flush=True)
+        print(f"trussalign: 3-D scene at http://{args.host}:{scene.port}/", flush=True)
+        print(f"trussalign: API documentation at {where}docs; "
+              f"{'simulated station' if config.simulated else 'controller ' + config.serial.url}", flush=True)
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    finally:
+        scene.stop()
+        station.stop()  # stops the arms' motion, closes the serial line and the camera
+        print("trussalign: stopped", flush=True)
+    return 0

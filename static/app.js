@@ -1,0 +1,144 @@
+// The operator page: one WebSocket for frames and state, REST for actions.
+// The token comes from the page's URL (?token=...), as printed by `trussalign serve`.
+import { describeSteps, drawPlot } from "/static/view.js";
+
+const params = new URLSearchParams(location.search);
+const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
+if (token) sessionStorage.setItem("trussalign-token", token);
+const $ = (id) => document.getElementById(id);
+let proposal = null;
+let lastStatus = null;
+let frameUrl = null;
+
+async function api(method, path, body) {
+  const res = await fetch(`/api/v1${path}`, {
+    method, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" },
+    body: body === undefined ? undefined : JSON.stringify(body),
+  });
+  const text = await res.text();
+  const data = text ? JSON.parse(text) : null;
+  if (!res.ok) throw new Error((data && data.detail) || `${res.status} ${res.statusText}`);
+  return data;
+}
+
+function showError(err) { $("error").textContent = err ? String(err.message || err) : ""; }
+
+function fmt(v, digits) { return v === null || v === undefined ? "-" : Number(v).toFixed(digits); }
+
+function render(meta) {
+  const st = meta.status;
+  lastStatus = st;
+  $("state").textContent = st.state;
+  $("state").className = `badge ${st.state}`;
+  $("reason").textContent = st.reason || "";
+  $("release").hidden = !(st.state === "estopped" || st.state === "fault");
+  $("frame-id").textContent = `frame ${meta.frame_id}`;
+  $("fps").textContent = fmt(st.frame_rate_hz, 1);
+  $("latency").textContent = fmt((Date.now() / 1000 - meta.timestamp) * 1000, 0);
+  const mis = meta.measurement.misalignment;
+  $("angle").textContent = mis ? fmt(mis.angle_deg, 3) : "-";
+  $("offset").textContent = mis ? fmt(mis.offset_mm, 2) : "-";
+  $("coaxial").textContent = st.state === "aligned" ? "coaxial within tolerance" : "";
+  $("coaxial").className = st.state === "aligned" ? "tol ok" : "tol";
+  $("beams").replaceChildren(...meta.measurement.cylinders.map((c) => {
+    const tr = document.createElement("tr");
+    const cells = c.found
+      ? [c.label, c.direction.map((x) => x.toFixed(4)).join(", "), fmt(c.direction_sigma_deg, 4), fmt(c.radius_mm, 2), fmt(c.position_sigma_mm, 3)]
+      : [c.label, `not found: ${c.reason}`, "", "", ""];
+    for (const v of cells) { const td = document.createElement("td"); td.textContent = v; tr.append(td); }
+    return tr;
+  }));
+  $("camera-health").textContent = `camera ${st.camera.connected ? "ok" : "down"}${st.camera.error ? ": " + st.camera.error : ""}`;
+  $("serial-health").textContent = `serial ${st.serial.connected ? "ok" : "down"}${st.serial.alarm ? " · alarm " + st.serial.alarm : ""}`;
+  proposal = meta.proposal;
+  $("proposal").textContent = proposal ? describeSteps(proposal) : "none";
+  $("approve").disabled = !proposal || st.auto;
+  $("reject").disabled = !proposal || st.auto;
+  $("auto").checked = st.auto;
+  $("alignment").value = st.mode;
+  $("method").value = st.method;
+  const hold = $("hold");
+  const labels = meta.measurement.cylinders.map((c) => c.label);
+  if (hold.options.length !== labels.length) hold.replaceChildren(...labels.map((l) => new Option(l, l)));
+  hold.value = st.hold;
+  const move = meta.moves.length ? meta.moves[meta.moves.length - 1] : null;
+  $("move").textContent = move ? describeMove(move) : "";
+  $("history").replaceChildren(...meta.history.map((h) => {
+    const li = document.createElement("li");
+    li.textContent = `${fmt(h.before.angle_deg, 3)} deg ${fmt(h.before.offset_mm, 2)} mm → measured ${fmt(h.measured.angle_deg, 3)} deg ${fmt(h.measured.offset_mm, 2)} mm (predicted ${fmt(h.predicted.angle_deg, 3)} deg ${fmt(h.predicted.offset_mm, 2)} mm)${h.surprise ? " — far from the prediction" : ""}`;
+    return li;
+  }));
+  drawPlot($("plot"), meta.history);
+}
+
+function describeMove(m) {
+  let s = `move ${m.id}: ${m.state}, step ${m.steps_done} of ${m.steps_total}`;
+  if (m.reason) s += `\n${m.reason}`;
+  if (m.result) {
+    const r = m.result;
+    s += `\nmeasured ${fmt(r.measured.angle_deg, 3)} deg ${fmt(r.measured.offset_mm, 2)} mm against predicted ${fmt(r.predicted.angle_deg, 3)} deg ${fmt(r.predicted.offset_mm, 2)} mm${r.surprise ? " (far from the prediction)" : ""}`;
+  }
+  return s;
+}
+
+function connect() {
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/stream?token=${encodeURIComponent(token)}`);
+  ws.binaryType = "blob";
+  let meta = null;
+  ws.onmessage = (ev) => {
+    if (typeof ev.data === "string") { meta = JSON.parse(ev.data); return; }
+    const url = URL.createObjectURL(ev.data);
+    const img = $("frame");
+    img.onload = () => {
+      if (frameUrl) URL.revokeObjectURL(frameUrl);
+      frameUrl = url;
+      if (meta) render(meta);
+      ws.send("ack");  // ready for the next (newest) frame
+    };
+    img.src = url;
+  };
+  ws.onclose = (ev) => {
+    $("state").textContent = ev.code === 4401 || ev.code === 4403 ? "no access" : "disconnected";
+    $("state").className = "badge fault";
+    if (ev.code === 4401 || ev.code === 4403) { showError(`the stream refused the token: ${ev.reason}`); return; }
+    setTimeout(connect, 1000);
+  };
+}
+
+async function loadAudit() {
+  try {
+    const h = await api("GET", "/history?limit=30");
+    $("audit").replaceChildren(...h.audit.map((e) => {
+      const li = document.createElement("li");
+      li.textContent = `${new Date(e.ts * 1000).toLocaleTimeString()} ${e.kind}${e.who ? " by " + e.who : ""}${e.proposal_id ? " " + e.proposal_id : ""}${e.detail.state ? " " + e.detail.state : ""}${e.detail.reason ? ": " + e.detail.reason : ""}`;
+      return li;
+    }));
+  } catch (err) { showError(err); }
+}
+
+async function act(fn) { try { showError(null); await fn(); } catch (err) { showError(err); } }
+
+$("estop").onclick = () => act(() => api("POST", "/estop"));
+$("release").onclick = () => act(() => api("POST", "/estop/release"));
+$("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); });
+$("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); });
+$("auto").onchange = (e) => act(() => api("PUT", "/mode", { auto: e.target.checked }));
+$("alignment").onchange = (e) => act(() => api("PUT", "/mode", { alignment: e.target.value }));
+$("hold").onchange = (e) => act(() => api("PUT", "/mode", { hold: e.target.value }));
+$("method").onchange = (e) => act(() => api("PUT", "/mode", { method: e.target.value }));
+$("glb").onclick = (e) => act(async () => {
+  e.preventDefault();
+  const res = await fetch("/api/v1/scene.glb", { headers: { Authorization: `Bearer ${token}` } });
+  if (!res.ok) throw new Error(`scene: ${res.status}`);
+  const a = document.createElement("a");
+  a.href = URL.createObjectURL(await res.blob());
+  a.download = "trussalign-scene.glb";
+  a.click();
+});
+
+api("GET", "/viser").then((v) => {
+  if (v.port) { const f = $("viser"); f.src = `${location.protocol}//${location.hostname}:${v.port}/`; f.hidden = false; }
+}).catch(showError);
+connect();
+loadAudit();
+setInterval(loadAudit, 3000);
