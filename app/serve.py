@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from app.config import ConfigError, load_config
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -36,7 +41,13 @@ def serve(args: argparse.Namespace) -> int:
         print(f"trussalign: 3-D scene at http://{args.host}:{scene.port}/", flush=True)
         print(f"trussalign: API documentation at {where}docs; "
               f"{'simulated station' if config.simulated else 'controller ' + config.serial.url}", flush=True)
-        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+        # uvicorn re-raises SIGTERM after its own shutdown; make that a clean exit too,
+        # so that the arms are stopped and the port closed below.
+        signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+        except KeyboardInterrupt:
+            pass
     finally:
         scene.stop()
         station.stop()  # stops the arms' motion, closes the serial line and the camera

@@ -1,0 +1,189 @@
+"""Every REST endpoint and its errors, against a running simulated station."""
+
+import io
+import json
+import time
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.api import routes
+from app.api.deps import Role, Tokens
+from app.api.main import create_app
+from app.config import StationConfig
+from app.scene3d import StationScene
+from app.station import Station
+
+V, O, A = {"Authorization": "Bearer v"}, {"Authorization": "Bearer o"}, {"Authorization": "Bearer a"}
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    cfg = StationConfig.model_validate({"sim": {"seed": 8, "speed_mm_s": 100.0, "speed_deg_s": 25.0},
+                                        "loop": {"stable_frames": 4}})
+    station = Station(cfg, tmp_path_factory.mktemp("data")).start()
+    app = create_app(station, Tokens({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}), StationScene(station))
+    with TestClient(app) as c:
+        c.station = station
+        yield c
+    station.stop()
+
+
+def _wait(fn, timeout=20.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        value = fn()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError("timed out")
+
+
+def _proposal(client):
+    r = _wait(lambda: (lambda r: r if r.status_code == 200 else None)(client.get("/api/v1/proposal", headers=V)))
+    return r.json()
+
+
+def test_tokens_and_roles(client):
+    assert client.get("/api/v1/status").status_code == 401
+    assert client.get("/api/v1/status", headers={"Authorization": "Bearer nope"}).status_code == 401
+    assert client.get("/api/v1/status?token=v").status_code == 200
+    r = client.post("/api/v1/proposal/x/approve", headers=V)
+    assert r.status_code == 403 and "operator" in r.json()["detail"]
+    assert client.put("/api/v1/config", headers=O, json={}).status_code == 403
+    for path in ("/api/v1/measurement", "/api/v1/proposal", "/api/v1/history", "/api/v1/config",
+                 "/api/v1/frame.jpg", "/api/v1/scene.glb", "/api/v1/moves/x", "/api/v1/viser"):
+        assert client.get(path).status_code == 401, path
+
+
+def test_status_and_measurement(client):
+    _wait(lambda: client.station.latest)
+    s = client.get("/api/v1/status", headers=V).json()
+    assert s["camera"]["connected"] and s["serial"]["connected"] and not s["estop"]
+    assert s["frame_id"] >= 1 and s["method"] == "fit" and s["alignment_mode"] == "hold"
+    m = client.get("/api/v1/measurement", headers=V).json()
+    assert set(m) >= {"frame_id", "timestamp", "cylinders", "misalignment"}
+    assert [c["label"] for c in m["cylinders"]] == ["L", "K"] and all(c["found"] for c in m["cylinders"])
+    assert m["misalignment"]["angle_deg"] > 0.5  # the simulated station starts visibly misaligned
+
+
+def test_approve_once_then_move_finishes(client):
+    p = _proposal(client)
+    assert p["mode"] == "hold" and p["steps"] and "predicted" in p and p["frame_id"] >= 1
+    r = client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O)
+    assert r.status_code == 202
+    move_id = r.json()["move_id"]
+    again = client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O)
+    assert again.status_code == 409
+    assert client.get("/api/v1/proposal", headers=V).status_code in (204, 200)
+    done = _wait(lambda: (lambda m: m if m["state"] in ("done", "failed") else None)(
+        client.get(f"/api/v1/moves/{move_id}", headers=V).json()), 30)
+    assert done["state"] == "done" and done["steps_done"] == len(p["steps"])
+    assert client.get("/api/v1/moves/nosuch", headers=V).status_code == 404
+    assert client.post("/api/v1/proposal/nosuch/approve", headers=O).status_code == 404
+    h = client.get("/api/v1/history", headers=V).json()
+    assert any(e["kind"] == "approval" and e["who"] == "operator" for e in h["audit"])
+
+
+def test_reject_and_stale(client):
+    p = _proposal(client)
+    assert client.post(f"/api/v1/proposal/{p['id']}/reject", headers=O).json() == {"rejected": p["id"]}
+    assert client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O).status_code == 409
+    assert client.post(f"/api/v1/proposal/{p['id']}/reject", headers=O).status_code == 409
+
+
+def test_estop_from_any_token_release_needs_operator(client):
+    r = client.post("/api/v1/estop", headers=V)
+    assert r.status_code == 200 and r.json()["state"] == "estopped"
+    assert client.get("/api/v1/status", headers=V).json()["estop"]
+    assert client.get("/api/v1/proposal", headers=V).status_code == 204
+    assert client.put("/api/v1/mode", headers=O, json={"auto": True}).status_code == 423
+    assert client.post("/api/v1/estop/release", headers=V).status_code == 403
+    assert client.post("/api/v1/estop/release", headers=O).json()["state"] == "measuring"
+    assert client.post("/api/v1/estop/release", headers=O).status_code == 409
+    p = _proposal(client)
+    assert client.post(f"/api/v1/proposal/{p['id']}/reject", headers=O).status_code == 200
+
+
+def test_estop_blocks_approval_with_423(client):
+    p = _proposal(client)
+    client.post("/api/v1/estop", headers=O)
+    assert client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O).status_code == 423
+    client.post("/api/v1/estop/release", headers=O)
+
+
+def test_mode_and_config(client):
+    r = client.put("/api/v1/mode", headers=O, json={"alignment": "reference", "method": "corners"})
+    assert r.json()["alignment"] == "reference" and r.json()["method"] == "corners"
+    assert client.put("/api/v1/mode", headers=O, json={"hold": "Z"}).status_code == 422
+    assert client.put("/api/v1/mode", headers=O, json={"alignment": "sideways"}).status_code == 422
+    assert client.put("/api/v1/mode", headers=O, json={"auto": "maybe"}).status_code == 422
+    client.put("/api/v1/mode", headers=O, json={"alignment": "hold", "method": "fit"})
+    cfg = client.get("/api/v1/config", headers=V).json()
+    assert cfg["limits"]["max_step_deg"] == 5.0 and "auth" not in cfg
+    r = client.put("/api/v1/config", headers=A, json={"limits": {**cfg["limits"], "max_step_deg": 3.0}})
+    assert r.status_code == 200 and r.json()["applied"] == ["limits"]
+    assert client.station.loop.settings.limits.max_step_deg == 3.0
+    bad = client.put("/api/v1/config", headers=A, json={"limits": {"max_step_deg": -1}})
+    assert bad.status_code == 422 and "limits.max_step_deg" in bad.json()["detail"]
+    assert client.put("/api/v1/config", headers=A, json={"nonsense": {}}).status_code == 422
+
+
+def test_frame_jpeg_and_scene_glb(client):
+    _wait(lambda: client.app.state.hub.latest)
+    r = client.get("/api/v1/frame.jpg", headers=V)
+    assert r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (1024, 1280, 3)
+    glb = client.get("/api/v1/scene.glb", headers=V)
+    assert glb.content[:4] == b"glTF"
+    assert b"beams_L" in glb.content and b"planes_K2" in glb.content
+
+
+def test_stream_pushes_measurements_and_frames(client):
+    with client.websocket_connect("/api/v1/stream?token=v") as ws:
+        ids = []
+        for _ in range(3):
+            meta = ws.receive_json()
+            jpeg = ws.receive_bytes()
+            ws.send_text("ack")
+            assert meta["type"] == "frame" and jpeg[:2] == b"\xff\xd8"
+            assert set(meta) >= {"frame_id", "timestamp", "measurement", "status", "proposal"}
+            ids.append(meta["frame_id"])
+        assert ids == sorted(ids) and len(set(ids)) == 3
+    from starlette.websockets import WebSocketDisconnect
+    with pytest.raises(WebSocketDisconnect) as exc:
+        with client.websocket_connect("/api/v1/stream?token=bad") as ws:
+            ws.receive_text()
+    assert exc.value.code == 4401
+
+
+def test_measure_upload(client, station_frame, monkeypatch):
+    image, beams = station_frame
+    ok, png = cv2.imencode(".png", image)
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("f.png", png.tobytes(), "image/png")})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["image"] == "f.png" and all(c["found"] for c in body["cylinders"])
+    cal = json.dumps(client.station.calibration.to_dict()).encode()
+    r = client.post("/api/v1/measure?method=corners", headers=V,
+                    files={"image": ("f.png", png.tobytes()), "calibration": ("cal.json", cal)})
+    assert r.json()["cylinders"][0]["method"] == "corners"
+    assert client.post("/api/v1/measure", headers=V, files={"image": ("x.txt", b"hello")}).status_code == 415
+    _, small = cv2.imencode(".png", np.zeros((10, 10), np.uint8))
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("s.png", small.tobytes())})
+    assert r.status_code == 422 and "10x10" in r.json()["detail"]
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("f.png", png.tobytes()), "calibration": ("c.json", b"{}")})
+    assert r.status_code == 422 and "camera" in r.json()["detail"]
+    assert client.post("/api/v1/measure?method=magic", headers=V, files={"image": ("f.png", png.tobytes())}).status_code == 422
+    assert client.post("/api/v1/measure", headers=V).status_code == 422
+    monkeypatch.setattr(routes.measure, "MAX_UPLOAD_BYTES", 1000)
+    assert client.post("/api/v1/measure", headers=V, files={"image": ("f.png", png.tobytes())}).status_code == 413
+
+
+def test_openapi_documents_the_api(client):
+    spec = client.get("/openapi.json").json()
+    for path in ("/api/v1/status", "/api/v1/proposal/{proposal_id}/approve", "/api/v1/estop", "/api/v1/measure"):
+        assert path in spec["paths"]

@@ -1,0 +1,113 @@
+"""The operator page in a real browser: Debian's Chromium driven by Playwright for Python.
+
+The test installs Chromium with apt-get when /usr/bin/chromium is missing (Playwright's own
+browser download is not used)."""
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+def _ensure_chromium() -> None:
+    if Path(CHROMIUM).exists():
+        return
+    if shutil.which("apt-get") is None or os.geteuid() != 0:
+        pytest.fail(f"{CHROMIUM} is missing and cannot be installed here (needs apt-get as root)")
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    subprocess.run(["apt-get", "update", "-qq"], check=True, env=env)
+    subprocess.run(["apt-get", "install", "-y", "-qq", "chromium"], check=True, env=env)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    _ensure_chromium()
+    d = tmp_path_factory.mktemp("serve")
+    (d / "station.toml").write_text(
+        f'data_dir = "{d / "data"}"\n[sim]\nseed = 2\nspeed_mm_s = 60.0\nspeed_deg_s = 15.0\n[loop]\nstable_frames = 4\n')
+    port = _free_port()
+    while port + 1 == _free_port():
+        port = _free_port()
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="op-token", TRUSSALIGN_VIEWER_TOKEN="view-token")
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(d / "station.toml"),
+                             "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "API documentation" in line:
+            break
+    else:
+        pytest.fail("server did not start:\n" + "".join(lines))
+    yield f"http://127.0.0.1:{port}", lines
+    proc.terminate()
+    out, _ = proc.communicate(timeout=15)
+    assert "trussalign: stopped" in out
+
+
+@pytest.fixture
+def page(server):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync"])
+        pg = browser.new_page(viewport={"width": 1500, "height": 1000})
+        yield pg
+        browser.close()
+
+
+def _frame_number(page) -> int:
+    text = page.text_content("[data-testid=frame-id]") or ""
+    return int(text.split()[-1]) if text.split() and text.split()[-1].isdigit() else -1
+
+
+def test_operator_workflow(server, page, tmp_path):
+    url, lines = server
+    assert not any("generated" in l for l in lines)  # tokens were set, none generated
+    page.goto(f"{url}/?token=op-token")
+    page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
+    first = _frame_number(page)
+    page.wait_for_function(f"Number(document.querySelector('[data-testid=frame-id]').textContent.split(' ')[1]) > {first + 2}")
+    assert page.get_attribute("[data-testid=frame]", "src").startswith("blob:")
+
+    page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+    before = float(page.text_content("[data-testid=angle]"))
+    assert "rotate L" in page.text_content("[data-testid=proposal]")
+    page.click("[data-testid=approve]")
+    page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes(': done')", timeout=60000)
+    page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes('measured')", timeout=60000)
+    page.wait_for_function(f"Number(document.querySelector('[data-testid=angle]').textContent) < {before / 5}", timeout=30000)
+    latency = float(page.text_content("[data-testid=latency]"))
+    assert latency >= 0
+    page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
+
+    page.click("[data-testid=estop]")
+    page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
+    assert page.is_visible("[data-testid=release]")
+    page.click("[data-testid=release]")
+    page.wait_for_function("document.querySelector('[data-testid=state]').textContent !== 'estopped'")
+
+
+def test_a_viewer_cannot_approve_or_release(server, page):
+    url, _ = server
+    page.goto(f"{url}/?token=view-token")
+    page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
+    page.click("[data-testid=estop]")  # any valid token may stop
+    page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
+    page.click("[data-testid=release]")
+    page.wait_for_function("document.getElementById('error').textContent.includes('operator')")
+    assert page.text_content("[data-testid=state]") == "estopped"
