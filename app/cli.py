@@ -206,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench the simulated camera instead: frame rate while still, first frame after a move")
     b.add_argument("--loop", action="store_true",
                    help="bench the approval loop in auto mode: steps to coaxial from seeded starts, hold and reference modes")
+    b.add_argument("--serve", action="store_true",
+                   help="bench trussalign serve: capture-to-client latency and frame rate with 20 viewers on the stream")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.set_defaults(func=_bench)
 

@@ -45,7 +45,8 @@ def serve(args: argparse.Namespace) -> int:
         # so that the arms are stopped and the port closed below.
         signal.signal(signal.SIGTERM, _interrupt)
         try:
-            uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+            # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
+            uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False)
         except KeyboardInterrupt:
             pass
     finally:

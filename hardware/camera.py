@@ -29,7 +29,7 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 
-from vision.render import Scene, expose, render_radiance
+from vision.render import Scene, expose, noise_sigma, render_radiance
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class SimCamera:
         version_fn: Returns a number that changes whenever the scene does.
         lit_fn: Returns the names of the projectors now on.
         rate_hz: Frames per second.
-        seed: Seed of the sensor noise.
+        seed: Seeds OpenCV's noise generator in the thread that reads the first frame.
     """
 
     name = "sim"
@@ -98,13 +98,16 @@ class SimCamera:
         self._version_fn = version_fn
         self._lit_fn = lit_fn
         self._pacer = _Pacer(rate_hz)
-        self._rng = np.random.default_rng(seed)
+        self._seed = seed
         self._key = None
         self._radiance = None
         self._next_id = 1
         self.renders = 0
 
     def read(self, timeout_s: float = 5.0) -> Frame:
+        if self._seed is not None:
+            cv2.setRNGSeed(self._seed)
+            self._seed = None
         self._pacer.wait()
         lit = frozenset(self._lit_fn())
         key = (self._version_fn(), lit)
@@ -112,9 +115,10 @@ class SimCamera:
         if key != self._key:
             scene = self._scene_fn()
             self._radiance = render_radiance(scene, lit)
+            self._sigma = noise_sigma(self._radiance, scene.sensor)
             self._key, self._sensor = key, scene.sensor
             self.renders += 1
-        image = expose(self._radiance, self._sensor, self._rng)
+        image = expose(self._radiance, self._sensor, None, self._sigma)
         frame = Frame(self._next_id, time.time(), lit, image)
         self._next_id += 1
         return frame

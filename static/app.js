@@ -136,7 +136,8 @@ $("glb").onclick = (e) => act(async () => {
   a.click();
 });
 
-api("GET", "/viser").then((v) => {
+// ?scene=0 leaves the 3-D view out (it costs a browser without GPU most of its time).
+if (params.get("scene") !== "0") api("GET", "/viser").then((v) => {
   if (v.port) { const f = $("viser"); f.src = `${location.protocol}//${location.hostname}:${v.port}/`; f.hidden = false; }
 }).catch(showError);
 connect();

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from vision.calibration import Camera
@@ -271,16 +272,35 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
     return radiance.reshape(h, s, w, s).mean(axis=(1, 3)).astype(np.float32)
 
 
-def expose(radiance: np.ndarray, sensor: Sensor, rng: np.random.Generator) -> np.ndarray:
-    """Turn radiance into a sensor frame: noise, saturation, quantisation.
+def noise_sigma(radiance: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """Per-pixel standard deviation of the sensor noise (read noise and shot noise)."""
+    return np.sqrt(sensor.read_noise**2 + sensor.shot_noise**2 * np.maximum(radiance, 0)).astype(np.float32)
+
+
+def expose(radiance: np.ndarray, sensor: Sensor, rng: np.random.Generator | None,
+           sigma: np.ndarray | None = None) -> np.ndarray:
+    """Turn radiance into a sensor frame: fresh noise, saturation, quantisation.
+
+    Args:
+        rng: The noise's generator (reproducible); None draws from OpenCV's per-thread
+            generator instead, three times faster, for the live simulated camera.
+        sigma: ``noise_sigma(radiance, sensor)``, when the caller keeps it for a still scene.
 
     Returns:
         (H, W) uint8 image; with ``grey_levels < 256`` the levels are spread over 0..255
         (16 levels give multiples of 17).
     """
-    sigma = np.sqrt(sensor.read_noise**2 + sensor.shot_noise**2 * np.maximum(radiance, 0))
-    value = radiance + sigma * rng.standard_normal(radiance.shape, dtype=np.float32)
+    if sigma is None:
+        sigma = noise_sigma(radiance, sensor)
+    if rng is None:
+        noise = np.empty(radiance.shape, np.float32)
+        cv2.randn(noise, 0.0, 1.0)
+    else:
+        noise = rng.standard_normal(radiance.shape, dtype=np.float32)
+    value = radiance + sigma * noise
     top = sensor.grey_levels - 1
+    if top == 255:
+        return cv2.convertScaleAbs(np.maximum(value, 0, out=value), alpha=255.0)  # rounds and saturates
     q = np.clip(np.rint(value * top), 0, top)
     return (q * (255 // top)).astype(np.uint8)
 

@@ -5,6 +5,7 @@ slows the others or the pipeline)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import threading
 import time
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ class FrameHub:
         self.quality = quality
         self.latest: Published | None = None
         self._version = 0
+        self._message: tuple[int, str] | None = None
         self._stop = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
@@ -69,6 +71,24 @@ class FrameHub:
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._wake)
         return pub
+
+    def message(self, pub: Published) -> str:
+        """The JSON text that goes with a published frame: made once, sent to every client."""
+        cached = self._message
+        if cached is not None and cached[0] == pub.version:
+            return cached[1]
+        st = self.station
+        proposal = st.loop.current_proposal()
+        meta = {"type": "frame", **pub.meta, "sent_at": time.time(), "status": {
+            **st.loop.status(), "method": st.method, "frame_rate_hz": round(st.frame_rate_hz, 2),
+            "camera": {**st.camera.status(), "error": st.camera_error},
+            "serial": {"connected": st.link.connected, "alarm": st.link.alarm, "last_error": st.link.last_error}},
+            "proposal": proposal.to_json() if proposal else None,
+            "history": st.loop.history[-50:],
+            "moves": [m.to_json() for m in list(st.loop.moves.values())[-5:]]}
+        text = json.dumps(meta, default=float)
+        self._message = (pub.version, text)
+        return text
 
     def _wake(self) -> None:
         event, self._event = self._event, asyncio.Event()

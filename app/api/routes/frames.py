@@ -1,6 +1,4 @@
 import asyncio
-import json
-import time
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
@@ -31,22 +29,14 @@ async def stream(ws: WebSocket) -> None:
         await ws.close(code=4401 if exc.status_code == 401 else 4403, reason=str(exc.detail))
         return
     await ws.accept()
-    hub, st = ws.app.state.hub, ws.app.state.station
+    hub = ws.app.state.hub
     version = 0
     try:
         while True:
             pub = await hub.next(version)
             version = pub.version
-            proposal = st.loop.current_proposal()
-            status = st.loop.status()
-            meta = {"type": "frame", **pub.meta, "sent_at": time.time(), "status": {
-                **status, "method": st.method, "frame_rate_hz": round(st.frame_rate_hz, 2),
-                "camera": {**st.camera.status(), "error": st.camera_error},
-                "serial": {"connected": st.link.connected, "alarm": st.link.alarm, "last_error": st.link.last_error}},
-                "proposal": proposal.to_json() if proposal else None,
-                "history": st.loop.history[-50:],
-                "moves": [m.to_json() for m in list(st.loop.moves.values())[-5:]]}
-            await ws.send_text(json.dumps(meta, default=float))
+            text = hub.message(pub)
+            await ws.send_text(text)
             await ws.send_bytes(pub.jpeg)
             # Flow control: the next frame goes out when the client has shown this one,
             # so a slow client gets fewer, fresh frames instead of a growing backlog.
