@@ -99,20 +99,14 @@ def _sim(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from app.config import ConfigError, load_config
-    from hardware.controller import FirmwareLimits
-    from hardware.sim import start_sim_station
+    from app.config import ConfigError, load_config, start_simulation
 
     try:
         config = load_config(args.config)
     except ConfigError as exc:
         print(f"trussalign sim: {exc}", file=sys.stderr)
         return 2
-    station = start_sim_station(
-        seed=config.sim.seed, wall=config.sim.wall, speed_mm_s=config.sim.speed_mm_s,
-        speed_deg_s=config.sim.speed_deg_s, actuation_error=config.sim.actuation_error,
-        tcp_port=args.tcp, T_cam_base={k: a.T_cam_base for k, a in config.arms.items()},
-        limits=FirmwareLimits())
+    station = start_simulation(config, tcp_port=args.tcp)
     faults = station.controller.faults
     for name in ("drop_rx", "corrupt_rx", "corrupt_tx", "drop_tx", "delay_s"):
         setattr(faults, name, getattr(args, name))

@@ -210,8 +210,23 @@ def load_config(path: str | Path | None) -> StationConfig:
     try:
         return StationConfig.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-        raise ConfigError(f"{path}: {problems}") from None
+        raise ConfigError(f"{path}: {describe(exc)}") from None
+
+
+def describe(exc: ValidationError) -> str:
+    """``key.path: what is wrong; ...`` for every problem in a config."""
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+
+
+def start_simulation(config: StationConfig, *, tcp_port: int | None = None):
+    """The simulated station the config describes (its ``[sim]`` and ``[arms]``)."""
+    from hardware.sim import start_sim_station
+
+    s = config.sim
+    return start_sim_station(
+        seed=s.seed, wall=s.wall, rate_hz=config.camera.rate_hz, speed_mm_s=s.speed_mm_s,
+        speed_deg_s=s.speed_deg_s, actuation_error=s.actuation_error, max_tilt_deg=s.start_tilt_deg,
+        max_shift_mm=s.start_shift_mm, T_cam_base=arm_transforms(config), tcp_port=tcp_port)
 
 
 def arm_transforms(config: StationConfig) -> dict[str, Transform]:

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from app.audit import AuditLog
-from app.config import StationConfig, arm_transforms
+from app.config import StationConfig, arm_transforms, start_simulation
 from app.loop import ApprovalLoop, LoopSettings
 from hardware.camera import (BackgroundSubtraction, CameraError, CameraSource, Frame, OpenCVCamera, Recorder,
                              ReplaySource)
 from hardware.link import ControllerLink, LinkError
-from hardware.sim import SimStation, start_sim_station
+from hardware.sim import SimStation
 from vision.calibration import Calibration
 from vision.measure import Measurement, Pipeline
 from vision.planner import Axis, misalignment, reference_direction
@@ -75,11 +75,7 @@ class Station:
         c = self.config
         self.audit = AuditLog(self.data_dir / "audit.sqlite3")
         if c.simulated:
-            self.sim = start_sim_station(
-                seed=c.sim.seed, wall=c.sim.wall, rate_hz=c.camera.rate_hz, speed_mm_s=c.sim.speed_mm_s,
-                max_tilt_deg=c.sim.start_tilt_deg, max_shift_mm=c.sim.start_shift_mm,
-                speed_deg_s=c.sim.speed_deg_s, actuation_error=c.sim.actuation_error,
-                T_cam_base=arm_transforms(c))
+            self.sim = start_simulation(c)
             url = self.sim.port
             calibration = self.sim.rig.calibration
         else:

@@ -3,7 +3,7 @@ from pydantic import ValidationError
 
 from app.api.deps import Admin, Operator, Viewer
 from app.api.models import ModeIn
-from app.config import StationConfig
+from app.config import StationConfig, describe
 from vision.measure import METHODS
 
 router = APIRouter(tags=["settings"])
@@ -53,8 +53,7 @@ def put_config(body: dict, request: Request, who: Admin) -> dict:
     try:
         new = StationConfig.model_validate(merged)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-        raise HTTPException(422, problems) from None
+        raise HTTPException(422, describe(exc)) from None
     applied = [k for k in body if k in LIVE]
     st.apply_config(new, applied)
     st.audit.record("config", who=who.name, sections=list(body))
