@@ -14,9 +14,10 @@ import numpy as np
 from vision.calibration import Calibration, CalibrationError
 from vision.geometry import angle_between_deg, distance_to_line, unit
 from vision.measure import Pipeline
+from vision.planner import Axis, misalignment
 from vision.render import Beam, Projector, Sensor, render
-from vision.rigs import (Rig, misaligned_beam, station_rig, thesis_angles_deg, thesis_direction,
-                         thesis_rig)
+from vision.rigs import (Rig, camera_calibration_views, misaligned_beam, plane_calibration_views, station_rig,
+                         thesis_angles_deg, thesis_direction, thesis_rig)
 
 # The thesis' Table 1 settings (ALPHA, BETA), degrees.
 THESIS_POSES_DEG = ((0, 0), (0, -20), (0, 15), (-10, 0), (5, 0), (5, -8), (-10, -10), (-12, 15), (5, 17))
@@ -374,8 +375,71 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     return "\n".join(lines)
 
 
+def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026) -> str:
+    """Calibrate the station from rendered images and compare with the truth: camera
+    intrinsics, each light plane, and the measurement error with the recovered file."""
+    from vision.calibrate import calibrate_camera, calibrate_plane, plane_error
+    from vision.calibration import Calibration
+
+    rng = np.random.default_rng(seed)
+    rig = station_rig()
+    truth = rig.calibration
+    cam = calibrate_camera(camera_calibration_views(rig, rng, views, min_tilt_deg=25.0, max_tilt_deg=60.0),
+                           cols=9, rows=6, square_mm=30.0)
+    K, K0 = cam.camera.matrix, truth.camera.matrix
+    lines = [f"camera from {len(cam.views_used)} views of a 9x6 board, reprojection RMS {cam.rms_px:.3f} px",
+             f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {100 * abs(K[0, 0] / K0[0, 0] - 1):.3f} %)   "
+             f"fy {K[1, 1]:.2f} ({100 * abs(K[1, 1] / K0[1, 1] - 1):.3f} %)   target 0.2 %",
+             f"  cx {K[0, 2]:.2f} ({abs(K[0, 2] - K0[0, 2]):.2f} px)   cy {K[1, 2]:.2f} ({abs(K[1, 2] - K0[1, 2]):.2f} px)"
+             f"   target 1 px",
+             "plane   angle deg   offset mm   rms mm   inliers   (targets 0.05 deg, 0.1 mm; offset at the beams)"]
+    planes = []
+    for i, plane in enumerate(truth.planes):
+        pc = calibrate_plane(cam.camera, plane_calibration_views(rig, i, rng, poses), name=plane.name,
+                             cylinder=plane.cylinder, cols=9, rows=6, square_mm=30.0)
+        at = rig.nominal[plane.cylinder][0]
+        angle, offset = plane_error(pc.plane, plane, at + (plane.offset_mm - plane.normal @ at) * plane.normal)
+        lines.append(f"{plane.name:<6}  {angle:>9.4f}   {offset:>9.3f}   {pc.rms_mm:>6.3f}   {pc.inliers}/{pc.points}")
+        planes.append(pc.plane)
+    recovered = Calibration(cam.camera, tuple(planes))
+    frames = station_frames(rig, rng, 6, variants=(("plain", False, None, False),))
+    errs = {}
+    for name, cal in (("true", truth), ("recovered", recovered)):
+        d, a, mis_angle, mis_offset = [], [], [], []
+        for f in frames:
+            m = Pipeline(cal, radius_mm=rig.beam_radius_mm).measure(f.image)
+            for b in f.beams:
+                got = m.beam(b.label)
+                if got.found:
+                    d.append(angle_between_deg(b.direction, got.direction))
+                    a.extend(distance_to_line(got.axis_points_mm, b.center_mm, b.direction).tolist())
+            if all(c.found for c in m.cylinders):
+                # What alignment needs does not depend on the camera frame: the beams'
+                # misalignment, measured against the true one at the same axis points.
+                axes = {c.label: Axis(c.label, np.asarray(c.axis_points_mm), c.direction) for c in m.cylinders}
+                true_axes = {b.label: Axis(b.label, np.array([b.center_mm + ((p - b.center_mm) @ b.direction) * b.direction
+                                                              for p in axes[b.label].points_mm]), b.direction)
+                             for b in f.beams}
+                got_mis, true_mis = misalignment(*axes.values()), misalignment(*true_axes.values())
+                mis_angle.append(abs(got_mis["angle_deg"] - true_mis["angle_deg"]))
+                mis_offset.append(abs(got_mis["offset_mm"] - true_mis["offset_mm"]))
+        errs[name] = (np.mean(d), np.mean(a), np.mean(mis_angle), np.mean(mis_offset), len(d))
+    t, r = errs["true"], errs["recovered"]
+    lines += ["measurement on 6 station frames, radius given (mean errors)",
+              "                         dir deg   axis mm   misalignment: angle deg   offset mm",
+              f"  true calibration       {t[0]:>7.4f}   {t[1]:>7.3f}   {t[2]:>23.4f}   {t[3]:>9.3f}",
+              f"  recovered calibration  {r[0]:>7.4f}   {r[1]:>7.3f}   {r[2]:>23.4f}   {r[3]:>9.3f}",
+              f"  ratio (target <= 2)    {r[0] / t[0]:>7.2f}   {r[1] / t[1]:>7.2f}   {r[2] / t[2]:>23.2f}   {r[3] / t[3]:>9.2f}",
+              "  (direction and axis are in the camera frame, which a principal point off by half a pixel",
+              "   turns by 0.03 deg, 0.3 mm at the beams; the misalignment does not depend on that frame)"]
+    return "\n".join(lines)
+
+
 def run_bench(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
+    if args.calibration_check:
+        print(calibration_check())
+        return 0
     if args.serve:
         print(serve_bench())
         return 0

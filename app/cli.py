@@ -125,6 +125,66 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _board(text: str) -> tuple[int, int]:
+    try:
+        cols, rows = (int(v) for v in text.lower().split("x"))
+        if cols < 2 or rows < 2:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected COLSxROWS inner corners, e.g. 9x6, got {text!r}") from None
+    return cols, rows
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane
+    from vision.calibration import Calibration, camera_from_dict
+
+    def fail(msg: str) -> int:
+        print(f"trussalign calibrate {args.what}: {msg}", file=sys.stderr)
+        return 2
+
+    cols, rows = args.board
+    try:
+        if args.what == "camera":
+            images = [(str(p), load_image(p)) for p in args.images]
+            result = calibrate_camera(images, cols=cols, rows=rows, square_mm=args.square, drop=tuple(args.drop))
+            for name, err in zip(result.views_used, result.per_view_px):
+                flag = "  <- spoils the fit; consider --drop" if name in result.suspects else ""
+                print(f"{name}: {err:.3f} px{flag}", file=sys.stderr)
+            for name in result.views_without_board:
+                print(f"{name}: no {cols}x{rows} board found (not used)", file=sys.stderr)
+            print(f"reprojection RMS {result.rms_px:.3f} px over {len(result.views_used)} views", file=sys.stderr)
+            Path(args.output).write_text(json.dumps({"units": "mm", "camera": result.camera.to_dict()}, indent=2) + "\n")
+            return 0
+        camera = camera_from_dict(json.loads(Path(args.camera).read_text()), source=args.camera)
+        planes = []
+        for spec in args.plane:
+            name, _, cylinder = spec[0].partition(":")
+            if not name or not cylinder:
+                return fail(f"--plane: expected NAME:CYLINDER then its images, got {spec[0]!r}")
+            views = []
+            for path in spec[1:]:
+                p = Path(path)
+                dark = p.with_name(p.stem + ".dark" + p.suffix)
+                if not dark.exists():
+                    return fail(f"{path}: its projectors-off image {dark} is missing")
+                views.append((path, load_image(p, shape=(camera.height, camera.width)),
+                              load_image(dark, shape=(camera.height, camera.width))))
+            result = calibrate_plane(camera, views, name=name, cylinder=cylinder, cols=cols, rows=rows,
+                                     square_mm=args.square)
+            print(f"plane {name} ({cylinder}): {result.poses} poses, {result.inliers}/{result.points} points, "
+                  f"RMS {result.rms_mm:.3f} mm", file=sys.stderr)
+            planes.append(result.plane)
+        Calibration.from_dict(Calibration(camera, tuple(planes)).to_dict(), source=args.output).save(args.output)
+        return 0
+    except (CalibrationRefused, CalibrationError, ImageError) as exc:
+        return fail(str(exc))
+    except OSError as exc:
+        return fail(f"{exc.filename}: {exc.strerror}")
+    except json.JSONDecodeError as exc:
+        return fail(f"{args.camera}: not valid JSON: {exc}")
+
+
 def _serve(args: argparse.Namespace) -> int:
     from app.serve import serve
 
@@ -167,6 +227,39 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("images", nargs="+", metavar="IMAGE", help="frames with the projectors on")
     m.set_defaults(func=_measure)
 
+    c = sub.add_parser("calibrate", help="calibrate the camera and the light planes from images")
+    csub = c.add_subparsers(dest="what", required=True)
+    cc = csub.add_parser(
+        "camera", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="camera intrinsics and distortion from checkerboard images",
+        description=("Calibrate the camera (OpenCV/Zhang, distortion k1 k2 p1 p2 k3) and write the 'camera' part "
+                     "of a calibration file.\n\nImages to take: 15 to 30 views of a flat checkerboard filling a "
+                     "good part of the image, tilted by 20 to 60 deg in different directions, at several "
+                     "distances, reaching the image corners; sharp, evenly lit, the whole board in view. "
+                     "Views whose error spoils the fit are pointed out; leave them out with --drop."))
+    cc.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners, as OpenCV counts them")
+    cc.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
+    cc.add_argument("--drop", action="append", default=[], metavar="IMAGE", help="leave this view out (repeatable)")
+    cc.add_argument("-o", "--output", required=True, metavar="camera.json")
+    cc.add_argument("images", nargs="+", metavar="IMAGE")
+    cc.set_defaults(func=_calibrate)
+    cp = csub.add_parser(
+        "planes", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="each light plane from its stripe on the checkerboard at three or more poses",
+        description=("Calibrate light planes and write a calibration file (camera and planes).\n\n"
+                     "Images to take, per projector: the checkerboard where that projector's stripe crosses it, "
+                     "at three or more poses (different depths and tilts), with only that projector on "
+                     "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
+                     "dark image, the stripe from the difference. Repeat --plane for each projector:\n"
+                     "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
+    cp.add_argument("--camera", required=True, metavar="camera.json", help="from trussalign calibrate camera")
+    cp.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners, as OpenCV counts them")
+    cp.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
+    cp.add_argument("--plane", action="append", nargs="+", required=True, metavar="NAME:CYLINDER IMAGE",
+                    help="a plane's name, its beam's label, and its images (repeatable)")
+    cp.add_argument("-o", "--output", required=True, metavar="calibration.json")
+    cp.set_defaults(func=_calibrate)
+
     p = sub.add_parser(
         "plan",
         help="plan the moves that make two measured beams coaxial",
@@ -202,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench the approval loop in auto mode: steps to coaxial from seeded starts, hold and reference modes")
     b.add_argument("--serve", action="store_true",
                    help="bench trussalign serve: capture-to-client latency and frame rate with 20 viewers on the stream")
+    b.add_argument("--calibration-check", action="store_true",
+                   help="calibrate the station from rendered board images and compare with the truth")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.set_defaults(func=_bench)
 

@@ -87,8 +87,9 @@ class Station:
         self.link = ControllerLink(url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
                                    speed_mm_s=c.sim.speed_mm_s, speed_deg_s=c.sim.speed_deg_s)
         self.link.connect()
-        for name in c.projectors.enabled:
-            self.link.set_projector(name, True)
+        names = self.link.info.get("projectors", "").split(",") if self.link.info.get("projectors") else c.projectors.enabled
+        for name in names:
+            self.link.set_projector(name, name in c.projectors.enabled)
         self.camera = self._camera()
         self.pipeline = Pipeline(calibration, method=self.method, radius_mm=c.beam_radius_mm)
         a = c.alignment

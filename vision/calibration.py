@@ -228,17 +228,7 @@ class Calibration:
             raise CalibrationError(f"{source}: expected a JSON object at the top level")
         if data.get("units", "mm") != "mm":
             raise fail("units", f"expected \"mm\", got {data.get('units')!r}")
-        cam = data.get("camera")
-        if not isinstance(cam, dict):
-            raise fail("camera", "missing or not an object")
-        width = _positive_int(cam.get("width"), lambda m: fail("camera.width", m))
-        height = _positive_int(cam.get("height"), lambda m: fail("camera.height", m))
-        matrix = _array(cam.get("matrix"), (3, 3), lambda m: fail("camera.matrix", m))
-        fx, fy = matrix[0, 0], matrix[1, 1]
-        if not (fx > 0 and fy > 0) or matrix[0, 1] != 0 or matrix[1, 0] != 0 or matrix[2].tolist() != [0, 0, 1]:
-            raise fail("camera.matrix", "expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
-        distortion = _array(cam.get("distortion"), (5,), lambda m: fail("camera.distortion", m))
-        camera = Camera(width, height, matrix, distortion)
+        camera = camera_from_dict(data, source=source)
 
         raw_planes = data.get("planes")
         if not isinstance(raw_planes, list) or not raw_planes:
@@ -271,6 +261,29 @@ class Calibration:
                 raise fail("planes", f"cylinder {label!r} has one light plane; each beam needs two or more")
         extra = {k: v for k, v in data.items() if k not in ("units", "camera", "planes")}
         return cls(camera, tuple(planes), extra)
+
+
+def camera_from_dict(data: Any, *, source: str = "calibration") -> Camera:
+    """The ``camera`` part of a calibration document (all a camera file holds).
+
+    Raises:
+        CalibrationError: naming the field at fault.
+    """
+
+    def fail(where: str, what: str) -> CalibrationError:
+        return CalibrationError(f"{source}: field '{where}': {what}")
+
+    cam = data.get("camera") if isinstance(data, dict) else None
+    if not isinstance(cam, dict):
+        raise fail("camera", "missing or not an object")
+    width = _positive_int(cam.get("width"), lambda m: fail("camera.width", m))
+    height = _positive_int(cam.get("height"), lambda m: fail("camera.height", m))
+    matrix = _array(cam.get("matrix"), (3, 3), lambda m: fail("camera.matrix", m))
+    fx, fy = matrix[0, 0], matrix[1, 1]
+    if not (fx > 0 and fy > 0) or matrix[0, 1] != 0 or matrix[1, 0] != 0 or matrix[2].tolist() != [0, 0, 1]:
+        raise fail("camera.matrix", "expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    distortion = _array(cam.get("distortion"), (5,), lambda m: fail("camera.distortion", m))
+    return Camera(width, height, matrix, distortion)
 
 
 def _positive_int(value: Any, fail) -> int:

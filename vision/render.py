@@ -77,6 +77,34 @@ class Wall:
 
 
 @dataclass(frozen=True)
+class Board:
+    """A flat calibration target: a checkerboard of ``(cols + 1) x (rows + 1)`` squares
+    (``cols x rows`` inner corners, as OpenCV counts them) with a white margin.
+
+    Attributes:
+        R: (3, 3) rotation, camera frame from board frame (board x, board y, normal).
+        t: (3,) the checker area's outer corner (board origin), camera frame, mm.
+        cols, rows: Inner corners along board x and y.
+        square_mm: Side of a square.
+        margin_mm: White border around the checker area.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cols: int
+    rows: int
+    square_mm: float
+    margin_mm: float = 20.0
+    white: float = 0.85
+    black: float = 0.06
+
+    def corners_mm(self) -> np.ndarray:
+        """(rows * cols, 3) inner corners in the board frame, row by row (OpenCV's order)."""
+        j, i = np.mgrid[1:self.rows + 1, 1:self.cols + 1]
+        return np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], axis=1)
+
+
+@dataclass(frozen=True)
 class Sensor:
     """Noise, quantisation and anti-aliasing of the simulated camera.
 
@@ -103,6 +131,7 @@ class Scene:
     wall: Wall | None = None
     ambient: float = 0.08
     sensor: Sensor = field(default_factory=Sensor)
+    board: Board | None = None
 
 
 _RAY_CACHE: dict[tuple, np.ndarray] = {}
@@ -230,6 +259,21 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
         t_hit[closer] = t[closer]
         hit_id[closer] = len(scene.beams)
 
+    board_id = len(scene.beams) + 1
+    if scene.board is not None:
+        b = scene.board
+        n = b.R[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (n @ b.t) / (rays @ n)
+        ok = (t > 0) & (t < t_hit)
+        local = (rays[ok] * t[ok, None] - b.t) @ b.R
+        w, h = (b.cols + 1) * b.square_mm, (b.rows + 1) * b.square_mm
+        inside = (local[:, 0] > -b.margin_mm) & (local[:, 0] < w + b.margin_mm) & \
+                 (local[:, 1] > -b.margin_mm) & (local[:, 1] < h + b.margin_mm)
+        sel = np.nonzero(ok)[0][inside]
+        t_hit[sel] = t[sel]
+        hit_id[sel] = board_id
+
     radiance = np.zeros(len(rays), dtype=np.float64)
     idx = np.nonzero(hit_id >= 0)[0]
     p = rays[idx] * t_hit[idx, None]
@@ -244,6 +288,15 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
         m = ids == len(scene.beams)
         normals[m] = unit(scene.wall.normal)
         albedo[m] = scene.wall.albedo
+    if scene.board is not None:
+        b = scene.board
+        m = ids == board_id
+        normals[m] = b.R[:, 2] * np.sign(-(p[m] @ b.R[:, 2]))[:, None]  # the side the camera sees
+        local = (p[m] - b.t) @ b.R
+        cell = np.floor(local[:, :2] / b.square_mm).astype(int)
+        checker = (cell[:, 0] >= 0) & (cell[:, 0] <= b.cols) & (cell[:, 1] >= 0) & (cell[:, 1] <= b.rows)
+        dark = checker & ((cell[:, 0] + cell[:, 1]) % 2 == 0)
+        albedo[m] = np.where(dark, b.black, b.white)
     view = -rays[idx] / np.linalg.norm(rays[idx], axis=1)[:, None]
     facing = np.clip(np.einsum("ij,ij->i", normals, view), 0, 1)
     radiance[idx] = scene.ambient * albedo * (0.5 + 0.5 * facing)

@@ -198,3 +198,51 @@ def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
 def with_sensor(rig: Rig, **changes) -> Rig:
     """The same rig with some sensor settings changed (e.g. ``grey_levels=16``)."""
     return replace(rig, sensor=replace(rig.sensor, **changes))
+
+
+def board_at(rng: np.random.Generator, center_mm: np.ndarray, *, cols: int = 9, rows: int = 6,
+             square_mm: float = 30.0, min_tilt_deg: float = 10.0, max_tilt_deg: float = 40.0):
+    """A checkerboard centred at ``center_mm``, tilted at random (facing the camera)."""
+    from vision.render import Board
+
+    axis = unit(np.array([rng.normal(), rng.normal(), 0.0]))
+    R = rotation_about(axis, math.radians(rng.uniform(min_tilt_deg, max_tilt_deg)))
+    R = R @ rotation_about(np.array([0, 0, 1.0]), math.radians(rng.uniform(-20, 20)))
+    size = np.array([(cols + 1) * square_mm, (rows + 1) * square_mm, 0.0])
+    return Board(R, center_mm - R @ (size / 2), cols, rows, square_mm)
+
+
+def camera_calibration_views(rig: Rig, rng: np.random.Generator, n: int, **board) -> list[tuple[str, np.ndarray]]:
+    """``n`` renders of a checkerboard at varied poses in front of the rig's camera (projectors off)."""
+    from dataclasses import replace as _replace
+
+    from vision.render import render
+
+    nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
+    views = []
+    for k in range(n):
+        c = nominal + np.array([rng.uniform(-250, 250), rng.uniform(-150, 150), rng.uniform(-80, 230)]) * (nominal[2] / 520)
+        scene = _replace(rig.scene(()), board=board_at(rng, c, **board), ambient=0.7)
+        views.append((f"view{k:02d}", render(scene, rng, lit=frozenset())))
+    return views
+
+
+def plane_calibration_views(rig: Rig, index: int, rng: np.random.Generator, n: int,
+                            **board) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``n`` (lit, dark) render pairs of a checkerboard crossed by projector ``index``'s stripe,
+    at varied depths and tilts; the board sits toward the image centre from the plane."""
+    from dataclasses import replace as _replace
+
+    from vision.render import render
+
+    proj = rig.projectors[index]
+    nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
+    views = []
+    for k in range(n):
+        crossing = nominal + (proj.normal @ (proj.position_mm - nominal)) * proj.normal
+        inward = -np.sign(proj.normal @ crossing) * proj.normal
+        c = crossing + inward * rng.uniform(40, 110) + np.array([0, rng.uniform(-60, 60), rng.uniform(-70, 180)])
+        scene = _replace(rig.scene(()), board=board_at(rng, c, max_tilt_deg=30.0, **board), ambient=0.3)
+        views.append((f"{proj.name}-{k}", render(scene, rng, lit=frozenset({proj.name})),
+                      render(scene, rng, lit=frozenset())))
+    return views

@@ -138,3 +138,50 @@ def test_plan_refuses_a_measurement_with_a_beam_not_found(files, tmp_path):
     assert out.returncode == 2 and "beam L not found" in out.stderr and out.stdout == ""
     out = _run("plan", "--calibration", cal, "--measurement", m, "--target", "1,2")
     assert out.returncode == 2 and "--target" in out.stderr
+
+
+def test_calibrate_camera_then_planes(tmp_path):
+    import dataclasses
+
+    from vision.calibration import Calibration, Camera
+    from vision.calibrate import plane_error
+    from vision.rigs import camera_calibration_views, plane_calibration_views, station_rig
+
+    rig = station_rig()
+    rig = dataclasses.replace(rig, camera=Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
+                                                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0])))
+    rng = np.random.default_rng(9)
+    views = []
+    for name, img in camera_calibration_views(rig, rng, 12, min_tilt_deg=25, max_tilt_deg=55):
+        cv2.imwrite(str(tmp_path / f"{name}.png"), img)
+        views.append(tmp_path / f"{name}.png")
+    out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", *views, "-o", tmp_path / "camera.json")
+    assert out.returncode == 0, out.stderr
+    assert "reprojection RMS" in out.stderr
+    cam = json.loads((tmp_path / "camera.json").read_text())["camera"]
+    assert abs(cam["matrix"][0][0] / 450.0 - 1) < 0.005
+    args = []
+    for i in (0, 1):
+        args.append("--plane")
+        args.append(f"{rig.projectors[i].name}:L")
+        for name, lit, dark in plane_calibration_views(rig, i, rng, 3):
+            cv2.imwrite(str(tmp_path / f"{name}.png"), lit)
+            cv2.imwrite(str(tmp_path / f"{name}.dark.png"), dark)
+            args.append(tmp_path / f"{name}.png")
+    out = _run("calibrate", "planes", "--camera", tmp_path / "camera.json", "--board", "9x6", "--square", "30",
+               *args, "-o", tmp_path / "cal.json")
+    assert out.returncode == 0, out.stderr
+    cal = Calibration.load(tmp_path / "cal.json")
+    assert [p.name for p in cal.planes] == ["L1", "L2"]
+    for got, truth in zip(cal.planes, rig.calibration.planes):
+        angle, _ = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
+        assert angle < 0.2
+    # Refusals: a bad board, a missing dark image, too few views.
+    assert "COLSxROWS" in _run("calibrate", "camera", "--board", "9by6", "--square", "30", views[0], "-o",
+                               tmp_path / "x.json").stderr
+    (tmp_path / "lonely.png").write_bytes((tmp_path / "view00.png").read_bytes())
+    out = _run("calibrate", "planes", "--camera", tmp_path / "camera.json", "--board", "9x6", "--square", "30",
+               "--plane", "L1:L", tmp_path / "lonely.png", "-o", tmp_path / "y.json")
+    assert out.returncode == 2 and "lonely.dark.png" in out.stderr
+    out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", *views[:2], "-o", tmp_path / "z.json")
+    assert out.returncode == 2 and "4 or more are needed" in out.stderr

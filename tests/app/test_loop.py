@@ -166,3 +166,16 @@ def test_audit_log_survives_a_restart(tmp_path):
         assert err.value.status == 404
     finally:
         second.stop()
+
+
+def test_projectors_follow_the_config(tmp_path):
+    cfg = StationConfig.model_validate({"projectors": {"enabled": ["L1", "L2", "K1"]}, "loop": {"stable_frames": 4}})
+    st = Station(cfg, tmp_path / "data").start()
+    try:
+        assert st.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": False}
+        assert st.loop.wait_for(lambda l: False, 1.0) is False  # let frames come
+        k = st.latest.measurement.beam("K")
+        assert not k.found and "K2" in k.reason  # no stripe without its projector
+        assert st.latest.measurement.beam("L").found
+    finally:
+        st.stop()

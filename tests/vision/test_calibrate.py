@@ -1,0 +1,81 @@
+"""Calibration on rendered images with known truth, and every refusal."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, plane_error
+from vision.calibration import Camera
+from vision.geometry import rotation_about
+from vision.render import Board, render
+from vision.rigs import camera_calibration_views, plane_calibration_views, station_rig
+
+
+@pytest.fixture(scope="module")
+def small_rig():
+    """The station at 640x512 (same field of view), to keep the renders quick."""
+    rig = station_rig()
+    cam = Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
+                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]))
+    return dataclasses.replace(rig, camera=cam)
+
+
+def test_camera_intrinsics_are_recovered(small_rig):
+    rng = np.random.default_rng(1)
+    views = camera_calibration_views(small_rig, rng, 14, min_tilt_deg=25, max_tilt_deg=55)
+    result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0)
+    K, K0 = result.camera.matrix, small_rig.camera.matrix
+    assert abs(K[0, 0] / K0[0, 0] - 1) < 0.005 and abs(K[1, 1] / K0[1, 1] - 1) < 0.005
+    assert abs(K[0, 2] - K0[0, 2]) < 2 and abs(K[1, 2] - K0[1, 2]) < 2
+    assert abs(result.camera.distortion[0] - (-0.12)) < 0.02
+    assert result.rms_px < 0.3 and len(result.per_view_px) == len(result.views_used)
+
+
+def test_camera_refusals(small_rig):
+    rng = np.random.default_rng(2)
+    blank = [(f"blank{k}", np.full((512, 640), 40, np.uint8)) for k in range(5)]
+    with pytest.raises(CalibrationRefused, match="found in 0 view"):
+        calibrate_camera(blank, cols=9, rows=6, square_mm=30.0)
+    few = camera_calibration_views(small_rig, rng, 2)
+    with pytest.raises(CalibrationRefused, match="2 view"):
+        calibrate_camera(few, cols=9, rows=6, square_mm=30.0)
+    # All boards parallel to each other: the intrinsics are not determined.
+    R = rotation_about(np.array([1.0, 0, 0]), math.radians(15))
+    parallel = []
+    for k, dx in enumerate((-60, -20, 20, 60, 0)):
+        board = Board(R, np.array([-150.0 + dx, -100.0 + dx / 2, 560.0 + 10 * k]), 9, 6, 30.0)
+        scene = dataclasses.replace(small_rig.scene(()), board=board, ambient=0.7)
+        parallel.append((f"p{k}", render(scene, rng, lit=frozenset())))
+    with pytest.raises(CalibrationRefused, match="differ by at most"):
+        calibrate_camera(parallel, cols=9, rows=6, square_mm=30.0)
+    with pytest.raises(CalibrationRefused, match="different sizes"):
+        calibrate_camera([few[0], ("small", np.zeros((10, 10), np.uint8))], cols=9, rows=6, square_mm=30.0)
+
+
+def test_a_light_plane_is_recovered(small_rig):
+    rng = np.random.default_rng(3)
+    truth = small_rig.calibration.planes[1]
+    views = plane_calibration_views(small_rig, 1, rng, 3)
+    result = calibrate_plane(small_rig.camera, views, name="L2", cylinder="L", cols=9, rows=6, square_mm=30.0)
+    at = np.array([truth.point[0], 0.0, 520.0])
+    angle, offset = plane_error(result.plane, truth, at)
+    assert angle < 0.1 and offset < 0.15
+    assert result.plane.name == "L2" and result.poses == 3
+
+
+def test_plane_refusals(small_rig):
+    rng = np.random.default_rng(4)
+    views = plane_calibration_views(small_rig, 2, rng, 3)
+    no_stripe = [(n, dark, dark) for n, _, dark in views]
+    with pytest.raises(CalibrationRefused, match="no stripe"):
+        calibrate_plane(small_rig.camera, no_stripe, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+    with pytest.raises(CalibrationRefused, match="3 or more target poses"):
+        calibrate_plane(small_rig.camera, views[:2], name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+    same = [views[0]] * 3  # one target pose three times: the stripe points lie on one line
+    with pytest.raises(CalibrationRefused, match="one line"):
+        calibrate_plane(small_rig.camera, same, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+    blank = [(n, lit, np.full_like(dark, 30)) for n, lit, dark in views]
+    with pytest.raises(CalibrationRefused, match="no 9x6 board"):
+        calibrate_plane(small_rig.camera, blank, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)

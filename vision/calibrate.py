@@ -1,0 +1,184 @@
+"""Calibration from images: the camera (checkerboard, OpenCV/Zhang, 5 distortion
+coefficients) and each light plane (its stripe on a flat target whose pose the same
+checkerboard gives, at three or more poses; RANSAC then SVD), as the 1984 CMU sensor and
+the Ciclop/Horus scanner do."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision.calibration import Camera, LightPlane
+from vision.geometry import angle_between_deg, unit
+from vision.stripes import detect_stripes
+
+
+class CalibrationRefused(ValueError):
+    """Images that cannot give a trustworthy calibration; the message says why."""
+
+
+_SUBPIX = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+
+
+def board_points(cols: int, rows: int, square_mm: float) -> np.ndarray:
+    """(rows * cols, 3) inner corners in the board frame, row by row (OpenCV's order)."""
+    j, i = np.mgrid[1:rows + 1, 1:cols + 1]
+    return np.stack([i.ravel() * square_mm, j.ravel() * square_mm, np.zeros(i.size)], axis=1).astype(np.float32)
+
+
+def find_board(image: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
+    """Sub-pixel inner corners of a checkerboard, (rows * cols, 2), or None."""
+    found, corners = cv2.findChessboardCorners(image, (cols, rows),
+                                               cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not found:
+        return None
+    corners = cv2.cornerSubPix(image, corners, (5, 5), (-1, -1), _SUBPIX)
+    return corners.reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    camera: Camera
+    rms_px: float
+    per_view_px: list[float]
+    views_used: list[str]
+    views_without_board: list[str]
+    suspects: list[str]  # views whose error spoils the fit (more than 3x the median)
+
+
+def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: int, square_mm: float,
+                     drop: tuple[str, ...] = (), min_views: int = 4) -> CameraCalibration:
+    """OpenCV (Zhang) calibration with ``k1, k2, p1, p2, k3``.
+
+    Args:
+        images: ``(name, grey image)`` views of the board at varied poses.
+        drop: Names of views to leave out (e.g. suspects of an earlier run).
+
+    Raises:
+        CalibrationRefused: too few views with the board, mixed image sizes, or poses that
+            do not constrain the intrinsics (all boards nearly parallel).
+    """
+    if not images:
+        raise CalibrationRefused("no images given")
+    shapes = {img.shape for _, img in images}
+    if len(shapes) > 1:
+        raise CalibrationRefused(f"the images have different sizes: {sorted(shapes)}")
+    obj = board_points(cols, rows, square_mm)
+    used, found_pts, missing = [], [], []
+    for name, img in images:
+        if name in drop:
+            continue
+        corners = find_board(img, cols, rows)
+        if corners is None:
+            missing.append(name)
+        else:
+            used.append(name)
+            found_pts.append(corners.astype(np.float32))
+    if len(used) < min_views:
+        raise CalibrationRefused(
+            f"the {cols}x{rows} board was found in {len(used)} view(s), {min_views} or more are needed"
+            + (f"; not found in: {', '.join(missing)}" if missing else ""))
+    h, w = images[0][1].shape[:2]
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera([obj] * len(used), found_pts, (w, h), None, None)
+    normals = [cv2.Rodrigues(r)[0][:, 2] for r in rvecs]
+    spread = max(angle_between_deg(a, b) for a in normals for b in normals)
+    if spread < 10.0:
+        raise CalibrationRefused(
+            f"the board's poses differ by at most {spread:.1f} deg; tilt it (by 20 deg or more) between views")
+    per_view = []
+    for o, c, r, t in zip([obj] * len(used), found_pts, rvecs, tvecs):
+        proj, _ = cv2.projectPoints(o, r, t, K, dist)
+        per_view.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - c) ** 2, axis=1)))))
+    med = float(np.median(per_view))
+    suspects = [n for n, e in zip(used, per_view) if e > 3 * max(med, 0.05)]
+    camera = Camera(w, h, K, dist.ravel()[:5].astype(float))
+    return CameraCalibration(camera, float(rms), per_view, used, missing, suspects)
+
+
+@dataclass(frozen=True)
+class PlaneCalibration:
+    plane: LightPlane
+    rms_mm: float
+    inliers: int
+    points: int
+    poses: int
+
+
+def _board_plane(camera: Camera, image: np.ndarray, cols: int, rows: int, square_mm: float):
+    corners = find_board(image, cols, rows)
+    if corners is None:
+        return None
+    ok, rvec, tvec = cv2.solvePnP(board_points(cols, rows, square_mm), corners, camera.matrix, camera.distortion,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return None
+    R = cv2.Rodrigues(rvec)[0]
+    n = R[:, 2]
+    return n, float(n @ tvec.ravel())
+
+
+def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarray]], *, name: str,
+                    cylinder: str, cols: int, rows: int, square_mm: float, min_poses: int = 3,
+                    ransac_mm: float = 0.5, seed: int = 0) -> PlaneCalibration:
+    """One light plane from its stripe on the board at several poses.
+
+    Each view is ``(name, lit image, dark image)``: the board with only this projector on,
+    and with it off (the board's pose comes from the dark image, the stripe from their
+    difference). The stripe's sub-pixel centre points are back-projected onto the board's
+    plane; a plane is fitted to all of them by RANSAC, then refined by SVD on the inliers.
+
+    Raises:
+        CalibrationRefused: fewer than ``min_poses`` usable views (board or stripe missing),
+            or poses that leave the plane undetermined (all stripe points on one line).
+    """
+    pts_all, problems = [], []
+    for view_name, lit, dark in views:
+        board = _board_plane(camera, dark, cols, rows, square_mm)
+        if board is None:
+            problems.append(f"{view_name}: no {cols}x{rows} board")
+            continue
+        stripes = detect_stripes(lit, dark)
+        if not stripes:
+            problems.append(f"{view_name}: no stripe")
+            continue
+        n, d = board
+        centre = np.concatenate([s.centre_px for s in stripes])
+        rays = np.column_stack([camera.undistort(centre), np.ones(len(centre))])
+        t = d / (rays @ n)
+        pts_all.append(rays * t[:, None])
+    if len(pts_all) < min_poses:
+        raise CalibrationRefused(
+            f"plane {name}: {len(pts_all)} usable view(s), {min_poses} or more target poses are needed"
+            + (f" ({'; '.join(problems)})" if problems else ""))
+    pts = np.concatenate(pts_all)
+    centred = pts - pts.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] < 0.05 * sv[0]:
+        raise CalibrationRefused(
+            f"plane {name}: the stripe points lie on one line; move the target in depth between views")
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(200):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        nrm = np.cross(b - a, c - a)
+        if np.linalg.norm(nrm) < 1e-9:
+            continue
+        nrm = unit(nrm)
+        inl = np.abs((pts - a) @ nrm) < ransac_mm
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    inliers = pts[best]
+    mean = inliers.mean(axis=0)
+    normal = np.linalg.svd(inliers - mean)[2][2]
+    rms = float(np.sqrt(np.mean(((inliers - mean) @ normal) ** 2)))
+    return PlaneCalibration(LightPlane(name, cylinder, normal, mean), rms, int(best.sum()), len(pts), len(pts_all))
+
+
+def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tuple[float, float]:
+    """Angle between two planes (deg) and their distance apart at a point of interest (mm)."""
+    angle = angle_between_deg(found.normal, truth.normal)
+    p = at_mm - ((at_mm @ truth.normal) - truth.offset_mm) * truth.normal  # on the true plane
+    return angle, abs(float(found.normal @ p) - found.offset_mm)
+
