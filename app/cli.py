@@ -143,6 +143,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         print(f"trussalign calibrate {args.what}: {msg}", file=sys.stderr)
         return 2
 
+    if args.what == "arms":
+        return _calibrate_arms(args, fail)
     cols, rows = args.board
     try:
         if args.what == "camera":
@@ -183,6 +185,36 @@ def _calibrate(args: argparse.Namespace) -> int:
         return fail(f"{exc.filename}: {exc.strerror}")
     except json.JSONDecodeError as exc:
         return fail(f"{args.camera}: not valid JSON: {exc}")
+
+
+def _calibrate_arms(args: argparse.Namespace, fail) -> int:
+    """Ask the running station (``trussalign serve``) to calibrate an arm; print its config lines."""
+    import os
+    import urllib.error
+    import urllib.request
+
+    token = args.token or os.environ.get("TRUSSALIGN_ADMIN_TOKEN", "")
+    if not token:
+        return fail("an admin token is needed: --token or TRUSSALIGN_ADMIN_TOKEN")
+    url = f"{args.url.rstrip('/')}/api/v1/calibration/arms/{args.arm}"
+    req = urllib.request.Request(url, method="POST", headers={"Authorization": f"Bearer {token}"})
+    try:
+        with urllib.request.urlopen(req, timeout=300) as resp:
+            result = json.loads(resp.read())
+    except urllib.error.HTTPError as exc:
+        detail = exc.read().decode(errors="replace")
+        try:
+            detail = json.loads(detail)["detail"]
+        except (ValueError, KeyError):
+            pass
+        return fail(f"{url}: {exc.code}: {detail}")
+    except urllib.error.URLError as exc:
+        return fail(f"{url}: {exc.reason} (is trussalign serve running?)")
+    print(f"# hand-eye of arm {args.arm}: residuals {result['rms_deg']:.4f} deg, {result['rms_mm']:.3f} mm "
+          f"over {result['moves']} moves", file=sys.stderr)
+    print(f"[arms.{args.arm}]\nrotvec_deg = {[round(v, 6) for v in result['rotvec_deg']]}\n"
+          f"translation_mm = {[round(v, 4) for v in result['translation_mm']]}")
+    return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -259,6 +291,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a plane's name, its beam's label, and its images (repeatable)")
     cp.add_argument("-o", "--output", required=True, metavar="calibration.json")
     cp.set_defaults(func=_calibrate)
+
+    ca = csub.add_parser(
+        "arms", help="an arm's base frame in camera coordinates (hand-eye), on the running station",
+        description=("Ask the running station (trussalign serve) to command known moves to one arm holding its "
+                     "beam (rotations of 5 deg about its base axes, translations of 20 mm along them), measure "
+                     "the beam before and after each, solve for the base's pose by least squares, put the beam "
+                     "back, and use the result at once. Prints the [arms.LABEL] lines for the station config. "
+                     "Clear the arm's surroundings first: it moves."))
+    ca.add_argument("--arm", required=True, metavar="LABEL")
+    ca.add_argument("--url", default="http://127.0.0.1:8000", help="the running station (default %(default)s)")
+    ca.add_argument("--token", help="an admin token (default: TRUSSALIGN_ADMIN_TOKEN)")
+    ca.set_defaults(func=_calibrate)
 
     p = sub.add_parser(
         "plan",

@@ -146,6 +146,110 @@ class Station:
                 lp.stable_frames, lp.max_auto_steps, lp.actuation_tolerance
         self.config = config
 
+    def calibrate_arm(self, label: str, *, who: str, rotation_deg: float = 5.0, translation_mm: float = 20.0,
+                      frames: int = 6) -> dict:
+        """Find arm ``label``'s base frame in camera coordinates from known moves (hand-eye).
+
+        Rotations about the base's three axes and translations along them, each measured
+        before and after (``frames`` frames averaged), then the same moves undone in reverse
+        order; the least-squares base pose replaces the loop's, and is returned. The move
+        each arm really made is read back from the controller's STATUS (its encoders), so the
+        arms' actuation error does not enter the result.
+
+        Raises:
+            LoopError: the station is busy, e-stopped or in fault, or a move did not finish.
+            CalibrationRefused: the observations do not determine the pose.
+        """
+        from app.loop import LoopError, State
+        from hardware.link import MoveState
+        from vision.calibrate import ArmObservation, solve_hand_eye
+        from vision.geometry import rotation_from_rotvec_deg, rotvec_deg_from_rotation, unit
+
+        loop = self.loop
+        with loop._lock:
+            if loop.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
+                raise LoopError(f"the station is {loop.state.value}; calibrate when it is idle", 409)
+            if label not in loop.T_cam_base:
+                raise LoopError(f"no arm {label!r}", 404)
+            loop.auto = False
+            if loop.proposal is not None:
+                loop.proposal.stale = True
+            loop._set_state(State.EXECUTING, f"calibrating arm {label} (by {who})")
+        self.audit.record("calibration", who=who, arm=label, phase="start")
+
+        def axis_now(after_s: float) -> tuple[np.ndarray, np.ndarray]:
+            got = []
+            deadline = time.time() + 15.0
+            while len(got) < frames:
+                with self.new_frame:
+                    self.new_frame.wait(1.0)
+                    latest = self.latest
+                if time.time() > deadline:
+                    raise LoopError(f"beam {label} not measured after the move", 409)
+                if latest is None or latest.frame.timestamp <= after_s:
+                    continue
+                beam = latest.measurement.beam(label)
+                if beam.found and (not got or got[-1][2] != latest.frame.id):
+                    got.append((np.mean(beam.axis_points_mm, axis=0), np.asarray(beam.direction), latest.frame.id))
+            d0 = got[0][1]
+            return (np.mean([g[0] for g in got], axis=0),
+                    unit(np.mean([g[1] * np.sign(g[1] @ d0) for g in got], axis=0)))
+
+        def pose_now() -> tuple[np.ndarray, np.ndarray]:
+            rotvec, trans = self.link.status()["poses"][label]
+            return rotation_from_rotvec_deg(rotvec), np.asarray(trans, float)
+
+        def move(rotvec, trans) -> None:
+            m = self.link.move(label, rotvec, trans)
+            if m.state.value == "accepted":
+                self.link.wait(m)
+            self.audit.record("command", who=who, arm=label, rotvec_deg=list(rotvec), translation_mm=list(trans),
+                              state=m.state.value, reason=m.reason, phase="calibration")
+            if m.state != MoveState.DONE:
+                raise LoopError(f"calibration move of arm {label}: {m.state.value} {m.reason}", 409)
+
+        plan = [(np.eye(3)[k] * rotation_deg, np.zeros(3)) for k in range(3)] + \
+               [(np.zeros(3), np.eye(3)[k] * translation_mm) for k in range(3)]
+        observations, done = [], []
+        R_start, t_start = pose_now()
+        try:
+            before = axis_now(time.time())
+            for rotvec, trans in plan:
+                R0, t0 = pose_now()
+                move(rotvec, trans)
+                done.append((rotvec, trans))
+                R1, t1 = pose_now()
+                after = axis_now(time.time())
+                # The move made: T1 = D T0, so D = T1 T0^-1.
+                D_R = R1 @ R0.T
+                observations.append(ArmObservation(D_R, t1 - D_R @ t0, before, after))
+                before = after
+            result = solve_hand_eye(observations)
+        finally:
+            for rotvec, trans in reversed(done):  # put the beam back where it was
+                R = rotation_from_rotvec_deg(rotvec)
+                inverse_t = -(R.T @ np.asarray(trans, float))
+                try:
+                    move(rotvec_deg_from_rotation(R.T), inverse_t)
+                except LoopError:
+                    break
+            else:
+                if done:  # the arm missed each move a little: one last move from its readback
+                    R_now, t_now = pose_now()
+                    D_R = R_start @ R_now.T
+                    move(rotvec_deg_from_rotation(D_R), t_start - D_R @ t_now)
+            with loop._lock:
+                loop._window.clear()
+                loop._sigmas.clear()
+                if loop.state == State.EXECUTING:
+                    loop._set_state(State.MEASURING, f"arm {label} calibrated" if len(observations) == len(plan) else "")
+        loop.T_cam_base[label] = (result.R_cam_base, result.t_cam_base)
+        out = {"arm": label, "rotvec_deg": rotvec_deg_from_rotation(result.R_cam_base).tolist(),
+               "translation_mm": result.t_cam_base.tolist(), "rms_deg": result.rms_deg, "rms_mm": result.rms_mm,
+               "moves": len(observations)}
+        self.audit.record("calibration", who=who, phase="done", **out)
+        return out
+
     def set_method(self, method: str) -> None:
         """Switch the axis method (``fit`` or ``corners``) from the next frame on."""
         self.pipeline = Pipeline(self.calibration, method=method, radius_mm=self.config.beam_radius_mm)

@@ -111,6 +111,9 @@ class SimCamera:
         self._pacer.wait()
         lit = frozenset(self._lit_fn())
         key = (self._version_fn(), lit)
+        # The capture time is when the scene was sampled: a render that takes longer than a
+        # motion's last moments must not be stamped as if taken after it.
+        captured = time.time()
         scene = None
         if key != self._key:
             scene = self._scene_fn()
@@ -119,7 +122,7 @@ class SimCamera:
             self._key, self._sensor = key, scene.sensor
             self.renders += 1
         image = expose(self._radiance, self._sensor, None, self._sigma)
-        frame = Frame(self._next_id, time.time(), lit, image)
+        frame = Frame(self._next_id, captured, lit, image)
         self._next_id += 1
         return frame
 

@@ -182,3 +182,83 @@ def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tupl
     p = at_mm - ((at_mm @ truth.normal) - truth.offset_mm) * truth.normal  # on the true plane
     return angle, abs(float(found.normal @ p) - found.offset_mm)
 
+
+
+@dataclass(frozen=True)
+class ArmObservation:
+    """One commanded move of an arm and the beam's axis measured before and after it.
+
+    ``delta_R``, ``delta_t``: the move in the arm's base frame (``x' = R x + t``, mm);
+    axes in the camera frame as (point on the axis, unit direction).
+    """
+
+    delta_R: np.ndarray
+    delta_t: np.ndarray
+    before: tuple[np.ndarray, np.ndarray]
+    after: tuple[np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class HandEye:
+    R_cam_base: np.ndarray
+    t_cam_base: np.ndarray
+    rms_deg: float  # direction residuals
+    rms_mm: float  # axis position residuals
+
+
+def solve_hand_eye(observations: list[ArmObservation], *, R0: np.ndarray | None = None,
+                   t0: np.ndarray | None = None) -> HandEye:
+    """The pose of an arm's base in the camera frame from known moves of its beam.
+
+    A move ``(R_b, t_b)`` in the base frame is ``(R R_b R^T, R t_b + t - R R_b R^T t)`` in
+    the camera frame for the base pose ``(R, t)``; the beam's measured axis before the move,
+    carried by it, must fall on the axis measured after. Least squares on the directions
+    (radians, weighted by a 100 mm lever) and on the distances of two carried axis points
+    from the measured line, from several starting rotations (or the one given).
+
+    Raises:
+        CalibrationRefused: fewer than three moves, or moves that leave the pose undetermined.
+    """
+    from scipy.optimize import least_squares
+
+    if len(observations) < 3:
+        raise CalibrationRefused(f"{len(observations)} move(s); three or more (rotations and translations) are needed")
+    rotations = [np.linalg.norm(cv2.Rodrigues(o.delta_R)[0]) for o in observations]
+    if max(rotations) < np.radians(0.5):
+        raise CalibrationRefused("no move rotates the beam; the base's position cannot be found from translations alone")
+
+    def residuals(x):
+        R = cv2.Rodrigues(x[:3])[0]
+        t = x[3:]
+        out = []
+        for o in observations:
+            Rc = R @ o.delta_R @ R.T
+            tc = R @ o.delta_t + t - Rc @ t
+            p, d = o.before
+            q, e = o.after
+            d2 = Rc @ d
+            out.extend(100.0 * np.cross(d2 if d2 @ e >= 0 else -d2, e))
+            for s in (-80.0, 80.0):
+                moved = Rc @ (p + s * d) + tc
+                v = moved - q
+                out.extend(v - (v @ e) * e)
+        return np.array(out)
+
+    starts = []
+    if R0 is not None:
+        starts.append(np.concatenate([cv2.Rodrigues(R0)[0].ravel(), t0 if t0 is not None else np.zeros(3)]))
+    else:
+        rng = np.random.default_rng(0)
+        centre = np.mean([o.before[0] for o in observations], axis=0)
+        for _ in range(24):
+            v = rng.normal(size=3)
+            v = v / np.linalg.norm(v) * rng.uniform(0, np.pi)
+            starts.append(np.concatenate([v, centre]))
+    best = min((least_squares(residuals, x0, method="lm") for x0 in starts), key=lambda r: r.cost)
+    res = best.fun.reshape(len(observations), -1)
+    J = best.jac
+    if np.linalg.matrix_rank(J, tol=1e-6 * np.abs(J).max()) < 6:
+        raise CalibrationRefused("the moves leave the base pose undetermined; rotate about two axes and translate")
+    R = cv2.Rodrigues(best.x[:3])[0]
+    return HandEye(R, best.x[3:], float(np.degrees(np.sqrt(np.mean((res[:, :3] / 100.0) ** 2))) ),
+                   float(np.sqrt(np.mean(res[:, 3:] ** 2))))

@@ -12,9 +12,10 @@ from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens, Viewer
 from app.api.hub import FrameHub
-from app.api.routes import estop, frames, history, measure, measurement, moves, proposal, scene, settings, status
+from app.api.routes import (calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
+                            settings, status)
 
-ROUTES = (status, measurement, proposal, moves, estop, history, settings, frames, measure, scene)
+ROUTES = (status, measurement, proposal, moves, estop, history, settings, frames, measure, scene, calibration)
 from app.station import Station
 
 STATIC = Path(__file__).resolve().parents[2] / "static"

@@ -187,3 +187,24 @@ def test_openapi_documents_the_api(client):
     spec = client.get("/openapi.json").json()
     for path in ("/api/v1/status", "/api/v1/proposal/{proposal_id}/approve", "/api/v1/estop", "/api/v1/measure"):
         assert path in spec["paths"]
+
+
+def test_calibrate_an_arm_on_the_running_station(client):
+    from hardware.sim import DEFAULT_T_CAM_BASE
+    from vision.geometry import rotation_from_rotvec_deg
+
+    assert client.post("/api/v1/calibration/arms/L", headers=O).status_code == 403
+    assert client.post("/api/v1/calibration/arms/Z", headers=A).status_code == 404
+    start = client.station.sim.arms.pose("L")
+    r = client.post("/api/v1/calibration/arms/L", headers=A)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    truth = DEFAULT_T_CAM_BASE["L"]
+    R = rotation_from_rotvec_deg(body["rotvec_deg"])
+    err_deg = np.degrees(np.arccos(np.clip((np.trace(R.T @ truth.R) - 1) / 2, -1, 1)))
+    # The moves made are read back from the controller, so the 2 % actuation error does not count.
+    assert err_deg < 0.1 and np.linalg.norm(np.array(body["translation_mm"]) - truth.t) < 1.0
+    assert body["moves"] == 6
+    assert np.allclose(client.station.loop.T_cam_base["L"][1], body["translation_mm"])
+    assert np.linalg.norm(client.station.sim.arms.pose("L").t - start.t) < 0.5  # put back
+    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")

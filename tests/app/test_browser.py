@@ -41,7 +41,8 @@ def server(tmp_path_factory):
     port = _free_port()
     while port + 1 == _free_port():
         port = _free_port()
-    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="op-token", TRUSSALIGN_VIEWER_TOKEN="view-token")
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="op-token", TRUSSALIGN_VIEWER_TOKEN="view-token",
+               TRUSSALIGN_ADMIN_TOKEN="admin-token")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(d / "station.toml"),
                              "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     lines = []
@@ -111,3 +112,17 @@ def test_a_viewer_cannot_approve_or_release(server, page):
     page.click("[data-testid=release]")
     page.wait_for_function("document.getElementById('error').textContent.includes('operator')")
     assert page.text_content("[data-testid=state]") == "estopped"
+
+
+def test_calibrate_arms_through_the_running_station(server):
+    url, _ = server
+    out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url", url,
+                          "--token", "op-token"], capture_output=True, text=True)
+    assert out.returncode == 2 and "403" in out.stderr  # an operator is not an admin
+    out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url",
+                          "http://127.0.0.1:9", "--token", "x"], capture_output=True, text=True)
+    assert out.returncode == 2 and "is trussalign serve running" in out.stderr
+    # The viewer test left the station e-stopped: nothing moves, and the reason is given.
+    out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url", url,
+                          "--token", "admin-token"], capture_output=True, text=True)
+    assert out.returncode == 2 and "409" in out.stderr and "estopped" in out.stderr
