@@ -59,6 +59,8 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
     for k, beam in enumerate(measurement.cylinders):
         colour = _BEAM_COLOURS[k % len(_BEAM_COLOURS)]
         for part in beam.stripes:
+            if len(part.centre_px) == 0:
+                continue
             cv2.polylines(out, [_pts(part.centre_px)], False, colour, 1, cv2.LINE_AA, _SHIFT)
             if part.corners is not None:
                 for c in part.corners.corners_px:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,51 +147,75 @@ class Station:
                 lp.stable_frames, lp.max_auto_steps, lp.actuation_tolerance
         self.config = config
 
+    @contextmanager
+    def busy(self, reason: str, who: str):
+        """Hold the approval loop (no proposals, no approvals) while the station does
+        something else with the arms or the projectors; it measures afresh afterwards.
+
+        Raises:
+            LoopError: 409 unless the station is idle (measuring, proposed or aligned).
+        """
+        from app.loop import LoopError, State
+
+        loop = self.loop
+        with loop._lock:
+            if loop.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
+                raise LoopError(f"the station is {loop.state.value}; wait until it is idle", 409)
+            loop.auto = False
+            if loop.proposal is not None:
+                loop.proposal.stale = True
+            loop._set_state(State.EXECUTING, f"{reason} (by {who})")
+        try:
+            yield
+        finally:
+            with loop._lock:
+                loop._window.clear()
+                loop._sigmas.clear()
+                if loop.state == State.EXECUTING:  # not e-stopped meanwhile
+                    loop._set_state(State.MEASURING, f"done: {reason}")
+
+    def fresh_frame(self, after_s: float, timeout_s: float = 15.0) -> Latest:
+        """The next measured frame captured after ``after_s`` (seconds since the epoch)."""
+        from app.loop import LoopError
+
+        deadline = time.monotonic() + timeout_s
+        with self.new_frame:
+            while self.latest is None or self.latest.frame.timestamp <= after_s:
+                if not self.new_frame.wait(max(0.0, deadline - time.monotonic())):
+                    raise LoopError(f"no frame from the camera for {timeout_s:.0f} s ({self.camera_error})", 409)
+            return self.latest
+
     def calibrate_arm(self, label: str, *, who: str, rotation_deg: float = 5.0, translation_mm: float = 20.0,
                       frames: int = 6) -> dict:
         """Find arm ``label``'s base frame in camera coordinates from known moves (hand-eye).
 
         Rotations about the base's three axes and translations along them, each measured
         before and after (``frames`` frames averaged), then the same moves undone in reverse
-        order; the least-squares base pose replaces the loop's, and is returned. The move
-        each arm really made is read back from the controller's STATUS (its encoders), so the
-        arms' actuation error does not enter the result.
+        order and a last correction from the controller's readback; the least-squares base
+        pose replaces the loop's, and is returned. The move each arm really made is read back
+        from the controller's STATUS (its encoders), so its actuation error does not count.
 
         Raises:
             LoopError: the station is busy, e-stopped or in fault, or a move did not finish.
             CalibrationRefused: the observations do not determine the pose.
         """
-        from app.loop import LoopError, State
+        from app.loop import LoopError
         from hardware.link import MoveState
         from vision.calibrate import ArmObservation, solve_hand_eye
         from vision.geometry import rotation_from_rotvec_deg, rotvec_deg_from_rotation, unit
 
-        loop = self.loop
-        with loop._lock:
-            if loop.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
-                raise LoopError(f"the station is {loop.state.value}; calibrate when it is idle", 409)
-            if label not in loop.T_cam_base:
-                raise LoopError(f"no arm {label!r}", 404)
-            loop.auto = False
-            if loop.proposal is not None:
-                loop.proposal.stale = True
-            loop._set_state(State.EXECUTING, f"calibrating arm {label} (by {who})")
-        self.audit.record("calibration", who=who, arm=label, phase="start")
+        if label not in self.loop.T_cam_base:
+            raise LoopError(f"no arm {label!r}", 404)
 
         def axis_now(after_s: float) -> tuple[np.ndarray, np.ndarray]:
             got = []
-            deadline = time.time() + 15.0
             while len(got) < frames:
-                with self.new_frame:
-                    self.new_frame.wait(1.0)
-                    latest = self.latest
-                if time.time() > deadline:
-                    raise LoopError(f"beam {label} not measured after the move", 409)
-                if latest is None or latest.frame.timestamp <= after_s:
-                    continue
+                latest = self.fresh_frame(after_s)
+                after_s = latest.frame.timestamp
                 beam = latest.measurement.beam(label)
-                if beam.found and (not got or got[-1][2] != latest.frame.id):
-                    got.append((np.mean(beam.axis_points_mm, axis=0), np.asarray(beam.direction), latest.frame.id))
+                if not beam.found:
+                    raise LoopError(f"beam {label} not measured after the move: {beam.reason}", 409)
+                got.append((np.mean(beam.axis_points_mm, axis=0), np.asarray(beam.direction)))
             d0 = got[0][1]
             return (np.mean([g[0] for g in got], axis=0),
                     unit(np.mean([g[1] * np.sign(g[1] @ d0) for g in got], axis=0)))
@@ -201,7 +226,7 @@ class Station:
 
         def move(rotvec, trans) -> None:
             m = self.link.move(label, rotvec, trans)
-            if m.state.value == "accepted":
+            if m.state == MoveState.ACCEPTED:
                 self.link.wait(m)
             self.audit.record("command", who=who, arm=label, rotvec_deg=list(rotvec), translation_mm=list(trans),
                               state=m.state.value, reason=m.reason, phase="calibration")
@@ -211,39 +236,30 @@ class Station:
         plan = [(np.eye(3)[k] * rotation_deg, np.zeros(3)) for k in range(3)] + \
                [(np.zeros(3), np.eye(3)[k] * translation_mm) for k in range(3)]
         observations, done = [], []
-        R_start, t_start = pose_now()
-        try:
-            before = axis_now(time.time())
-            for rotvec, trans in plan:
-                R0, t0 = pose_now()
-                move(rotvec, trans)
-                done.append((rotvec, trans))
-                R1, t1 = pose_now()
-                after = axis_now(time.time())
-                # The move made: T1 = D T0, so D = T1 T0^-1.
-                D_R = R1 @ R0.T
-                observations.append(ArmObservation(D_R, t1 - D_R @ t0, before, after))
-                before = after
-            result = solve_hand_eye(observations)
-        finally:
-            for rotvec, trans in reversed(done):  # put the beam back where it was
-                R = rotation_from_rotvec_deg(rotvec)
-                inverse_t = -(R.T @ np.asarray(trans, float))
-                try:
-                    move(rotvec_deg_from_rotation(R.T), inverse_t)
-                except LoopError:
-                    break
-            else:
+        self.audit.record("calibration", who=who, arm=label, phase="start")
+        with self.busy(f"calibrating arm {label}", who):
+            R_start, t_start = pose_now()
+            try:
+                before = axis_now(time.time())
+                for rotvec, trans in plan:
+                    R0, t0 = pose_now()
+                    move(rotvec, trans)
+                    done.append((rotvec, trans))
+                    R1, t1 = pose_now()
+                    after = axis_now(time.time())
+                    D_R = R1 @ R0.T  # the move made: T1 = D T0
+                    observations.append(ArmObservation(D_R, t1 - D_R @ t0, before, after))
+                    before = after
+            finally:
+                for rotvec, trans in reversed(done):  # put the beam back where it was
+                    R = rotation_from_rotvec_deg(rotvec)
+                    move(rotvec_deg_from_rotation(R.T), -(R.T @ np.asarray(trans, float)))
                 if done:  # the arm missed each move a little: one last move from its readback
                     R_now, t_now = pose_now()
                     D_R = R_start @ R_now.T
                     move(rotvec_deg_from_rotation(D_R), t_start - D_R @ t_now)
-            with loop._lock:
-                loop._window.clear()
-                loop._sigmas.clear()
-                if loop.state == State.EXECUTING:
-                    loop._set_state(State.MEASURING, f"arm {label} calibrated" if len(observations) == len(plan) else "")
-        loop.T_cam_base[label] = (result.R_cam_base, result.t_cam_base)
+        result = solve_hand_eye(observations)
+        self.loop.T_cam_base[label] = (result.R_cam_base, result.t_cam_base)
         out = {"arm": label, "rotvec_deg": rotvec_deg_from_rotation(result.R_cam_base).tolist(),
                "translation_mm": result.t_cam_base.tolist(), "rms_deg": result.rms_deg, "rms_mm": result.rms_mm,
                "moves": len(observations)}
@@ -265,7 +281,12 @@ class Station:
                 self.camera_error = str(exc)
                 time.sleep(0.2)
                 continue
-            m = self.pipeline.measure(frame.image, frame.dark)
+            try:
+                m = self.pipeline.measure(frame.image, frame.dark)
+            except Exception as exc:  # one bad frame must not stop the station; say so, keep the frame thread
+                self.camera_error = f"pipeline failed on frame {frame.id}: {exc!r}"
+                self.audit.record("pipeline_error", frame_id=frame.id, error=repr(exc))
+                continue
             js = {"frame_id": frame.id, "timestamp": frame.timestamp, **m.to_json(),
                   "misalignment": measured_misalignment(m)}
             self.loop.on_measurement(frame.id, frame.timestamp, js)

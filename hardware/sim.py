@@ -4,7 +4,7 @@ behind a real serial device (a pseudo-terminal), and the camera that renders the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -12,6 +12,7 @@ from hardware.arms import SimArms, Transform
 from hardware.camera import SimCamera
 from hardware.controller import FirmwareLimits, SimController
 from vision.geometry import perpendicular_basis, rotation_about, unit
+from vision.render import Board, Scene
 from vision.rigs import Rig, misaligned_beam, station_rig
 
 # Where the simulated arms' bases stand, seen from the camera (the hand-eye truth):
@@ -47,6 +48,19 @@ class SimStation:
     camera: SimCamera
     port: str
     wall: bool
+    board: Board | None = None
+
+    def set_board(self, board: Board | None) -> None:
+        """Put a calibration board in the scene (None takes it away); the camera renders anew."""
+        self.board = board
+        self.arms.version += 1
+
+    def scene(self) -> Scene:
+        if self.board is None:
+            return self.rig.scene(self.arms.beams_cam(), wall=self.wall)
+        # Calibration is done with the beams out of the way and the room lights on.
+        scene = self.rig.scene((), wall=self.wall)
+        return replace(scene, board=self.board, ambient=max(scene.ambient, 0.5))
 
     def close(self) -> None:
         self.controller.close()
@@ -66,8 +80,6 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
         max_tilt_deg, max_shift_mm: Range of each beam's starting misalignment.
         tcp_port: Also serve the controller on this TCP port (0: any free port).
     """
-    from dataclasses import replace
-
     rig = station_rig()
     rig = replace(rig, sensor=replace(rig.sensor, supersample=supersample))
     rng = np.random.default_rng(seed)
@@ -83,10 +95,11 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
     port = controller.start_pty()
     if tcp_port is not None:
         controller.start_tcp(tcp_port)
-    camera = SimCamera(
-        scene_fn=lambda: rig.scene(arms.beams_cam(), wall=wall),
+    station = SimStation(rig, arms, controller, None, port, wall)
+    station.camera = SimCamera(
+        scene_fn=station.scene,
         version_fn=lambda: arms.version,
         lit_fn=lambda: frozenset(k for k, on in controller.projectors.items() if on),
         rate_hz=rate_hz, seed=seed + 1,
     )
-    return SimStation(rig, arms, controller, camera, port, wall)
+    return station

@@ -140,6 +140,7 @@ $("glb").onclick = (e) => act(async () => {
 if (params.get("scene") !== "0") api("GET", "/viser").then((v) => {
   if (v.port) { const f = $("viser"); f.src = `${location.protocol}//${location.hostname}:${v.port}/`; f.hidden = false; }
 }).catch(showError);
+$("calibrate-link").href = `/calibrate?token=${encodeURIComponent(token)}`;
 connect();
 loadAudit();
 setInterval(loadAudit, 3000);

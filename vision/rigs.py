@@ -212,37 +212,48 @@ def board_at(rng: np.random.Generator, center_mm: np.ndarray, *, cols: int = 9, 
     return Board(R, center_mm - R @ (size / 2), cols, rows, square_mm)
 
 
+def camera_board(rig: Rig, rng: np.random.Generator, **board):
+    """A checkerboard at a random pose in front of the rig's camera, for its calibration."""
+    nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
+    c = nominal + np.array([rng.uniform(-250, 250), rng.uniform(-150, 150), rng.uniform(-80, 230)]) * (nominal[2] / 520)
+    return board_at(rng, c, **board)
+
+
+def plane_board(rig: Rig, index: int, rng: np.random.Generator, **board):
+    """A checkerboard crossed by projector ``index``'s light plane, at a random depth and tilt;
+    it sits toward the image centre from the plane, so that all of it stays in view."""
+    proj = rig.projectors[index]
+    nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
+    crossing = nominal + (proj.normal @ (proj.position_mm - nominal)) * proj.normal
+    inward = -np.sign(proj.normal @ crossing) * proj.normal
+    c = crossing + inward * rng.uniform(40, 110) + np.array([0, rng.uniform(-60, 60), rng.uniform(-70, 180)])
+    return board_at(rng, c, **{"max_tilt_deg": 30.0, **board})
+
+
 def camera_calibration_views(rig: Rig, rng: np.random.Generator, n: int, **board) -> list[tuple[str, np.ndarray]]:
     """``n`` renders of a checkerboard at varied poses in front of the rig's camera (projectors off)."""
     from dataclasses import replace as _replace
 
     from vision.render import render
 
-    nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
     views = []
     for k in range(n):
-        c = nominal + np.array([rng.uniform(-250, 250), rng.uniform(-150, 150), rng.uniform(-80, 230)]) * (nominal[2] / 520)
-        scene = _replace(rig.scene(()), board=board_at(rng, c, **board), ambient=0.7)
+        scene = _replace(rig.scene(()), board=camera_board(rig, rng, **board), ambient=0.7)
         views.append((f"view{k:02d}", render(scene, rng, lit=frozenset())))
     return views
 
 
 def plane_calibration_views(rig: Rig, index: int, rng: np.random.Generator, n: int,
                             **board) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """``n`` (lit, dark) render pairs of a checkerboard crossed by projector ``index``'s stripe,
-    at varied depths and tilts; the board sits toward the image centre from the plane."""
+    """``n`` (lit, dark) render pairs of a checkerboard crossed by projector ``index``'s stripe."""
     from dataclasses import replace as _replace
 
     from vision.render import render
 
     proj = rig.projectors[index]
-    nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
     views = []
     for k in range(n):
-        crossing = nominal + (proj.normal @ (proj.position_mm - nominal)) * proj.normal
-        inward = -np.sign(proj.normal @ crossing) * proj.normal
-        c = crossing + inward * rng.uniform(40, 110) + np.array([0, rng.uniform(-60, 60), rng.uniform(-70, 180)])
-        scene = _replace(rig.scene(()), board=board_at(rng, c, max_tilt_deg=30.0, **board), ambient=0.3)
+        scene = _replace(rig.scene(()), board=plane_board(rig, index, rng, **board), ambient=0.3)
         views.append((f"{proj.name}-{k}", render(scene, rng, lit=frozenset({proj.name})),
                       render(scene, rng, lit=frozenset())))
     return views

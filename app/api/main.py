@@ -44,6 +44,10 @@ def create_app(station: Station, tokens: Tokens, scene_view, *, viser_port: int 
     def index() -> FileResponse:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
+    @app.get("/calibrate", include_in_schema=False)
+    def calibrate_page() -> FileResponse:
+        return FileResponse(STATIC / "calibrate.html", headers={"Cache-Control": "no-store"})
+
     @app.get("/api/v1/viser", tags=["scene"])
     def viser_port_info(_: Viewer) -> dict:
         """Where the live 3-D view (viser) listens; the page embeds it."""

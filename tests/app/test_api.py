@@ -208,3 +208,35 @@ def test_calibrate_an_arm_on_the_running_station(client):
     assert np.allclose(client.station.loop.T_cam_base["L"][1], body["translation_mm"])
     assert np.linalg.norm(client.station.sim.arms.pose("L").t - start.t) < 0.5  # put back
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
+
+
+def test_guided_calibration_on_the_simulated_station(client, tmp_path):
+    from vision.calibrate import plane_error
+
+    assert client.post("/api/v1/calibration/capture", headers=O).status_code == 403
+    assert client.post("/api/v1/calibration/capture?kind=plane&plane=Q9", headers=A).status_code == 422
+    assert client.post("/api/v1/calibration/compute", headers=A).status_code == 422  # nothing captured
+    found = []
+    for _ in range(14):
+        r = client.post("/api/v1/calibration/capture?kind=camera", headers=A)
+        assert r.status_code == 200, r.text
+        found.append(r.json()["corners"])
+    assert found.count(54) >= 10 and set(found) <= {0, 54}  # a board partly out of view is not used
+    for plane in ("L1", "L2", "K1", "K2"):
+        for _ in range(3):
+            r = client.post(f"/api/v1/calibration/capture?kind=plane&plane={plane}", headers=A)
+            assert r.json()["stripe_points"] > 50
+    jpg = client.get(f"/api/v1/calibration/captures/{r.json()['id']}.jpg", headers=A)
+    assert jpg.content[:2] == b"\xff\xd8"
+    result = client.post("/api/v1/calibration/compute", headers=A)
+    assert result.status_code == 200, result.text
+    cam = result.json()["camera"]
+    assert abs(cam["fx"] / 900.0 - 1) < 0.005 and abs(cam["cx"] - 641.7) < 3
+    path = client.post("/api/v1/calibration/save", headers=A).json()["path"]
+    from vision.calibration import Calibration
+    saved = Calibration.load(path)
+    for got, truth in zip(saved.planes, client.station.calibration.planes):
+        angle, _ = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
+        assert angle < 0.3  # three poses of the live (not anti-aliased) simulated camera
+    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
+    assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}

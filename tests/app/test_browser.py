@@ -103,6 +103,22 @@ def test_operator_workflow(server, page, tmp_path):
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent !== 'estopped'")
 
 
+def test_calibration_page(server, page):
+    url, _ = server
+    page.goto(f"{url}/calibrate?token=admin-token")
+    page.wait_for_selector("[data-testid=cap-L1]")
+    page.click("[data-testid=cap-camera]")
+    page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 1", timeout=30000)
+    assert "54 corners" in page.text_content("[data-testid=captures]")
+    page.click("[data-testid=cap-L1]")
+    page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 2", timeout=30000)
+    assert "stripe points" in page.text_content("[data-testid=captures]")
+    page.click("[data-testid=compute]")
+    page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('needed')")
+    page.goto(f"{url}/calibrate?token=view-token")
+    page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('admin')")
+
+
 def test_a_viewer_cannot_approve_or_release(server, page):
     url, _ = server
     page.goto(f"{url}/?token=view-token")

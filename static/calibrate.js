@@ -1,0 +1,58 @@
+// The guided calibration page (admin token in ?token=).
+const params = new URLSearchParams(location.search);
+const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
+const $ = (id) => document.getElementById(id);
+$("back").href = `/?token=${encodeURIComponent(token)}`;
+
+async function api(method, path) {
+  const res = await fetch(`/api/v1${path}`, { method, headers: { Authorization: `Bearer ${token}` } });
+  const text = await res.text();
+  const data = text ? JSON.parse(text) : null;
+  if (!res.ok) throw new Error((data && data.detail) || `${res.status} ${res.statusText}`);
+  return data;
+}
+
+async function thumb(c) {
+  const res = await fetch(`/api/v1/calibration/captures/${c.id}.jpg`, { headers: { Authorization: `Bearer ${token}` } });
+  const fig = document.createElement("figure");
+  const img = document.createElement("img");
+  img.src = URL.createObjectURL(await res.blob());
+  const cap = document.createElement("figcaption");
+  cap.textContent = `#${c.id} ${c.kind}${c.plane ? " " + c.plane : ""}: ${c.corners ? c.corners + " corners" : "no board"}` +
+    (c.kind === "plane" ? `, ${c.stripe_points} stripe points` : "");
+  fig.append(img, cap);
+  return fig;
+}
+
+async function refresh() {
+  const s = await api("GET", "/calibration");
+  $("captures").replaceChildren(...(await Promise.all(s.captures.slice().reverse().map(thumb))));
+  if (!$("plane-buttons").children.length) {
+    for (const p of s.planes) {
+      const b = document.createElement("button");
+      b.textContent = `Capture ${p} stripe`;
+      b.dataset.testid = `cap-${p}`;
+      b.onclick = () => act(() => api("POST", `/calibration/capture?kind=plane&plane=${p}`));
+      $("plane-buttons").append(b);
+    }
+  }
+}
+
+function show(r) {
+  const c = r.camera;
+  const lines = [`camera: fx ${c.fx.toFixed(2)}  fy ${c.fy.toFixed(2)}  cx ${c.cx.toFixed(2)}  cy ${c.cy.toFixed(2)}`,
+    `distortion ${c.distortion.map((v) => v.toFixed(4)).join(" ")}`, `reprojection RMS ${c.rms_px.toFixed(3)} px`,
+    ...Object.entries(c.per_view_px).map(([k, v]) => `  ${k}: ${v.toFixed(3)} px${c.suspects.includes(k) ? "  <- spoils the fit" : ""}`),
+    ...r.planes.map((p) => `plane ${p.plane}: ${p.poses} poses, RMS ${p.rms_mm.toFixed(3)} mm, ${p.inliers}/${p.points} points`)];
+  $("result").textContent = lines.join("\n");
+}
+
+async function act(fn) {
+  try { $("error").textContent = ""; await fn(); await refresh(); } catch (err) { $("error").textContent = err.message; }
+}
+
+$("cap-camera").onclick = () => act(() => api("POST", "/calibration/capture?kind=camera"));
+$("compute").onclick = () => act(async () => { show(await api("POST", "/calibration/compute")); $("save").disabled = false; });
+$("save").onclick = () => act(async () => { const r = await api("POST", "/calibration/save"); $("result").textContent += `\nsaved to ${r.path}`; });
+$("clear").onclick = () => act(async () => { await api("DELETE", "/calibration"); $("result").textContent = "no result yet"; });
+act(async () => {});
