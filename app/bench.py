@@ -347,7 +347,7 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
             b = p.chromium.launch(executable_path=chromium, args=[
                 "--no-sandbox", "--disable-background-networking", "--disable-component-update", "--disable-sync"])
             page = b.new_page(viewport={"width": 1500, "height": 1000})
-            page.goto(f"http://127.0.0.1:{port}/?token=bench" + ("" if scene else "&scene=0"))
+            page.goto(f"http://127.0.0.1:{port}/?token=bench" + ("&scene=1" if scene else ""))
             page.wait_for_timeout(3000)
             values = []
             stop = time.time() + seconds
@@ -370,8 +370,8 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
              f"operator alone     {alone[0]:>17.1f}  {alone[1]:>18.1f} {alone[2]:>8.1f}",
              f"+ {viewers} viewers       {crowd[0]:>17.1f}  {crowd[1]:>18.1f} {crowd[2]:>8.1f}",
              "",
-             f"capture to image shown, the page's own readout in Chromium: {page_plain} without the 3-D view, "
-             f"{page_scene} with it (software WebGL here)"]
+             f"capture to image shown, the page's own readout in Chromium: {page_plain} (the page as it opens), "
+             f"{page_scene} with the 3-D scene shown (software WebGL here)"]
     return "\n".join(lines)
 
 

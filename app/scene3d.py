@@ -168,6 +168,10 @@ class LiveScene(StationScene):
         super().__init__(station)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.scene.set_up_direction("-y")
+        # Start behind and above the camera, looking at the beams (camera frame, metres).
+        self.server.initial_camera.up = (0.0, -1.0, 0.0)
+        self.server.initial_camera.position = (0.0, -0.45, -0.35)
+        self.server.initial_camera.look_at = (0.0, 0.0, 0.52)
         self.port = port
         self._period = 1.0 / rate_hz
         self._stop = threading.Event()

@@ -136,10 +136,19 @@ $("glb").onclick = (e) => act(async () => {
   a.click();
 });
 
-// ?scene=0 leaves the 3-D view out (it costs a browser without GPU most of its time).
-if (params.get("scene") !== "0") api("GET", "/viser").then((v) => {
-  if (v.port) { const f = $("viser"); f.src = `${location.protocol}//${location.hostname}:${v.port}/`; f.hidden = false; }
-}).catch(showError);
+// The 3-D view loads on demand (or with ?scene=1): without a GPU it costs the browser most
+// of its time and the live image would fall behind.
+function showScene() {
+  api("GET", "/viser").then((v) => {
+    if (!v.port) return;
+    const f = $("viser");
+    f.src = `${location.protocol}//${location.hostname}:${v.port}/`;
+    f.hidden = false;
+    $("show-scene").hidden = true;
+  }).catch(showError);
+}
+$("show-scene").onclick = showScene;
+if (params.get("scene") === "1") showScene();
 $("calibrate-link").href = `/calibrate?token=${encodeURIComponent(token)}`;
 connect();
 loadAudit();

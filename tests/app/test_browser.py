@@ -96,6 +96,11 @@ def test_operator_workflow(server, page, tmp_path):
     assert latency >= 0
     page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
 
+    assert not page.is_visible("#viser")  # the 3-D scene opens on request
+    page.click("[data-testid=show-scene]")
+    page.wait_for_selector("#viser", state="visible")
+    assert page.get_attribute("#viser", "src").endswith(f":{int(url.rsplit(':', 1)[1]) + 1}/")
+
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
     assert page.is_visible("[data-testid=release]")
