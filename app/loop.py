@@ -25,6 +25,7 @@ import math
 import threading
 import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Callable
@@ -356,6 +357,30 @@ class ApprovalLoop:
             self._sigmas.clear()
             self.proposal = None
             self._set_state(State.MEASURING, f"released by {who}")
+
+    @contextmanager
+    def suspended(self, reason: str, who: str):
+        """No proposals and no approvals while the station does something else with the
+        arms or the projectors (calibration); it measures afresh afterwards.
+
+        Raises:
+            LoopError: 409 unless the loop is idle (measuring, proposed or aligned).
+        """
+        with self._lock:
+            if self.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
+                raise LoopError(f"the station is {self.state.value}; wait until it is idle", 409)
+            self.auto = False
+            if self.proposal is not None:
+                self.proposal.stale = True
+            self._set_state(State.EXECUTING, f"{reason} (by {who})")
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._window.clear()
+                self._sigmas.clear()
+                if self.state == State.EXECUTING:  # not e-stopped meanwhile
+                    self._set_state(State.MEASURING, f"done: {reason}")
 
     # ----- execution --------------------------------------------------------------------
     def _execute(self, proposal: Proposal, record: MoveRecord) -> None:

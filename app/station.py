@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -147,32 +146,9 @@ class Station:
                 lp.stable_frames, lp.max_auto_steps, lp.actuation_tolerance
         self.config = config
 
-    @contextmanager
     def busy(self, reason: str, who: str):
-        """Hold the approval loop (no proposals, no approvals) while the station does
-        something else with the arms or the projectors; it measures afresh afterwards.
-
-        Raises:
-            LoopError: 409 unless the station is idle (measuring, proposed or aligned).
-        """
-        from app.loop import LoopError, State
-
-        loop = self.loop
-        with loop._lock:
-            if loop.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
-                raise LoopError(f"the station is {loop.state.value}; wait until it is idle", 409)
-            loop.auto = False
-            if loop.proposal is not None:
-                loop.proposal.stale = True
-            loop._set_state(State.EXECUTING, f"{reason} (by {who})")
-        try:
-            yield
-        finally:
-            with loop._lock:
-                loop._window.clear()
-                loop._sigmas.clear()
-                if loop.state == State.EXECUTING:  # not e-stopped meanwhile
-                    loop._set_state(State.MEASURING, f"done: {reason}")
+        """Hold the approval loop while the station uses the arms or projectors otherwise."""
+        return self.loop.suspended(reason, who)
 
     def fresh_frame(self, after_s: float, timeout_s: float = 15.0) -> Latest:
         """The next measured frame captured after ``after_s`` (seconds since the epoch)."""
