@@ -156,7 +156,8 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         p = p + step[2] * e1 + step[3] * e2
         if not radius_fixed:
             r += step[4]
-        if it >= 2 and max(abs(step[0]), abs(step[1])) < 1e-7 and max(abs(v) for v in step[2:]) < 1e-5:
+        # Converged far below the measurement's uncertainty (1e-4 deg, 1e-4 mm).
+        if it >= 2 and max(abs(step[0]), abs(step[1])) < 2e-6 and max(abs(v) for v in step[2:]) < 1e-4:
             break
 
     p, res, jac = _linearise(x, centroid, p, d, r, n_par)

@@ -117,6 +117,14 @@ class Measurement:
         return {"elapsed_ms": round(self.elapsed_ms, 3), "cylinders": [c.to_json() for c in self.cylinders]}
 
 
+def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
+    """Undistort several point sets in one call: its cost is per call more than per point."""
+    if not point_sets:
+        return []
+    counts = np.cumsum([len(p) for p in point_sets])[:-1]
+    return np.split(camera.undistort(np.concatenate(point_sets)), counts)
+
+
 def _round(value, digits: int):
     if value is None:
         return None
@@ -174,10 +182,7 @@ class Pipeline:
         if image.shape != (cam.height, cam.width) or (dark is not None and dark.shape != image.shape):
             raise ImageError(f"frame is {image.shape[1]}x{image.shape[0]}, the camera is {cam.width}x{cam.height}")
         stripes = detect_stripes(image, dark, self.stripe_params)
-        # One undistortion for all stripes: its cost is per call more than per point.
-        counts = [len(s.centre_px) for s in stripes]
-        xy = np.split(cam.undistort(np.concatenate([s.centre_px for s in stripes])), np.cumsum(counts)[:-1]) \
-            if stripes else []
+        xy = _undistort_each(cam, [s.centre_px for s in stripes])
         curved = [not self._straight(p) for p in xy]
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
@@ -290,8 +295,8 @@ class Pipeline:
                            radius_fixed=self.radius_mm is not None, iterations=6)
         return fit.rms_mm if np.isfinite(fit.rms_mm) else math.inf
 
-    def _recentre(self, part: PlaneStripe, direction: np.ndarray, signal: np.ndarray) -> PlaneStripe:
-        """Re-centre a stripe along the image of the beam's generator lines.
+    def _recentre(self, parts: list[PlaneStripe], direction: np.ndarray, signal: np.ndarray) -> list[PlaneStripe]:
+        """Re-centre stripes along the image of the beam's generator lines.
 
         The slab of light is symmetric about its plane along each generator (the line on
         the surface parallel to the axis, where the surface normal is constant), so its
@@ -301,39 +306,43 @@ class Pipeline:
         thesis rig's 5 mm stripes.
         """
         cam = self.calibration.camera
-        stripe = part.stripe
-        x = part.points_mm
-        gen = cam.project(x + direction) - cam.project(x - direction)
-        gen /= np.linalg.norm(gen, axis=1, keepdims=True)
-        cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
-        # The profile along the generator spans the stripe's width over cos; reach past it
-        # on both sides so that the baseline is taken off the stripe.
-        half = (1.5 * stripe.width_px + 1.0) / cos
-        x0, y0, x1, y1 = stripe.bbox
-        roi = signal[y0:y1, x0:x1].astype(np.float32)
-        centre_px, _ = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
-        centre_px += (x0, y0)
-        points = part.plane.triangulate(cam.undistort(centre_px))
-        # Near the stripe's ends the sampled profile runs off the stripe: drop them.
-        reach = half * math.sqrt(1 - cos * cos) + 1.0
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stripe.centre_px, axis=0), axis=1))])
-        keep = ~np.isnan(points[:, 0]) & (arc >= reach) & (arc <= arc[-1] - reach)
-        return replace(part, points_mm=points[keep], centre_px=centre_px[keep])
+        centres = []
+        for part in parts:
+            stripe = part.stripe
+            x = part.points_mm
+            gen = cam.project(x + direction) - cam.project(x - direction)
+            gen /= np.linalg.norm(gen, axis=1, keepdims=True)
+            cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
+            # The profile along the generator spans the stripe's width over cos; reach past
+            # it on both sides so that the baseline is taken off the stripe.
+            half = (1.5 * stripe.width_px + 1.0) / cos
+            x0, y0, x1, y1 = stripe.bbox
+            roi = signal[y0:y1, x0:x1].astype(np.float32)
+            centre_px, _ = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
+            # Near the stripe's ends the sampled profile runs off the stripe: drop them.
+            reach = half * math.sqrt(1 - cos * cos) + 1.0
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stripe.centre_px, axis=0), axis=1))])
+            centres.append(centre_px[(arc >= reach) & (arc <= arc[-1] - reach)] + (x0, y0))
+        out = []
+        for part, centre_px, xy in zip(parts, centres, _undistort_each(cam, centres)):
+            points = part.plane.triangulate(xy)
+            ok = ~np.isnan(points[:, 0])
+            out.append(replace(part, points_mm=points[ok], centre_px=centre_px[ok]))
+        return out
 
     def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
         cam = self.calibration.camera
         signal = stripe_signal(image, dark)
+        found = [find_corners(stripe_contour(signal, stripes[cand.stripe_index])) for cand in combo]
+        centres = [c.centre_px[None, :] if c is not None else np.zeros((0, 2)) for c in found]
         parts = []
-        for plane, cand in zip(planes, combo):
+        for plane, cand, corners, xy in zip(planes, combo, found, _undistort_each(cam, centres)):
             stripe = stripes[cand.stripe_index]
-            corners = find_corners(stripe_contour(signal, stripe))
-            corner_point = None
-            if corners is not None:
-                corner_point = plane.triangulate(cam.undistort(corners.centre_px[None, :]))[0]
-                if np.isnan(corner_point).any():
-                    corner_point = None
+            corner_point = plane.triangulate(xy)[0] if len(xy) else None
+            if corner_point is not None and np.isnan(corner_point).any():
+                corner_point = None
             parts.append(PlaneStripe(plane, stripe, cand.points_mm, stripe.centre_px, corners, corner_point))
 
         corner_points = [p.corner_point_mm for p in parts]
@@ -369,8 +378,8 @@ class Pipeline:
         fixed = self.radius_mm is not None
         # First pass on a subsample: its direction only steers the re-centring below.
         first = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 48)] for c in combo])
-        fit = fit_cylinder(first, p0, d0, r0, radius_fixed=fixed, iterations=12)
-        parts = [self._recentre(p, fit.direction, signal) for p in parts]
+        fit = fit_cylinder(first, p0, d0, r0, radius_fixed=fixed, iterations=8)
+        parts = self._recentre(parts, fit.direction, signal)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)
         if short is not None:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
