@@ -56,7 +56,10 @@ class FrameHub:
             if self._stop.is_set() or latest is None or latest is seen:
                 continue
             seen = latest
-            self.publish(latest)
+            try:
+                self.publish(latest)
+            except Exception as exc:  # one frame that cannot be drawn must not stop the stream; say so
+                self.station.camera_error = f"annotating frame {latest.frame.id} failed: {exc!r}"
 
     def publish(self, latest: Latest) -> Published:
         mis = latest.json.get("misalignment")
