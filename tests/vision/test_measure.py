@@ -85,3 +85,25 @@ def test_no_beams_in_view(station):
     m = Pipeline(station.calibration).measure(image)
     assert [c.found for c in m.cylinders] == [False, False]
     assert all("not found" in c.reason for c in m.cylinders)
+
+
+def test_a_beam_with_three_light_planes_and_any_label(station):
+    """Labels are free and a beam may have more than two planes: one axis point per plane."""
+    import dataclasses
+
+    from vision.render import Projector
+
+    x_axis = np.array([1.0, 0.0, 0.0])
+    projectors = tuple(Projector(name, np.array([x, -330.0, 100.0]), x_axis, thickness_mm=2.5, edge_mm=0.5)
+                       for name, x in (("A", -320.0), ("B", -230.0), ("C", -150.0)))
+    rig = dataclasses.replace(station, projectors=projectors, labels=("left beam",) * 3,
+                              nominal={"left beam": station.nominal["L"]})
+    rng = np.random.default_rng(17)
+    beam = misaligned_beam(rig, "left beam", rng, max_tilt_deg=5, max_shift_mm=15)
+    m = Pipeline(rig.calibration, radius_mm=25.0).measure(render(rig.scene((beam,)), rng))
+    got = m.beam("left beam")
+    assert got.found, got.reason
+    assert len(got.axis_points_mm) == 3
+    assert np.allclose([p[0] for p in got.axis_points_mm], [-320, -230, -150], atol=1e-6)  # on the planes
+    assert angle_between_deg(got.direction, beam.direction) < 0.05
+    assert distance_to_line(got.axis_points_mm, beam.center_mm, beam.direction).max() < 0.1
