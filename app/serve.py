@@ -16,7 +16,12 @@ def _interrupt(signum, frame) -> None:
 def serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from serial import SerialException
+
     from app.api.deps import Tokens
+    from hardware.camera import CameraError
+    from hardware.link import LinkError
+    from vision.calibration import CalibrationError
     from app.api.main import create_app
     from app.scene3d import LiveScene
     from app.station import Station
@@ -27,7 +32,13 @@ def serve(args: argparse.Namespace) -> int:
         print(f"trussalign serve: {exc}", file=sys.stderr)
         return 2
     tokens = Tokens.from_env(config.auth)
-    station = Station(config).start()
+    station = Station(config)
+    try:
+        station.start()
+    except (CalibrationError, LinkError, CameraError, SerialException, OSError, ValueError) as exc:
+        station.stop()
+        print(f"trussalign serve: cannot start the station: {exc}", file=sys.stderr)
+        return 2
     scene = LiveScene(station, host=args.host, port=args.port + 1)
     try:
         scene.start()

@@ -276,7 +276,7 @@ class Station:
                 self.new_frame.notify_all()
 
     def stop(self) -> None:
-        """Stop the arms' motion, then close the serial line and the camera."""
+        """Stop the arms' motion, then close the serial line and the camera (whatever started)."""
         self._stop.set()
         if self.link is not None and self.link.connected:
             try:

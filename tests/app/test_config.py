@@ -64,3 +64,17 @@ def test_sim_command_serves_a_pty_with_faults_from_the_command_line():
     finally:
         proc.terminate()
         assert proc.wait(timeout=5) == 0
+
+
+def test_serve_refuses_a_station_it_cannot_start(tmp_path):
+    cfg = tmp_path / "station.toml"
+    cfg.write_text(f'data_dir = "{tmp_path / "data"}"\n[serial]\nurl = "{tmp_path / "ttyNONE"}"\n'
+                   f'[calibration]\nfile = "{tmp_path / "missing.json"}"\n')
+    out = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--config", str(cfg), "--port", "8197"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "missing.json: cannot read calibration file" in out.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[camera]\nrate_hz = 0\n")
+    out = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--config", str(bad)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2 and "camera.rate_hz" in out.stderr
