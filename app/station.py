@@ -80,7 +80,9 @@ class Station:
             calibration = self.sim.rig.calibration
         else:
             url = c.serial.url
-            calibration = Calibration.load(c.calibration.file)
+            if not c.calibration.file:
+                raise ValueError("calibration.file: a real station needs its calibration file "
+                                 "(trussalign calibrate camera, then planes)")
         if c.calibration.file:
             calibration = Calibration.load(c.calibration.file)
         self.calibration = calibration
