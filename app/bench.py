@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -123,14 +122,11 @@ class Row:
     method: str
     found: int = 0
     total: int = 0
-    dir_err: list[float] = None
-    axis_err: list[float] = None
-    alpha_err: list[float] = None
-    beta_err: list[float] = None
-    times_ms: list[float] = None
-
-    def __post_init__(self):
-        self.dir_err, self.axis_err, self.alpha_err, self.beta_err, self.times_ms = [], [], [], [], []
+    dir_err: list[float] = field(default_factory=list)
+    axis_err: list[float] = field(default_factory=list)
+    alpha_err: list[float] = field(default_factory=list)
+    beta_err: list[float] = field(default_factory=list)
+    times_ms: list[float] = field(default_factory=list)
 
 
 METHOD_ROWS = (("fit", "fit", False), ("fit+radius", "fit", True), ("corners", "corners", False))

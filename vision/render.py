@@ -98,11 +98,6 @@ class Board:
     white: float = 0.85
     black: float = 0.06
 
-    def corners_mm(self) -> np.ndarray:
-        """(rows * cols, 3) inner corners in the board frame, row by row (OpenCV's order)."""
-        j, i = np.mgrid[1:self.rows + 1, 1:self.cols + 1]
-        return np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], axis=1)
-
 
 @dataclass(frozen=True)
 class Sensor:

@@ -14,7 +14,7 @@ import numpy as np
 
 from vision.calibration import Calibration, Camera, LightPlane
 from vision.geometry import perpendicular_basis, rotation_about, unit
-from vision.render import Beam, Projector, Scene, Sensor, Wall
+from vision.render import Beam, Board, Projector, Scene, Sensor, Wall, render
 
 
 @dataclass(frozen=True)
@@ -195,16 +195,9 @@ def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
     return rig.beam(label, center_mm=center, direction=direction)
 
 
-def with_sensor(rig: Rig, **changes) -> Rig:
-    """The same rig with some sensor settings changed (e.g. ``grey_levels=16``)."""
-    return replace(rig, sensor=replace(rig.sensor, **changes))
-
-
 def board_at(rng: np.random.Generator, center_mm: np.ndarray, *, cols: int = 9, rows: int = 6,
              square_mm: float = 30.0, min_tilt_deg: float = 10.0, max_tilt_deg: float = 40.0):
     """A checkerboard centred at ``center_mm``, tilted at random (facing the camera)."""
-    from vision.render import Board
-
     axis = unit(np.array([rng.normal(), rng.normal(), 0.0]))
     R = rotation_about(axis, math.radians(rng.uniform(min_tilt_deg, max_tilt_deg)))
     R = R @ rotation_about(np.array([0, 0, 1.0]), math.radians(rng.uniform(-20, 20)))
@@ -232,13 +225,9 @@ def plane_board(rig: Rig, index: int, rng: np.random.Generator, **board):
 
 def camera_calibration_views(rig: Rig, rng: np.random.Generator, n: int, **board) -> list[tuple[str, np.ndarray]]:
     """``n`` renders of a checkerboard at varied poses in front of the rig's camera (projectors off)."""
-    from dataclasses import replace as _replace
-
-    from vision.render import render
-
     views = []
     for k in range(n):
-        scene = _replace(rig.scene(()), board=camera_board(rig, rng, **board), ambient=0.7)
+        scene = replace(rig.scene(()), board=camera_board(rig, rng, **board), ambient=0.7)
         views.append((f"view{k:02d}", render(scene, rng, lit=frozenset())))
     return views
 
@@ -246,14 +235,10 @@ def camera_calibration_views(rig: Rig, rng: np.random.Generator, n: int, **board
 def plane_calibration_views(rig: Rig, index: int, rng: np.random.Generator, n: int,
                             **board) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``n`` (lit, dark) render pairs of a checkerboard crossed by projector ``index``'s stripe."""
-    from dataclasses import replace as _replace
-
-    from vision.render import render
-
     proj = rig.projectors[index]
     views = []
     for k in range(n):
-        scene = _replace(rig.scene(()), board=plane_board(rig, index, rng, **board), ambient=0.3)
+        scene = replace(rig.scene(()), board=plane_board(rig, index, rng, **board), ambient=0.3)
         views.append((f"{proj.name}-{k}", render(scene, rng, lit=frozenset({proj.name})),
                       render(scene, rng, lit=frozenset())))
     return views

@@ -1,6 +1,5 @@
 """Every REST endpoint and its errors, against a running simulated station."""
 
-import io
 import json
 import time
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hardware.arms import SimArms, Transform
-from hardware.controller import FirmwareLimits, SimController
+from hardware.controller import SimController
 from hardware.link import ControllerLink, MoveState
 from hardware.protocol import checksum, frame, unframe, FrameError
 
@@ -66,7 +66,6 @@ def test_handshake_and_move(station):
 def test_duplicate_sequence_number_is_acknowledged_not_executed(station):
     ctl, link, _ = station
     line = frame("N40 MOVE L 0 0 0 5 0 0")
-    replies = []
     for _ in range(3):
         ctl.feed(line)
     time.sleep(0.5)
