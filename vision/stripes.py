@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -89,7 +90,7 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         params: Detector settings.
 
     Returns:
-        The stripes, largest first. Nothing is assigned to a light plane here.
+        The stripes, longest first. Nothing is assigned to a light plane here.
     """
     signal = stripe_signal(image, dark)
     f = _reduction(signal.shape)
@@ -105,13 +106,16 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
     mad = median(np.abs(sample - med)) * 1.4826
     top = float(small.max())
     threshold = max(med + params.noise_threshold * mad, med + params.rel_threshold * (top - med), med + 1.0)
-    binary = (small > threshold).astype(np.uint8)
+    _, binary = cv2.threshold(small, math.floor(threshold), 1, cv2.THRESH_BINARY)
     # BBDT: the same labels as the default, three times faster single-threaded here.
     n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
-    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
-    stripes: list[Stripe] = []
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
     sigma = max(1.0, params.max_width_px / 8)
     margin = int(np.ceil(3 * sigma)) + 2
+    # Every region's window, padded by mirroring, stacked into one mosaic: the filters and
+    # the ridge test then run once per frame, not once per region, with the same result.
+    pad = int(np.ceil(4 * sigma)) + 3
+    rois, masks, boxes = [], [], []
     for lab in order[:64]:
         x, y, bw, bh, area = stats[lab]
         if area * f * f < params.min_points:
@@ -119,26 +123,44 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         x0, y0 = max(0, x * f - margin), max(0, y * f - margin)
         x1 = min(signal.shape[1], (x + bw) * f + margin)
         y1 = min(signal.shape[0], (y + bh) * f + margin)
-        region = labels[y0 // f:(y1 + f - 1) // f, x0 // f:(x1 + f - 1) // f] == lab
+        region = (labels[y0 // f:(y1 + f - 1) // f, x0 // f:(x1 + f - 1) // f] == lab).view(np.uint8)
         if f > 1:
-            region = np.repeat(np.repeat(region, f, axis=0), f, axis=1)
+            region = cv2.resize(region, (region.shape[1] * f, region.shape[0] * f), interpolation=cv2.INTER_NEAREST)
         region = region[y0 % f:y0 % f + (y1 - y0), x0 % f:x0 % f + (x1 - x0)]
-        region = cv2.dilate(region.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=f) > 0
-        roi = signal[y0:y1, x0:x1].astype(np.float32)
-        stripes.extend(_centre_lines(roi, region, (x0, y0, x1, y1), sigma, params))
-    return stripes
+        rois.append(cv2.copyMakeBorder(signal[y0:y1, x0:x1], pad, pad, pad, pad, cv2.BORDER_REFLECT_101))
+        masks.append(cv2.dilate(region, np.ones((3, 3), np.uint8), iterations=f))
+        boxes.append((x0, y0, x1, y1))
+    if not rois:
+        return []
+    width = max(r.shape[1] for r in rois)
+    mosaic = np.zeros((sum(r.shape[0] for r in rois), width), np.float32)
+    region_mask = np.zeros(mosaic.shape, np.uint8)
+    origin = np.zeros((len(rois), 2))  # image position of each window's mosaic (0, 0)
+    row = 0
+    for i, (roi, mask, (x0, y0, _, _)) in enumerate(zip(rois, masks, boxes)):
+        h, w = roi.shape
+        mosaic[row:row + h, :w] = roi
+        region_mask[row + pad:row + h - pad, pad:w - pad] = mask
+        origin[i] = (x0 - pad, y0 - pad - row)
+        row += h
+    owner = np.repeat(np.arange(len(rois)), [r.shape[0] for r in rois])
+    return _centre_lines(mosaic, region_mask, owner, origin, boxes, sigma, params)
 
 
-def _centre_lines(roi: np.ndarray, region: np.ndarray, bbox: tuple[int, int, int, int],
-                  sigma: float, params: StripeParams) -> list[Stripe]:
-    """Steger ridge points of one candidate region, linked into ordered chains."""
-    g = cv2.GaussianBlur(roi, (0, 0), sigma)
+def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray, origin: np.ndarray,
+                  boxes: list[tuple[int, int, int, int]], sigma: float, params: StripeParams) -> list[Stripe]:
+    """Steger ridge points of the candidate regions, linked into ordered chains.
+
+    ``owner[row]`` is the region whose window holds mosaic row ``row``; ``origin[i]`` is
+    what turns region ``i``'s mosaic coordinates into image coordinates.
+    """
+    g = cv2.GaussianBlur(mosaic, (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1) * 0.5
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1) * 0.5
     gxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=1)
     gyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=1)
     gxy = cv2.Sobel(gx, cv2.CV_32F, 0, 1, ksize=1) * 0.5
-    ys, xs = np.nonzero(region)
+    ys, xs = np.nonzero(region_mask)
     if len(xs) < params.min_points:
         return []
     hxx, hyy, hxy = gxx[ys, xs], gyy[ys, xs], gxy[ys, xs]
@@ -146,10 +168,8 @@ def _centre_lines(roi: np.ndarray, region: np.ndarray, bbox: tuple[int, int, int
     root = np.sqrt(0.25 * (hxx - hyy) ** 2 + hxy * hxy)
     lam = half_tr - root  # the most negative eigenvalue: curvature across a bright ridge
     # Eigenvector of lam; take the better-conditioned of the two algebraic forms.
-    v1 = np.stack([hxy, lam - hxx], axis=1)
-    v2 = np.stack([lam - hyy, hxy], axis=1)
     use2 = np.abs(hxx - lam) < np.abs(hyy - lam)
-    nvec = np.where(use2[:, None], v2, v1)
+    nvec = np.where(use2[:, None], np.stack([lam - hyy, hxy], axis=1), np.stack([hxy, lam - hxx], axis=1))
     norm = np.linalg.norm(nvec, axis=1)
     # Line-like, not blob-like: the curvature across dominates the one along (this drops
     # the rounded ends, where the normal is undefined).
@@ -159,49 +179,64 @@ def _centre_lines(roi: np.ndarray, region: np.ndarray, bbox: tuple[int, int, int
         t = -(gx[ys, xs] * nvec[:, 0] + gy[ys, xs] * nvec[:, 1]) / lam
     ok &= (np.abs(t * nvec[:, 0]) <= 0.5) & (np.abs(t * nvec[:, 1]) <= 0.5)
     # A ridge must be bright and curve clearly more than the noise does: relative to the
-    # strongest ridge in this region, a fifth of its smoothed signal and of its curvature.
-    if ok.any():
-        g_c = g[ys, xs]
-        ok &= (lam < 0.2 * lam[ok].min()) & (g_c > 0.2 * g_c[ok].max())
+    # strongest ridge in its region, a fifth of its smoothed signal and of its curvature.
+    region = owner[ys]  # non-decreasing: the mosaic is scanned row by row
+    starts = np.searchsorted(region, np.arange(len(boxes)))
+    g_c = g[ys, xs]
+    lam_min = np.minimum.reduceat(np.where(ok, lam, np.inf), starts)
+    g_max = np.maximum.reduceat(np.where(ok, g_c, -np.inf), starts)
+    present = np.isin(np.arange(len(boxes)), region)
+    lam_min[~present], g_max[~present] = -np.inf, np.inf  # reduceat's value for an empty segment is meaningless
+    ok &= (lam < 0.2 * lam_min[region]) & (g_c > 0.2 * g_max[region])
     if ok.sum() < params.min_points:
         return []
     xs, ys, t, nvec = xs[ok], ys[ok], t[ok], nvec[ok]
-    cx = xs + t * nvec[:, 0]
-    cy = ys + t * nvec[:, 1]
-    centred, widths = centroid_along(roi, np.stack([cx, cy], axis=1), nvec, max(2.0, 0.5 * params.max_width_px))
+    centre = np.stack([xs + t * nvec[:, 0], ys + t * nvec[:, 1]], axis=1)
+    centred, widths = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
     if params.centre == "centroid":
-        cx, cy = centred.T
-    peak = cv2.remap(roi, cx.astype(np.float32)[:, None], cy.astype(np.float32)[:, None],
+        centre = centred
+    peak = cv2.remap(mosaic, centre[:, :1].astype(np.float32), centre[:, 1:].astype(np.float32),
                      cv2.INTER_LINEAR).ravel()
 
-    # Link: ridge pixels that touch (8-neighbours, after closing one-pixel gaps).
-    ridge = np.zeros(roi.shape, np.uint8)
+    # Link: ridge pixels that touch (8-neighbours, after closing one-pixel gaps); the
+    # windows' padding keeps regions apart.
+    ridge = np.zeros(mosaic.shape, np.uint8)
     ridge[ys, xs] = 1
     ridge = cv2.dilate(ridge, np.ones((3, 3), np.uint8))
-    n, lab = cv2.connectedComponentsWithAlgorithm(ridge, 8, cv2.CV_32S, cv2.CCL_BBDT)
-    chain_of = lab[ys, xs]
-    x0, y0 = bbox[0], bbox[1]
+    _, lab = cv2.connectedComponentsWithAlgorithm(ridge, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    chain = lab[ys, xs]
+    centre += origin[owner[ys]]
+    # Order each chain along its principal direction (from its 2x2 scatter matrix).
+    n = chain.max() + 1
+    count = np.bincount(chain, minlength=n).astype(float)
+    safe = np.maximum(count, 1)
+    mean = np.stack([np.bincount(chain, centre[:, k], n) for k in range(2)], axis=1) / safe[:, None]
+    dev = centre - mean[chain]
+    sxx = np.bincount(chain, dev[:, 0] ** 2, n)
+    syy = np.bincount(chain, dev[:, 1] ** 2, n)
+    sxy = np.bincount(chain, dev[:, 0] * dev[:, 1], n)
+    angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+    along = dev[:, 0] * np.cos(angle)[chain] + dev[:, 1] * np.sin(angle)[chain]
+    by_chain = np.lexsort((along, chain))
+    chain_sorted, along_sorted = chain[by_chain], along[by_chain]
+    bounds = np.searchsorted(chain_sorted, np.arange(n + 1))
+    # The smoothing kernel straddles a stripe's ends: drop what lies within its reach.
+    trim = sigma + 1
     out = []
-    for c in range(1, n):
-        m = chain_of == c
-        if m.sum() < params.min_points:
-            continue
-        px = np.stack([cx[m], cy[m]], axis=1)
-        mean = px.mean(axis=0)
-        _, _, vt = np.linalg.svd(px - mean, full_matrices=False)
-        along = (px - mean) @ vt[0]
-        # The smoothing kernel straddles a stripe's ends: drop what lies within its reach.
-        trim = sigma + 1
-        inner = (along > along.min() + trim) & (along < along.max() - trim)
-        order = np.nonzero(inner)[0][np.argsort(along[inner])]
-        if len(order) < params.min_points:
+    for c in np.argsort(-count[1:], kind="stable") + 1:
+        if count[c] < params.min_points:
+            break
+        idx = by_chain[bounds[c]:bounds[c + 1]]
+        a = along_sorted[bounds[c]:bounds[c + 1]]
+        idx = idx[(a > a[0] + trim) & (a < a[-1] - trim)]
+        if len(idx) < params.min_points:
             continue
         out.append(Stripe(
-            centre_px=px[order] + (x0, y0),
-            normal_px=nvec[m][order],
-            peak=peak[m][order],
-            bbox=bbox,
-            width_px=median(widths[m]),
+            centre_px=centre[idx],
+            normal_px=nvec[idx],
+            peak=peak[idx],
+            bbox=boxes[int(owner[ys[idx[0]]])],
+            width_px=median(widths[idx]),
         ))
     return out
 
