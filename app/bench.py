@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
-from vision.calibration import Calibration, CalibrationError
+from vision.calibration import Calibration, CalibrationError, Camera
 from vision.geometry import angle_between_deg, distance_to_line, unit
 from vision.measure import Pipeline
 from vision.planner import Axis, misalignment
@@ -371,11 +372,36 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     return "\n".join(lines)
 
 
-def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026) -> str:
+def frame_turn(recovered: Camera, truth: Camera, step_px: int = 16) -> tuple[np.ndarray, float]:
+    """The rotation that best takes a recovered camera's frame onto the true camera's.
+
+    Intrinsics that are slightly off (a principal point half a pixel away, traded against
+    the tangential distortion) turn the whole camera frame a little: every ray, plane and
+    axis found with them is turned alike, which changes nothing that alignment needs. The
+    rotation is the Kabsch fit of the recovered rays onto the true rays of the same pixels
+    over the image.
+
+    Returns:
+        ``(R_true_recovered, rms_px)``: the rotation, and the RMS ray error left after it,
+        in pixels (what really differs between the two cameras).
+    """
+    v, u = np.mgrid[0:truth.height:step_px, 0:truth.width:step_px]
+    px = np.stack([u.ravel(), v.ravel()], axis=1).astype(float)
+    rays = [np.hstack([cam.undistort(px), np.ones((len(px), 1))]) for cam in (recovered, truth)]
+    ok = np.isfinite(rays[0]).all(axis=1) & np.isfinite(rays[1]).all(axis=1)
+    a, b = (r[ok] / np.linalg.norm(r[ok], axis=1, keepdims=True) for r in rays)
+    uu, _, vt = np.linalg.svd(b.T @ a)
+    R = uu @ np.diag([1.0, 1.0, np.linalg.det(uu @ vt)]) @ vt
+    f_px = float(np.sqrt(truth.matrix[0, 0] * truth.matrix[1, 1]))
+    rms = float(np.sqrt(np.mean(np.sum((a @ R.T - b) ** 2, axis=1)))) * f_px
+    return R, rms
+
+
+def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026, frames_per_variant: int = 4) -> str:
     """Calibrate the station from rendered images and compare with the truth: camera
-    intrinsics, each light plane, and the measurement error with the recovered file."""
+    intrinsics, each light plane, and the measurement error with the recovered file on
+    the station bench set (every variant)."""
     from vision.calibrate import calibrate_camera, calibrate_plane, plane_error
-    from vision.calibration import Calibration
 
     rng = np.random.default_rng(seed)
     rig = station_rig()
@@ -383,51 +409,63 @@ def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026) -> str:
     cam = calibrate_camera(camera_calibration_views(rig, rng, views, min_tilt_deg=25.0, max_tilt_deg=60.0),
                            cols=9, rows=6, square_mm=30.0)
     K, K0 = cam.camera.matrix, truth.camera.matrix
+    R_true_rec, ray_rms_px = frame_turn(cam.camera, truth.camera)
+    turn_deg = math.degrees(math.acos(min(1.0, (np.trace(R_true_rec) - 1) / 2)))
     lines = [f"camera from {len(cam.views_used)} views of a 9x6 board, reprojection RMS {cam.rms_px:.3f} px",
              f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {100 * abs(K[0, 0] / K0[0, 0] - 1):.3f} %)   "
              f"fy {K[1, 1]:.2f} ({100 * abs(K[1, 1] / K0[1, 1] - 1):.3f} %)   target 0.2 %",
              f"  cx {K[0, 2]:.2f} ({abs(K[0, 2] - K0[0, 2]):.2f} px)   cy {K[1, 2]:.2f} ({abs(K[1, 2] - K0[1, 2]):.2f} px)"
              f"   target 1 px",
-             "plane   angle deg   offset mm   rms mm   inliers   (targets 0.05 deg, 0.1 mm; offset at the beams)"]
+             f"  the recovered camera frame is turned {turn_deg:.4f} deg from the true one; after that turn its",
+             f"  rays differ from the true rays by {ray_rms_px:.3f} px RMS over the image",
+             "plane   angle deg   offset mm   rms mm   inliers   turned back: angle deg   offset mm",
+             "        (targets 0.05 deg, 0.1 mm; the offset is taken where the beams cross the plane)"]
     planes = []
     for i, plane in enumerate(truth.planes):
         pc = calibrate_plane(cam.camera, plane_calibration_views(rig, i, rng, poses), name=plane.name,
                              cylinder=plane.cylinder, cols=9, rows=6, square_mm=30.0)
         at = rig.nominal[plane.cylinder][0]
-        angle, offset = plane_error(pc.plane, plane, at + (plane.offset_mm - plane.normal @ at) * plane.normal)
-        lines.append(f"{plane.name:<6}  {angle:>9.4f}   {offset:>9.3f}   {pc.rms_mm:>6.3f}   {pc.inliers}/{pc.points}")
+        at = at + (plane.offset_mm - plane.normal @ at) * plane.normal
+        angle, offset = plane_error(pc.plane, plane, at)
+        turned = replace(pc.plane, normal=R_true_rec @ pc.plane.normal, point=R_true_rec @ pc.plane.point)
+        angle_t, offset_t = plane_error(turned, plane, at)
+        lines.append(f"{plane.name:<6}  {angle:>9.4f}   {offset:>9.3f}   {pc.rms_mm:>6.3f}   {pc.inliers:>4}/{pc.points:<4}"
+                     f"  {angle_t:>20.4f}   {offset_t:>9.3f}")
         planes.append(pc.plane)
     recovered = Calibration(cam.camera, tuple(planes))
-    frames = station_frames(rig, rng, 6, variants=(("plain", False, None, False),))
+    frames = station_frames(rig, rng, frames_per_variant)
     errs = {}
-    for name, cal in (("true", truth), ("recovered", recovered)):
-        d, a, mis_angle, mis_offset = [], [], [], []
+    for name, cal, R in (("true", truth, np.eye(3)), ("recovered", recovered, R_true_rec)):
+        d, d_turned, a, a_turned, mis_angle, mis_offset = [], [], [], [], [], []
         for f in frames:
-            m = Pipeline(cal, radius_mm=rig.beam_radius_mm).measure(f.image)
+            m = Pipeline(cal, radius_mm=rig.beam_radius_mm).measure(f.image, f.dark)
             for b in f.beams:
                 got = m.beam(b.label)
                 if got.found:
                     d.append(angle_between_deg(b.direction, got.direction))
+                    d_turned.append(angle_between_deg(b.direction, R @ got.direction))
                     a.extend(distance_to_line(got.axis_points_mm, b.center_mm, b.direction).tolist())
+                    a_turned.extend(distance_to_line(got.axis_points_mm @ R.T, b.center_mm, b.direction).tolist())
             if all(c.found for c in m.cylinders):
                 # What alignment needs does not depend on the camera frame: the beams'
                 # misalignment, measured against the true one at the same axis points.
                 axes = {c.label: Axis(c.label, np.asarray(c.axis_points_mm), c.direction) for c in m.cylinders}
                 true_axes = {b.label: Axis(b.label, np.array([b.center_mm + ((p - b.center_mm) @ b.direction) * b.direction
-                                                              for p in axes[b.label].points_mm]), b.direction)
+                                                              for p in axes[b.label].points_mm @ R.T]), b.direction)
                              for b in f.beams}
                 got_mis, true_mis = misalignment(*axes.values()), misalignment(*true_axes.values())
                 mis_angle.append(abs(got_mis["angle_deg"] - true_mis["angle_deg"]))
                 mis_offset.append(abs(got_mis["offset_mm"] - true_mis["offset_mm"]))
-        errs[name] = (np.mean(d), np.mean(a), np.mean(mis_angle), np.mean(mis_offset), len(d))
+        errs[name] = [float(np.mean(v)) for v in (d, a, d_turned, a_turned, mis_angle, mis_offset)]
     t, r = errs["true"], errs["recovered"]
-    lines += ["measurement on 6 station frames, radius given (mean errors)",
-              "                         dir deg   axis mm   misalignment: angle deg   offset mm",
-              f"  true calibration       {t[0]:>7.4f}   {t[1]:>7.3f}   {t[2]:>23.4f}   {t[3]:>9.3f}",
-              f"  recovered calibration  {r[0]:>7.4f}   {r[1]:>7.3f}   {r[2]:>23.4f}   {r[3]:>9.3f}",
-              f"  ratio (target <= 2)    {r[0] / t[0]:>7.2f}   {r[1] / t[1]:>7.2f}   {r[2] / t[2]:>23.2f}   {r[3] / t[3]:>9.2f}",
-              "  (direction and axis are in the camera frame, which a principal point off by half a pixel",
-              "   turns by 0.03 deg, 0.3 mm at the beams; the misalignment does not depend on that frame)"]
+    ratio = [x / y for x, y in zip(r, t)]
+    lines += [f"measurement on the station set ({len(frames)} frames: {', '.join(v[0] for v in STATION_VARIANTS)}), "
+              "radius given, mean errors",
+              "                         camera frame:        turned back:         misalignment:",
+              "                         dir deg   axis mm    dir deg   axis mm    angle deg   offset mm"]
+    for label, v, digits in (("true calibration", t, 4), ("recovered calibration", r, 4), ("ratio (target <= 2)", ratio, 2)):
+        lines.append(f"  {label:<22} {v[0]:>7.{digits}f}   {v[1]:>7.{digits}f}    {v[2]:>7.{digits}f}   {v[3]:>7.{digits}f}"
+                     f"    {v[4]:>9.{digits}f}   {v[5]:>9.{digits}f}")
     return "\n".join(lines)
 
 

@@ -144,23 +144,22 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     n_par = 4 if radius_fixed else 5
     k_huber = None
     for it in range(iterations):
-        p, res, jac = _linearise(x, centroid, p, d, r, n_par)
+        p, e1, e2, res, jac = _linearise(x, centroid, p, d, r, n_par)
         if it in (0, 2):  # the robust scale settles once the start's gross error is gone
             mad = 1.4826 * median(np.abs(res - median(res)))
             k_huber = 1.345 * max(mad, 1e-6 * max(r, 1.0), 1e-9)
         w = _huber_weights(res, k_huber)
-        jw = jac * w[:, None]
-        step = np.linalg.solve(jw.T @ jac + 1e-12 * np.eye(n_par), -(jw.T @ res))
-        e1, e2 = perpendicular_basis(d)
+        jw = jac.T * w
+        step = np.linalg.solve(jw @ jac + 1e-12 * np.eye(n_par), -(jw @ res))
         d = unit(d + step[0] * e1 + step[1] * e2)
         p = p + step[2] * e1 + step[3] * e2
         if not radius_fixed:
-            r += step[4]
+            r += float(step[4])
         # Converged far below the measurement's uncertainty (1e-4 deg, 1e-4 mm).
-        if it >= 2 and max(abs(step[0]), abs(step[1])) < 2e-6 and max(abs(v) for v in step[2:]) < 1e-4:
+        if it >= 2 and max(abs(step[0]), abs(step[1])) < 2e-6 and np.abs(step[2:]).max() < 1e-4:
             break
 
-    p, res, jac = _linearise(x, centroid, p, d, r, n_par)
+    p, _, _, res, jac = _linearise(x, centroid, p, d, r, n_par)
     w = _huber_weights(res, k_huber)
     dof = max(1, len(x) - n_par)
     s2 = float(np.sum(w * res * res)) / dof
@@ -177,8 +176,8 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     )
 
 
-def _linearise(x: np.ndarray, centroid: np.ndarray, p: np.ndarray, d: np.ndarray, r: float,
-               n_par: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _linearise(x: np.ndarray, centroid: np.ndarray, p: np.ndarray, d: np.ndarray, r: float, n_par: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Radial residuals and their Jacobian about the axis ``(p, d)``.
 
     ``p`` is first slid along the axis to the foot of the data's centroid, so that the
@@ -187,24 +186,20 @@ def _linearise(x: np.ndarray, centroid: np.ndarray, p: np.ndarray, d: np.ndarray
     ``p`` along ``e1``, ``e2``, and the radius.
 
     Returns:
-        ``(p, residuals (N,), jacobian (N, n_par))``.
+        ``(p, e1, e2, residuals (N,), jacobian (N, n_par))``.
     """
     p = p + ((centroid - p) @ d) * d
     e1, e2 = perpendicular_basis(d)
-    v = x - p
-    along = v @ d
-    q = v - along[:, None] * d
-    rho = np.sqrt(np.einsum("ij,ij->i", q, q))
-    u = q / np.maximum(rho, 1e-12)[:, None]
-    ue1, ue2 = u @ e1, u @ e2
-    jac = np.empty((len(x), n_par))
-    jac[:, 0] = -along * ue1
-    jac[:, 1] = -along * ue2
-    jac[:, 2] = -ue1
-    jac[:, 3] = -ue2
+    # Coordinates in the frame (e1, e2, d): the radial direction is (a, b) / rho there.
+    abz = (x - p) @ np.stack([e1, e2, d], axis=1)
+    a, b, along = abz.T
+    rho = np.hypot(a, b)
+    inv = 1.0 / np.maximum(rho, 1e-12)
+    ue1, ue2 = a * inv, b * inv
+    cols = [-along * ue1, -along * ue2, -ue1, -ue2]
     if n_par == 5:
-        jac[:, 4] = -1.0
-    return p, rho - r, jac
+        cols.append(np.full(len(x), -1.0))
+    return p, e1, e2, rho - r, np.stack(cols, axis=1)
 
 
 def _huber_weights(res: np.ndarray, k: float) -> np.ndarray:

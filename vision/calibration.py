@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -132,7 +133,7 @@ class LightPlane:
         """Signed distance of the plane from the camera centre along ``normal``."""
         return float(self.normal @ self.point)
 
-    @property
+    @cached_property
     def collineation(self) -> np.ndarray:
         """(4, 3) matrix taking homogeneous normalised image points to homogeneous 3-D points.
 

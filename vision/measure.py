@@ -335,50 +335,19 @@ class Pipeline:
         planes = self.calibration.planes_of(label)
         cam = self.calibration.camera
         signal = stripe_signal(image, dark)
-        found = [find_corners(stripe_contour(signal, stripes[cand.stripe_index])) for cand in combo]
-        centres = [c.centre_px[None, :] if c is not None else np.zeros((0, 2)) for c in found]
-        parts = []
-        for plane, cand, corners, xy in zip(planes, combo, found, _undistort_each(cam, centres)):
-            stripe = stripes[cand.stripe_index]
-            corner_point = plane.triangulate(xy)[0] if len(xy) else None
-            if corner_point is not None and np.isnan(corner_point).any():
-                corner_point = None
-            parts.append(PlaneStripe(plane, stripe, cand.points_mm, stripe.centre_px, corners, corner_point))
-
-        corner_points = [p.corner_point_mm for p in parts]
-        have_corners = all(c is not None for c in corner_points)
         if self.method == "corners":
-            if not have_corners:
-                missing = next(p.plane.name for p in parts if p.corner_point_mm is None)
-                return BeamMeasurement(label, False, self.method, reason=f"corners of the stripe of plane {missing} not found",
-                                       stripes=tuple(parts))
-            pts = np.array(corner_points)
-            # The thesis' radius: half the stripe's end-to-end chord, triangulated.
-            halves = []
-            for p in parts:
-                ends = p.plane.triangulate(cam.undistort(p.corners.pair_midpoints_px))
-                halves.append(0.5 * float(np.linalg.norm(ends[1] - ends[0])))
-            return BeamMeasurement(
-                label, True, self.method, direction=unit(pts[-1] - pts[0]), axis_points_mm=pts,
-                radius_mm=float(np.mean(halves)), stripes=tuple(parts))
-
-        # Start from the corners line, pushed back from the surface by the radius; fall
-        # back on the line through the stripes' circle centres when a corner is missing.
+            return self._corners_beam(label, combo, stripes, signal)
+        parts = [PlaneStripe(plane, stripes[c.stripe_index], c.points_mm, stripes[c.stripe_index].centre_px, None, None)
+                 for plane, c in zip(planes, combo)]
+        # Start from the line through the stripes' circle centres (each a circle fitted in
+        # its light plane, see ``_candidate``).
         r0 = self.radius_mm or float(np.mean([c.radius_mm for c in combo]))
-        if have_corners:
-            pts = np.array(corner_points)
-            d0 = unit(pts[-1] - pts[0])
-            mid = pts.mean(axis=0)
-            view = unit(mid)
-            back = view - (view @ d0) * d0
-            p0 = mid + r0 * unit(back)
-        else:
-            centers = np.array([c.center_mm for c in combo])
-            d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
+        centers = np.array([c.center_mm for c in combo])
+        d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
         fixed = self.radius_mm is not None
         # First pass on a subsample: its direction only steers the re-centring below.
         first = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 48)] for c in combo])
-        fit = fit_cylinder(first, p0, d0, r0, radius_fixed=fixed, iterations=8)
+        fit = fit_cylinder(first, p0, d0, r0, radius_fixed=fixed, iterations=5)
         parts = self._recentre(parts, fit.direction, signal)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)
         if short is not None:
@@ -398,3 +367,31 @@ class Pipeline:
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
             radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
             position_sigma_mm=fit.position_sigma_mm, stripes=tuple(parts), fit=fit)
+
+    def _corners_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
+                      signal: np.ndarray) -> BeamMeasurement:
+        """The 1988 method: each stripe's corner point, triangulated; the line through them."""
+        planes = self.calibration.planes_of(label)
+        cam = self.calibration.camera
+        found = [find_corners(stripe_contour(signal, stripes[cand.stripe_index])) for cand in combo]
+        centres = [c.centre_px[None, :] if c is not None else np.zeros((0, 2)) for c in found]
+        parts = []
+        for plane, cand, corners, xy in zip(planes, combo, found, _undistort_each(cam, centres)):
+            stripe = stripes[cand.stripe_index]
+            corner_point = plane.triangulate(xy)[0] if len(xy) else None
+            if corner_point is not None and np.isnan(corner_point).any():
+                corner_point = None
+            parts.append(PlaneStripe(plane, stripe, cand.points_mm, stripe.centre_px, corners, corner_point))
+        missing = next((p.plane.name for p in parts if p.corner_point_mm is None), None)
+        if missing is not None:
+            return BeamMeasurement(label, False, self.method, reason=f"corners of the stripe of plane {missing} not found",
+                                   stripes=tuple(parts))
+        pts = np.array([p.corner_point_mm for p in parts])
+        # The thesis' radius: half the stripe's end-to-end chord, triangulated.
+        halves = []
+        for p in parts:
+            ends = p.plane.triangulate(cam.undistort(p.corners.pair_midpoints_px))
+            halves.append(0.5 * float(np.linalg.norm(ends[1] - ends[0])))
+        return BeamMeasurement(
+            label, True, self.method, direction=unit(pts[-1] - pts[0]), axis_points_mm=pts,
+            radius_mm=float(np.mean(halves)), stripes=tuple(parts))

@@ -154,16 +154,11 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     ``owner[row]`` is the region whose window holds mosaic row ``row``; ``origin[i]`` is
     what turns region ``i``'s mosaic coordinates into image coordinates.
     """
-    g = cv2.GaussianBlur(mosaic, (0, 0), sigma)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1) * 0.5
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1) * 0.5
-    gxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=1)
-    gyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=1)
-    gxy = cv2.Sobel(gx, cv2.CV_32F, 0, 1, ksize=1) * 0.5
-    ys, xs = np.nonzero(region_mask)
-    if len(xs) < params.min_points:
+    flat = np.flatnonzero(region_mask)
+    if len(flat) < params.min_points:
         return []
-    hxx, hyy, hxy = gxx[ys, xs], gyy[ys, xs], gxy[ys, xs]
+    ys, xs = np.divmod(flat, mosaic.shape[1])
+    g_c, gx, gy, hxx, hyy, hxy = _derivatives_at(mosaic, sigma, ys, xs)
     half_tr = 0.5 * (hxx + hyy)
     root = np.sqrt(0.25 * (hxx - hyy) ** 2 + hxy * hxy)
     lam = half_tr - root  # the most negative eigenvalue: curvature across a bright ridge
@@ -176,13 +171,12 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     ok = (lam < -2 * np.abs(half_tr + root)) & (norm > 0)
     nvec = nvec / np.where(norm > 0, norm, 1)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = -(gx[ys, xs] * nvec[:, 0] + gy[ys, xs] * nvec[:, 1]) / lam
+        t = -(gx * nvec[:, 0] + gy * nvec[:, 1]) / lam
     ok &= (np.abs(t * nvec[:, 0]) <= 0.5) & (np.abs(t * nvec[:, 1]) <= 0.5)
     # A ridge must be bright and curve clearly more than the noise does: relative to the
     # strongest ridge in its region, a fifth of its smoothed signal and of its curvature.
     region = owner[ys]  # non-decreasing: the mosaic is scanned row by row
     starts = np.searchsorted(region, np.arange(len(boxes)))
-    g_c = g[ys, xs]
     lam_min = np.minimum.reduceat(np.where(ok, lam, np.inf), starts)
     g_max = np.maximum.reduceat(np.where(ok, g_c, -np.inf), starts)
     present = np.isin(np.arange(len(boxes)), region)
@@ -239,6 +233,29 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
             width_px=median(widths[idx]),
         ))
     return out
+
+
+def _derivatives_at(image: np.ndarray, sigma: float, ys: np.ndarray, xs: np.ndarray) -> list[np.ndarray]:
+    """The Gaussian-smoothed image and its first and second derivatives at some pixels.
+
+    Returns:
+        ``[g, gx, gy, gxx, gyy, gxy]`` at ``(ys, xs)`` (central differences of the
+        smoothed image). OpenCV's filters run along rows, slowly on narrow images: a tall
+        image is filtered transposed (the Gaussian is isotropic; x and y swap roles).
+    """
+    tall = image.shape[0] > image.shape[1]
+    img = cv2.transpose(image) if tall else image
+    g = cv2.GaussianBlur(img, (0, 0), sigma)
+    d_col = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)  # along a row of img
+    d_row = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
+    d_colcol = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=1)
+    d_rowrow = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=1)
+    d_colrow = cv2.Sobel(d_col, cv2.CV_32F, 0, 1, ksize=1)
+    idx = xs * img.shape[1] + ys if tall else ys * img.shape[1] + xs
+    g_c, c, r, cc, rr, cr = (np.take(a, idx) for a in (g, d_col, d_row, d_colcol, d_rowrow, d_colrow))
+    if tall:
+        c, r, cc, rr = r, c, rr, cc
+    return [g_c, 0.5 * c, 0.5 * r, cc, rr, 0.25 * cr]
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
