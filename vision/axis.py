@@ -155,8 +155,10 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         p = p + step[2] * e1 + step[3] * e2
         if not radius_fixed:
             r += float(step[4])
-        # Converged far below the measurement's uncertainty (1e-4 deg, 1e-4 mm).
-        if it >= 2 and max(abs(step[0]), abs(step[1])) < 2e-6 and np.abs(step[2:]).max() < 1e-4:
+        # Converged far below the measurement's uncertainty (6e-4 deg, 1e-3 mm: a fiftieth of
+        # the accuracy targets; the robust reweighting converges linearly, so what is left
+        # after a step is of the order of that step).
+        if it >= 2 and max(abs(step[0]), abs(step[1])) < 1e-5 and np.abs(step[2:]).max() < 1e-3:
             break
 
     p, _, _, res, jac = _linearise(x, centroid, p, d, r, n_par)

@@ -183,6 +183,30 @@ def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tupl
     return angle, abs(float(found.normal @ p) - found.offset_mm)
 
 
+def frame_turn(recovered: Camera, truth: Camera, step_px: int = 16) -> tuple[np.ndarray, float]:
+    """The rotation that best takes a recovered camera's frame onto the true camera's.
+
+    Intrinsics that are slightly off (a principal point half a pixel away, traded against
+    the tangential distortion) turn the whole camera frame a little: every ray, plane and
+    axis found with them is turned alike, which changes nothing that alignment needs. The
+    rotation is the Kabsch fit of the recovered rays onto the true rays of the same pixels
+    over the image.
+
+    Returns:
+        ``(R_true_recovered, rms_px)``: the rotation, and the RMS ray error left after it,
+        in pixels (what really differs between the two cameras).
+    """
+    v, u = np.mgrid[0:truth.height:step_px, 0:truth.width:step_px]
+    px = np.stack([u.ravel(), v.ravel()], axis=1).astype(float)
+    rays = [np.hstack([cam.undistort(px), np.ones((len(px), 1))]) for cam in (recovered, truth)]
+    ok = np.isfinite(rays[0]).all(axis=1) & np.isfinite(rays[1]).all(axis=1)
+    a, b = (r[ok] / np.linalg.norm(r[ok], axis=1, keepdims=True) for r in rays)
+    uu, _, vt = np.linalg.svd(b.T @ a)
+    R = uu @ np.diag([1.0, 1.0, np.linalg.det(uu @ vt)]) @ vt
+    f_px = float(np.sqrt(truth.matrix[0, 0] * truth.matrix[1, 1]))
+    rms = float(np.sqrt(np.mean(np.sum((a @ R.T - b) ** 2, axis=1)))) * f_px
+    return R, rms
+
 
 @dataclass(frozen=True)
 class ArmObservation:

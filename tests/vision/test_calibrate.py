@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, plane_error
+from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, frame_turn, plane_error
 from vision.calibration import Camera
 from vision.geometry import rotation_about
 from vision.render import Board, render
@@ -79,3 +79,18 @@ def test_plane_refusals(small_rig):
     blank = [(n, lit, np.full_like(dark, 30)) for n, lit, dark in views]
     with pytest.raises(CalibrationRefused, match="no 9x6 board"):
         calibrate_plane(small_rig.camera, blank, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+
+
+def test_frame_turn_of_a_shifted_principal_point_is_a_turn_about_y():
+    # A narrow pinhole camera whose principal point is 2 px off sees every ray turned by
+    # atan(2 / f) about the y axis (to first order in the field angle).
+    f, delta = 4000.0, 2.0
+    truth = Camera(640, 480, np.array([[f, 0, 320.0], [0, f, 240.0], [0, 0, 1]]), np.zeros(5))
+    shifted = Camera(640, 480, np.array([[f, 0, 320.0 + delta], [0, f, 240.0], [0, 0, 1]]), np.zeros(5))
+    R, rms_px = frame_turn(shifted, truth)
+    turn = math.atan(delta / f)
+    expected = rotation_about(np.array([0.0, 1.0, 0.0]), turn)
+    assert np.abs(R - expected).max() < 0.01 * turn
+    assert rms_px < 0.01
+    R_same, rms_same = frame_turn(truth, truth)
+    assert np.abs(R_same - np.eye(3)).max() < 1e-12 and rms_same < 1e-9
