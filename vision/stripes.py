@@ -100,8 +100,9 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         # Top-hat: what is brighter than its surroundings within the widest stripe.
         k = int(np.ceil(params.max_width_px / f)) + 2 | 1
         small = cv2.morphologyEx(small, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-    # Noise level from a sparse sample; stripes cover a small part of the frame.
-    sample = small[::4, ::4].astype(np.float32)
+    # Noise level from a sparse sample (about 5000 pixels); stripes cover a small part of the frame.
+    step = max(1, int(math.sqrt(small.size / 5000)))
+    sample = small[::step, ::step].astype(np.float32)
     med = median(sample)
     mad = median(np.abs(sample - med)) * 1.4826
     top = float(small.max())
