@@ -155,11 +155,9 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     ``owner[row]`` is the region whose window holds mosaic row ``row``; ``origin[i]`` is
     what turns region ``i``'s mosaic coordinates into image coordinates.
     """
-    flat = np.flatnonzero(region_mask)
-    if len(flat) < params.min_points:
+    ys, xs, (g_c, gx, gy, hxx, hyy, hxy) = _ridge_candidates(mosaic, region_mask, sigma)
+    if len(xs) < params.min_points:
         return []
-    ys, xs = np.divmod(flat, mosaic.shape[1])
-    g_c, gx, gy, hxx, hyy, hxy = _derivatives_at(mosaic, sigma, ys, xs)
     half_tr = 0.5 * (hxx + hyy)
     root = np.sqrt(0.25 * (hxx - hyy) ** 2 + hxy * hxy)
     lam = half_tr - root  # the most negative eigenvalue: curvature across a bright ridge
@@ -236,27 +234,29 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     return out
 
 
-def _derivatives_at(image: np.ndarray, sigma: float, ys: np.ndarray, xs: np.ndarray) -> list[np.ndarray]:
-    """The Gaussian-smoothed image and its first and second derivatives at some pixels.
+def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float
+                      ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Pixels of the regions that may lie on a ridge, with the smoothed image's derivatives there.
+
+    A ridge pixel lies within 0.71 px of the centre line, near the top of the smoothed
+    profile across the stripe; a pixel below 0.6 of its brightest neighbour lies on a
+    flank and is not examined further (on the bench sets this keeps every ridge point but
+    one in 16000, and leaves a third to a fifth of the pixels to examine).
 
     Returns:
-        ``[g, gx, gy, gxx, gyy, gxy]`` at ``(ys, xs)`` (central differences of the
-        smoothed image). OpenCV's filters run along rows, slowly on narrow images: a tall
-        image is filtered transposed (the Gaussian is isotropic; x and y swap roles).
+        ``(ys, xs, [g, gx, gy, gxx, gyy, gxy])``: the candidates in row-major order and, at
+        each, the smoothed image and its central differences.
     """
-    tall = image.shape[0] > image.shape[1]
-    img = cv2.transpose(image) if tall else image
-    g = cv2.GaussianBlur(img, (0, 0), sigma)
-    d_col = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)  # along a row of img
-    d_row = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
-    d_colcol = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=1)
-    d_rowrow = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=1)
-    d_colrow = cv2.Sobel(d_col, cv2.CV_32F, 0, 1, ksize=1)
-    idx = xs * img.shape[1] + ys if tall else ys * img.shape[1] + xs
-    g_c, c, r, cc, rr, cr = (np.take(a, idx) for a in (g, d_col, d_row, d_colcol, d_rowrow, d_colrow))
-    if tall:
-        c, r, cc, rr = r, c, rr, cc
-    return [g_c, 0.5 * c, 0.5 * r, cc, rr, 0.25 * cr]
+    g = cv2.GaussianBlur(image, (0, 0), sigma)
+    near_top = cv2.compare(g, 0.6 * cv2.dilate(g, np.ones((3, 3), np.uint8)), cv2.CMP_GE)
+    flat = np.flatnonzero(cv2.bitwise_and(region_mask, near_top))
+    w = image.shape[1]
+    ys, xs = np.divmod(flat, w)
+    # The 3x3 neighbourhood; candidates lie inside their padded windows, never on the border.
+    gf = g.ravel()
+    c, left, right, up, down = (np.take(gf, flat + k) for k in (0, -1, 1, -w, w))
+    cross = np.take(gf, flat + w + 1) - np.take(gf, flat + w - 1) - np.take(gf, flat - w + 1) + np.take(gf, flat - w - 1)
+    return ys, xs, [c, 0.5 * (right - left), 0.5 * (down - up), right - 2 * c + left, down - 2 * c + up, 0.25 * cross]
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
