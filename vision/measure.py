@@ -345,17 +345,13 @@ class Pipeline:
         centers = np.array([c.center_mm for c in combo])
         d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
         fixed = self.radius_mm is not None
-        # First pass on a subsample: its direction only steers the re-centring below.
-        first = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 48)] for c in combo])
-        fit = fit_cylinder(first, p0, d0, r0, radius_fixed=fixed, iterations=5)
-        parts = self._recentre(parts, fit.direction, signal)
+        parts = self._recentre(parts, d0, signal)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)
         if short is not None:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
                 f"stripe of plane {short.plane.name} too short to measure ({len(short.points_mm)} points "
                 f"once its ends are dropped)"))
-        fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), fit.point_mm, fit.direction,
-                           fit.radius_mm, radius_fixed=fixed)
+        fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed)
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(

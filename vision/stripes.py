@@ -4,7 +4,7 @@
 2. Candidate regions: on a reduced image (and, without a dark frame, after a top-hat that
    removes ambient light on surfaces broader than a stripe), a threshold relative to the
    noise and to the maximum (as the 2018 pipe-inspection report does); connected
-   components kept by area.
+   regions (by their outer contours) kept by size.
 3. Centre lines (Steger 1998): in each region, the Hessian of the Gaussian-smoothed
    signal gives each ridge pixel's normal; the sub-pixel centre is the extremum of the
    second-order Taylor expansion along that normal. The profile across the stripe is
@@ -108,23 +108,28 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
     top = float(small.max())
     threshold = max(med + params.noise_threshold * mad, med + params.rel_threshold * (top - med), med + 1.0)
     _, binary = cv2.threshold(small, math.floor(threshold), 1, cv2.THRESH_BINARY)
-    # BBDT: the same labels as the default, three times faster single-threaded here.
-    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
-    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
+    # Each connected region by its outer boundary (with RETR_CCOMP a region inside another's
+    # hole is an outer boundary too); ten times faster than labelling every pixel.
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    # Noise leaves hundreds of specks; a stripe of ``min_points`` full-resolution pixels
+    # has a boundary of ``min_points / f`` reduced pixels or more. Longest boundary first.
+    length = np.fromiter(map(len, contours), int, len(contours))
+    shortest = max(4, params.min_points // f)
+    keep = np.nonzero((length >= shortest) & (hierarchy[0][:, 3] < 0))[0] if contours else np.zeros(0, int)
+    outer = [(cv2.boundingRect(contours[i]), contours[i]) for i in keep[np.argsort(-length[keep], kind="stable")]]
+    outer = [(box, c) for box, c in outer if box[2] * box[3] * f * f >= params.min_points]
     sigma = max(1.0, params.max_width_px / 8)
     margin = int(np.ceil(3 * sigma)) + 2
     # Every region's window, padded by mirroring, stacked into one mosaic: the filters and
     # the ridge test then run once per frame, not once per region, with the same result.
     pad = int(np.ceil(4 * sigma)) + 3
     rois, masks, boxes = [], [], []
-    for lab in order[:64]:
-        x, y, bw, bh, area = stats[lab]
-        if area * f * f < params.min_points:
-            continue
+    for (x, y, bw, bh), contour in outer[:64]:
         x0, y0 = max(0, x * f - margin), max(0, y * f - margin)
         x1 = min(signal.shape[1], (x + bw) * f + margin)
         y1 = min(signal.shape[0], (y + bh) * f + margin)
-        region = (labels[y0 // f:(y1 + f - 1) // f, x0 // f:(x1 + f - 1) // f] == lab).view(np.uint8)
+        region = np.zeros(((y1 + f - 1) // f - y0 // f, (x1 + f - 1) // f - x0 // f), np.uint8)
+        cv2.drawContours(region, [contour], 0, 1, thickness=cv2.FILLED, offset=(-(x0 // f), -(y0 // f)))
         if f > 1:
             region = cv2.resize(region, (region.shape[1] * f, region.shape[0] * f), interpolation=cv2.INTER_NEAREST)
         region = region[y0 % f:y0 % f + (y1 - y0), x0 % f:x0 % f + (x1 - x0)]

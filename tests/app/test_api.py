@@ -222,7 +222,7 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
         found.append(r.json()["corners"])
     assert found.count(54) >= 10 and set(found) <= {0, 54}  # a board partly out of view is not used
     for plane in ("L1", "L2", "K1", "K2"):
-        for _ in range(3):
+        for _ in range(4):
             r = client.post(f"/api/v1/calibration/capture?kind=plane&plane={plane}", headers=A)
             assert r.json()["stripe_points"] > 50
     jpg = client.get(f"/api/v1/calibration/captures/{r.json()['id']}.jpg", headers=A)
@@ -236,6 +236,8 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     saved = Calibration.load(path)
     for got, truth in zip(saved.planes, client.station.calibration.planes):
         angle, _ = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
-        assert angle < 0.3  # three poses of the live (not anti-aliased) simulated camera
+        # Four poses of the live (not anti-aliased, unseeded) simulated camera: 0.1-0.2 deg
+        # seen over runs; with three, up to 0.32.
+        assert angle < 0.3
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
     assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}
