@@ -183,17 +183,17 @@ class Pipeline:
             raise ImageError(f"frame is {image.shape[1]}x{image.shape[0]}, the camera is {cam.width}x{cam.height}")
         stripes = detect_stripes(image, dark, self.stripe_params)
         xy = _undistort_each(cam, [s.centre_px for s in stripes])
-        curved = [not self._straight(p) for p in xy]
+        curved = [i for i, p in enumerate(xy) if not self._straight(p)]
+        candidates = {plane.name: self._candidates(plane, curved, xy) for plane in self.calibration.planes}
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.cylinders
-        cache: dict[tuple[int, str], _Candidate | None] = {}
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
             best = None
             for label in pending:
-                choice = self._assign(label, xy, curved, used, cache)
+                choice = self._assign(label, candidates, used)
                 if best is None or choice[0] < best[0]:
                     best = (choice[0], label, choice[1], choice[2])
             _, label, combo, reason = best
@@ -221,32 +221,54 @@ class Pipeline:
         spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < max(0.3, 0.01 * length)
 
-    def _candidate(self, index: int, xy: np.ndarray, plane: LightPlane) -> _Candidate | None:
-        """Triangulate a stripe on a plane and fit a circle in the plane (Kasa)."""
-        pts = plane.triangulate(xy)
-        if np.isnan(pts[:, 0]).any():
-            return None
-        e1, e2 = perpendicular_basis(plane.normal)
-        mean = pts.mean(axis=0)
-        a, b = (pts - mean) @ e1, (pts - mean) @ e2
-        # x^2 + y^2 = 2 cx x + 2 cy y + c: linear in (cx, cy, c).
-        m = np.stack([2 * a, 2 * b, np.ones_like(a)], axis=1)
-        sol, *_ = np.linalg.lstsq(m, a * a + b * b, rcond=None)
-        cx, cy, c = sol
-        r2 = c + cx * cx + cy * cy
-        if not r2 > 0:
-            return None
-        radius = math.sqrt(r2)
-        center = mean + cx * e1 + cy * e2
-        # The camera sees the convex side of a beam: the circle's centre lies beyond the arc.
-        if (center - mean) @ unit(mean) <= 0:
-            return None
-        if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
-            return None
-        return _Candidate(index, pts, center, radius)
+    def _candidates(self, plane: LightPlane, indices: list[int], xy: list[np.ndarray]) -> list[_Candidate]:
+        """Triangulate stripes on a plane and fit a circle to each in the plane (Kasa).
 
-    def _assign(self, label: str, xy: list[np.ndarray], curved: list[bool], used: set[int],
-                cache: dict[tuple[int, str], _Candidate | None],
+        All stripes at once: one triangulation, and per stripe the 3x3 normal equations of
+        ``x^2 + y^2 = 2 cx x + 2 cy y + c`` (linear in ``cx, cy, c``) from sums over its points.
+
+        Returns:
+            The stripes that can lie on this plane: their points meet it in front of the
+            camera, their circle's centre lies beyond the arc (the camera sees the convex
+            side of a beam) and, when the radius is given, the circle's radius is within a
+            factor of two of it.
+        """
+        if not indices:
+            return []
+        counts = np.array([len(xy[i]) for i in indices])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pts = plane.triangulate(np.concatenate([xy[i] for i in indices]))
+        mean = np.add.reduceat(pts, starts, axis=0) / counts[:, None]
+        e1, e2 = perpendicular_basis(plane.normal)
+        ab = (pts - np.repeat(mean, counts, axis=0)) @ np.stack([e1, e2], axis=1)
+        a, b = ab.T
+        q = a * a + b * b
+        sums = np.add.reduceat(np.stack([a * a, a * b, b * b, a, b, q * a, q * b, q], axis=1), starts, axis=0)
+        saa, sab, sbb, sa, sb, sqa, sqb, sq = sums.T
+        normal = np.stack([np.stack([4 * saa, 4 * sab, 2 * sa], axis=1),
+                           np.stack([4 * sab, 4 * sbb, 2 * sb], axis=1),
+                           np.stack([2 * sa, 2 * sb, counts.astype(float)], axis=1)], axis=1)
+        rhs = np.stack([2 * sqa, 2 * sqb, sq], axis=1)
+        finite = np.isfinite(normal).all(axis=(1, 2)) & np.isfinite(rhs).all(axis=1)  # NaN: a ray missed the plane
+        sol = np.zeros_like(rhs)
+        if finite.any():
+            sol[finite] = np.linalg.solve(normal[finite] + 1e-12 * np.eye(3), rhs[finite][..., None])[..., 0]
+        cx, cy, c = sol.T
+        r2 = c + cx * cx + cy * cy
+        center = mean + cx[:, None] * e1 + cy[:, None] * e2
+        out = []
+        for k, i in enumerate(indices):
+            if not (finite[k] and r2[k] > 0):
+                continue
+            radius = math.sqrt(r2[k])
+            if (center[k] - mean[k]) @ unit(mean[k]) <= 0:
+                continue
+            if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
+                continue
+            out.append(_Candidate(i, pts[starts[k]:starts[k] + counts[k]], center[k], radius))
+        return out
+
+    def _assign(self, label: str, candidates: dict[str, list[_Candidate]], used: set[int],
                 ) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
         """Choose one stripe per light plane of a beam: the set that best fits one cylinder.
 
@@ -256,16 +278,9 @@ class Pipeline:
             candidates in plane order, or ``(inf, None, reason)``.
         """
         planes = self.calibration.planes_of(label)
-        free = [i for i in range(len(xy)) if i not in used and curved[i]]
         per_plane = []
         for plane in planes:
-            cands = []
-            for i in free:
-                key = (i, plane.name)
-                if key not in cache:
-                    cache[key] = self._candidate(i, xy[i], plane)
-                if cache[key] is not None:
-                    cands.append(cache[key])
+            cands = [c for c in candidates[plane.name] if c.stripe_index not in used]
             if not cands:
                 return math.inf, None, f"stripe of plane {plane.name} not found"
             per_plane.append(cands)
