@@ -181,9 +181,12 @@ class Pipeline:
         cam = self.calibration.camera
         if image.shape != (cam.height, cam.width) or (dark is not None and dark.shape != image.shape):
             raise ImageError(f"frame is {image.shape[1]}x{image.shape[0]}, the camera is {cam.width}x{cam.height}")
-        stripes = detect_stripes(image, dark, self.stripe_params)
+        # Straight regions (a wall) are set aside before their centre lines are traced;
+        # OpenCV's fixed-point undistortion (hundredths of a pixel) is ample to judge that.
+        stripes = detect_stripes(image, dark, self.stripe_params, set_aside=lambda line_px: self._straight(
+            cv2.undistortPoints(line_px.reshape(-1, 1, 2), cam.matrix, cam.distortion).reshape(-1, 2)))
         xy = _undistort_each(cam, [s.centre_px for s in stripes])
-        curved = [i for i, p in enumerate(xy) if not self._straight(p)]
+        curved = [i for i, p in enumerate(xy) if stripes[i].traced and not self._straight(p)]
         candidates = {plane.name: self._candidates(plane, curved, xy) for plane in self.calibration.planes}
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -55,7 +56,10 @@ class Stripe:
         normal_px: (N, 2) unit normals across the stripe at those points.
         peak: (N,) signal at the centre points (grey levels above background).
         bbox: ``(x0, y0, x1, y1)`` of the region searched, full-resolution pixels.
-        width_px: Median width of the stripe at half its peak, across it.
+        width_px: Median width of the stripe at half its peak, across it (NaN when not traced).
+        traced: False for a region set aside before tracing (``detect_stripes``'s
+            ``set_aside``): its ``centre_px`` is then only the region's coarse centre
+            line, its normals and peaks zero.
     """
 
     centre_px: np.ndarray
@@ -63,6 +67,7 @@ class Stripe:
     peak: np.ndarray
     bbox: tuple[int, int, int, int]
     width_px: float
+    traced: bool = True
 
 
 def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
@@ -81,16 +86,21 @@ def _reduction(shape: tuple[int, int]) -> int:
 
 
 def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
-                   params: StripeParams = StripeParams()) -> list[Stripe]:
+                   params: StripeParams = StripeParams(), *,
+                   set_aside: Callable[[np.ndarray], bool] | None = None) -> list[Stripe]:
     """Find every light stripe in a frame and its sub-pixel centre line.
 
     Args:
         image: (H, W) uint8 frame with the projectors on.
         dark: (H, W) uint8 frame with the projectors off, or None.
         params: Detector settings.
+        set_aside: Given a candidate region's coarse centre line ((N, 2) distorted
+            pixels: the mean of its pixels across it, every 4 px along it), whether to
+            leave it untraced; the measurement sets straight regions (a wall) aside so.
 
     Returns:
-        The stripes, longest first. Nothing is assigned to a light plane here.
+        The traced stripes, longest first, then the regions set aside (``traced`` False).
+        Nothing is assigned to a light plane here.
     """
     signal = stripe_signal(image, dark)
     f = _reduction(signal.shape)
@@ -123,13 +133,19 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
     # Every region's window, padded by mirroring, stacked into one mosaic: the filters and
     # the ridge test then run once per frame, not once per region, with the same result.
     pad = int(np.ceil(4 * sigma)) + 3
-    rois, masks, boxes = [], [], []
+    rois, masks, boxes, aside = [], [], [], []
     for (x, y, bw, bh), contour in outer[:64]:
         x0, y0 = max(0, x * f - margin), max(0, y * f - margin)
         x1 = min(signal.shape[1], (x + bw) * f + margin)
         y1 = min(signal.shape[0], (y + bh) * f + margin)
         region = np.zeros(((y1 + f - 1) // f - y0 // f, (x1 + f - 1) // f - x0 // f), np.uint8)
         cv2.drawContours(region, [contour], 0, 1, thickness=cv2.FILLED, offset=(-(x0 // f), -(y0 // f)))
+        if set_aside is not None and _long_and_thin(contour):
+            line = _coarse_centre_line(region, x0 // f, y0 // f, f)
+            if len(line) >= params.min_points and set_aside(line):
+                aside.append(Stripe(line, np.zeros_like(line), np.zeros(len(line)), (x0, y0, x1, y1), math.nan,
+                                    traced=False))
+                continue
         if f > 1:
             region = cv2.resize(region, (region.shape[1] * f, region.shape[0] * f), interpolation=cv2.INTER_NEAREST)
         region = region[y0 % f:y0 % f + (y1 - y0), x0 % f:x0 % f + (x1 - x0)]
@@ -137,7 +153,7 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         masks.append(cv2.dilate(region, np.ones((3, 3), np.uint8), iterations=f))
         boxes.append((x0, y0, x1, y1))
     if not rois:
-        return []
+        return aside
     width = max(r.shape[1] for r in rois)
     mosaic = np.zeros((sum(r.shape[0] for r in rois), width), np.float32)
     region_mask = np.zeros(mosaic.shape, np.uint8)
@@ -150,7 +166,33 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         origin[i] = (x0 - pad, y0 - pad - row)
         row += h
     owner = np.repeat(np.arange(len(rois)), [r.shape[0] for r in rois])
-    return _centre_lines(mosaic, region_mask, owner, origin, boxes, sigma, params)
+    return _centre_lines(mosaic, region_mask, owner, origin, boxes, sigma, params) + aside
+
+
+def _long_and_thin(contour: np.ndarray) -> bool:
+    """Whether a region is at least eight times longer than wide (its smallest enclosing
+    rectangle): only such a region is worth testing for straightness before tracing."""
+    (_, _), (w, h), _ = cv2.minAreaRect(contour)
+    return max(w, h) >= 8 * max(1.0, min(w, h))
+
+
+def _coarse_centre_line(region: np.ndarray, x0: int, y0: int, f: int, step_px: float = 4.0) -> np.ndarray:
+    """A region's centre line from its pixels alone: their mean position in each slice
+    ``step_px`` long along their principal direction, (N, 2) full-resolution pixels.
+
+    Args:
+        region: (h, w) mask at the reduced resolution, whose pixel (0, 0) is reduced
+            pixel ``(x0, y0)``; a reduced pixel covers ``f x f`` full ones.
+    """
+    ys, xs = np.nonzero(region)
+    pts = (np.stack([xs + x0, ys + y0], axis=1) * f + 0.5 * (f - 1)).astype(float)
+    dev = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(dev.T @ dev)
+    along = dev @ vecs[:, 1]
+    slot = ((along - along.min()) // step_px).astype(int)
+    count = np.bincount(slot)
+    full = count > 0
+    return np.stack([np.bincount(slot, pts[:, k])[full] / count[full] for k in range(2)], axis=1)
 
 
 def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray, origin: np.ndarray,

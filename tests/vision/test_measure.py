@@ -32,6 +32,21 @@ def test_station_frame_with_wall(station, station_frame):
         assert len(beam.axis_points_mm) == 2
         assert beam.radius_mm == pytest.approx(25.0, abs=0.5)
         assert 0 < beam.direction_sigma_deg < 0.1 and 0 < beam.position_sigma_mm < 0.5
+        assert all(part.stripe.traced for part in beam.stripes)
+
+
+def test_a_walls_stripes_are_set_aside_untraced(station, station_frame):
+    image, _ = station_frame
+    m = Pipeline(station.calibration).measure(image)
+    aside = [s for s in m.stripes if not s.traced]
+    assert len(aside) >= 4  # the four light planes reach the wall beside the beams
+    # Every point of a set-aside line, cast onto the wall, lies in some projector's slab.
+    wall, cam = station.wall, station.calibration.camera
+    for stripe in aside:
+        rays = np.hstack([cam.undistort(stripe.centre_px), np.ones((len(stripe.centre_px), 1))])
+        on_wall = rays * ((wall.normal @ wall.point_mm) / (rays @ wall.normal))[:, None]
+        gap_mm = np.min([np.abs(on_wall @ p.normal - p.offset_mm) for p in station.calibration.planes], axis=0)
+        assert np.all(gap_mm < 3.0), gap_mm.max()
 
 
 def test_thesis_frame_both_methods(thesis, thesis_frame):
