@@ -138,14 +138,14 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         x0, y0 = max(0, x * f - margin), max(0, y * f - margin)
         x1 = min(signal.shape[1], (x + bw) * f + margin)
         y1 = min(signal.shape[0], (y + bh) * f + margin)
-        region = np.zeros(((y1 + f - 1) // f - y0 // f, (x1 + f - 1) // f - x0 // f), np.uint8)
-        cv2.drawContours(region, [contour], 0, 1, thickness=cv2.FILLED, offset=(-(x0 // f), -(y0 // f)))
         if set_aside is not None and _long_and_thin(contour):
-            line = _coarse_centre_line(region, x0 // f, y0 // f, f)
+            line = _coarse_centre_line(contour.reshape(-1, 2), f)
             if len(line) >= params.min_points and set_aside(line):
                 aside.append(Stripe(line, np.zeros_like(line), np.zeros(len(line)), (x0, y0, x1, y1), math.nan,
                                     traced=False))
                 continue
+        region = np.zeros(((y1 + f - 1) // f - y0 // f, (x1 + f - 1) // f - x0 // f), np.uint8)
+        cv2.drawContours(region, [contour], 0, 1, thickness=cv2.FILLED, offset=(-(x0 // f), -(y0 // f)))
         if f > 1:
             region = cv2.resize(region, (region.shape[1] * f, region.shape[0] * f), interpolation=cv2.INTER_NEAREST)
         region = region[y0 % f:y0 % f + (y1 - y0), x0 % f:x0 % f + (x1 - x0)]
@@ -176,16 +176,15 @@ def _long_and_thin(contour: np.ndarray) -> bool:
     return max(w, h) >= 8 * max(1.0, min(w, h))
 
 
-def _coarse_centre_line(region: np.ndarray, x0: int, y0: int, f: int, step_px: float = 4.0) -> np.ndarray:
-    """A region's centre line from its pixels alone: their mean position in each slice
-    ``step_px`` long along their principal direction, (N, 2) full-resolution pixels.
+def _coarse_centre_line(outline: np.ndarray, f: int, step_px: float = 4.0) -> np.ndarray:
+    """A thin region's centre line from its outline alone: the mean position of the outline
+    points (both sides of the region) in each slice ``step_px`` long along their principal
+    direction, (N, 2) full-resolution pixels.
 
     Args:
-        region: (h, w) mask at the reduced resolution, whose pixel (0, 0) is reduced
-            pixel ``(x0, y0)``; a reduced pixel covers ``f x f`` full ones.
+        outline: (M, 2) boundary pixels at the reduced resolution (``f`` full pixels each).
     """
-    ys, xs = np.nonzero(region)
-    pts = (np.stack([xs + x0, ys + y0], axis=1) * f + 0.5 * (f - 1)).astype(float)
+    pts = outline * f + 0.5 * (f - 1)
     dev = pts - pts.mean(axis=0)
     _, vecs = np.linalg.eigh(dev.T @ dev)
     along = dev @ vecs[:, 1]
