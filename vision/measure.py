@@ -324,12 +324,14 @@ class Pipeline:
         thesis rig's 5 mm stripes.
         """
         cam = self.calibration.camera
+        x = np.concatenate([p.points_mm for p in parts])
+        ends = cam.project(np.concatenate([x + direction, x - direction]))
+        gens = ends[:len(x)] - ends[len(x):]
+        gens /= np.linalg.norm(gens, axis=1, keepdims=True)
+        counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
         centres = []
-        for part in parts:
+        for part, gen in zip(parts, np.split(gens, counts)):
             stripe = part.stripe
-            x = part.points_mm
-            gen = cam.project(x + direction) - cam.project(x - direction)
-            gen /= np.linalg.norm(gen, axis=1, keepdims=True)
             cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
             # The profile along the generator spans the stripe's width over cos; reach past
             # it on both sides so that the baseline is taken off the stripe.
