@@ -191,6 +191,7 @@ class Pipeline:
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.cylinders
+        signal = None  # the frame minus its dark frame, made once when a beam needs it
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
@@ -205,7 +206,9 @@ class Pipeline:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
             used.update(c.stripe_index for c in combo)
-            results[label] = self._measure_beam(label, combo, stripes, image, dark)
+            if signal is None:
+                signal = stripe_signal(image, dark)
+            results[label] = self._measure_beam(label, combo, stripes, signal)
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
 
@@ -351,10 +354,8 @@ class Pipeline:
         return out
 
     def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
-                      image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
+                      signal: np.ndarray) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
-        cam = self.calibration.camera
-        signal = stripe_signal(image, dark)
         if self.method == "corners":
             return self._corners_beam(label, combo, stripes, signal)
         parts = [PlaneStripe(plane, stripes[c.stripe_index], c.points_mm, stripes[c.stripe_index].centre_px, None, None)
