@@ -381,12 +381,16 @@ def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026, frames_
     rng = np.random.default_rng(seed)
     rig = station_rig()
     truth = rig.calibration
-    cam = calibrate_camera(camera_calibration_views(rig, rng, views, min_tilt_deg=25.0, max_tilt_deg=60.0),
-                           cols=9, rows=6, square_mm=30.0)
+    camera_views = camera_calibration_views(rig, rng, views, min_tilt_deg=25.0, max_tilt_deg=60.0)
+    plane_views = [plane_calibration_views(rig, i, rng, poses) for i in range(len(truth.planes))]
+    # The planes' boards (their dark frames) join the camera views, as the CLI's help advises.
+    boards = [(f"{name}.dark", dark) for views_of_plane in plane_views for name, _, dark in views_of_plane]
+    cam = calibrate_camera(camera_views + boards, cols=9, rows=6, square_mm=30.0)
     K, K0 = cam.camera.matrix, truth.camera.matrix
     R_true_rec, ray_rms_px = frame_turn(cam.camera, truth.camera)
     turn_deg = math.degrees(math.acos(min(1.0, (np.trace(R_true_rec) - 1) / 2)))
-    lines = [f"camera from {len(cam.views_used)} views of a 9x6 board, reprojection RMS {cam.rms_px:.3f} px",
+    lines = [f"camera from {len(cam.views_used)} views of a 9x6 board ({len(camera_views)} camera views and the "
+             f"{len(boards)} planes' boards, where found), reprojection RMS {cam.rms_px:.3f} px",
              f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {100 * abs(K[0, 0] / K0[0, 0] - 1):.3f} %)   "
              f"fy {K[1, 1]:.2f} ({100 * abs(K[1, 1] / K0[1, 1] - 1):.3f} %)   target 0.2 %",
              f"  cx {K[0, 2]:.2f} ({abs(K[0, 2] - K0[0, 2]):.2f} px)   cy {K[1, 2]:.2f} ({abs(K[1, 2] - K0[1, 2]):.2f} px)"
@@ -397,7 +401,7 @@ def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026, frames_
              "        (targets 0.05 deg, 0.1 mm; the offset is taken where the beams cross the plane)"]
     planes = []
     for i, plane in enumerate(truth.planes):
-        pc = calibrate_plane(cam.camera, plane_calibration_views(rig, i, rng, poses), name=plane.name,
+        pc = calibrate_plane(cam.camera, plane_views[i], name=plane.name,
                              cylinder=plane.cylinder, cols=9, rows=6, square_mm=30.0)
         at = rig.nominal[plane.cylinder][0]
         at = at + (plane.offset_mm - plane.normal @ at) * plane.normal

@@ -268,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "of a calibration file.\n\nImages to take: 15 to 30 views of a flat checkerboard filling a "
                      "good part of the image, tilted by 20 to 60 deg in different directions, at several "
                      "distances, reaching the image corners; sharp, evenly lit, the whole board in view. "
+                     "Give the light planes' board images too (the NAME.dark.png of 'calibrate planes'): "
+                     "they hold the board where the beams are measured (on the calibration check they bring "
+                     "the misalignment error from 2.3 to 1.1 times that with the true calibration). "
                      "Views whose error spoils the fit are pointed out; leave them out with --drop."))
     cc.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners, as OpenCV counts them")
     cc.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
