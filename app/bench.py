@@ -372,7 +372,7 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     return "\n".join(lines)
 
 
-def calibration_check(views: int = 30, poses: int = 6, seed: int = 2026, frames_per_variant: int = 4) -> str:
+def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_per_variant: int = 4) -> str:
     """Calibrate the station from rendered images and compare with the truth: camera
     intrinsics, each light plane, and the measurement error with the recovered file on
     the station bench set (every variant)."""

@@ -283,7 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="each light plane from its stripe on the checkerboard at three or more poses",
         description=("Calibrate light planes and write a calibration file (camera and planes).\n\n"
                      "Images to take, per projector: the checkerboard where that projector's stripe crosses it, "
-                     "at three or more poses (different depths and tilts), with only that projector on "
+                     "at three or more poses (different depths and tilts; on the calibration check eight "
+                     "poses per plane, their boards also given to 'calibrate camera', put each plane within "
+                     "0.07 mm), with only that projector on "
                      "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
                      "dark image, the stripe from the difference. Repeat --plane for each projector:\n"
                      "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
