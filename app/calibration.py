@@ -126,7 +126,7 @@ class CalibrationSession:
         """Calibrate from the captures; the figures, and a calibration ready to save."""
         cams = [(f"capture {c.id}", c.image) for c in self.captures.values() if c.kind == "camera"]
         # The planes' boards (their dark frames) join the camera views: they constrain the
-        # camera where it measures (see vision.calibrate.calibrate_camera).
+        # camera where the beams are measured (README, Calibration).
         cams += [(f"capture {c.id} (plane {c.plane})", c.dark) for c in self.captures.values()
                  if c.kind == "plane" and c.corners is not None]
         cam = calibrate_camera(cams, cols=self.cols, rows=self.rows, square_mm=self.square_mm)

@@ -185,7 +185,7 @@ class Pipeline:
         # OpenCV's fixed-point undistortion (hundredths of a pixel) is ample to judge that.
         stripes = detect_stripes(image, dark, self.stripe_params, set_aside=lambda line_px: self._straight(
             cv2.undistortPoints(line_px.reshape(-1, 1, 2), cam.matrix, cam.distortion).reshape(-1, 2)))
-        xy = _undistort_each(cam, [s.centre_px for s in stripes])
+        xy = _undistort_each(cam, [s.centre_px if s.traced else s.centre_px[:0] for s in stripes])
         curved = [i for i, p in enumerate(xy) if stripes[i].traced and not self._straight(p)]
         candidates = {plane.name: self._candidates(plane, curved, xy) for plane in self.calibration.planes}
         used: set[int] = set()
@@ -361,7 +361,7 @@ class Pipeline:
         parts = [PlaneStripe(plane, stripes[c.stripe_index], c.points_mm, stripes[c.stripe_index].centre_px, None, None)
                  for plane, c in zip(planes, combo)]
         # Start from the line through the stripes' circle centres (each a circle fitted in
-        # its light plane, see ``_candidate``).
+        # its light plane, see ``_candidates``).
         r0 = self.radius_mm or float(np.mean([c.radius_mm for c in combo]))
         centers = np.array([c.center_mm for c in combo])
         d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)

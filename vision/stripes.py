@@ -287,7 +287,9 @@ def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float
     A ridge pixel lies within 0.71 px of the centre line, near the top of the smoothed
     profile across the stripe; a pixel below 0.6 of its brightest neighbour lies on a
     flank and is not examined further (on the bench sets this keeps every ridge point but
-    one in 16000, and leaves a third to a fifth of the pixels to examine).
+    one in 16000, and half to nine tenths of the regions' pixels: flat ambient light
+    passes, which the ridge tests then drop). The derivatives are taken at the candidates
+    only, not filtered over the whole mosaic.
 
     Returns:
         ``(ys, xs, [g, gx, gy, gxx, gyy, gxy])``: the candidates in row-major order and, at
