@@ -386,11 +386,15 @@ def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_
     # The planes' boards (their dark frames) join the camera views, as the CLI's help advises.
     boards = [(f"{name}.dark", dark) for views_of_plane in plane_views for name, _, dark in views_of_plane]
     cam = calibrate_camera(camera_views + boards, cols=9, rows=6, square_mm=30.0)
+    suspects = cam.suspects
+    if suspects:  # as an operator would: leave out the views that spoil the fit, once
+        cam = calibrate_camera(camera_views + boards, cols=9, rows=6, square_mm=30.0, drop=tuple(suspects))
     K, K0 = cam.camera.matrix, truth.camera.matrix
     R_true_rec, ray_rms_px = frame_turn(cam.camera, truth.camera)
     turn_deg = math.degrees(math.acos(min(1.0, (np.trace(R_true_rec) - 1) / 2)))
     lines = [f"camera from {len(cam.views_used)} views of a 9x6 board ({len(camera_views)} camera views and the "
-             f"{len(boards)} planes' boards, where found), reprojection RMS {cam.rms_px:.3f} px",
+             f"{len(boards)} planes' boards, where found; {len(suspects)} suspect view(s) dropped), "
+             f"reprojection RMS {cam.rms_px:.3f} px",
              f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {100 * abs(K[0, 0] / K0[0, 0] - 1):.3f} %)   "
              f"fy {K[1, 1]:.2f} ({100 * abs(K[1, 1] / K0[1, 1] - 1):.3f} %)   target 0.2 %",
              f"  cx {K[0, 2]:.2f} ({abs(K[0, 2] - K0[0, 2]):.2f} px)   cy {K[1, 2]:.2f} ({abs(K[1, 2] - K0[1, 2]):.2f} px)"
