@@ -223,6 +223,13 @@ def _serve(args: argparse.Namespace) -> int:
     return serve(args)
 
 
+def _add_board(parser: argparse.ArgumentParser) -> None:
+    """The checkerboard's options, the same for every calibration step."""
+    parser.add_argument("--board", type=_board, required=True, metavar="COLSxROWS",
+                        help="inner corners, as OpenCV counts them")
+    parser.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="trussalign",
@@ -269,11 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
                      "good part of the image, tilted by 20 to 60 deg in different directions, at several "
                      "distances, reaching the image corners; sharp, evenly lit, the whole board in view. "
                      "Give the light planes' board images too (the NAME.dark.png of 'calibrate planes'): "
-                     "they hold the board where the beams are measured (on the calibration check they bring "
-                     "the misalignment error from 2.3 to 1.1 times that with the true calibration). "
+                     "they hold the board where the beams are measured (on the calibration check they pin "
+                     "the camera better where it matters; README, Calibration, gives the figures). "
                      "Views whose error spoils the fit are pointed out; leave them out with --drop."))
-    cc.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners, as OpenCV counts them")
-    cc.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
+    _add_board(cc)
     cc.add_argument("--drop", action="append", default=[], metavar="IMAGE", help="leave this view out (repeatable)")
     cc.add_argument("-o", "--output", required=True, metavar="camera.json")
     cc.add_argument("images", nargs="+", metavar="IMAGE")
@@ -283,15 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="each light plane from its stripe on the checkerboard at three or more poses",
         description=("Calibrate light planes and write a calibration file (camera and planes).\n\n"
                      "Images to take, per projector: the checkerboard where that projector's stripe crosses it, "
-                     "at three or more poses (different depths and tilts; on the calibration check eight "
-                     "poses per plane, their boards also given to 'calibrate camera', put each plane within "
-                     "0.07 mm), with only that projector on "
+                     "at three or more poses (different depths and tilts; the calibration check takes eight, "
+                     "their boards also given to 'calibrate camera': each plane within 0.07 mm on one draw "
+                     "of poses, 0.2 mm on another), with only that projector on "
                      "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
                      "dark image, the stripe from the difference. Repeat --plane for each projector:\n"
                      "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
     cp.add_argument("--camera", required=True, metavar="camera.json", help="from trussalign calibrate camera")
-    cp.add_argument("--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners, as OpenCV counts them")
-    cp.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
+    _add_board(cp)
     cp.add_argument("--plane", action="append", nargs="+", required=True, metavar="NAME:CYLINDER IMAGE",
                     help="a plane's name, its beam's label, and its images (repeatable)")
     cp.add_argument("-o", "--output", required=True, metavar="calibration.json")
