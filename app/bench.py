@@ -455,7 +455,7 @@ def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_
 def run_bench(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
     if args.calibration_check:
-        print(calibration_check())
+        print(calibration_check(seed=args.seed))
         return 0
     if args.serve:
         print(serve_bench())

@@ -4,7 +4,9 @@ One renderer serves the bench, the tests and the simulated station. It renders a
 from a ``Scene`` and nothing else; the measurement pipeline never reads a scene's truth.
 
 Model: rays are cast through ``supersample x supersample`` points of each pixel (the
-anti-aliasing) after inverting the lens distortion. Surfaces are Lambertian solid
+anti-aliasing) after inverting the lens distortion; a checkerboard's squares are
+box-filtered over each sample's footprint, so that its edges are integrated over the pixel
+as a sensor does. Surfaces are Lambertian solid
 cylinders with flat end caps and an optional flat wall. Each projector emits a slab of
 light about its plane with a flat top of ``thickness_mm`` and soft (logistic) edges;
 irradiance goes with the cosine of incidence, and any beam between a point and the
@@ -220,6 +222,51 @@ def _beam_normals(beam: Beam, p: np.ndarray) -> np.ndarray:
     return normals
 
 
+def _box_filtered(x: np.ndarray, width: np.ndarray, period: float) -> np.ndarray:
+    """The square wave +1 on [0, period/2), -1 on [period/2, period), averaged over
+    [x - width/2, x + width/2] (through its integral, a triangle wave)."""
+    def integral(z):
+        u = np.mod(z, period)
+        half = period / 2
+        return np.where(u < half, u, period - u) - half / 2
+    w = np.maximum(width, 1e-9)
+    return (integral(x + w / 2) - integral(x - w / 2)) / w
+
+
+def _box_filtered_step(x: np.ndarray, width: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """The indicator of [lo, hi] averaged over [x - width/2, x + width/2]."""
+    w = np.maximum(width, 1e-9)
+    return np.clip((np.minimum(x + w / 2, hi) - np.maximum(x - w / 2, lo)) / w, 0, 1)
+
+
+def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Fraction of each sample's footprint on the board's black squares (0 white, 1 black).
+
+    The checker is box-filtered over the sample's footprint on the board (the board-frame
+    extent of the step to the next sample along each image axis), so that a pixel's samples
+    together integrate its area, as a sensor does, rather than point-sampling the edges
+    (which biases the corners by up to a quarter of the sample spacing)."""
+    h, w = grid.shape[:2]
+    n = b.R[:, 2]
+    rays = grid.reshape(-1, 3)
+
+    def on_board(k):
+        r = rays[k]
+        return ((r * ((n @ b.t) / (r @ n))[:, None]) - b.t) @ b.R
+
+    row, col = np.divmod(flat, w)
+    local = on_board(flat)
+    step_u = on_board(row * w + np.minimum(col + 1, w - 1)) - local
+    step_v = on_board(np.minimum(row + 1, h - 1) * w + col) - local
+    extent = np.abs(step_u[:, :2]) + np.abs(step_v[:, :2])  # footprint's board-frame box
+    q = 2 * b.square_mm
+    fx = _box_filtered(local[:, 0], extent[:, 0], q)
+    fy = _box_filtered(local[:, 1], extent[:, 1], q)
+    inside = (_box_filtered_step(local[:, 0], extent[:, 0], 0, (b.cols + 1) * b.square_mm)
+              * _box_filtered_step(local[:, 1], extent[:, 1], 0, (b.rows + 1) * b.square_mm))
+    return inside * (1 + fx * fy) / 2
+
+
 def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarray:
     """Noise-free image of the scene, anti-aliased, before saturation.
 
@@ -287,11 +334,7 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
         b = scene.board
         m = ids == board_id
         normals[m] = b.R[:, 2] * np.sign(-(p[m] @ b.R[:, 2]))[:, None]  # the side the camera sees
-        local = (p[m] - b.t) @ b.R
-        cell = np.floor(local[:, :2] / b.square_mm).astype(int)
-        checker = (cell[:, 0] >= 0) & (cell[:, 0] <= b.cols) & (cell[:, 1] >= 0) & (cell[:, 1] <= b.rows)
-        dark = checker & ((cell[:, 0] + cell[:, 1]) % 2 == 0)
-        albedo[m] = np.where(dark, b.black, b.white)
+        albedo[m] = b.white - (b.white - b.black) * _board_darkness(b, grid, idx[m])
     view = -rays[idx] / np.linalg.norm(rays[idx], axis=1)[:, None]
     facing = np.clip(np.einsum("ij,ij->i", normals, view), 0, 1)
     radiance[idx] = scene.ambient * albedo * (0.5 + 0.5 * facing)

@@ -94,3 +94,41 @@ def test_frame_turn_of_a_shifted_principal_point_is_a_turn_about_y():
     assert rms_px < 0.01
     R_same, rms_same = frame_turn(truth, truth)
     assert np.abs(R_same - np.eye(3)).max() < 1e-12 and rms_same < 1e-9
+
+
+def _drawn_board(A: np.ndarray, origin_px: np.ndarray, cols: int, rows: int, size: tuple[int, int],
+                 samples: int = 16) -> np.ndarray:
+    """A checkerboard drawn through the affine map ``pixel = origin + A @ (x, y)`` (x, y in
+    squares), each pixel the mean of ``samples^2`` points, then slightly blurred as a lens would."""
+    import cv2
+
+    w, h = size
+    o = (np.arange(samples) + 0.5) / samples - 0.5
+    u = (np.arange(w)[:, None] + o).ravel()
+    v = (np.arange(h)[:, None] + o).ravel()
+    uu, vv = np.meshgrid(u, v)
+    xy = np.linalg.solve(A, np.stack([uu.ravel() - origin_px[0], vv.ravel() - origin_px[1]]))
+    cell = np.floor(xy).astype(int)
+    inside = (cell[0] >= 0) & (cell[0] <= cols) & (cell[1] >= 0) & (cell[1] <= rows)
+    dark = inside & ((cell[0] + cell[1]) % 2 == 0)
+    img = np.where(dark, 20.0, 220.0).reshape(h, samples, w, samples).mean(axis=(1, 3))
+    return cv2.GaussianBlur(img, (0, 0), 0.7).round().astype(np.uint8)
+
+
+def test_saddle_points_put_corners_at_the_drawn_junctions():
+    # A sheared, turned board drawn with exact area sampling: its inner corners are at
+    # origin + A @ (i, j); the refinement must find them far below a pixel, from a start
+    # a third of a pixel off.
+    from vision.calibrate import saddle_points
+
+    turn = math.radians(17.0)
+    A = 19.0 * np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]]) @ np.array([[1.0, 0.25], [0, 0.8]])
+    origin = np.array([60.3, 20.7])
+    cols, rows = 5, 4
+    img = _drawn_board(A, origin, cols, rows, (200, 160))
+    j, i = np.mgrid[1:rows + 1, 1:cols + 1]
+    truth = origin + np.stack([i.ravel(), j.ravel()], axis=1) @ A.T
+    start = truth + np.random.default_rng(3).uniform(-0.33, 0.33, truth.shape)
+    found = saddle_points(img, start, grid=(cols, rows))
+    err = np.linalg.norm(found - truth, axis=1)
+    assert err.max() < 0.04 and err.mean() < 0.02, err
