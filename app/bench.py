@@ -372,10 +372,46 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     return "\n".join(lines)
 
 
-def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_per_variant: int = 4) -> str:
+CHECK_FIGURES = ("fx %", "fy %", "cx px", "cy px", "turn deg", "plane deg", "plane mm",
+                 "dir x", "axis x", "mis-angle x", "mis-offset x")
+
+
+def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_per_variant: int = 4,
+                      draws: int = 1) -> str:
+    """``draws`` calibration checks (seeds ``seed``, ``seed + 1``, ...), two at a time: the
+    first one's full report, then each draw's figures against the targets, their median
+    and worst (the figures depend on the board poses drawn)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    seeds = [seed + k for k in range(draws)]
+    if draws == 1:
+        results = [_calibration_draw(views, poses, seed, frames_per_variant)]
+    else:
+        with ProcessPoolExecutor(max_workers=2) as pool:
+            results = list(pool.map(_calibration_draw, [views] * draws, [poses] * draws, seeds,
+                                    [frames_per_variant] * draws))
+    report, _ = results[0]
+    if draws == 1:
+        return report
+    targets = (0.2, 0.2, 1.0, 1.0, None, 0.05, 0.1, 2.0, 2.0, 2.0, 2.0)
+    table = np.array([[fig[k] for k in CHECK_FIGURES] for _, fig in results])
+    lines = [report, "", f"{draws} draws (seeds {seeds[0]}-{seeds[-1]}); planes: the worst of the four; "
+             "x: recovered / true calibration (dir and axis in the camera frame)",
+             "seed    " + "".join(f"{k:>13}" for k in CHECK_FIGURES)]
+    for sd, row in zip(seeds, table):
+        lines.append(f"{sd:<8}" + "".join(f"{v:>13.3g}" for v in row))
+    lines.append("median  " + "".join(f"{v:>13.3g}" for v in np.median(table, axis=0)))
+    lines.append("worst   " + "".join(f"{v:>13.3g}" for v in table.max(axis=0)))
+    lines.append("target  " + "".join(f"{'-' if t is None else t:>13}" for t in targets))
+    lines.append("met     " + "".join(f"{'' if t is None else f'{int((table[:, k] <= t).sum())}/{draws}':>13}"
+                                    for k, t in enumerate(targets)))
+    return "\n".join(lines)
+
+
+def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int) -> tuple[str, dict[str, float]]:
     """Calibrate the station from rendered images and compare with the truth: camera
     intrinsics, each light plane, and the measurement error with the recovered file on
-    the station bench set (every variant)."""
+    the station bench set (every variant). Returns the report and its key figures."""
     from vision.calibrate import calibrate_camera, calibrate_plane, frame_turn, plane_error
 
     rng = np.random.default_rng(seed)
@@ -403,7 +439,7 @@ def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_
              f"  rays differ from the true rays by {ray_rms_px:.3f} px RMS over the image",
              "plane   angle deg   offset mm   rms mm   inliers   turned back: angle deg   offset mm",
              "        (targets 0.05 deg, 0.1 mm; the offset is taken where the beams cross the plane)"]
-    planes = []
+    planes, worst_plane = [], (0.0, 0.0)
     for i, plane in enumerate(truth.planes):
         pc = calibrate_plane(cam.camera, plane_views[i], name=plane.name,
                              cylinder=plane.cylinder, cols=9, rows=6, square_mm=30.0)
@@ -415,6 +451,7 @@ def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_
         lines.append(f"{plane.name:<6}  {angle:>9.4f}   {offset:>9.3f}   {pc.rms_mm:>6.3f}   {pc.inliers:>4}/{pc.points:<4}"
                      f"  {angle_t:>20.4f}   {offset_t:>9.3f}")
         planes.append(pc.plane)
+        worst_plane = (max(worst_plane[0], angle), max(worst_plane[1], offset))
     recovered = Calibration(cam.camera, tuple(planes))
     frames = station_frames(rig, rng, frames_per_variant)
     errs = {}
@@ -449,13 +486,16 @@ def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_
     for label, v, digits in (("true calibration", t, 4), ("recovered calibration", r, 4), ("ratio (target <= 2)", ratio, 2)):
         lines.append(f"  {label:<22} {v[0]:>7.{digits}f}   {v[1]:>7.{digits}f}    {v[2]:>7.{digits}f}   {v[3]:>7.{digits}f}"
                      f"    {v[4]:>9.{digits}f}   {v[5]:>9.{digits}f}")
-    return "\n".join(lines)
+    figures = dict(zip(CHECK_FIGURES, (100 * abs(K[0, 0] / K0[0, 0] - 1), 100 * abs(K[1, 1] / K0[1, 1] - 1),
+                                       abs(K[0, 2] - K0[0, 2]), abs(K[1, 2] - K0[1, 2]), turn_deg, *worst_plane,
+                                       ratio[0], ratio[1], ratio[4], ratio[5])))
+    return "\n".join(lines), figures
 
 
 def run_bench(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
     if args.calibration_check:
-        print(calibration_check(seed=args.seed))
+        print(calibration_check(poses=args.plane_poses, seed=args.seed, draws=args.draws))
         return 0
     if args.serve:
         print(serve_bench())

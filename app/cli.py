@@ -351,6 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench trussalign serve: capture-to-client latency and frame rate with 20 viewers on the stream")
     b.add_argument("--calibration-check", action="store_true",
                    help="calibrate the station from rendered board images and compare with the truth")
+    b.add_argument("--draws", type=int, default=1,
+                   help="--calibration-check: draws of board poses and noise (seeds --seed, --seed + 1, ...), "
+                        "each draw's figures with their median and worst (default 1)")
+    b.add_argument("--plane-poses", type=int, default=8,
+                   help="--calibration-check: board poses per light plane (default 8)")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.set_defaults(func=_bench)
 
