@@ -290,10 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
         description=("Calibrate light planes and write a calibration file (camera and planes).\n\n"
                      "Images to take, per projector: the checkerboard where that projector's stripe crosses it, "
                      "at three or more poses (different depths and tilts; the calibration check takes eight, "
-                     "their boards also given to 'calibrate camera': each plane within 0.07 mm on one draw "
-                     "of poses, 0.2 mm on another), with only that projector on "
+                     "their boards also given to 'calibrate camera'; README, Calibration, gives what that "
+                     "reaches), with only that projector on "
                      "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
-                     "dark image, the stripe from the difference. Repeat --plane for each projector:\n"
+                     "dark image, the stripe from the difference. Let the stripe run across the squares: it "
+                     "is measured where it crosses white ones, clear of the black. "
+                     "Repeat --plane for each projector:\n"
                      "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
     cp.add_argument("--camera", required=True, metavar="camera.json", help="from trussalign calibrate camera")
     _add_board(cp)

@@ -54,8 +54,8 @@ def saddle_points(image: np.ndarray, corners_px: np.ndarray, *, grid: tuple[int,
 
     A blurred X-junction is a saddle of the intensity surface; a quadric fitted to a small
     window around each corner of the smoothed image puts it at the saddle point (Lucchese and
-    Mitra, 2002). Measured on rendered boards it halves cornerSubPix's error (0.11 to 0.06 px
-    at 2x2 samples per pixel, 0.055 to 0.023 px at 8x8). The window is a quarter of the
+    Mitra, 2002). Measured on the station's rendered boards it halves cornerSubPix's mean
+    error (0.051 to 0.022 px without noise, 0.057 to 0.030 px with it). The window is a quarter of the
     board's squares (at most 4 px) so that only the four edges meeting at the corner fall in
     it. A corner whose fit is no saddle, or moves it more than a pixel, keeps its input.
 

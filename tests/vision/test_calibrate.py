@@ -61,7 +61,7 @@ def test_a_light_plane_is_recovered(small_rig):
     result = calibrate_plane(small_rig.camera, views, name="L2", cylinder="L", cols=9, rows=6, square_mm=30.0)
     at = np.array([truth.point[0], 0.0, 520.0])
     angle, offset = plane_error(result.plane, truth, at)
-    assert angle < 0.1 and offset < 0.15
+    assert angle < 0.05 and offset < 0.05  # the targets are 0.05 deg and 0.1 mm
     assert result.plane.name == "L2" and result.poses == 3
 
 
@@ -132,3 +132,17 @@ def test_saddle_points_put_corners_at_the_drawn_junctions():
     found = saddle_points(img, start, grid=(cols, rows))
     err = np.linalg.norm(found - truth, axis=1)
     assert err.max() < 0.04 and err.mean() < 0.02, err
+
+
+def test_plane_points_are_kept_only_clear_of_black_squares():
+    # Board frame, 30 mm squares, the square at the origin black (parity 0) or white (1).
+    from vision.calibrate import _on_white
+
+    xy = np.array([[45.0, 15.0],    # middle of the white square (1, 0)
+                   [31.0, 15.0],    # on white, 1 mm from the black square (0, 0)
+                   [15.0, 15.0],    # on the black square (0, 0)
+                   [-10.0, 15.0],   # in the white margin, 10 mm from the checker area
+                   [-1.0, 15.0]])   # in the margin, 1 mm from black
+    margin = np.full(len(xy), 3.0)
+    assert _on_white(xy, margin, 0, 9, 6, 30.0).tolist() == [True, False, False, True, False]
+    assert _on_white(xy, margin, 1, 9, 6, 30.0).tolist() == [False, False, True, True, True]
