@@ -376,7 +376,7 @@ CHECK_FIGURES = ("fx %", "fy %", "cx px", "cy px", "turn deg", "plane deg", "pla
                  "dir x", "axis x", "mis-angle x", "mis-offset x")
 
 
-def calibration_check(views: int = 30, poses: int = 8, seed: int = 2026, frames_per_variant: int = 4,
+def calibration_check(views: int = 30, poses: int = 12, seed: int = 2026, frames_per_variant: int = 4,
                       draws: int = 1) -> str:
     """``draws`` calibration checks (seeds ``seed``, ``seed + 1``, ...), two at a time: the
     first one's full report, then each draw's figures against the targets, their median
@@ -435,6 +435,8 @@ def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int
              f"fy {K[1, 1]:.2f} ({100 * abs(K[1, 1] / K0[1, 1] - 1):.3f} %)   target 0.2 %",
              f"  cx {K[0, 2]:.2f} ({abs(K[0, 2] - K0[0, 2]):.2f} px)   cy {K[1, 2]:.2f} ({abs(K[1, 2] - K0[1, 2]):.2f} px)"
              f"   target 1 px",
+             f"  the fit's standard deviations: fx {cam.sigma['fx']:.3f}, fy {cam.sigma['fy']:.3f}, "
+             f"cx {cam.sigma['cx']:.3f}, cy {cam.sigma['cy']:.3f} px",
              f"  the recovered camera frame is turned {turn_deg:.4f} deg from the true one; after that turn its",
              f"  rays differ from the true rays by {ray_rms_px:.3f} px RMS over the image",
              "plane   angle deg   offset mm   rms mm   inliers   turned back: angle deg   offset mm",

@@ -142,7 +142,7 @@ class CalibrationSession:
         self.calibration = Calibration(cam.camera, tuple(planes))
         K = cam.camera.matrix
         self.result = {"camera": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
-                                  "distortion": cam.camera.distortion.tolist(), "rms_px": cam.rms_px,
+                                  "distortion": cam.camera.distortion.tolist(), "rms_px": cam.rms_px, "sigma": cam.sigma,
                                   "per_view_px": dict(zip(cam.views_used, cam.per_view_px)),
                                   "suspects": cam.suspects, "without_board": cam.views_without_board},
                        "planes": figures}

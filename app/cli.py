@@ -156,6 +156,8 @@ def _calibrate(args: argparse.Namespace) -> int:
             for name in result.views_without_board:
                 print(f"{name}: no {cols}x{rows} board found (not used)", file=sys.stderr)
             print(f"reprojection RMS {result.rms_px:.3f} px over {len(result.views_used)} views", file=sys.stderr)
+            print("standard deviations: " + "  ".join(f"{k} {v:.2g}" for k, v in result.sigma.items())
+                  + " (px for fx fy cx cy)", file=sys.stderr)
             Path(args.output).write_text(json.dumps({"units": "mm", "camera": result.camera.to_dict()}, indent=2) + "\n")
             return 0
         camera = camera_from_dict(json.loads(Path(args.camera).read_text()), source=args.camera)
@@ -289,9 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="each light plane from its stripe on the checkerboard at three or more poses",
         description=("Calibrate light planes and write a calibration file (camera and planes).\n\n"
                      "Images to take, per projector: the checkerboard where that projector's stripe crosses it, "
-                     "at three or more poses (different depths and tilts; the calibration check takes eight, "
-                     "their boards also given to 'calibrate camera'; README, Calibration, gives what that "
-                     "reaches), with only that projector on "
+                     "at three or more poses (different depths and tilts; twelve, their boards also given to "
+                     "'calibrate camera', is what the calibration check takes; README, Calibration, gives "
+                     "what that reaches and what eight reach), with only that projector on "
                      "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
                      "dark image, the stripe from the difference. Let the stripe run across the squares: it "
                      "is measured where it crosses white ones, clear of the black. "
@@ -356,8 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--draws", type=int, default=1,
                    help="--calibration-check: draws of board poses and noise (seeds --seed, --seed + 1, ...), "
                         "each draw's figures with their median and worst (default 1)")
-    b.add_argument("--plane-poses", type=int, default=8,
-                   help="--calibration-check: board poses per light plane (default 8)")
+    b.add_argument("--plane-poses", type=int, default=12,
+                   help="--calibration-check: board poses per light plane (default 12)")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.set_defaults(func=_bench)
 

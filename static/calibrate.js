@@ -40,7 +40,8 @@ async function refresh() {
 
 function show(r) {
   const c = r.camera;
-  const lines = [`camera: fx ${c.fx.toFixed(2)}  fy ${c.fy.toFixed(2)}  cx ${c.cx.toFixed(2)}  cy ${c.cy.toFixed(2)}`,
+  const pm = (k) => `${c[k].toFixed(2)} \u00b1 ${c.sigma[k].toFixed(2)}`;
+  const lines = [`camera: fx ${pm("fx")}  fy ${pm("fy")}  cx ${pm("cx")}  cy ${pm("cy")} px`,
     `distortion ${c.distortion.map((v) => v.toFixed(4)).join(" ")}`, `reprojection RMS ${c.rms_px.toFixed(3)} px`,
     ...Object.entries(c.per_view_px).map(([k, v]) => `  ${k}: ${v.toFixed(3)} px${c.suspects.includes(k) ? "  <- spoils the fit" : ""}`),
     ...r.planes.map((p) => `plane ${p.plane}: ${p.poses} poses, RMS ${p.rms_mm.toFixed(3)} mm, ${p.inliers}/${p.points} points`)];

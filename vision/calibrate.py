@@ -97,6 +97,9 @@ def saddle_points(image: np.ndarray, corners_px: np.ndarray, *, grid: tuple[int,
     return out
 
 
+SIGMA_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+
+
 @dataclass(frozen=True)
 class CameraCalibration:
     camera: Camera
@@ -105,6 +108,7 @@ class CameraCalibration:
     views_used: list[str]
     views_without_board: list[str]
     suspects: list[str]  # views whose error spoils the fit (more than 3x the median)
+    sigma: dict[str, float]  # standard deviations of fx fy cx cy (px) and k1 k2 p1 p2 k3, from the fit
 
 
 def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: int, square_mm: float,
@@ -148,7 +152,9 @@ def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: i
     if spread < 10.0:
         raise CalibrationRefused(
             f"the board's poses differ by at most {spread:.1f} deg; tilt it (by 20 deg or more) between views")
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera([obj] * len(used), found_pts, (w, h), None, None)
+    rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended([obj] * len(used), found_pts, (w, h),
+                                                                         None, None)
+    sigma = dict(zip(SIGMA_NAMES, std.ravel()[:len(SIGMA_NAMES)].astype(float).tolist()))
     per_view = []
     for o, c, r, t in zip([obj] * len(used), found_pts, rvecs, tvecs):
         proj, _ = cv2.projectPoints(o, r, t, K, dist)
@@ -156,7 +162,7 @@ def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: i
     med = float(np.median(per_view))
     suspects = [n for n, e in zip(used, per_view) if e > 3 * max(med, 0.05)]
     camera = Camera(w, h, K, dist.ravel()[:5].astype(float))
-    return CameraCalibration(camera, float(rms), per_view, used, missing, suspects)
+    return CameraCalibration(camera, float(rms), per_view, used, missing, suspects, sigma)
 
 
 @dataclass(frozen=True)
