@@ -27,8 +27,11 @@ def test_camera_intrinsics_are_recovered(small_rig):
     views = camera_calibration_views(small_rig, rng, 14, min_tilt_deg=25, max_tilt_deg=55)
     result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0)
     K, K0 = result.camera.matrix, small_rig.camera.matrix
-    assert abs(K[0, 0] / K0[0, 0] - 1) < 0.005 and abs(K[1, 1] / K0[1, 1] - 1) < 0.005
-    assert abs(K[0, 2] - K0[0, 2]) < 2 and abs(K[1, 2] - K0[1, 2]) < 2
+    assert abs(K[0, 0] / K0[0, 0] - 1) < 0.002 and abs(K[1, 1] / K0[1, 1] - 1) < 0.002  # the targets
+    assert abs(K[0, 2] - K0[0, 2]) < 1 and abs(K[1, 2] - K0[1, 2]) < 1
+    # The fit's standard deviations account for its errors.
+    for name, (i, j) in {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}.items():
+        assert 0 < result.sigma[name] < 1 and abs(K[i, j] - K0[i, j]) < 4 * result.sigma[name], name
     assert abs(result.camera.distortion[0] - (-0.12)) < 0.02
     assert result.rms_px < 0.3 and len(result.per_view_px) == len(result.views_used)
 
