@@ -135,6 +135,18 @@ def _board(text: str) -> tuple[int, int]:
     return cols, rows
 
 
+def _charuco(text: str):
+    from vision.calibrate import Charuco
+
+    name, _, marker = text.partition(":")
+    try:
+        marker_mm = float(marker)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected DICTIONARY:MARKER_MM, e.g. DICT_4X4_50:22, got {text!r}") from None
+    return Charuco(name, marker_mm)
+
+
 def _calibrate(args: argparse.Namespace) -> int:
     from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane
     from vision.calibration import Calibration, camera_from_dict
@@ -149,7 +161,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     try:
         if args.what == "camera":
             images = [(str(p), load_image(p)) for p in args.images]
-            result = calibrate_camera(images, cols=cols, rows=rows, square_mm=args.square, drop=tuple(args.drop))
+            result = calibrate_camera(images, cols=cols, rows=rows, square_mm=args.square, drop=tuple(args.drop),
+                                      charuco=args.charuco)
             for name, err in zip(result.views_used, result.per_view_px):
                 flag = "  <- spoils the fit; consider --drop" if name in result.suspects else ""
                 print(f"{name}: {err:.3f} px{flag}", file=sys.stderr)
@@ -276,12 +289,17 @@ def build_parser() -> argparse.ArgumentParser:
         description=("Calibrate the camera (OpenCV/Zhang, distortion k1 k2 p1 p2 k3) and write the 'camera' part "
                      "of a calibration file.\n\nImages to take: 15 to 30 views of a flat checkerboard filling a "
                      "good part of the image, tilted by 20 to 60 deg in different directions, at several "
-                     "distances, reaching the image corners; sharp, evenly lit, the whole board in view. "
+                     "distances, reaching the image corners; sharp, evenly lit, the whole board in view "
+                     "(with a ChArUco board, --charuco, part of it is enough: take it into the corners). "
                      "Give the light planes' board images too (the NAME.dark.png of 'calibrate planes'): "
                      "they hold the board where the beams are measured (on the calibration check they pin "
                      "the camera better where it matters; README, Calibration, gives the figures). "
                      "Views whose error spoils the fit are pointed out; leave them out with --drop."))
     _add_board(cc)
+    cc.add_argument("--charuco", type=_charuco, metavar="DICTIONARY:MARKER_MM",
+                    help="the board is a ChArUco board (OpenCV's layout: COLS+1 x ROWS+1 squares, the one at "
+                         "the top left black) with markers of this dictionary and side, e.g. DICT_4X4_50:22; "
+                         "views that show only part of it count")
     cc.add_argument("--drop", action="append", default=[], metavar="IMAGE", help="leave this view out (repeatable)")
     cc.add_argument("-o", "--output", required=True, metavar="camera.json")
     cc.add_argument("images", nargs="+", metavar="IMAGE")

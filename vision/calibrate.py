@@ -28,6 +28,48 @@ def board_points(cols: int, rows: int, square_mm: float) -> np.ndarray:
     return np.stack([i.ravel() * square_mm, j.ravel() * square_mm, np.zeros(i.size)], axis=1).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class Charuco:
+    """A ChArUco board: the checkerboard with an ArUco marker in each white square, so that
+    each corner is known by the markers beside it and a partly visible board still counts.
+
+    Attributes:
+        dictionary: OpenCV's name of the marker dictionary, e.g. ``"DICT_4X4_50"``.
+        marker_mm: Side of a marker (smaller than the square).
+    """
+
+    dictionary: str
+    marker_mm: float
+
+    def board(self, cols: int, rows: int, square_mm: float):
+        """OpenCV's board of ``(cols + 1) x (rows + 1)`` squares (``cols x rows`` inner corners)."""
+        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
+            raise CalibrationRefused(f"ChArUco dictionary {self.dictionary!r} is not one of OpenCV's "
+                                     "(e.g. DICT_4X4_50, DICT_5X5_100)")
+        if not 0 < self.marker_mm < square_mm:
+            raise CalibrationRefused(f"ChArUco marker side {self.marker_mm} mm: expected more than 0 and "
+                                     f"less than the square's {square_mm} mm")
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((cols + 1, rows + 1), square_mm, self.marker_mm, d)
+
+
+MIN_CHARUCO_CORNERS = 8
+
+
+def find_charuco(image: np.ndarray, board) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ChArUco corners seen in a view: (ids (N,), sub-pixel corners (N, 2)), or None when
+    fewer than ``MIN_CHARUCO_CORNERS`` are found."""
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(image)
+    if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
+        return None
+    # Only the strip between a corner and the markers beside it holds the corner alone.
+    clear = (board.getSquareLength() - board.getMarkerLength()) / 2 / board.getSquareLength()
+    corners = corners.reshape(-1, 2).astype(np.float64)
+    for _ in range(3):  # the detector's corners can be a pixel or more off: close in first
+        corners = saddle_points(image, corners, clear_fraction=0.8 * clear)
+    return ids.ravel(), corners
+
+
 def find_board(image: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
     """Sub-pixel inner corners of a checkerboard, (rows * cols, 2), or None."""
     found, corners = cv2.findChessboardCorners(image, (cols, rows),
@@ -35,7 +77,7 @@ def find_board(image: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
     if not found:
         return None
     corners = cv2.cornerSubPix(image, corners, (5, 5), (-1, -1), _SUBPIX).reshape(-1, 2)
-    return saddle_points(image, corners.astype(np.float64), grid=(cols, rows))
+    return saddle_points(image, corners.astype(np.float64))
 
 
 def _saddle_fit(radius_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -48,8 +90,8 @@ def _saddle_fit(radius_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return dx, dy, solver
 
 
-def saddle_points(image: np.ndarray, corners_px: np.ndarray, *, grid: tuple[int, int] | None = None,
-                  iterations: int = 4) -> np.ndarray:
+def saddle_points(image: np.ndarray, corners_px: np.ndarray, *, iterations: int = 4,
+                  clear_fraction: float = 0.25) -> np.ndarray:
     """Checkerboard corners refined as the saddle points of the smoothed image.
 
     A blurred X-junction is a saddle of the intensity surface; a quadric fitted to a small
@@ -61,17 +103,19 @@ def saddle_points(image: np.ndarray, corners_px: np.ndarray, *, grid: tuple[int,
 
     Args:
         image: The board image, 8-bit or 16-bit single channel.
-        corners_px: (N, 2) corners from cornerSubPix.
-        grid: (cols, rows) of the corners, to size the window from their spacing.
+        corners_px: (N, 2) corners from cornerSubPix, of one board (their spacing sizes the window).
+        clear_fraction: Fraction of the square's side around a corner that holds nothing but
+            the four squares' edges (a quarter for a checkerboard; less beside ChArUco markers).
 
     Returns:
         (N, 2) refined corners, float64.
     """
     spacing_px = 16.0
-    if grid is not None and len(corners_px) == grid[0] * grid[1] and grid[0] > 1:
-        g = corners_px.reshape(grid[1], grid[0], 2)
-        spacing_px = float(np.median(np.linalg.norm(np.diff(g, axis=1), axis=2)))
-    r = int(np.clip(spacing_px // 4, 2, 4))
+    if len(corners_px) > 1:
+        apart = np.linalg.norm(corners_px[:, None] - corners_px[None], axis=2)
+        np.fill_diagonal(apart, np.inf)
+        spacing_px = float(np.median(apart.min(axis=1)))
+    r = int(np.clip(spacing_px * clear_fraction, 2, 4))
     smooth = cv2.GaussianBlur(image.astype(np.float32), (0, 0), r / 2.7)
     dx, dy, solver = _saddle_fit(r)
     h, w = smooth.shape
@@ -112,12 +156,15 @@ class CameraCalibration:
 
 
 def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: int, square_mm: float,
-                     drop: tuple[str, ...] = (), min_views: int = 4) -> CameraCalibration:
+                     drop: tuple[str, ...] = (), min_views: int = 4,
+                     charuco: Charuco | None = None) -> CameraCalibration:
     """OpenCV (Zhang) calibration with ``k1, k2, p1, p2, k3``.
 
     Args:
         images: ``(name, grey image)`` views of the board at varied poses.
         drop: Names of views to leave out (e.g. suspects of an earlier run).
+        charuco: The board is a ChArUco board: views that show part of it count (at least
+            ``MIN_CHARUCO_CORNERS`` corners); otherwise a plain checkerboard, all of it in view.
 
     Raises:
         CalibrationRefused: too few views with the board, mixed image sizes, or poses that
@@ -129,34 +176,40 @@ def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: i
     if len(shapes) > 1:
         raise CalibrationRefused(f"the images have different sizes: {sorted(shapes)}")
     obj = board_points(cols, rows, square_mm)
-    used, found_pts, missing = [], [], []
+    charuco_board = None if charuco is None else charuco.board(cols, rows, square_mm)
+    used, found_pts, found_obj, missing = [], [], [], []
     for name, img in images:
         if name in drop:
             continue
-        corners = find_board(img, cols, rows)
+        if charuco_board is None:
+            corners, seen = find_board(img, cols, rows), slice(None)
+        else:
+            found = find_charuco(img, charuco_board)
+            corners, seen = (None, None) if found is None else (found[1], found[0])
         if corners is None:
             missing.append(name)
         else:
             used.append(name)
             found_pts.append(corners.astype(np.float32))
+            found_obj.append(obj[seen])
+    kind = f"{cols}x{rows} {'ChArUco ' if charuco else ''}board"
     if len(used) < min_views:
         raise CalibrationRefused(
-            f"the {cols}x{rows} board was found in {len(used)} view(s), {min_views} or more are needed"
+            f"the {kind} was found in {len(used)} view(s), {min_views} or more are needed"
             + (f"; not found in: {', '.join(missing)}" if missing else ""))
     h, w = images[0][1].shape[:2]
     # Degenerate views (boards all parallel) are judged under a nominal pinhole camera, not
     # the fit they would spoil: its solution, undetermined, can show any tilts.
     nominal = np.array([[max(w, h), 0, (w - 1) / 2], [0, max(w, h), (h - 1) / 2], [0, 0, 1.0]])
-    normals = [cv2.Rodrigues(cv2.solvePnP(obj, c, nominal, None)[1])[0][:, 2] for c in found_pts]
+    normals = [cv2.Rodrigues(cv2.solvePnP(o, c, nominal, None)[1])[0][:, 2] for o, c in zip(found_obj, found_pts)]
     spread = max(angle_between_deg(a, b) for a in normals for b in normals)
     if spread < 10.0:
         raise CalibrationRefused(
             f"the board's poses differ by at most {spread:.1f} deg; tilt it (by 20 deg or more) between views")
-    rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended([obj] * len(used), found_pts, (w, h),
-                                                                         None, None)
+    rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(found_obj, found_pts, (w, h), None, None)
     sigma = dict(zip(SIGMA_NAMES, std.ravel()[:len(SIGMA_NAMES)].astype(float).tolist()))
     per_view = []
-    for o, c, r, t in zip([obj] * len(used), found_pts, rvecs, tvecs):
+    for o, c, r, t in zip(found_obj, found_pts, rvecs, tvecs):
         proj, _ = cv2.projectPoints(o, r, t, K, dist)
         per_view.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - c) ** 2, axis=1)))))
     med = float(np.median(per_view))

@@ -89,6 +89,8 @@ class Board:
         cols, rows: Inner corners along board x and y.
         square_mm: Side of a square.
         margin_mm: White border around the checker area.
+        texture: Optional (H, W) darkness (0 white, 1 black) covering the checker area, row
+            0 at board y = 0, in place of the plain checker: a ChArUco board's printout.
     """
 
     R: np.ndarray
@@ -99,6 +101,7 @@ class Board:
     margin_mm: float = 20.0
     white: float = 0.85
     black: float = 0.06
+    texture: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -239,6 +242,23 @@ def _box_filtered_step(x: np.ndarray, width: np.ndarray, lo: float, hi: float) -
     return np.clip((np.minimum(x + w / 2, hi) - np.maximum(x - w / 2, lo)) / w, 0, 1)
 
 
+def _texture_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.ndarray:
+    """A textured board's darkness at the samples: the texture smoothed to the samples'
+    median footprint, then interpolated (white outside the checker area)."""
+    tex = b.texture.astype(np.float32)
+    px_per_mm = tex.shape[1] / ((b.cols + 1) * b.square_mm)
+    sigma_px = 0.5 * float(np.median(extent_mm)) * px_per_mm
+    if sigma_px > 0.3:
+        tex = cv2.GaussianBlur(tex, (0, 0), sigma_px)
+    n = len(xy_mm)
+    cols = 1024  # remap wants a two-dimensional map of moderate width
+    padded = np.zeros((-(-n // cols) * cols, 2), np.float32)
+    padded[:n] = xy_mm * px_per_mm - 0.5
+    maps = padded.reshape(-1, cols, 2)
+    out = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.ravel()[:n]
+
+
 def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
     """Fraction of each sample's footprint on the board's black squares (0 white, 1 black).
 
@@ -259,6 +279,8 @@ def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
     step_u = on_board(row * w + np.minimum(col + 1, w - 1)) - local
     step_v = on_board(np.minimum(row + 1, h - 1) * w + col) - local
     extent = np.abs(step_u[:, :2]) + np.abs(step_v[:, :2])  # footprint's board-frame box
+    if b.texture is not None:
+        return _texture_darkness(b, local[:, :2], extent)
     q = 2 * b.square_mm
     fx = _box_filtered(local[:, 0], extent[:, 0], q)
     fy = _box_filtered(local[:, 1], extent[:, 1], q)

@@ -196,13 +196,21 @@ def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
 
 
 def board_at(rng: np.random.Generator, center_mm: np.ndarray, *, cols: int = 9, rows: int = 6,
-             square_mm: float = 30.0, min_tilt_deg: float = 10.0, max_tilt_deg: float = 40.0):
+             square_mm: float = 30.0, min_tilt_deg: float = 10.0, max_tilt_deg: float = 40.0,
+             texture: np.ndarray | None = None):
     """A checkerboard centred at ``center_mm``, tilted at random (facing the camera)."""
     axis = unit(np.array([rng.normal(), rng.normal(), 0.0]))
     R = rotation_about(axis, math.radians(rng.uniform(min_tilt_deg, max_tilt_deg)))
     R = R @ rotation_about(np.array([0, 0, 1.0]), math.radians(rng.uniform(-20, 20)))
     size = np.array([(cols + 1) * square_mm, (rows + 1) * square_mm, 0.0])
-    return Board(R, center_mm - R @ (size / 2), cols, rows, square_mm)
+    return Board(R, center_mm - R @ (size / 2), cols, rows, square_mm, texture=texture)
+
+
+def charuco_texture(board, px_per_square: int = 64) -> np.ndarray:
+    """The darkness (0 white, 1 black) of an OpenCV ChArUco board's printout, for ``Board.texture``."""
+    cols, rows = board.getChessboardSize()
+    img = board.generateImage((cols * px_per_square, rows * px_per_square), marginSize=0)
+    return 1.0 - img.astype(np.float32) / 255.0
 
 
 def camera_board(rig: Rig, rng: np.random.Generator, **board):

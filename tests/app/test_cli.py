@@ -185,3 +185,12 @@ def test_calibrate_camera_then_planes(tmp_path):
     assert out.returncode == 2 and "lonely.dark.png" in out.stderr
     out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", *views[:2], "-o", tmp_path / "z.json")
     assert out.returncode == 2 and "4 or more are needed" in out.stderr
+    # ChArUco: a malformed option, an unknown dictionary, a marker as large as the square.
+    out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", "--charuco", "DICT_4X4_50", *views,
+               "-o", tmp_path / "c.json")
+    assert out.returncode == 2 and "DICTIONARY:MARKER_MM" in out.stderr
+    for spec, expected in (("DICT_NOPE:20", "'DICT_NOPE' is not one of OpenCV's"), ("DICT_4X4_50:30", "less than")):
+        out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", "--charuco", spec, *views,
+                   "-o", tmp_path / "c.json")
+        assert out.returncode == 2 and expected in out.stderr, out.stderr
+    assert not (tmp_path / "c.json").exists()

@@ -132,7 +132,7 @@ def test_saddle_points_put_corners_at_the_drawn_junctions():
     j, i = np.mgrid[1:rows + 1, 1:cols + 1]
     truth = origin + np.stack([i.ravel(), j.ravel()], axis=1) @ A.T
     start = truth + np.random.default_rng(3).uniform(-0.33, 0.33, truth.shape)
-    found = saddle_points(img, start, grid=(cols, rows))
+    found = saddle_points(img, start)
     err = np.linalg.norm(found - truth, axis=1)
     assert err.max() < 0.04 and err.mean() < 0.02, err
 
@@ -149,3 +149,55 @@ def test_plane_points_are_kept_only_clear_of_black_squares():
     margin = np.full(len(xy), 3.0)
     assert _on_white(xy, margin, 0, 9, 6, 30.0).tolist() == [True, False, False, True, False]
     assert _on_white(xy, margin, 1, 9, 6, 30.0).tolist() == [False, False, True, True, True]
+
+
+def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig):
+    # A ChArUco board counts where a checkerboard would not: shifted so that part of it
+    # leaves the image, the plain detector finds nothing, the ChArUco detector its visible
+    # corners, and the calibration meets the targets from them.
+    from vision.calibrate import Charuco, board_points, find_board, find_charuco
+    from vision.rigs import board_at, camera_board, charuco_texture
+
+    charuco = Charuco("DICT_4X4_50", 18.0)
+    board = charuco.board(9, 6, 30.0)
+    texture = charuco_texture(board)
+    rng = np.random.default_rng(5)
+    views, partial = [], 0  # views with part of the board out of the image, found as ChArUco
+    for k in range(14):
+        nominal = camera_board(small_rig, rng)
+        centre = nominal.R @ np.array([150.0, 105.0, 0]) + nominal.t
+        if k % 2:  # every other board centred near the image's left or right edge
+            u = 40.0 if k % 4 == 1 else 600.0
+            centre = centre[2] * np.append(small_rig.camera.undistort(np.array([[u, rng.uniform(150, 360)]]))[0], 1.0)
+        b = board_at(rng, centre, min_tilt_deg=25, max_tilt_deg=55, texture=texture)
+        img = render(dataclasses.replace(small_rig.scene(()), board=b, ambient=0.7), rng, lit=frozenset())
+        uv = small_rig.camera.project(board_points(9, 6, 30.0).astype(float) @ b.R.T + b.t)
+        if not ((uv >= 0) & (uv <= [639, 511])).all():  # part of the board is out of the image
+            assert find_board(img, 9, 6) is None
+            partial += find_charuco(img, board) is not None
+        views.append((f"v{k}", img))
+    assert partial >= 3
+    result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0, charuco=charuco)
+    K, K0 = result.camera.matrix, small_rig.camera.matrix
+    assert abs(K[0, 0] / K0[0, 0] - 1) < 0.002 and abs(K[1, 1] / K0[1, 1] - 1) < 0.002
+    assert abs(K[0, 2] - K0[0, 2]) < 1 and abs(K[1, 2] - K0[1, 2]) < 1
+    # The corners found are where the board's corners project.
+    b = board_at(np.random.default_rng(9), np.array([0.0, 0.0, 600.0]), min_tilt_deg=20, max_tilt_deg=30,
+                 texture=texture)
+    img = render(dataclasses.replace(small_rig.scene(()), board=b, ambient=0.7), np.random.default_rng(1),
+                 lit=frozenset())
+    ids, corners = find_charuco(img, board)
+    truth = small_rig.camera.project(board_points(9, 6, 30.0)[ids].astype(float) @ b.R.T + b.t)
+    assert len(ids) >= 30 and np.linalg.norm(corners - truth, axis=1).mean() < 0.1
+
+
+def test_charuco_refusals():
+    from vision.calibrate import Charuco
+
+    with pytest.raises(CalibrationRefused, match="DICT_9X9"):
+        Charuco("DICT_9X9", 20.0).board(9, 6, 30.0)
+    with pytest.raises(CalibrationRefused, match="less than the square"):
+        Charuco("DICT_4X4_50", 30.0).board(9, 6, 30.0)
+    blank = [(f"blank{k}", np.full((512, 640), 40, np.uint8)) for k in range(5)]
+    with pytest.raises(CalibrationRefused, match="ChArUco board was found in 0 view"):
+        calibrate_camera(blank, cols=9, rows=6, square_mm=30.0, charuco=Charuco("DICT_4X4_50", 18.0))
