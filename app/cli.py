@@ -148,7 +148,7 @@ def _charuco(text: str):
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane
+    from vision.calibrate import MIN_CHARUCO_CORNERS, CalibrationRefused, calibrate_camera, calibrate_plane
     from vision.calibration import Calibration, camera_from_dict
 
     def fail(msg: str) -> int:
@@ -167,7 +167,9 @@ def _calibrate(args: argparse.Namespace) -> int:
                 flag = "  <- spoils the fit; consider --drop" if name in result.suspects else ""
                 print(f"{name}: {err:.3f} px{flag}", file=sys.stderr)
             for name in result.views_without_board:
-                print(f"{name}: no {cols}x{rows} board found (not used)", file=sys.stderr)
+                why = (f"fewer than {MIN_CHARUCO_CORNERS} ChArUco corners found" if args.charuco
+                       else f"no {cols}x{rows} board found")
+                print(f"{name}: {why} (not used)", file=sys.stderr)
             print(f"reprojection RMS {result.rms_px:.3f} px over {len(result.views_used)} views", file=sys.stderr)
             print("standard deviations: " + "  ".join(f"{k} {v:.2g}" for k, v in result.sigma.items())
                   + " (px for fx fy cx cy)", file=sys.stderr)

@@ -213,10 +213,15 @@ def charuco_texture(board, px_per_square: int = 64) -> np.ndarray:
     return 1.0 - img.astype(np.float32) / 255.0
 
 
-def camera_board(rig: Rig, rng: np.random.Generator, **board):
-    """A checkerboard at a random pose in front of the rig's camera, for its calibration."""
+def camera_board(rig: Rig, rng: np.random.Generator, *, toward_edge: bool = False, **board):
+    """A checkerboard at a random pose in front of the rig's camera, for its calibration;
+    ``toward_edge``: centred near the image's left or right edge, so part of it is out of view."""
     nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
     c = nominal + np.array([rng.uniform(-250, 250), rng.uniform(-150, 150), rng.uniform(-80, 230)]) * (nominal[2] / 520)
+    if toward_edge:
+        w, h = rig.camera.width, rig.camera.height
+        edge_px = np.array([[w * rng.choice([0.06, 0.94]), h * rng.uniform(0.2, 0.8)]])
+        c = c[2] * np.append(rig.camera.undistort(edge_px)[0], 1.0)
     return board_at(rng, c, **board)
 
 
@@ -231,11 +236,14 @@ def plane_board(rig: Rig, index: int, rng: np.random.Generator, **board):
     return board_at(rng, c, **{"max_tilt_deg": 30.0, **board})
 
 
-def camera_calibration_views(rig: Rig, rng: np.random.Generator, n: int, **board) -> list[tuple[str, np.ndarray]]:
-    """``n`` renders of a checkerboard at varied poses in front of the rig's camera (projectors off)."""
+def camera_calibration_views(rig: Rig, rng: np.random.Generator, n: int, *, toward_edges_every: int = 0,
+                             **board) -> list[tuple[str, np.ndarray]]:
+    """``n`` renders of a checkerboard at varied poses in front of the rig's camera (projectors off);
+    every ``toward_edges_every``-th one (0: none) partly out of view (``camera_board``)."""
     views = []
     for k in range(n):
-        scene = replace(rig.scene(()), board=camera_board(rig, rng, **board), ambient=0.7)
+        edge = toward_edges_every > 0 and k % toward_edges_every == 0
+        scene = replace(rig.scene(()), board=camera_board(rig, rng, toward_edge=edge, **board), ambient=0.7)
         views.append((f"view{k:02d}", render(scene, rng, lit=frozenset())))
     return views
 

@@ -194,3 +194,34 @@ def test_calibrate_camera_then_planes(tmp_path):
                    "-o", tmp_path / "c.json")
         assert out.returncode == 2 and expected in out.stderr, out.stderr
     assert not (tmp_path / "c.json").exists()
+
+
+def test_calibrate_camera_from_charuco_views(tmp_path):
+    # Views of a ChArUco board, every third one partly out of the image, through the CLI.
+    import dataclasses
+
+    from vision.calibrate import Charuco
+    from vision.calibration import Camera
+    from vision.rigs import camera_calibration_views, charuco_texture, station_rig
+
+    cam = Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
+                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]))
+    rig = dataclasses.replace(station_rig(), camera=cam)
+    texture = charuco_texture(Charuco("DICT_4X4_50", 18.0).board(9, 6, 30.0))
+    views = []
+    for name, img in camera_calibration_views(rig, np.random.default_rng(22), 20, toward_edges_every=3,
+                                              min_tilt_deg=25, max_tilt_deg=55, texture=texture):
+        views.append(tmp_path / f"{name}.png")
+        cv2.imwrite(str(views[-1]), img)
+    args = ("calibrate", "camera", "--board", "9x6", "--square", "30", "--charuco", "DICT_4X4_50:18", *views,
+            "-o", tmp_path / "camera.json")
+    out = _run(*args)
+    assert out.returncode == 0, out.stderr
+    assert "standard deviations: fx" in out.stderr
+    # As an operator would: leave out the views pointed out as spoiling the fit, once.
+    suspects = [line.split(":")[0] for line in out.stderr.splitlines() if "spoils the fit" in line]
+    out = _run(*args, *(a for name in suspects for a in ("--drop", name)))
+    assert out.returncode == 0 and "spoils the fit" not in out.stderr, out.stderr
+    K = np.array(json.loads((tmp_path / "camera.json").read_text())["camera"]["matrix"])
+    assert abs(K[0, 0] / 450.0 - 1) < 0.002 and abs(K[1, 1] / 450.0 - 1) < 0.002
+    assert abs(K[0, 2] - 320.6) < 1 and abs(K[1, 2] - 255.2) < 1

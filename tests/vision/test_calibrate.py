@@ -152,30 +152,22 @@ def test_plane_points_are_kept_only_clear_of_black_squares():
 
 
 def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig):
-    # A ChArUco board counts where a checkerboard would not: shifted so that part of it
-    # leaves the image, the plain detector finds nothing, the ChArUco detector its visible
-    # corners, and the calibration meets the targets from them.
+    # A ChArUco board counts where a checkerboard would not: every other view is centred
+    # near the image's edge, part of it out of view; views the plain detector cannot use
+    # give the ChArUco detector their visible corners, and the calibration meets the
+    # issue's targets.
     from vision.calibrate import Charuco, board_points, find_board, find_charuco
-    from vision.rigs import board_at, camera_board, charuco_texture
+    from vision.rigs import board_at, charuco_texture
 
     charuco = Charuco("DICT_4X4_50", 18.0)
     board = charuco.board(9, 6, 30.0)
     texture = charuco_texture(board)
-    rng = np.random.default_rng(5)
-    views, partial = [], 0  # views with part of the board out of the image, found as ChArUco
-    for k in range(14):
-        nominal = camera_board(small_rig, rng)
-        centre = nominal.R @ np.array([150.0, 105.0, 0]) + nominal.t
-        if k % 2:  # every other board centred near the image's left or right edge
-            u = 40.0 if k % 4 == 1 else 600.0
-            centre = centre[2] * np.append(small_rig.camera.undistort(np.array([[u, rng.uniform(150, 360)]]))[0], 1.0)
-        b = board_at(rng, centre, min_tilt_deg=25, max_tilt_deg=55, texture=texture)
-        img = render(dataclasses.replace(small_rig.scene(()), board=b, ambient=0.7), rng, lit=frozenset())
-        uv = small_rig.camera.project(board_points(9, 6, 30.0).astype(float) @ b.R.T + b.t)
-        if not ((uv >= 0) & (uv <= [639, 511])).all():  # part of the board is out of the image
-            assert find_board(img, 9, 6) is None
+    views = camera_calibration_views(small_rig, np.random.default_rng(5), 14, toward_edges_every=2,
+                                     min_tilt_deg=25, max_tilt_deg=55, texture=texture)
+    partial = 0  # views only the ChArUco detector can use
+    for _, img in views:
+        if find_board(img, 9, 6) is None:
             partial += find_charuco(img, board) is not None
-        views.append((f"v{k}", img))
     assert partial >= 3
     result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0, charuco=charuco)
     K, K0 = result.camera.matrix, small_rig.camera.matrix
