@@ -64,10 +64,7 @@ def find_charuco(image: np.ndarray, board) -> tuple[np.ndarray, np.ndarray] | No
         return None
     # Only the strip between a corner and the markers beside it holds the corner alone.
     clear = (board.getSquareLength() - board.getMarkerLength()) / 2 / board.getSquareLength()
-    corners = corners.reshape(-1, 2).astype(np.float64)
-    for _ in range(3):  # the detector's corners can be a pixel or more off: close in first
-        corners = saddle_points(image, corners, clear_fraction=0.8 * clear)
-    return ids.ravel(), corners
+    return ids.ravel(), saddle_points(image, corners.reshape(-1, 2).astype(np.float64), clear_fraction=0.8 * clear)
 
 
 def find_board(image: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
