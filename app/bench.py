@@ -428,12 +428,14 @@ def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int
     K, K0 = cam.camera.matrix, truth.camera.matrix
     R_true_rec, ray_rms_px = frame_turn(cam.camera, truth.camera)
     turn_deg = math.degrees(math.acos(min(1.0, (np.trace(R_true_rec) - 1) / 2)))
+    fx_pct, fy_pct = (100 * abs(K[i, i] / K0[i, i] - 1) for i in (0, 1))
+    cx_px, cy_px = (abs(K[i, 2] - K0[i, 2]) for i in (0, 1))
     lines = [f"camera from {len(cam.views_used)} views of a 9x6 board ({len(camera_views)} camera views and the "
              f"{len(boards)} planes' boards, where found; {len(suspects)} suspect view(s) dropped), "
              f"reprojection RMS {cam.rms_px:.3f} px",
-             f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {100 * abs(K[0, 0] / K0[0, 0] - 1):.3f} %)   "
-             f"fy {K[1, 1]:.2f} ({100 * abs(K[1, 1] / K0[1, 1] - 1):.3f} %)   target 0.2 %",
-             f"  cx {K[0, 2]:.2f} ({abs(K[0, 2] - K0[0, 2]):.2f} px)   cy {K[1, 2]:.2f} ({abs(K[1, 2] - K0[1, 2]):.2f} px)"
+             f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {fx_pct:.3f} %)   "
+             f"fy {K[1, 1]:.2f} ({fy_pct:.3f} %)   target 0.2 %",
+             f"  cx {K[0, 2]:.2f} ({cx_px:.2f} px)   cy {K[1, 2]:.2f} ({cy_px:.2f} px)"
              f"   target 1 px",
              f"  the fit's standard deviations: fx {cam.sigma['fx']:.3f}, fy {cam.sigma['fy']:.3f}, "
              f"cx {cam.sigma['cx']:.3f}, cy {cam.sigma['cy']:.3f} px",
@@ -488,8 +490,7 @@ def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int
     for label, v, digits in (("true calibration", t, 4), ("recovered calibration", r, 4), ("ratio (target <= 2)", ratio, 2)):
         lines.append(f"  {label:<22} {v[0]:>7.{digits}f}   {v[1]:>7.{digits}f}    {v[2]:>7.{digits}f}   {v[3]:>7.{digits}f}"
                      f"    {v[4]:>9.{digits}f}   {v[5]:>9.{digits}f}")
-    figures = dict(zip(CHECK_FIGURES, (100 * abs(K[0, 0] / K0[0, 0] - 1), 100 * abs(K[1, 1] / K0[1, 1] - 1),
-                                       abs(K[0, 2] - K0[0, 2]), abs(K[1, 2] - K0[1, 2]), turn_deg, *worst_plane,
+    figures = dict(zip(CHECK_FIGURES, (fx_pct, fy_pct, cx_px, cy_px, turn_deg, *worst_plane,
                                        ratio[0], ratio[1], ratio[4], ratio[5])))
     return "\n".join(lines), figures
 
