@@ -116,14 +116,17 @@ class CylinderFit:
 
 
 def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
-                 radius0_mm: float, *, radius_fixed: bool = False, iterations: int = 30) -> CylinderFit:
+                 radius0_mm: float, *, radius_fixed: bool = False, iterations: int = 30,
+                 weights: np.ndarray | None = None) -> CylinderFit:
     """Robust least-squares cylinder through 3-D points.
 
     Gauss-Newton on the radial residuals ``|(x - p) x d| - r`` with Huber weights
     (iteratively reweighted, scale from the residuals' MAD), re-linearised about the
     current axis each step: the direction moves by two small rotations, the point by
-    two offsets across the axis, and the radius unless it is fixed. The covariance is
-    ``s^2 (J^T W J)^-1`` at the solution.
+    two offsets across the axis, and the radius unless it is fixed. With ``weights`` the
+    residuals are scaled by their square roots before the Huber weights and the robust
+    scale are taken (weighted least squares: each residual in units of its own standard
+    deviation). The covariance is ``s^2 (J^T W J)^-1`` at the solution.
 
     Args:
         points_mm: (N, 3) points on the surface, camera frame.
@@ -132,6 +135,8 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         radius0_mm: Starting radius, or the radius itself with ``radius_fixed``.
         radius_fixed: Hold the radius at ``radius0_mm``.
         iterations: Most Gauss-Newton steps.
+        weights: (N,) relative inverse variances of the points' radial residuals, or None
+            for equal ones.
 
     Returns:
         The fit.
@@ -143,12 +148,15 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     r = float(radius0_mm)
     n_par = 4 if radius_fixed else 5
     k_huber = None
+    w0 = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64) / np.mean(weights)
+    s0 = np.sqrt(w0)
     for it in range(iterations):
         p, e1, e2, res, jac = _linearise(x, centroid, p, d, r, n_par)
         if it in (0, 2):  # the robust scale settles once the start's gross error is gone
-            mad = 1.4826 * median(np.abs(res - median(res)))
+            z = res * s0
+            mad = 1.4826 * median(np.abs(z - median(z)))
             k_huber = 1.345 * max(mad, 1e-6 * max(r, 1.0), 1e-9)
-        w = _huber_weights(res, k_huber)
+        w = w0 * _huber_weights(res * s0, k_huber)
         jw = jac.T * w
         step = np.linalg.solve(jw @ jac + 1e-12 * np.eye(n_par), -(jw @ res))
         d = unit(d + step[0] * e1 + step[1] * e2)
@@ -162,11 +170,11 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
             break
 
     p, _, _, res, jac = _linearise(x, centroid, p, d, r, n_par)
-    w = _huber_weights(res, k_huber)
+    w = w0 * _huber_weights(res * s0, k_huber)
     dof = max(1, len(x) - n_par)
     s2 = float(np.sum(w * res * res)) / dof
     cov = s2 * np.linalg.pinv((jac * w[:, None]).T @ jac)
-    kept = w > 0.5
+    kept = w > 0.5 * w0
     return CylinderFit(
         point_mm=p,
         direction=d,

@@ -20,7 +20,7 @@ import numpy as np
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.calibration import Calibration, LightPlane
 from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
-from vision.stripes import Stripe, StripeParams, centroid_along, detect_stripes, stripe_signal
+from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes, stripe_signal
 
 METHODS = ("fit", "corners")
 
@@ -67,6 +67,7 @@ class PlaneStripe:
     centre_px: np.ndarray  # (N, 2) the centre points those came from, distorted pixels
     corners: Corners | None
     corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
+    weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
 
 
 @dataclass(frozen=True)
@@ -191,7 +192,6 @@ class Pipeline:
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.cylinders
-        signal = None  # the frame minus its dark frame, made once when a beam needs it
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
@@ -206,9 +206,7 @@ class Pipeline:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
             used.update(c.stripe_index for c in combo)
-            if signal is None:
-                signal = stripe_signal(image, dark)
-            results[label] = self._measure_beam(label, combo, stripes, signal)
+            results[label] = self._measure_beam(label, combo, stripes, image, dark)
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
 
@@ -316,7 +314,8 @@ class Pipeline:
                            radius_fixed=self.radius_mm is not None, iterations=6)
         return fit.rms_mm if np.isfinite(fit.rms_mm) else math.inf
 
-    def _recentre(self, parts: list[PlaneStripe], direction: np.ndarray, signal: np.ndarray) -> list[PlaneStripe]:
+    def _recentre(self, parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarray,
+                  image: np.ndarray, dark: np.ndarray | None) -> list[PlaneStripe]:
         """Re-centre stripes along the image of the beam's generator lines.
 
         The slab of light is symmetric about its plane along each generator (the line on
@@ -325,6 +324,12 @@ class Pipeline:
         normal. Centring along the normal pulls the points toward the stripe's centre of
         curvature by about ``curvature * (half-width * sin(angle))^2 / 2``: 0.5 mm on the
         thesis rig's 5 mm stripes.
+
+        Each point also gets the weight of its radial residual in the cylinder fit: the
+        inverse of its variance, ``(peak / s)^2`` up to a common factor, where ``peak`` is
+        its profile's height above the baseline (a centroid's error scales with noise over
+        signal) and ``s`` the radial residual's change per pixel of image shift along the
+        generator (from the triangulation, about the starting axis ``point_mm, direction``).
         """
         cam = self.calibration.camera
         x = np.concatenate([p.points_mm for p in parts])
@@ -332,32 +337,44 @@ class Pipeline:
         gens = ends[:len(x)] - ends[len(x):]
         gens /= np.linalg.norm(gens, axis=1, keepdims=True)
         counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
-        centres = []
+        centres, peaks, dirs = [], [], []
         for part, gen in zip(parts, np.split(gens, counts)):
             stripe = part.stripe
             cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
             # The profile along the generator spans the stripe's width over cos; reach past
             # it on both sides so that the baseline is taken off the stripe.
             half = (1.5 * stripe.width_px + 1.0) / cos
-            x0, y0, x1, y1 = stripe.bbox
-            roi = signal[y0:y1, x0:x1].astype(np.float32)
-            centre_px, _ = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
+            x0, y0 = stripe.bbox[:2]
+            roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
+            centre_px, _, peak = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
             # Near the stripe's ends the sampled profile runs off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stripe.centre_px, axis=0), axis=1))])
-            centres.append(centre_px[(arc >= reach) & (arc <= arc[-1] - reach)] + (x0, y0))
+            keep = (arc >= reach) & (arc <= arc[-1] - reach)
+            centres.append(centre_px[keep] + (x0, y0))
+            peaks.append(peak[keep])
+            dirs.append(gen[keep])
         out = []
-        for part, centre_px, xy in zip(parts, centres, _undistort_each(cam, centres)):
+        k = len(centres)
+        step_px = 0.5
+        xys = _undistort_each(cam, centres + [c + step_px * g for c, g in zip(centres, dirs)])
+        for part, centre_px, peak, xy, xy_moved in zip(parts, centres, peaks, xys[:k], xys[k:]):
             points = part.plane.triangulate(xy)
-            ok = ~np.isnan(points[:, 0])
-            out.append(replace(part, points_mm=points[ok], centre_px=centre_px[ok]))
+            radial = points - point_mm
+            radial -= np.outer(radial @ direction, direction)
+            radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+            s = np.einsum("ij,ij->i", part.plane.triangulate(xy_moved) - points, radial) / step_px
+            with np.errstate(divide="ignore", invalid="ignore"):
+                weights = (peak / s) ** 2
+            ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
+            out.append(replace(part, points_mm=points[ok], centre_px=centre_px[ok], weights=weights[ok]))
         return out
 
     def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
-                      signal: np.ndarray) -> BeamMeasurement:
+                      image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
         if self.method == "corners":
-            return self._corners_beam(label, combo, stripes, signal)
+            return self._corners_beam(label, combo, stripes, stripe_signal(image, dark))
         parts = [PlaneStripe(plane, stripes[c.stripe_index], c.points_mm, stripes[c.stripe_index].centre_px, None, None)
                  for plane, c in zip(planes, combo)]
         # Start from the line through the stripes' circle centres (each a circle fitted in
@@ -366,13 +383,14 @@ class Pipeline:
         centers = np.array([c.center_mm for c in combo])
         d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
         fixed = self.radius_mm is not None
-        parts = self._recentre(parts, d0, signal)
+        parts = self._recentre(parts, p0, d0, image, dark)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)
         if short is not None:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
                 f"stripe of plane {short.plane.name} too short to measure ({len(short.points_mm)} points "
                 f"once its ends are dropped)"))
-        fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed)
+        fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
+                           weights=np.concatenate([p.weights for p in parts]))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(

@@ -80,6 +80,37 @@ def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
     return image if dark is None else cv2.subtract(image, dark)
 
 
+def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int, int, int, int],
+                    smooth_px: float) -> np.ndarray:
+    """The light within a box for the fine centring of stripes: the frame minus its dark
+    frame smoothed, or the frame itself.
+
+    Subtracting the dark frame as it is would add its noise to every centre (on the station
+    set in strong ambient light, 20 % more direction error). Smoothed (Gaussian, sigma
+    ``smooth_px``) it still takes off ambient light that varies over a stripe's width or
+    more; the centroid's straight baseline (``centroid_along``) takes off the rest.
+
+    Args:
+        image: (H, W) uint8 frame.
+        dark: (H, W) uint8 projectors-off frame, or None.
+        bbox: ``(x0, y0, x1, y1)`` of the box.
+        smooth_px: Smoothing of the dark frame.
+
+    Returns:
+        (y1 - y0, x1 - x0) float32.
+    """
+    x0, y0, x1, y1 = bbox
+    out = image[y0:y1, x0:x1].astype(np.float32)
+    if dark is None:
+        return out
+    # Smooth over the box widened by the kernel's reach, so its border is not mirrored in.
+    r = int(math.ceil(3 * smooth_px))
+    wx0, wy0 = max(0, x0 - r), max(0, y0 - r)
+    window = dark[wy0:min(dark.shape[0], y1 + r), wx0:min(dark.shape[1], x1 + r)].astype(np.float32)
+    ambient = cv2.GaussianBlur(window, (0, 0), smooth_px)
+    return out - ambient[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
+
+
 def _reduction(shape: tuple[int, int]) -> int:
     """Factor by which candidate regions are searched at reduced resolution."""
     return max(1, int(round(max(shape) / 640)))
@@ -231,7 +262,7 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
         return []
     xs, ys, t, nvec = xs[ok], ys[ok], t[ok], nvec[ok]
     centre = np.stack([xs + t * nvec[:, 0], ys + t * nvec[:, 1]], axis=1)
-    centred, widths = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
+    centred, widths, _ = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
     if params.centre == "centroid":
         centre = centred
     peak = cv2.remap(mosaic, centre[:, :1].astype(np.float32), centre[:, 1:].astype(np.float32),
@@ -308,7 +339,7 @@ def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
-                   half_width_px: float) -> tuple[np.ndarray, np.ndarray]:
+                   half_width_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Re-centre points by the weighted centroid of the profile along given directions.
 
     The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
@@ -324,8 +355,9 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         half_width_px: Half-length of the sampled profile.
 
     Returns:
-        ``(points, widths)``: (N, 2) re-centred points, each moved along its own direction
-        only, and (N,) the profiles' widths at half their peak, px along the directions.
+        ``(points, widths, peaks)``: (N, 2) re-centred points, each moved along its own
+        direction only, (N,) the profiles' widths at half their peak, px along the
+        directions, and (N,) their peaks above the baseline.
     """
     steps = np.arange(-half_width_px, half_width_px + 1e-9, 0.5, dtype=np.float32)
     sx = (points_px[:, 0:1] + steps[None, :] * directions[:, 0:1]).astype(np.float32)
@@ -338,4 +370,4 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     total = wts.sum(axis=1)
     shift = np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
     widths = 0.5 * np.count_nonzero(prof > 0.5 * peak, axis=1)
-    return points_px + shift[:, None] * directions, widths
+    return points_px + shift[:, None] * directions, widths, peak[:, 0]

@@ -63,6 +63,31 @@ def test_reported_sigmas_match_the_scatter():
     assert np.sqrt(np.mean(np.square(pos_errs))) == pytest.approx(np.mean(pos_sig), rel=0.3)
 
 
+def test_weights_follow_each_points_own_noise():
+    """Points of unequal noise: weighted by their inverse variances, the fit is the better
+    estimate, and its reported sigmas still agree with its scatter."""
+    rng = np.random.default_rng(4)
+    d = unit(np.array([1.0, 0.1, 0.05]))
+    p0 = np.array([0.0, 20.0, 650.0])
+    errs = {True: [], False: []}
+    sig = []
+    for _ in range(40):
+        pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, planes=(-60.0, 60.0))
+        radial = pts - p0 - np.outer((pts - p0) @ d, d)
+        radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        noise_mm = np.where(rng.random(len(pts)) < 0.5, 0.02, 0.4)
+        pts += radial * (noise_mm * rng.standard_normal(len(pts)))[:, None]
+        for weighted in (True, False):
+            fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True,
+                               weights=1.0 / noise_mm**2 if weighted else None)
+            errs[weighted].append(angle_between_deg(fit.direction, d))
+            if weighted:
+                sig.append(fit.direction_sigma_deg)
+    rms = {k: np.sqrt(np.mean(np.square(v))) for k, v in errs.items()}
+    assert rms[True] < 0.5 * rms[False]
+    assert rms[True] == pytest.approx(np.mean(sig), rel=0.3)
+
+
 def test_corners_of_a_drawn_quadrilateral():
     """A broad stripe's quadrilateral: the four corners, their pairing and the centre point.
 
