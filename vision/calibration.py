@@ -21,6 +21,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 class CalibrationError(ValueError):
@@ -60,10 +61,11 @@ class Camera:
     def undistort(self, points_px: np.ndarray) -> np.ndarray:
         """Map distorted pixel coordinates to undistorted normalised coordinates.
 
-        Newton's method on the distortion model, to 1e-13 in normalised units; points that
-        have no inverse (outside the radius where the polynomial folds back) give NaN. (OpenCV's
-        ``undistortPoints`` runs a fixed 5 fixed-point iterations by default, which leaves
-        hundredths of a pixel of error at the corners of a wide-angle lens.)
+        Newton's method on the distortion model, to 1e-11 in normalised units (1e-8 px),
+        started from OpenCV's ``undistortPoints`` (whose 5 fixed-point iterations leave up to
+        hundredths of a pixel at the corners of a wide-angle lens; a Newton step or two then
+        finishes it, in half the time Newton takes from the distorted point); points that
+        have no inverse (outside the radius where the polynomial folds back) give NaN.
 
         Args:
             points_px: (N, 2) pixel coordinates as seen in the image.
@@ -75,20 +77,16 @@ class Camera:
         k = self.matrix
         xd = (uv[:, 0] - k[0, 2]) / k[0, 0]
         yd = (uv[:, 1] - k[1, 2]) / k[1, 1]
-        k1, k2, p1, p2, k3 = self.distortion
-        x, y = xd.copy(), yd.copy()
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        x, y = cv2.undistortPoints(uv.reshape(-1, 1, 2), k, self.distortion).reshape(-1, 2).T.copy()
         for _ in range(20):
             fx, fy = _distort(x, y, self.distortion)
             ex, ey = fx - xd, fy - yd
             err = np.maximum(np.abs(ex), np.abs(ey))
-            if len(x) == 0 or not err.max() > 1e-13:  # NaN-safe: diverged points stop it too
+            if not err.max() > 1e-11:  # NaN-safe: diverged points stop it too
                 break
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d(radial)/d(r2)
-            a = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
-            b = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
-            d = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+            a, b, d = _distort_jacobian(x, y, self.distortion)
             det = a * d - b * b
             x = x - (d * ex - b * ey) / det
             y = y - (a * ey - b * ex) / det
@@ -97,6 +95,26 @@ class Camera:
         x[bad] = np.nan
         y[bad] = np.nan
         return np.stack([x, y], axis=1)
+
+    def undistort_shift(self, xy_norm: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
+        """Undistorted normalised coordinates of points shifted slightly in the image.
+
+        To first order: the inverse of the lens' Jacobian at each point applied to its
+        shift, far cheaper than undistorting the shifted points anew.
+
+        Args:
+            xy_norm: (N, 2) undistorted normalised coordinates of the points.
+            shift_px: (N, 2) their shifts in the (distorted) image, pixels.
+
+        Returns:
+            (N, 2) normalised coordinates of the shifted points.
+        """
+        xy = np.asarray(xy_norm, dtype=np.float64).reshape(-1, 2)
+        k = self.matrix
+        ex, ey = shift_px[:, 0] / k[0, 0], shift_px[:, 1] / k[1, 1]
+        a, b, d = _distort_jacobian(xy[:, 0], xy[:, 1], self.distortion)
+        det = a * d - b * b
+        return xy + np.stack([d * ex - b * ey, a * ey - b * ex], axis=1) / det[:, None]
 
     def project(self, p_cam: np.ndarray) -> np.ndarray:
         """Project camera-frame points (N, 3), mm, z > 0, to distorted pixels (N, 2)."""
@@ -303,6 +321,18 @@ def _array(value: Any, shape: tuple[int, ...], fail) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise fail(f"expected finite numbers, got {value!r}")
     return arr
+
+
+def _distort_jacobian(x: np.ndarray, y: np.ndarray, coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(a, b, d)`` of the symmetric Jacobian ``[[a, b], [b, d]]`` of ``_distort`` at ``(x, y)``."""
+    k1, k2, p1, p2, k3 = coeffs
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d(radial)/d(r2)
+    a = radial + 2 * x * x * dradial + 2 * p1 * y + 6 * p2 * x
+    b = 2 * x * y * dradial + 2 * p1 * x + 2 * p2 * y
+    d = radial + 2 * y * y * dradial + 6 * p1 * y + 2 * p2 * x
+    return a, b, d
 
 
 def _distort(x: np.ndarray, y: np.ndarray, coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -19,7 +19,7 @@ import numpy as np
 
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.calibration import Calibration, LightPlane
-from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
+from vision.geometry import line_plane_intersection, median, perpendicular_basis, principal_frame_2d, unit
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes, stripe_signal
 
 METHODS = ("fit", "corners")
@@ -218,9 +218,8 @@ class Pipeline:
         triangulated). Straight stripes fall on flat surfaces, such as a wall.
         """
         px = xy * self._f_px
-        mean = px.mean(axis=0)
-        _, _, vt = np.linalg.svd(px - mean, full_matrices=False)
-        along, across = (px - mean) @ vt[0], (px - mean) @ vt[1]
+        mean, e_along, e_across = principal_frame_2d(px)
+        along, across = (px - mean) @ e_along, (px - mean) @ e_across
         length = float(np.ptp(along))
         spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < max(0.3, 0.01 * length)
@@ -355,15 +354,14 @@ class Pipeline:
             peaks.append(peak[keep])
             dirs.append(gen[keep])
         out = []
-        k = len(centres)
         step_px = 0.5
-        xys = _undistort_each(cam, centres + [c + step_px * g for c, g in zip(centres, dirs)])
-        for part, centre_px, peak, xy, xy_moved in zip(parts, centres, peaks, xys[:k], xys[k:]):
+        for part, centre_px, peak, gen, xy in zip(parts, centres, peaks, dirs, _undistort_each(cam, centres)):
             points = part.plane.triangulate(xy)
+            moved = part.plane.triangulate(cam.undistort_shift(xy, step_px * gen))
             radial = points - point_mm
             radial -= np.outer(radial @ direction, direction)
             radial /= np.linalg.norm(radial, axis=1, keepdims=True)
-            s = np.einsum("ij,ij->i", part.plane.triangulate(xy_moved) - points, radial) / step_px
+            s = np.einsum("ij,ij->i", moved - points, radial) / step_px
             with np.errstate(divide="ignore", invalid="ignore"):
                 weights = (peak / s) ** 2
             ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vision.geometry import median
+from vision.geometry import median, principal_frame_2d
 
 
 @dataclass(frozen=True)
@@ -216,9 +216,8 @@ def _coarse_centre_line(outline: np.ndarray, f: int, step_px: float = 4.0) -> np
         outline: (M, 2) boundary pixels at the reduced resolution (``f`` full pixels each).
     """
     pts = outline * f + 0.5 * (f - 1)
-    dev = pts - pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(dev.T @ dev)
-    along = dev @ vecs[:, 1]
+    mean, e_along, _ = principal_frame_2d(pts)
+    along = (pts - mean) @ e_along
     slot = ((along - along.min()) // step_px).astype(int)
     count = np.bincount(slot)
     full = count > 0
