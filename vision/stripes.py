@@ -239,27 +239,30 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     lam = half_tr - root  # the most negative eigenvalue: curvature across a bright ridge
     # Eigenvector of lam; take the better-conditioned of the two algebraic forms.
     use2 = np.abs(hxx - lam) < np.abs(hyy - lam)
-    nvec = np.where(use2[:, None], np.stack([lam - hyy, hxy], axis=1), np.stack([hxy, lam - hxx], axis=1))
-    norm = np.linalg.norm(nvec, axis=1)
+    nx, ny = np.where(use2, lam - hyy, hxy), np.where(use2, hxy, lam - hxx)
+    norm = np.hypot(nx, ny)
     # Line-like, not blob-like: the curvature across dominates the one along (this drops
     # the rounded ends, where the normal is undefined).
     ok = (lam < -2 * np.abs(half_tr + root)) & (norm > 0)
-    nvec = nvec / np.where(norm > 0, norm, 1)[:, None]
+    norm[~ok] = 1
+    nx /= norm
+    ny /= norm
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = -(gx * nvec[:, 0] + gy * nvec[:, 1]) / lam
-    ok &= (np.abs(t * nvec[:, 0]) <= 0.5) & (np.abs(t * nvec[:, 1]) <= 0.5)
+        t = -(gx * nx + gy * ny) / lam
+    ok &= (np.abs(t * nx) <= 0.5) & (np.abs(t * ny) <= 0.5)
     # A ridge must be bright and curve clearly more than the noise does: relative to the
     # strongest ridge in its region, a fifth of its smoothed signal and of its curvature.
     region = owner[ys]  # non-decreasing: the mosaic is scanned row by row
     starts = np.searchsorted(region, np.arange(len(boxes)))
     lam_min = np.minimum.reduceat(np.where(ok, lam, np.inf), starts)
     g_max = np.maximum.reduceat(np.where(ok, g_c, -np.inf), starts)
-    present = np.isin(np.arange(len(boxes)), region)
+    present = np.bincount(region, minlength=len(boxes)) > 0
     lam_min[~present], g_max[~present] = -np.inf, np.inf  # reduceat's value for an empty segment is meaningless
     ok &= (lam < 0.2 * lam_min[region]) & (g_c > 0.2 * g_max[region])
     if ok.sum() < params.min_points:
         return []
-    xs, ys, t, nvec = xs[ok], ys[ok], t[ok], nvec[ok]
+    xs, ys, t = xs[ok], ys[ok], t[ok]
+    nvec = np.stack([nx[ok], ny[ok]], axis=1)
     centre = np.stack([xs + t * nvec[:, 0], ys + t * nvec[:, 1]], axis=1)
     centred, widths, _ = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
     if params.centre == "centroid":
