@@ -64,7 +64,7 @@ class Camera:
         Newton's method on the distortion model, to 1e-11 in normalised units (1e-8 px),
         started from OpenCV's ``undistortPoints`` (whose 5 fixed-point iterations leave up to
         hundredths of a pixel at the corners of a wide-angle lens; a Newton step or two then
-        finishes it, in half the time Newton takes from the distorted point); points that
+        finishes it, in 0.6 of the time Newton takes from the distorted point); points that
         have no inverse (outside the radius where the polynomial folds back) give NaN.
 
         Args:
@@ -95,6 +95,22 @@ class Camera:
         x[bad] = np.nan
         y[bad] = np.nan
         return np.stack([x, y], axis=1)
+
+    def image_shift(self, xy_norm: np.ndarray, shift_norm: np.ndarray) -> np.ndarray:
+        """Pixel shifts of small shifts of undistorted normalised points, to first order
+        (the lens' Jacobian at each point applied to its shift).
+
+        Args:
+            xy_norm: (N, 2) undistorted normalised coordinates of the points.
+            shift_norm: (N, 2) their shifts, normalised units.
+
+        Returns:
+            (N, 2) shifts in the (distorted) image, pixels.
+        """
+        xy = np.asarray(xy_norm, dtype=np.float64).reshape(-1, 2)
+        a, b, d = _distort_jacobian(xy[:, 0], xy[:, 1], self.distortion)
+        ex, ey = shift_norm[:, 0], shift_norm[:, 1]
+        return np.stack([a * ex + b * ey, b * ex + d * ey], axis=1) * (self.matrix[0, 0], self.matrix[1, 1])
 
     def undistort_shift(self, xy_norm: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
         """Undistorted normalised coordinates of points shifted slightly in the image.

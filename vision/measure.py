@@ -332,8 +332,10 @@ class Pipeline:
         """
         cam = self.calibration.camera
         x = np.concatenate([p.points_mm for p in parts])
-        ends = cam.project(np.concatenate([x + direction, x - direction]))
-        gens = ends[:len(x)] - ends[len(x):]
+        # The generator's image direction at each point: the lens applied to the change of
+        # (x/z, y/z) along the axis direction.
+        xy = x[:, :2] / x[:, 2:]
+        gens = cam.image_shift(xy, (direction[:2] - xy * direction[2]) / x[:, 2:])
         gens /= np.linalg.norm(gens, axis=1, keepdims=True)
         counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
         centres, peaks, dirs = [], [], []
@@ -353,20 +355,22 @@ class Pipeline:
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
-        out = []
         step_px = 0.5
-        for part, centre_px, peak, gen, xy in zip(parts, centres, peaks, dirs, _undistort_each(cam, centres)):
-            points = part.plane.triangulate(xy)
-            moved = part.plane.triangulate(cam.undistort_shift(xy, step_px * gen))
-            radial = points - point_mm
-            radial -= np.outer(radial @ direction, direction)
-            radial /= np.linalg.norm(radial, axis=1, keepdims=True)
-            s = np.einsum("ij,ij->i", moved - points, radial) / step_px
-            with np.errstate(divide="ignore", invalid="ignore"):
-                weights = (peak / s) ** 2
-            ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
-            out.append(replace(part, points_mm=points[ok], centre_px=centre_px[ok], weights=weights[ok]))
-        return out
+        centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
+        xy = cam.undistort(centre_px)
+        xy_moved = cam.undistort_shift(xy, step_px * gen)
+        bounds = np.cumsum([len(c) for c in centres])[:-1]
+        points = np.concatenate([p.plane.triangulate(q) for p, q in zip(parts, np.split(xy, bounds))])
+        moved = np.concatenate([p.plane.triangulate(q) for p, q in zip(parts, np.split(xy_moved, bounds))])
+        radial = points - point_mm
+        radial -= np.outer(radial @ direction, direction)
+        radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        s = np.einsum("ij,ij->i", moved - points, radial) / step_px
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weights = (peak / s) ** 2
+        ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
+        return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k])
+                for part, p, c, w, k in zip(parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok)))]
 
     def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:

@@ -88,3 +88,17 @@ def test_undistort_inverts_opencv_projection():
     px = px.reshape(-1, 2)
     assert np.allclose(cam.distort(xy), px, atol=1e-9)
     assert np.abs(cam.undistort(px) - xy).max() < 1e-10
+
+
+def test_first_order_shifts_match_the_lens():
+    """``image_shift`` and ``undistort_shift`` against distorting and undistorting anew."""
+    cam = Camera(1280, 1024, np.array([[700.0, 0, 641.7], [0, 705.0, 509.8], [0, 0, 1]]),
+                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.001]))
+    rng = np.random.default_rng(1)
+    xy = rng.uniform([-0.8, -0.65], [0.8, 0.65], size=(300, 2))
+    shift_px = rng.uniform(-0.5, 0.5, size=(300, 2))
+    exact = cam.undistort(cam.distort(xy) + shift_px)
+    # Second-order terms of a half-pixel shift: far below a thousandth of a pixel.
+    assert np.abs(cam.distort(cam.undistort_shift(xy, shift_px)) - cam.distort(exact)).max() < 1e-4
+    shift_norm = exact - xy
+    assert np.abs(cam.image_shift(xy, shift_norm) - shift_px).max() < 1e-4

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from vision.stripes import detect_stripes
+from vision.stripes import centring_signal, detect_stripes
 
 
 def _line_image(angle_deg, *, width_px=2.5, levels=256, noise=0.01, ambient=0.0, seed=0, shape=(240, 320)):
@@ -62,3 +62,18 @@ def test_empty_frame_has_no_stripes():
     rng = np.random.default_rng(1)
     img = np.clip(20 + 3 * rng.standard_normal((240, 320)), 0, 255).astype(np.uint8)
     assert detect_stripes(img) == []
+
+
+def test_centring_signal_takes_off_ambient_light_but_not_the_dark_frames_noise():
+    rng = np.random.default_rng(2)
+    ys, xs = np.mgrid[0:200, 0:300]
+    ambient = 60 + 0.2 * xs + 0.1 * ys  # smooth ambient light, the same in both frames
+    lit = np.clip(np.rint(ambient + 40 + 4 * rng.standard_normal(xs.shape)), 0, 255).astype(np.uint8)
+    dark = np.clip(np.rint(ambient + 4 * rng.standard_normal(xs.shape)), 0, 255).astype(np.uint8)
+    box = (100, 50, 200, 150)
+    roi = centring_signal(lit, dark, box, 3.0)
+    assert roi.shape == (100, 100) and roi.dtype == np.float32
+    assert abs(float(roi.mean()) - 40) < 0.5  # the ambient light is gone
+    # Its noise is the lit frame's (4 grey levels), not lit and dark together (5.7).
+    assert 3.7 < float(roi.std()) < 4.4
+    assert np.array_equal(centring_signal(lit, None, box, 3.0), lit[50:150, 100:200].astype(np.float32))
