@@ -48,20 +48,6 @@ def perpendicular_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array(e1), np.array(e2)
 
 
-def principal_frame_2d(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centroid and principal axes of 2-D points, from their 2x2 scatter in closed form.
-
-    Returns:
-        ``(mean, along, across)``: (2,) each; ``along`` the unit direction of largest spread.
-    """
-    mean = points.mean(axis=0)
-    dev = points - mean
-    (sxx, sxy), (_, syy) = dev.T @ dev
-    angle = 0.5 * math.atan2(2 * sxy, sxx - syy)
-    c, s = math.cos(angle), math.sin(angle)
-    return mean, np.array([c, s]), np.array([-s, c])
-
-
 def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     """(3, 3) rotation matrix about unit ``axis`` by ``angle_rad``, right-hand rule."""
     x, y, z = unit(axis)

@@ -19,7 +19,7 @@ import numpy as np
 
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.calibration import Calibration, LightPlane
-from vision.geometry import line_plane_intersection, median, perpendicular_basis, principal_frame_2d, unit
+from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes, stripe_signal
 
 METHODS = ("fit", "corners")
@@ -218,11 +218,12 @@ class Pipeline:
         triangulated). Straight stripes fall on flat surfaces, such as a wall.
         """
         px = xy * self._f_px
-        mean, e_along, e_across = principal_frame_2d(px)
-        along, across = (px - mean) @ e_along, (px - mean) @ e_across
-        length = float(np.ptp(along))
+        # The least-squares line (the points' principal axis); OpenCV's costs a fifth of numpy's.
+        vx, vy, x0, y0 = cv2.fitLine(px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        dx, dy = px[:, 0] - x0, px[:, 1] - y0
+        along, across = dx * vx + dy * vy, dy * vx - dx * vy
         spread = 1.4826 * median(np.abs(across - median(across)))
-        return spread < max(0.3, 0.01 * length)
+        return spread < max(0.3, 0.01 * float(along.max() - along.min()))
 
     def _candidates(self, plane: LightPlane, indices: list[int], xy: list[np.ndarray]) -> list[_Candidate]:
         """Triangulate stripes on a plane and fit a circle to each in the plane (Kasa).

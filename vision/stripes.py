@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vision.geometry import median, principal_frame_2d
+from vision.geometry import median
 
 
 @dataclass(frozen=True)
@@ -220,9 +220,9 @@ def _coarse_centre_line(outline: np.ndarray, f: int, step_px: float = 4.0) -> np
         outline: (M, 2) boundary pixels at the reduced resolution (``f`` full pixels each).
     """
     pts = outline * f + 0.5 * (f - 1)
-    mean, e_along, _ = principal_frame_2d(pts)
-    along = (pts - mean) @ e_along
-    slot = ((along - along.min()) // step_px).astype(int)
+    vx, vy = cv2.fitLine(outline, cv2.DIST_L2, 0, 0.01, 0.01).ravel()[:2]  # the principal axis
+    along = pts @ (vx, vy)
+    slot = ((along - along.min()) // step_px).astype(np.intp)
     count = np.bincount(slot)
     full = count > 0
     return np.stack([np.bincount(slot, pts[:, k])[full] / count[full] for k in range(2)], axis=1)
