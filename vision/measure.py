@@ -188,7 +188,7 @@ class Pipeline:
             cv2.undistortPoints(line_px.reshape(-1, 1, 2), cam.matrix, cam.distortion).reshape(-1, 2)))
         xy = _undistort_each(cam, [s.centre_px if s.traced else s.centre_px[:0] for s in stripes])
         curved = [i for i, p in enumerate(xy) if stripes[i].traced and not self._straight(p)]
-        candidates = {plane.name: self._candidates(plane, curved, xy) for plane in self.calibration.planes}
+        candidates = self._candidates(curved, xy)
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.cylinders
@@ -225,51 +225,64 @@ class Pipeline:
         spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < max(0.3, 0.01 * float(along.max() - along.min()))
 
-    def _candidates(self, plane: LightPlane, indices: list[int], xy: list[np.ndarray]) -> list[_Candidate]:
-        """Triangulate stripes on a plane and fit a circle to each in the plane (Kasa).
+    def _candidates(self, indices: list[int], xy: list[np.ndarray]) -> dict[str, list[_Candidate]]:
+        """Triangulate stripes on every light plane and fit a circle to each in the plane (Kasa).
 
-        All stripes at once: one triangulation, and per stripe the 3x3 normal equations of
-        ``x^2 + y^2 = 2 cx x + 2 cy y + c`` (linear in ``cx, cy, c``) from sums over its points.
+        All stripes on all planes at once: one triangulation per plane's collineation, and
+        per stripe and plane the 3x3 normal equations of ``x^2 + y^2 = 2 cx x + 2 cy y + c``
+        (linear in ``cx, cy, c``, in the plane's own coordinates) from sums over its points.
 
         Returns:
-            The stripes that can lie on this plane: their points meet it in front of the
-            camera, their circle's centre lies beyond the arc (the camera sees the convex
-            side of a beam) and, when the radius is given, the circle's radius is within a
-            factor of two of it.
+            Per plane name, the stripes that can lie on that plane: their points meet it in
+            front of the camera, their circle's centre lies beyond the arc (the camera sees
+            the convex side of a beam) and, when the radius is given, the circle's radius is
+            within a factor of two of it.
         """
+        planes = self.calibration.planes
+        out: dict[str, list[_Candidate]] = {plane.name: [] for plane in planes}
         if not indices:
-            return []
+            return out
         counts = np.array([len(xy[i]) for i in indices])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        pts = plane.triangulate(np.concatenate([xy[i] for i in indices]))
-        mean = np.add.reduceat(pts, starts, axis=0) / counts[:, None]
-        e1, e2 = perpendicular_basis(plane.normal)
-        ab = (pts - np.repeat(mean, counts, axis=0)) @ np.stack([e1, e2], axis=1)
-        a, b = ab.T
+        rays = np.concatenate([xy[i] for i in indices])
+        rays = np.hstack([rays, np.ones((len(rays), 1))])
+        # (P, N, 3): every point on every plane (the 1984 collineation written out: a ray
+        # t (x, y, 1) meets the plane at t = offset / (normal . (x, y, 1))).
+        normals = np.array([p.normal for p in planes])
+        offsets = np.array([p.offset_mm for p in planes])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = offsets[:, None] / (normals @ rays.T)
+        t[~(t > 0)] = np.nan  # parallel to the plane, or meeting it behind the camera
+        pts = t[..., None] * rays[None]
+        mean = np.add.reduceat(pts, starts, axis=1) / counts[:, None]
+        basis = np.array([np.stack(perpendicular_basis(p.normal), axis=1) for p in planes])  # (P, 3, 2)
+        ab = np.einsum("pnk,pkj->pnj", pts - np.repeat(mean, counts, axis=1), basis)
+        a, b = ab[..., 0], ab[..., 1]
         q = a * a + b * b
-        sums = np.add.reduceat(np.stack([a * a, a * b, b * b, a, b, q * a, q * b, q], axis=1), starts, axis=0)
-        saa, sab, sbb, sa, sb, sqa, sqb, sq = sums.T
-        normal = np.stack([np.stack([4 * saa, 4 * sab, 2 * sa], axis=1),
-                           np.stack([4 * sab, 4 * sbb, 2 * sb], axis=1),
-                           np.stack([2 * sa, 2 * sb, counts.astype(float)], axis=1)], axis=1)
-        rhs = np.stack([2 * sqa, 2 * sqb, sq], axis=1)
-        finite = np.isfinite(normal).all(axis=(1, 2)) & np.isfinite(rhs).all(axis=1)  # NaN: a ray missed the plane
+        sums = np.add.reduceat(np.stack([a * a, a * b, b * b, a, b, q * a, q * b, q], axis=-1), starts, axis=1)
+        saa, sab, sbb, sa, sb, sqa, sqb, sq = np.moveaxis(sums, -1, 0)
+        n = np.broadcast_to(counts.astype(float), saa.shape)
+        normal = np.stack([np.stack([4 * saa, 4 * sab, 2 * sa], axis=-1),
+                           np.stack([4 * sab, 4 * sbb, 2 * sb], axis=-1),
+                           np.stack([2 * sa, 2 * sb, n], axis=-1)], axis=-2)
+        rhs = np.stack([2 * sqa, 2 * sqb, sq], axis=-1)
+        finite = np.isfinite(normal).all(axis=(-2, -1)) & np.isfinite(rhs).all(axis=-1)  # NaN: a ray missed
         sol = np.zeros_like(rhs)
         if finite.any():
             sol[finite] = np.linalg.solve(normal[finite] + 1e-12 * np.eye(3), rhs[finite][..., None])[..., 0]
-        cx, cy, c = sol.T
+        cx, cy, c = np.moveaxis(sol, -1, 0)
         r2 = c + cx * cx + cy * cy
-        center = mean + cx[:, None] * e1 + cy[:, None] * e2
-        out = []
-        for k, i in enumerate(indices):
-            if not (finite[k] and r2[k] > 0):
-                continue
-            radius = math.sqrt(r2[k])
-            if (center[k] - mean[k]) @ unit(mean[k]) <= 0:
-                continue
-            if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
-                continue
-            out.append(_Candidate(i, pts[starts[k]:starts[k] + counts[k]], center[k], radius))
+        center = mean + np.einsum("pkj,psj->psk", basis, sol[..., :2])
+        for k, plane in enumerate(planes):
+            for s, i in enumerate(indices):
+                if not (finite[k, s] and r2[k, s] > 0):
+                    continue
+                radius = math.sqrt(r2[k, s])
+                if (center[k, s] - mean[k, s]) @ mean[k, s] <= 0:
+                    continue
+                if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
+                    continue
+                out[plane.name].append(_Candidate(i, pts[k, starts[s]:starts[s] + counts[s]], center[k, s], radius))
         return out
 
     def _assign(self, label: str, candidates: dict[str, list[_Candidate]], used: set[int],
