@@ -148,8 +148,10 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
     mad = median(np.abs(sample - med)) * 1.4826
     if mad == 0:
         # More than half the sample on one grey level: the quantisation is coarser than the
-        # noise and the MAD says nothing of it; a Gaussian's 90th percentile is 1.28 sigma up.
-        mad = (float(np.partition(sample.ravel(), int(0.9 * sample.size))[int(0.9 * sample.size)]) - med) / 1.2816
+        # noise and the MAD says nothing of it. The 90th percentile then lies a step q up,
+        # which noise reaches from q / 2 on; a Gaussian's 90th percentile is 1.28 sigma up.
+        q = float(np.partition(sample.ravel(), int(0.9 * sample.size))[int(0.9 * sample.size)]) - med
+        mad = 0.5 * q / 1.2816
     top = float(small.max())
     threshold = max(med + params.noise_threshold * mad, med + params.rel_threshold * (top - med), med + 1.0)
     _, binary = cv2.threshold(small, math.floor(threshold), 1, cv2.THRESH_BINARY)
