@@ -228,8 +228,8 @@ class Pipeline:
     def _candidates(self, indices: list[int], xy: list[np.ndarray]) -> dict[str, list[_Candidate]]:
         """Triangulate stripes on every light plane and fit a circle to each in the plane (Kasa).
 
-        All stripes on all planes at once: one triangulation per plane's collineation, and
-        per stripe and plane the 3x3 normal equations of ``x^2 + y^2 = 2 cx x + 2 cy y + c``
+        All stripes on all planes at once: one triangulation per plane, and per stripe and
+        plane the 3x3 normal equations of ``x^2 + y^2 = 2 cx x + 2 cy y + c``
         (linear in ``cx, cy, c``, in the plane's own coordinates) from sums over its points.
 
         Returns:
@@ -245,15 +245,7 @@ class Pipeline:
         counts = np.array([len(xy[i]) for i in indices])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         rays = np.concatenate([xy[i] for i in indices])
-        rays = np.hstack([rays, np.ones((len(rays), 1))])
-        # (P, N, 3): every point on every plane (the 1984 collineation written out: a ray
-        # t (x, y, 1) meets the plane at t = offset / (normal . (x, y, 1))).
-        normals = np.array([p.normal for p in planes])
-        offsets = np.array([p.offset_mm for p in planes])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = offsets[:, None] / (normals @ rays.T)
-        t[~(t > 0)] = np.nan  # parallel to the plane, or meeting it behind the camera
-        pts = t[..., None] * rays[None]
+        pts = np.stack([plane.triangulate(rays) for plane in planes])  # (P, N, 3)
         mean = np.add.reduceat(pts, starts, axis=1) / counts[:, None]
         basis = np.array([np.stack(perpendicular_basis(p.normal), axis=1) for p in planes])  # (P, 3, 2)
         ab = np.einsum("pnk,pkj->pnj", pts - np.repeat(mean, counts, axis=1), basis)
