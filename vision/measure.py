@@ -216,14 +216,26 @@ class Pipeline:
         A light plane meets a beam in an ellipse, whose image is a conic that is clearly
         curved unless the camera lies nearly in the light plane (where nothing could be
         triangulated). Straight stripes fall on flat surfaces, such as a wall.
+
+        Straight means both: the points' robust spread across their principal axis, and
+        their bow (the mean offset of the middle half of the line from its outer half: half
+        an arc's sagitta), below 0.3 px or 1 % of the length. The spread alone misses a short,
+        shallow arc whose coarse centre line (``detect_stripes``' set-aside test, quantised to
+        a pixel) is flat but for its ends.
         """
         px = xy * self._f_px
         # The least-squares line (the points' principal axis); OpenCV's costs a fifth of numpy's.
         vx, vy, x0, y0 = cv2.fitLine(px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
         dx, dy = px[:, 0] - x0, px[:, 1] - y0
         along, across = dx * vx + dy * vy, dy * vx - dx * vy
+        lo, hi = float(along.min()), float(along.max())
+        tolerance = max(0.3, 0.01 * (hi - lo))
+        middle = np.abs(along - 0.5 * (lo + hi)) < 0.25 * (hi - lo)
+        if middle.all() or not middle.any():
+            return False
+        bow = float(across[middle].mean() - across[~middle].mean())
         spread = 1.4826 * median(np.abs(across - median(across)))
-        return spread < max(0.3, 0.01 * float(along.max() - along.min()))
+        return spread < tolerance and abs(bow) < tolerance
 
     def _candidates(self, indices: list[int], xy: list[np.ndarray]) -> dict[str, list[_Candidate]]:
         """Triangulate stripes on every light plane and fit a circle to each in the plane (Kasa).
