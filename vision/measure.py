@@ -217,23 +217,28 @@ class Pipeline:
         curved unless the camera lies nearly in the light plane (where nothing could be
         triangulated). Straight stripes fall on flat surfaces, such as a wall.
 
-        Straight means both: the points' robust spread across their principal axis, and
-        their bow (the mean offset of the middle half of the line from its outer half: half
-        an arc's sagitta), below 0.3 px or 1 % of the length. The spread alone misses a short,
-        shallow arc whose coarse centre line (``detect_stripes``' set-aside test, quantised to
-        a pixel) is flat but for its ends.
+        Straight means both: the points' robust spread across their least-squares line, and
+        their bow (the mean offset of the middle half of the points from the outer half:
+        half an arc's sagitta), below 0.3 px or 1 % of the length. The spread alone misses a
+        short, shallow arc whose coarse centre line (``detect_stripes``' set-aside test,
+        quantised to a pixel) is flat but for its ends.
+
+        Args:
+            xy: (N, 2) undistorted normalised points, in order along the stripe.
         """
+        n = len(xy)
+        q = n // 4
+        if q == 0:
+            return False
         px = xy * self._f_px
         # The least-squares line (the points' principal axis); OpenCV's costs a fifth of numpy's.
         vx, vy, x0, y0 = cv2.fitLine(px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
-        dx, dy = px[:, 0] - x0, px[:, 1] - y0
-        along, across = dx * vx + dy * vy, dy * vx - dx * vy
-        lo, hi = float(along.min()), float(along.max())
-        tolerance = max(0.3, 0.01 * (hi - lo))
-        middle = np.abs(along - 0.5 * (lo + hi)) < 0.25 * (hi - lo)
-        if middle.all() or not middle.any():
-            return False
-        bow = float(across[middle].mean() - across[~middle].mean())
+        across = (px[:, 1] - y0) * vx - (px[:, 0] - x0) * vy
+        tolerance = max(0.3, 0.01 * abs(float((px[-1] - px[0]) @ (vx, vy))))
+        # The line passes through the points' centroid: their offsets sum to zero, so the
+        # middle's mean offset less the outer half's is the middle's sum times n / (m (n - m)).
+        m = n - 2 * q
+        bow = float(across[q:n - q].sum()) * n / (m * (n - m))
         spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < tolerance and abs(bow) < tolerance
 
