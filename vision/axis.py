@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from vision.geometry import median, perpendicular_basis, unit
-from vision.stripes import Stripe
+from vision.stripes import Stripe, stripe_signal
 
 
 @dataclass(frozen=True)
@@ -27,17 +27,22 @@ class Corners:
     centre_px: np.ndarray
 
 
-def stripe_contour(signal: np.ndarray, stripe: Stripe) -> np.ndarray:
+def stripe_contour(image: np.ndarray, dark: np.ndarray | None, stripe: Stripe) -> np.ndarray:
     """Outer contour of a stripe's thresholded blob, repeated pixels removed.
 
-    The threshold is half the stripe's median peak; the blob is the connected region
-    that holds most of the stripe's centre points.
+    The threshold is half the stripe's median peak, on the signal (``stripe_signal``) within
+    the stripe's box; the blob is the connected region that holds most of its centre points.
+
+    Args:
+        image: (H, W) uint8 frame.
+        dark: (H, W) uint8 projectors-off frame, or None.
+        stripe: The stripe.
 
     Returns:
         (N, 2) integer pixel coordinates in contour order (full frame).
     """
     x0, y0, x1, y1 = stripe.bbox
-    roi = signal[y0:y1, x0:x1]
+    roi = stripe_signal(image[y0:y1, x0:x1], None if dark is None else dark[y0:y1, x0:x1])
     binary = (roi > 0.5 * median(stripe.peak)).astype(np.uint8)
     _, lab = cv2.connectedComponentsWithAlgorithm(binary, 8, cv2.CV_32S, cv2.CCL_BBDT)
     cu = np.clip(np.rint(stripe.centre_px[:, 0] - x0).astype(int), 0, roi.shape[1] - 1)

@@ -20,7 +20,7 @@ import numpy as np
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.calibration import Calibration, LightPlane
 from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
-from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes, stripe_signal
+from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
 
 METHODS = ("fit", "corners")
 
@@ -399,7 +399,7 @@ class Pipeline:
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
         if self.method == "corners":
-            return self._corners_beam(label, combo, stripes, stripe_signal(image, dark))
+            return self._corners_beam(label, combo, stripes, image, dark)
         parts = [PlaneStripe(plane, stripes[c.stripe_index], c.points_mm, stripes[c.stripe_index].centre_px, None, None)
                  for plane, c in zip(planes, combo)]
         # Start from the line through the stripes' circle centres (each a circle fitted in
@@ -429,11 +429,11 @@ class Pipeline:
             position_sigma_mm=fit.position_sigma_mm, stripes=tuple(parts), fit=fit)
 
     def _corners_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
-                      signal: np.ndarray) -> BeamMeasurement:
+                      image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         """The 1988 method: each stripe's corner point, triangulated; the line through them."""
         planes = self.calibration.planes_of(label)
         cam = self.calibration.camera
-        found = [find_corners(stripe_contour(signal, stripes[cand.stripe_index])) for cand in combo]
+        found = [find_corners(stripe_contour(image, dark, stripes[cand.stripe_index])) for cand in combo]
         centres = [c.centre_px[None, :] if c is not None else np.zeros((0, 2)) for c in found]
         parts = []
         for plane, cand, corners, xy in zip(planes, combo, found, _undistort_each(cam, centres)):
