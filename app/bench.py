@@ -14,7 +14,8 @@ import numpy as np
 from vision.calibration import Calibration, CalibrationError
 from vision.geometry import angle_between_deg, distance_to_line, unit
 from vision.measure import Pipeline
-from vision.planner import Axis, misalignment
+from vision.geometry import Axis
+from vision.planner import misalignment
 from vision.render import Beam, Projector, Sensor, render
 from vision.rigs import (Rig, camera_calibration_views, misaligned_beam, plane_calibration_views, station_rig,
                          thesis_angles_deg, thesis_direction, thesis_rig)
@@ -192,7 +193,7 @@ def format_table(rows: list[Row]) -> str:
 def camera_bench(frames: int = 45) -> str:
     """Frame rate of the simulated camera while still, and the delay to the first frame
     after a move (its render included), with and without the wall."""
-    from hardware.arms import Transform
+    from vision.geometry import Transform
     from hardware.sim import start_sim_station
 
     lines = ["scene   frames/s still (median of 3)   first frame after a move, ms (median of 5)",

@@ -11,15 +11,19 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
 
+from app.audit import AuditLog
+from app.frames import FramePipeline, NoFrame
+from app.loop import ApprovalLoop, Conflict
+from hardware.link import ControllerLink
 from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, find_board
 from vision.calibration import Calibration
-from vision.rigs import camera_board, plane_board
 from vision.stripes import detect_stripes
 
 
@@ -49,55 +53,74 @@ class Capture:
         return cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
 
 
-@dataclass
-class CalibrationSession:
-    station: object
-    cols: int = 9
-    rows: int = 6
-    square_mm: float = 30.0
-    captures: dict[int, Capture] = field(default_factory=dict)
-    result: dict | None = None
-    calibration: Calibration | None = None
+class BoardHolder(Protocol):
+    """Who holds the calibration board up for a capture: on the simulated station, the
+    simulated person; on a real station nobody is needed (the operator holds it)."""
 
-    def __post_init__(self) -> None:
+    def hold_board(self, plane: str | None, rng: np.random.Generator, *, cols: int, rows: int,
+                   square_mm: float) -> None: ...
+
+    def set_board(self, board) -> None: ...
+
+
+class CalibrationSession:
+    """The guided calibration's captures, kept in memory until computed and saved.
+
+    Args:
+        frames: The frame pipeline (captures are its next fresh frames).
+        loop: The approval loop, suspended during each capture.
+        link: The controller link that switches the projectors.
+        audit: The audit log.
+        calibration: The calibration in force (its light planes are calibrated anew).
+        projectors_enabled: The projectors lit in normal operation (restored after a capture).
+        data_dir: Where ``save`` writes ``calibration.json``.
+        board_holder: Puts the board in view for each capture (the simulation), or None.
+    """
+
+    name = "calibration"
+    cols, rows, square_mm = 9, 6, 30.0
+
+    def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, link: ControllerLink, audit: AuditLog,
+                 calibration: Calibration, projectors_enabled: list[str], data_dir: Path,
+                 board_holder: BoardHolder | None = None):
+        self.frames, self.loop, self.link, self.audit = frames, loop, link, audit
+        self.planes = calibration.planes
+        self.projectors_enabled = list(projectors_enabled)
+        self.data_dir = Path(data_dir)
+        self.board_holder = board_holder
+        self.captures: dict[int, Capture] = {}
+        self.result: dict | None = None
+        self.calibration: Calibration | None = None
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
         self._rng = np.random.default_rng(0)
 
-    def _frame(self) -> np.ndarray:
-        return self.station.fresh_frame(time.time()).frame.image
+    def start(self) -> None:
+        pass
 
-    def _sim_board(self, plane: str | None) -> None:
-        """On the simulated station, put the simulated board at a new pose."""
-        sim = self.station.sim
-        if sim is None:
-            return
-        spec = dict(cols=self.cols, rows=self.rows, square_mm=self.square_mm)
-        cam = sim.rig.camera
-        for _ in range(50):  # as a person would: hold the board where the camera sees all of it
-            if plane is None:
-                board = camera_board(sim.rig, self._rng, min_tilt_deg=25, max_tilt_deg=55, **spec)
-            else:
-                board = plane_board(sim.rig, [p.name for p in sim.rig.projectors].index(plane), self._rng, **spec)
-            w, h = (board.cols + 1) * board.square_mm, (board.rows + 1) * board.square_mm
-            outline = board.t + np.array([[x, y, 0.0] for x in (-20, w + 20) for y in (-20, h + 20)]) @ board.R.T
-            uv = cam.project(outline)
-            if np.all((uv > 10) & (uv < np.array([cam.width - 10, cam.height - 10]))):
-                break
-        sim.set_board(board)
+    def stop(self) -> None:
+        self.clear()
+
+    def _frame(self) -> np.ndarray:
+        try:
+            return self.frames.fresh(time.time()).frame.image
+        except NoFrame as exc:
+            raise Conflict(str(exc)) from None
 
     def capture(self, kind: str, plane: str | None, who: str) -> dict:
         """Capture one view (``camera``) or one lit/dark pair for a light plane (``plane``)."""
-        link = self.station.link
-        names = [p.name for p in self.station.calibration.planes]
+        link = self.link
+        names = [p.name for p in self.planes]
         if kind == "plane" and plane not in names:
             raise CalibrationRefused(f"plane: expected one of {', '.join(names)}, got {plane!r}")
         if kind not in ("camera", "plane"):
             raise CalibrationRefused(f"kind: expected camera or plane, got {kind!r}")
-        enabled = set(self.station.config.projectors.enabled)
-        with self._lock, self.station.busy("calibration capture", who):
+        enabled = set(self.projectors_enabled)
+        with self._lock, self.loop.suspended("calibration capture", who):
             try:
-                self._sim_board(plane if kind == "plane" else None)
+                if self.board_holder is not None:
+                    self.board_holder.hold_board(plane if kind == "plane" else None, self._rng, cols=self.cols,
+                                                 rows=self.rows, square_mm=self.square_mm)
                 for name in names:
                     link.set_projector(name, kind == "plane" and name == plane)
                 image = self._frame()
@@ -108,8 +131,8 @@ class CalibrationSession:
             finally:
                 for name in names:
                     link.set_projector(name, name in enabled)
-                if self.station.sim is not None:
-                    self.station.sim.set_board(None)
+                if self.board_holder is not None:
+                    self.board_holder.set_board(None)
         corners = find_board(dark if dark is not None else image, self.cols, self.rows)
         stripe = None
         if dark is not None:
@@ -118,7 +141,7 @@ class CalibrationSession:
         cap = Capture(next(self._ids), kind, plane, image, dark, corners, stripe)
         self.captures[cap.id] = cap
         info = cap.summary()
-        self.station.audit.record("calibration", who=who, phase="capture", capture=info["id"], view=info["kind"],
+        self.audit.record("calibration", who=who, phase="capture", capture=info["id"], view=info["kind"],
                                   plane=plane, corners=info["corners"], stripe_points=info["stripe_points"])
         return cap.summary()
 
@@ -131,7 +154,7 @@ class CalibrationSession:
                  if c.kind == "plane" and c.corners is not None]
         cam = calibrate_camera(cams, cols=self.cols, rows=self.rows, square_mm=self.square_mm)
         planes, figures = [], []
-        for p in self.station.calibration.planes:
+        for p in self.planes:
             views = [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
                      if c.kind == "plane" and c.plane == p.name]
             pc = calibrate_plane(cam.camera, views, name=p.name, cylinder=p.cylinder, cols=self.cols,
@@ -151,9 +174,9 @@ class CalibrationSession:
     def save(self, who: str) -> str:
         if self.calibration is None:
             raise CalibrationRefused("nothing to save: compute first")
-        path = Path(self.station.data_dir) / "calibration.json"
+        path = self.data_dir / "calibration.json"
         self.calibration.save(path)
-        self.station.audit.record("calibration", who=who, phase="saved", path=str(path))
+        self.audit.record("calibration", who=who, phase="saved", path=str(path))
         return str(path)
 
     def clear(self) -> None:

@@ -45,7 +45,8 @@ def _measure(args: argparse.Namespace) -> int:
 def _plan(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from app.config import ConfigError, arm_transforms, load_config
+    from app.config import ConfigError, load_config
+    from app.station import arm_base_poses
     from vision.planner import PlanError, axes_from_measurement, plan, reference_direction
 
     def fail(msg: str) -> int:
@@ -84,8 +85,7 @@ def _plan(args: argparse.Namespace) -> int:
                       limits=config.limits.planner)
     except PlanError as exc:
         return fail(f"{args.measurement}: {exc}")
-    T = {k: (v.R, v.t) for k, v in arm_transforms(config).items()}
-    print(json.dumps(result.to_json(T)))
+    print(json.dumps(result.to_json(arm_base_poses(config))))
     return 0
 
 
@@ -99,14 +99,15 @@ def _sim(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from app.config import ConfigError, load_config, start_simulation
+    from app.config import ConfigError, load_config
+    from hardware.sim import start_sim_station
 
     try:
         config = load_config(args.config)
     except ConfigError as exc:
         print(f"trussalign sim: {exc}", file=sys.stderr)
         return 2
-    station = start_simulation(config, tcp_port=args.tcp)
+    station = start_sim_station(**config.sim.model_dump(), rate_hz=config.camera.rate_hz, tcp_port=args.tcp)
     faults = station.controller.faults
     for name in ("drop_rx", "corrupt_rx", "corrupt_tx", "drop_tx", "delay_s"):
         setattr(faults, name, getattr(args, name))
@@ -390,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "pseudo-terminal, print its path, and serve until Ctrl-C. Any pyserial client can "
                      "open the path as it would /dev/ttyUSB0. Faults can be switched on for testing."),
     )
-    s.add_argument("--config", metavar="STATION.toml", help="station config ([sim] and [arms] are used)")
+    s.add_argument("--config", metavar="STATION.toml", help="station config (its [sim] section is used)")
     s.add_argument("--tcp", type=int, metavar="PORT", help="also serve on socket://127.0.0.1:PORT")
     s.add_argument("--drop-rx", type=float, default=0.0, metavar="P", help="probability a received line loses a byte")
     s.add_argument("--corrupt-rx", type=float, default=0.0, metavar="P", help="probability a received line has a bit flipped")

@@ -13,17 +13,18 @@ record = ""               # folder to record every frame and its measurement to
 # width, height, exposure, gain: passed to OpenCV where the backend allows
 
 [serial]
-url = "sim"               # "sim": the simulated controller on a pseudo-terminal; else any
-                          # pyserial URL: "/dev/ttyUSB0", "socket://host:port", "loop://"
+url = "sim://"            # any pyserial URL: "/dev/ttyUSB0", "socket://host:port"; "sim://"
+                          # starts the simulated station ([sim]) and opens its controller
 reply_timeout_s = 0.5
 retries = 3
 
 [calibration]
 file = ""                 # "": the simulated station's own calibration
 
-[arms.L]                  # the pose of arm L's base in the camera frame (hand-eye)
-rotvec_deg = [90.0, 0.0, 0.0]
-translation_mm = [-520.0, 300.0, 520.0]
+[arms.L]                  # the pose of arm L's base in the camera frame (hand-eye:
+rotvec_deg = [90.0, 0.0, 0.0]               #   trussalign calibrate arms); without [arms],
+translation_mm = [-520.0, 300.0, 520.0]     #   the simulated arms' true poses, and on a real
+                                            #   station no move of that arm is approved
 
 [limits]
 max_step_deg = 5.0        # larger steps are split
@@ -73,8 +74,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from hardware.arms import Transform
-from hardware.sim import DEFAULT_T_CAM_BASE
+from vision.geometry import Transform
 from vision.planner import Limits
 
 
@@ -83,7 +83,7 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -102,7 +102,7 @@ class CameraConfig(_Section):
 
 
 class SerialConfig(_Section):
-    url: str = "sim"
+    url: str = "sim://"
     reply_timeout_s: Positive = 0.5
     retries: int = Field(default=3, ge=0, le=20)
 
@@ -162,11 +162,6 @@ class SimConfig(_Section):
     actuation_error: float = Field(default=0.02, ge=0, le=0.5)
 
 
-def _default_arms() -> dict[str, ArmConfig]:
-    return {label: ArmConfig(rotvec_deg=T.rotvec_deg.tolist(), translation_mm=T.t.tolist())
-            for label, T in DEFAULT_T_CAM_BASE.items()}
-
-
 class AuthConfig(_Section):
     viewer_token: str = ""
     operator_token: str = ""
@@ -177,7 +172,7 @@ class StationConfig(_Section):
     camera: CameraConfig = CameraConfig()
     serial: SerialConfig = SerialConfig()
     calibration: CalibrationConfig = CalibrationConfig()
-    arms: dict[str, ArmConfig] = Field(default_factory=_default_arms)
+    arms: dict[str, ArmConfig] = {}
     limits: LimitsConfig = LimitsConfig()
     alignment: AlignmentConfig = AlignmentConfig()
     loop: LoopConfig = LoopConfig()
@@ -189,7 +184,8 @@ class StationConfig(_Section):
 
     @property
     def simulated(self) -> bool:
-        return self.serial.url == "sim"
+        """Whether the controller is the simulated one (a ``sim://`` URL)."""
+        return self.serial.url.lower().startswith("sim://")
 
 
 def load_config(path: str | Path | None) -> StationConfig:
@@ -216,17 +212,6 @@ def load_config(path: str | Path | None) -> StationConfig:
 def describe(exc: ValidationError) -> str:
     """``key.path: what is wrong; ...`` for every problem in a config."""
     return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-
-
-def start_simulation(config: StationConfig, *, tcp_port: int | None = None):
-    """The simulated station the config describes (its ``[sim]`` and ``[arms]``)."""
-    from hardware.sim import start_sim_station
-
-    s = config.sim
-    return start_sim_station(
-        seed=s.seed, wall=s.wall, rate_hz=config.camera.rate_hz, speed_mm_s=s.speed_mm_s,
-        speed_deg_s=s.speed_deg_s, actuation_error=s.actuation_error, max_tilt_deg=s.start_tilt_deg,
-        max_shift_mm=s.start_shift_mm, T_cam_base=arm_transforms(config), tcp_port=tcp_port)
 
 
 def arm_transforms(config: StationConfig) -> dict[str, Transform]:

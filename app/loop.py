@@ -28,14 +28,15 @@ import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
 from app.audit import AuditLog
+from app.frames import MeasuredFrame
 from hardware.link import ControllerLink, MoveState
-from vision.geometry import angle_between_deg, unit
-from vision.planner import Axis, Limits, Plan, PlanError, axes_from_measurement, coaxial, misalignment, plan
+from vision.geometry import Axis, Transform, angle_between_deg, unit
+from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, plan
 
 
 class State(str, Enum):
@@ -50,11 +51,28 @@ class State(str, Enum):
 
 
 class LoopError(RuntimeError):
-    """A request the loop refuses; ``status`` is the HTTP status it maps to."""
+    """A request the loop refuses, with the reason."""
 
-    def __init__(self, message: str, status: int):
-        super().__init__(message)
-        self.status = status
+
+class NotFound(LoopError):
+    """No such proposal, move or arm."""
+
+
+class Conflict(LoopError):
+    """Not now: stale, already approved, busy, or no frame."""
+
+
+class Locked(LoopError):
+    """The emergency stop is engaged."""
+
+
+@dataclass(frozen=True)
+class BaseMove:
+    """One step of a plan as the arm's controller gets it: a rigid delta in its base frame."""
+
+    arm: str
+    rotvec_deg: np.ndarray
+    translation_mm: np.ndarray
 
 
 @dataclass
@@ -62,7 +80,7 @@ class Proposal:
     id: str
     frame_id: int
     plan: Plan
-    plan_json: dict
+    moves: tuple[BaseMove, ...]  # one per plan step, computed once when proposed
     before: dict[str, float]
     uncertainty: dict[str, float]
     frame_sigma: dict[str, float]
@@ -71,8 +89,12 @@ class Proposal:
     approved_by: str | None = None
 
     def to_json(self) -> dict:
-        return {"id": self.id, "frame_id": self.frame_id, **self.plan_json,
-                "measured": self.before, "uncertainty": self.uncertainty}
+        out = {"id": self.id, "frame_id": self.frame_id, **self.plan.to_json(), "measured": self.before,
+               "uncertainty": self.uncertainty}
+        for step, move in zip(out["steps"], self.moves):
+            step["move"] = {"frame": f"base_{move.arm}", "rotvec_deg": [round(float(v), 6) for v in move.rotvec_deg],
+                            "translation_mm": [round(float(v), 5) for v in move.translation_mm]}
+        return out
 
 
 @dataclass
@@ -107,7 +129,7 @@ class LoopSettings:
     actuation_tolerance: float = 0.08
 
 
-def _average(window: list[dict[str, Axis]], sigmas: list[dict[str, tuple[float, float]]]):
+def _average(window: list[dict[str, Axis]]):
     """Mean axes over the window, and the standard deviation of those means."""
     labels = list(window[0])
     axes, unc = {}, {}
@@ -119,8 +141,8 @@ def _average(window: list[dict[str, Axis]], sigmas: list[dict[str, tuple[float, 
         # Scatter between frames and the fits' own sigmas, whichever is larger.
         spread_dir = math.degrees(float(np.sqrt(np.sum(dirs.var(axis=0))))) if n > 1 else 0.0
         spread_pos = float(np.sqrt(np.sum(pts.var(axis=0), axis=-1)).max()) if n > 1 else 0.0
-        fit_dir = float(np.mean([s[lab][0] for s in sigmas]))
-        fit_pos = float(np.mean([s[lab][1] for s in sigmas]))
+        fit_dir = float(np.mean([w[lab].direction_sigma_deg for w in window]))
+        fit_pos = float(np.mean([w[lab].position_sigma_mm for w in window]))
         unc[lab] = (max(spread_dir, fit_dir) / math.sqrt(n), max(spread_pos, fit_pos) / math.sqrt(n))
     return axes, unc
 
@@ -130,13 +152,16 @@ class ApprovalLoop:
 
     Args:
         link: The controller link the moves go through.
-        T_cam_base: Each arm's base pose in the camera frame (hand-eye), as ``(R, t)``.
+        T_cam_base: Each arm's base pose in the camera frame (hand-eye); a plan that moves an
+            arm without one is shown but cannot be approved.
         settings: Alignment, tolerance and loop settings.
         audit: The audit log.
         clock: Wall clock (frame timestamps are compared with it).
     """
 
-    def __init__(self, link: ControllerLink, T_cam_base: dict[str, tuple[np.ndarray, np.ndarray]],
+    name = "loop"
+
+    def __init__(self, link: ControllerLink, T_cam_base: dict[str, Transform],
                  settings: LoopSettings, audit: AuditLog, *, clock: Callable[[], float] = time.time):
         self.link = link
         self.T_cam_base = T_cam_base
@@ -150,9 +175,7 @@ class ApprovalLoop:
         self.proposal: Proposal | None = None
         self.moves: dict[str, MoveRecord] = {}
         self.history: list[dict] = []
-        self.latest_misalignment: dict[str, float] | None = None
         self._window: list[dict[str, Axis]] = []
-        self._sigmas: list[dict[str, tuple[float, float]]] = []
         self._verify_after = 0.0
         self._executing: MoveRecord | None = None
         self._lock = threading.RLock()
@@ -160,50 +183,52 @@ class ApprovalLoop:
         self.changed = threading.Condition(self._lock)
 
     # ----- measurements ---------------------------------------------------------------
-    def on_measurement(self, frame_id: int, timestamp: float, measurement: dict[str, Any]) -> None:
-        """Feed one frame's measurement (the schema of ``trussalign measure``)."""
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        """Wait for a move being wound down (the station stops the arms before this)."""
+        worker = self._worker
+        if worker is not None and worker.is_alive():
+            worker.join(timeout=5)
+            if worker.is_alive():
+                raise RuntimeError("the move thread did not end within 5 s")
+
+    def on_frame(self, measured: MeasuredFrame) -> None:
+        """Feed one measured frame."""
         with self._lock:
-            try:
-                axes = axes_from_measurement(measurement)
-            except PlanError:
+            axes = measured.axes
+            if measured.missing or len(axes) != 2:
                 self._window.clear()
-                self._sigmas.clear()
                 self._stale_if_proposed("a beam is no longer seen")
                 return
-            sig = {c["label"]: (c.get("direction_sigma_deg") or 0.0, c.get("position_sigma_mm") or 0.0)
-                   for c in measurement["cylinders"]}
-            labels = list(axes)
-            if len(labels) == 2:
-                self.latest_misalignment = misalignment(axes[labels[0]], axes[labels[1]])
             if self.state in (State.APPROVED, State.EXECUTING, State.ESTOPPED, State.FAULT):
                 return
-            if self.state == State.VERIFYING and timestamp <= self._verify_after:
+            if self.state == State.VERIFYING and measured.timestamp <= self._verify_after:
                 return  # captured before the last motion ended
-            if self._window and self._moved(axes, sig):
+            if self._window and self._moved(axes):
                 self._window.clear()
-                self._sigmas.clear()
                 self._stale_if_proposed("the beams moved")
             self._window.append(axes)
-            self._sigmas.append(sig)
             del self._window[:-self.settings.stable_frames]
-            del self._sigmas[:-self.settings.stable_frames]
             if len(self._window) < self.settings.stable_frames:
                 return
-            mean, unc = _average(self._window, self._sigmas)
+            frame_id = measured.frame_id
+            mean, unc = _average(self._window)
             if self.state == State.VERIFYING:
                 self._verify(frame_id, mean, unc)
             elif self.state in (State.MEASURING, State.ALIGNED) or (
                     self.state == State.PROPOSED and self.proposal is not None and self.proposal.stale):
                 self._propose(frame_id, mean, unc)
 
-    def _moved(self, axes: dict[str, Axis], sig: dict[str, tuple[float, float]]) -> bool:
+    def _moved(self, axes: dict[str, Axis]) -> bool:
         """Whether a frame differs from the window beyond its noise (4 sigma, with floors)."""
-        mean, unc = _average(self._window, self._sigmas)
+        mean, unc = _average(self._window)
         for lab, axis in axes.items():
             if lab not in mean:
                 return True
-            s_dir = math.hypot(sig[lab][0], unc[lab][0])
-            s_pos = math.hypot(sig[lab][1], unc[lab][1])
+            s_dir = math.hypot(axis.direction_sigma_deg, unc[lab][0])
+            s_pos = math.hypot(axis.position_sigma_mm, unc[lab][1])
             if angle_between_deg(axis.direction, mean[lab].direction) > 4 * s_dir + 0.02:
                 return True
             if float(np.linalg.norm(axis.points_mm - mean[lab].points_mm, axis=1).max()) > 4 * s_pos + 0.05:
@@ -231,8 +256,8 @@ class ApprovalLoop:
                                                for l in labels))}
 
         uncertainty = spread(unc)
-        frame_sigma = spread({l: (float(np.mean([sg[l][0] for sg in self._sigmas])),
-                                  float(np.mean([sg[l][1] for sg in self._sigmas]))) for l in labels})
+        frame_sigma = spread({l: (float(np.mean([w[l].direction_sigma_deg for w in self._window])),
+                                  float(np.mean([w[l].position_sigma_mm for w in self._window]))) for l in labels})
         if coaxial(before, angle_tol_deg=s.angle_tol_deg, offset_tol_mm=s.offset_tol_mm):
             if self.state != State.ALIGNED:
                 self.audit.record("aligned", misalignment=before, uncertainty=uncertainty)
@@ -251,11 +276,15 @@ class ApprovalLoop:
             return
         if self.proposal is not None and not self.proposal.stale:
             self.proposal.stale = True
-        proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, result.to_json(self.T_cam_base),
-                            before, uncertainty, frame_sigma, self.clock())
+        unknown = sorted({step.cylinder for step in result.steps} - set(self.T_cam_base))
+        moves = () if unknown else tuple(BaseMove(step.cylinder, *step.in_base(self.T_cam_base[step.cylinder]))
+                                         for step in result.steps)
+        proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, moves, before, uncertainty, frame_sigma,
+                            self.clock())
         self.proposal = proposal
-        self._set_state(State.PROPOSED, "")
-        self.audit.record("proposal", proposal_id=proposal.id, frame_id=frame_id, plan=proposal.plan_json,
+        self._set_state(State.PROPOSED, f"base pose of arm {', '.join(unknown)} unknown: calibrate arms to approve"
+                        if unknown else "")
+        self.audit.record("proposal", proposal_id=proposal.id, frame_id=frame_id, plan=proposal.to_json()["steps"],
                           measured=before, uncertainty=uncertainty)
         if self.auto:
             if self.auto_steps >= s.max_auto_steps:
@@ -268,25 +297,28 @@ class ApprovalLoop:
         """Approve a proposal; returns the id of the move that executes it.
 
         Raises:
-            LoopError: 423 while e-stopped; 409 when stale, already approved or not current;
-                404 when no such proposal was ever made.
+            Locked: while e-stopped.
+            Conflict: stale, already approved, not current, or an arm's base pose unknown.
+            NotFound: no such proposal was ever made.
         """
         with self._lock:
             return self._approve_locked(proposal_id, who)
 
     def _approve_locked(self, proposal_id: str, who: str) -> str:
         if self.state == State.ESTOPPED:
-            raise LoopError("the emergency stop is engaged; release it first", 423)
+            raise Locked("the emergency stop is engaged; release it first")
         p = self.proposal
         if p is None or p.id != proposal_id:
             known = self.audit.events(kind="proposal", proposal_id=proposal_id, limit=1)
             if not known:
-                raise LoopError(f"no proposal {proposal_id!r}", 404)
-            raise LoopError(f"proposal {proposal_id} is no longer current", 409)
+                raise NotFound(f"no proposal {proposal_id!r}")
+            raise Conflict(f"proposal {proposal_id} is no longer current")
         if p.approved_by is not None:
-            raise LoopError(f"proposal {proposal_id} was already approved by {p.approved_by}", 409)
+            raise Conflict(f"proposal {proposal_id} was already approved by {p.approved_by}")
         if p.stale or self.state != State.PROPOSED:
-            raise LoopError(f"proposal {proposal_id} is stale (the beams moved or a newer measurement came)", 409)
+            raise Conflict(f"proposal {proposal_id} is stale (the beams moved or a newer measurement came)")
+        if len(p.moves) != len(p.plan.steps):
+            raise Conflict(f"proposal {proposal_id} moves an arm whose base pose is unknown ({self.reason})")
         p.approved_by = who
         record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps))
         self.moves[record.id] = record
@@ -303,12 +335,26 @@ class ApprovalLoop:
         with self._lock:
             p = self.proposal
             if p is None or p.id != proposal_id or p.stale or p.approved_by is not None:
-                raise LoopError(f"proposal {proposal_id} is not the open proposal", 409)
+                raise Conflict(f"proposal {proposal_id} is not the open proposal")
             p.stale = True
             self.audit.record("rejection", proposal_id=p.id, who=who)
             self._window.clear()
-            self._sigmas.clear()
             self._set_state(State.MEASURING, f"proposal rejected by {who}")
+
+    def apply_settings(self, settings: LoopSettings, sections: list[str]) -> None:
+        """Take the new settings of the config ``sections`` given (``alignment``, ``limits``,
+        ``loop``); the open proposal, made under the old ones, goes stale."""
+        fields = {"alignment": ("mode", "hold", "reference", "target_mm", "angle_tol_deg", "offset_tol_mm"),
+                  "limits": ("limits",),
+                  "loop": ("stable_frames", "max_auto_steps", "actuation_tolerance")}
+        with self._lock:
+            for section in sections:
+                for name in fields.get(section, ()):
+                    setattr(self.settings, name, getattr(settings, name))
+            if any(section in fields for section in sections):
+                self._stale_if_proposed("the settings changed")
+                if self.state == State.PROPOSED:
+                    self._set_state(State.MEASURING, "settings changed")
 
     def set_auto(self, on: bool, who: str) -> None:
         with self._lock:
@@ -347,14 +393,13 @@ class ApprovalLoop:
         """Leave the e-stop or fault state (operator); the controller's alarm is reset."""
         with self._lock:
             if self.state not in (State.ESTOPPED, State.FAULT):
-                raise LoopError(f"nothing to release: the station is {self.state.value}", 409)
+                raise Conflict(f"nothing to release: the station is {self.state.value}")
             if self._worker is not None and self._worker.is_alive():
-                raise LoopError("a move is still being wound down; try again", 409)
+                raise Conflict("a move is still being wound down; try again")
         self.link.reset()
         with self._lock:
             self.audit.record("release", who=who, previous=self.state.value)
             self._window.clear()
-            self._sigmas.clear()
             self.proposal = None
             self._set_state(State.MEASURING, f"released by {who}")
 
@@ -364,11 +409,11 @@ class ApprovalLoop:
         arms or the projectors (calibration); it measures afresh afterwards.
 
         Raises:
-            LoopError: 409 unless the loop is idle (measuring, proposed or aligned).
+            Conflict: unless the loop is idle (measuring, proposed or aligned).
         """
         with self._lock:
             if self.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
-                raise LoopError(f"the station is {self.state.value}; wait until it is idle", 409)
+                raise Conflict(f"the station is {self.state.value}; wait until it is idle")
             self.auto = False
             if self.proposal is not None:
                 self.proposal.stale = True
@@ -378,7 +423,6 @@ class ApprovalLoop:
         finally:
             with self._lock:
                 self._window.clear()
-                self._sigmas.clear()
                 if self.state == State.EXECUTING:  # not e-stopped meanwhile
                     self._set_state(State.MEASURING, f"done: {reason}")
 
@@ -390,15 +434,14 @@ class ApprovalLoop:
                 return
             record.state = "executing"
             self._set_state(State.EXECUTING, f"executing proposal {proposal.id}")
-        for i, step in enumerate(proposal.plan.steps):
+        for i, (step, base_move) in enumerate(zip(proposal.plan.steps, proposal.moves)):
             with self._lock:
                 if self.state != State.EXECUTING:
                     record.state, record.reason = "cancelled", self.reason
                     return
-            rotvec, trans = step.in_base(*self.T_cam_base[step.cylinder])
-            self.audit.record("command", proposal_id=proposal.id, move_id=record.id, step=i,
-                              arm=step.cylinder, rotvec_deg=rotvec, translation_mm=trans)
-            move = self.link.move(step.cylinder, rotvec, trans)
+            self.audit.record("command", proposal_id=proposal.id, move_id=record.id, step=i, arm=base_move.arm,
+                              rotvec_deg=base_move.rotvec_deg, translation_mm=base_move.translation_mm)
+            move = self.link.move(base_move.arm, base_move.rotvec_deg, base_move.translation_mm)
             self.audit.record("ack", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
                               state=move.state.value, reason=move.reason)
             if move.state == MoveState.ACCEPTED:
@@ -424,7 +467,6 @@ class ApprovalLoop:
             record.state = "done"
             self._verify_after = self.clock()
             self._window.clear()
-            self._sigmas.clear()
             self._set_state(State.VERIFYING, f"waiting for frames after proposal {proposal.id}")
 
     def _verify(self, frame_id: int, mean: dict[str, Axis], unc: dict[str, tuple[float, float]]) -> None:
@@ -472,12 +514,6 @@ class ApprovalLoop:
         self.changed.notify_all()
 
     # ----- views ------------------------------------------------------------------------
-    def status(self) -> dict:
-        with self._lock:
-            return {"state": self.state.value, "reason": self.reason, "auto": self.auto,
-                    "auto_steps": self.auto_steps, "mode": self.settings.mode, "hold": self.settings.hold,
-                    "proposal_id": self.proposal.id if self.proposal and not self.proposal.stale else None,
-                    "misalignment": self.latest_misalignment}
 
     def current_proposal(self) -> Proposal | None:
         with self._lock:

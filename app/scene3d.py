@@ -16,8 +16,10 @@ import time
 import numpy as np
 import trimesh
 
+from app.frames import FramePipeline, MeasuredFrame
+from app.loop import ApprovalLoop
 from vision.calibration import Calibration
-from vision.geometry import perpendicular_basis, rotation_about, unit
+from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
 from vision.measure import Measurement
 from vision.planner import Plan
 
@@ -56,7 +58,7 @@ def _uncertainty_colour(sigma_deg: float | None, alpha: int = 255):
 
 
 def build(calibration: Calibration, measurement: Measurement | None, plan: Plan | None,
-          T_cam_base: dict[str, tuple[np.ndarray, np.ndarray]], radius_mm: float = 25.0) -> dict[str, trimesh.Trimesh | trimesh.PointCloud]:
+          T_cam_base: dict[str, Transform], radius_mm: float = 25.0) -> dict[str, trimesh.Trimesh | trimesh.PointCloud]:
     """The scene's geometry by name, in metres."""
     out: dict[str, trimesh.Trimesh | trimesh.PointCloud] = {}
     beams = {c.label: c for c in (measurement.cylinders if measurement else ()) if c.found}
@@ -108,10 +110,10 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
                 origin = np.asarray(start).mean(axis=0) if start is not None else np.zeros(3)
                 out[f"steps/{i}_translate_{step.cylinder}"] = _arrow(origin * MM, (origin + step.vector_mm) * MM,
                                                                      0.0015, [255, 140, 0, 255])
-    for label, (R, t) in T_cam_base.items():
+    for label, T_cb in T_cam_base.items():
         frame = trimesh.creation.axis(origin_size=0.006, axis_length=0.08)
         T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t * MM
+        T[:3, :3], T[:3, 3] = T_cb.R, T_cb.t * MM
         frame.apply_transform(T)
         out[f"bases/{label}"] = frame
     return out
@@ -136,18 +138,26 @@ def to_glb(geometry: dict) -> bytes:
 
 
 class StationScene:
-    """The scene of a running station, built on demand (``GET /scene.glb``)."""
+    """The scene of a running station, built on demand (``GET /scene.glb``).
 
-    def __init__(self, station):
-        self.station = station
+    Args:
+        calibration: The station's calibration (the light planes).
+        frames: The frame pipeline (the newest measurement).
+        loop: The approval loop (the open proposal, the arms' base poses).
+        radius_mm: The beams' radius where the fit does not give one.
+    """
+
+    name = "scene"
+
+    def __init__(self, *, calibration: Calibration, frames: FramePipeline, loop: ApprovalLoop, radius_mm: float):
+        self.calibration, self.frames, self.loop, self.radius_mm = calibration, frames, loop, radius_mm
         self.error = ""
 
     def geometry(self) -> dict:
-        st = self.station
-        latest = st.latest
-        proposal = st.loop.current_proposal()
-        return build(st.calibration, latest.measurement if latest else None, proposal.plan if proposal else None,
-                     st.loop.T_cam_base, st.config.beam_radius_mm or 25.0)
+        latest = self.frames.latest
+        proposal = self.loop.current_proposal()
+        return build(self.calibration, latest.measurement if latest else None, proposal.plan if proposal else None,
+                     self.loop.T_cam_base, self.radius_mm)
 
     def glb(self) -> bytes:
         return to_glb(self.geometry())
@@ -160,34 +170,46 @@ class StationScene:
 
 
 class LiveScene(StationScene):
-    """The same scene in viser, beside FastAPI on its own port, refreshed a few times a second."""
+    """The same scene in viser, beside FastAPI on its own port, refreshed with the frames
+    (at most ``rate_hz``), in a thread of its own."""
 
-    def __init__(self, station, *, host: str, port: int, rate_hz: float = 4.0):
+    name = "viser"
+
+    def __init__(self, *, host: str, port: int, rate_hz: float = 4.0, **kwargs):
+        super().__init__(**kwargs)
+        self.host, self.port = host, port
+        self.server = None
+        self._period = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._new = threading.Event()
+        self._names: set[str] = set()
+        self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
+        self.frames.subscribe(self.on_frame)
+
+    def on_frame(self, measured: MeasuredFrame) -> None:
+        self._new.set()
+
+    def start(self) -> None:
         import viser
 
-        super().__init__(station)
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self.server.scene.set_up_direction("-y")
         # Start behind and above the camera, looking at the beams (camera frame, metres).
         self.server.initial_camera.up = (0.0, -1.0, 0.0)
         self.server.initial_camera.position = (0.0, -0.45, -0.35)
         self.server.initial_camera.look_at = (0.0, 0.0, 0.52)
-        self.port = port
-        self._period = 1.0 / rate_hz
-        self._stop = threading.Event()
-        self._names: set[str] = set()
-        self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
-
-    def start(self) -> None:
         self._thread.start()
 
     def _run(self) -> None:
-        cam = self.station.calibration.camera
+        cam = self.calibration.camera
         fov = 2 * math.atan(cam.height / 2 / cam.matrix[1, 1])
         while not self._stop.wait(self._period):
+            if not self._new.wait(self._period):
+                continue
+            self._new.clear()
             try:
                 geometry = self.geometry()
-                latest = self.station.latest
+                latest = self.frames.latest
                 if latest is not None:
                     small = latest.frame.image[::4, ::4]
                     self.server.scene.add_camera_frustum(
@@ -212,5 +234,7 @@ class LiveScene(StationScene):
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2)
-        self.server.stop()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2)
+        if self.server is not None:
+            self.server.stop()

@@ -19,12 +19,11 @@ def serve(args: argparse.Namespace) -> int:
     from serial import SerialException
 
     from app.api.deps import Tokens
+    from app.api.main import create_app
+    from app.station import Station
     from hardware.camera import CameraError
     from hardware.link import LinkError
     from vision.calibration import CalibrationError
-    from app.api.main import create_app
-    from app.scene3d import LiveScene
-    from app.station import Station
 
     try:
         config = load_config(args.config)
@@ -32,24 +31,21 @@ def serve(args: argparse.Namespace) -> int:
         print(f"trussalign serve: {exc}", file=sys.stderr)
         return 2
     tokens = Tokens.from_env(config.auth)
-    station = Station(config)
+    station = Station(config, viser=(args.host, args.port + 1))
     try:
-        station.start()
+        station.start()  # on a failure it stops what it had started
     except (CalibrationError, LinkError, CameraError, SerialException, OSError, ValueError) as exc:
-        station.stop()
         print(f"trussalign serve: cannot start the station: {exc}", file=sys.stderr)
         return 2
-    scene = LiveScene(station, host=args.host, port=args.port + 1)
     try:
-        scene.start()
-        app = create_app(station, tokens, scene, viser_port=scene.port)
+        app = create_app(station, tokens)
         where = f"http://{args.host}:{args.port}/"
         if tokens.generated_operator:
             print(f"trussalign: operator page at {where}?token={tokens.generated_operator}", flush=True)
             print("  (a generated operator token; set TRUSSALIGN_OPERATOR_TOKEN to choose one)", flush=True)
         else:
             print(f"trussalign: operator page at {where} (add ?token=<your token>)", flush=True)
-        print(f"trussalign: 3-D scene at http://{args.host}:{scene.port}/", flush=True)
+        print(f"trussalign: 3-D scene at http://{args.host}:{args.port + 1}/", flush=True)
         print(f"trussalign: API documentation at {where}docs; "
               f"{'simulated station' if config.simulated else 'controller ' + config.serial.url}", flush=True)
         # uvicorn re-raises SIGTERM after its own shutdown; make that a clean exit too,
@@ -61,7 +57,8 @@ def serve(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             pass
     finally:
-        scene.stop()
-        station.stop()  # stops the arms' motion, closes the serial line and the camera
-        print("trussalign: stopped", flush=True)
-    return 0
+        station.stop()  # halts the arms, then stops every component in reverse order
+        for error in station.stop_errors:
+            print(f"trussalign: {error}", file=sys.stderr, flush=True)
+        print("trussalign: stopped" + (" (with errors above)" if station.stop_errors else ""), flush=True)
+    return 1 if station.stop_errors else 0

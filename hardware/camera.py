@@ -4,8 +4,6 @@ Every source's ``read()`` blocks until the next ``Frame``: a monotonically incre
 id, the capture time, which projectors were lit, the image, and in background-subtraction
 mode the paired projectors-off image. Sources:
 
-- ``SimCamera``: renders the simulated station from the simulated beams' current poses;
-  renders anew only when the scene changed, with fresh sensor noise in every frame.
 - ``OpenCVCamera``: ``cv2.VideoCapture`` on a device index, ``/dev/video*``, a stream URL
   or a video file; reconnects with back-off when the device vanishes.
 - ``ReplaySource``: a folder or glob of images (``name.png`` with ``name.dark.png``), or a
@@ -29,7 +27,8 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 
-from vision.render import Scene, expose, noise_sigma, render_radiance
+from vision.measure import ImageError, load_image
+
 
 
 @dataclass(frozen=True)
@@ -65,7 +64,7 @@ class CameraSource(Protocol):
     def close(self) -> None: ...
 
 
-class _Pacer:
+class Pacer:
     """Releases frames at a fixed rate."""
 
     def __init__(self, rate_hz: float):
@@ -77,60 +76,6 @@ class _Pacer:
         if self.next > now:
             time.sleep(self.next - now)
         self.next = max(self.next + self.period, time.monotonic() - self.period)
-
-
-class SimCamera:
-    """The simulated station's camera.
-
-    Args:
-        scene_fn: Returns the current scene (beams at their current poses).
-        version_fn: Returns a number that changes whenever the scene does.
-        lit_fn: Returns the names of the projectors now on.
-        rate_hz: Frames per second.
-        seed: Seeds OpenCV's noise generator in the thread that reads the first frame.
-    """
-
-    name = "sim"
-
-    def __init__(self, scene_fn: Callable[[], Scene], version_fn: Callable[[], int],
-                 lit_fn: Callable[[], frozenset[str]], *, rate_hz: float = 15.0, seed: int = 0):
-        self._scene_fn = scene_fn
-        self._version_fn = version_fn
-        self._lit_fn = lit_fn
-        self._pacer = _Pacer(rate_hz)
-        self._seed = seed
-        self._key = None
-        self._radiance = None
-        self._next_id = 1
-        self.renders = 0
-
-    def read(self, timeout_s: float = 5.0) -> Frame:
-        if self._seed is not None:
-            cv2.setRNGSeed(self._seed)
-            self._seed = None
-        self._pacer.wait()
-        lit = frozenset(self._lit_fn())
-        key = (self._version_fn(), lit)
-        # The capture time is when the scene was sampled: a render that takes longer than a
-        # motion's last moments must not be stamped as if taken after it.
-        captured = time.time()
-        scene = None
-        if key != self._key:
-            scene = self._scene_fn()
-            self._radiance = render_radiance(scene, lit)
-            self._sigma = noise_sigma(self._radiance, scene.sensor)
-            self._key, self._sensor = key, scene.sensor
-            self.renders += 1
-        image = expose(self._radiance, self._sensor, None, self._sigma)
-        frame = Frame(self._next_id, captured, lit, image)
-        self._next_id += 1
-        return frame
-
-    def status(self) -> dict:
-        return {"source": self.name, "connected": True, "renders": self.renders}
-
-    def close(self) -> None:
-        pass
 
 
 class OpenCVCamera:
@@ -237,7 +182,7 @@ class ReplaySource:
         if not self.entries:
             raise CameraError(f"{pattern}: no images found")
         self._loop = loop
-        self._pacer = _Pacer(rate_hz)
+        self._pacer = Pacer(rate_hz)
         self._i = 0
         self._next_id = 1
 
@@ -249,10 +194,11 @@ class ReplaySource:
         self._pacer.wait()
         e = self.entries[self._i]
         self._i += 1
-        image = cv2.imread(str(e["image"]), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise CameraError(f"{e['image']}: cannot read image")
-        dark = cv2.imread(str(e["dark"]), cv2.IMREAD_GRAYSCALE) if e["dark"] else None
+        try:
+            image = load_image(e["image"])
+            dark = load_image(e["dark"]) if e["dark"] else None
+        except ImageError as exc:
+            raise CameraError(str(exc)) from None
         frame = Frame(e["id"] if e["id"] is not None else self._next_id,
                       e["timestamp"] if e["timestamp"] is not None else time.time(), e["lit"], image, dark)
         self._next_id += 1

@@ -17,7 +17,7 @@ from enum import Enum
 import numpy as np
 import serial
 
-from hardware.protocol import ESTOP_BYTE, FrameError, Reply, frame, parse_pose, parse_reply, unframe
+from hardware.protocol import ERR_HALTED, ESTOP_BYTE, Command, FrameError, Reply, parse_pose, parse_reply, unframe
 
 
 class MoveState(str, Enum):
@@ -117,6 +117,16 @@ class ControllerLink:
     def connected(self) -> bool:
         return self._connected.is_set()
 
+    @property
+    def arms(self) -> list[str]:
+        """The arms the controller said it drives (``HELLO``'s ``arms``)."""
+        return [a for a in self.info.get("arms", "").split(",") if a]
+
+    @property
+    def projectors(self) -> list[str]:
+        """The projectors the controller said it switches (``HELLO``'s ``projectors``)."""
+        return [p for p in self.info.get("projectors", "").split(",") if p]
+
     def close(self) -> None:
         self._closing.set()
         self._connected.clear()
@@ -213,7 +223,7 @@ class ControllerLink:
             return
         if reply.kind == "done":
             move._set(MoveState.DONE)
-        elif reply.kind == "err" and reply.code == "E7":
+        elif reply.kind == "err" and reply.code == ERR_HALTED:
             move._set(MoveState.CANCELLED, reply.text)
         elif reply.kind == "ok" and move.state in (MoveState.SENT, MoveState.UNKNOWN):
             move._set(MoveState.ACCEPTED)
@@ -244,7 +254,7 @@ class ControllerLink:
 
     def _hello(self) -> None:
         for _ in range(self.retries + 1):
-            reply = self._exchange(0, frame("N0 HELLO"))
+            reply = self._exchange(0, Command(0, "HELLO", ()).encode())
             if reply is not None and reply.kind == "ok":
                 self.info = reply.fields
                 nxt = int(self.info.get("next", "1"))
@@ -258,12 +268,12 @@ class ControllerLink:
         for attempt in range(self.retries + 1):
             q = next(self._seq)
             # A slow line gets slower answers: wait longer at each try.
-            reply = self._exchange(q, frame(f"N{q} QUERY {seq}"), self.reply_timeout_s * 2 ** (attempt + 1))
+            reply = self._exchange(q, Command(q, "QUERY", (str(seq),)).encode(), self.reply_timeout_s * 2 ** (attempt + 1))
             if reply is not None and reply.kind == "ok":
                 return reply.fields.get("state")
         return None
 
-    def _request(self, command: str, *, seq: int | None = None, on_seq=None) -> Reply:
+    def _request(self, name: str, *args: str, on_seq=None) -> Reply:
         """Send one command exactly once and return its ok/err reply.
 
         Raises:
@@ -272,10 +282,11 @@ class ControllerLink:
         with self._cmd_lock:
             if self._needs_hello:
                 self._hello()
-            seq = next(self._seq) if seq is None else seq
+            seq = next(self._seq)
             if on_seq is not None:
                 on_seq(seq)
-            line = frame(f"N{seq} {command}")
+            line = Command(seq, name, args).encode()
+            command = " ".join((name, *args))
             sends = 0
             while True:
                 reply = self._exchange(seq, line)
@@ -299,7 +310,7 @@ class ControllerLink:
                 if state == "refused":
                     continue  # the controller repeats its stored err for a duplicate
                 if state == "cancelled":
-                    return Reply("err", seq, "E7 cancelled")
+                    return Reply("err", seq, f"{ERR_HALTED} cancelled")
                 return Reply("ok", seq)
 
     # ----- commands -----------------------------------------------------------------
@@ -316,16 +327,15 @@ class ControllerLink:
             self._moves[seq] = move
             move._set(MoveState.SENT)
 
-        args = " ".join(f"{v:.6f}" for v in (*rot, *trans))
         try:
-            reply = self._request(f"MOVE {arm} {args}", on_seq=register)
+            reply = self._request("MOVE", arm, *(f"{v:.6f}" for v in (*rot, *trans)), on_seq=register)
         except LinkError as exc:
             move._set(MoveState.UNKNOWN, str(exc))
             return move
         if reply.kind == "ok":
             if move.state == MoveState.SENT:
                 move._set(MoveState.ACCEPTED)
-        elif reply.code == "E7":
+        elif reply.code == ERR_HALTED:
             move._set(MoveState.CANCELLED, reply.text)
         else:
             move._set(MoveState.REFUSED, reply.text)
@@ -382,7 +392,7 @@ class ControllerLink:
         return out
 
     def set_projector(self, name: str, on: bool) -> None:
-        reply = self._request(f"PROJ {name} {int(on)}")
+        reply = self._request("PROJ", name, str(int(on)))
         if reply.kind != "ok":
             raise LinkError(f"projector {name}: {reply.text}")
 

@@ -55,7 +55,7 @@ function render(meta) {
   $("approve").disabled = !proposal || st.auto;
   $("reject").disabled = !proposal || st.auto;
   $("auto").checked = st.auto;
-  $("alignment").value = st.mode;
+  $("alignment").value = st.alignment_mode;
   $("method").value = st.method;
   const hold = $("hold");
   const labels = meta.measurement.cylinders.map((c) => c.label);
@@ -123,7 +123,7 @@ $("release").onclick = () => act(() => api("POST", "/estop/release"));
 $("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); });
 $("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); });
 $("auto").onchange = (e) => act(() => api("PUT", "/mode", { auto: e.target.checked }));
-$("alignment").onchange = (e) => act(() => api("PUT", "/mode", { alignment: e.target.value }));
+$("alignment").onchange = (e) => act(() => api("PUT", "/mode", { alignment_mode: e.target.value }));
 $("hold").onchange = (e) => act(() => api("PUT", "/mode", { hold: e.target.value }));
 $("method").onchange = (e) => act(() => api("PUT", "/mode", { method: e.target.value }));
 $("glb").onclick = (e) => act(async () => {

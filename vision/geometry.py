@@ -1,8 +1,14 @@
-"""Small geometric helpers on lines and directions (camera frame, mm), and a fast median."""
+"""Small geometric helpers on lines and directions (camera frame, mm), rigid transforms,
+and a fast median.
+
+Frames are carried in names: ``T_cam_base`` is the pose of an arm's base in the camera
+frame (``p_cam = T_cam_base.apply(p_base)``); ``T_base_beam`` a beam's pose in its arm's base.
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -87,3 +93,49 @@ def rotvec_deg_from_rotation(R: np.ndarray) -> np.ndarray:
         return math.degrees(angle) * unit(m[:, int(np.argmax(np.diag(m)))])
     axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
     return math.degrees(angle) * axis
+
+
+@dataclass(frozen=True)
+class Transform:
+    """A rigid transform ``p_parent = R @ p_child + t`` (mm); ``T_parent_child``."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    @staticmethod
+    def identity() -> "Transform":
+        return Transform(np.eye(3), np.zeros(3))
+
+    @staticmethod
+    def from_rotvec_deg(rotvec_deg, translation_mm) -> "Transform":
+        return Transform(rotation_from_rotvec_deg(rotvec_deg), np.asarray(translation_mm, dtype=float))
+
+    def __matmul__(self, other: "Transform") -> "Transform":
+        return Transform(self.R @ other.R, self.R @ other.t + self.t)
+
+    def inverse(self) -> "Transform":
+        return Transform(self.R.T, -self.R.T @ self.t)
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        """Points ``(..., 3)`` of the child frame in the parent frame."""
+        return np.asarray(p) @ self.R.T + self.t
+
+    @property
+    def rotvec_deg(self) -> np.ndarray:
+        return rotvec_deg_from_rotation(self.R)
+
+
+@dataclass(frozen=True)
+class Axis:
+    """A measured beam axis (camera frame): where it crosses each of the beam's light
+    planes, its direction, and the measurement's standard deviations (0 when unknown)."""
+
+    label: str
+    points_mm: np.ndarray  # (k, 3), k >= 2
+    direction: np.ndarray  # (3,) unit, from the first point towards the last
+    direction_sigma_deg: float = 0.0
+    position_sigma_mm: float = 0.0
+
+    @property
+    def midpoint_mm(self) -> np.ndarray:
+        return 0.5 * (self.points_mm[0] + self.points_mm[-1])

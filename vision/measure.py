@@ -19,7 +19,7 @@ import numpy as np
 
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.calibration import Calibration, LightPlane
-from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
+from vision.geometry import Axis, line_plane_intersection, median, perpendicular_basis, unit
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
 
 METHODS = ("fit", "corners")
@@ -29,30 +29,49 @@ class ImageError(ValueError):
     """An image file that cannot be measured, with the reason."""
 
 
+class UnreadableImage(ImageError):
+    """Not an image at all (empty, or no format OpenCV reads)."""
+
+
 def load_image(path: str | Path, *, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read an image file as an 8-bit grey frame.
-
-    Colour images are converted to grey; 16-bit images are scaled to 8 bits.
-
-    Args:
-        path: The file.
-        shape: Expected ``(height, width)``, e.g. the calibration's.
+    """Read an image file as an 8-bit grey frame (see ``decode_image``).
 
     Raises:
         ImageError: unreadable, or of another size than ``shape``.
     """
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ImageError(f"{path}: cannot read image: {exc.strerror}") from None
+    return decode_image(data, str(path), shape=shape)
+
+
+def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode an image file's bytes as an 8-bit grey frame: the one image loader of the
+    CLI, the API and the replay camera.
+
+    Colour images are converted to grey; 16-bit images are scaled to 8 bits.
+
+    Args:
+        data: The file's bytes (any format OpenCV reads).
+        name: Names the image in messages (its path or upload name).
+        shape: Expected ``(height, width)``, e.g. the calibration's.
+
+    Raises:
+        ImageError: not an image OpenCV reads, or of another size than ``shape``.
+    """
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:
-        raise ImageError(f"{path}: cannot read image (missing, or not an image format OpenCV reads)")
+        raise UnreadableImage(f"{name}: cannot read image (empty, or not an image format OpenCV reads)")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
-        raise ImageError(f"{path}: unsupported pixel type {img.dtype}; expected 8- or 16-bit")
+        raise ImageError(f"{name}: unsupported pixel type {img.dtype}; expected 8- or 16-bit")
     if shape is not None and img.shape != tuple(shape):
         raise ImageError(
-            f"{path}: image is {img.shape[1]}x{img.shape[0]} pixels, the calibration's camera is "
+            f"{name}: image is {img.shape[1]}x{img.shape[0]} pixels, the calibration's camera is "
             f"{shape[1]}x{shape[0]}")
     return img
 
@@ -102,6 +121,17 @@ class BeamMeasurement:
             "position_sigma_mm": _round(self.position_sigma_mm, 5),
         }
 
+    def axis(self) -> Axis:
+        """The measured axis with its standard deviations (0 where the method has none).
+
+        Raises:
+            ValueError: the beam was not found.
+        """
+        if not self.found:
+            raise ValueError(f"beam {self.label} not found: {self.reason}")
+        return Axis(self.label, np.asarray(self.axis_points_mm, dtype=float), np.asarray(self.direction, dtype=float),
+                    self.direction_sigma_deg or 0.0, self.position_sigma_mm or 0.0)
+
 
 @dataclass(frozen=True)
 class Measurement:
@@ -113,6 +143,10 @@ class Measurement:
 
     def beam(self, label: str) -> BeamMeasurement:
         return next(c for c in self.cylinders if c.label == label)
+
+    def axes(self) -> dict[str, Axis]:
+        """The axes of the beams found, by label, in calibration order."""
+        return {c.label: c.axis() for c in self.cylinders if c.found}
 
     def to_json(self) -> dict[str, Any]:
         return {"elapsed_ms": round(self.elapsed_ms, 3), "cylinders": [c.to_json() for c in self.cylinders]}

@@ -26,26 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from vision.geometry import angle_between_deg, distance_to_line, rotation_about, rotvec_deg_from_rotation, unit
+from vision.geometry import (Axis, Transform, angle_between_deg, distance_to_line, rotation_about,
+                             rotvec_deg_from_rotation, unit)
 
 MODES = ("reference", "hold")
 
 
 class PlanError(ValueError):
     """No plan can be made (a beam not found, a move outside the workspace); says why."""
-
-
-@dataclass(frozen=True)
-class Axis:
-    """A measured beam axis: its axis points and direction (camera frame)."""
-
-    label: str
-    points_mm: np.ndarray  # (k, 3)
-    direction: np.ndarray  # (3,) unit
-
-    @property
-    def midpoint_mm(self) -> np.ndarray:
-        return 0.5 * (self.points_mm[0] + self.points_mm[-1])
 
 
 @dataclass(frozen=True)
@@ -80,18 +68,19 @@ class Step:
             return R, self.axis_point_mm - R @ self.axis_point_mm
         return np.eye(3), np.asarray(self.vector_mm, dtype=float)
 
-    def in_base(self, R_cam_base: np.ndarray, t_cam_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def in_base(self, T_cam_base: Transform) -> tuple[np.ndarray, np.ndarray]:
         """The same move as a rigid delta in the arm's base frame: ``(rotvec_deg, translation_mm)``.
 
         With ``p_cam = R_cb p_base + t_cb``, a camera-frame delta ``(R, t)`` is, in the base
         frame, ``R_b = R_cb^T R R_cb`` and ``t_b = R_cb^T (R t_cb + t - t_cb)``.
         """
         R, t = self.matrix()
-        R_b = R_cam_base.T @ R @ R_cam_base
-        t_b = R_cam_base.T @ (R @ t_cam_base + t - t_cam_base)
+        R_cb, t_cb = T_cam_base.R, T_cam_base.t
+        R_b = R_cb.T @ R @ R_cb
+        t_b = R_cb.T @ (R @ t_cb + t - t_cb)
         return rotvec_deg_from_rotation(R_b), t_b
 
-    def to_json(self, T_cam_base: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+    def to_json(self, T_cam_base: Transform | None = None) -> dict[str, Any]:
         out: dict[str, Any] = {"cylinder": self.cylinder, "kind": self.kind}
         if self.kind == "rotate":
             out.update(axis_point=_r(self.axis_point_mm, 4), axis_direction=_r(self.axis_direction, 9),
@@ -99,7 +88,7 @@ class Step:
         else:
             out["vector_mm"] = _r(self.vector_mm, 5)
         if T_cam_base is not None:
-            rotvec, trans = self.in_base(*T_cam_base)
+            rotvec, trans = self.in_base(T_cam_base)
             out["move"] = {"frame": f"base_{self.cylinder}", "rotvec_deg": _r(rotvec, 6),
                            "translation_mm": _r(trans, 5)}
         return out
@@ -114,7 +103,7 @@ class Plan:
     reference: np.ndarray | None = None
     axes_after: dict[str, Axis] = field(default_factory=dict)
 
-    def to_json(self, T_cam_base: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> dict[str, Any]:
+    def to_json(self, T_cam_base: dict[str, Transform] | None = None) -> dict[str, Any]:
         T = T_cam_base or {}
         return {"mode": self.mode, "steps": [s.to_json(T.get(s.cylinder)) for s in self.steps],
                 "predicted": {k: round(v, 6) for k, v in self.predicted.items()}}
@@ -138,10 +127,13 @@ def axes_from_measurement(measurement: dict[str, Any]) -> dict[str, Axis]:
             if not c.get("found"):
                 raise PlanError(f"beam {c.get('label')} not found: {c.get('reason', 'no reason given')}")
             pts = np.asarray(c["axis_points"], dtype=float)
-            d = unit(np.asarray(c["direction"], dtype=float))
+            d = np.asarray(c["direction"], dtype=float)
             if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2 or not np.isfinite(pts).all():
                 raise PlanError(f"beam {c['label']}: axis_points must be two or more [x, y, z]")
-            axes[c["label"]] = Axis(c["label"], pts, d)
+            if d.shape != (3,) or not np.isfinite(d).all() or not np.linalg.norm(d) > 0:
+                raise PlanError(f"beam {c['label']}: direction must be a finite, non-zero [dx, dy, dz]")
+            axes[c["label"]] = Axis(c["label"], pts, unit(d), float(c.get("direction_sigma_deg") or 0.0),
+                                    float(c.get("position_sigma_mm") or 0.0))
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, PlanError):
             raise

@@ -17,6 +17,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, WebSocket
 
 from app.config import AuthConfig
+from app.station import Station
 
 
 class Role(IntEnum):
@@ -90,3 +91,10 @@ def ws_principal(ws: WebSocket, role: Role) -> Principal:
 Viewer = Annotated[Principal, Depends(require(Role.VIEWER))]
 Operator = Annotated[Principal, Depends(require(Role.OPERATOR))]
 Admin = Annotated[Principal, Depends(require(Role.ADMIN))]
+
+
+def get_station(request: Request) -> Station:
+    return request.app.state.station
+
+
+StationDep = Annotated[Station, Depends(get_station)]

@@ -10,10 +10,16 @@ import threading
 import time
 from dataclasses import dataclass
 
+from typing import TYPE_CHECKING
+
 import cv2
 
 from app.annotate import annotate
-from app.station import Latest, Station
+from app.api.status import status_of
+from app.frames import MeasuredFrame
+
+if TYPE_CHECKING:
+    from app.station import Station
 
 
 @dataclass(frozen=True)
@@ -24,52 +30,67 @@ class Published:
 
 
 class FrameHub:
-    def __init__(self, station: Station, *, quality: int = 80):
+    """The stream's component: takes each measured frame, draws and encodes it on its own
+    thread, and wakes the WebSocket clients (on the event loop ``bind`` gave it)."""
+
+    name = "hub"
+
+    def __init__(self, station: "Station", *, quality: int = 80):
         self.station = station
         self.quality = quality
         self.latest: Published | None = None
+        self.error = ""
         self._version = 0
         self._message: tuple[int, str] | None = None
         self._stop = threading.Event()
+        self._pending: MeasuredFrame | None = None
+        self._cond = threading.Condition()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
         self._thread = threading.Thread(target=self._run, name="frame-hub", daemon=True)
 
-    def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._loop = loop
+    def on_frame(self, measured: MeasuredFrame) -> None:
+        with self._cond:
+            self._pending = measured
+            self._cond.notify()
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Wake clients on ``loop`` (the server's event loop) from now on."""
         self._event = asyncio.Event()
+        self._loop = loop
+
+    def start(self) -> None:
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
-        with self.station.new_frame:
-            self.station.new_frame.notify_all()
+        with self._cond:
+            self._cond.notify()
         self._thread.join(timeout=2)
+        if self._thread.is_alive():
+            raise RuntimeError("the stream's thread did not end within 2 s")
 
     def _run(self) -> None:
-        seen = None
         while not self._stop.is_set():
-            with self.station.new_frame:
-                self.station.new_frame.wait_for(
-                    lambda: self._stop.is_set() or (self.station.latest is not None and self.station.latest is not seen), 1.0)
-                latest: Latest | None = self.station.latest
-            if self._stop.is_set() or latest is None or latest is seen:
+            with self._cond:
+                self._cond.wait_for(lambda: self._stop.is_set() or self._pending is not None, 1.0)
+                measured, self._pending = self._pending, None
+            if self._stop.is_set() or measured is None:
                 continue
-            seen = latest
             try:
-                self.publish(latest)
+                self.publish(measured)
+                self.error = ""
             except Exception as exc:  # one frame that cannot be drawn must not stop the stream; say so
-                self.station.camera_error = f"annotating frame {latest.frame.id} failed: {exc!r}"
+                self.error = f"annotating frame {measured.frame_id} failed: {exc!r}"
 
-    def publish(self, latest: Latest) -> Published:
-        mis = latest.json.get("misalignment")
-        image = annotate(latest.frame.image, latest.measurement, self.station.calibration.camera,
-                         misalignment=mis, frame_id=latest.frame.id)
+    def publish(self, measured: MeasuredFrame) -> Published:
+        image = annotate(measured.frame.image, measured.measurement, self.station.calibration.camera,
+                         misalignment=measured.misalignment, frame_id=measured.frame_id)
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         self._version += 1
         pub = Published(self._version, buf.tobytes(), {
-            "frame_id": latest.frame.id, "timestamp": latest.frame.timestamp, "published_at": time.time(),
-            "measurement": latest.json})
+            "frame_id": measured.frame_id, "timestamp": measured.timestamp, "published_at": time.time(),
+            "measurement": measured.json})
         self.latest = pub
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._wake)
@@ -80,15 +101,13 @@ class FrameHub:
         cached = self._message
         if cached is not None and cached[0] == pub.version:
             return cached[1]
-        st = self.station
-        proposal = st.loop.current_proposal()
-        meta = {"type": "frame", **pub.meta, "sent_at": time.time(), "status": {
-            **st.loop.status(), "method": st.method, "frame_rate_hz": round(st.frame_rate_hz, 2),
-            "camera": {**st.camera.status(), "error": st.camera_error},
-            "serial": {"connected": st.link.connected, "alarm": st.link.alarm, "last_error": st.link.last_error}},
-            "proposal": proposal.to_json() if proposal else None,
-            "history": st.loop.history[-50:],
-            "moves": [m.to_json() for m in list(st.loop.moves.values())[-5:]]}
+        loop = self.station.loop
+        proposal = loop.current_proposal()
+        meta = {"type": "frame", **pub.meta, "sent_at": time.time(),
+                "status": status_of(self.station).model_dump(),
+                "proposal": proposal.to_json() if proposal else None,
+                "history": loop.history[-50:],
+                "moves": [m.to_json() for m in list(loop.moves.values())[-5:]]}
         text = json.dumps(meta, default=float)
         self._message = (pub.version, text)
         return text

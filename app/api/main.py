@@ -6,39 +6,59 @@ import asyncio
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
-from fastapi.responses import FileResponse
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from app.api.deps import Tokens, Viewer
-from app.api.hub import FrameHub
+from app.api.deps import Tokens
+from app.api.models import ErrorOut
 from app.api.routes import (calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
+from app.loop import Conflict, Locked, NotFound
+from app.station import Station
+from vision.calibrate import CalibrationRefused
 
 ROUTES = (status, measurement, proposal, moves, estop, history, settings, frames, measure, scene, calibration)
-from app.station import Station
 
 STATIC = Path(__file__).resolve().parents[2] / "static"
 
+# How each typed refusal of the station reads over HTTP: one place, not a try block per route.
+ERROR_STATUS = {NotFound: 404, Conflict: 409, Locked: 423, CalibrationRefused: 422}
 
-def create_app(station: Station, tokens: Tokens, scene_view, *, viser_port: int | None = None) -> FastAPI:
-    """The app for a started station. ``scene_view`` provides ``glb()`` (and the live viser view)."""
-    hub = FrameHub(station)
+# Every route may answer these; each body is an ErrorOut.
+COMMON_ERRORS = {401: {"model": ErrorOut, "description": "no token, or an unknown one"},
+                 403: {"model": ErrorOut, "description": "the token's role is too low"},
+                 422: {"model": ErrorOut, "description": "a bad value, named"}}
+
+
+def create_app(station: Station, tokens: Tokens) -> FastAPI:
+    """The app for a started station."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        hub.start(asyncio.get_running_loop())
+        station.hub.bind(asyncio.get_running_loop())
         yield
-        hub.stop()
 
     app = FastAPI(title="trussalign", version="1", lifespan=lifespan,
                   description="Structured-light station that brings two beams onto one axis. "
                               "Bearer tokens: viewer (read), operator (approve, reject, mode, e-stop release), "
                               "admin (config). The e-stop accepts any valid token.")
-    app.state.station, app.state.tokens, app.state.hub, app.state.scene = station, tokens, hub, scene_view
-    app.state.viser_port = viser_port
+    app.state.station, app.state.tokens = station, tokens
     for module in ROUTES:
-        app.include_router(module.router, prefix="/api/v1")
+        app.include_router(module.router, prefix="/api/v1", responses=COMMON_ERRORS)
+
+    for error, code in ERROR_STATUS.items():
+        async def refuse(request: Request, exc: Exception, code: int = code) -> JSONResponse:
+            return JSONResponse({"detail": str(exc)}, status_code=code)
+
+        app.add_exception_handler(error, refuse)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # One error shape everywhere (ErrorOut): the fields named, in words.
+        where = lambda e: ".".join(str(p) for p in e["loc"] if p != "body")  # noqa: E731
+        return JSONResponse({"detail": "; ".join(f"{where(e)}: {e['msg']}" for e in exc.errors())}, status_code=422)
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:
@@ -47,11 +67,6 @@ def create_app(station: Station, tokens: Tokens, scene_view, *, viser_port: int 
     @app.get("/calibrate", include_in_schema=False)
     def calibrate_page() -> FileResponse:
         return FileResponse(STATIC / "calibrate.html", headers={"Cache-Control": "no-store"})
-
-    @app.get("/api/v1/viser", tags=["scene"])
-    def viser_port_info(_: Viewer) -> dict:
-        """Where the live 3-D view (viser) listens; the page embeds it."""
-        return {"port": app.state.viser_port}
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app

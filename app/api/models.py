@@ -2,9 +2,43 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, StrictBool
+
+from app.config import (AlignmentConfig, CalibrationConfig, CameraConfig, LimitsConfig, LoopConfig, ProjectorsConfig,
+                        SerialConfig, SimConfig, ArmConfig)
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ErrorOut(BaseModel):
+    """Every refusal: what was wrong, in words a person can act on."""
+
+    detail: str
+
+
+class Misalignment(BaseModel):
+    angle_deg: float
+    offset_mm: float
+
+
+class CameraStatus(BaseModel):
+    source: str
+    connected: bool
+    error: str
+    model_config = ConfigDict(extra="allow")
+
+
+class SerialStatus(BaseModel):
+    url: str
+    connected: bool
+    alarm: str | None
+    reconnects: int
+    last_error: str
+    corrupt_lines: int
 
 
 class StatusOut(BaseModel):
@@ -12,24 +46,189 @@ class StatusOut(BaseModel):
     reason: str
     estop: bool
     auto: bool
-    alignment_mode: str
+    auto_steps: int
+    alignment_mode: Literal["hold", "reference"]
     hold: str
-    method: str
+    method: Literal["fit", "corners"]
     frame_rate_hz: float
     frame_id: int | None
     frame_age_ms: float | None
-    misalignment: dict[str, float] | None
-    camera: dict
-    serial: dict
+    misalignment: Misalignment | None
+    camera: CameraStatus
+    serial: SerialStatus
     proposal_id: str | None
+    errors: list[str]
+
+
+class BeamOut(BaseModel):
+    """One beam as ``trussalign measure`` prints it (``found: false`` with a ``reason``)."""
+
+    label: str
+    found: bool
+    reason: str | None = None
+    method: str | None = None
+    direction: list[float] | None = None
+    axis_points: list[list[float]] | None = None
+    radius_mm: float | None = None
+    rms_mm: float | None = None
+    direction_sigma_deg: float | None = None
+    position_sigma_mm: float | None = None
+
+
+class MeasureOut(BaseModel):
+    image: str | None
+    elapsed_ms: float
+    cylinders: list[BeamOut]
+
+
+class MeasurementOut(BaseModel):
+    frame_id: int
+    timestamp: float
+    elapsed_ms: float
+    cylinders: list[BeamOut]
+    misalignment: Misalignment | None
+
+
+class BaseMoveOut(BaseModel):
+    frame: str
+    rotvec_deg: list[float]
+    translation_mm: list[float]
+
+
+class StepOut(BaseModel):
+    cylinder: str
+    kind: Literal["rotate", "translate"]
+    axis_point: list[float] | None = None
+    axis_direction: list[float] | None = None
+    angle_deg: float | None = None
+    vector_mm: list[float] | None = None
+    move: BaseMoveOut | None = None
+
+
+class ProposalOut(BaseModel):
+    id: str
+    frame_id: int
+    mode: Literal["hold", "reference"]
+    steps: list[StepOut]
+    predicted: Misalignment
+    measured: Misalignment
+    uncertainty: Misalignment
 
 
 class ApproveOut(BaseModel):
     move_id: str
 
 
-class ModeIn(BaseModel):
-    auto: bool | None = None
-    alignment: Literal["hold", "reference"] | None = None
+class RejectOut(BaseModel):
+    rejected: str
+
+
+class MoveOut(BaseModel):
+    id: str
+    proposal_id: str
+    state: Literal["queued", "executing", "done", "failed", "cancelled"]
+    steps_total: int
+    steps_done: int
+    reason: str
+    result: dict[str, Any] | None
+
+
+class EstopOut(BaseModel):
+    state: str
+    reason: str
+
+
+class ReleaseOut(BaseModel):
+    state: str
+
+
+class AuditEvent(BaseModel):
+    id: int
+    ts: float
+    kind: str
+    proposal_id: str | None
+    move_id: str | None
+    who: str | None
+    detail: dict[str, Any]
+
+
+class HistoryOut(BaseModel):
+    steps: list[dict[str, Any]]
+    audit: list[AuditEvent]
+
+
+class ModeIn(_In):
+    auto: StrictBool | None = None
+    alignment_mode: Literal["hold", "reference"] | None = None
     hold: str | None = None
-    method: str | None = None
+    method: Literal["fit", "corners"] | None = None
+
+
+class ModeOut(BaseModel):
+    auto: bool
+    alignment_mode: Literal["hold", "reference"]
+    hold: str
+    method: Literal["fit", "corners"]
+
+
+class ConfigIn(_In):
+    """Sections to replace; each as in the station config file."""
+
+    camera: CameraConfig | None = None
+    serial: SerialConfig | None = None
+    calibration: CalibrationConfig | None = None
+    arms: dict[str, ArmConfig] | None = None
+    limits: LimitsConfig | None = None
+    alignment: AlignmentConfig | None = None
+    loop: LoopConfig | None = None
+    projectors: ProjectorsConfig | None = None
+    sim: SimConfig | None = None
+    data_dir: str | None = None
+    beam_radius_mm: float | None = None
+
+
+class ConfigOut(BaseModel):
+    applied: list[str]
+    restart_required: list[str]
+
+
+class ViserOut(BaseModel):
+    port: int | None
+
+
+class ArmCalibrationOut(BaseModel):
+    arm: str
+    rotvec_deg: list[float]
+    translation_mm: list[float]
+    rms_deg: float
+    rms_mm: float
+    moves: int
+
+
+class CaptureOut(BaseModel):
+    id: int
+    kind: Literal["camera", "plane"]
+    plane: str | None
+    corners: int
+    stripe_points: int
+
+
+class BoardOut(BaseModel):
+    cols: int
+    rows: int
+    square_mm: float
+
+
+class CalibrationSessionOut(BaseModel):
+    board: BoardOut
+    captures: list[CaptureOut]
+    result: dict[str, Any] | None
+    planes: list[str]
+
+
+class SavedOut(BaseModel):
+    path: str
+
+
+class ClearedOut(BaseModel):
+    captures: int

@@ -12,7 +12,6 @@ from app.api import routes
 from app.api.deps import Role, Tokens
 from app.api.main import create_app
 from app.config import StationConfig
-from app.scene3d import StationScene
 from app.station import Station
 
 V, O, A = {"Authorization": "Bearer v"}, {"Authorization": "Bearer o"}, {"Authorization": "Bearer a"}
@@ -23,7 +22,7 @@ def client(tmp_path_factory):
     cfg = StationConfig.model_validate({"sim": {"seed": 8, "speed_mm_s": 100.0, "speed_deg_s": 25.0},
                                         "loop": {"stable_frames": 4}})
     station = Station(cfg, tmp_path_factory.mktemp("data")).start()
-    app = create_app(station, Tokens({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}), StationScene(station))
+    app = create_app(station, Tokens({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}))
     with TestClient(app) as c:
         c.station = station
         yield c
@@ -114,12 +113,12 @@ def test_estop_blocks_approval_with_423(client):
 
 
 def test_mode_and_config(client):
-    r = client.put("/api/v1/mode", headers=O, json={"alignment": "reference", "method": "corners"})
-    assert r.json()["alignment"] == "reference" and r.json()["method"] == "corners"
+    r = client.put("/api/v1/mode", headers=O, json={"alignment_mode": "reference", "method": "corners"})
+    assert r.json()["alignment_mode"] == "reference" and r.json()["method"] == "corners"
     assert client.put("/api/v1/mode", headers=O, json={"hold": "Z"}).status_code == 422
-    assert client.put("/api/v1/mode", headers=O, json={"alignment": "sideways"}).status_code == 422
+    assert client.put("/api/v1/mode", headers=O, json={"alignment_mode": "sideways"}).status_code == 422
     assert client.put("/api/v1/mode", headers=O, json={"auto": "maybe"}).status_code == 422
-    client.put("/api/v1/mode", headers=O, json={"alignment": "hold", "method": "fit"})
+    client.put("/api/v1/mode", headers=O, json={"alignment_mode": "hold", "method": "fit"})
     cfg = client.get("/api/v1/config", headers=V).json()
     assert cfg["limits"]["max_step_deg"] == 5.0 and "auth" not in cfg
     r = client.put("/api/v1/config", headers=A, json={"limits": {**cfg["limits"], "max_step_deg": 3.0}})
@@ -131,7 +130,7 @@ def test_mode_and_config(client):
 
 
 def test_frame_jpeg_and_scene_glb(client):
-    _wait(lambda: client.app.state.hub.latest)
+    _wait(lambda: client.station.hub.latest)
     r = client.get("/api/v1/frame.jpg", headers=V)
     assert r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
@@ -204,7 +203,7 @@ def test_calibrate_an_arm_on_the_running_station(client):
     # The moves made are read back from the controller, so the 2 % actuation error does not count.
     assert err_deg < 0.1 and np.linalg.norm(np.array(body["translation_mm"]) - truth.t) < 1.0
     assert body["moves"] == 6
-    assert np.allclose(client.station.loop.T_cam_base["L"][1], body["translation_mm"])
+    assert np.allclose(client.station.loop.T_cam_base["L"].t, body["translation_mm"])
     assert np.linalg.norm(client.station.sim.arms.pose("L").t - start.t) < 0.5  # put back
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
 

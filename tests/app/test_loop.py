@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from app.config import StationConfig
-from app.loop import LoopError, State
+from app.loop import Conflict, Locked, LoopError, NotFound, State
 from app.station import Station
-from hardware.arms import Transform
-from hardware.controller import FirmwareLimits
+from vision.geometry import Transform
+from hardware.sim.controller import FirmwareLimits
 
 
 def _config(**sim):
@@ -27,7 +27,7 @@ def station(tmp_path):
 
 
 def _proposal(st, timeout=20.0):
-    assert st.loop.wait_for(lambda l: l.current_proposal() is not None, timeout), st.loop.status()
+    assert st.loop.wait_for(lambda l: l.current_proposal() is not None, timeout), (st.loop.state, st.loop.reason)
     return st.loop.current_proposal()
 
 
@@ -45,20 +45,20 @@ def test_concurrent_approvals_execute_once(station):
         try:
             results.append(station.loop.approve(p.id, "op"))
         except LoopError as exc:
-            errors.append(exc.status)
+            errors.append(type(exc).__name__)
 
     threads = [threading.Thread(target=approve) for _ in range(8)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    assert len(results) == 1 and errors == [409] * 7
+    assert len(results) == 1 and errors == ["Conflict"] * 7
     move_id = results[0]
     assert station.loop.wait_for(lambda l: l.moves[move_id].state == "done", 30)
     assert len(_completed(station)) == len(p.plan.steps)
     with pytest.raises(LoopError) as err:
         station.loop.approve(p.id, "op")
-    assert err.value.status == 409
+    assert isinstance(err.value, Conflict)
     approvals = station.audit.events(kind="approval", proposal_id=p.id)
     assert len(approvals) == 1 and approvals[0]["who"] == "op"
 
@@ -85,7 +85,7 @@ def test_a_proposal_goes_stale_when_the_beams_move(station):
     assert station.loop.wait_for(lambda l: l.proposal is None or l.proposal.id != p.id or l.proposal.stale, 10)
     with pytest.raises(LoopError) as err:
         station.loop.approve(p.id, "op")
-    assert err.value.status == 409
+    assert isinstance(err.value, Conflict)
     assert _completed(station) == []
     newer = _proposal(station)
     assert newer.id != p.id
@@ -109,7 +109,7 @@ def test_estop_during_a_move(station):
     assert _completed(station) == []
     with pytest.raises(LoopError) as err:
         station.loop.approve(p.id, "op")
-    assert err.value.status == 423
+    assert isinstance(err.value, Locked)
     station.loop.release("op")
     assert station.loop.state == State.MEASURING and station.sim.controller.state == "idle"
     assert _proposal(station).id != p.id
@@ -139,7 +139,7 @@ def test_a_refused_move_stops_the_loop_with_the_reason(station):
 
 def test_auto_mode_reaches_coaxial_and_stops(station):
     station.loop.set_auto(True, "op")
-    assert station.loop.wait_for(lambda l: l.state == State.ALIGNED, 60), station.loop.status()
+    assert station.loop.wait_for(lambda l: l.state == State.ALIGNED, 60), (station.loop.state, station.loop.reason)
     assert not station.loop.auto
     assert all(e["who"] == "auto" for e in station.audit.events(kind="approval"))
     last = station.loop.history[-1]["measured"]
@@ -160,10 +160,10 @@ def test_audit_log_survives_a_restart(tmp_path):
         assert any(e["kind"] == "rejection" and e["proposal_id"] == p.id and e["who"] == "op" for e in events)
         with pytest.raises(LoopError) as err:
             second.loop.approve(p.id, "op")  # known, but not current
-        assert err.value.status == 409
+        assert isinstance(err.value, Conflict)
         with pytest.raises(LoopError) as err:
             second.loop.approve("nosuchid", "op")
-        assert err.value.status == 404
+        assert isinstance(err.value, NotFound)
     finally:
         second.stop()
 

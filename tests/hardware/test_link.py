@@ -10,10 +10,11 @@ import time
 import numpy as np
 import pytest
 
-from hardware.arms import SimArms, Transform
-from hardware.controller import SimController
 from hardware.link import ControllerLink, MoveState
 from hardware.protocol import checksum, frame, unframe, FrameError
+from hardware.sim.arms import SimArms
+from hardware.sim.controller import SimController
+from vision.geometry import Transform
 
 
 def _arms():

@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.geometry import angle_between_deg, distance_to_line, unit
-from vision.planner import Axis, Limits, PlanError, axes_from_measurement, misalignment, plan
+from vision.geometry import Axis, Transform, angle_between_deg, distance_to_line, unit
+from vision.planner import Limits, PlanError, axes_from_measurement, misalignment, plan
 
 
 def _axis(label, center, direction, half=85.0):
@@ -115,7 +115,7 @@ def test_base_frame_delta_is_the_same_move(axes):
     R_cb, _ = cv2.Rodrigues(np.array([0.3, -1.1, 0.4]))
     t_cb = np.array([-500.0, 300.0, 450.0])
     step = plan(axes, mode="hold", hold="K").steps[0]
-    rotvec, trans = step.in_base(R_cb, t_cb)
+    rotvec, trans = step.in_base(Transform(R_cb, t_cb))
     R_b, _ = cv2.Rodrigues(np.radians(rotvec))
     p_cam = axes["L"].points_mm
     p_base = (p_cam - t_cb) @ R_cb  # R_cb^T (p - t)

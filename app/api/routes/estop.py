@@ -1,25 +1,20 @@
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter
 
-from app.api.deps import Operator, Viewer
-from app.loop import LoopError
+from app.api.deps import Operator, StationDep, Viewer
+from app.api.models import EstopOut, ReleaseOut
 
 router = APIRouter(tags=["estop"])
 
 
 @router.post("/estop")
-def estop(request: Request, who: Viewer) -> dict:
+def estop(station: StationDep, who: Viewer) -> EstopOut:
     """Emergency stop, from any state; any valid token may press it."""
-    loop = request.app.state.station.loop
-    loop.estop(who.name)
-    return {"state": loop.state.value, "reason": loop.reason}
+    station.loop.estop(who.name)
+    return EstopOut(state=station.loop.state.value, reason=station.loop.reason)
 
 
-@router.post("/estop/release", responses={409: {}})
-def release(request: Request, who: Operator) -> dict:
+@router.post("/estop/release")
+def release(station: StationDep, who: Operator) -> ReleaseOut:
     """Leave the e-stop (or fault) state; resets the controller's alarm. Operator role."""
-    loop = request.app.state.station.loop
-    try:
-        loop.release(who.name)
-    except LoopError as exc:
-        raise HTTPException(exc.status, str(exc)) from None
-    return {"state": loop.state.value}
+    station.loop.release(who.name)
+    return ReleaseOut(state=station.loop.state.value)

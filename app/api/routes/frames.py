@@ -1,16 +1,16 @@
 import asyncio
 
-from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Role, Viewer, ws_principal
+from app.api.deps import Role, StationDep, Viewer, ws_principal
 
 router = APIRouter(tags=["frames"])
 
 
-@router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
-def frame_jpg(request: Request, _: Viewer) -> Response:
+@router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, 503: {}})
+def frame_jpg(station: StationDep, _: Viewer) -> Response:
     """The latest annotated frame."""
-    pub = request.app.state.hub.latest
+    pub = station.hub.latest
     if pub is None:
         raise HTTPException(503, "no frame yet")
     return Response(pub.jpeg, media_type="image/jpeg",
@@ -29,7 +29,7 @@ async def stream(ws: WebSocket) -> None:
         await ws.close(code=4401 if exc.status_code == 401 else 4403, reason=str(exc.detail))
         return
     await ws.accept()
-    hub = ws.app.state.hub
+    hub = ws.app.state.station.hub
     version = 0
     try:
         while True:

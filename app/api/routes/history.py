@@ -1,13 +1,13 @@
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Query
 
-from app.api.deps import Viewer
+from app.api.deps import StationDep, Viewer
+from app.api.models import HistoryOut
 
 router = APIRouter(tags=["history"])
 
 
 @router.get("/history")
-def history(request: Request, _: Viewer, limit: int = Query(100, ge=1, le=5000)) -> dict:
+def history(station: StationDep, _: Viewer, limit: int = Query(100, ge=1, le=5000)) -> HistoryOut:
     """The steps of this session (before, predicted, measured, surprise) and the newest
     audit-log events."""
-    st = request.app.state.station
-    return {"steps": st.loop.history, "audit": st.audit.events(limit=limit)}
+    return HistoryOut(steps=station.loop.history, audit=station.audit.events(limit=limit))

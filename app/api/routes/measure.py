@@ -1,12 +1,12 @@
 import json
+from typing import Literal
 
-import cv2
-import numpy as np
-from fastapi import APIRouter, File, HTTPException, Query, Request, UploadFile
+from fastapi import APIRouter, File, HTTPException, Query, UploadFile
 
-from app.api.deps import Viewer
+from app.api.deps import StationDep, Viewer
+from app.api.models import MeasureOut
 from vision.calibration import Calibration, CalibrationError
-from vision.measure import METHODS, ImageError, Pipeline
+from vision.measure import ImageError, Pipeline, UnreadableImage, decode_image
 
 router = APIRouter(tags=["measure"])
 
@@ -22,22 +22,14 @@ async def _read(upload: UploadFile, what: str) -> bytes:
     return data
 
 
-def _decode(data: bytes, what: str, name: str | None) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise HTTPException(415, f"{what} {name!r} is not an image OpenCV can read (PNG, JPEG, TIFF, BMP)")
-    return img
-
-
-@router.post("/measure")
-async def measure(request: Request, _: Viewer, image: UploadFile = File(...), dark: UploadFile | None = File(None),
-                  calibration: UploadFile | None = File(None), method: str = Query("fit"),
-                  radius_mm: float | None = Query(None, gt=0)) -> dict:
+@router.post("/measure", responses={413: {"description": "a file too large"}, 415: {"description": "not an image"},
+                                    422: {"description": "not an image, or not of the calibration's size"}})
+async def measure(station: StationDep, _: Viewer, image: UploadFile = File(...), dark: UploadFile | None = File(None),
+                  calibration: UploadFile | None = File(None), method: Literal["fit", "corners"] = Query("fit"),
+                  radius_mm: float | None = Query(None, gt=0, allow_inf_nan=False)) -> MeasureOut:
     """Measure an uploaded image (and optional dark frame), with the station's calibration
     or an uploaded one, as ``trussalign measure`` would. Nothing reaches the arms."""
-    if method not in METHODS:
-        raise HTTPException(422, f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    cal = request.app.state.station.calibration
+    cal = station.calibration
     if calibration is not None:
         raw = await _read(calibration, "calibration")
         try:
@@ -46,15 +38,14 @@ async def measure(request: Request, _: Viewer, image: UploadFile = File(...), da
             raise HTTPException(422, f"calibration {calibration.filename!r}: not valid JSON: {exc}") from None
         except CalibrationError as exc:
             raise HTTPException(422, str(exc)) from None
-    img = _decode(await _read(image, "image"), "image", image.filename)
-    dk = _decode(await _read(dark, "dark frame"), "dark frame", dark.filename) if dark is not None else None
     shape = (cal.camera.height, cal.camera.width)
-    for arr, what, name in ((img, "image", image.filename), (dk, "dark frame", dark.filename if dark else None)):
-        if arr is not None and arr.shape != shape:
-            raise HTTPException(422, f"{what} {name!r} is {arr.shape[1]}x{arr.shape[0]} pixels, the calibration's "
-                                     f"camera is {shape[1]}x{shape[0]}")
     try:
+        img = decode_image(await _read(image, "image"), f"image {image.filename!r}", shape=shape)
+        dk = decode_image(await _read(dark, "dark frame"), f"dark frame {dark.filename!r}", shape=shape) \
+            if dark is not None else None
         result = Pipeline(cal, method=method, radius_mm=radius_mm).measure(img, dk)
+    except UnreadableImage as exc:
+        raise HTTPException(415, str(exc)) from None
     except ImageError as exc:
         raise HTTPException(422, str(exc)) from None
-    return {"image": image.filename, **result.to_json()}
+    return MeasureOut(image=image.filename, **result.to_json())

@@ -1,18 +1,16 @@
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException
 
-from app.api.deps import Viewer
+from app.api.deps import StationDep, Viewer
+from app.api.models import MeasurementOut
 
 router = APIRouter(tags=["measurement"])
 
 
-@router.get("/measurement")
-def get_measurement(request: Request, _: Viewer) -> dict:
+@router.get("/measurement", responses={503: {"description": "no frame measured yet"}})
+def get_measurement(station: StationDep, _: Viewer) -> MeasurementOut:
     """The latest frame's measurement: ``frame_id``, ``timestamp``, ``cylinders`` (as
     ``trussalign measure`` prints them) and ``misalignment`` (null unless both beams were found)."""
-    latest = request.app.state.station.latest
+    latest = station.latest
     if latest is None:
         raise HTTPException(503, "no frame measured yet")
-    js = dict(latest.json)
-    js.pop("elapsed_ms", None)
-    return {"frame_id": js["frame_id"], "timestamp": js["timestamp"], "cylinders": js["cylinders"],
-            "misalignment": js["misalignment"], "elapsed_ms": latest.json.get("elapsed_ms")}
+    return MeasurementOut.model_validate(latest.json)

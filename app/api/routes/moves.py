@@ -1,14 +1,15 @@
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException
 
-from app.api.deps import Viewer
+from app.api.deps import StationDep, Viewer
+from app.api.models import MoveOut
 
 router = APIRouter(tags=["moves"])
 
 
-@router.get("/moves/{move_id}")
-def get_move(move_id: str, request: Request, _: Viewer) -> dict:
+@router.get("/moves/{move_id}", responses={404: {"description": "no such move"}})
+def get_move(move_id: str, station: StationDep, _: Viewer) -> MoveOut:
     """``state``: queued, executing, done, failed or cancelled; progress; the verified result."""
-    record = request.app.state.station.loop.moves.get(move_id)
+    record = station.loop.moves.get(move_id)
     if record is None:
         raise HTTPException(404, f"no move {move_id!r}")
-    return record.to_json()
+    return MoveOut.model_validate(record.to_json())

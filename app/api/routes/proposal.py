@@ -1,37 +1,31 @@
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, Response
 
-from app.api.deps import Operator, Viewer
-from app.api.models import ApproveOut
-from app.loop import LoopError
+from app.api.deps import Operator, StationDep, Viewer
+from app.api.models import ApproveOut, ProposalOut, RejectOut
 
 router = APIRouter(tags=["proposal"])
 
 
-@router.get("/proposal", responses={204: {"description": "no proposal (aligned, moving, e-stopped)"}})
-def get_proposal(request: Request, _: Viewer):
-    """The open proposal: id, frame, mode, steps (as ``trussalign plan`` prints them),
-    prediction, the averaged measurement it was made from and its uncertainty."""
-    p = request.app.state.station.loop.current_proposal()
+@router.get("/proposal", response_model=ProposalOut,
+            responses={204: {"description": "no proposal (aligned, moving, e-stopped)"}})
+def get_proposal(station: StationDep, _: Viewer):
+    """The open proposal: id, frame, mode, steps (as ``trussalign plan`` prints them, with
+    each step's move in its arm's base frame), prediction, the averaged measurement it was
+    made from and its uncertainty."""
+    p = station.loop.current_proposal()
     if p is None:
         return Response(status_code=204)
     return p.to_json()
 
 
-@router.post("/proposal/{proposal_id}/approve", status_code=202, response_model=ApproveOut,
-             responses={404: {}, 409: {"description": "stale or already approved"}, 423: {"description": "e-stopped"}})
-def approve(proposal_id: str, request: Request, who: Operator) -> ApproveOut:
+@router.post("/proposal/{proposal_id}/approve", status_code=202)
+def approve(proposal_id: str, station: StationDep, who: Operator) -> ApproveOut:
     """Execute the proposal's moves (once)."""
-    try:
-        return ApproveOut(move_id=request.app.state.station.loop.approve(proposal_id, who.name))
-    except LoopError as exc:
-        raise HTTPException(exc.status, str(exc)) from None
+    return ApproveOut(move_id=station.loop.approve(proposal_id, who.name))
 
 
-@router.post("/proposal/{proposal_id}/reject", responses={409: {}})
-def reject(proposal_id: str, request: Request, who: Operator) -> dict:
+@router.post("/proposal/{proposal_id}/reject")
+def reject(proposal_id: str, station: StationDep, who: Operator) -> RejectOut:
     """Reject the proposal; a new one follows from the next stable frames."""
-    try:
-        request.app.state.station.loop.reject(proposal_id, who.name)
-    except LoopError as exc:
-        raise HTTPException(exc.status, str(exc)) from None
-    return {"rejected": proposal_id}
+    station.loop.reject(proposal_id, who.name)
+    return RejectOut(rejected=proposal_id)

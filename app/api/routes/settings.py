@@ -1,60 +1,67 @@
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException
 from pydantic import ValidationError
 
-from app.api.deps import Admin, Operator, Viewer
-from app.api.models import ModeIn
+from app.api.deps import Admin, Operator, StationDep, Viewer
+from app.api.models import ConfigIn, ConfigOut, ModeIn, ModeOut
 from app.config import StationConfig, describe
-from vision.measure import METHODS
+from app.loop import Locked, State
 
 router = APIRouter(tags=["settings"])
 
 LIVE = ("alignment", "limits", "loop")
 
 
-@router.put("/mode")
-def put_mode(body: ModeIn, request: Request, who: Operator) -> dict:
-    """Manual approval or auto mode; the alignment mode (``hold``/``reference``) and held
-    beam; the axis method (``fit``/``corners``). Operator role."""
-    st = request.app.state.station
+def _mode(station) -> ModeOut:
+    loop = station.loop
+    return ModeOut(auto=loop.auto, alignment_mode=loop.settings.mode, hold=loop.settings.hold, method=station.method)
+
+
+@router.get("/mode")
+def get_mode(station: StationDep, _: Viewer) -> ModeOut:
+    """Auto mode, alignment mode, held beam and axis method in force."""
+    return _mode(station)
+
+
+@router.put("/mode", responses={422: {"description": "a value out of range"}, 423: {"description": "e-stopped"}})
+def put_mode(body: ModeIn, station: StationDep, who: Operator) -> ModeOut:
+    """Manual approval or auto mode (``auto``); the alignment mode (``hold``/``reference``)
+    and held beam; the axis method (``fit``/``corners``). Operator role."""
+    loop = station.loop
+    if body.hold is not None and body.hold not in station.calibration.cylinders:
+        raise HTTPException(422, f"hold: expected one of {', '.join(station.calibration.cylinders)}, "
+                                 f"got {body.hold!r}")
+    if body.auto and loop.state == State.ESTOPPED:
+        raise Locked("the emergency stop is engaged")
     if body.method is not None:
-        if body.method not in METHODS:
-            raise HTTPException(422, f"method: expected one of {', '.join(METHODS)}")
-        st.set_method(body.method)
-    if body.alignment is not None or body.hold is not None:
-        hold = body.hold or st.loop.settings.hold
-        labels = st.calibration.cylinders
-        if hold not in labels:
-            raise HTTPException(422, f"hold: expected one of {', '.join(labels)}, got {hold!r}")
-        st.loop.set_alignment(mode=body.alignment or st.loop.settings.mode, hold=hold, who=who.name)
+        station.set_method(body.method)
+    if body.alignment_mode is not None or body.hold is not None:
+        loop.set_alignment(mode=body.alignment_mode or loop.settings.mode, hold=body.hold, who=who.name)
     if body.auto is not None:
-        if body.auto and st.loop.state.value == "estopped":
-            raise HTTPException(423, "the emergency stop is engaged")
-        st.loop.set_auto(body.auto, who.name)
-    return {"auto": st.loop.auto, "alignment": st.loop.settings.mode, "hold": st.loop.settings.hold,
-            "method": st.method}
+        loop.set_auto(body.auto, who.name)
+    return _mode(station)
 
 
 @router.get("/config")
-def get_config(request: Request, _: Viewer) -> dict:
-    """The station config in force (tokens left out)."""
-    return request.app.state.station.config.model_dump(exclude={"auth"})
+def get_config(station: StationDep, _: Viewer) -> dict:
+    """The station config in force (tokens left out), as in the config file."""
+    return station.config.model_dump(exclude={"auth"})
 
 
-@router.put("/config")
-def put_config(body: dict, request: Request, who: Admin) -> dict:
+@router.put("/config", responses={422: {"description": "a bad value, named by its key"}})
+def put_config(body: ConfigIn, station: StationDep, who: Admin) -> ConfigOut:
     """Change the config (admin). Sections given replace the current ones after validation;
-    ``alignment``, ``limits`` and ``loop`` take effect at once, the others at the next start."""
-    st = request.app.state.station
-    current = st.config.model_dump()
-    unknown = [k for k in body if k not in current]
-    if unknown:
-        raise HTTPException(422, f"unknown config section(s): {', '.join(unknown)}")
-    merged = {**current, **body}
+    ``alignment``, ``limits`` and ``loop`` take effect at once (the open proposal goes
+    stale), the others at the next start."""
+    given = body.model_dump(exclude_unset=True)
     try:
-        new = StationConfig.model_validate(merged)
+        new = StationConfig.model_validate({**station.config.model_dump(), **given})
     except ValidationError as exc:
         raise HTTPException(422, describe(exc)) from None
-    applied = [k for k in body if k in LIVE]
-    st.apply_config(new, applied)
-    st.audit.record("config", who=who.name, sections=list(body))
-    return {"applied": applied, "restart_required": [k for k in body if k not in LIVE]}
+    hold = new.alignment.hold
+    if hold not in station.calibration.cylinders:
+        raise HTTPException(422, f"alignment.hold: expected one of {', '.join(station.calibration.cylinders)}, "
+                                 f"got {hold!r}")
+    applied = [k for k in given if k in LIVE]
+    station.apply_config(new, applied)
+    station.audit.record("config", who=who.name, sections=list(given))
+    return ConfigOut(applied=applied, restart_required=[k for k in given if k not in LIVE])

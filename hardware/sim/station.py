@@ -1,5 +1,11 @@
 """The simulated station: the default rig's beams in two simulated arms, a controller
-behind a real serial device (a pseudo-terminal), and the camera that renders them."""
+behind a real serial device (a pseudo-terminal), the camera that renders them, and a
+calibration board that a simulated person holds up when asked.
+
+A started simulation is reached by its serial URL, ``sim://`` (or ``sim://NAME`` for a
+second one), through pyserial's URL mechanism like any other port (``protocol_sim.py``):
+the host opens the controller's pseudo-terminal exactly as it would open ``/dev/ttyUSB0``.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +14,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from hardware.arms import SimArms, Transform
-from hardware.camera import SimCamera
-from hardware.controller import FirmwareLimits, SimController
-from vision.geometry import perpendicular_basis, rotation_about, unit
+from hardware.sim.arms import SimArms
+from hardware.sim.camera import SimCamera
+from hardware.sim.controller import FirmwareLimits, SimController
+from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
 from vision.render import Board, Scene
-from vision.rigs import Rig, misaligned_beam, station_rig
+from vision.rigs import Rig, camera_board, misaligned_beam, plane_board, station_rig
+
+# Running simulations by the name in their URL (``sim://NAME``; ``sim://`` is "station").
+_RUNNING: dict[str, "SimStation"] = {}
 
 # Where the simulated arms' bases stand, seen from the camera (the hand-eye truth):
 # L's base up and to the left, turned 90 deg about the camera's x; K's mirrored.
@@ -48,12 +57,36 @@ class SimStation:
     camera: SimCamera
     port: str
     wall: bool
+    name: str = "station"
     board: Board | None = None
+
+    @property
+    def url(self) -> str:
+        """The controller's serial URL (pyserial), ``sim://NAME``."""
+        return f"sim://{self.name}"
 
     def set_board(self, board: Board | None) -> None:
         """Put a calibration board in the scene (None takes it away); the camera renders anew."""
         self.board = board
         self.arms.version += 1
+
+    def hold_board(self, plane: str | None, rng: np.random.Generator, *, cols: int, rows: int,
+                   square_mm: float) -> None:
+        """Hold a calibration board up at a new pose, whole in view, as a person would:
+        anywhere for a camera view (``plane`` None), across light plane ``plane`` else."""
+        cam = self.rig.camera
+        spec = dict(cols=cols, rows=rows, square_mm=square_mm)
+        for _ in range(50):
+            if plane is None:
+                board = camera_board(self.rig, rng, min_tilt_deg=25, max_tilt_deg=55, **spec)
+            else:
+                board = plane_board(self.rig, [p.name for p in self.rig.projectors].index(plane), rng, **spec)
+            w, h = (board.cols + 1) * board.square_mm, (board.rows + 1) * board.square_mm
+            outline = board.t + np.array([[x, y, 0.0] for x in (-20, w + 20) for y in (-20, h + 20)]) @ board.R.T
+            uv = cam.project(outline)
+            if np.all((uv > 10) & (uv < np.array([cam.width - 10, cam.height - 10]))):
+                break
+        self.set_board(board)
 
     def scene(self) -> Scene:
         if self.board is None:
@@ -63,30 +96,55 @@ class SimStation:
         return replace(scene, board=self.board, ambient=max(scene.ambient, 0.5))
 
     def close(self) -> None:
+        if _RUNNING.get(self.name) is self:
+            del _RUNNING[self.name]
         self.controller.close()
         self.camera.close()
 
 
+def running(url: str) -> SimStation:
+    """The started simulation a ``sim://NAME`` URL names.
+
+    Raises:
+        ValueError: none of that name runs in this process.
+    """
+    name = url.split("://", 1)[1].strip("/") or "station"
+    if name not in _RUNNING:
+        raise ValueError(f"serial.url {url!r}: no simulated controller {name!r} runs in this process "
+                         f"(running: {', '.join(_RUNNING) or 'none'})")
+    return _RUNNING[name]
+
+
 def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.0,
-                      max_tilt_deg: float = 5.0, max_shift_mm: float = 15.0,
+                      start_tilt_deg: float = 5.0, start_shift_mm: float = 15.0,
                       T_cam_base: dict[str, Transform] | None = None, supersample: int = 1,
                       speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
-                      limits: FirmwareLimits = FirmwareLimits(), tcp_port: int | None = None) -> SimStation:
+                      limits: FirmwareLimits = FirmwareLimits(), tcp_port: int | None = None,
+                      name: str = "station") -> SimStation:
     """Start the simulated station, visibly misaligned (seeded), and its pty.
+
+    The keyword arguments up to ``actuation_error`` are the station config's ``[sim]``
+    section, whose keys they share.
 
     Args:
         seed: Seeds the starting misalignment, the actuation errors and the sensor noise.
         wall: Put the wall behind the beams.
-        max_tilt_deg, max_shift_mm: Range of each beam's starting misalignment.
+        start_tilt_deg, start_shift_mm: Range of each beam's starting misalignment.
         tcp_port: Also serve the controller on this TCP port (0: any free port).
+        name: Its URL is ``sim://NAME``.
+
+    Raises:
+        ValueError: a simulation of that name runs already.
     """
+    if name in _RUNNING:
+        raise ValueError(f"a simulated station {name!r} runs already in this process")
     rig = station_rig()
     rig = replace(rig, sensor=replace(rig.sensor, supersample=supersample))
     rng = np.random.default_rng(seed)
     T_cam_base = dict(DEFAULT_T_CAM_BASE if T_cam_base is None else T_cam_base)
     start = {}
     for label in rig.nominal:
-        beam = misaligned_beam(rig, label, rng, max_tilt_deg=max_tilt_deg, max_shift_mm=max_shift_mm)
+        beam = misaligned_beam(rig, label, rng, max_tilt_deg=start_tilt_deg, max_shift_mm=start_shift_mm)
         start[label] = T_cam_base[label].inverse() @ beam_frame(beam.center_mm, beam.direction)
     arms = SimArms(T_cam_base, start, radius_mm=rig.beam_radius_mm, length_mm=rig.beam_length_mm)
     controller = SimController(arms, limits=limits, speed_mm_s=speed_mm_s, speed_deg_s=speed_deg_s,
@@ -95,11 +153,12 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
     port = controller.start_pty()
     if tcp_port is not None:
         controller.start_tcp(tcp_port)
-    station = SimStation(rig, arms, controller, None, port, wall)
+    station = SimStation(rig, arms, controller, None, port, wall, name)
     station.camera = SimCamera(
         scene_fn=station.scene,
         version_fn=lambda: arms.version,
         lit_fn=lambda: frozenset(k for k, on in controller.projectors.items() if on),
         rate_hz=rate_hz, seed=seed + 1,
     )
+    _RUNNING[name] = station
     return station

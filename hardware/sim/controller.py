@@ -20,11 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.arms import SimArms, Transform
 from hardware.protocol import (ERR_ALARM, ERR_ARGS, ERR_FORMAT, ERR_HALTED, ERR_STEP, ERR_UNKNOWN,
                                ERR_WORKSPACE, ESTOP_BYTE, PROTOCOL_VERSION, FrameError, Reply,
                                format_pose, parse_command, unframe)
-from vision.geometry import angle_between_deg, rotation_from_rotvec_deg
+from hardware.sim.arms import SimArms
+from vision.geometry import Transform, angle_between_deg, rotation_from_rotvec_deg
 
 
 @dataclass

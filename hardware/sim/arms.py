@@ -1,4 +1,4 @@
-"""Rigid transforms of the arms and the simulated beams they hold.
+"""The simulated arms and the beams they hold.
 
 Frames: ``cam`` is the camera frame; ``base_L`` the base frame of arm L; ``beam`` the
 frame of a beam (origin at its middle, x along its axis). ``T_cam_base`` is the pose of an
@@ -8,41 +8,11 @@ arm's base in the camera frame (the hand-eye transform): ``p_cam = R p_base + t`
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
 
 import numpy as np
 
-from vision.geometry import rotation_from_rotvec_deg, rotvec_deg_from_rotation
+from vision.geometry import Transform
 from vision.render import Beam
-
-
-@dataclass(frozen=True)
-class Transform:
-    """A rigid transform ``p_parent = R @ p_child + t`` (mm)."""
-
-    R: np.ndarray
-    t: np.ndarray
-
-    @staticmethod
-    def identity() -> "Transform":
-        return Transform(np.eye(3), np.zeros(3))
-
-    @staticmethod
-    def from_rotvec_deg(rotvec_deg, translation_mm) -> "Transform":
-        return Transform(rotation_from_rotvec_deg(rotvec_deg), np.asarray(translation_mm, dtype=float))
-
-    def __matmul__(self, other: "Transform") -> "Transform":
-        return Transform(self.R @ other.R, self.R @ other.t + self.t)
-
-    def inverse(self) -> "Transform":
-        return Transform(self.R.T, -self.R.T @ self.t)
-
-    def apply(self, p: np.ndarray) -> np.ndarray:
-        return np.asarray(p) @ self.R.T + self.t
-
-    @property
-    def rotvec_deg(self) -> np.ndarray:
-        return rotvec_deg_from_rotation(self.R)
 
 
 class SimArms:

@@ -1,0 +1,30 @@
+"""The station's status: one function for ``GET /status`` and the stream."""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+from app.api.models import StatusOut
+
+if TYPE_CHECKING:
+    from app.station import Station
+
+
+def status_of(station: "Station") -> StatusOut:
+    """State, reason, e-stop, modes, frame rate and age, misalignment, camera and serial link."""
+    loop, link, frames = station.loop, station.link, station.frames
+    latest = frames.latest
+    proposal = loop.current_proposal()
+    errors = [e for e in (frames.error, station.hub.error, getattr(station.scene, "error", "")) if e]
+    return StatusOut(
+        state=loop.state.value, reason=loop.reason, estop=loop.state.value == "estopped", auto=loop.auto,
+        auto_steps=loop.auto_steps, alignment_mode=loop.settings.mode, hold=loop.settings.hold,
+        method=station.method, frame_rate_hz=round(frames.frame_rate_hz, 2),
+        frame_id=latest.frame_id if latest else None,
+        frame_age_ms=round((time.time() - latest.timestamp) * 1000, 1) if latest else None,
+        misalignment=latest.misalignment if latest else None,
+        camera={**station.camera.status(), "error": frames.error},
+        serial={"url": link.url, "connected": link.connected, "alarm": link.alarm, "reconnects": link.reconnects,
+                "last_error": link.last_error, "corrupt_lines": link.corrupt_lines},
+        proposal_id=proposal.id if proposal else None, errors=errors)

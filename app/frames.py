@@ -1,0 +1,166 @@
+"""The frame pipeline: camera -> measurement -> axes -> misalignment, once per frame, in a
+thread of its own; each measured frame is handed, typed, to every subscriber (the approval
+loop, the recorder, the stream, the 3-D scene).
+
+    frame -> stripes -> points -> axes -> misalignment -> subscribers
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Callable
+
+from hardware.camera import CameraError, CameraSource, Frame
+from hardware.link import LinkError
+from vision.geometry import Axis
+from vision.measure import Measurement, Pipeline
+from vision.planner import misalignment
+
+log = logging.getLogger("trussalign")
+
+
+class NoFrame(RuntimeError):
+    """No measured frame arrived in time (the camera's last error says why)."""
+
+
+@dataclass(frozen=True)
+class MeasuredFrame:
+    """One frame, measured: what every consumer of a frame reads, computed once.
+
+    Attributes:
+        frame_id: The camera's frame id.
+        timestamp: Capture time, seconds since the epoch.
+        axes: The found beams' axes by label (camera frame), with their sigmas.
+        missing: The beams not found, by label, with the reason.
+        misalignment: ``angle_deg`` and ``offset_mm`` between the two beams, or None
+            unless exactly two beams exist and both were found.
+        frame: The captured frame (None in tests of the loop alone).
+        measurement: The pipeline's full result (stripes, fits), when measured from a frame.
+        measured_at: When the measurement finished, seconds since the epoch.
+    """
+
+    frame_id: int
+    timestamp: float
+    axes: dict[str, Axis]
+    missing: dict[str, str] = field(default_factory=dict)
+    misalignment: dict[str, float] | None = None
+    frame: Frame | None = None
+    measurement: Measurement | None = None
+    measured_at: float = 0.0
+
+    @staticmethod
+    def of(frame: Frame, measurement: Measurement) -> "MeasuredFrame":
+        axes = measurement.axes()
+        missing = {b.label: b.reason or "not found" for b in measurement.cylinders if not b.found}
+        mis = None
+        if len(axes) == 2 and not missing:
+            a, b = axes.values()
+            mis = misalignment(a, b)
+        return MeasuredFrame(frame.id, frame.timestamp, axes, missing, mis, frame, measurement, time.time())
+
+    @cached_property
+    def json(self) -> dict[str, Any]:
+        """The edge's view (REST, stream, recorder): ``frame_id``, ``timestamp``, the
+        measurement as ``trussalign measure`` prints it, and ``misalignment``."""
+        body = self.measurement.to_json() if self.measurement is not None else {}
+        return {"frame_id": self.frame_id, "timestamp": self.timestamp, **body, "misalignment": self.misalignment}
+
+
+Subscriber = Callable[[MeasuredFrame], None]
+
+
+class FramePipeline:
+    """The component that reads the camera and measures every frame.
+
+    Args:
+        camera: The frame source.
+        pipeline: The measurement, for the station's calibration, method and radius.
+        on_error: Called with a description when a frame cannot be read or measured, or a
+            subscriber fails (the station records it).
+    """
+
+    name = "pipeline"
+
+    def __init__(self, camera: CameraSource, pipeline: Pipeline, *, on_error: Callable[[str], None]):
+        self.camera = camera
+        self.pipeline = pipeline
+        self.latest: MeasuredFrame | None = None
+        self.frame_rate_hz = 0.0
+        self.error = ""
+        self._on_error = on_error
+        self._subscribers: list[Subscriber] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.new_frame = threading.Condition()
+
+    @property
+    def method(self) -> str:
+        return self.pipeline.method
+
+    def subscribe(self, callback: Subscriber) -> None:
+        """Call ``callback`` with every measured frame, on the frame thread (keep it short)."""
+        self._subscribers.append(callback)
+
+    def set_pipeline(self, pipeline: Pipeline) -> None:
+        """Measure with ``pipeline`` from the next frame on (the method switch)."""
+        self.pipeline = pipeline
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="station-frames", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self.new_frame:
+            self.new_frame.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            if self._thread.is_alive():
+                raise RuntimeError("the frame thread did not end within 5 s")
+
+    def fresh(self, after_s: float, timeout_s: float = 15.0) -> MeasuredFrame:
+        """The next measured frame captured after ``after_s`` (seconds since the epoch).
+
+        Raises:
+            NoFrame: none within ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        with self.new_frame:
+            while self.latest is None or self.latest.timestamp <= after_s:
+                if self._stop.is_set() or not self.new_frame.wait(max(0.0, deadline - time.monotonic())):
+                    raise NoFrame(f"no frame from the camera for {timeout_s:.0f} s ({self.error or 'no error'})")
+            return self.latest
+
+    def _run(self) -> None:
+        times: list[float] = []
+        while not self._stop.is_set():
+            try:
+                frame = self.camera.read()
+                self.error = ""
+            except (CameraError, LinkError) as exc:
+                self.error = str(exc)
+                time.sleep(0.2)
+                continue
+            try:
+                measured = MeasuredFrame.of(frame, self.pipeline.measure(frame.image, frame.dark))
+            except Exception as exc:  # one bad frame must not stop the station; say so, keep the frame thread
+                self.error = f"pipeline failed on frame {frame.id}: {exc!r}"
+                self._on_error(self.error)
+                continue
+            for callback in self._subscribers:
+                try:
+                    callback(measured)
+                except Exception as exc:  # a consumer's failure is shown, and the others still get the frame
+                    self.error = f"{getattr(callback, '__qualname__', callback)} failed on frame {frame.id}: {exc!r}"
+                    log.exception("frame subscriber failed")
+                    self._on_error(self.error)
+            now = time.monotonic()
+            times = [t for t in times if now - t < 2.0] + [now]
+            self.frame_rate_hz = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else 0.0
+            with self.new_frame:
+                self.latest = measured
+                self.new_frame.notify_all()
