@@ -51,12 +51,12 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
         (H, W, 3) uint8 BGR image.
     """
     out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    assigned = {id(p.stripe) for b in measurement.cylinders for p in b.stripes}
+    assigned = {id(p.stripe) for b in measurement.beams for p in b.stripes}
     for stripe in measurement.stripes:
         if id(stripe) not in assigned:
             cv2.polylines(out, [_pts(stripe.centre_px)], False, _UNASSIGNED, 1, cv2.LINE_AA, _SHIFT)
     scale = max(1.0, image.shape[1] / 640)
-    for k, beam in enumerate(measurement.cylinders):
+    for k, beam in enumerate(measurement.beams):
         colour = _BEAM_COLOURS[k % len(_BEAM_COLOURS)]
         for part in beam.stripes:
             if len(part.centre_px) == 0:

@@ -72,7 +72,7 @@ def station_frames(rig: Rig, rng: np.random.Generator, poses: int, *, set_name: 
 
 
 def rig_from_calibration(cal: Calibration, *, radius_mm: float = 25.0) -> Rig:
-    """A rig that poses one beam across each cylinder's light planes of a calibration.
+    """A rig that poses one beam across each beam's light planes of a calibration.
 
     Each beam's nominal axis runs along its planes' mean normal, through the ray of the
     image centre, at the nearest distance (plus 15 %) where every crossing of the axis
@@ -80,15 +80,15 @@ def rig_from_calibration(cal: Calibration, *, radius_mm: float = 25.0) -> Rig:
     plane, toward the camera from where the axis crosses it.
     """
     cam = cal.camera
-    center_ray = np.append(cam.undistort(np.array([[cam.width / 2, cam.height / 2]]))[0], 1.0)
-    center_ray = unit(center_ray)
+    centre_ray = np.append(cam.undistort(np.array([[cam.width / 2, cam.height / 2]]))[0], 1.0)
+    centre_ray = unit(centre_ray)
     projectors, labels, nominal = [], [], {}
-    for label in cal.cylinders:
+    for label in cal.beams:
         planes = cal.planes_of(label)
         n = unit(np.sum([p.normal * np.sign(p.normal @ planes[0].normal) for p in planes], axis=0))
 
         def pose(distance_mm: float) -> tuple[np.ndarray, np.ndarray]:
-            x0 = center_ray * distance_mm
+            x0 = centre_ray * distance_mm
             mid = np.mean([p.offset_mm / (p.normal @ n) for p in planes])  # mean crossing along n
             x0 = x0 + (mid - n @ x0) * n
             crossings = np.array([x0 + (p.offset_mm - p.normal @ x0) / (p.normal @ n) * n for p in planes])
@@ -102,14 +102,14 @@ def rig_from_calibration(cal: Calibration, *, radius_mm: float = 25.0) -> Rig:
                 if inside.all():
                     break
         else:
-            raise ValueError(f"cylinder {label!r}: no distance where its light planes' crossings are in view")
+            raise ValueError(f"beam {label!r}: no distance where its light planes' crossings are in view")
         x0, crossings = pose(1.15 * distance)
         nominal[label] = (x0, n)
         for p, crossing in zip(planes, crossings):
             toward = -crossing - ((-crossing) @ p.normal) * p.normal
             projectors.append(Projector(p.name, crossing + 0.6 * toward, p.normal, thickness_mm=1.0, edge_mm=0.4))
             labels.append(label)
-    span = max(np.ptp([p.offset_mm for p in cal.planes_of(lab)]) for lab in cal.cylinders)
+    span = max(np.ptp([p.offset_mm for p in cal.planes_of(lab)]) for lab in cal.beams)
     return Rig(
         name="calibration", camera=cam, projectors=tuple(projectors), labels=tuple(labels),
         beam_radius_mm=radius_mm, beam_length_mm=float(span) + 200.0, nominal=nominal,
@@ -155,7 +155,7 @@ def evaluate(frames: list[Frame], repeat: int) -> list[Row]:
                         continue
                     row.found += 1
                     row.dir_err.append(angle_between_deg(truth.direction, got.direction))
-                    row.axis_err.extend(distance_to_line(got.axis_points_mm, truth.center_mm, truth.direction).tolist())
+                    row.axis_err.extend(distance_to_line(got.axis_points_mm, truth.centre_mm, truth.direction).tolist())
                     if frame.set_name == "thesis":
                         ta, tb = thesis_angles_deg(truth.direction)
                         ga, gb = thesis_angles_deg(got.direction)
@@ -447,8 +447,8 @@ def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int
     planes, worst_plane = [], (0.0, 0.0)
     for i, plane in enumerate(truth.planes):
         pc = calibrate_plane(cam.camera, plane_views[i], name=plane.name,
-                             cylinder=plane.cylinder, cols=9, rows=6, square_mm=30.0)
-        at = rig.nominal[plane.cylinder][0]
+                             beam=plane.beam, cols=9, rows=6, square_mm=30.0)
+        at = rig.nominal[plane.beam][0]
         at = at + (plane.offset_mm - plane.normal @ at) * plane.normal
         angle, offset = plane_error(pc.plane, plane, at)
         turned = replace(pc.plane, normal=R_true_rec @ pc.plane.normal, point=R_true_rec @ pc.plane.point)
@@ -469,13 +469,13 @@ def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int
                 if got.found:
                     d.append(angle_between_deg(b.direction, got.direction))
                     d_turned.append(angle_between_deg(b.direction, R @ got.direction))
-                    a.extend(distance_to_line(got.axis_points_mm, b.center_mm, b.direction).tolist())
-                    a_turned.extend(distance_to_line(got.axis_points_mm @ R.T, b.center_mm, b.direction).tolist())
-            if all(c.found for c in m.cylinders):
+                    a.extend(distance_to_line(got.axis_points_mm, b.centre_mm, b.direction).tolist())
+                    a_turned.extend(distance_to_line(got.axis_points_mm @ R.T, b.centre_mm, b.direction).tolist())
+            if all(c.found for c in m.beams):
                 # What alignment needs does not depend on the camera frame: the beams'
                 # misalignment, measured against the true one at the same axis points.
-                axes = {c.label: Axis(c.label, np.asarray(c.axis_points_mm), c.direction) for c in m.cylinders}
-                true_axes = {b.label: Axis(b.label, np.array([b.center_mm + ((p - b.center_mm) @ b.direction) * b.direction
+                axes = {c.label: Axis(c.label, np.asarray(c.axis_points_mm), c.direction) for c in m.beams}
+                true_axes = {b.label: Axis(b.label, np.array([b.centre_mm + ((p - b.centre_mm) @ b.direction) * b.direction
                                                               for p in axes[b.label].points_mm @ R.T]), b.direction)
                              for b in f.beams}
                 got_mis, true_mis = misalignment(*axes.values()), misalignment(*true_axes.values())

@@ -157,7 +157,7 @@ class CalibrationSession:
         for p in self.planes:
             views = [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
                      if c.kind == "plane" and c.plane == p.name]
-            pc = calibrate_plane(cam.camera, views, name=p.name, cylinder=p.cylinder, cols=self.cols,
+            pc = calibrate_plane(cam.camera, views, name=p.name, beam=p.beam, cols=self.cols,
                                  rows=self.rows, square_mm=self.square_mm)
             planes.append(pc.plane)
             figures.append({"plane": p.name, "poses": pc.poses, "rms_mm": pc.rms_mm, "inliers": pc.inliers,

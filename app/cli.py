@@ -179,8 +179,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         camera = camera_from_dict(json.loads(Path(args.camera).read_text()), source=args.camera)
         planes = []
         for spec in args.plane:
-            name, _, cylinder = spec[0].partition(":")
-            if not name or not cylinder:
+            name, _, beam = spec[0].partition(":")
+            if not name or not beam:
                 return fail(f"--plane: expected NAME:CYLINDER then its images, got {spec[0]!r}")
             views = []
             for path in spec[1:]:
@@ -190,9 +190,9 @@ def _calibrate(args: argparse.Namespace) -> int:
                     return fail(f"{path}: its projectors-off image {dark} is missing")
                 views.append((path, load_image(p, shape=(camera.height, camera.width)),
                               load_image(dark, shape=(camera.height, camera.width))))
-            result = calibrate_plane(camera, views, name=name, cylinder=cylinder, cols=cols, rows=rows,
+            result = calibrate_plane(camera, views, name=name, beam=beam, cols=cols, rows=rows,
                                      square_mm=args.square)
-            print(f"plane {name} ({cylinder}): {result.poses} poses, {result.inliers}/{result.points} points, "
+            print(f"plane {name} ({beam}): {result.poses} poses, {result.inliers}/{result.points} points, "
                   f"RMS {result.rms_mm:.3f} mm", file=sys.stderr)
             planes.append(result.plane)
         Calibration.from_dict(Calibration(camera, tuple(planes)).to_dict(), source=args.output).save(args.output)

@@ -55,7 +55,7 @@ class MeasuredFrame:
     @staticmethod
     def of(frame: Frame, measurement: Measurement) -> "MeasuredFrame":
         axes = measurement.axes()
-        missing = {b.label: b.reason or "not found" for b in measurement.cylinders if not b.found}
+        missing = {b.label: b.reason or "not found" for b in measurement.beams if not b.found}
         mis = None
         if len(axes) == 2 and not missing:
             a, b = axes.values()

@@ -276,8 +276,8 @@ class ApprovalLoop:
             return
         if self.proposal is not None and not self.proposal.stale:
             self.proposal.stale = True
-        unknown = sorted({step.cylinder for step in result.steps} - set(self.T_cam_base))
-        moves = () if unknown else tuple(BaseMove(step.cylinder, *step.in_base(self.T_cam_base[step.cylinder]))
+        unknown = sorted({step.beam for step in result.steps} - set(self.T_cam_base))
+        moves = () if unknown else tuple(BaseMove(step.beam, *step.in_base(self.T_cam_base[step.beam]))
                                          for step in result.steps)
         proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, moves, before, uncertainty, frame_sigma,
                             self.clock())
@@ -450,7 +450,7 @@ class ApprovalLoop:
                               state=move.state.value, reason=move.reason)
             with self._lock:
                 if move.state != MoveState.DONE:
-                    record.reason = f"step {i + 1} of {len(proposal.plan.steps)} ({step.cylinder} {step.kind}): {move.state.value}" \
+                    record.reason = f"step {i + 1} of {len(proposal.plan.steps)} ({step.beam} {step.kind}): {move.state.value}" \
                                     + (f": {move.reason}" if move.reason else "")
                     if self.state == State.ESTOPPED:
                         record.state = "cancelled"

@@ -61,10 +61,10 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
           T_cam_base: dict[str, Transform], radius_mm: float = 25.0) -> dict[str, trimesh.Trimesh | trimesh.PointCloud]:
     """The scene's geometry by name, in metres."""
     out: dict[str, trimesh.Trimesh | trimesh.PointCloud] = {}
-    beams = {c.label: c for c in (measurement.cylinders if measurement else ()) if c.found}
+    beams = {c.label: c for c in (measurement.beams if measurement else ()) if c.found}
     for plane in calibration.planes:
-        beam = beams.get(plane.cylinder)
-        centre = (np.asarray(beam.axis_points_mm)[[p.name for p in calibration.planes_of(plane.cylinder)].index(plane.name)]
+        beam = beams.get(plane.beam)
+        centre = (np.asarray(beam.axis_points_mm)[[p.name for p in calibration.planes_of(plane.beam)].index(plane.name)]
                   if beam else plane.point)
         e1, e2 = perpendicular_basis(plane.normal)
         size = 120.0
@@ -96,19 +96,19 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
         line_dir = plan.reference if plan.reference is not None else next(iter(axes_after.values())).direction
         line_pt = plan.target_mm if plan.target_mm is not None else next(iter(axes_after.values())).points_mm.mean(axis=0)
         if plan.mode == "hold":
-            held = [l for l in axes_after if all(s.cylinder != l for s in plan.steps)]
+            held = [l for l in axes_after if all(s.beam != l for s in plan.steps)]
             if held:
                 line_pt, line_dir = axes_after[held[0]].points_mm.mean(axis=0), axes_after[held[0]].direction
         out["target_line"] = _cylinder((line_pt - 600 * unit(line_dir)) * MM, (line_pt + 600 * unit(line_dir)) * MM,
                                        0.0015, [0, 200, 255, 255], 8)
         for i, step in enumerate(plan.steps):
             if step.kind == "rotate":
-                out[f"steps/{i}_rotate_{step.cylinder}"] = _arc_arrow(step.axis_point_mm, step.axis_direction,
+                out[f"steps/{i}_rotate_{step.beam}"] = _arc_arrow(step.axis_point_mm, step.axis_direction,
                                                                       step.angle_deg, radius_mm * 2.2)
             else:
-                start = beams[step.cylinder].axis_points_mm if step.cylinder in beams else None
+                start = beams[step.beam].axis_points_mm if step.beam in beams else None
                 origin = np.asarray(start).mean(axis=0) if start is not None else np.zeros(3)
-                out[f"steps/{i}_translate_{step.cylinder}"] = _arrow(origin * MM, (origin + step.vector_mm) * MM,
+                out[f"steps/{i}_translate_{step.beam}"] = _arrow(origin * MM, (origin + step.vector_mm) * MM,
                                                                      0.0015, [255, 140, 0, 255])
     for label, T_cb in T_cam_base.items():
         frame = trimesh.creation.axis(origin_size=0.006, axis_length=0.08)
@@ -119,12 +119,12 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
     return out
 
 
-def _arc_arrow(center_mm: np.ndarray, axis: np.ndarray, angle_deg: float, radius_mm: float) -> trimesh.Trimesh:
+def _arc_arrow(centre_mm: np.ndarray, axis: np.ndarray, angle_deg: float, radius_mm: float) -> trimesh.Trimesh:
     """An arc about the rotation axis G, swept by the step's angle (at least 30 deg to be seen)."""
     e1, e2 = perpendicular_basis(unit(axis))
     sweep = math.radians(max(30.0, abs(angle_deg))) * (1 if angle_deg >= 0 else -1)
     ts = np.linspace(0, sweep, 24)
-    pts = [center_mm + radius_mm * (math.cos(t) * e1 + math.sin(t) * e2) for t in ts]
+    pts = [centre_mm + radius_mm * (math.cos(t) * e1 + math.sin(t) * e2) for t in ts]
     parts = [_cylinder(pts[i] * MM, pts[i + 1] * MM, 0.0015, [255, 60, 200, 255], 8) for i in range(len(pts) - 2)]
     parts.append(_arrow(pts[-2] * MM, pts[-1] * MM + (pts[-1] - pts[-2]) * MM * 2, 0.0015, [255, 60, 200, 255]))
     return trimesh.util.concatenate(parts)

@@ -268,7 +268,7 @@ def _on_white(xy_mm: np.ndarray, margin_mm: np.ndarray, parity: int, cols: int, 
 
 
 def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarray]], *, name: str,
-                    cylinder: str, cols: int, rows: int, square_mm: float, min_poses: int = 3,
+                    beam: str, cols: int, rows: int, square_mm: float, min_poses: int = 3,
                     ransac_mm: float = 0.5, seed: int = 0) -> PlaneCalibration:
     """One light plane from its stripe on the board at several poses.
 
@@ -328,7 +328,7 @@ def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarra
         dist = np.abs((pts - mean) @ normal)
         best = dist < min(ransac_mm, 3.5 * 1.4826 * float(np.median(dist[best])))
     rms = float(np.sqrt(np.mean(dist[best] ** 2)))
-    return PlaneCalibration(LightPlane(name, cylinder, normal, mean), rms, int(best.sum()), len(pts), len(pts_all))
+    return PlaneCalibration(LightPlane(name, beam, normal, mean), rms, int(best.sum()), len(pts), len(pts_all))
 
 
 def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tuple[float, float]:

@@ -152,13 +152,13 @@ class LightPlane:
 
     Attributes:
         name: The plane's name, e.g. ``"L1"``.
-        cylinder: Label of the beam this plane's stripe falls on, e.g. ``"L"``.
+        beam: Label of the beam this plane's stripe falls on, e.g. ``"L"``.
         normal: (3,) unit normal in the camera frame.
         point: (3,) a point on the plane, camera frame, mm.
     """
 
     name: str
-    cylinder: str
+    beam: str  # the file's key "cylinder", kept as published
     normal: np.ndarray
     point: np.ndarray
 
@@ -200,7 +200,7 @@ class LightPlane:
     def to_dict(self) -> dict[str, Any]:
         return {
             "name": self.name,
-            "cylinder": self.cylinder,
+            "cylinder": self.beam,
             "normal": self.normal.tolist(),
             "point": self.point.tolist(),
         }
@@ -215,13 +215,13 @@ class Calibration:
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
-    def cylinders(self) -> list[str]:
+    def beams(self) -> list[str]:
         """Beam labels in the order they first appear among the planes."""
-        return list(dict.fromkeys(p.cylinder for p in self.planes))
+        return list(dict.fromkeys(p.beam for p in self.planes))
 
-    def planes_of(self, cylinder: str) -> list[LightPlane]:
+    def planes_of(self, beam: str) -> list[LightPlane]:
         """The light planes of one beam, in the calibration's order."""
-        return [p for p in self.planes if p.cylinder == cylinder]
+        return [p for p in self.planes if p.beam == beam]
 
     def to_dict(self) -> dict[str, Any]:
         out = dict(self.extra)
@@ -273,17 +273,17 @@ class Calibration:
             where = f"planes[{i}]"
             if not isinstance(raw, dict):
                 raise fail(where, "expected an object")
-            name, cylinder = raw.get("name"), raw.get("cylinder")
+            name, beam = raw.get("name"), raw.get("cylinder")
             if not isinstance(name, str) or not name:
                 raise fail(f"{where}.name", "expected a non-empty string")
-            if not isinstance(cylinder, str) or not cylinder:
-                raise fail(f"{where}.cylinder", "expected a non-empty string (the beam's label)")
+            if not isinstance(beam, str) or not beam:
+                raise fail(f"{where}.beam", "expected a non-empty string (the beam's label)")
             normal = _array(raw.get("normal"), (3,), lambda m: fail(f"{where}.normal", m))
             norm = float(np.linalg.norm(normal))
             if not norm > 1e-9:
                 raise fail(f"{where}.normal", "must not be the zero vector")
             point = _array(raw.get("point"), (3,), lambda m: fail(f"{where}.point", m))
-            plane = LightPlane(name, cylinder, normal / norm, point)
+            plane = LightPlane(name, beam, normal / norm, point)
             if abs(plane.offset_mm) < 1e-6:
                 raise fail(where, "the plane passes through the camera centre; it cannot be triangulated")
             planes.append(plane)
@@ -291,9 +291,9 @@ class Calibration:
         for name in names:
             if names.count(name) > 1:
                 raise fail("planes", f"plane name {name!r} appears more than once")
-        for label in dict.fromkeys(p.cylinder for p in planes):
-            if sum(p.cylinder == label for p in planes) < 2:
-                raise fail("planes", f"cylinder {label!r} has one light plane; each beam needs two or more")
+        for label in dict.fromkeys(p.beam for p in planes):
+            if sum(p.beam == label for p in planes) < 2:
+                raise fail("planes", f"beam {label!r} has one light plane; each beam needs two or more")
         extra = {k: v for k, v in data.items() if k not in ("units", "camera", "planes")}
         return cls(camera, tuple(planes), extra)
 

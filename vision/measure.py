@@ -137,19 +137,19 @@ class BeamMeasurement:
 class Measurement:
     """Every beam of the calibration, measured from one frame."""
 
-    cylinders: tuple[BeamMeasurement, ...]
+    beams: tuple[BeamMeasurement, ...]
     stripes: tuple[Stripe, ...]
     elapsed_ms: float
 
     def beam(self, label: str) -> BeamMeasurement:
-        return next(c for c in self.cylinders if c.label == label)
+        return next(c for c in self.beams if c.label == label)
 
     def axes(self) -> dict[str, Axis]:
         """The axes of the beams found, by label, in calibration order."""
-        return {c.label: c.axis() for c in self.cylinders if c.found}
+        return {c.label: c.axis() for c in self.beams if c.found}
 
     def to_json(self) -> dict[str, Any]:
-        return {"elapsed_ms": round(self.elapsed_ms, 3), "cylinders": [c.to_json() for c in self.cylinders]}
+        return {"elapsed_ms": round(self.elapsed_ms, 3), "cylinders": [b.to_json() for b in self.beams]}  # the published key
 
 
 def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
@@ -174,7 +174,7 @@ class _Candidate:
 
     stripe_index: int
     points_mm: np.ndarray
-    center_mm: np.ndarray
+    centre_mm: np.ndarray
     radius_mm: float
 
 
@@ -225,7 +225,7 @@ class Pipeline:
         candidates = self._candidates(curved, xy)
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
-        labels = self.calibration.cylinders
+        labels = self.calibration.beams
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
@@ -315,17 +315,17 @@ class Pipeline:
             sol[finite] = np.linalg.solve(normal[finite] + 1e-12 * np.eye(3), rhs[finite][..., None])[..., 0]
         cx, cy, c = np.moveaxis(sol, -1, 0)
         r2 = c + cx * cx + cy * cy
-        center = mean + np.einsum("pkj,psj->psk", basis, sol[..., :2])
+        centre = mean + np.einsum("pkj,psj->psk", basis, sol[..., :2])
         for k, plane in enumerate(planes):
             for s, i in enumerate(indices):
                 if not (finite[k, s] and r2[k, s] > 0):
                     continue
                 radius = math.sqrt(r2[k, s])
-                if (center[k, s] - mean[k, s]) @ mean[k, s] <= 0:
+                if (centre[k, s] - mean[k, s]) @ mean[k, s] <= 0:
                     continue
                 if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
                     continue
-                out[plane.name].append(_Candidate(i, pts[k, starts[s]:starts[s] + counts[s]], center[k, s], radius))
+                out[plane.name].append(_Candidate(i, pts[k, starts[s]:starts[s] + counts[s]], centre[k, s], radius))
         return out
 
     def _assign(self, label: str, candidates: dict[str, list[_Candidate]], used: set[int],
@@ -361,12 +361,12 @@ class Pipeline:
     def _quick_rms(self, combo: tuple[_Candidate, ...]) -> float:
         """RMS of a few-step cylinder fit to a subsample of the candidates' points."""
         pts = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 24)] for c in combo])
-        centers = np.array([c.center_mm for c in combo])
-        direction = centers[-1] - centers[0]
+        centres = np.array([c.centre_mm for c in combo])
+        direction = centres[-1] - centres[0]
         if not np.linalg.norm(direction) > 0:
             return math.inf
         radius = self.radius_mm or float(np.mean([c.radius_mm for c in combo]))
-        fit = fit_cylinder(pts, centers.mean(axis=0), direction, radius,
+        fit = fit_cylinder(pts, centres.mean(axis=0), direction, radius,
                            radius_fixed=self.radius_mm is not None, iterations=6)
         return fit.rms_mm if np.isfinite(fit.rms_mm) else math.inf
 
@@ -439,8 +439,8 @@ class Pipeline:
         # Start from the line through the stripes' circle centres (each a circle fitted in
         # its light plane, see ``_candidates``).
         r0 = self.radius_mm or float(np.mean([c.radius_mm for c in combo]))
-        centers = np.array([c.center_mm for c in combo])
-        d0, p0 = unit(centers[-1] - centers[0]), centers.mean(axis=0)
+        centres = np.array([c.centre_mm for c in combo])
+        d0, p0 = unit(centres[-1] - centres[0]), centres.mean(axis=0)
         fixed = self.radius_mm is not None
         parts = self._recentre(parts, p0, d0, image, dark)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)

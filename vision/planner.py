@@ -54,7 +54,7 @@ class Step:
     ``angle_deg`` (right-hand rule). ``translate``: by ``vector_mm``.
     """
 
-    cylinder: str
+    beam: str
     kind: str
     axis_point_mm: np.ndarray | None = None
     axis_direction: np.ndarray | None = None
@@ -81,7 +81,7 @@ class Step:
         return rotvec_deg_from_rotation(R_b), t_b
 
     def to_json(self, T_cam_base: Transform | None = None) -> dict[str, Any]:
-        out: dict[str, Any] = {"cylinder": self.cylinder, "kind": self.kind}
+        out: dict[str, Any] = {"cylinder": self.beam, "kind": self.kind}
         if self.kind == "rotate":
             out.update(axis_point=_r(self.axis_point_mm, 4), axis_direction=_r(self.axis_direction, 9),
                        angle_deg=round(self.angle_deg, 6))
@@ -89,7 +89,7 @@ class Step:
             out["vector_mm"] = _r(self.vector_mm, 5)
         if T_cam_base is not None:
             rotvec, trans = self.in_base(T_cam_base)
-            out["move"] = {"frame": f"base_{self.cylinder}", "rotvec_deg": _r(rotvec, 6),
+            out["move"] = {"frame": f"base_{self.beam}", "rotvec_deg": _r(rotvec, 6),
                            "translation_mm": _r(trans, 5)}
         return out
 
@@ -105,7 +105,7 @@ class Plan:
 
     def to_json(self, T_cam_base: dict[str, Transform] | None = None) -> dict[str, Any]:
         T = T_cam_base or {}
-        return {"mode": self.mode, "steps": [s.to_json(T.get(s.cylinder)) for s in self.steps],
+        return {"mode": self.mode, "steps": [s.to_json(T.get(s.beam)) for s in self.steps],
                 "predicted": {k: round(v, 6) for k, v in self.predicted.items()}}
 
 
@@ -161,7 +161,7 @@ def coaxial(mis: dict[str, float], *, angle_tol_deg: float = 0.05, offset_tol_mm
 
 def apply_step(axis: Axis, step: Step) -> Axis:
     """The axis after a step of its beam."""
-    if step.cylinder != axis.label:
+    if step.beam != axis.label:
         return axis
     R, t = step.matrix()
     return Axis(axis.label, axis.points_mm @ R.T + t, R @ axis.direction)
@@ -170,10 +170,10 @@ def apply_step(axis: Axis, step: Step) -> Axis:
 def _split(step: Step, limits: Limits) -> list[Step]:
     if step.kind == "rotate":
         n = max(1, math.ceil(abs(step.angle_deg) / limits.max_step_deg - 1e-12))
-        return [Step(step.cylinder, "rotate", step.axis_point_mm, step.axis_direction, step.angle_deg / n)] * n
+        return [Step(step.beam, "rotate", step.axis_point_mm, step.axis_direction, step.angle_deg / n)] * n
     size = float(np.linalg.norm(step.vector_mm))
     n = max(1, math.ceil(size / limits.max_step_mm - 1e-12))
-    return [Step(step.cylinder, "translate", vector_mm=step.vector_mm / n)] * n
+    return [Step(step.beam, "translate", vector_mm=step.vector_mm / n)] * n
 
 
 def _rotation_onto(axis: Axis, target_dir: np.ndarray) -> Step | None:
@@ -247,10 +247,10 @@ def plan(axes: dict[str, Axis], *, mode: str = "reference", reference: np.ndarra
     final = dict(axes)
     lo, hi = np.asarray(limits.workspace_min_mm), np.asarray(limits.workspace_max_mm)
     for s in steps:
-        final[s.cylinder] = apply_step(final[s.cylinder], s)
-        m = final[s.cylinder].midpoint_mm
+        final[s.beam] = apply_step(final[s.beam], s)
+        m = final[s.beam].midpoint_mm
         if np.any(m < lo) or np.any(m > hi):
-            raise PlanError(f"beam {s.cylinder} would leave the workspace: its middle would be at "
+            raise PlanError(f"beam {s.beam} would leave the workspace: its middle would be at "
                             f"{np.round(m, 1).tolist()} mm, outside {lo.tolist()}..{hi.tolist()}")
     predicted = misalignment(final[labels[0]], final[labels[1]])
     return Plan(mode, tuple(steps), predicted, h, r, final)

@@ -32,7 +32,7 @@ class Beam:
 
     Attributes:
         label: The beam's label, e.g. ``"L"``.
-        center_mm: (3,) midpoint of the beam's axis, camera frame.
+        centre_mm: (3,) midpoint of the beam's axis, camera frame.
         direction: (3,) unit direction of the axis, camera frame.
         radius_mm: Radius.
         length_mm: Length along the axis.
@@ -40,7 +40,7 @@ class Beam:
     """
 
     label: str
-    center_mm: np.ndarray
+    centre_mm: np.ndarray
     direction: np.ndarray
     radius_mm: float
     length_mm: float
@@ -166,7 +166,7 @@ def _hit_beam(beam: Beam, origin: np.ndarray, rays: np.ndarray, t_max: np.ndarra
     Rays are ``origin + t * rays``; ``t_max`` bounds the search (e.g. 1 for shadow segments).
     """
     a = unit(beam.direction)
-    o = np.atleast_2d(origin - beam.center_mm)  # (1, 3) or (N, 3): one origin or one per ray
+    o = np.atleast_2d(origin - beam.centre_mm)  # (1, 3) or (N, 3): one origin or one per ray
     o_a = o @ a
     o_perp = o - o_a[:, None] * a
     w_a = rays @ a
@@ -196,7 +196,7 @@ def _image_box(beam: Beam, camera: Camera, s: int) -> tuple[int, int, int, int]:
     ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
     ring = (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2) * beam.radius_mm * 1.05
     along = np.linspace(-0.5, 0.5, 17)[:, None] * beam.length_mm * a
-    hull = (beam.center_mm + along[:, None, :] + ring[None, :, :]).reshape(-1, 3)
+    hull = (beam.centre_mm + along[:, None, :] + ring[None, :, :]).reshape(-1, 3)
     full = (0, camera.height * s, 0, camera.width * s)
     if not (hull[:, 2] > 1e-3).all():
         return full
@@ -214,7 +214,7 @@ def _image_box(beam: Beam, camera: Camera, s: int) -> tuple[int, int, int, int]:
 def _beam_normals(beam: Beam, p: np.ndarray) -> np.ndarray:
     """Outward unit normals at surface points ``p`` (N, 3) of ``beam`` (side or caps)."""
     a = unit(beam.direction)
-    v = p - beam.center_mm
+    v = p - beam.centre_mm
     s = v @ a
     q = v - s[:, None] * a
     rho = np.linalg.norm(q, axis=1)

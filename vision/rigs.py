@@ -28,7 +28,7 @@ class Rig:
         labels: Beam label of each projector's plane.
         beam_radius_mm: Radius of the beams.
         beam_length_mm: Length of the beams.
-        nominal: For each beam label, its aligned pose ``(center_mm, direction)``.
+        nominal: For each beam label, its aligned pose ``(centre_mm, direction)``.
         sensor: Noise and quantisation of the camera.
         ambient: Ambient radiance of a white surface (fraction of full scale).
         wall: The surface behind the beams, when the scene asks for one.
@@ -54,13 +54,13 @@ class Rig:
         )
         return Calibration(self.camera, planes)
 
-    def beam(self, label: str, *, center_mm: np.ndarray | None = None,
+    def beam(self, label: str, *, centre_mm: np.ndarray | None = None,
              direction: np.ndarray | None = None) -> Beam:
         """A beam of this rig, at its nominal pose unless given."""
         c0, d0 = self.nominal[label]
         return Beam(
             label,
-            np.asarray(c0 if center_mm is None else center_mm, dtype=float),
+            np.asarray(c0 if centre_mm is None else centre_mm, dtype=float),
             unit(d0 if direction is None else direction),
             self.beam_radius_mm,
             self.beam_length_mm,
@@ -110,7 +110,7 @@ def thesis_rig() -> Rig:
         Projector(name, r @ np.array([0.0, m, 0.0]), y_axis_cam, thickness_mm=5.0, edge_mm=0.8, power=0.85)
         for name, m in zip(("L1", "L2"), THESIS_PLANES_MM)
     )
-    center_T = np.array([0.0, sum(THESIS_PLANES_MM) / 2, THESIS_BEAM_Z_MM])
+    centre_T = np.array([0.0, sum(THESIS_PLANES_MM) / 2, THESIS_BEAM_Z_MM])
     return Rig(
         name="thesis",
         camera=camera,
@@ -118,7 +118,7 @@ def thesis_rig() -> Rig:
         labels=("L", "L"),
         beam_radius_mm=25.0,
         beam_length_mm=400.0,
-        nominal={"L": (r @ center_T, y_axis_cam)},
+        nominal={"L": (r @ centre_T, y_axis_cam)},
         sensor=Sensor(read_noise=0.02, shot_noise=0.01, grey_levels=16, supersample=4),
         ambient=0.1,
         wall=None,
@@ -191,19 +191,19 @@ def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
     azimuth = rng.uniform(0, 2 * math.pi)
     tilt_axis = math.cos(azimuth) * e1 + math.sin(azimuth) * e2
     direction = rotation_about(tilt_axis, math.radians(rng.uniform(0, max_tilt_deg))) @ d0
-    center = c0 + rng.uniform(-max_shift_mm, max_shift_mm) * e1 + rng.uniform(-max_shift_mm, max_shift_mm) * e2
-    return rig.beam(label, center_mm=center, direction=direction)
+    centre = c0 + rng.uniform(-max_shift_mm, max_shift_mm) * e1 + rng.uniform(-max_shift_mm, max_shift_mm) * e2
+    return rig.beam(label, centre_mm=centre, direction=direction)
 
 
-def board_at(rng: np.random.Generator, center_mm: np.ndarray, *, cols: int = 9, rows: int = 6,
+def board_at(rng: np.random.Generator, centre_mm: np.ndarray, *, cols: int = 9, rows: int = 6,
              square_mm: float = 30.0, min_tilt_deg: float = 10.0, max_tilt_deg: float = 40.0,
              texture: np.ndarray | None = None):
-    """A checkerboard centred at ``center_mm``, tilted at random (facing the camera)."""
+    """A checkerboard centred at ``centre_mm``, tilted at random (facing the camera)."""
     axis = unit(np.array([rng.normal(), rng.normal(), 0.0]))
     R = rotation_about(axis, math.radians(rng.uniform(min_tilt_deg, max_tilt_deg)))
     R = R @ rotation_about(np.array([0, 0, 1.0]), math.radians(rng.uniform(-20, 20)))
     size = np.array([(cols + 1) * square_mm, (rows + 1) * square_mm, 0.0])
-    return Board(R, center_mm - R @ (size / 2), cols, rows, square_mm, texture=texture)
+    return Board(R, centre_mm - R @ (size / 2), cols, rows, square_mm, texture=texture)
 
 
 def charuco_texture(board, px_per_square: int = 64) -> np.ndarray:

@@ -33,11 +33,11 @@ DEFAULT_T_CAM_BASE = {
 }
 
 
-def beam_frame(center_mm: np.ndarray, direction: np.ndarray) -> Transform:
+def beam_frame(centre_mm: np.ndarray, direction: np.ndarray) -> Transform:
     """``T_cam_beam``: the beam frame's x axis along the beam, origin at its middle."""
     x = unit(direction)
     y, z = perpendicular_basis(x)
-    return Transform(np.column_stack([x, y, z]), np.asarray(center_mm, dtype=float))
+    return Transform(np.column_stack([x, y, z]), np.asarray(centre_mm, dtype=float))
 
 
 @dataclass
@@ -145,7 +145,7 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
     start = {}
     for label in rig.nominal:
         beam = misaligned_beam(rig, label, rng, max_tilt_deg=start_tilt_deg, max_shift_mm=start_shift_mm)
-        start[label] = T_cam_base[label].inverse() @ beam_frame(beam.center_mm, beam.direction)
+        start[label] = T_cam_base[label].inverse() @ beam_frame(beam.centre_mm, beam.direction)
     arms = SimArms(T_cam_base, start, radius_mm=rig.beam_radius_mm, length_mm=rig.beam_length_mm)
     controller = SimController(arms, limits=limits, speed_mm_s=speed_mm_s, speed_deg_s=speed_deg_s,
                                actuation_error=actuation_error, seed=seed,

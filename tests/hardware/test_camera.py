@@ -39,7 +39,7 @@ def test_sim_camera_renders_the_arms_poses(sim):
         got = m.beam(beam.label)
         assert got.found, got.reason
         assert angle_between_deg(got.direction, beam.direction) < 0.1
-        assert distance_to_line(got.axis_points_mm, beam.center_mm, beam.direction).max() < 0.5
+        assert distance_to_line(got.axis_points_mm, beam.centre_mm, beam.direction).max() < 0.5
 
 
 def test_a_move_shows_in_the_next_frames(sim):
@@ -70,7 +70,7 @@ def test_background_subtraction_switches_projectors_through_the_controller(sim):
     assert frame.lit == names and frame.dark is not None
     assert frame.image.astype(int).sum() > frame.dark.astype(int).sum()
     m = Pipeline(station.rig.calibration).measure(frame.image, frame.dark)
-    assert all(c.found for c in m.cylinders)
+    assert all(c.found for c in m.beams)
     set_projectors(names)
 
 

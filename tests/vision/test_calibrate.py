@@ -61,7 +61,7 @@ def test_a_light_plane_is_recovered(small_rig):
     rng = np.random.default_rng(3)
     truth = small_rig.calibration.planes[1]
     views = plane_calibration_views(small_rig, 1, rng, 3)
-    result = calibrate_plane(small_rig.camera, views, name="L2", cylinder="L", cols=9, rows=6, square_mm=30.0)
+    result = calibrate_plane(small_rig.camera, views, name="L2", beam="L", cols=9, rows=6, square_mm=30.0)
     at = np.array([truth.point[0], 0.0, 520.0])
     angle, offset = plane_error(result.plane, truth, at)
     assert angle < 0.05 and offset < 0.05  # the targets are 0.05 deg and 0.1 mm
@@ -73,15 +73,15 @@ def test_plane_refusals(small_rig):
     views = plane_calibration_views(small_rig, 2, rng, 3)
     no_stripe = [(n, dark, dark) for n, _, dark in views]
     with pytest.raises(CalibrationRefused, match="no stripe"):
-        calibrate_plane(small_rig.camera, no_stripe, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, no_stripe, name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
     with pytest.raises(CalibrationRefused, match="3 or more target poses"):
-        calibrate_plane(small_rig.camera, views[:2], name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, views[:2], name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
     same = [views[0]] * 3  # one target pose three times: the stripe points lie on one line
     with pytest.raises(CalibrationRefused, match="one line"):
-        calibrate_plane(small_rig.camera, same, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, same, name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
     blank = [(n, lit, np.full_like(dark, 30)) for n, lit, dark in views]
     with pytest.raises(CalibrationRefused, match="no 9x6 board"):
-        calibrate_plane(small_rig.camera, blank, name="K1", cylinder="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, blank, name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
 
 
 def test_frame_turn_of_a_shifted_principal_point_is_a_turn_about_y():

@@ -26,7 +26,7 @@ def test_round_trip_keeps_extra_keys_and_normalises(tmp_path):
     path = tmp_path / "cal.json"
     path.write_text(json.dumps(_doc()))
     cal = Calibration.load(path)
-    assert cal.cylinders == ["A"]
+    assert cal.beams == ["A"]
     assert np.allclose(cal.planes[0].normal, [1, 0, 0])
     assert cal.planes[0].offset_mm == pytest.approx(-100)
     out = tmp_path / "out.json"
@@ -43,7 +43,7 @@ def test_round_trip_keeps_extra_keys_and_normalises(tmp_path):
     (lambda d: d["camera"].update(distortion=[0, 0, 0, 0]), "camera.distortion"),
     (lambda d: d["planes"][1].update(normal=[0, 0, 0]), "planes[1].normal"),
     (lambda d: d["planes"][0].update(point="here"), "planes[0].point"),
-    (lambda d: d["planes"][0].pop("cylinder"), "planes[0].cylinder"),
+    (lambda d: d["planes"][0].pop("cylinder"), "planes[0].beam"),
     (lambda d: d["planes"].pop(), "planes"),
     (lambda d: d.update(units="inch"), "units"),
     (lambda d: d["planes"][1].update(name="A1"), "planes"),

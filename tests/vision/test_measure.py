@@ -15,7 +15,7 @@ def _errors(measurement, beams):
         got = measurement.beam(truth.label)
         assert got.found, got.reason
         out[truth.label] = (angle_between_deg(truth.direction, got.direction),
-                            distance_to_line(got.axis_points_mm, truth.center_mm, truth.direction).max())
+                            distance_to_line(got.axis_points_mm, truth.centre_mm, truth.direction).max())
     return out
 
 
@@ -28,7 +28,7 @@ def test_station_frame_with_wall(station, station_frame):
     fixed = Pipeline(station.calibration, radius_mm=25.0).measure(image)
     for label, (angle, dist) in _errors(fixed, beams).items():
         assert dist < 0.2, label
-    for beam in m.cylinders:
+    for beam in m.beams:
         assert len(beam.axis_points_mm) == 2
         assert beam.radius_mm == pytest.approx(25.0, abs=0.5)
         assert 0 < beam.direction_sigma_deg < 0.1 and 0 < beam.position_sigma_mm < 0.5
@@ -57,7 +57,7 @@ def test_thesis_frame_both_methods(thesis, thesis_frame):
     corners = Pipeline(thesis.calibration, method="corners").measure(image).beam("L")
     assert corners.found and corners.method == "corners"
     # The 1988 method's points lie on the lit surface, about a radius in front of the axis.
-    d = distance_to_line(corners.axis_points_mm, beams[0].center_mm, beams[0].direction)
+    d = distance_to_line(corners.axis_points_mm, beams[0].centre_mm, beams[0].direction)
     assert np.all((d > 10) & (d < 30))
     assert np.abs(np.subtract(thesis_angles_deg(corners.direction), truth_angles)).max() < 3.0
 
@@ -98,8 +98,8 @@ def test_no_beams_in_view(station):
     rng = np.random.default_rng(8)
     image = render(station.scene((), wall=True), rng)
     m = Pipeline(station.calibration).measure(image)
-    assert [c.found for c in m.cylinders] == [False, False]
-    assert all("not found" in c.reason for c in m.cylinders)
+    assert [c.found for c in m.beams] == [False, False]
+    assert all("not found" in c.reason for c in m.beams)
 
 
 def test_a_beam_with_three_light_planes_and_any_label(station):
@@ -121,4 +121,4 @@ def test_a_beam_with_three_light_planes_and_any_label(station):
     assert len(got.axis_points_mm) == 3
     assert np.allclose([p[0] for p in got.axis_points_mm], [-320, -230, -150], atol=1e-6)  # on the planes
     assert angle_between_deg(got.direction, beam.direction) < 0.05
-    assert distance_to_line(got.axis_points_mm, beam.center_mm, beam.direction).max() < 0.1
+    assert distance_to_line(got.axis_points_mm, beam.centre_mm, beam.direction).max() < 0.1

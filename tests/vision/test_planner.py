@@ -11,9 +11,9 @@ from vision.geometry import Axis, Transform, angle_between_deg, distance_to_line
 from vision.planner import Limits, PlanError, axes_from_measurement, misalignment, plan
 
 
-def _axis(label, center, direction, half=85.0):
+def _axis(label, centre, direction, half=85.0):
     d = unit(np.asarray(direction, float))
-    c = np.asarray(center, float)
+    c = np.asarray(centre, float)
     return Axis(label, np.array([c - half * d, c + half * d]), d)
 
 
@@ -68,14 +68,14 @@ def test_reference_mode_is_colinear_and_parallel_to_the_reference(axes):
 
 def _exact(step):
     if step.kind == "rotate":
-        return {"cylinder": step.cylinder, "kind": "rotate", "axis_point": step.axis_point_mm,
+        return {"cylinder": step.beam, "kind": "rotate", "axis_point": step.axis_point_mm,
                 "axis_direction": step.axis_direction, "angle_deg": step.angle_deg}
-    return {"cylinder": step.cylinder, "kind": "translate", "vector_mm": step.vector_mm}
+    return {"cylinder": step.beam, "kind": "translate", "vector_mm": step.vector_mm}
 
 
 def test_hold_mode_moves_one_beam_onto_the_other(axes):
     result = plan(axes, mode="hold", hold="K", limits=Limits(max_step_deg=100, max_step_mm=1000))
-    assert {s.cylinder for s in result.steps} == {"L"}
+    assert {s.beam for s in result.steps} == {"L"}
     state = _final(axes, [_exact(s) for s in result.steps])
     assert np.array_equal(state["K"][0], axes["K"].points_mm)  # held beam untouched
     _colinear(state, 1e-9)

@@ -27,8 +27,8 @@ def put_mode(body: ModeIn, station: StationDep, who: Operator) -> ModeOut:
     """Manual approval or auto mode (``auto``); the alignment mode (``hold``/``reference``)
     and held beam; the axis method (``fit``/``corners``). Operator role."""
     loop = station.loop
-    if body.hold is not None and body.hold not in station.calibration.cylinders:
-        raise HTTPException(422, f"hold: expected one of {', '.join(station.calibration.cylinders)}, "
+    if body.hold is not None and body.hold not in station.calibration.beams:
+        raise HTTPException(422, f"hold: expected one of {', '.join(station.calibration.beams)}, "
                                  f"got {body.hold!r}")
     if body.auto and loop.state == State.ESTOPPED:
         raise Locked("the emergency stop is engaged")
@@ -58,8 +58,8 @@ def put_config(body: ConfigIn, station: StationDep, who: Admin) -> ConfigOut:
     except ValidationError as exc:
         raise HTTPException(422, describe(exc)) from None
     hold = new.alignment.hold
-    if hold not in station.calibration.cylinders:
-        raise HTTPException(422, f"alignment.hold: expected one of {', '.join(station.calibration.cylinders)}, "
+    if hold not in station.calibration.beams:
+        raise HTTPException(422, f"alignment.hold: expected one of {', '.join(station.calibration.beams)}, "
                                  f"got {hold!r}")
     applied = [k for k in given if k in LIVE]
     station.apply_config(new, applied)
