@@ -75,7 +75,8 @@ def test_approve_once_then_move_finishes(client):
     move_id = r.json()["move_id"]
     again = client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O)
     assert again.status_code == 409
-    assert client.get("/api/v1/proposal", headers=V).status_code in (204, 200)
+    now = client.get("/api/v1/proposal", headers=V)
+    assert now.status_code == 204 or now.json()["id"] != p["id"]  # the approved proposal is no longer open
     done = _wait(lambda: (lambda m: m if m["state"] in ("done", "failed") else None)(
         client.get(f"/api/v1/moves/{move_id}", headers=V).json()), 30)
     assert done["state"] == "done" and done["steps_done"] == len(p["steps"])
@@ -187,6 +188,7 @@ def test_openapi_documents_the_api(client):
         assert path in spec["paths"]
 
 
+@pytest.mark.slow
 def test_calibrate_an_arm_on_the_running_station(client):
     from hardware.sim import DEFAULT_T_CAM_BASE
     from vision.geometry import rotation_from_rotvec_deg
@@ -208,6 +210,7 @@ def test_calibrate_an_arm_on_the_running_station(client):
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
 
 
+@pytest.mark.slow
 def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     from vision.calibrate import plane_error
 

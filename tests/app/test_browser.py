@@ -14,6 +14,8 @@ import pytest
 
 CHROMIUM = "/usr/bin/chromium"
 
+pytestmark = pytest.mark.slow  # a real browser
+
 
 def _ensure_chromium() -> None:
     if Path(CHROMIUM).exists():
@@ -92,7 +94,7 @@ def test_operator_workflow(server, page, tmp_path):
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes('measured')", timeout=60000)
     page.wait_for_function(f"Number(document.querySelector('[data-testid=angle]').textContent) < {before / 5}", timeout=30000)
     latency = float(page.text_content("[data-testid=latency]"))
-    assert latency >= 0
+    assert latency > 0  # capture precedes display: zero or less is a clock or stamping error
     page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
 
     assert not page.is_visible("#viser")  # the 3-D scene opens on request

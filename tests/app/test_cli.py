@@ -97,6 +97,7 @@ def test_dark_frame_path(files, station):
         assert c["found"] and angle_between_deg(np.array(c["direction"]), truth.direction) < 0.1
 
 
+@pytest.mark.slow
 def test_bench_runs_a_small_set():
     out = _run("bench", "--set", "thesis", "--repeat", "1")
     assert out.returncode == 0, out.stderr
@@ -140,6 +141,7 @@ def test_plan_refuses_a_measurement_with_a_beam_not_found(files, tmp_path):
     assert out.returncode == 2 and "--target" in out.stderr
 
 
+@pytest.mark.slow
 def test_calibrate_camera_then_planes(tmp_path):
     import dataclasses
 
@@ -196,6 +198,7 @@ def test_calibrate_camera_then_planes(tmp_path):
     assert not (tmp_path / "c.json").exists()
 
 
+@pytest.mark.slow
 def test_calibrate_camera_from_charuco_views(tmp_path):
     # Views of a ChArUco board, every third one partly out of the image, through the CLI.
     import dataclasses

@@ -66,6 +66,7 @@ def test_sim_command_serves_a_pty_with_faults_from_the_command_line():
         assert proc.wait(timeout=5) == 0
 
 
+@pytest.mark.slow
 def test_serve_refuses_a_station_it_cannot_start(tmp_path):
     cfg = tmp_path / "station.toml"
     cfg.write_text(f'data_dir = "{tmp_path / "data"}"\n[serial]\nurl = "{tmp_path / "ttyNONE"}"\n'

@@ -173,9 +173,9 @@ def test_projectors_follow_the_config(tmp_path):
     st = Station(cfg, tmp_path / "data").start()
     try:
         assert st.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": False}
-        assert st.loop.wait_for(lambda l: False, 1.0) is False  # let frames come
-        k = st.latest.measurement.beam("K")
+        measured = st.frames.fresh(time.time()).measurement  # a frame captured with the projectors set
+        k = measured.beam("K")
         assert not k.found and "K2" in k.reason  # no stripe without its projector
-        assert st.latest.measurement.beam("L").found
+        assert measured.beam("L").found
     finally:
         st.stop()

@@ -73,6 +73,7 @@ def test_duplicate_sequence_number_is_acknowledged_not_executed(station):
     assert _completed(ctl) == [40]
 
 
+@pytest.mark.slow
 def test_corrupted_and_dropped_lines_both_ways(station):
     ctl, link, _ = station
     ctl.faults.corrupt_rx = 0.3
@@ -174,6 +175,7 @@ def test_injected_alarm(station):
     assert link.move("K", [0, 0, 0], [1, 0, 0]).reason.startswith("E6")
 
 
+@pytest.mark.slow
 def test_disconnect_mid_move_over_tcp():
     arms = _arms()
     ctl = SimController(arms, speed_mm_s=20.0, seed=2)

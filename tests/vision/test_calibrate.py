@@ -22,6 +22,7 @@ def small_rig():
     return dataclasses.replace(rig, camera=cam)
 
 
+@pytest.mark.slow
 def test_camera_intrinsics_are_recovered(small_rig):
     rng = np.random.default_rng(1)
     views = camera_calibration_views(small_rig, rng, 14, min_tilt_deg=25, max_tilt_deg=55)
@@ -118,6 +119,7 @@ def _drawn_board(A: np.ndarray, origin_px: np.ndarray, cols: int, rows: int, siz
     return cv2.GaussianBlur(img, (0, 0), 0.7).round().astype(np.uint8)
 
 
+@pytest.mark.slow
 def test_saddle_points_put_corners_at_the_drawn_junctions():
     # A sheared, turned board drawn with exact area sampling: its inner corners are at
     # origin + A @ (i, j); the refinement must find them far below a pixel, from a start
@@ -151,6 +153,7 @@ def test_plane_points_are_kept_only_clear_of_black_squares():
     assert _on_white(xy, margin, 1, 9, 6, 30.0).tolist() == [False, False, True, True, True]
 
 
+@pytest.mark.slow
 def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig):
     # A ChArUco board counts where a checkerboard would not: every other view is centred
     # near the image's edge, part of it out of view; views the plain detector cannot use

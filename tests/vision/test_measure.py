@@ -62,6 +62,7 @@ def test_thesis_frame_both_methods(thesis, thesis_frame):
     assert np.abs(np.subtract(thesis_angles_deg(corners.direction), truth_angles)).max() < 3.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 12, 13])
 def test_large_tilts_and_shifts_are_assigned(station, seed):
     """Beams tilted up to 20 deg and shifted up to 30 mm, wall behind: every stripe on its plane."""

@@ -1,0 +1,215 @@
+"""The approval loop alone: a fake controller link that moves two ideal axes, frames built
+from those axes, and the loop's own clock. The truth is the fake world's geometry."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from app.audit import AuditLog
+from app.frames import MeasuredFrame
+from app.loop import ApprovalLoop, Conflict, Locked, LoopSettings, NotFound, State
+from hardware.link import Move, MoveState
+from vision.geometry import Axis, Transform, rotation_about, unit
+from vision.planner import misalignment
+
+T_CAM_BASE = {"L": Transform(rotation_about(np.array([1.0, 0, 0]), math.radians(90)), np.array([-500.0, 300, 500])),
+              "K": Transform(rotation_about(np.array([0, 1.0, 0]), math.radians(180)), np.array([500.0, 300, 500]))}
+
+
+class FakeLink:
+    """Executes each move on the world's axes at once (or when ``gate`` opens); records it."""
+
+    def __init__(self, world: dict[str, Axis]):
+        self.world = world
+        self.commands: list[tuple[str, np.ndarray, np.ndarray]] = []
+        self.refuse = False
+        self.gate: threading.Event | None = None
+        self.estops = 0
+        self.resets = 0
+
+    def move(self, arm, rotvec_deg, translation_mm) -> Move:
+        m = Move(arm, tuple(rotvec_deg), tuple(translation_mm))
+        self.commands.append((arm, np.asarray(rotvec_deg, float), np.asarray(translation_mm, float)))
+        m._set(MoveState.REFUSED, "E4 step too large") if self.refuse else m._set(MoveState.ACCEPTED)
+        return m
+
+    def wait(self, move: Move, timeout_s=None) -> MoveState:
+        if self.gate is not None:
+            self.gate.wait(10)
+            if self.estops:
+                move._set(MoveState.CANCELLED, "halted")
+                return move.state
+        # The base-frame delta D moves the beam: T_cam_beam' = T_cb D T_cb^-1 T_cam_beam.
+        D = Transform.from_rotvec_deg(move.rotvec_deg, move.translation_mm)
+        C = T_CAM_BASE[move.arm] @ D @ T_CAM_BASE[move.arm].inverse()
+        a = self.world[move.arm]
+        self.world[move.arm] = Axis(a.label, C.apply(a.points_mm), C.R @ a.direction, a.direction_sigma_deg,
+                                    a.position_sigma_mm)
+        move._set(MoveState.DONE)
+        return move.state
+
+    def estop(self) -> None:
+        self.estops += 1
+        if self.gate is not None:
+            self.gate.set()
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def _axis(label, centre, direction, sigma_deg=0.002, sigma_mm=0.005):
+    d = unit(np.asarray(direction, float))
+    c = np.asarray(centre, float)
+    return Axis(label, np.array([c - 150 * d, c + 150 * d]), d, sigma_deg, sigma_mm)
+
+
+@pytest.fixture
+def rig(tmp_path):
+    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
+             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    link = FakeLink(world)
+    now = [1000.0]
+    audit = AuditLog(tmp_path / "audit.sqlite3")
+    loop = ApprovalLoop(link, dict(T_CAM_BASE), LoopSettings(mode="hold", hold="K", stable_frames=3), audit,
+                        clock=lambda: now[0])
+    frame_id = [0]
+
+    def feed(n=1, world_override=None):
+        for _ in range(n):
+            now[0] += 0.1
+            frame_id[0] += 1
+            axes = dict(world_override or link.world)
+            loop.on_frame(MeasuredFrame(frame_id[0], now[0], axes, {}, misalignment(axes["L"], axes["K"])))
+
+    yield loop, link, feed
+    audit.close()
+
+
+def _wait_state(loop, *states):
+    assert loop.wait_for(lambda l: l.state in states, 5.0), (loop.state, loop.reason)
+
+
+def test_proposal_after_stable_frames_executes_its_base_moves_once(rig):
+    loop, link, feed = rig
+    feed(2)
+    assert loop.current_proposal() is None  # not yet stable_frames frames
+    feed(1)
+    p = loop.current_proposal()
+    assert p is not None and all(s.beam == "L" for s in p.plan.steps)
+    with pytest.raises(NotFound):
+        loop.approve("nosuch", "op")
+    loop.approve(p.id, "op")
+    with pytest.raises(Conflict):
+        loop.approve(p.id, "op")
+    _wait_state(loop, State.VERIFYING)
+    # What reached the controller is each step carried into arm L's base frame, independently.
+    assert len(link.commands) == len(p.plan.steps)
+    for step, (arm, rotvec, trans) in zip(p.plan.steps, link.commands):
+        R, t = step.matrix()
+        T = T_CAM_BASE[arm]
+        D = Transform.from_rotvec_deg(rotvec, trans)
+        C = T @ D @ T.inverse()
+        assert arm == "L" and np.allclose(C.R, R, atol=1e-9) and np.allclose(C.t, t, atol=1e-6)
+    mis = misalignment(link.world["L"], link.world["K"])
+    assert mis["angle_deg"] < 1e-6 and mis["offset_mm"] < 1e-6  # ideal arms: coaxial
+    feed(3)
+    _wait_state(loop, State.ALIGNED)
+    assert loop.history[-1]["surprise"] is False
+
+
+def test_frames_captured_before_the_motion_ended_are_not_verification(rig):
+    loop, link, feed = rig
+    feed(3)
+    p = loop.current_proposal()
+    before = {k: v for k, v in link.world.items()}
+    loop.approve(p.id, "op")
+    _wait_state(loop, State.VERIFYING)
+    loop.on_frame(MeasuredFrame(99, loop.clock() - 1.0, before, {}, misalignment(before["L"], before["K"])))
+    loop.on_frame(MeasuredFrame(100, loop.clock(), before, {}, misalignment(before["L"], before["K"])))
+    assert loop.state == State.VERIFYING and not loop.history
+
+
+def test_a_bump_makes_the_proposal_stale(rig):
+    loop, link, feed = rig
+    feed(3)
+    p = loop.current_proposal()
+    bumped = dict(link.world)
+    a = bumped["L"]
+    bumped["L"] = Axis("L", a.points_mm + [0, 3.0, 0], a.direction, a.direction_sigma_deg, a.position_sigma_mm)
+    feed(1, bumped)
+    with pytest.raises(Conflict, match="stale"):
+        loop.approve(p.id, "op")
+    assert link.commands == []
+
+
+def test_a_lost_beam_makes_the_proposal_stale(rig):
+    loop, link, feed = rig
+    feed(3)
+    p = loop.current_proposal()
+    loop.on_frame(MeasuredFrame(50, loop.clock() + 1, {"K": link.world["K"]}, {"L": "stripe of plane L2 not found"}))
+    with pytest.raises(Conflict):
+        loop.approve(p.id, "op")
+
+
+def test_estop_mid_move_cancels_and_blocks_until_released(rig):
+    loop, link, feed = rig
+    link.gate = threading.Event()
+    feed(3)
+    p = loop.current_proposal()
+    move_id = loop.approve(p.id, "op")
+    _wait_state(loop, State.EXECUTING)
+    loop.estop("op")
+    assert loop.state == State.ESTOPPED and link.estops == 1
+    assert loop.wait_for(lambda l: l.moves[move_id].state == "cancelled", 5.0)
+    feed(3)
+    assert loop.current_proposal() is None
+    with pytest.raises(Locked):
+        loop.approve(p.id, "op")
+    loop.release("op")
+    assert loop.state == State.MEASURING and link.resets == 1
+    with pytest.raises(Conflict):
+        loop.release("op")
+
+
+def test_a_refused_move_is_a_fault_with_its_reason(rig):
+    loop, link, feed = rig
+    link.refuse = True
+    feed(3)
+    loop.approve(loop.current_proposal().id, "op")
+    _wait_state(loop, State.FAULT)
+    assert "refused" in loop.reason and "E4" in loop.reason
+
+
+def test_an_arm_without_a_base_pose_cannot_be_approved(rig):
+    loop, link, feed = rig
+    del loop.T_cam_base["L"]
+    feed(3)
+    p = loop.current_proposal()
+    assert p is not None and "L" in loop.reason
+    with pytest.raises(Conflict, match="base pose"):
+        loop.approve(p.id, "op")
+    assert link.commands == []
+
+
+def test_a_settings_change_makes_the_proposal_stale(rig):
+    loop, link, feed = rig
+    feed(3)
+    p = loop.current_proposal()
+    loop.apply_settings(LoopSettings(mode="hold", hold="K", stable_frames=3, angle_tol_deg=0.01), ["alignment"])
+    assert loop.settings.angle_tol_deg == 0.01
+    with pytest.raises(Conflict):
+        loop.approve(p.id, "op")
+
+
+def test_auto_mode_stops_when_coaxial(rig):
+    loop, link, feed = rig
+    loop.set_auto(True, "op")
+    feed(3)
+    _wait_state(loop, State.VERIFYING)
+    feed(3)
+    _wait_state(loop, State.ALIGNED)
+    assert not loop.auto and loop.auto_steps == 1
