@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from vision.calibration import Calibration, CalibrationError
-from vision.geometry import angle_between_deg, distance_to_line, unit
+from vision.geometry import Axis, angle_between_deg, distance_to_line, unit
 from vision.measure import Pipeline
-from vision.geometry import Axis
 from vision.planner import misalignment
 from vision.render import Beam, Projector, Sensor, render
 from vision.rigs import (Rig, camera_calibration_views, misaligned_beam, plane_calibration_views, station_rig,
@@ -497,6 +498,33 @@ def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int
 
 
 def run_bench(args: argparse.Namespace) -> int:
+    """Run the bench ``args`` asks for; with ``--markdown FILE`` also write what it printed
+    there, under the command that made it and the machine it ran on, so that the tables in
+    docs/ are regenerated, never pasted."""
+    if not args.markdown:
+        return _run_bench(args)
+    import contextlib
+    import io
+    import platform
+
+    out = io.StringIO()
+
+    class Tee(io.TextIOBase):
+        def write(self, text: str) -> int:
+            sys.__stdout__.write(text)
+            return out.write(text)
+
+    with contextlib.redirect_stdout(Tee()):
+        code = _run_bench(args)
+    command = "trussalign bench " + " ".join(a for a in sys.argv[2:] if a) if sys.argv[1:2] == ["bench"] else "trussalign bench"
+    Path(args.markdown).write_text(
+        f"# Benchmark tables\n\nMade by `{command}` on {time.strftime('%Y-%m-%d')}, "
+        f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. "
+        f"Regenerate them with the same command; do not edit by hand.\n\n```\n{out.getvalue().strip()}\n```\n")
+    return code
+
+
+def _run_bench(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
     if args.calibration_check:
         print(calibration_check(poses=args.plane_poses, seed=args.seed, draws=args.draws))

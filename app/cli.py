@@ -382,6 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--plane-poses", type=int, default=12,
                    help="--calibration-check: board poses per light plane (default 12)")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
+    b.add_argument("--markdown", metavar="FILE.md",
+                   help="also write what the bench prints to this Markdown file, under the command and the machine "
+                        "(the tables in docs/ are made this way)")
     b.set_defaults(func=_bench)
 
     s = sub.add_parser(
