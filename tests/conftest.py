@@ -1,13 +1,21 @@
-"""Shared fixtures: rendered scenes with their truth (each test renders its own)."""
+"""Shared fixtures: rendered scenes with their truth. Scenes that take seconds to render
+(the calibration views) are rendered once per run and shared by the tests that read them."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import cv2
 import numpy as np
 import pytest
 
+from vision.calibrate import Charuco
+from vision.calibration import Camera
 from vision.render import render
-from vision.rigs import misaligned_beam, station_rig, thesis_direction, thesis_rig
+from vision.rigs import (camera_calibration_views, charuco_texture, misaligned_beam, station_rig, thesis_direction,
+                         thesis_rig)
+
+CHARUCO = Charuco("DICT_4X4_50", 18.0)  # on the 9x6 board of 30 mm squares
 
 
 @pytest.fixture(scope="session")
@@ -42,3 +50,25 @@ def write_png(tmp_path):
         assert cv2.imwrite(str(path), image)
         return path
     return write
+
+
+@pytest.fixture(scope="session")
+def small_rig():
+    """The station at 640x512 (same field of view, barrel distortion), to keep renders quick."""
+    cam = Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
+                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]))
+    return dataclasses.replace(station_rig(), camera=cam)
+
+
+@pytest.fixture(scope="session")
+def checkerboard_views(small_rig):
+    """Fourteen camera views of the 9x6 checkerboard (30 mm), tilted 25-55 deg."""
+    return camera_calibration_views(small_rig, np.random.default_rng(1), 14, min_tilt_deg=25, max_tilt_deg=55)
+
+
+@pytest.fixture(scope="session")
+def charuco_views(small_rig):
+    """Twenty camera views of the ChArUco board, every third one near the image's edge."""
+    texture = charuco_texture(CHARUCO.board(9, 6, 30.0))
+    return camera_calibration_views(small_rig, np.random.default_rng(22), 20, toward_edges_every=3,
+                                    min_tilt_deg=25, max_tilt_deg=55, texture=texture)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import threading
 
-import numpy as np
 
 from vision.geometry import Transform
 from vision.render import Beam

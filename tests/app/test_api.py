@@ -128,6 +128,9 @@ def test_mode_and_config(client):
     bad = client.put("/api/v1/config", headers=A, json={"limits": {"max_step_deg": -1}})
     assert bad.status_code == 422 and "limits.max_step_deg" in bad.json()["detail"]
     assert client.put("/api/v1/config", headers=A, json={"nonsense": {}}).status_code == 422
+    # Leave the station as the next test expects it.
+    assert client.put("/api/v1/config", headers=A, json={"limits": cfg["limits"]}).status_code == 200
+    assert client.station.loop.settings.limits.max_step_deg == 5.0
 
 
 def test_frame_jpeg_and_scene_glb(client):

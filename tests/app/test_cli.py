@@ -142,19 +142,15 @@ def test_plan_refuses_a_measurement_with_a_beam_not_found(files, tmp_path):
 
 
 @pytest.mark.slow
-def test_calibrate_camera_then_planes(tmp_path):
-    import dataclasses
-
-    from vision.calibration import Calibration, Camera
+def test_calibrate_camera_then_planes(tmp_path, small_rig, checkerboard_views):
+    from vision.calibration import Calibration
     from vision.calibrate import plane_error
-    from vision.rigs import camera_calibration_views, plane_calibration_views, station_rig
+    from vision.rigs import plane_calibration_views
 
-    rig = station_rig()
-    rig = dataclasses.replace(rig, camera=Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
-                                                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0])))
+    rig = small_rig
     rng = np.random.default_rng(9)
     views = []
-    for name, img in camera_calibration_views(rig, rng, 12, min_tilt_deg=25, max_tilt_deg=55):
+    for name, img in checkerboard_views:
         cv2.imwrite(str(tmp_path / f"{name}.png"), img)
         views.append(tmp_path / f"{name}.png")
     out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", *views, "-o", tmp_path / "camera.json")
@@ -199,21 +195,10 @@ def test_calibrate_camera_then_planes(tmp_path):
 
 
 @pytest.mark.slow
-def test_calibrate_camera_from_charuco_views(tmp_path):
+def test_calibrate_camera_from_charuco_views(tmp_path, charuco_views):
     # Views of a ChArUco board, every third one partly out of the image, through the CLI.
-    import dataclasses
-
-    from vision.calibrate import Charuco
-    from vision.calibration import Camera
-    from vision.rigs import camera_calibration_views, charuco_texture, station_rig
-
-    cam = Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
-                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]))
-    rig = dataclasses.replace(station_rig(), camera=cam)
-    texture = charuco_texture(Charuco("DICT_4X4_50", 18.0).board(9, 6, 30.0))
     views = []
-    for name, img in camera_calibration_views(rig, np.random.default_rng(22), 20, toward_edges_every=3,
-                                              min_tilt_deg=25, max_tilt_deg=55, texture=texture):
+    for name, img in charuco_views:
         views.append(tmp_path / f"{name}.png")
         cv2.imwrite(str(views[-1]), img)
     args = ("calibrate", "camera", "--board", "9x6", "--square", "30", "--charuco", "DICT_4X4_50:18", *views,

@@ -9,8 +9,9 @@ import pytest
 from app.config import StationConfig
 from app.loop import Conflict, Locked, LoopError, NotFound, State
 from app.station import Station
-from vision.geometry import Transform
+from hardware.protocol import ERR_STEP
 from hardware.sim.controller import FirmwareLimits
+from vision.geometry import Transform
 
 
 def _config(**sim):
@@ -129,7 +130,7 @@ def test_a_refused_move_stops_the_loop_with_the_reason(station):
     p = _proposal(station)
     move_id = station.loop.approve(p.id, "op")
     assert station.loop.wait_for(lambda l: l.state == State.FAULT, 10)
-    assert "refused" in station.loop.reason and "E4" in station.loop.reason
+    assert "refused" in station.loop.reason and ERR_STEP in station.loop.reason
     assert station.loop.moves[move_id].state == "failed"
     assert _completed(station) == []
     station.sim.controller.limits = FirmwareLimits()

@@ -13,6 +13,7 @@ from app.audit import AuditLog
 from app.frames import MeasuredFrame
 from app.loop import ApprovalLoop, Conflict, Locked, LoopSettings, NotFound, State
 from hardware.link import Move, MoveState
+from hardware.protocol import ERR_STEP
 from vision.geometry import Axis, Transform, rotation_about, unit
 from vision.planner import misalignment
 
@@ -34,7 +35,7 @@ class FakeLink:
     def move(self, arm, rotvec_deg, translation_mm) -> Move:
         m = Move(arm, tuple(rotvec_deg), tuple(translation_mm))
         self.commands.append((arm, np.asarray(rotvec_deg, float), np.asarray(translation_mm, float)))
-        m._set(MoveState.REFUSED, "E4 step too large") if self.refuse else m._set(MoveState.ACCEPTED)
+        m._set(MoveState.REFUSED, f"{ERR_STEP} step too large") if self.refuse else m._set(MoveState.ACCEPTED)
         return m
 
     def wait(self, move: Move, timeout_s=None) -> MoveState:
@@ -181,7 +182,7 @@ def test_a_refused_move_is_a_fault_with_its_reason(rig):
     feed(3)
     loop.approve(loop.current_proposal().id, "op")
     _wait_state(loop, State.FAULT)
-    assert "refused" in loop.reason and "E4" in loop.reason
+    assert "refused" in loop.reason and ERR_STEP in loop.reason
 
 
 def test_an_arm_without_a_base_pose_cannot_be_approved(rig):

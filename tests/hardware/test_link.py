@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hardware.link import ControllerLink, MoveState
-from hardware.protocol import checksum, frame, unframe, FrameError
+from hardware.protocol import ERR_ALARM, ERR_ARGS, ERR_STEP, ERR_WORKSPACE, FrameError, checksum, frame, unframe
 from hardware.sim.arms import SimArms
 from hardware.sim.controller import SimController
 from vision.geometry import Transform
@@ -134,7 +134,7 @@ def test_estop_halts_at_once_and_alarm_needs_reset(station):
     assert np.allclose(arms.pose("L").t, halted_at)  # nothing moves after the stop
     assert link.alarm == "estop"
     refused = link.move("L", [0, 0, 0], [1.0, 0, 0])
-    assert refused.state == MoveState.REFUSED and refused.reason.startswith("E6")
+    assert refused.state == MoveState.REFUSED and refused.reason.startswith(ERR_ALARM)
     link.reset()
     again = link.move("L", [0, 0, 0], [1.0, 0, 0])
     assert link.wait(again) == MoveState.DONE
@@ -158,13 +158,13 @@ def test_estop_while_a_command_is_in_flight(station):
 def test_firmware_limits_refuse_whatever_the_host_sent(station):
     ctl, link, _ = station
     big = link.move("L", [0, 0, 30.0], [0, 0, 0])
-    assert big.state == MoveState.REFUSED and big.reason.startswith("E4")
+    assert big.state == MoveState.REFUSED and big.reason.startswith(ERR_STEP)
     far = [link.move("L", [0, 0, 0], [45.0, 0, 0]) for _ in range(4)]
     for m in far:
         link.wait(m)
-    assert far[-1].state == MoveState.REFUSED and far[-1].reason.startswith("E5")
+    assert far[-1].state == MoveState.REFUSED and far[-1].reason.startswith(ERR_WORKSPACE)
     assert [m.state for m in far[:3]] == [MoveState.DONE] * 3
-    assert link.move("Z", [0, 0, 0], [1, 0, 0]).reason.startswith("E3")
+    assert link.move("Z", [0, 0, 0], [1, 0, 0]).reason.startswith(ERR_ARGS)
 
 
 def test_injected_alarm(station):
@@ -172,7 +172,7 @@ def test_injected_alarm(station):
     ctl.raise_alarm("limit")
     time.sleep(0.1)
     assert link.alarm == "limit"
-    assert link.move("K", [0, 0, 0], [1, 0, 0]).reason.startswith("E6")
+    assert link.move("K", [0, 0, 0], [1, 0, 0]).reason.startswith(ERR_ALARM)
 
 
 @pytest.mark.slow

@@ -10,22 +10,12 @@ from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_pla
 from vision.calibration import Camera
 from vision.geometry import rotation_about
 from vision.render import Board, render
-from vision.rigs import camera_calibration_views, plane_calibration_views, station_rig
-
-
-@pytest.fixture(scope="module")
-def small_rig():
-    """The station at 640x512 (same field of view), to keep the renders quick."""
-    rig = station_rig()
-    cam = Camera(640, 512, np.array([[450.0, 0, 320.6], [0, 450.0, 255.2], [0, 0, 1]]),
-                 np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]))
-    return dataclasses.replace(rig, camera=cam)
+from vision.rigs import camera_calibration_views, plane_calibration_views
 
 
 @pytest.mark.slow
-def test_camera_intrinsics_are_recovered(small_rig):
-    rng = np.random.default_rng(1)
-    views = camera_calibration_views(small_rig, rng, 14, min_tilt_deg=25, max_tilt_deg=55)
+def test_camera_intrinsics_are_recovered(small_rig, checkerboard_views):
+    views = checkerboard_views
     result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0)
     K, K0 = result.camera.matrix, small_rig.camera.matrix
     assert abs(K[0, 0] / K0[0, 0] - 1) < 0.002 and abs(K[1, 1] / K0[1, 1] - 1) < 0.002  # the issue's targets
@@ -154,19 +144,19 @@ def test_plane_points_are_kept_only_clear_of_black_squares():
 
 
 @pytest.mark.slow
-def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig):
-    # A ChArUco board counts where a checkerboard would not: every other view is centred
+def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig, charuco_views):
+    # A ChArUco board counts where a checkerboard would not: every third view is centred
     # near the image's edge, part of it out of view; views the plain detector cannot use
     # give the ChArUco detector their visible corners, and the calibration meets the
     # issue's targets.
-    from vision.calibrate import Charuco, board_points, find_board, find_charuco
+    from tests.conftest import CHARUCO
+    from vision.calibrate import board_points, find_board, find_charuco
     from vision.rigs import board_at, charuco_texture
 
-    charuco = Charuco("DICT_4X4_50", 18.0)
+    charuco = CHARUCO
     board = charuco.board(9, 6, 30.0)
     texture = charuco_texture(board)
-    views = camera_calibration_views(small_rig, np.random.default_rng(5), 14, toward_edges_every=2,
-                                     min_tilt_deg=25, max_tilt_deg=55, texture=texture)
+    views = charuco_views
     partial = 0  # views only the ChArUco detector can use
     for _, img in views:
         if find_board(img, 9, 6) is None:
