@@ -44,14 +44,19 @@ offset_tol_mm = 0.1
 stable_frames = 10        # frames averaged before a proposal
 max_auto_steps = 10       # auto mode stops after this many steps
 actuation_tolerance = 0.08
+max_frame_age_s = 2.0     # a frame older than this (camera lost, pipeline stuck): fault
+verify_timeout_s = 10.0   # no verifying frames this long after a move: fault
 
 [projectors]
 enabled = ["L1", "L2", "K1", "K2"]
 
-[auth]                    # bearer tokens; TRUSSALIGN_{VIEWER,OPERATOR,ADMIN}_TOKEN override;
-viewer_token = ""         #   without an operator token one is generated and printed
-operator_token = ""
+[auth]                    # bearer tokens, 16 printable ASCII characters or more;
+viewer_token = ""         #   TRUSSALIGN_{VIEWER,OPERATOR,ADMIN}_TOKEN override these; without
+operator_token = ""       #   any operator token one is generated and printed
 admin_token = ""
+tokens = [                # named tokens: the audit log says who approved
+  # {name = "ana", role = "operator", token = "..."},
+]
 
 [sim]
 seed = 0
@@ -61,6 +66,11 @@ start_shift_mm = 10.0     #   much on each axis across it (seeded)
 speed_mm_s = 20.0
 speed_deg_s = 5.0
 actuation_error = 0.02
+
+[sim.faults]              # faults for demos and tests: line faults (probabilities per line),
+drop_rx = 0.0             #   delay_s, lose_next_done, stick_next_move, ignore_estop_bytes (how
+corrupt_rx = 0.0          #   many "!" bytes the controller misses), camera_loss_at_s and
+ignore_estop_bytes = 0    #   camera_loss_for_s (the camera delivers nothing in that window)
 ```
 
 A bad value is refused at start with a message naming the file and the key.
@@ -146,10 +156,30 @@ class LoopConfig(_Section):
     # A result counts as expected when within this fraction of the move (the arms'
     # actuation error, 3 sigma) plus the measurement's uncertainty.
     actuation_tolerance: float = Field(default=0.08, ge=0, le=1)
+    max_frame_age_s: float = Field(default=2.0, gt=0, le=60)  # older: camera lost, the station faults
+    verify_timeout_s: float = Field(default=10.0, gt=0, le=600)  # no verification after a move: fault
 
 
 class ProjectorsConfig(_Section):
     enabled: list[str] = ["L1", "L2", "K1", "K2"]
+
+
+Probability = Annotated[float, Field(ge=0, le=1)]
+
+
+class SimFaultsConfig(_Section):
+    """Faults of the simulated station, for demos and tests (hardware/sim/controller.py's Faults)."""
+
+    drop_rx: Probability = 0.0
+    corrupt_rx: Probability = 0.0
+    corrupt_tx: Probability = 0.0
+    drop_tx: Probability = 0.0
+    delay_s: float = Field(default=0.0, ge=0, le=10)
+    lose_next_done: bool = False
+    stick_next_move: bool = False
+    ignore_estop_bytes: int = Field(default=0, ge=0)
+    camera_loss_at_s: float | None = Field(default=None, ge=0)  # the camera stops this long after start
+    camera_loss_for_s: float = Field(default=1e9, gt=0)  # for this long (default: for good)
 
 
 class SimConfig(_Section):
@@ -160,12 +190,25 @@ class SimConfig(_Section):
     speed_mm_s: Positive = 20.0
     speed_deg_s: Positive = 5.0
     actuation_error: float = Field(default=0.02, ge=0, le=0.5)
+    faults: SimFaultsConfig = SimFaultsConfig()
+
+
+MIN_TOKEN_CHARS = 16
+
+
+class TokenConfig(_Section):
+    """One person's or one client's token: its ``name`` is who the audit log names."""
+
+    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.@-]+$")]
+    role: Literal["viewer", "operator", "admin"]
+    token: Annotated[str, Field(min_length=MIN_TOKEN_CHARS, pattern=r"^[\x21-\x7e]+$")]
 
 
 class AuthConfig(_Section):
     viewer_token: str = ""
     operator_token: str = ""
     admin_token: str = ""
+    tokens: list[TokenConfig] = []
 
 
 class StationConfig(_Section):

@@ -89,8 +89,8 @@ class FramePipeline:
         self.camera = camera
         self.pipeline = pipeline
         self.latest: MeasuredFrame | None = None
-        self.frame_rate_hz = 0.0
         self.error = ""
+        self._times: list[float] = []  # monotonic times of the frames of the last 2 s
         self._on_error = on_error
         self._subscribers: list[Subscriber] = []
         self._stop = threading.Event()
@@ -100,6 +100,18 @@ class FramePipeline:
     @property
     def method(self) -> str:
         return self.pipeline.method
+
+    @property
+    def frame_rate_hz(self) -> float:
+        """Frames measured per second over the last 2 s, as of now (0 when none came)."""
+        now = time.monotonic()
+        times = [t for t in self._times if now - t < 2.0]
+        return len(times) / 2.0 if len(times) > 1 else 0.0
+
+    @property
+    def alive(self) -> bool:
+        """Whether the frame thread runs (it ends only when stopped, or with ``error`` set)."""
+        return self._thread is not None and self._thread.is_alive()
 
     def subscribe(self, callback: Subscriber) -> None:
         """Call ``callback`` with every measured frame, on the frame thread (keep it short)."""
@@ -136,7 +148,15 @@ class FramePipeline:
             return self.latest
 
     def _run(self) -> None:
-        times: list[float] = []
+        try:
+            self._frames()
+        except BaseException as exc:  # never a silent dead thread: the watchdog sees it and faults
+            self.error = f"the frame thread ended: {exc!r}"
+            log.exception("the frame thread ended")
+            self._on_error(self.error)
+            raise
+
+    def _frames(self) -> None:
         while not self._stop.is_set():
             try:
                 frame = self.camera.read()
@@ -159,8 +179,7 @@ class FramePipeline:
                     log.exception("frame subscriber failed")
                     self._on_error(self.error)
             now = time.monotonic()
-            times = [t for t in times if now - t < 2.0] + [now]
-            self.frame_rate_hz = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else 0.0
+            self._times = [t for t in self._times if now - t < 2.0] + [now]
             with self.new_frame:
                 self.latest = measured
                 self.new_frame.notify_all()

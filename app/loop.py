@@ -3,13 +3,16 @@
 A state machine, independent of HTTP::
 
     measuring -> proposed -> approved -> executing -> verifying -> proposed | aligned
-    any state -> estopped (e-stop) ; executing -> fault (a refused or unknown move)
-    estopped | fault -> measuring (release, by an operator)
+    approved -> measuring (the first frame after the approval disagrees with the proposal)
+    any state -> estopped (e-stop) ; any but estopped -> fault (a refused or unknown move,
+        a frame too old, an overdue verification, a dead thread)
+    estopped | fault -> measuring (release, by an operator, with the controller idle)
 
 - A proposal is made from a measurement stable over ``stable_frames`` frames (averaged,
   with its uncertainty). It goes stale when the beams are seen to move or a different
   measurement arrives; approving a stale or an already approved proposal is refused.
-- Approval executes the proposal's moves once, in order, through the controller link.
+- Approval executes the proposal's moves once, in order, through the controller link,
+  once a frame captured after the approval still agrees with the proposal's measurement.
   Two approvals of one proposal, racing or not, give one execution.
 - After the moves, the loop waits for frames captured after the last ``done``, compares
   the measured misalignment with the prediction, flags a result beyond the expected
@@ -21,6 +24,7 @@ A state machine, independent of HTTP::
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -34,9 +38,11 @@ import numpy as np
 
 from app.audit import AuditLog
 from app.frames import MeasuredFrame
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink, LinkError, MoveState
 from vision.geometry import Axis, Transform, angle_between_deg, unit
 from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, plan
+
+log = logging.getLogger("trussalign")
 
 
 class State(str, Enum):
@@ -127,6 +133,8 @@ class LoopSettings:
     stable_frames: int = 10
     max_auto_steps: int = 10
     actuation_tolerance: float = 0.08
+    max_frame_age_s: float = 2.0  # older: camera lost or pipeline stuck, the station faults
+    verify_timeout_s: float = 10.0  # no verification within this after a move: fault
 
 
 def _average(window: list[dict[str, Axis]]):
@@ -177,6 +185,10 @@ class ApprovalLoop:
         self.history: list[dict] = []
         self._window: list[dict[str, Axis]] = []
         self._verify_after = 0.0
+        self._last_frame_at = clock()  # capture time of the newest frame (start: no frame yet)
+        self._approved_at = 0.0
+        self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
+        self._estops = 0
         self._executing: MoveRecord | None = None
         self._lock = threading.RLock()
         self._worker: threading.Thread | None = None
@@ -197,8 +209,16 @@ class ApprovalLoop:
     def on_frame(self, measured: MeasuredFrame) -> None:
         """Feed one measured frame."""
         with self._lock:
+            self._last_frame_at = max(self._last_frame_at, measured.timestamp)
             axes = measured.axes
-            if measured.missing or len(axes) != 2:
+            lost = bool(measured.missing) or len(axes) != 2
+            if self.state == State.APPROVED and self._present is None and measured.timestamp > self._approved_at:
+                # The approval holds only if the present still agrees with the proposal.
+                self._present = "a beam is no longer seen" if lost else \
+                    ("the beams moved since the proposal" if self._moved(axes) else "")
+                self.changed.notify_all()
+                return
+            if lost:
                 self._window.clear()
                 self._stale_if_proposed("a beam is no longer seen")
                 return
@@ -296,17 +316,28 @@ class ApprovalLoop:
     def approve(self, proposal_id: str, who: str) -> str:
         """Approve a proposal; returns the id of the move that executes it.
 
+        The moves start only when a frame captured after the approval still agrees with
+        the measurement the proposal was made from (within its noise); this waits for it.
+
         Raises:
             Locked: while e-stopped.
-            Conflict: stale, already approved, not current, or an arm's base pose unknown.
+            Conflict: stale, already approved, not current, an arm's base pose unknown, in
+                fault, or the beams moved (or no frame came) since the proposal.
             NotFound: no such proposal was ever made.
         """
         with self._lock:
-            return self._approve_locked(proposal_id, who)
+            move_id = self._approve_locked(proposal_id, who)
+            record = self.moves[move_id]
+            self.changed.wait_for(lambda: record.state != "queued", self.settings.max_frame_age_s + 1.0)
+            if record.state == "cancelled":
+                raise Conflict(f"proposal {proposal_id} not executed: {record.reason}")
+            return move_id
 
     def _approve_locked(self, proposal_id: str, who: str) -> str:
         if self.state == State.ESTOPPED:
             raise Locked("the emergency stop is engaged; release it first")
+        if self.state == State.FAULT:
+            raise Conflict(f"the station is in fault: {self.reason}; release it first")
         p = self.proposal
         if p is None or p.id != proposal_id:
             known = self.audit.events(kind="proposal", proposal_id=proposal_id, limit=1)
@@ -326,6 +357,7 @@ class ApprovalLoop:
         self.audit.record("approval", proposal_id=p.id, move_id=record.id, who=who)
         if who == "auto":
             self.auto_steps += 1
+        self._approved_at, self._present = self.clock(), None
         self._set_state(State.APPROVED, f"approved by {who}")
         self._worker = threading.Thread(target=self._execute, args=(p, record), name="approval-loop", daemon=True)
         self._worker.start()
@@ -346,15 +378,23 @@ class ApprovalLoop:
         ``loop``); the open proposal, made under the old ones, goes stale."""
         fields = {"alignment": ("mode", "hold", "reference", "target_mm", "angle_tol_deg", "offset_tol_mm"),
                   "limits": ("limits",),
-                  "loop": ("stable_frames", "max_auto_steps", "actuation_tolerance")}
+                  "loop": ("stable_frames", "max_auto_steps", "actuation_tolerance", "max_frame_age_s",
+                           "verify_timeout_s")}
         with self._lock:
             for section in sections:
                 for name in fields.get(section, ()):
                     setattr(self.settings, name, getattr(settings, name))
             if any(section in fields for section in sections):
-                self._stale_if_proposed("the settings changed")
-                if self.state == State.PROPOSED:
-                    self._set_state(State.MEASURING, "settings changed")
+                self.invalidate("the settings changed")
+
+    def invalidate(self, why: str) -> None:
+        """The open proposal, made under settings no longer in force, goes stale; a new one
+        follows from fresh frames."""
+        with self._lock:
+            self._stale_if_proposed(why)
+            self._window.clear()
+            if self.state == State.PROPOSED:
+                self._set_state(State.MEASURING, why)
 
     def set_auto(self, on: bool, who: str) -> None:
         with self._lock:
@@ -370,38 +410,94 @@ class ApprovalLoop:
             if hold:
                 self.settings.hold = hold
             self.audit.record("alignment", who=who, mode=mode, hold=self.settings.hold)
-            self._stale_if_proposed("the alignment mode changed")
-            if self.state == State.PROPOSED:
-                self._set_state(State.MEASURING, "alignment mode changed")
+            self.invalidate("the alignment mode changed")
 
     def estop(self, who: str) -> None:
-        """Emergency stop from any state: the realtime byte first, then the bookkeeping."""
+        """Emergency stop from any state: the realtime byte first, then the bookkeeping.
+        The link goes on resending until the controller confirms (``link.estop_confirmed``)."""
         try:
             self.link.estop()
-            sent = True
-        except Exception as exc:  # the state changes whatever the link says
-            sent = False
-            self.reason = f"e-stop byte not sent: {exc}"
+            sent = ""
+        except LinkError as exc:  # the state changes whatever the link says
+            sent = f" (e-stop byte not sent: {exc}; use the hardware stop)"
         with self._lock:
+            self._estops += 1
             self.auto = False
-            self._set_state(State.ESTOPPED, f"emergency stop by {who}" + ("" if sent else " (link down)"))
+            self._set_state(State.ESTOPPED, f"emergency stop by {who}{sent}")
             if self.proposal is not None:
                 self.proposal.stale = True
-            self.audit.record("estop", who=who, sent=sent)
+            self.audit.record("estop", who=who, sent=not sent)
 
     def release(self, who: str) -> None:
-        """Leave the e-stop or fault state (operator); the controller's alarm is reset."""
+        """Leave the e-stop or fault state (operator): the controller's alarm is reset, and
+        the controller must then be idle without an alarm. An e-stop pressed while the
+        release ran wins: the station stays stopped.
+
+        Raises:
+            Conflict: nothing to release, a move still winding down, the controller not idle,
+                or an e-stop came meanwhile.
+        """
         with self._lock:
             if self.state not in (State.ESTOPPED, State.FAULT):
                 raise Conflict(f"nothing to release: the station is {self.state.value}")
             if self._worker is not None and self._worker.is_alive():
                 raise Conflict("a move is still being wound down; try again")
-        self.link.reset()
+            estops = self._estops
+        try:
+            self.link.reset()
+            controller = self.link.status()
+        except LinkError as exc:
+            raise Conflict(f"not released: the controller did not answer ({exc})") from None
         with self._lock:
+            if self._estops != estops:
+                try:
+                    self.link.estop()  # the RESET may have cleared the later e-stop's alarm: stop again
+                except LinkError:
+                    pass  # the reason already says the e-stop's byte was not sent
+                raise Conflict("not released: an emergency stop came while releasing")
+            if controller["state"] != "idle" or controller["alarm"]:
+                raise Conflict(f"not released: the controller is {controller['state']}"
+                               + (f" (alarm {controller['alarm']})" if controller["alarm"] else ""))
             self.audit.record("release", who=who, previous=self.state.value)
             self._window.clear()
             self.proposal = None
             self._set_state(State.MEASURING, f"released by {who}")
+
+    def fault(self, reason: str) -> None:
+        """Enter the fault state (from anything but the e-stop): no approvals until an
+        operator releases it. A motion in progress is halted."""
+        with self._lock:
+            if self.state in (State.ESTOPPED, State.FAULT):
+                return
+            moving = self.state in (State.APPROVED, State.EXECUTING)
+            self.auto = False
+            if self.proposal is not None:
+                self.proposal.stale = True
+            self._set_state(State.FAULT, reason)
+            self.audit.record("fault", reason=reason)
+        if moving:
+            try:
+                self.link.stop()
+            except LinkError as exc:
+                with self._lock:
+                    self._set_state(State.FAULT, f"{reason}; STOP not sent: {exc}")
+
+    def check(self, camera_error: str = "") -> None:
+        """The watchdog's look (the station calls it a few times a second): a frame older
+        than ``max_frame_age_s``, or a verification overdue, is a fault with its reason."""
+        now = self.clock()
+        with self._lock:
+            age = now - self._last_frame_at
+            overdue = self.state == State.VERIFYING and now - self._verify_after > self.settings.verify_timeout_s
+        if age > self.settings.max_frame_age_s:
+            self.fault(f"no frame for {age:.1f} s" + (f": {camera_error}" if camera_error else ""))
+        elif overdue:
+            self.fault(f"no verification within {self.settings.verify_timeout_s:.0f} s after the move")
+
+    @property
+    def frame_age_s(self) -> float:
+        """Seconds since the newest frame was captured."""
+        return self.clock() - self._last_frame_at
 
     @contextmanager
     def suspended(self, reason: str, who: str):
@@ -428,9 +524,27 @@ class ApprovalLoop:
 
     # ----- execution --------------------------------------------------------------------
     def _execute(self, proposal: Proposal, record: MoveRecord) -> None:
+        try:
+            self._execute_steps(proposal, record)
+        except Exception as exc:  # a dead worker is a fault with its reason, never silence
+            log.exception("the move thread failed")
+            with self._lock:
+                record.state, record.reason = "failed", f"move thread failed: {exc!r}"
+            self.fault(record.reason)
+
+    def _execute_steps(self, proposal: Proposal, record: MoveRecord) -> None:
         with self._lock:
-            if self.state != State.APPROVED:
-                record.state = "cancelled"
+            self.changed.wait_for(lambda: self._present is not None or self.state != State.APPROVED,
+                                  self.settings.max_frame_age_s)
+            if self.state != State.APPROVED or self._present != "":
+                why = self._present or ("no frame after the approval" if self.state == State.APPROVED else self.reason)
+                record.state, record.reason = "cancelled", why
+                proposal.stale = True
+                self.audit.record("stale", proposal_id=proposal.id, move_id=record.id, reason=why)
+                if self.state == State.APPROVED:
+                    self._window.clear()
+                    self._set_state(State.MEASURING, f"not executed: {why}")
+                self.changed.notify_all()
                 return
             record.state = "executing"
             self._set_state(State.EXECUTING, f"executing proposal {proposal.id}")
@@ -446,6 +560,12 @@ class ApprovalLoop:
                               state=move.state.value, reason=move.reason)
             if move.state == MoveState.ACCEPTED:
                 self.link.wait(move)
+            if move.state == MoveState.UNKNOWN:  # it may still be moving: halt it before anything else
+                try:
+                    self.link.stop()
+                    move.reason += " (STOP sent)"
+                except LinkError as exc:
+                    move.reason += f" (STOP not sent: {exc})"
             self.audit.record("outcome", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
                               state=move.state.value, reason=move.reason)
             with self._lock:

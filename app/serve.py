@@ -18,7 +18,7 @@ def serve(args: argparse.Namespace) -> int:
 
     from serial import SerialException
 
-    from app.api.deps import Tokens
+    from app.api.deps import TokenError, Tokens
     from app.api.main import create_app
     from app.station import Station
     from hardware.camera import CameraError
@@ -30,7 +30,11 @@ def serve(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"trussalign serve: {exc}", file=sys.stderr)
         return 2
-    tokens = Tokens.from_env(config.auth)
+    try:
+        tokens = Tokens.from_env(config.auth)
+    except TokenError as exc:
+        print(f"trussalign serve: {exc}", file=sys.stderr)
+        return 2
     station = Station(config, viser=(args.host, args.port + 1))
     try:
         station.start()  # on a failure it stops what it had started

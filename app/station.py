@@ -12,6 +12,7 @@ stopping one is logged, recorded and kept in ``stop_errors``, and the others sti
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
@@ -74,7 +75,39 @@ def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettin
         reference=np.array(a.reference) if a.reference else reference_direction(calibration),
         target_mm=np.array(a.target_mm) if a.target_mm else None, limits=config.limits.planner,
         angle_tol_deg=a.angle_tol_deg, offset_tol_mm=a.offset_tol_mm, stable_frames=lp.stable_frames,
-        max_auto_steps=lp.max_auto_steps, actuation_tolerance=lp.actuation_tolerance)
+        max_auto_steps=lp.max_auto_steps, actuation_tolerance=lp.actuation_tolerance,
+        max_frame_age_s=lp.max_frame_age_s, verify_timeout_s=lp.verify_timeout_s)
+
+
+class Watchdog:
+    """Looks at the frames a few times a second: a frame too old (camera lost, pipeline
+    stuck), a dead frame thread or an overdue verification makes the loop ``fault``."""
+
+    name = "watchdog"
+
+    def __init__(self, station: "Station", period_s: float = 0.1):
+        self.station = station
+        self.period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="watchdog", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+
+    def _run(self) -> None:
+        frames, loop = self.station.frames, self.station.loop
+        while not self._stop.wait(self.period_s):
+            try:
+                if not frames.alive and not self._stop.is_set():
+                    loop.fault(frames.error or "the frame thread ended")
+                loop.check(frames.error)
+            except Exception as exc:  # the watchdog itself failing is a fault too
+                log.exception("the watchdog failed")
+                loop.fault(f"the watchdog failed: {exc!r}")
 
 
 class Station:
@@ -151,8 +184,9 @@ class Station:
         self.calibration_session = CalibrationSession(
             frames=self.frames, loop=self.loop, link=self.link, audit=self.audit, calibration=self.calibration,
             projectors_enabled=c.projectors.enabled, data_dir=self.data_dir, board_holder=self.sim)
-        # The consumers first, so that none misses a frame; the pipeline last.
-        for component in (self.loop, self.hub, self.scene, self.calibration_session, self.frames):
+        self.watchdog = Watchdog(self)
+        # The consumers first, so that none misses a frame; the pipeline, then its watchdog, last.
+        for component in (self.loop, self.hub, self.scene, self.calibration_session, self.frames, self.watchdog):
             self._add(component)
 
     def _pipeline(self, method: str) -> Pipeline:
@@ -195,9 +229,11 @@ class Station:
         self.config = config
 
     def set_method(self, method: str) -> None:
-        """Switch the axis method (``fit`` or ``corners``) from the next frame on."""
+        """Switch the axis method (``fit`` or ``corners``) from the next frame on; the open
+        proposal, measured the other way, goes stale."""
         self.frames.set_pipeline(self._pipeline(method))
         self.method = method
+        self.loop.invalidate(f"the axis method changed to {method}")
 
     def stop(self) -> None:
         """Halt the arms' motion, then stop every component started, in reverse order."""

@@ -95,6 +95,11 @@ class ControllerLink:
         self._connected = threading.Event()
         self._closing = threading.Event()
         self._cmd_lock = threading.Lock()
+        self._write_lock = threading.Lock()  # one line or byte at a time on the wire, held only to write
+        self.estop_confirmed: bool | None = None  # None: no e-stop sent yet
+        self._estop_generation = 0
+        self._estop_changed = threading.Condition()
+        self._estop_watch: threading.Thread | None = None
         self._reply_cond = threading.Condition()
         self._pending: int | None = None
         self._reply: Reply | None = None
@@ -211,6 +216,10 @@ class ControllerLink:
             return
         if reply.kind == "alarm":
             self.alarm = reply.text
+            if reply.text == "estop":
+                with self._estop_changed:
+                    self.estop_confirmed = True
+                    self._estop_changed.notify_all()
             return
         with self._reply_cond:
             if self._pending is not None and (reply.seq == self._pending or reply.kind == "rs") \
@@ -233,8 +242,9 @@ class ControllerLink:
         if not self._connected.wait(self.reconnect_s):
             raise LinkError(f"{self.url}: not connected ({self.last_error})")
         try:
-            self._port.write(data)
-            self._port.flush()
+            with self._write_lock:
+                self._port.write(data)
+                self._port.flush()
         except (OSError, serial.SerialException) as exc:
             self._connected.clear()
             raise LinkError(f"{self.url}: write failed: {exc}") from exc
@@ -405,12 +415,63 @@ class ControllerLink:
         if reply.kind == "ok":
             self.alarm = None
 
-    def estop(self) -> None:
-        """Emergency stop: the realtime byte, written at once, past any command in flight."""
-        if self._port is None:
+    def estop(self, *, confirm_within_s: float = 0.2, give_up_s: float = 10.0) -> None:
+        """Emergency stop: the realtime byte, written at once, past any command in flight.
+
+        Returns at once. Until the controller answers ``alarm estop``, a watcher sends the
+        byte again and a ``STOP`` line every ``confirm_within_s`` (a byte lost on the line
+        must not leave an arm moving), for up to ``give_up_s``; ``estop_confirmed`` says
+        which (False meanwhile and after giving up).
+
+        Raises:
+            LinkError: the byte could not be written (the watcher goes on trying).
+        """
+        with self._estop_changed:
+            self._estop_generation += 1
+            self.estop_confirmed = False
+            if self._estop_watch is None or not self._estop_watch.is_alive():
+                self._estop_watch = threading.Thread(target=self._confirm_estop, args=(confirm_within_s, give_up_s),
+                                                     name="estop-confirm", daemon=True)
+                self._estop_watch.start()
+            self._estop_changed.notify_all()
+        self._send_estop_byte()
+
+    def _send_estop_byte(self) -> None:
+        port = self._port
+        if port is None:
             raise LinkError(f"{self.url}: not connected")
         try:
-            self._port.write(ESTOP_BYTE)
-            self._port.flush()
+            with self._write_lock:
+                port.write(ESTOP_BYTE)
+                port.flush()
         except (OSError, serial.SerialException) as exc:
             raise LinkError(f"{self.url}: e-stop write failed: {exc}") from exc
+
+    def _confirm_estop(self, period_s: float, give_up_s: float) -> None:
+        deadline = time.monotonic() + give_up_s
+        with self._estop_changed:
+            while not self._closing.is_set():
+                if self.estop_confirmed:
+                    return
+                generation = self._estop_generation
+                if not self._estop_changed.wait_for(
+                        lambda: self.estop_confirmed or self._estop_generation != generation, period_s):
+                    if time.monotonic() > deadline:
+                        self.last_error = f"e-stop not confirmed by the controller within {give_up_s:.0f} s"
+                        return
+                    self._estop_changed.release()
+                    try:  # outside the condition: the reader must be free to confirm meanwhile
+                        self._send_estop_byte()
+                        # A STOP line too, framed and numbered, without waiting for its answer
+                        # behind a command in flight.
+                        self._write(Command(next(self._seq), "STOP", ()).encode())
+                    except LinkError as exc:
+                        self.last_error = f"e-stop resend: {exc}"
+                    finally:
+                        self._estop_changed.acquire()
+                elif self._estop_generation != generation:
+                    deadline = time.monotonic() + give_up_s
+
+    def estop_generation(self) -> int:
+        """How many e-stops were sent so far (a release checks none came while it ran)."""
+        return self._estop_generation

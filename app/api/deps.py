@@ -16,7 +16,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket
 
-from app.config import AuthConfig
+from app.config import MIN_TOKEN_CHARS, AuthConfig
 from app.station import Station
 
 
@@ -29,40 +29,77 @@ class Role(IntEnum):
 @dataclass(frozen=True)
 class Principal:
     role: Role
+    name: str  # who the audit log names: the token's name, or its role for the role tokens
 
-    @property
-    def name(self) -> str:
-        return self.role.name.lower()
+
+class TokenError(ValueError):
+    """A configured token that cannot be used (too short, not printable ASCII); says which."""
 
 
 @dataclass
 class Tokens:
-    by_token: dict[str, Role]
+    """The accepted bearer tokens, by their bytes, with who holds each."""
+
+    by_token: dict[bytes, Principal]
     generated_operator: str | None = None
 
     @classmethod
+    def of(cls, tokens: dict[str, Role]) -> "Tokens":
+        """Tokens named after their roles (tests, and the role tokens of the config)."""
+        return cls({t.encode(): Principal(r, r.name.lower()) for t, r in tokens.items()})
+
+    @classmethod
     def from_env(cls, auth: AuthConfig) -> "Tokens":
-        found: dict[str, Role] = {}
+        """The tokens of ``[auth]`` and the environment; an operator token generated if none.
+
+        Raises:
+            TokenError: a token shorter than MIN_TOKEN_CHARS or not printable ASCII.
+        """
+        found: dict[bytes, Principal] = {}
         generated = None
+
+        def add(token: str, principal: Principal, where: str) -> None:
+            if len(token) < MIN_TOKEN_CHARS or not all(33 <= ord(c) <= 126 for c in token):
+                raise TokenError(f"{where}: a token needs {MIN_TOKEN_CHARS} or more printable ASCII characters "
+                                 "(e.g. python3 -c 'import secrets; print(secrets.token_urlsafe(18))')")
+            key = token.encode()
+            if key in found and found[key] != principal:
+                raise TokenError(f"{where}: the same token is given twice")
+            found[key] = principal
+
         for role in Role:
-            token = os.environ.get(f"TRUSSALIGN_{role.name}_TOKEN") or getattr(auth, f"{role.name.lower()}_token")
-            if not token and role == Role.OPERATOR:
-                token = generated = secrets.token_urlsafe(18)
+            env = f"TRUSSALIGN_{role.name}_TOKEN"
+            token = os.environ.get(env) or getattr(auth, f"{role.name.lower()}_token")
             if token:
-                found[token] = max(role, found.get(token, role))
+                add(token, Principal(role, role.name.lower()), env if os.environ.get(env) else
+                    f"auth.{role.name.lower()}_token")
+        for k, t in enumerate(auth.tokens):
+            add(t.token, Principal(Role[t.role.upper()], t.name), f"auth.tokens.{k}")
+        if not any(p.role == Role.OPERATOR for p in found.values()):
+            generated = secrets.token_urlsafe(18)
+            found[generated.encode()] = Principal(Role.OPERATOR, "operator")
         return cls(found, generated)
 
     def principal(self, token: str | None) -> Principal:
+        """Who holds ``token``: compared in constant time as bytes, whatever its characters.
+
+        Raises:
+            HTTPException: 401 without a token, or for an unknown one.
+        """
         if not token:
             raise HTTPException(401, "a bearer token is required (Authorization: Bearer <token>)",
                                 headers={"WWW-Authenticate": "Bearer"})
-        role = next((r for t, r in self.by_token.items() if secrets.compare_digest(t, token)), None)
-        if role is None:
+        given = token.encode("utf-8", "surrogateescape")
+        found = None
+        for key, principal in self.by_token.items():  # every key compared: the time says nothing
+            if secrets.compare_digest(key, given):
+                found = principal
+        if found is None:
             raise HTTPException(401, "unknown token", headers={"WWW-Authenticate": "Bearer"})
-        return Principal(role)
+        return found
 
 
-def _token_of(headers, query) -> str | None:
+def token_of(headers, query) -> str | None:
     auth = headers.get("authorization", "")
     if auth.lower().startswith("bearer "):
         return auth[7:].strip()
@@ -70,19 +107,22 @@ def _token_of(headers, query) -> str | None:
 
 
 def require(role: Role):
-    """A dependency that admits tokens of ``role`` or higher: 401 without, 403 below it."""
+    """A dependency that admits tokens of ``role`` or higher: 401 without, 403 below it.
 
-    def dependency(request: Request) -> Principal:
-        principal = request.app.state.tokens.principal(_token_of(request.headers, request.query_params))
+    It is ``async`` on purpose: it runs on the event loop, never waiting for a place in the
+    thread pool that slow routes may fill (the e-stop depends on it)."""
+
+    async def dependency(request: Request) -> Principal:
+        principal = request.app.state.tokens.principal(token_of(request.headers, request.query_params))
         if principal.role < role:
-            raise HTTPException(403, f"this needs the {role.name.lower()} role; the token is {principal.name}")
+            raise HTTPException(403, f"this needs the {role.name.lower()} role; the token is {principal.role.name.lower()}")
         return principal
 
     return dependency
 
 
 def ws_principal(ws: WebSocket, role: Role) -> Principal:
-    principal = ws.app.state.tokens.principal(_token_of(ws.headers, ws.query_params))
+    principal = ws.app.state.tokens.principal(token_of(ws.headers, ws.query_params))
     if principal.role < role:
         raise HTTPException(403, f"this needs the {role.name.lower()} role")
     return principal

@@ -45,6 +45,7 @@ class StatusOut(BaseModel):
     state: str
     reason: str
     estop: bool
+    estop_confirmed: bool | None  # the controller answered the last e-stop (None: none sent)
     auto: bool
     auto_steps: int
     alignment_mode: Literal["hold", "reference"]

@@ -8,7 +8,7 @@ from typing import Callable
 
 import cv2
 
-from hardware.camera import Frame, Pacer
+from hardware.camera import CameraError, Frame, Pacer
 from vision.render import Scene, expose, noise_sigma, render_radiance
 
 
@@ -21,12 +21,15 @@ class SimCamera:
         lit_fn: Returns the names of the projectors now on.
         rate_hz: Frames per second.
         seed: Seeds OpenCV's noise generator in the thread that reads the first frame.
+        loss: ``(from, until)``, seconds since the epoch: no frame in that window (a camera
+            unplugged, a dead driver); ``read`` waits and raises ``CameraError``.
     """
 
     name = "sim"
 
     def __init__(self, scene_fn: Callable[[], Scene], version_fn: Callable[[], int],
-                 lit_fn: Callable[[], frozenset[str]], *, rate_hz: float = 15.0, seed: int = 0):
+                 lit_fn: Callable[[], frozenset[str]], *, rate_hz: float = 15.0, seed: int = 0,
+                 loss: tuple[float, float] | None = None):
         self._scene_fn = scene_fn
         self._version_fn = version_fn
         self._lit_fn = lit_fn
@@ -36,12 +39,16 @@ class SimCamera:
         self._radiance = None
         self._next_id = 1
         self.renders = 0
+        self.loss = loss
 
     def read(self, timeout_s: float = 5.0) -> Frame:
         if self._seed is not None:
             cv2.setRNGSeed(self._seed)
             self._seed = None
         self._pacer.wait()
+        if self.loss is not None and self.loss[0] <= time.time() < self.loss[1]:
+            time.sleep(min(timeout_s, 0.5))
+            raise CameraError(f"{self.name}: no frame from the camera (simulated camera loss)")
         lit = frozenset(self._lit_fn())
         key = (self._version_fn(), lit)
         # The capture time is when the scene was sampled: a render that takes longer than a
@@ -60,7 +67,8 @@ class SimCamera:
         return frame
 
     def status(self) -> dict:
-        return {"source": self.name, "connected": True, "renders": self.renders}
+        lost = self.loss is not None and self.loss[0] <= time.time() < self.loss[1]
+        return {"source": self.name, "connected": not lost, "renders": self.renders}
 
     def close(self) -> None:
         pass

@@ -29,7 +29,7 @@ from vision.geometry import Transform, angle_between_deg, rotation_from_rotvec_d
 
 @dataclass
 class Faults:
-    """Faults to inject; tests and ``trussalign serve --fault`` switch them.
+    """Faults to inject: tests, ``trussalign sim`` and the station config's ``[sim.faults]`` set them.
 
     Attributes:
         drop_rx: Probability that a received line loses one byte.
@@ -41,6 +41,7 @@ class Faults:
         stick_next_move: The next motion never finishes, until ``STOP`` or the e-stop.
         disconnect_mid_move: Halfway through the next motion, drop the TCP connection
             (the motion goes on, as a real controller's would).
+        ignore_estop_bytes: How many of the next ``!`` bytes are lost on the line.
     """
 
     drop_rx: float = 0.0
@@ -51,6 +52,7 @@ class Faults:
     lose_next_done: bool = False
     stick_next_move: bool = False
     disconnect_mid_move: bool = False
+    ignore_estop_bytes: int = 0
 
 
 @dataclass(frozen=True)
@@ -244,6 +246,9 @@ class SimController:
             for b in data:
                 byte = bytes([b])
                 if byte == ESTOP_BYTE:
+                    if self.faults.ignore_estop_bytes > 0:
+                        self.faults.ignore_estop_bytes -= 1  # lost on the line
+                        continue
                     self.emergency_stop()
                     continue
                 self._rx += byte

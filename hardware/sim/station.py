@@ -10,6 +10,7 @@ the host opens the controller's pseudo-terminal exactly as it would open ``/dev/
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -119,18 +120,20 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
                       start_tilt_deg: float = 5.0, start_shift_mm: float = 15.0,
                       T_cam_base: dict[str, Transform] | None = None, supersample: int = 1,
                       speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
-                      limits: FirmwareLimits = FirmwareLimits(), tcp_port: int | None = None,
-                      name: str = "station") -> SimStation:
+                      faults: dict | None = None, limits: FirmwareLimits = FirmwareLimits(),
+                      tcp_port: int | None = None, name: str = "station") -> SimStation:
     """Start the simulated station, visibly misaligned (seeded), and its pty.
 
-    The keyword arguments up to ``actuation_error`` are the station config's ``[sim]``
-    section, whose keys they share.
+    The keyword arguments up to ``faults`` are the station config's ``[sim]`` section,
+    whose keys they share.
 
     Args:
         seed: Seeds the starting misalignment, the actuation errors and the sensor noise.
         wall: Put the wall behind the beams.
         start_tilt_deg, start_shift_mm: Range of each beam's starting misalignment.
         tcp_port: Also serve the controller on this TCP port (0: any free port).
+        faults: The controller's ``Faults`` to set, by name, and the camera's
+            ``camera_loss_at_s`` / ``camera_loss_for_s`` (seconds after start).
         name: Its URL is ``sim://NAME``.
 
     Raises:
@@ -150,6 +153,12 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
     controller = SimController(arms, limits=limits, speed_mm_s=speed_mm_s, speed_deg_s=speed_deg_s,
                                actuation_error=actuation_error, seed=seed,
                                projectors=tuple(p.name for p in rig.projectors))
+    faults = dict(faults or {})
+    loss_at, loss_for = faults.pop("camera_loss_at_s", None), faults.pop("camera_loss_for_s", 1e9)
+    for key, value in faults.items():
+        if not hasattr(controller.faults, key):
+            raise ValueError(f"sim.faults.{key}: no such fault")
+        setattr(controller.faults, key, value)
     port = controller.start_pty()
     if tcp_port is not None:
         controller.start_tcp(tcp_port)
@@ -159,6 +168,7 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
         version_fn=lambda: arms.version,
         lit_fn=lambda: frozenset(k for k, on in controller.projectors.items() if on),
         rate_hz=rate_hz, seed=seed + 1,
+        loss=None if loss_at is None else (time.time() + loss_at, time.time() + loss_at + loss_for),
     )
     _RUNNING[name] = station
     return station

@@ -22,7 +22,7 @@ def client(tmp_path_factory):
     cfg = StationConfig.model_validate({"sim": {"seed": 8, "speed_mm_s": 100.0, "speed_deg_s": 25.0},
                                         "loop": {"stable_frames": 4}})
     station = Station(cfg, tmp_path_factory.mktemp("data")).start()
-    app = create_app(station, Tokens({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}))
+    app = create_app(station, Tokens.of({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}))
     with TestClient(app) as c:
         c.station = station
         yield c

@@ -42,8 +42,8 @@ def server(tmp_path_factory):
     port = _free_port()
     while port + 1 == _free_port():
         port = _free_port()
-    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="op-token", TRUSSALIGN_VIEWER_TOKEN="view-token",
-               TRUSSALIGN_ADMIN_TOKEN="admin-token")
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0001", TRUSSALIGN_VIEWER_TOKEN="viewer-token-00001",
+               TRUSSALIGN_ADMIN_TOKEN="admin-token-000001")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(d / "station.toml"),
                              "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     lines = []
@@ -80,7 +80,7 @@ def _frame_number(page) -> int:
 def test_operator_workflow(server, page, tmp_path):
     url, lines = server
     assert not any("generated" in l for l in lines)  # tokens were set, none generated
-    page.goto(f"{url}/?token=op-token")
+    page.goto(f"{url}/?token=operator-token-0001")
     page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
     first = _frame_number(page)
     page.wait_for_function(f"Number(document.querySelector('[data-testid=frame-id]').textContent.split(' ')[1]) > {first + 2}")
@@ -111,7 +111,7 @@ def test_operator_workflow(server, page, tmp_path):
 
 def test_calibration_page(server, page):
     url, _ = server
-    page.goto(f"{url}/calibrate?token=admin-token")
+    page.goto(f"{url}/calibrate?token=admin-token-000001")
     page.wait_for_selector("[data-testid=cap-L1]")
     page.click("[data-testid=cap-camera]")
     page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 1", timeout=30000)
@@ -121,13 +121,13 @@ def test_calibration_page(server, page):
     assert "stripe points" in page.text_content("[data-testid=captures]")
     page.click("[data-testid=compute]")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('needed')")
-    page.goto(f"{url}/calibrate?token=view-token")
+    page.goto(f"{url}/calibrate?token=viewer-token-00001")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('admin')")
 
 
 def test_a_viewer_cannot_approve_or_release(server, page):
     url, _ = server
-    page.goto(f"{url}/?token=view-token")
+    page.goto(f"{url}/?token=viewer-token-00001")
     page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
     page.click("[data-testid=estop]")  # any valid token may stop
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
@@ -139,12 +139,12 @@ def test_a_viewer_cannot_approve_or_release(server, page):
 def test_calibrate_arms_through_the_running_station(server):
     url, _ = server
     out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url", url,
-                          "--token", "op-token"], capture_output=True, text=True)
+                          "--token", "operator-token-0001"], capture_output=True, text=True)
     assert out.returncode == 2 and "403" in out.stderr  # an operator is not an admin
     out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url",
                           "http://127.0.0.1:9", "--token", "x"], capture_output=True, text=True)
     assert out.returncode == 2 and "is trussalign serve running" in out.stderr
     # The viewer test left the station e-stopped: nothing moves, and the reason is given.
     out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url", url,
-                          "--token", "admin-token"], capture_output=True, text=True)
+                          "--token", "admin-token-000001"], capture_output=True, text=True)
     assert out.returncode == 2 and "409" in out.stderr and "estopped" in out.stderr

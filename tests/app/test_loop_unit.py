@@ -31,6 +31,8 @@ class FakeLink:
         self.gate: threading.Event | None = None
         self.estops = 0
         self.resets = 0
+        self.stops = 0
+        self.status_state = "idle"
 
     def move(self, arm, rotvec_deg, translation_mm) -> Move:
         m = Move(arm, tuple(rotvec_deg), tuple(translation_mm))
@@ -61,6 +63,12 @@ class FakeLink:
     def reset(self) -> None:
         self.resets += 1
 
+    def stop(self) -> None:
+        self.stops += 1
+
+    def status(self) -> dict:
+        return {"state": self.status_state, "alarm": None}
+
 
 def _axis(label, centre, direction, sigma_deg=0.002, sigma_mm=0.005):
     d = unit(np.asarray(direction, float))
@@ -86,7 +94,23 @@ def rig(tmp_path):
             axes = dict(world_override or link.world)
             loop.on_frame(MeasuredFrame(frame_id[0], now[0], axes, {}, misalignment(axes["L"], axes["K"])))
 
-    yield loop, link, feed
+    def approve(proposal_id, world_override=None):
+        """Approve as an operator does while the camera runs: frames keep coming."""
+        stop = threading.Event()
+
+        def frames():
+            while not stop.wait(0.02):
+                feed(1, world_override)
+
+        feeder = threading.Thread(target=frames)
+        feeder.start()
+        try:
+            return loop.approve(proposal_id, "op")
+        finally:
+            stop.set()
+            feeder.join()
+
+    yield loop, link, feed, approve
     audit.close()
 
 
@@ -95,7 +119,7 @@ def _wait_state(loop, *states):
 
 
 def test_proposal_after_stable_frames_executes_its_base_moves_once(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     feed(2)
     assert loop.current_proposal() is None  # not yet stable_frames frames
     feed(1)
@@ -103,7 +127,7 @@ def test_proposal_after_stable_frames_executes_its_base_moves_once(rig):
     assert p is not None and all(s.beam == "L" for s in p.plan.steps)
     with pytest.raises(NotFound):
         loop.approve("nosuch", "op")
-    loop.approve(p.id, "op")
+    approve(p.id)
     with pytest.raises(Conflict):
         loop.approve(p.id, "op")
     _wait_state(loop, State.VERIFYING)
@@ -123,11 +147,11 @@ def test_proposal_after_stable_frames_executes_its_base_moves_once(rig):
 
 
 def test_frames_captured_before_the_motion_ended_are_not_verification(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
     before = {k: v for k, v in link.world.items()}
-    loop.approve(p.id, "op")
+    approve(p.id)
     _wait_state(loop, State.VERIFYING)
     loop.on_frame(MeasuredFrame(99, loop.clock() - 1.0, before, {}, misalignment(before["L"], before["K"])))
     loop.on_frame(MeasuredFrame(100, loop.clock(), before, {}, misalignment(before["L"], before["K"])))
@@ -135,7 +159,7 @@ def test_frames_captured_before_the_motion_ended_are_not_verification(rig):
 
 
 def test_a_bump_makes_the_proposal_stale(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
     bumped = dict(link.world)
@@ -148,7 +172,7 @@ def test_a_bump_makes_the_proposal_stale(rig):
 
 
 def test_a_lost_beam_makes_the_proposal_stale(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
     loop.on_frame(MeasuredFrame(50, loop.clock() + 1, {"K": link.world["K"]}, {"L": "stripe of plane L2 not found"}))
@@ -157,11 +181,11 @@ def test_a_lost_beam_makes_the_proposal_stale(rig):
 
 
 def test_estop_mid_move_cancels_and_blocks_until_released(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     link.gate = threading.Event()
     feed(3)
     p = loop.current_proposal()
-    move_id = loop.approve(p.id, "op")
+    move_id = approve(p.id)
     _wait_state(loop, State.EXECUTING)
     loop.estop("op")
     assert loop.state == State.ESTOPPED and link.estops == 1
@@ -177,16 +201,16 @@ def test_estop_mid_move_cancels_and_blocks_until_released(rig):
 
 
 def test_a_refused_move_is_a_fault_with_its_reason(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     link.refuse = True
     feed(3)
-    loop.approve(loop.current_proposal().id, "op")
+    approve(loop.current_proposal().id)
     _wait_state(loop, State.FAULT)
     assert "refused" in loop.reason and ERR_STEP in loop.reason
 
 
 def test_an_arm_without_a_base_pose_cannot_be_approved(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     del loop.T_cam_base["L"]
     feed(3)
     p = loop.current_proposal()
@@ -197,7 +221,7 @@ def test_an_arm_without_a_base_pose_cannot_be_approved(rig):
 
 
 def test_a_settings_change_makes_the_proposal_stale(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
     loop.apply_settings(LoopSettings(mode="hold", hold="K", stable_frames=3, angle_tol_deg=0.01), ["alignment"])
@@ -207,10 +231,88 @@ def test_a_settings_change_makes_the_proposal_stale(rig):
 
 
 def test_auto_mode_stops_when_coaxial(rig):
-    loop, link, feed = rig
+    loop, link, feed, approve = rig
     loop.set_auto(True, "op")
     feed(3)
+    assert loop.state == State.APPROVED
+    feed(1)  # the first frame after the approval agrees: the move starts
     _wait_state(loop, State.VERIFYING)
     feed(3)
     _wait_state(loop, State.ALIGNED)
     assert not loop.auto and loop.auto_steps == 1
+
+
+def test_an_approval_runs_only_if_the_present_agrees(rig):
+    # A bump in the frame after the approval: nothing moves, 409, a new proposal follows.
+    loop, link, feed, approve = rig
+    feed(3)
+    p = loop.current_proposal()
+    bumped = dict(link.world)
+    a = bumped["L"]
+    bumped["L"] = Axis("L", a.points_mm + [0, 3.0, 0], a.direction, a.direction_sigma_deg, a.position_sigma_mm)
+    with pytest.raises(Conflict, match="moved"):
+        approve(p.id, bumped)
+    assert link.commands == [] and loop.state == State.MEASURING
+    with pytest.raises(Conflict):
+        loop.approve(p.id, "op")
+
+
+def test_an_approval_without_a_fresh_frame_does_not_move(rig):
+    loop, link, feed, approve = rig
+    loop.settings.max_frame_age_s = 0.2
+    feed(3)
+    with pytest.raises(Conflict, match="no frame after the approval"):
+        loop.approve(loop.current_proposal().id, "op")
+    assert link.commands == []
+
+
+def test_the_watchdog_faults_on_old_frames_and_refuses_approval(rig):
+    loop, link, feed, approve = rig
+    feed(3)
+    p = loop.current_proposal()
+    now = loop.clock()
+    loop.clock = lambda: now + loop.settings.max_frame_age_s + 0.5  # the camera went quiet
+    loop.check("camera unplugged")
+    assert loop.state == State.FAULT and "no frame" in loop.reason and "camera unplugged" in loop.reason
+    with pytest.raises(Conflict, match="fault"):
+        loop.approve(p.id, "op")
+    assert link.commands == []
+
+
+def test_an_overdue_verification_is_a_fault(rig):
+    loop, link, feed, approve = rig
+    feed(3)
+    approve(loop.current_proposal().id)
+    _wait_state(loop, State.VERIFYING)
+    t = loop.clock()
+    loop.clock = lambda: t + loop.settings.verify_timeout_s + 1
+    loop._last_frame_at = loop.clock()  # frames come, but none verifies
+    loop.check()
+    assert loop.state == State.FAULT and "verification" in loop.reason
+
+
+def test_an_e_stop_during_a_release_wins(rig):
+    loop, link, feed, approve = rig
+    loop.estop("op")
+    link.status_state = "idle"
+
+    def reset():  # the e-stop is pressed again while the RESET is on the line
+        link.resets += 1
+        loop.estop("op2")
+
+    link.reset = reset
+    with pytest.raises(Conflict, match="emergency stop came"):
+        loop.release("op")
+    assert loop.state == State.ESTOPPED and link.estops == 3  # the later e-stop sent again after the RESET
+
+
+def test_release_needs_the_controller_idle(rig):
+    loop, link, feed, approve = rig
+    loop.estop("op")
+    link.status_state = "moving"
+    with pytest.raises(Conflict, match="moving"):
+        loop.release("op")
+    assert loop.state == State.ESTOPPED
+    link.status_state = "idle"
+    loop.release("op")
+    assert loop.state == State.MEASURING
