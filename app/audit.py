@@ -34,6 +34,10 @@ class AuditLog:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.executescript(_SCHEMA)
         self._lock = threading.Lock()
+        # Readers on a connection of their own: a long read (a client's history) never holds
+        # up a write (the e-stop's record); WAL lets both run at once.
+        self._reader = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._read_lock = threading.Lock()
 
     def record(self, kind: str, *, proposal_id: str | None = None, move_id: str | None = None,
                who: str | None = None, **detail: Any) -> int:
@@ -58,12 +62,14 @@ class AuditLog:
             query += " WHERE " + " AND ".join(where)
         query += " ORDER BY id DESC LIMIT ?"
         args.append(limit)
-        with self._lock:
-            rows = self._db.execute(query, args).fetchall()
+        with self._read_lock:
+            rows = self._reader.execute(query, args).fetchall()
         return [{"id": r[0], "ts": r[1], "kind": r[2], "proposal_id": r[3], "move_id": r[4], "who": r[5],
                  "detail": json.loads(r[6])} for r in rows]
 
     def close(self) -> None:
+        with self._read_lock:
+            self._reader.close()
         with self._lock:
             self._db.close()
 

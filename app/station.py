@@ -155,13 +155,15 @@ class Station:
         if c.simulated:
             from hardware.sim import start_sim_station
 
-            self.sim = start_sim_station(**c.sim.model_dump(), rate_hz=c.camera.rate_hz)
+            # sim://NAME names it; a bare sim:// takes the first free name (tests run several).
+            self.sim = start_sim_station(**c.sim.model_dump(), rate_hz=c.camera.rate_hz,
+                                         name=c.serial.url.split("://", 1)[1].strip("/") or None)
             self.components.append(Device("simulation", _nothing, self.sim.close))
         elif not c.calibration.file:
             raise ValueError("calibration.file: a real station needs its calibration file "
                              "(trussalign calibrate camera, then planes)")
         self.calibration = Calibration.load(c.calibration.file) if c.calibration.file else self.sim.rig.calibration
-        self.link = ControllerLink(c.serial.url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
+        self.link = ControllerLink(self.sim.url if self.sim is not None else c.serial.url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
                                    speed_mm_s=c.sim.speed_mm_s, speed_deg_s=c.sim.speed_deg_s)
         self._add(Device("link", self.link.connect, self.link.close))
         for name in self.link.projectors or c.projectors.enabled:

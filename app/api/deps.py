@@ -133,7 +133,8 @@ Operator = Annotated[Principal, Depends(require(Role.OPERATOR))]
 Admin = Annotated[Principal, Depends(require(Role.ADMIN))]
 
 
-def get_station(request: Request) -> Station:
+async def get_station(request: Request) -> Station:
+    # async, as every dependency here: a sync one would wait for a thread of the pool.
     return request.app.state.station
 
 

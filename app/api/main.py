@@ -12,6 +12,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
+from app.api.guard import HeavyWork, RequestGuard, rate_limits
 from app.api.models import ErrorOut
 from app.api.routes import (calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
@@ -35,16 +36,21 @@ COMMON_ERRORS = {401: {"model": ErrorOut, "description": "no token, or an unknow
 def create_app(station: Station, tokens: Tokens) -> FastAPI:
     """The app for a started station."""
 
+    heavy = HeavyWork()
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         station.hub.bind(asyncio.get_running_loop())
         yield
+        heavy.close()
 
     app = FastAPI(title="trussalign", version="1", lifespan=lifespan,
                   description="Structured-light station that brings two beams onto one axis. "
                               "Bearer tokens: viewer (read), operator (approve, reject, mode, e-stop release), "
                               "admin (config). The e-stop accepts any valid token.")
-    app.state.station, app.state.tokens = station, tokens
+    app.state.station, app.state.tokens, app.state.heavy = station, tokens, heavy
+    app.state.limits = rate_limits()
+    app.add_middleware(RequestGuard, tokens=lambda: app.state.tokens)
     for module in ROUTES:
         app.include_router(module.router, prefix="/api/v1", responses=COMMON_ERRORS)
 

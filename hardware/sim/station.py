@@ -121,7 +121,7 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
                       T_cam_base: dict[str, Transform] | None = None, supersample: int = 1,
                       speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
                       faults: dict | None = None, limits: FirmwareLimits = FirmwareLimits(),
-                      tcp_port: int | None = None, name: str = "station") -> SimStation:
+                      tcp_port: int | None = None, name: str | None = None) -> SimStation:
     """Start the simulated station, visibly misaligned (seeded), and its pty.
 
     The keyword arguments up to ``faults`` are the station config's ``[sim]`` section,
@@ -134,11 +134,13 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
         tcp_port: Also serve the controller on this TCP port (0: any free port).
         faults: The controller's ``Faults`` to set, by name, and the camera's
             ``camera_loss_at_s`` / ``camera_loss_for_s`` (seconds after start).
-        name: Its URL is ``sim://NAME``.
+        name: Its URL is ``sim://NAME``; None: "station", or the first free "station-N".
 
     Raises:
         ValueError: a simulation of that name runs already.
     """
+    if name is None:
+        name = next(n for n in ("station", *(f"station-{k}" for k in range(2, 1000))) if n not in _RUNNING)
     if name in _RUNNING:
         raise ValueError(f"a simulated station {name!r} runs already in this process")
     rig = station_rig()

@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 
 from app.api import routes
 from app.api.deps import Role, Tokens
+from app.api.guard import RateLimit
 from app.api.main import create_app
 from app.config import StationConfig
 from app.station import Station
@@ -163,6 +164,7 @@ def test_stream_pushes_measurements_and_frames(client):
 
 
 def test_measure_upload(client, station_frame, monkeypatch):
+    monkeypatch.setitem(client.app.state.limits, "measure", RateLimit(1000.0, 1000))  # the limit has its own test
     image, beams = station_frame
     ok, png = cv2.imencode(".png", image)
     r = client.post("/api/v1/measure", headers=V, files={"image": ("f.png", png.tobytes(), "image/png")})

@@ -76,6 +76,13 @@ def _axis(label, centre, direction, sigma_deg=0.002, sigma_mm=0.005):
     return Axis(label, np.array([c - 150 * d, c + 150 * d]), d, sigma_deg, sigma_mm)
 
 
+def _bumped(world: dict[str, Axis], dy_mm: float = 3.0) -> dict[str, Axis]:
+    """The world with beam L knocked sideways (far beyond the measurement's noise)."""
+    a = world["L"]
+    return {**world, "L": Axis("L", a.points_mm + [0, dy_mm, 0], a.direction, a.direction_sigma_deg,
+                               a.position_sigma_mm)}
+
+
 @pytest.fixture
 def rig(tmp_path):
     world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
@@ -162,9 +169,7 @@ def test_a_bump_makes_the_proposal_stale(rig):
     loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
-    bumped = dict(link.world)
-    a = bumped["L"]
-    bumped["L"] = Axis("L", a.points_mm + [0, 3.0, 0], a.direction, a.direction_sigma_deg, a.position_sigma_mm)
+    bumped = _bumped(link.world)
     feed(1, bumped)
     with pytest.raises(Conflict, match="stale"):
         loop.approve(p.id, "op")
@@ -247,9 +252,7 @@ def test_an_approval_runs_only_if_the_present_agrees(rig):
     loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
-    bumped = dict(link.world)
-    a = bumped["L"]
-    bumped["L"] = Axis("L", a.points_mm + [0, 3.0, 0], a.direction, a.direction_sigma_deg, a.position_sigma_mm)
+    bumped = _bumped(link.world)
     with pytest.raises(Conflict, match="moved"):
         approve(p.id, bumped)
     assert link.commands == [] and loop.state == State.MEASURING

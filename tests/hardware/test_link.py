@@ -141,6 +141,23 @@ def test_estop_halts_at_once_and_alarm_needs_reset(station):
     assert _completed(ctl) == [again.seq]
 
 
+def test_a_lost_estop_byte_is_sent_again_until_confirmed(station):
+    ctl, link, arms = station
+    ctl.speed_mm_s = 10.0
+    ctl.faults.ignore_estop_bytes = 2  # the first two "!" never reach the controller
+    move = link.move("L", [0, 0, 0], [20.0, 0, 0])
+    time.sleep(0.2)
+    assert move.state == MoveState.ACCEPTED and ctl.state == "moving"
+    link.estop()
+    assert link.estop_confirmed is False
+    assert link.wait(move, timeout_s=3.0) == MoveState.CANCELLED  # halted by a resent byte or the STOP line
+    deadline = time.monotonic() + 3.0
+    while not link.estop_confirmed and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert link.estop_confirmed and ctl.state == "alarm" and ctl.faults.ignore_estop_bytes == 0
+    assert _completed(ctl) == []  # the motion never finished
+
+
 def test_estop_while_a_command_is_in_flight(station):
     ctl, link, _ = station
     ctl.faults.delay_s = 0.4

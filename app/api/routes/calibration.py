@@ -1,4 +1,4 @@
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 
 from app.api.deps import Admin, StationDep
 from app.api.models import ArmCalibrationOut, CalibrationSessionOut, CaptureOut, ClearedOut, SavedOut
@@ -42,10 +42,11 @@ def capture_jpeg(capture_id: int, station: StationDep, _: Admin) -> Response:
     return Response(cap.preview_jpeg(), media_type="image/jpeg")
 
 
-@router.post("/calibration/compute", responses={422: {}})
-def compute(station: StationDep, _: Admin) -> dict:
-    """Calibrate the camera and every light plane from the captures; the figures."""
-    return station.calibration_session.compute()
+@router.post("/calibration/compute", responses={422: {}, 503: {}})
+async def compute(station: StationDep, request: Request, _: Admin) -> dict:
+    """Calibrate the camera and every light plane from the captures; the figures (in the
+    station's worker for heavy requests)."""
+    return await request.app.state.heavy.run(station.calibration_session.compute)
 
 
 @router.post("/calibration/save", responses={422: {}})

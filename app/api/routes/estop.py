@@ -7,8 +7,11 @@ router = APIRouter(tags=["estop"])
 
 
 @router.post("/estop")
-def estop(station: StationDep, who: Viewer) -> EstopOut:
-    """Emergency stop, from any state; any valid token may press it."""
+async def estop(station: StationDep, who: Viewer) -> EstopOut:
+    """Emergency stop, from any state; any valid token may press it. Served on the event
+    loop itself (its token check too): no thread pool, no heavy worker, nothing another
+    client can fill stands before it. The byte goes to the controller before the answer;
+    ``/status``'s ``estop_confirmed`` says when the controller has confirmed it."""
     station.loop.estop(who.name)
     return EstopOut(state=station.loop.state.value, reason=station.loop.reason)
 

@@ -1,9 +1,12 @@
 import json
 from typing import Literal
 
-from fastapi import APIRouter, File, HTTPException, Query, UploadFile
+from typing import Annotated
 
-from app.api.deps import StationDep, Viewer
+from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
+
+from app.api.deps import Principal, StationDep
+from app.api.guard import limited
 from app.api.models import MeasureOut
 from vision.calibration import Calibration, CalibrationError
 from vision.measure import ImageError, Pipeline, UnreadableImage, decode_image
@@ -11,8 +14,6 @@ from vision.measure import ImageError, Pipeline, UnreadableImage, decode_image
 router = APIRouter(tags=["measure"])
 
 MAX_UPLOAD_BYTES = 32 * 1024 * 1024
-
-
 async def _read(upload: UploadFile, what: str) -> bytes:
     data = await upload.read(MAX_UPLOAD_BYTES + 1)
     if len(data) > MAX_UPLOAD_BYTES:
@@ -23,12 +24,18 @@ async def _read(upload: UploadFile, what: str) -> bytes:
 
 
 @router.post("/measure", responses={413: {"description": "a file too large"}, 415: {"description": "not an image"},
+                                    429: {"description": "too many requests from this token"},
+                                    503: {"description": "the heavy-work worker is busy"},
                                     422: {"description": "not an image, or not of the calibration's size"}})
-async def measure(station: StationDep, _: Viewer, image: UploadFile = File(...), dark: UploadFile | None = File(None),
+async def measure(station: StationDep, request: Request, _: Annotated[Principal, Depends(limited("measure"))],
+                  image: UploadFile = File(...), dark: UploadFile | None = File(None),
                   calibration: UploadFile | None = File(None), method: Literal["fit", "corners"] = Query("fit"),
                   radius_mm: float | None = Query(None, gt=0, allow_inf_nan=False)) -> MeasureOut:
     """Measure an uploaded image (and optional dark frame), with the station's calibration
-    or an uploaded one, as ``trussalign measure`` would. Nothing reaches the arms."""
+    or an uploaded one, as ``trussalign measure`` would. Nothing reaches the arms. An image
+    of another size than the calibration's camera is refused from its header, before it is
+    decoded; the work runs in the station's one worker for heavy requests (503 when busy),
+    at most two a second per token (429)."""
     cal = station.calibration
     if calibration is not None:
         raw = await _read(calibration, "calibration")
@@ -39,11 +46,18 @@ async def measure(station: StationDep, _: Viewer, image: UploadFile = File(...),
         except CalibrationError as exc:
             raise HTTPException(422, str(exc)) from None
     shape = (cal.camera.height, cal.camera.width)
+    image_bytes = await _read(image, "image")
+    dark_bytes = await _read(dark, "dark frame") if dark is not None else None
+
+    def work():
+        pixels = shape[0] * shape[1]
+        img = decode_image(image_bytes, f"image {image.filename!r}", shape=shape, max_pixels=pixels)
+        dk = decode_image(dark_bytes, f"dark frame {dark.filename!r}", shape=shape, max_pixels=pixels) \
+            if dark_bytes is not None else None
+        return Pipeline(cal, method=method, radius_mm=radius_mm).measure(img, dk)
+
     try:
-        img = decode_image(await _read(image, "image"), f"image {image.filename!r}", shape=shape)
-        dk = decode_image(await _read(dark, "dark frame"), f"dark frame {dark.filename!r}", shape=shape) \
-            if dark is not None else None
-        result = Pipeline(cal, method=method, radius_mm=radius_mm).measure(img, dk)
+        result = await request.app.state.heavy.run(work)
     except UnreadableImage as exc:
         raise HTTPException(415, str(exc)) from None
     except ImageError as exc:

@@ -1,16 +1,23 @@
-from fastapi import APIRouter, Response
+from typing import Annotated
 
-from app.api.deps import StationDep, Viewer
+from fastapi import APIRouter, Depends, Request, Response
+
+from app.api.deps import Principal, StationDep, Viewer
+from app.api.guard import limited
 from app.api.models import ViserOut
 
 router = APIRouter(tags=["scene"])
 
 
-@router.get("/scene.glb", response_class=Response, responses={200: {"content": {"model/gltf-binary": {}}}})
-def scene_glb(station: StationDep, _: Viewer) -> Response:
+@router.get("/scene.glb", response_class=Response,
+            responses={200: {"content": {"model/gltf-binary": {}}}, 429: {}, 503: {}})
+async def scene_glb(station: StationDep, request: Request,
+                    _: Annotated[Principal, Depends(limited("scene"))]) -> Response:
     """The 3-D scene (beams, axes, light planes, stripe points, proposal arrows, ghosts,
-    arm base frames) as binary glTF, metres, camera frame."""
-    return Response(station.scene.glb(), media_type="model/gltf-binary",
+    arm base frames) as binary glTF, metres, camera frame. Made in the station's worker for
+    heavy requests (503 when busy), at most two a second per token (429)."""
+    glb = await request.app.state.heavy.run(station.scene.glb)
+    return Response(glb, media_type="model/gltf-binary",
                     headers={"Content-Disposition": "attachment; filename=trussalign-scene.glb"})
 
 

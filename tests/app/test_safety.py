@@ -1,0 +1,239 @@
+"""What a hostile or careless client, or a failing device, must not do to the station: each
+finding of the safety review, against the running simulated station."""
+
+import json
+import math
+import struct
+import threading
+import time
+import zlib
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.api.deps import Role, TokenError, Tokens
+from app.api.guard import JSON_BYTES, RequestGuard
+from app.api.main import create_app
+from app.config import AuthConfig, StationConfig
+from app.loop import Conflict, State
+from app.station import Station
+
+V, O, A = {"Authorization": "Bearer v"}, {"Authorization": "Bearer o"}, {"Authorization": "Bearer a"}
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    cfg = StationConfig.model_validate({"sim": {"seed": 3, "speed_mm_s": 100.0, "speed_deg_s": 25.0},
+                                        "loop": {"stable_frames": 4}})
+    station = Station(cfg, tmp_path_factory.mktemp("data")).start()
+    app = create_app(station, Tokens.of({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}))
+    with TestClient(app) as c:
+        c.station = station
+        yield c
+    station.stop()
+
+
+@pytest.fixture
+def released(client):
+    """Leave the station measuring (not e-stopped, not in fault) after the test."""
+    yield client
+    loop = client.station.loop
+    if loop.state in (State.ESTOPPED, State.FAULT):
+        for _ in range(50):
+            try:
+                loop.release("test")
+                break
+            except Conflict:
+                time.sleep(0.1)
+    assert loop.state not in (State.ESTOPPED, State.FAULT), loop.reason
+
+
+def _png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header says width x height and whose data is one tiny compressed run:
+    a few hundred bytes that would decode to width * height bytes."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 4096, 9)) + \
+        chunk(b"IEND", b"")
+
+
+def test_a_decompression_bomb_is_refused_from_its_header(client):
+    bomb = _png_header_only(32767, 32767)
+    assert len(bomb) < 2000
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("bomb.png", bomb, "image/png")})
+    assert r.status_code == 422 and "32767x32767" in r.json()["detail"] and "1280x1024" in r.json()["detail"]
+    unknown = b"GIF89a" + bytes(100)
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("x.gif", unknown)})
+    assert r.status_code == 415 and "header" in r.json()["detail"]
+
+
+def test_the_estop_needs_neither_the_thread_pool_nor_the_heavy_worker(released, monkeypatch):
+    client = released
+    gate = threading.Event()
+    # Every sync route's thread waits on the gate (history reads the audit log) and the heavy
+    # worker is busy with GLB exports: 45 of the first (more than the pool's 40 threads) and
+    # 3 of the second (its worker and its queue).
+    monkeypatch.setattr(client.station.audit, "events", lambda **kw: (gate.wait(20), [])[1])
+    monkeypatch.setattr(client.station.scene, "glb", lambda: (gate.wait(20), b"")[1])
+    client.app.state.limits["scene"].burst = 100
+    results = []
+    threads = [threading.Thread(target=lambda: results.append(client.get("/api/v1/history", headers=V).status_code))
+               for _ in range(45)]
+    threads += [threading.Thread(target=lambda: results.append(client.get("/api/v1/scene.glb", headers=V).status_code))
+                for _ in range(3)]
+    for t in threads:
+        t.start()
+    try:
+        deadline = time.monotonic() + 10
+        while client.app.state.heavy.free() and time.monotonic() < deadline:  # the worker and its queue fill
+            time.sleep(0.01)
+        busy = client.get("/api/v1/scene.glb", headers=V)
+        assert busy.status_code == 503 and "busy" in busy.json()["detail"]
+        r = client.post("/api/v1/estop", headers=V)
+        assert r.status_code == 200 and r.json()["state"] == "estopped"
+        # Answered while every other request still waits: it waited for none of them.
+        assert client.station.loop.state == State.ESTOPPED and results == []
+    finally:
+        gate.set()
+        for t in threads:
+            t.join()
+    assert results.count(200) == 48
+
+
+def test_request_bodies_capped_and_tokens_checked_before_reading():
+    reads = []
+
+    async def app(scope, receive, send):  # stands for FastAPI: reads the whole body
+        while True:
+            message = await receive()
+            reads.append(len(message.get("body", b"")))
+            if not message.get("more_body"):
+                break
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"ok"})
+
+    guard = RequestGuard(app, tokens=lambda: Tokens.of({"o": Role.OPERATOR}))
+
+    def call(headers, chunks):
+        import asyncio
+        sent = []
+        parts = iter(chunks)
+
+        async def receive():
+            chunk = next(parts, b"")
+            return {"type": "http.request", "body": chunk, "more_body": chunk != b""}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "method": "PUT", "path": "/api/v1/config", "query_string": b"",
+                 "headers": [(k.encode(), v.encode()) for k, v in headers.items()]}
+        asyncio.run(guard(scope, receive, send))
+        return sent[0]["status"], json.loads(sent[1]["body"]) if sent[0]["status"] != 200 else None
+
+    big = str(200 * 2**20)
+    assert call({"content-length": big}, [])[0] == 413  # said: refused unread
+    status, body = call({"content-length": "10"}, [b"0123456789"])
+    assert status == 401 and reads == []  # no token: refused unread
+    status, body = call({"transfer-encoding": "chunked", "authorization": "Bearer o"},
+                        [b"x" * 4096] * (JSON_BYTES // 4096 + 2))
+    assert status == 413 and sum(reads) <= JSON_BYTES + 4096  # streamed: cut off at the limit
+    reads.clear()
+    assert call({"content-length": "2", "authorization": "Bearer o"}, [b"{}"])[0] == 200
+
+
+@pytest.mark.parametrize("body", [
+    {"limits": {"max_step_deg": "NaN"}}, {"limits": {"max_step_mm": "Infinity"}},
+    {"alignment": {"angle_tol_deg": "nan"}}, {"alignment": {"hold": "Z"}},
+    {"alignment": {"target_mm": [0, 0, "inf"]}}, {"limits": {"workspace_min_mm": [0, "-Infinity", 0]}},
+])
+def test_config_refuses_non_finite_numbers_and_unknown_labels(client, body):
+    before = client.station.loop.settings.limits
+    r = client.put("/api/v1/config", headers=A, json=body)
+    assert r.status_code == 422, r.text
+    assert client.station.loop.settings.limits == before and client.station.loop.state != State.FAULT
+
+
+@pytest.mark.parametrize("raw", [b'{"auto": "yes"}', b'{"auto": 1.0}', b'{"auto": 1}', b'{"auto": NaN}',
+                                 b'{"alignment_mode": "sideways"}', b'{"method": "guess"}', b'{"hold": "Z"}'])
+def test_mode_is_strict(client, raw):
+    r = client.put("/api/v1/mode", headers={**O, "content-type": "application/json"}, content=raw)
+    assert r.status_code == 422, r.text
+    assert isinstance(r.json()["detail"], str)
+    assert client.station.loop.auto is False
+
+
+def test_any_token_bytes_are_a_clean_401(client):
+    for token in ("n\u00e9e", "\u2603" * 20, "a" * 5000):
+        r = client.get("/api/v1/status", headers={"Authorization": f"Bearer {token}".encode()})
+        assert r.status_code == 401
+
+
+def test_short_and_named_tokens(monkeypatch):
+    for name in ("VIEWER", "OPERATOR", "ADMIN"):
+        monkeypatch.delenv(f"TRUSSALIGN_{name}_TOKEN", raising=False)
+    with pytest.raises(TokenError, match="auth.operator_token: a token needs 16"):
+        Tokens.from_env(AuthConfig(operator_token="short"))
+    tokens = Tokens.from_env(AuthConfig.model_validate(
+        {"tokens": [{"name": "ana", "role": "operator", "token": "ana-secret-token-1"}]}))
+    assert tokens.generated_operator is None
+    assert tokens.principal("ana-secret-token-1").name == "ana"
+
+
+def test_rate_limit_per_token(client, monkeypatch):
+    from app.api.guard import RateLimit
+
+    monkeypatch.setitem(client.app.state.limits, "measure", RateLimit(0.001, 2))
+    codes = [client.post("/api/v1/measure", headers=V, files={"image": ("x.png", b"junk")}).status_code
+             for _ in range(3)]
+    assert codes[:2] == [415, 415] and codes[2] == 429
+    assert client.post("/api/v1/measure", headers=O, files={"image": ("x.png", b"junk")}).status_code == 415
+
+
+def _proposal(station, timeout=20.0):
+    assert station.loop.wait_for(lambda l: l.current_proposal() is not None, timeout), station.loop.reason
+    return station.loop.current_proposal()
+
+
+def test_camera_loss_faults_the_station_and_refuses_approval(released):
+    st = released.station
+    p = _proposal(st)
+    st.sim.camera.loss = (time.time(), time.time() + 1e9)  # unplugged
+    try:
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, st.loop.settings.max_frame_age_s + 2)
+        assert "no frame" in st.loop.reason
+        r = released.post(f"/api/v1/proposal/{p.id}/approve", headers=O)
+        assert r.status_code == 409 and "fault" in r.json()["detail"]
+        status = released.get("/api/v1/status", headers=V).json()
+        assert status["state"] == "fault" and status["frame_age_ms"] > 1000 * st.loop.settings.max_frame_age_s
+        assert status["camera"]["connected"] is False
+    finally:
+        st.sim.camera.loss = None
+    assert st.loop.wait_for(lambda l: l.frame_age_s < 1.0, 5)
+    assert all(m.completed is False for m in st.sim.controller.executed) or not st.sim.controller.executed
+
+
+def test_a_method_change_makes_the_proposal_stale(released):
+    st = released.station
+    p = _proposal(st)
+    assert released.put("/api/v1/mode", headers=O, json={"method": "corners"}).status_code == 200
+    try:
+        assert released.post(f"/api/v1/proposal/{p.id}/approve", headers=O).status_code == 409
+    finally:
+        released.put("/api/v1/mode", headers=O, json={"method": "fit"})
+
+
+def test_sim_faults_from_the_config(tmp_path):
+    cfg = StationConfig.model_validate({"sim": {"faults": {"ignore_estop_bytes": 1, "camera_loss_at_s": 60.0,
+                                                           "drop_rx": 0.01}}})
+    st = Station(cfg, tmp_path).start()
+    try:
+        assert st.sim.controller.faults.ignore_estop_bytes == 1 and st.sim.controller.faults.drop_rx == 0.01
+        assert math.isclose(st.sim.camera.loss[0] - time.time(), 60.0, abs_tol=5.0)
+    finally:
+        st.stop()
+    with pytest.raises(Exception, match="sim.faults"):
+        StationConfig.model_validate({"sim": {"faults": {"drop_rx": 2.0}}})
+    assert np.isfinite(cfg.sim.faults.camera_loss_for_s)
