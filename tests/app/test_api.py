@@ -6,28 +6,15 @@ import time
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from app.api import routes
-from app.api.deps import Role, Tokens
 from app.api.guard import RateLimit
-from app.api.main import create_app
-from app.config import StationConfig
-from app.station import Station
-
-V, O, A = {"Authorization": "Bearer v"}, {"Authorization": "Bearer o"}, {"Authorization": "Bearer a"}
-
+from tests.app.conftest import A, O, V, served_station
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    cfg = StationConfig.model_validate({"sim": {"seed": 8, "speed_mm_s": 100.0, "speed_deg_s": 25.0},
-                                        "loop": {"stable_frames": 4}})
-    station = Station(cfg, tmp_path_factory.mktemp("data")).start()
-    app = create_app(station, Tokens.of({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}))
-    with TestClient(app) as c:
-        c.station = station
+    with served_station(tmp_path_factory.mktemp("data"), seed=8) as c:
         yield c
-    station.stop()
 
 
 def _wait(fn, timeout=20.0):

@@ -10,28 +10,18 @@ import zlib
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from app.api.deps import Role, TokenError, Tokens
 from app.api.guard import JSON_BYTES, RequestGuard
-from app.api.main import create_app
 from app.config import AuthConfig, StationConfig
 from app.loop import Conflict, State
 from app.station import Station
-
-V, O, A = {"Authorization": "Bearer v"}, {"Authorization": "Bearer o"}, {"Authorization": "Bearer a"}
-
+from tests.app.conftest import A, O, V, served_station
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    cfg = StationConfig.model_validate({"sim": {"seed": 3, "speed_mm_s": 100.0, "speed_deg_s": 25.0},
-                                        "loop": {"stable_frames": 4}})
-    station = Station(cfg, tmp_path_factory.mktemp("data")).start()
-    app = create_app(station, Tokens.of({"v": Role.VIEWER, "o": Role.OPERATOR, "a": Role.ADMIN}))
-    with TestClient(app) as c:
-        c.station = station
+    with served_station(tmp_path_factory.mktemp("data"), seed=3) as c:
         yield c
-    station.stop()
 
 
 @pytest.fixture
