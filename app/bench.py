@@ -302,13 +302,13 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench")
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench-operator-token")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     for line in proc.stdout:
         if "API documentation" in line:
             break
-    url = f"ws://127.0.0.1:{port}/api/v1/stream?token=bench"
+    url = f"ws://127.0.0.1:{port}/api/v1/stream?token=bench-operator-token"
 
     async def client(stop: float, out: list | None):
         async with websockets.connect(url, max_size=None) as ws:
@@ -346,7 +346,7 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
             b = p.chromium.launch(executable_path=chromium, args=[
                 "--no-sandbox", "--disable-background-networking", "--disable-component-update", "--disable-sync"])
             page = b.new_page(viewport={"width": 1500, "height": 1000})
-            page.goto(f"http://127.0.0.1:{port}/?token=bench" + ("&scene=1" if scene else ""))
+            page.goto(f"http://127.0.0.1:{port}/?token=bench-operator-token" + ("&scene=1" if scene else ""))
             page.wait_for_timeout(3000)
             values = []
             stop = time.time() + seconds
@@ -526,6 +526,12 @@ def run_bench(args: argparse.Namespace) -> int:
 
 def _run_bench(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)
+    if args.safety:
+        from app.bench_safety import run
+
+        table = run()
+        print(table)
+        return 0 if " NO" not in table else 1
     if args.calibration_check:
         print(calibration_check(poses=args.plane_poses, seed=args.seed, draws=args.draws))
         return 0

@@ -374,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench the approval loop in auto mode: steps to coaxial from seeded starts, hold and reference modes")
     b.add_argument("--serve", action="store_true",
                    help="bench trussalign serve: capture-to-client latency and frame rate with 20 viewers on the stream")
+    b.add_argument("--safety", action="store_true",
+                   help="bench the e-stop and the station's faults against a served simulated station "
+                        "(latency alone and under abuse, lost e-stop byte, camera loss, NaN config, release race)")
     b.add_argument("--calibration-check", action="store_true",
                    help="calibrate the station from rendered board images and compare with the truth")
     b.add_argument("--draws", type=int, default=1,

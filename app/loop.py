@@ -133,7 +133,7 @@ class LoopSettings:
     stable_frames: int = 10
     max_auto_steps: int = 10
     actuation_tolerance: float = 0.08
-    max_frame_age_s: float = 2.0  # older: camera lost or pipeline stuck, the station faults
+    max_frame_age_s: float = 1.0  # older: camera lost or pipeline stuck, the station faults
     verify_timeout_s: float = 10.0  # no verification within this after a move: fault
 
 

@@ -1,0 +1,292 @@
+"""``trussalign bench --safety``: the e-stop and the station's faults, against the live
+simulated station served as ``trussalign serve`` serves it (a process of its own, HTTP on
+loopback, the viewers in another process).
+
+Targets (the safety issue): e-stop answered in 50 ms median and 200 ms at most, alone and
+while a viewer uploads decompression bombs, loops on ``/scene.glb`` and 20 more viewers
+watch the stream, the move stopped before its next step; with the controller missing the
+e-stop byte, the motion still halted within 1 s; camera loss with a proposal open: the
+approval refused and ``fault`` within 2 s; a NaN in the config refused (422); a release
+never clears an e-stop pressed after it began (50 trials).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+import zlib
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+OPERATOR, VIEWER, ADMIN = "bench-operator-token", "bench-viewer-token-1", "bench-admin-token-01"
+
+# Slow arms and small steps: a plan of several steps, each taking about two seconds.
+STATION = """
+[sim]
+seed = {seed}
+start_tilt_deg = 6.0
+start_shift_mm = 15.0
+speed_mm_s = 2.0
+speed_deg_s = 0.5
+[sim.faults]
+{faults}
+[limits]
+max_step_deg = 1.0
+max_step_mm = 4.0
+[loop]
+stable_frames = 4
+"""
+
+
+class Server:
+    """A ``trussalign serve`` process and plain HTTP calls to it."""
+
+    def __init__(self, port: int):
+        self.base = f"http://127.0.0.1:{port}/api/v1"
+        self.port = port
+
+    def call(self, method: str, path: str, token: str = OPERATOR, body: bytes | None = None,
+             content_type: str = "application/json", timeout_s: float = 30.0) -> tuple[int, dict | None, float]:
+        """``(status, JSON body or None, elapsed ms)``."""
+        request = urllib.request.Request(self.base + path, data=body, method=method,
+                                         headers={"Authorization": f"Bearer {token}", "Content-Type": content_type})
+        t0 = time.perf_counter()
+        try:
+            with urllib.request.urlopen(request, timeout=timeout_s) as r:
+                raw, status = r.read(), r.status
+        except urllib.error.HTTPError as exc:
+            raw, status = exc.read(), exc.code
+        elapsed = (time.perf_counter() - t0) * 1000
+        try:
+            return status, json.loads(raw) if raw else None, elapsed
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return status, None, elapsed
+
+    def status(self) -> dict:
+        return self.call("GET", "/status")[1]
+
+    def until(self, predicate, timeout_s: float, period_s: float = 0.02):
+        """Poll ``/status`` until ``predicate(status)``; the status, or None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = self.status()
+            if predicate(st):
+                return st
+            time.sleep(period_s)
+        return None
+
+    def proposal(self, timeout_s: float = 30.0) -> dict | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            status, body, _ = self.call("GET", "/proposal")
+            if status == 200:
+                return body
+            time.sleep(0.05)
+        return None
+
+    def release(self, timeout_s: float = 20.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.call("POST", "/estop/release")[0] == 200:
+                return True
+            time.sleep(0.1)
+        return False
+
+
+@contextmanager
+def served(seed: int = 1, faults: str = ""):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        config = Path(tmp) / "station.toml"
+        config.write_text(f'data_dir = "{tmp}/data"\n' + STATION.format(seed=seed, faults=faults))
+        env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN=OPERATOR, TRUSSALIGN_VIEWER_TOKEN=VIEWER,
+                   TRUSSALIGN_ADMIN_TOKEN=ADMIN)
+        proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(config), "--port",
+                                 str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            for line in proc.stdout:
+                if "API documentation" in line:
+                    break
+            else:
+                raise RuntimeError("trussalign serve did not start")
+            threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
+            server = Server(port)
+            deadline = time.monotonic() + 30
+            while True:  # the line comes just before uvicorn listens
+                try:
+                    server.status()
+                    break
+                except urllib.error.URLError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.05)
+            yield server
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
+def _bomb() -> bytes:
+    """A PNG of a few hundred bytes whose header says 32767 x 32767 pixels."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    ihdr = struct.pack(">IIBBBBB", 32767, 32767, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 65536, 9)) + \
+        chunk(b"IEND", b"")
+
+
+def _multipart(name: str, filename: str, data: bytes) -> tuple[bytes, str]:
+    boundary = "trussalign-bench-boundary"
+    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{filename}\"\r\n"
+            f"Content-Type: image/png\r\n\r\n").encode() + data + f"\r\n--{boundary}--\r\n".encode()
+    return body, f"multipart/form-data; boundary={boundary}"
+
+
+@contextmanager
+def abuse(server: Server, viewers: int = 20):
+    """A viewer uploading decompression bombs, one looping on /scene.glb, and ``viewers``
+    stream clients in a process of their own."""
+    stop = threading.Event()
+    counts: dict[str, dict[int, int]] = {"bomb": {}, "glb": {}}  # HTTP status -> count
+    body, ctype = _multipart("image", "bomb.png", _bomb())
+
+    def bombs():
+        while not stop.is_set():
+            status = server.call("POST", "/measure", VIEWER, body, ctype)[0]
+            counts["bomb"][status] = counts["bomb"].get(status, 0) + 1
+
+    def glbs():
+        while not stop.is_set():
+            status = server.call("GET", "/scene.glb", VIEWER)[0]
+            counts["glb"][status] = counts["glb"].get(status, 0) + 1
+
+    url = f"ws://127.0.0.1:{server.port}/api/v1/stream?token={VIEWER}"
+    crowd = subprocess.Popen([sys.executable, "-c", (
+        "import asyncio, time; from app.bench import viewer_clients; "
+        f"asyncio.run(viewer_clients({url!r}, {viewers}, time.time() + 3600))")])
+    threads = [threading.Thread(target=f, daemon=True) for f in (bombs, glbs)]
+    for t in threads:
+        t.start()
+    time.sleep(2.0)
+    try:
+        yield counts
+    finally:
+        stop.set()
+        crowd.terminate()
+        crowd.wait(timeout=10)
+        for t in threads:
+            t.join(timeout=30)
+
+
+def estop_mid_move(server: Server) -> tuple[float, bool, str]:
+    """Approve a proposal of several steps, press the e-stop a second into its motion; the
+    e-stop's latency (ms), whether the move stopped then (no step finished after the
+    press), and what became of the move."""
+    p = server.proposal()
+    if p is None:
+        return float("nan"), False, "no proposal"
+    status, body, _ = server.call("POST", f"/proposal/{p['id']}/approve")
+    if status != 202:
+        return float("nan"), False, f"approve {status}: {body}"
+    move_id = body["move_id"]
+    deadline = time.monotonic() + 10
+    while server.call("GET", f"/moves/{move_id}")[1]["state"] != "executing" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(1.0)
+    before = server.call("GET", f"/moves/{move_id}")[1]
+    status, _, latency = server.call("POST", "/estop", VIEWER)
+    time.sleep(2.5)  # longer than a step: a step that went on would have finished
+    after = server.call("GET", f"/moves/{move_id}")[1]
+    stopped = before["state"] == "executing" and after["state"] == "cancelled" and \
+        after["steps_done"] == before["steps_done"]
+    server.release()
+    return latency, stopped, f"{after['state']} after {after['steps_done']}/{after['steps_total']} steps"
+
+
+def run(trials: int = 50, presses: int = 5) -> str:
+    rows = ["case                                    result                                   target   ok",
+            "--------------------------------------  ---------------------------------------  -------  ---"]
+
+    def row(case: str, result: str, target: str, ok: bool) -> None:
+        rows.append(f"{case:<38}  {result:<39}  {target:<7}  {'yes' if ok else 'NO'}")
+
+    with served(seed=1) as server:
+        idle = []
+        for _ in range(20):
+            idle.append(server.call("POST", "/estop", VIEWER)[2])
+            server.release()
+        row("e-stop, idle (20 presses)", f"median {np.median(idle):.1f} ms, max {max(idle):.1f} ms", "50/200",
+            np.median(idle) <= 50 and max(idle) <= 200)
+        alone = [estop_mid_move(server) for _ in range(presses)]
+        lat = [a[0] for a in alone]
+        row(f"e-stop mid-move, alone ({presses})", f"median {np.nanmedian(lat):.1f} ms, max {np.nanmax(lat):.1f} ms",
+            "50/200", np.nanmedian(lat) <= 50 and np.nanmax(lat) <= 200)
+        row("  move stopped before its next step", f"{sum(a[1] for a in alone)}/{presses}", "all",
+            all(a[1] for a in alone))
+        rate_alone = server.status()["frame_rate_hz"]
+        with abuse(server) as counts:
+            rate_abused = server.status()["frame_rate_hz"]
+            loaded = [estop_mid_move(server) for _ in range(presses)]
+        lat = [a[0] for a in loaded]
+        row(f"e-stop mid-move, under abuse ({presses})",
+            f"median {np.nanmedian(lat):.1f} ms, max {np.nanmax(lat):.1f} ms", "50/200",
+            np.nanmedian(lat) <= 50 and np.nanmax(lat) <= 200)
+        row("  move stopped before its next step", f"{sum(a[1] for a in loaded)}/{presses}", "all",
+            all(a[1] for a in loaded))
+        said = lambda c: ", ".join(f"{n}x {code}" for code, n in sorted(c.items()))  # noqa: E731
+        row("  bombs uploaded meanwhile (HTTP codes)", said(counts["bomb"]), "", True)
+        row("  GLB requests meanwhile (HTTP codes)", said(counts["glb"]), "", True)
+        row("  station frame rate, alone / abused", f"{rate_alone:.1f} / {rate_abused:.1f} frames/s",
+            ">=0.9x", rate_abused >= 0.9 * rate_alone)
+        status, body, _ = server.call("PUT", "/config", ADMIN, json.dumps({"limits": {"max_step_deg": float("nan")}}
+                                                                          ).encode())
+        row("NaN in the config", f"HTTP {status}", "422", status == 422)
+        cleared = 0
+        rng = random.Random(7)
+        for _ in range(trials):
+            server.call("POST", "/estop", VIEWER)
+            release = threading.Thread(target=lambda: server.call("POST", "/estop/release"))
+            release.start()
+            time.sleep(rng.uniform(0.0, 0.03))
+            server.call("POST", "/estop", VIEWER)  # pressed after the release began
+            release.join()
+            cleared += server.status()["state"] != "estopped"
+        server.release()
+        row(f"release racing a later e-stop ({trials})", f"{cleared} released", "0", cleared == 0)
+
+    with served(seed=2, faults="ignore_estop_bytes = 1") as server:
+        p = server.proposal()
+        server.call("POST", f"/proposal/{p['id']}/approve")
+        time.sleep(1.5)
+        t0 = time.perf_counter()
+        server.call("POST", "/estop", VIEWER)
+        halted = server.until(lambda st: st["estop_confirmed"], 5.0, 0.005)
+        dt = (time.perf_counter() - t0) * 1000
+        row("e-stop byte lost: halted (confirmed)", f"after {dt:.0f} ms" if halted else "never", "1000",
+            bool(halted) and dt <= 1000)
+
+    with served(seed=3, faults="camera_loss_at_s = 12.0") as server:
+        p = server.proposal()
+        lost = server.until(lambda st: not st["camera"]["connected"], 30.0, 0.01)
+        t_lost = time.perf_counter()
+        fault = server.until(lambda st: st["state"] == "fault", 10.0, 0.01)
+        dt = (time.perf_counter() - t_lost) * 1000
+        status = server.call("POST", f"/proposal/{p['id']}/approve")[0] if p else None
+        row("camera lost with a proposal open", f"fault after {dt:.0f} ms" if fault and lost else "no fault",
+            "2000", bool(fault and lost) and dt <= 2000)
+        row("  approval meanwhile", f"HTTP {status}", "409", status == 409)
+    return "\n".join(rows)
