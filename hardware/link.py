@@ -17,7 +17,8 @@ from enum import Enum
 import numpy as np
 import serial
 
-from hardware.protocol import ERR_HALTED, ESTOP_BYTE, Command, FrameError, Reply, parse_pose, parse_reply, unframe
+from hardware.protocol import (ERR_HALTED, ESTOP_BYTE, PROTOCOL_VERSION, Command, FrameError, Reply, parse_pose,
+                               parse_reply, unframe)
 
 
 class MoveState(str, Enum):
@@ -106,6 +107,7 @@ class ControllerLink:
         self._moves: dict[int, Move] = {}
         self._seq = itertools.count(1)
         self._needs_hello = True
+        self.protocol = 1  # the framing in use: 2 (CRC-16) once the controller's HELLO says so
         self._reader: threading.Thread | None = None
 
     # ----- connection ---------------------------------------------------------------
@@ -210,10 +212,18 @@ class ControllerLink:
         if not line.strip():
             return
         try:
-            reply = parse_reply(unframe(line))
+            reply = parse_reply(unframe(line, self.protocol))
         except FrameError:
-            self.corrupt_lines += 1  # an answer we cannot trust is one we did not get
-            return
+            try:  # the answer to HELLO comes in version 1's framing
+                reply = parse_reply(unframe(line, 1))
+                if not (reply.kind in ("ok", "err") and reply.seq == 0):
+                    raise FrameError("only HELLO's answer in version 1 framing")
+            except FrameError:
+                self.corrupt_lines += 1  # an answer we cannot trust is one we did not get
+                return
+        if reply.kind == "ok" and reply.seq == 0:
+            # Switch here, in the reader, before the next line the controller sends.
+            self.protocol = int(reply.fields.get("protocol", "1"))
         if reply.kind == "alarm":
             self.alarm = reply.text
             if reply.text == "estop":
@@ -263,8 +273,12 @@ class ControllerLink:
                 self._pending = None
 
     def _hello(self) -> None:
+        asked = str(PROTOCOL_VERSION)
         for _ in range(self.retries + 1):
-            reply = self._exchange(0, Command(0, "HELLO", ()).encode())
+            reply = self._exchange(0, Command(0, "HELLO", (asked,) if asked != "1" else ()).encode(1))
+            if reply is not None and reply.kind == "err":
+                asked = "1"  # an old controller that takes no version: plain HELLO, version 1
+                continue
             if reply is not None and reply.kind == "ok":
                 self.info = reply.fields
                 nxt = int(self.info.get("next", "1"))
@@ -278,7 +292,8 @@ class ControllerLink:
         for attempt in range(self.retries + 1):
             q = next(self._seq)
             # A slow line gets slower answers: wait longer at each try.
-            reply = self._exchange(q, Command(q, "QUERY", (str(seq),)).encode(), self.reply_timeout_s * 2 ** (attempt + 1))
+            reply = self._exchange(q, Command(q, "QUERY", (str(seq),)).encode(self.protocol),
+                                   self.reply_timeout_s * 2 ** (attempt + 1))
             if reply is not None and reply.kind == "ok":
                 return reply.fields.get("state")
         return None
@@ -295,7 +310,7 @@ class ControllerLink:
             seq = next(self._seq)
             if on_seq is not None:
                 on_seq(seq)
-            line = Command(seq, name, args).encode()
+            line = Command(seq, name, args).encode(self.protocol)
             command = " ".join((name, *args))
             sends = 0
             while True:
@@ -464,7 +479,7 @@ class ControllerLink:
                         self._send_estop_byte()
                         # A STOP line too, framed and numbered, without waiting for its answer
                         # behind a command in flight.
-                        self._write(Command(next(self._seq), "STOP", ()).encode())
+                        self._write(Command(next(self._seq), "STOP", ()).encode(self.protocol))
                     except LinkError as exc:
                         self.last_error = f"e-stop resend: {exc}"
                     finally:

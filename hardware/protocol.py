@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # the newest version spoken; version 1 is still spoken (old controllers)
 ESTOP_BYTE = b"!"
 
 ERR_FORMAT = "E1"
@@ -29,24 +29,44 @@ def checksum(body: bytes) -> int:
     return c
 
 
-def frame(body: str) -> bytes:
-    """``body*checksum\\n`` as bytes."""
+def crc16(body: bytes) -> int:
+    """CRC-16/CCITT (polynomial 0x1021, initial 0xFFFF): every error of up to three bits in
+    a line, and every burst of up to 16, is caught (the XOR misses two flipped bits of the
+    same position in two bytes: a 1.0 mm move read as 3.2 mm)."""
+    crc = 0xFFFF
+    for b in body:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def frame(body: str, version: int = 1) -> bytes:
+    """``body*check`` and a newline, as bytes: the check is the XOR in decimal (version 1),
+    or the CRC-16 in four upper-case hexadecimal digits (version 2)."""
     raw = body.encode("ascii")
-    return raw + b"*" + str(checksum(raw)).encode("ascii") + b"\n"
+    check = f"{crc16(raw):04X}" if version >= 2 else str(checksum(raw))
+    return raw + b"*" + check.encode("ascii") + b"\n"
 
 
-def unframe(line: bytes) -> str:
-    """The body of a framed line (without the newline).
+def unframe(line: bytes, version: int = 1) -> str:
+    """The body of a line framed in ``version`` (without the newline).
 
     Raises:
-        FrameError: no ``*``, or the checksum does not match.
+        FrameError: no ``*``, a check not of this version's form, or one that does not match.
     """
     line = line.rstrip(b"\r\n")
     body, star, cs = line.rpartition(b"*")
-    if not star or not cs.isdigit():
-        raise FrameError(f"no checksum in {line!r}")
-    if checksum(body) != int(cs):
-        raise FrameError(f"bad checksum in {line!r}")
+    if version >= 2:
+        if not star or len(cs) != 4 or not all(c in b"0123456789ABCDEF" for c in cs):
+            raise FrameError(f"no CRC-16 in {line!r}")
+        if crc16(body) != int(cs, 16):
+            raise FrameError(f"bad CRC-16 in {line!r}")
+    else:
+        if not star or not cs.isdigit():
+            raise FrameError(f"no checksum in {line!r}")
+        if checksum(body) != int(cs):
+            raise FrameError(f"bad checksum in {line!r}")
     try:
         return body.decode("ascii")
     except UnicodeDecodeError:
@@ -63,8 +83,8 @@ class Command:
     name: str
     args: tuple[str, ...]
 
-    def encode(self) -> bytes:
-        return frame(" ".join([f"N{self.seq}", self.name, *self.args]))
+    def encode(self, version: int = 1) -> bytes:
+        return frame(" ".join([f"N{self.seq}", self.name, *self.args]), version)
 
 
 def parse_command(body: str) -> Command:
@@ -91,10 +111,10 @@ class Reply:
         """``key=value`` words of an ``ok`` payload."""
         return dict(w.split("=", 1) for w in self.text.split() if "=" in w)
 
-    def encode(self) -> bytes:
+    def encode(self, version: int = 1) -> bytes:
         if self.kind == "alarm":
-            return frame(f"alarm {self.text}")
-        return frame(f"{self.kind} N{self.seq}" + (f" {self.text}" if self.text else ""))
+            return frame(f"alarm {self.text}", version)
+        return frame(f"{self.kind} N{self.seq}" + (f" {self.text}" if self.text else ""), version)
 
 
 def parse_reply(body: str) -> Reply:

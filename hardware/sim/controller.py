@@ -104,7 +104,8 @@ class SimController:
 
     def __init__(self, arms: SimArms, *, limits: FirmwareLimits = FirmwareLimits(),
                  speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
-                 noise_mm: float = 0.01, noise_deg: float = 0.001, seed: int = 0, projectors: tuple[str, ...] = ("L1", "L2", "K1", "K2")):
+                 noise_mm: float = 0.01, noise_deg: float = 0.001, seed: int = 0, projectors: tuple[str, ...] = ("L1", "L2", "K1", "K2"),
+                 max_protocol: int = PROTOCOL_VERSION):
         self.arms = arms
         self.limits = limits
         self.speed_mm_s = speed_mm_s
@@ -119,7 +120,9 @@ class SimController:
         self.alarm = "-"
         self._rng = np.random.default_rng(seed)
         self._outcomes: dict[int, str] = {}
-        self._replies: dict[int, bytes] = {}
+        self._replies: dict[int, Reply] = {}
+        self.max_protocol = max_protocol  # 1: a controller of before the CRC
+        self.protocol = 1  # the framing in use, chosen by the host's HELLO
         self._queue: deque[Motion] = deque()
         self._current: Motion | None = None
         self._last_seq = 0
@@ -230,8 +233,8 @@ class SimController:
         for data in due:
             self._write(data)
 
-    def _send(self, reply: Reply | bytes) -> None:
-        data = reply if isinstance(reply, bytes) else reply.encode()
+    def _send(self, reply: Reply, version: int | None = None) -> None:
+        data = reply.encode(self.protocol if version is None else version)
         if self.faults.drop_tx and self._rng.random() < self.faults.drop_tx:
             return
         if self.faults.corrupt_tx and self._rng.random() < self.faults.corrupt_tx:
@@ -273,15 +276,22 @@ class SimController:
         if not line.strip():
             return
         try:
-            body = unframe(line)
-            cmd = parse_command(body)
+            cmd = parse_command(unframe(line, self.protocol))
         except FrameError:
-            self._send(Reply("rs", self._last_seq + 1))
-            return
+            try:  # a HELLO always comes in version 1's framing (a host that restarted)
+                cmd = parse_command(unframe(line, 1))
+                if cmd.name != "HELLO":
+                    raise FrameError("only HELLO in version 1 framing")
+            except FrameError:
+                self._send(Reply("rs", self._last_seq + 1))
+                return
         if cmd.name == "HELLO":
+            asked = int(cmd.args[0]) if cmd.args and cmd.args[0].isdigit() else 1
+            chosen = max(1, min(asked, self.max_protocol))
             self._send(Reply("ok", cmd.seq, (
-                f"trussalign-sim protocol={PROTOCOL_VERSION} next={self._last_seq + 1} "
-                f"arms={','.join(self.arms.labels)} projectors={','.join(self.projectors)}")))
+                f"trussalign-sim protocol={chosen} next={self._last_seq + 1} "
+                f"arms={','.join(self.arms.labels)} projectors={','.join(self.projectors)}")), version=1)
+            self.protocol = chosen  # from the next line on, both ways
             return
         if cmd.seq in self._replies:  # seen before: never execute twice, repeat the answer
             self._send(self._replies[cmd.seq])
@@ -303,7 +313,7 @@ class SimController:
 
     def _reply(self, reply: Reply) -> None:
         """Send and remember the answer to a sequence number (for duplicates)."""
-        self._replies[reply.seq] = reply.encode()
+        self._replies[reply.seq] = reply
         if reply.kind == "err":
             self._outcomes.setdefault(reply.seq, "refused")
         self._send(reply)

@@ -59,15 +59,15 @@ def test_approve_once_then_move_finishes(client):
     p = _proposal(client)
     assert p["mode"] == "hold" and p["steps"] and "predicted" in p and p["frame_id"] >= 1
     r = client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O)
-    assert r.status_code == 202
+    assert r.status_code == 202, r.text
     move_id = r.json()["move_id"]
     again = client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O)
-    assert again.status_code == 409
+    assert again.status_code == 409, again.text
     now = client.get("/api/v1/proposal", headers=V)
     assert now.status_code == 204 or now.json()["id"] != p["id"]  # the approved proposal is no longer open
     done = _wait(lambda: (lambda m: m if m["state"] in ("done", "failed") else None)(
         client.get(f"/api/v1/moves/{move_id}", headers=V).json()), 30)
-    assert done["state"] == "done" and done["steps_done"] == len(p["steps"])
+    assert done["state"] == "done" and done["steps_done"] == len(p["steps"]), done
     assert client.get("/api/v1/moves/nosuch", headers=V).status_code == 404
     assert client.post("/api/v1/proposal/nosuch/approve", headers=O).status_code == 404
     h = client.get("/api/v1/history", headers=V).json()

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from hardware.link import ControllerLink, MoveState
-from hardware.protocol import ERR_ALARM, ERR_ARGS, ERR_STEP, ERR_WORKSPACE, FrameError, checksum, frame, unframe
+from hardware.protocol import (ERR_ALARM, ERR_ARGS, ERR_STEP, ERR_WORKSPACE, FrameError, checksum, crc16, frame,
+                               unframe)
 from hardware.sim.arms import SimArms
 from hardware.sim.controller import SimController
 from vision.geometry import Transform
@@ -48,9 +49,45 @@ def test_framing():
         unframe(bytes(bad))
 
 
+def test_crc_catches_the_two_bit_error_the_xor_passes():
+    line = frame("N7 MOVE L 0.000000 0.000000 0.000000 1.000000 0.000000 0.000000")
+    # Bit 1 flipped in two bytes: "1.0" -> "3.2"; the XOR of the body is unchanged.
+    i = line.index(b"1.000000")
+    bad = bytearray(line)
+    bad[i] ^= 0x02
+    bad[i + 2] ^= 0x02
+    assert unframe(bytes(bad)).endswith("3.200000 0.000000 0.000000")  # version 1 takes a 3.2 mm move
+    good2 = frame("N7 MOVE L 0.000000 0.000000 0.000000 1.000000 0.000000 0.000000", 2)
+    bad2 = bytearray(good2)
+    j = good2.index(b"1.000000")
+    bad2[j] ^= 0x02
+    bad2[j + 2] ^= 0x02
+    with pytest.raises(FrameError):
+        unframe(bytes(bad2), 2)
+    assert crc16(b"123456789") == 0x29B1  # the CRC-16/CCITT-FALSE check value
+    with pytest.raises(FrameError):
+        unframe(line, 2)  # each version takes only its own framing
+    with pytest.raises(FrameError):
+        unframe(good2, 1)
+
+
+def test_an_old_controller_is_spoken_to_in_version_1():
+    arms = _arms()
+    ctl = SimController(arms, speed_mm_s=200.0, speed_deg_s=50.0, seed=1, max_protocol=1)
+    link = ControllerLink(ctl.start_pty(), reply_timeout_s=0.3)
+    try:
+        link.connect()
+        assert link.protocol == 1 and ctl.protocol == 1
+        move = link.move("L", [0, 0, 0], [5.0, 0, 0])
+        assert link.wait(move) == MoveState.DONE and _completed(ctl) == [move.seq]
+    finally:
+        link.close()
+        ctl.close()
+
+
 def test_handshake_and_move(station):
     ctl, link, arms = station
-    assert link.info["protocol"] == "1" and link.info["arms"] == "L,K"
+    assert link.info["protocol"] == "2" and link.protocol == 2 and link.info["arms"] == "L,K"
     move = link.move("L", [0, 0, 2.0], [10.0, -5.0, 0])
     assert move.state == MoveState.ACCEPTED
     assert link.wait(move) == MoveState.DONE
@@ -66,7 +103,7 @@ def test_handshake_and_move(station):
 
 def test_duplicate_sequence_number_is_acknowledged_not_executed(station):
     ctl, link, _ = station
-    line = frame("N40 MOVE L 0 0 0 5 0 0")
+    line = frame("N40 MOVE L 0 0 0 5 0 0", link.protocol)
     for _ in range(3):
         ctl.feed(line)
     time.sleep(0.5)
