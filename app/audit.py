@@ -67,6 +67,24 @@ class AuditLog:
         return [{"id": r[0], "ts": r[1], "kind": r[2], "proposal_id": r[3], "move_id": r[4], "who": r[5],
                  "detail": json.loads(r[6])} for r in rows]
 
+    def unfinished_commands(self) -> list[dict]:
+        """The move commands with no outcome recorded and not yet reconciled (a stop, or a
+        kill, while they ran), oldest first, each with the sequence number its ``ack`` gave."""
+        query = """
+            SELECT c.id, c.ts, c.proposal_id, c.move_id, json_extract(c.detail, '$.step'),
+                   json_extract(c.detail, '$.arm'),
+                   (SELECT json_extract(a.detail, '$.seq') FROM events a WHERE a.kind = 'ack'
+                        AND a.move_id = c.move_id AND json_extract(a.detail, '$.step') = json_extract(c.detail, '$.step'))
+            FROM events c
+            WHERE c.kind = 'command' AND c.move_id IS NOT NULL AND NOT EXISTS (
+                SELECT 1 FROM events o WHERE o.kind IN ('outcome', 'interrupted') AND o.move_id = c.move_id
+                    AND json_extract(o.detail, '$.step') = json_extract(c.detail, '$.step'))
+            ORDER BY c.id"""
+        with self._read_lock:
+            rows = self._reader.execute(query).fetchall()
+        return [{"id": r[0], "ts": r[1], "proposal_id": r[2], "move_id": r[3], "step": r[4], "arm": r[5], "seq": r[6]}
+                for r in rows]
+
     def close(self) -> None:
         with self._read_lock:
             self._reader.close()

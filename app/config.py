@@ -44,7 +44,7 @@ offset_tol_mm = 0.1
 stable_frames = 10        # frames averaged before a proposal
 max_auto_steps = 10       # auto mode stops after this many steps
 actuation_tolerance = 0.08
-max_frame_age_s = 1.0     # a frame older than this (camera lost, pipeline stuck): fault
+max_frame_age_s = 1.5     # a frame older than this (camera lost, pipeline stuck): fault
 verify_timeout_s = 10.0   # no verifying frames this long after a move: fault
 
 [projectors]
@@ -156,7 +156,7 @@ class LoopConfig(_Section):
     # A result counts as expected when within this fraction of the move (the arms'
     # actuation error, 3 sigma) plus the measurement's uncertainty.
     actuation_tolerance: float = Field(default=0.08, ge=0, le=1)
-    max_frame_age_s: float = Field(default=1.0, gt=0, le=60)  # older: camera lost, the station faults
+    max_frame_age_s: float = Field(default=1.5, gt=0, le=60)  # older: camera lost, the station faults
     verify_timeout_s: float = Field(default=10.0, gt=0, le=600)  # no verification after a move: fault
 
 

@@ -44,6 +44,8 @@ from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, plan
 
 log = logging.getLogger("trussalign")
 
+FIRST_FRAME_S = 10.0  # the first frame may take this long (a camera opening, a first render)
+
 
 class State(str, Enum):
     MEASURING = "measuring"
@@ -133,7 +135,7 @@ class LoopSettings:
     stable_frames: int = 10
     max_auto_steps: int = 10
     actuation_tolerance: float = 0.08
-    max_frame_age_s: float = 1.0  # older: camera lost or pipeline stuck, the station faults
+    max_frame_age_s: float = 1.5  # older: camera lost or pipeline stuck, the station faults
     verify_timeout_s: float = 10.0  # no verification within this after a move: fault
 
 
@@ -185,7 +187,8 @@ class ApprovalLoop:
         self.history: list[dict] = []
         self._window: list[dict[str, Axis]] = []
         self._verify_after = 0.0
-        self._last_frame_at = clock()  # capture time of the newest frame (start: no frame yet)
+        self._started_at = clock()
+        self._last_frame_at: float | None = None  # capture time of the newest frame
         self._approved_at = 0.0
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
         self._estops = 0
@@ -209,7 +212,7 @@ class ApprovalLoop:
     def on_frame(self, measured: MeasuredFrame) -> None:
         """Feed one measured frame."""
         with self._lock:
-            self._last_frame_at = max(self._last_frame_at, measured.timestamp)
+            self._last_frame_at = max(self._last_frame_at or 0.0, measured.timestamp)
             axes = measured.axes
             lost = bool(measured.missing) or len(axes) != 2
             if self.state == State.APPROVED and self._present is None and measured.timestamp > self._approved_at:
@@ -463,6 +466,12 @@ class ApprovalLoop:
             self.proposal = None
             self._set_state(State.MEASURING, f"released by {who}")
 
+    def start_stopped(self, state: State, reason: str) -> None:
+        """Begin in ``estopped`` or ``fault`` (what the controller, or the last run, left)."""
+        with self._lock:
+            self._set_state(state, reason)
+            self.audit.record("estop" if state == State.ESTOPPED else "fault", who="startup", reason=reason)
+
     def fault(self, reason: str) -> None:
         """Enter the fault state (from anything but the e-stop): no approvals until an
         operator releases it. A motion in progress is halted."""
@@ -487,17 +496,20 @@ class ApprovalLoop:
         than ``max_frame_age_s``, or a verification overdue, is a fault with its reason."""
         now = self.clock()
         with self._lock:
-            age = now - self._last_frame_at
+            first = self._last_frame_at is None  # a camera's first frame may take a while
+            age = now - (self._started_at if first else self._last_frame_at)
+            limit = max(self.settings.max_frame_age_s, FIRST_FRAME_S) if first else self.settings.max_frame_age_s
             overdue = self.state == State.VERIFYING and now - self._verify_after > self.settings.verify_timeout_s
-        if age > self.settings.max_frame_age_s:
+        if age > limit:
             self.fault(f"no frame for {age:.1f} s" + (f": {camera_error}" if camera_error else ""))
         elif overdue:
             self.fault(f"no verification within {self.settings.verify_timeout_s:.0f} s after the move")
 
     @property
-    def frame_age_s(self) -> float:
-        """Seconds since the newest frame was captured."""
-        return self.clock() - self._last_frame_at
+    def frame_age_s(self) -> float | None:
+        """Seconds since the newest frame was captured (None before the first)."""
+        last = self._last_frame_at
+        return None if last is None else self.clock() - last
 
     @contextmanager
     def suspended(self, reason: str, who: str):

@@ -23,7 +23,7 @@ from app.audit import AuditLog
 from app.calibration import CalibrationSession
 from app.config import StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
-from app.loop import ApprovalLoop, LoopSettings
+from app.loop import ApprovalLoop, LoopSettings, State
 from hardware.camera import BackgroundSubtraction, CameraSource, OpenCVCamera, Recorder, ReplaySource
 from hardware.link import ControllerLink, LinkError
 from vision.calibration import Calibration
@@ -65,6 +65,28 @@ def arm_base_poses(config: StationConfig) -> dict[str, Transform]:
 
         return dict(DEFAULT_T_CAM_BASE)
     return {}
+
+
+def reconcile(link: ControllerLink, audit: AuditLog, loop: ApprovalLoop) -> None:
+    """What the last run left: an e-stopped or alarmed controller stays so (latched), and
+    every command of the audit log without an outcome (a kill mid-move) is asked of the
+    controller, recorded as ``interrupted``, and makes the station start in fault."""
+    controller = link.status()
+    if controller["state"] == "alarm":
+        if controller["alarm"] == "estop":
+            loop.start_stopped(State.ESTOPPED, "the controller is e-stopped (pressed before this start)")
+        else:
+            loop.start_stopped(State.FAULT, f"the controller is in alarm: {controller['alarm']}")
+    interrupted = []
+    for c in audit.unfinished_commands():
+        state = link.query(int(c["seq"])) if c["seq"] is not None else None
+        audit.record("interrupted", proposal_id=c["proposal_id"], move_id=c["move_id"], step=c["step"], arm=c["arm"],
+                     seq=c["seq"], controller_state=state or "no answer")
+        interrupted.append(f"move {c['move_id']} step {c['step'] + 1} of arm {c['arm']}: "
+                           f"{state or 'no answer'} at the controller")
+    if interrupted and loop.state != State.ESTOPPED:
+        loop.start_stopped(State.FAULT, "interrupted by the last stop: " + "; ".join(interrupted)
+                           + "; check the beams, then release")
 
 
 def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettings:
@@ -173,6 +195,7 @@ class Station:
         self.frames = FramePipeline(self.camera, self._pipeline(self.method), on_error=self._record_error)
         self.loop = ApprovalLoop(self.link, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
+        reconcile(self.link, self.audit, self.loop)
         if c.camera.record:
             self.recorder = Recorder(c.camera.record)
             self.frames.subscribe(lambda m: self.recorder.write(m.frame, m.json))

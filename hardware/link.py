@@ -416,6 +416,14 @@ class ControllerLink:
                 out["projectors"][name] = on == "1"
         return out
 
+    def query(self, seq: int) -> str | None:
+        """What the controller knows of command ``seq``: unknown, queued, moving, done,
+        refused or cancelled; None if it does not answer."""
+        with self._cmd_lock:
+            if self._needs_hello:
+                self._hello()
+            return self._query_state(seq)
+
     def set_projector(self, name: str, on: bool) -> None:
         reply = self._request("PROJ", name, str(int(on)))
         if reply.kind != "ok":

@@ -22,7 +22,7 @@ def status_of(station: "Station") -> StatusOut:
         auto_steps=loop.auto_steps, alignment_mode=loop.settings.mode, hold=loop.settings.hold,
         method=station.method, frame_rate_hz=round(frames.frame_rate_hz, 2),
         frame_id=latest.frame_id if latest else None,
-        frame_age_ms=round(loop.frame_age_s * 1000, 1) if latest else None,
+        frame_age_ms=round(loop.frame_age_s * 1000, 1) if loop.frame_age_s is not None else None,
         misalignment=latest.misalignment if latest else None,
         camera={**station.camera.status(), "error": frames.error},
         serial={"url": link.url, "connected": link.connected, "alarm": link.alarm, "reconnects": link.reconnects,

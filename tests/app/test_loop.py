@@ -180,3 +180,42 @@ def test_projectors_follow_the_config(tmp_path):
         assert measured.beam("L").found
     finally:
         st.stop()
+
+
+def test_a_restart_latches_the_controllers_estop_and_flags_an_interrupted_move(tmp_path):
+    # What a host killed mid-move leaves: a command and its ack in the audit log, no outcome;
+    # the controller (which outlives the host) still moving, then e-stopped by someone.
+    from app.audit import AuditLog
+    from app.loop import ApprovalLoop, LoopSettings
+    from app.station import reconcile
+    from hardware.link import ControllerLink
+    from hardware.sim.arms import SimArms
+    from hardware.sim.controller import SimController
+
+    arms = SimArms({"L": Transform.identity()}, {"L": Transform.identity()}, radius_mm=25, length_mm=380)
+    ctl = SimController(arms, speed_mm_s=5.0, projectors=())
+    first = ControllerLink(ctl.start_pty(), reply_timeout_s=0.3)
+    first.connect()
+    audit = AuditLog(tmp_path / "audit.sqlite3")
+    move = first.move("L", [0, 0, 0], [30.0, 0, 0])
+    audit.record("command", proposal_id="p1", move_id="m1", step=0, arm="L", rotvec_deg=[0, 0, 0],
+                 translation_mm=[30.0, 0, 0])
+    audit.record("ack", proposal_id="p1", move_id="m1", step=0, seq=move.seq, state="accepted", reason="")
+    first.close()  # the host dies here; the motion goes on
+    try:
+        second = ControllerLink(first.url, reply_timeout_s=0.3)
+        second.connect()
+        loop = ApprovalLoop(second, {}, LoopSettings(), audit)
+        reconcile(second, audit, loop)
+        assert loop.state == State.FAULT and "interrupted" in loop.reason and "moving" in loop.reason
+        flagged = audit.events(kind="interrupted")
+        assert len(flagged) == 1 and flagged[0]["move_id"] == "m1" and flagged[0]["detail"]["controller_state"] == "moving"
+        assert audit.unfinished_commands() == []  # flagged once, not at every start
+        ctl.emergency_stop()
+        loop2 = ApprovalLoop(second, {}, LoopSettings(), audit)
+        reconcile(second, audit, loop2)
+        assert loop2.state == State.ESTOPPED and "e-stopped" in loop2.reason
+        second.close()
+    finally:
+        audit.close()
+        ctl.close()
