@@ -259,13 +259,17 @@ def build_parser() -> argparse.ArgumentParser:
         "serve",
         help="run the station: operator page, REST API and 3-D view (the simulated station by default)",
         description=("Start the station (with no config: the simulated station, over a real pseudo-terminal), "
-                     "the operator page and REST API on --port, and the 3-D view (viser) on --port + 1. "
-                     "Prints the page's URL with a generated operator token unless one is set. Ctrl-C stops "
-                     "the arms' motion and closes the serial line and the camera."),
+                     "the operator page and REST API on --port, and the 3-D view through the same port "
+                     "(viser itself on loopback, --port + 1). Prints the page's URL with a generated operator "
+                     "token unless one is set. Ctrl-C stops the arms' motion and closes the serial line and "
+                     "the camera. Binding to an address other than loopback needs the tokens set (none "
+                     "generated and printed) and warns without --tls-cert/--tls-key."),
     )
     v.add_argument("--config", metavar="STATION.toml", help="station config (default: the simulated station)")
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     v.add_argument("--port", type=int, default=8000, help="port of the page and API (default 8000; viser: port + 1)")
+    v.add_argument("--tls-cert", metavar="CERT.pem", help="serve HTTPS with this certificate (with --tls-key)")
+    v.add_argument("--tls-key", metavar="KEY.pem", help="the certificate's private key")
     v.set_defaults(func=_serve)
 
     m = sub.add_parser(

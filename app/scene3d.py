@@ -192,7 +192,11 @@ class LiveScene(StationScene):
     def start(self) -> None:
         import viser
 
-        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        # Loopback only: the page reaches it through the authenticated relay (/api/v1/viser/ws).
+        self.server = viser.ViserServer(host="127.0.0.1", port=self.port, verbose=False)
+        self.server.gui.configure_theme(show_share_button=False)
+        # Its share button's request would open a public tunnel: refused, whoever sends it.
+        self.server.request_share_url = lambda verbose=True: None
         self.server.scene.set_up_direction("-y")
         # Start behind and above the camera, looking at the beams (camera frame, metres).
         self.server.initial_camera.up = (0.0, -1.0, 0.0)

@@ -35,6 +35,19 @@ def serve(args: argparse.Namespace) -> int:
     except TokenError as exc:
         print(f"trussalign serve: {exc}", file=sys.stderr)
         return 2
+    if bool(args.tls_cert) != bool(args.tls_key):
+        print("trussalign serve: --tls-cert and --tls-key go together", file=sys.stderr)
+        return 2
+    exposed = args.host not in ("127.0.0.1", "localhost", "::1")
+    if exposed:
+        if tokens.generated_operator:
+            print(f"trussalign serve: --host {args.host} exposes the station beyond this machine: set the "
+                  "tokens (TRUSSALIGN_OPERATOR_TOKEN, or [auth] in the config) rather than have one generated "
+                  "and printed to this screen", file=sys.stderr)
+            return 2
+        print(f"trussalign: WARNING: the station listens on {args.host}: anyone who reaches it with a token "
+              "controls the arms" + ("" if args.tls_cert else "; without --tls-cert/--tls-key the tokens cross "
+                                     "the network in clear text"), file=sys.stderr, flush=True)
     station = Station(config, viser=(args.host, args.port + 1))
     try:
         station.start()  # on a failure it stops what it had started
@@ -43,13 +56,14 @@ def serve(args: argparse.Namespace) -> int:
         return 2
     try:
         app = create_app(station, tokens)
-        where = f"http://{args.host}:{args.port}/"
+        where = f"{'https' if args.tls_cert else 'http'}://{args.host}:{args.port}/"
         if tokens.generated_operator:
             print(f"trussalign: operator page at {where}?token={tokens.generated_operator}", flush=True)
             print("  (a generated operator token; set TRUSSALIGN_OPERATOR_TOKEN to choose one)", flush=True)
         else:
             print(f"trussalign: operator page at {where} (add ?token=<your token>)", flush=True)
-        print(f"trussalign: 3-D scene at http://{args.host}:{args.port + 1}/", flush=True)
+        print(f"trussalign: 3-D scene in the page (viser on 127.0.0.1:{args.port + 1}, through {where}viser/)",
+              flush=True)
         print(f"trussalign: API documentation at {where}docs; "
               f"{'simulated station' if config.simulated else 'controller ' + config.serial.url}", flush=True)
         # uvicorn re-raises SIGTERM after its own shutdown; make that a clean exit too,
@@ -57,7 +71,8 @@ def serve(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _interrupt)
         try:
             # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
-            uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False)
+            uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False,
+                        ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
         except KeyboardInterrupt:
             pass
     finally:

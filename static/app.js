@@ -140,9 +140,11 @@ $("glb").onclick = (e) => act(async () => {
 // of its time and the live image would fall behind.
 function showScene() {
   api("GET", "/viser").then((v) => {
-    if (!v.port) return;
+    if (!v.page) return;
     const f = $("viser");
-    f.src = `${location.protocol}//${location.hostname}:${v.port}/`;
+    // viser listens on loopback only; its connection goes through this server, with the token.
+    const relay = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/viser/ws?token=${encodeURIComponent(token)}`;
+    f.src = `${v.page}?websocket=${encodeURIComponent(relay)}`;
     f.hidden = false;
     $("show-scene").hidden = true;
   }).catch(showError);

@@ -70,6 +70,14 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
     def index() -> FileResponse:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
+    @app.get("/viser/", include_in_schema=False)
+    def viser_page() -> FileResponse:
+        # viser's own client (one self-contained page); ?websocket= points it at the relay.
+        import viser
+
+        return FileResponse(Path(viser.__file__).parent / "client" / "build" / "index.html",
+                            headers={"Cache-Control": "no-store"})
+
     @app.get("/calibrate", include_in_schema=False)
     def calibrate_page() -> FileResponse:
         return FileResponse(STATIC / "calibrate.html", headers={"Cache-Control": "no-store"})

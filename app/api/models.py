@@ -194,7 +194,8 @@ class ConfigOut(BaseModel):
 
 
 class ViserOut(BaseModel):
-    port: int | None
+    port: int | None  # viser's own port, on loopback only
+    page: str | None  # the 3-D view's page on this server
 
 
 class ArmCalibrationOut(BaseModel):

@@ -100,7 +100,8 @@ def test_operator_workflow(server, page, tmp_path):
     assert not page.is_visible("#viser")  # the 3-D scene opens on request
     page.click("[data-testid=show-scene]")
     page.wait_for_selector("#viser", state="visible")
-    assert page.get_attribute("#viser", "src").endswith(f":{int(url.rsplit(':', 1)[1]) + 1}/")
+    src = page.get_attribute("#viser", "src")
+    assert src.startswith("/viser/?websocket=") and "api%2Fv1%2Fviser%2Fws" in src  # through the one door
 
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")

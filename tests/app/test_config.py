@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -79,3 +80,14 @@ def test_serve_refuses_a_station_it_cannot_start(tmp_path):
     out = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--config", str(bad)], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 2 and "camera.rate_hz" in out.stderr
+    # Exposed beyond loopback: no generated token printed to a shared screen; short tokens refused.
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TRUSSALIGN_")}
+    out = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--host", "0.0.0.0", "--port", "8198"],
+                         capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "exposes the station" in out.stderr and "token=" not in out.stdout
+    out = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", "8198"], capture_output=True, text=True,
+                         timeout=60, env={**env, "TRUSSALIGN_OPERATOR_TOKEN": "short"})
+    assert out.returncode == 2 and "TRUSSALIGN_OPERATOR_TOKEN: a token needs 16" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--tls-cert", "c.pem"], capture_output=True,
+                         text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "--tls-key" in out.stderr

@@ -227,3 +227,42 @@ def test_sim_faults_from_the_config(tmp_path):
     with pytest.raises(Exception, match="sim.faults"):
         StationConfig.model_validate({"sim": {"faults": {"drop_rx": 2.0}}})
     assert np.isfinite(cfg.sim.faults.camera_loss_for_s)
+
+
+def test_the_3d_view_has_one_door(tmp_path):
+    # viser listens on loopback; the page's connection goes through the server, with a token
+    # and this server's own Origin; the share tunnel is refused.
+    import socket
+
+    import viser
+
+    from app.api.deps import Tokens as T
+    from fastapi.testclient import TestClient
+    from app.api.main import create_app
+    from starlette.websockets import WebSocketDisconnect
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    st = Station(StationConfig(), tmp_path, viser=("0.0.0.0", port)).start()
+    try:
+        assert st.scene.server.get_host() == "127.0.0.1"
+        assert st.scene.server.request_share_url() is None
+        with TestClient(create_app(st, T.of({"v": Role.VIEWER}))) as c:
+            assert c.get("/api/v1/viser", headers=V).json() == {"port": port, "page": "/viser/"}
+            assert c.get("/viser/").status_code == 200
+            proto = [f"viser-v{viser.__version__}"]
+            with pytest.raises(WebSocketDisconnect) as closed:
+                with c.websocket_connect("/api/v1/viser/ws", subprotocols=proto) as ws:
+                    ws.receive_bytes()
+            assert closed.value.code == 4401
+            with pytest.raises(WebSocketDisconnect) as closed:
+                with c.websocket_connect("/api/v1/viser/ws?token=v", subprotocols=proto,
+                                         headers={"origin": "http://evil.example"}) as ws:
+                    ws.receive_bytes()
+            assert closed.value.code == 4403
+            with c.websocket_connect("/api/v1/viser/ws?token=v", subprotocols=proto,
+                                     headers={"origin": "http://testserver"}) as ws:
+                assert len(ws.receive_bytes()) > 0  # viser's own messages, relayed
+    finally:
+        st.stop()

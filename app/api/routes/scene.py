@@ -1,8 +1,10 @@
+import asyncio
 from typing import Annotated
+from urllib.parse import urlsplit
 
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Principal, StationDep, Viewer
+from app.api.deps import Principal, Role, StationDep, Viewer, ws_principal
 from app.api.guard import limited
 from app.api.models import ViserOut
 
@@ -22,6 +24,61 @@ async def scene_glb(station: StationDep, request: Request,
 
 
 @router.get("/viser")
-def viser_port(station: StationDep, _: Viewer) -> ViserOut:
-    """Where the live 3-D view (viser) listens, or null without one; the page embeds it."""
-    return ViserOut(port=station.viser[1] if station.viser else None)
+async def viser_info(station: StationDep, _: Viewer) -> ViserOut:
+    """Whether the live 3-D view runs, and its page: ``/viser/`` of this server, whose
+    connection goes through ``/api/v1/viser/ws`` with the token (viser itself listens on
+    loopback only)."""
+    return ViserOut(port=station.viser[1] if station.viser else None, page="/viser/" if station.viser else None)
+
+
+@router.websocket("/viser/ws")
+async def viser_ws(ws: WebSocket) -> None:
+    """The 3-D view's connection, relayed to viser on loopback: a viewer token, and a
+    browser's Origin the same as this server's Host (a page of another site is refused)."""
+    import websockets
+
+    try:
+        ws_principal(ws, Role.VIEWER)
+    except HTTPException as exc:
+        await ws.close(code=4401 if exc.status_code == 401 else 4403, reason=str(exc.detail))
+        return
+    origin, host = ws.headers.get("origin"), ws.headers.get("host")
+    if origin is not None and urlsplit(origin).netloc != host:
+        await ws.close(code=4403, reason=f"origin {origin} is not this station ({host})")
+        return
+    station = ws.app.state.station
+    if not station.viser:
+        await ws.close(code=4404, reason="no 3-D view runs")
+        return
+    protocols = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+    try:
+        upstream = await websockets.connect(f"ws://127.0.0.1:{station.viser[1]}", subprotocols=protocols or None,
+                                            max_size=None, compression=None)
+    except OSError as exc:
+        await ws.close(code=1011, reason=f"3-D view unreachable: {exc}")
+        return
+    await ws.accept(subprotocol=upstream.subprotocol)
+
+    async def down() -> None:
+        async for message in upstream:
+            if isinstance(message, bytes):
+                await ws.send_bytes(message)
+            else:
+                await ws.send_text(message)
+
+    async def up() -> None:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            await upstream.send(message["bytes"] if message.get("bytes") is not None else message["text"])
+
+    tasks = [asyncio.ensure_future(down()), asyncio.ensure_future(up())]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    except (WebSocketDisconnect, websockets.ConnectionClosed):
+        pass
+    finally:
+        for t in tasks:
+            t.cancel()
+        await upstream.close()
