@@ -53,6 +53,9 @@ class Capture:
         return cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
 
 
+MAX_CAPTURES = 120  # about 190 MB of 1280x1024 frames; a calibration needs a few dozen
+
+
 class BoardHolder(Protocol):
     """Who holds the calibration board up for a capture: on the simulated station, the
     simulated person; on a real station nobody is needed (the operator holds it)."""
@@ -108,7 +111,13 @@ class CalibrationSession:
             raise Conflict(str(exc)) from None
 
     def capture(self, kind: str, plane: str | None, who: str) -> dict:
-        """Capture one view (``camera``) or one lit/dark pair for a light plane (``plane``)."""
+        """Capture one view (``camera``) or one lit/dark pair for a light plane (``plane``).
+
+        Raises:
+            Conflict: ``MAX_CAPTURES`` are kept already (compute, save or clear first).
+        """
+        if len(self.captures) >= MAX_CAPTURES:
+            raise Conflict(f"{MAX_CAPTURES} captures are kept already: compute and save, or clear, first")
         link = self.link
         names = [p.name for p in self.planes]
         if kind == "plane" and plane not in names:
@@ -173,7 +182,7 @@ class CalibrationSession:
 
     def save(self, who: str) -> str:
         if self.calibration is None:
-            raise CalibrationRefused("nothing to save: compute first")
+            raise Conflict("nothing to save: compute first")
         path = self.data_dir / "calibration.json"
         self.calibration.save(path)
         self.audit.record("calibration", who=who, phase="saved", path=str(path))

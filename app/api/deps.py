@@ -15,6 +15,7 @@ from enum import IntEnum
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket
+from fastapi.security import APIKeyQuery, HTTPBearer
 
 from app.config import MIN_TOKEN_CHARS, AuthConfig
 from app.station import Station
@@ -106,13 +107,19 @@ def token_of(headers, query) -> str | None:
     return query.get("token")
 
 
+BEARER = HTTPBearer(auto_error=False, description="Authorization: Bearer <token>")
+QUERY_TOKEN = APIKeyQuery(name="token", auto_error=False,
+                          description="?token=<token>, for browsers (images, WebSockets)")
+
+
 def require(role: Role):
     """A dependency that admits tokens of ``role`` or higher: 401 without, 403 below it.
 
     It is ``async`` on purpose: it runs on the event loop, never waiting for a place in the
     thread pool that slow routes may fill (the e-stop depends on it)."""
 
-    async def dependency(request: Request) -> Principal:
+    async def dependency(request: Request, _bearer=Depends(BEARER), _query=Depends(QUERY_TOKEN)) -> Principal:
+        # BEARER and QUERY_TOKEN document the two ways in OpenAPI; the token is read here.
         principal = request.app.state.tokens.principal(token_of(request.headers, request.query_params))
         if principal.role < role:
             raise HTTPException(403, f"this needs the {role.name.lower()} role; the token is {principal.role.name.lower()}")

@@ -13,7 +13,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
 from app.api.guard import HeavyWork, RequestGuard, rate_limits
-from app.api.models import ErrorOut
+from app.api.models import refusals
 from app.api.routes import (calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
 from app.loop import Conflict, Locked, NotFound
@@ -27,10 +27,8 @@ STATIC = Path(__file__).resolve().parents[2] / "static"
 # How each typed refusal of the station reads over HTTP: one place, not a try block per route.
 ERROR_STATUS = {NotFound: 404, Conflict: 409, Locked: 423, CalibrationRefused: 422}
 
-# Every route may answer these; each body is an ErrorOut.
-COMMON_ERRORS = {401: {"model": ErrorOut, "description": "no token, or an unknown one"},
-                 403: {"model": ErrorOut, "description": "the token's role is too low"},
-                 422: {"model": ErrorOut, "description": "a bad value, named"}}
+# Every route may answer these (the token's check, the values' validation).
+COMMON_ERRORS = refusals(401, 403, 422)
 
 
 def create_app(station: Station, tokens: Tokens) -> FastAPI:

@@ -20,6 +20,18 @@ class ErrorOut(BaseModel):
     detail: str
 
 
+REFUSALS = {401: "no token, or an unknown one", 403: "the token's role is too low", 404: "no such thing",
+            409: "not now: stale, busy, in fault, or not yet possible (the detail says why)",
+            413: "a body or file too large", 415: "not an image (or its size unreadable from its header)",
+            422: "a bad value, named", 423: "the emergency stop is engaged",
+            429: "too many requests from this token", 503: "busy, or nothing measured yet; try again"}
+
+
+def refusals(*codes: int) -> dict:
+    """The OpenAPI ``responses`` of these refusals, each an ``ErrorOut``."""
+    return {code: {"model": ErrorOut, "description": REFUSALS[code]} for code in codes}
+
+
 class Misalignment(BaseModel):
     angle_deg: float
     offset_mm: float

@@ -1,13 +1,13 @@
 from fastapi import APIRouter, HTTPException, Request, Response
 
 from app.api.deps import Admin, StationDep
-from app.api.models import ArmCalibrationOut, CalibrationSessionOut, CaptureOut, ClearedOut, SavedOut
+from app.api.models import ArmCalibrationOut, CalibrationSessionOut, CaptureOut, ClearedOut, SavedOut, refusals
 from app.handeye import calibrate_arm as hand_eye
 
 router = APIRouter(tags=["calibration"])
 
 
-@router.post("/calibration/arms/{label}", responses={404: {}, 409: {}, 422: {}})
+@router.post("/calibration/arms/{label}", responses=refusals(404, 409))
 def calibrate_arm(label: str, station: StationDep, who: Admin) -> ArmCalibrationOut:
     """Hand-eye: command known moves to arm ``label`` (rotations of 5 deg about its base axes,
     translations of 20 mm along them), measure the beam before and after each, solve for the
@@ -26,14 +26,14 @@ def get_session(station: StationDep, _: Admin) -> CalibrationSessionOut:
                                  planes=[p.name for p in s.planes])
 
 
-@router.post("/calibration/capture", responses={409: {}, 422: {}})
+@router.post("/calibration/capture", responses=refusals(409))
 def capture(station: StationDep, who: Admin, kind: str = "camera", plane: str | None = None) -> CaptureOut:
     """Capture a camera view (projectors off) or a plane's lit/dark pair (admin)."""
     return CaptureOut(**station.calibration_session.capture(kind, plane, who.name))
 
 
 @router.get("/calibration/captures/{capture_id}.jpg", response_class=Response,
-            responses={200: {"content": {"image/jpeg": {}}}, 404: {}})
+            responses={200: {"content": {"image/jpeg": {}}}, **refusals(404)})
 def capture_jpeg(capture_id: int, station: StationDep, _: Admin) -> Response:
     """A capture with its detected corners (green) and stripe points (red)."""
     cap = station.calibration_session.captures.get(capture_id)
@@ -42,14 +42,14 @@ def capture_jpeg(capture_id: int, station: StationDep, _: Admin) -> Response:
     return Response(cap.preview_jpeg(), media_type="image/jpeg")
 
 
-@router.post("/calibration/compute", responses={422: {}, 503: {}})
+@router.post("/calibration/compute", responses=refusals(409, 503))
 async def compute(station: StationDep, request: Request, _: Admin) -> dict:
     """Calibrate the camera and every light plane from the captures; the figures (in the
     station's worker for heavy requests)."""
     return await request.app.state.heavy.run(station.calibration_session.compute)
 
 
-@router.post("/calibration/save", responses={422: {}})
+@router.post("/calibration/save", responses=refusals(409))
 def save(station: StationDep, who: Admin) -> SavedOut:
     """Write the computed calibration to the data folder (use it with ``[calibration] file``)."""
     return SavedOut(path=station.calibration_session.save(who.name))

@@ -1,7 +1,7 @@
 from fastapi import APIRouter
 
 from app.api.deps import Operator, StationDep, Viewer
-from app.api.models import EstopOut, ReleaseOut
+from app.api.models import EstopOut, ReleaseOut, refusals
 
 router = APIRouter(tags=["estop"])
 
@@ -16,7 +16,7 @@ async def estop(station: StationDep, who: Viewer) -> EstopOut:
     return EstopOut(state=station.loop.state.value, reason=station.loop.reason)
 
 
-@router.post("/estop/release")
+@router.post("/estop/release", responses=refusals(409))
 def release(station: StationDep, who: Operator) -> ReleaseOut:
     """Leave the e-stop (or fault) state; resets the controller's alarm. Operator role."""
     station.loop.release(who.name)

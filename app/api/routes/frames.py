@@ -3,11 +3,12 @@ import asyncio
 from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
 from app.api.deps import Role, StationDep, Viewer, ws_principal
+from app.api.models import refusals
 
 router = APIRouter(tags=["frames"])
 
 
-@router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, 503: {}})
+@router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, **refusals(503)})
 def frame_jpg(station: StationDep, _: Viewer) -> Response:
     """The latest annotated frame."""
     pub = station.hub.latest

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, Upl
 
 from app.api.deps import Principal, StationDep
 from app.api.guard import limited
-from app.api.models import MeasureOut
+from app.api.models import MeasureOut, refusals
 from vision.calibration import Calibration, CalibrationError
 from vision.measure import ImageError, Pipeline, UnreadableImage, decode_image
 
@@ -23,10 +23,7 @@ async def _read(upload: UploadFile, what: str) -> bytes:
     return data
 
 
-@router.post("/measure", responses={413: {"description": "a file too large"}, 415: {"description": "not an image"},
-                                    429: {"description": "too many requests from this token"},
-                                    503: {"description": "the heavy-work worker is busy"},
-                                    422: {"description": "not an image, or not of the calibration's size"}})
+@router.post("/measure", responses=refusals(413, 415, 429, 503))
 async def measure(station: StationDep, request: Request, _: Annotated[Principal, Depends(limited("measure"))],
                   image: UploadFile = File(...), dark: UploadFile | None = File(None),
                   calibration: UploadFile | None = File(None), method: Literal["fit", "corners"] = Query("fit"),

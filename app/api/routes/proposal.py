@@ -1,7 +1,7 @@
 from fastapi import APIRouter, Response
 
 from app.api.deps import Operator, StationDep, Viewer
-from app.api.models import ApproveOut, ProposalOut, RejectOut
+from app.api.models import ApproveOut, ProposalOut, RejectOut, refusals
 
 router = APIRouter(tags=["proposal"])
 
@@ -18,13 +18,13 @@ def get_proposal(station: StationDep, _: Viewer):
     return p.to_json()
 
 
-@router.post("/proposal/{proposal_id}/approve", status_code=202)
+@router.post("/proposal/{proposal_id}/approve", status_code=202, responses=refusals(404, 409, 423))
 def approve(proposal_id: str, station: StationDep, who: Operator) -> ApproveOut:
     """Execute the proposal's moves (once)."""
     return ApproveOut(move_id=station.loop.approve(proposal_id, who.name))
 
 
-@router.post("/proposal/{proposal_id}/reject")
+@router.post("/proposal/{proposal_id}/reject", responses=refusals(409))
 def reject(proposal_id: str, station: StationDep, who: Operator) -> RejectOut:
     """Reject the proposal; a new one follows from the next stable frames."""
     station.loop.reject(proposal_id, who.name)

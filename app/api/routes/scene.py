@@ -6,13 +6,13 @@ from fastapi import APIRouter, Depends, HTTPException, Request, Response, WebSoc
 
 from app.api.deps import Principal, Role, StationDep, Viewer, ws_principal
 from app.api.guard import limited
-from app.api.models import ViserOut
+from app.api.models import ViserOut, refusals
 
 router = APIRouter(tags=["scene"])
 
 
 @router.get("/scene.glb", response_class=Response,
-            responses={200: {"content": {"model/gltf-binary": {}}}, 429: {}, 503: {}})
+            responses={200: {"content": {"model/gltf-binary": {}}}, **refusals(429, 503)})
 async def scene_glb(station: StationDep, request: Request,
                     _: Annotated[Principal, Depends(limited("scene"))]) -> Response:
     """The 3-D scene (beams, axes, light planes, stripe points, proposal arrows, ghosts,

@@ -2,7 +2,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import ValidationError
 
 from app.api.deps import Admin, Operator, StationDep, Viewer
-from app.api.models import ConfigIn, ConfigOut, ModeIn, ModeOut
+from app.api.models import ConfigIn, ConfigOut, ModeIn, ModeOut, refusals
 from app.config import StationConfig, describe
 from app.loop import Locked, State
 
@@ -22,7 +22,7 @@ def get_mode(station: StationDep, _: Viewer) -> ModeOut:
     return _mode(station)
 
 
-@router.put("/mode", responses={422: {"description": "a value out of range"}, 423: {"description": "e-stopped"}})
+@router.put("/mode", responses=refusals(423))
 def put_mode(body: ModeIn, station: StationDep, who: Operator) -> ModeOut:
     """Manual approval or auto mode (``auto``); the alignment mode (``hold``/``reference``)
     and held beam; the axis method (``fit``/``corners``). Operator role."""
@@ -47,7 +47,7 @@ def get_config(station: StationDep, _: Viewer) -> dict:
     return station.config.model_dump(exclude={"auth"})
 
 
-@router.put("/config", responses={422: {"description": "a bad value, named by its key"}})
+@router.put("/config")
 def put_config(body: ConfigIn, station: StationDep, who: Admin) -> ConfigOut:
     """Change the config (admin). Sections given replace the current ones after validation;
     ``alignment``, ``limits`` and ``loop`` take effect at once (the open proposal goes
