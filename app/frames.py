@@ -154,7 +154,6 @@ class FramePipeline:
             self.error = f"the frame thread ended: {exc!r}"
             log.exception("the frame thread ended")
             self._on_error(self.error)
-            raise
 
     def _frames(self) -> None:
         while not self._stop.is_set():

@@ -319,3 +319,17 @@ def test_release_needs_the_controller_idle(rig):
     link.status_state = "idle"
     loop.release("op")
     assert loop.state == State.MEASURING
+
+
+def test_a_move_of_unknown_outcome_is_sent_stop_and_faults(rig):
+    loop, link, feed, approve = rig
+
+    def lost(move, timeout_s=None):  # the done never comes and QUERY gets no answer
+        move._set(MoveState.UNKNOWN, "motion not finished after 3.0 s: no answer")
+        return move.state
+
+    link.wait = lost
+    feed(3)
+    approve(loop.current_proposal().id)
+    _wait_state(loop, State.FAULT)
+    assert link.stops == 1 and "STOP sent" in loop.reason and "unknown" in loop.reason

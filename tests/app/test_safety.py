@@ -266,3 +266,25 @@ def test_the_3d_view_has_one_door(tmp_path):
                 assert len(ws.receive_bytes()) > 0  # viser's own messages, relayed
     finally:
         st.stop()
+
+
+def test_a_dead_frame_thread_is_a_fault_not_a_healthy_status(tmp_path):
+    st = Station(StationConfig.model_validate({"loop": {"stable_frames": 4}}), tmp_path).start()
+    try:
+        st.frames.fresh(0.0)
+
+        def crash(timeout_s=5.0):
+            raise RuntimeError("camera driver crashed")
+
+        st.camera.read = crash
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, st.loop.settings.max_frame_age_s + 3), st.loop.reason
+        deadline = time.monotonic() + 3
+        while st.frames.alive and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not st.frames.alive and "camera driver crashed" in st.frames.error
+        # Shown as it is: fault (its reason the dead thread, or the frames it stopped), the error listed.
+        from app.api.status import status_of
+        status = status_of(st)
+        assert status.state == "fault" and any("camera driver crashed" in e for e in status.errors)
+    finally:
+        st.stop()
