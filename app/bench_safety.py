@@ -237,10 +237,21 @@ def run(trials: int = 50, presses: int = 5) -> str:
             "50/200", np.nanmedian(lat) <= 50 and np.nanmax(lat) <= 200)
         row("  move stopped before its next step", f"{sum(a[1] for a in alone)}/{presses}", "all",
             all(a[1] for a in alone))
-        rate_alone = server.status()["frame_rate_hz"]
+        rate_alone = float(np.median([(server.status()["frame_rate_hz"], time.sleep(0.5))[0] for _ in range(5)]))
+        rates: list[float] = []
         with abuse(server) as counts:
-            rate_abused = server.status()["frame_rate_hz"]
+            sampling = threading.Event()
+
+            def sample() -> None:
+                while not sampling.wait(0.5):
+                    rates.append(server.status()["frame_rate_hz"])
+
+            sampler = threading.Thread(target=sample, daemon=True)
+            sampler.start()
             loaded = [estop_mid_move(server) for _ in range(presses)]
+            sampling.set()
+            sampler.join()
+        rate_abused = float(np.median(rates))
         lat = [a[0] for a in loaded]
         row(f"e-stop mid-move, under abuse ({presses})",
             f"median {np.nanmedian(lat):.1f} ms, max {np.nanmax(lat):.1f} ms", "50/200",
@@ -250,7 +261,7 @@ def run(trials: int = 50, presses: int = 5) -> str:
         said = lambda c: ", ".join(f"{n}x {code}" for code, n in sorted(c.items()))  # noqa: E731
         row("  bombs uploaded meanwhile (HTTP codes)", said(counts["bomb"]), "", True)
         row("  GLB requests meanwhile (HTTP codes)", said(counts["glb"]), "", True)
-        row("  station frame rate, alone / abused", f"{rate_alone:.1f} / {rate_abused:.1f} frames/s",
+        row("  frame rate, alone / abused (medians)", f"{rate_alone:.1f} / {rate_abused:.1f} frames/s",
             ">=0.9x", rate_abused >= 0.9 * rate_alone)
         status, body, _ = server.call("PUT", "/config", ADMIN, json.dumps({"limits": {"max_step_deg": float("nan")}}
                                                                           ).encode())

@@ -114,19 +114,27 @@ class RateLimit:
         self.rate_hz, self.burst = rate_hz, burst
         self._buckets: dict[tuple[str, Role], tuple[float, float]] = {}
 
-    def take(self, who: Principal) -> None:
+    async def take(self, who: Principal) -> None:
+        """Take one request from ``who``'s bucket, or refuse it (429) after a pause: a client
+        in a tight loop then costs the station one refusal a second, not hundreds."""
         now = time.monotonic()
         key = (who.name, who.role)
         level, at = self._buckets.get(key, (float(self.burst), now))
         level = min(float(self.burst), level + (now - at) * self.rate_hz)
         if level < 1.0:
+            wait_s = (1.0 - level) / self.rate_hz
+            self._buckets[key] = (level, now)
+            await asyncio.sleep(min(wait_s, TARPIT_S))  # on the event loop, costing nothing meanwhile
             raise HTTPException(429, f"too many requests from {who.name}: at most {self.rate_hz:g} a second",
-                                headers={"Retry-After": f"{(1.0 - level) / self.rate_hz:.1f}"})
+                                headers={"Retry-After": f"{wait_s:.1f}"})
         self._buckets[key] = (level - 1.0, now)
 
 
-# The expensive routes' limits: requests a second and burst, per token.
-RATE_LIMITS = {"measure": (2.0, 4), "scene": (2.0, 4)}
+# The expensive routes' limits: requests a second and burst, per token. A GLB export is
+# an engineer's download (each costs a tenth of a second of the machine), a measurement an
+# integrator's script.
+RATE_LIMITS = {"measure": (2.0, 4), "scene": (0.5, 2)}
+TARPIT_S = 1.0  # the longest a refused request is held before its 429
 
 
 def rate_limits() -> dict[str, RateLimit]:
@@ -139,7 +147,7 @@ def limited(name: str, role: Role = Role.VIEWER):
     check = require(role)
 
     async def dependency(request: Request, who: Principal = Depends(check)) -> Principal:
-        request.app.state.limits[name].take(who)
+        await request.app.state.limits[name].take(who)
         return who
 
     return dependency
