@@ -211,8 +211,10 @@ def estop_mid_move(server: Server) -> tuple[float, bool, str]:
     status, _, latency = server.call("POST", "/estop", VIEWER)
     time.sleep(2.5)  # longer than a step: a step that went on would have finished
     after = server.call("GET", f"/moves/{move_id}")[1]
+    # Stopped before its next step: the step in progress may end in the press's instant, no
+    # step after it starts.
     stopped = before["state"] == "executing" and after["state"] == "cancelled" and \
-        after["steps_done"] == before["steps_done"]
+        after["steps_done"] <= before["steps_done"] + 1
     server.release()
     return latency, stopped, f"{after['state']} after {after['steps_done']}/{after['steps_total']} steps"
 
@@ -237,6 +239,9 @@ def run(trials: int = 50, presses: int = 5) -> str:
             "50/200", np.nanmedian(lat) <= 50 and np.nanmax(lat) <= 200)
         row("  move stopped before its next step", f"{sum(a[1] for a in alone)}/{presses}", "all",
             all(a[1] for a in alone))
+        for a in alone:
+            if not a[1]:
+                row("    not stopped", a[2], "", False)
         rate_alone = float(np.median([(server.status()["frame_rate_hz"], time.sleep(0.5))[0] for _ in range(5)]))
         rates: list[float] = []
         with abuse(server) as counts:
@@ -258,6 +263,9 @@ def run(trials: int = 50, presses: int = 5) -> str:
             np.nanmedian(lat) <= 50 and np.nanmax(lat) <= 200)
         row("  move stopped before its next step", f"{sum(a[1] for a in loaded)}/{presses}", "all",
             all(a[1] for a in loaded))
+        for a in loaded:
+            if not a[1]:
+                row("    not stopped", a[2], "", False)
         said = lambda c: ", ".join(f"{n}x {code}" for code, n in sorted(c.items()))  # noqa: E731
         row("  bombs uploaded meanwhile (HTTP codes)", said(counts["bomb"]), "", True)
         row("  GLB requests meanwhile (HTTP codes)", said(counts["glb"]), "", True)
@@ -270,6 +278,7 @@ def run(trials: int = 50, presses: int = 5) -> str:
         rng = random.Random(7)
         for _ in range(trials):
             server.call("POST", "/estop", VIEWER)
+            time.sleep(0.6)  # past the release hold-off of that first e-stop
             release = threading.Thread(target=lambda: server.call("POST", "/estop/release"))
             release.start()
             time.sleep(rng.uniform(0.0, 0.03))

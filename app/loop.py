@@ -44,6 +44,7 @@ from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, plan
 
 log = logging.getLogger("trussalign")
 
+RELEASE_HOLDOFF_S = 0.5  # no release this soon after an e-stop
 FIRST_FRAME_S = 10.0  # the first frame may take this long (a camera opening, a first render)
 
 
@@ -192,6 +193,7 @@ class ApprovalLoop:
         self._approved_at = 0.0
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
         self._estops = 0
+        self._last_estop_at = -math.inf
         self._executing: MoveRecord | None = None
         self._lock = threading.RLock()
         self._worker: threading.Thread | None = None
@@ -425,6 +427,7 @@ class ApprovalLoop:
             sent = f" (e-stop byte not sent: {exc}; use the hardware stop)"
         with self._lock:
             self._estops += 1
+            self._last_estop_at = self.clock()
             self.auto = False
             self._set_state(State.ESTOPPED, f"emergency stop by {who}{sent}")
             if self.proposal is not None:
@@ -445,6 +448,11 @@ class ApprovalLoop:
                 raise Conflict(f"nothing to release: the station is {self.state.value}")
             if self._worker is not None and self._worker.is_alive():
                 raise Conflict("a move is still being wound down; try again")
+            since = self.clock() - self._last_estop_at
+            if since < RELEASE_HOLDOFF_S:
+                # A release that reaches the station just after an e-stop may have been sent
+                # before it: the e-stop wins; the operator releases again a moment later.
+                raise Conflict(f"an emergency stop was pressed {since:.2f} s ago; release again in a moment")
             estops = self._estops
         try:
             self.link.reset()

@@ -128,6 +128,14 @@ def require(role: Role):
     return dependency
 
 
+async def ws_refuse(ws: WebSocket, code: int, reason: str, subprotocol: str | None = None) -> None:
+    """Refuse a WebSocket with a close code the page can read (4401 no or unknown token,
+    4403 not allowed): accepted first, since a close before the handshake reaches the
+    browser only as an HTTP 403 without the code."""
+    await ws.accept(subprotocol=subprotocol)
+    await ws.close(code=code, reason=reason[:120])
+
+
 def ws_principal(ws: WebSocket, role: Role) -> Principal:
     principal = ws.app.state.tokens.principal(token_of(ws.headers, ws.query_params))
     if principal.role < role:

@@ -9,6 +9,7 @@ import pytest
 
 from app.api import routes
 from app.api.guard import RateLimit
+from app.loop import RELEASE_HOLDOFF_S
 from tests.app.conftest import A, O, V, served_station
 
 @pytest.fixture(scope="module")
@@ -87,6 +88,7 @@ def test_estop_from_any_token_release_needs_operator(client):
     assert client.get("/api/v1/status", headers=V).json()["estop"]
     assert client.get("/api/v1/proposal", headers=V).status_code == 204
     assert client.put("/api/v1/mode", headers=O, json={"auto": True}).status_code == 423
+    time.sleep(RELEASE_HOLDOFF_S)  # no release this soon after the e-stop
     assert client.post("/api/v1/estop/release", headers=V).status_code == 403
     assert client.post("/api/v1/estop/release", headers=O).json()["state"] == "measuring"
     assert client.post("/api/v1/estop/release", headers=O).status_code == 409
@@ -98,6 +100,7 @@ def test_estop_blocks_approval_with_423(client):
     p = _proposal(client)
     client.post("/api/v1/estop", headers=O)
     assert client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O).status_code == 423
+    time.sleep(RELEASE_HOLDOFF_S)
     client.post("/api/v1/estop/release", headers=O)
 
 

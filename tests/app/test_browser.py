@@ -106,6 +106,7 @@ def test_operator_workflow(server, page, tmp_path):
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
     assert page.is_visible("[data-testid=release]")
+    page.wait_for_timeout(600)  # no release within half a second of an e-stop
     page.click("[data-testid=release]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent !== 'estopped'")
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.config import StationConfig
-from app.loop import Conflict, Locked, LoopError, NotFound, State
+from app.loop import RELEASE_HOLDOFF_S, Conflict, Locked, LoopError, NotFound, State
 from app.station import Station
 from hardware.protocol import ERR_STEP
 from hardware.sim.controller import FirmwareLimits
@@ -111,6 +111,7 @@ def test_estop_during_a_move(station):
     with pytest.raises(LoopError) as err:
         station.loop.approve(p.id, "op")
     assert isinstance(err.value, Locked)
+    time.sleep(RELEASE_HOLDOFF_S)
     station.loop.release("op")
     assert station.loop.state == State.MEASURING and station.sim.controller.state == "idle"
     assert _proposal(station).id != p.id

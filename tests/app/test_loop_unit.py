@@ -199,6 +199,9 @@ def test_estop_mid_move_cancels_and_blocks_until_released(rig):
     assert loop.current_proposal() is None
     with pytest.raises(Locked):
         loop.approve(p.id, "op")
+    with pytest.raises(Conflict, match="release again"):
+        loop.release("op")  # within the hold-off after the e-stop
+    feed(6)
     loop.release("op")
     assert loop.state == State.MEASURING and link.resets == 1
     with pytest.raises(Conflict):
@@ -304,6 +307,7 @@ def test_an_e_stop_during_a_release_wins(rig):
         loop.estop("op2")
 
     link.reset = reset
+    feed(6)  # past the hold-off
     with pytest.raises(Conflict, match="emergency stop came"):
         loop.release("op")
     assert loop.state == State.ESTOPPED and link.estops == 3  # the later e-stop sent again after the RESET
@@ -312,6 +316,7 @@ def test_an_e_stop_during_a_release_wins(rig):
 def test_release_needs_the_controller_idle(rig):
     loop, link, feed, approve = rig
     loop.estop("op")
+    feed(6)  # past the hold-off
     link.status_state = "moving"
     with pytest.raises(Conflict, match="moving"):
         loop.release("op")

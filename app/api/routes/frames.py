@@ -2,7 +2,7 @@ import asyncio
 
 from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Role, StationDep, Viewer, ws_principal
+from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
 from app.api.models import refusals
 
 router = APIRouter(tags=["frames"])
@@ -27,7 +27,7 @@ async def stream(ws: WebSocket) -> None:
     try:
         ws_principal(ws, Role.VIEWER)
     except HTTPException as exc:
-        await ws.close(code=4401 if exc.status_code == 401 else 4403, reason=str(exc.detail))
+        await ws_refuse(ws, 4401 if exc.status_code == 401 else 4403, str(exc.detail))
         return
     await ws.accept()
     hub = ws.app.state.station.hub

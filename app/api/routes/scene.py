@@ -4,7 +4,7 @@ from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Principal, Role, StationDep, Viewer, ws_principal
+from app.api.deps import Principal, Role, StationDep, Viewer, ws_principal, ws_refuse
 from app.api.guard import limited
 from app.api.models import ViserOut, refusals
 
@@ -37,25 +37,26 @@ async def viser_ws(ws: WebSocket) -> None:
     browser's Origin the same as this server's Host (a page of another site is refused)."""
     import websockets
 
+    protocols = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+    asked = protocols[0] if protocols else None
     try:
         ws_principal(ws, Role.VIEWER)
     except HTTPException as exc:
-        await ws.close(code=4401 if exc.status_code == 401 else 4403, reason=str(exc.detail))
+        await ws_refuse(ws, 4401 if exc.status_code == 401 else 4403, str(exc.detail), asked)
         return
     origin, host = ws.headers.get("origin"), ws.headers.get("host")
     if origin is not None and urlsplit(origin).netloc != host:
-        await ws.close(code=4403, reason=f"origin {origin} is not this station ({host})")
+        await ws_refuse(ws, 4403, f"origin {origin} is not this station ({host})", asked)
         return
     station = ws.app.state.station
     if not station.viser:
-        await ws.close(code=4404, reason="no 3-D view runs")
+        await ws_refuse(ws, 4404, "no 3-D view runs", asked)
         return
-    protocols = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
     try:
         upstream = await websockets.connect(f"ws://127.0.0.1:{station.viser[1]}", subprotocols=protocols or None,
                                             max_size=None, compression=None)
     except OSError as exc:
-        await ws.close(code=1011, reason=f"3-D view unreachable: {exc}")
+        await ws_refuse(ws, 1011, f"3-D view unreachable: {exc}", asked)
         return
     await ws.accept(subprotocol=upstream.subprotocol)
 
