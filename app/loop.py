@@ -40,7 +40,7 @@ from app.audit import AuditLog
 from app.frames import MeasuredFrame
 from hardware.link import ControllerLink, LinkError, MoveState
 from vision.geometry import Axis, Transform, angle_between_deg, unit
-from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, plan
+from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, move_json, plan
 
 log = logging.getLogger("trussalign")
 
@@ -101,8 +101,7 @@ class Proposal:
         out = {"id": self.id, "frame_id": self.frame_id, **self.plan.to_json(), "measured": self.before,
                "uncertainty": self.uncertainty}
         for step, move in zip(out["steps"], self.moves):
-            step["move"] = {"frame": f"base_{move.arm}", "rotvec_deg": [round(float(v), 6) for v in move.rotvec_deg],
-                            "translation_mm": [round(float(v), 5) for v in move.translation_mm]}
+            step["move"] = move_json(move.arm, move.rotvec_deg, move.translation_mm)
         return out
 
 

@@ -172,7 +172,7 @@ class Station:
 
         c = self.config
         self.audit = AuditLog(self.data_dir / "audit.sqlite3")
-        self.components.append(Device("audit", _nothing, self.audit.close))
+        self._add(Device("audit", _nothing, self.audit.close))
         self.audit.record("station", phase="start", simulated=c.simulated, serial=c.serial.url)
         if c.simulated:
             from hardware.sim import start_sim_station
@@ -180,18 +180,19 @@ class Station:
             # sim://NAME names it; a bare sim:// takes the first free name (tests run several).
             self.sim = start_sim_station(**c.sim.model_dump(), rate_hz=c.camera.rate_hz,
                                          name=c.serial.url.split("://", 1)[1].strip("/") or None)
-            self.components.append(Device("simulation", _nothing, self.sim.close))
+            self._add(Device("simulation", _nothing, self.sim.close))
         elif not c.calibration.file:
             raise ValueError("calibration.file: a real station needs its calibration file "
                              "(trussalign calibrate camera, then planes)")
         self.calibration = Calibration.load(c.calibration.file) if c.calibration.file else self.sim.rig.calibration
-        self.link = ControllerLink(self.sim.url if self.sim is not None else c.serial.url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
+        url = self.sim.url if self.sim is not None else c.serial.url
+        self.link = ControllerLink(url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
                                    speed_mm_s=c.sim.speed_mm_s, speed_deg_s=c.sim.speed_deg_s)
         self._add(Device("link", self.link.connect, self.link.close))
         for name in self.link.projectors or c.projectors.enabled:
             self.link.set_projector(name, name in c.projectors.enabled)
         self.camera = self._camera()
-        self.components.append(Device("camera", _nothing, self.camera.close))
+        self._add(Device("camera", _nothing, self.camera.close))
         self.frames = FramePipeline(self.camera, self._pipeline(self.method), on_error=self._record_error)
         self.loop = ApprovalLoop(self.link, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
@@ -199,7 +200,7 @@ class Station:
         if c.camera.record:
             self.recorder = Recorder(c.camera.record)
             self.frames.subscribe(lambda m: self.recorder.write(m.frame, m.json))
-            self.components.append(Device("recorder", _nothing, self.recorder.close))
+            self._add(Device("recorder", _nothing, self.recorder.close))
         self.hub = FrameHub(self)
         self.frames.subscribe(self.hub.on_frame)
         scene_args = dict(calibration=self.calibration, frames=self.frames, loop=self.loop,

@@ -88,10 +88,13 @@ class Step:
         else:
             out["vector_mm"] = _r(self.vector_mm, 5)
         if T_cam_base is not None:
-            rotvec, trans = self.in_base(T_cam_base)
-            out["move"] = {"frame": f"base_{self.beam}", "rotvec_deg": _r(rotvec, 6),
-                           "translation_mm": _r(trans, 5)}
+            out["move"] = move_json(self.beam, *self.in_base(T_cam_base))
         return out
+
+
+def move_json(arm: str, rotvec_deg, translation_mm) -> dict[str, Any]:
+    """A move in arm ``arm``'s base frame as the plan's JSON gives it (``"move"`` of a step)."""
+    return {"frame": f"base_{arm}", "rotvec_deg": _r(rotvec_deg, 6), "translation_mm": _r(translation_mm, 5)}
 
 
 @dataclass(frozen=True)
