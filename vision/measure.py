@@ -240,6 +240,59 @@ def _round(value, digits: int):
     return round(float(value), digits)
 
 
+def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | None, *, max_tilt_deg: float,
+                 radius_tolerance: float) -> str | None:
+    """Why a fitted beam cannot be the beam of these light planes, or None: the tests a good
+    fit to the wrong stripes does not pass (the fit's own residuals are not among them).
+
+    - **Direction**: within ``max_tilt_deg`` of the normal of the beam's light planes (set
+      across it); a cylinder along the camera's depth can fit two broken stripes well.
+    - **Radius**: every stripe's median distance from the axis within ``radius_tolerance``
+      of ``radius_mm`` (given) or of the fitted radius (free): a stripe on a thinner tube
+      behind the beam is not on the beam.
+    - **Side**: every stripe on the half of the cylinder that faces the camera, and where
+      the axis crosses its light plane (within the radius of it).
+
+    Args:
+        fit: The cylinder fitted to the stripes' points (camera frame, mm).
+        parts: The stripes, one per light plane of the beam.
+        radius_mm: The beams' radius when given.
+
+    Returns:
+        The test that failed and by how much, or None.
+    """
+    d = fit.direction
+    normal = np.sum([p.plane.normal * np.sign(p.plane.normal @ parts[0].plane.normal) for p in parts], axis=0)
+    tilt = math.degrees(math.acos(min(1.0, abs(float(d @ normal)) / float(np.linalg.norm(normal)))))
+    if tilt > max_tilt_deg:
+        return f"implausible direction: {tilt:.1f} deg from its light planes' normal (at most {max_tilt_deg:.0f})"
+    radius = radius_mm or fit.radius_mm
+    acrosses = [(p.points_mm - fit.point_mm) - np.outer((p.points_mm - fit.point_mm) @ d, d) for p in parts]
+    radii = [median(np.linalg.norm(a, axis=1)) for a in acrosses]
+    if radius_mm is not None:
+        worst = max(range(len(parts)), key=lambda k: abs(radii[k] - radius_mm))
+        if abs(radii[worst] - radius_mm) > radius_tolerance * radius_mm:
+            return (f"implausible radius: the stripe of plane {parts[worst].plane.name} lies {radii[worst]:.1f} mm "
+                    f"from the axis, the beams' radius is {radius_mm:.1f} mm (within {100 * radius_tolerance:.0f} %)")
+    elif max(radii) > (1 + radius_tolerance) * min(radii):
+        lo, hi = int(np.argmin(radii)), int(np.argmax(radii))
+        return (f"implausible radius: the stripes of planes {parts[lo].plane.name} and {parts[hi].plane.name} lie "
+                f"{radii[lo]:.1f} and {radii[hi]:.1f} mm from the axis (one beam: within {100 * radius_tolerance:.0f} %)")
+    for p, across in zip(parts, acrosses):
+        # The camera (the origin) sees the half of the surface whose normal faces it.
+        axis_pt = line_plane_intersection(fit.point_mm, d, p.plane.normal, p.plane.offset_mm)
+        to_camera = -axis_pt - float(-axis_pt @ d) * d  # across the axis, towards the camera
+        facing = float(np.mean(across @ to_camera > 0))
+        if facing < 0.9:
+            return (f"implausible side: {100 * (1 - facing):.0f} % of the stripe of plane {p.plane.name} is on the "
+                    "far side of the beam from the camera")
+        centre = p.points_mm.mean(axis=0)
+        if float(np.linalg.norm(centre - axis_pt)) > 1.2 * radius:
+            return (f"implausible crossing: the axis meets plane {p.plane.name} "
+                    f"{float(np.linalg.norm(centre - axis_pt)):.1f} mm from its stripe (radius {radius:.1f} mm)")
+    return None
+
+
 @dataclass(frozen=True)
 class _Candidate:
     """One stripe triangulated on one light plane, with a circle fitted in that plane."""
@@ -269,6 +322,11 @@ class Pipeline:
     # belong to one beam (a wrong plane changes the apparent radius by the planes' depth
     # ratio, tens of per cent).
     max_rms_fraction: float = 0.1
+    # Plausibility, whatever the fit's residuals say (``plausibility``): a beam's axis
+    # within this cone of its light planes' normal (they are set across it), ...
+    max_tilt_deg: float = 45.0
+    # ... and each stripe at the beam's radius from the axis, within this fraction.
+    radius_tolerance: float = 0.1
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -526,6 +584,10 @@ class Pipeline:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
                 f"stripes on planes {names} do not fit one cylinder (rms {fit.rms_mm:.2f} mm)"))
+        why = plausibility(fit, parts, self.radius_mm, max_tilt_deg=self.max_tilt_deg,
+                           radius_tolerance=self.radius_tolerance)
+        if why is not None:
+            return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction

@@ -1,5 +1,7 @@
 """Rendered scenes measured end to end; truth comes from the scene, never from the pipeline."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -123,3 +125,57 @@ def test_a_beam_with_three_light_planes_and_any_label(station):
     assert np.allclose([p[0] for p in got.axis_points_mm], [-320, -230, -150], atol=1e-6)  # on the planes
     assert angle_between_deg(got.direction, beam.direction) < 0.05
     assert distance_to_line(got.axis_points_mm, beam.centre_mm, beam.direction).max() < 0.1
+
+
+def _stripe_on(axis_point, direction, radius_mm, plane, *, facing=True, n=60):
+    """Points where ``plane`` cuts the cylinder (axis through ``axis_point`` along
+    ``direction``), on the half facing the camera at the origin (or the far half)."""
+    from vision.geometry import line_plane_intersection, perpendicular_basis
+
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    centre = line_plane_intersection(np.asarray(axis_point, float), d, plane.normal, plane.offset_mm)
+    e1, e2 = perpendicular_basis(d)
+    view = -centre - (-centre @ d) * d  # across the axis, towards the camera
+    phi0 = math.atan2(view @ e2, view @ e1) + (0.0 if facing else math.pi)
+    phi = phi0 + np.linspace(-1.0, 1.0, n)  # 115 deg of arc about the view
+    ring = np.outer(np.cos(phi), e1) + np.outer(np.sin(phi), e2)
+    # Each generator point carried along the axis onto the plane.
+    p = centre + radius_mm * ring
+    t = (plane.offset_mm - p @ plane.normal) / (d @ plane.normal)
+    return p + np.outer(t, d)
+
+
+def _judge(planes, axis_point, direction, radius_fit, stripes, radius_given):
+    from vision.axis import CylinderFit
+    from vision.measure import PlaneStripe, plausibility
+
+    fit = CylinderFit(np.asarray(axis_point, float), np.asarray(direction, float) / np.linalg.norm(direction),
+                      radius_fit, 0.01, 0.01, 0.01, np.zeros(1))
+    parts = [PlaneStripe(plane, None, pts, np.zeros((len(pts), 2)), None, None) for plane, pts in zip(planes, stripes)]
+    return plausibility(fit, parts, radius_given, max_tilt_deg=45.0, radius_tolerance=0.1)
+
+
+@pytest.mark.parametrize("radius_given", [25.0, None])
+def test_plausibility_rejects_a_good_fit_to_the_wrong_stripes(station, radius_given):
+    planes = station.calibration.planes_of("L")
+    centre, nominal = station.nominal["L"]
+    n = planes[0].normal
+    # A real beam tilted 20 deg from its planes' normal: accepted.
+    tilted = np.cos(np.radians(20)) * nominal + np.sin(np.radians(20)) * np.cross(nominal, [0, 0, 1.0]) / \
+        np.linalg.norm(np.cross(nominal, [0, 0, 1.0]))
+    assert abs(np.degrees(np.arccos(abs(tilted @ n))) - 20) < 5
+    ok = [_stripe_on(centre, tilted, 25.0, p) for p in planes]
+    assert _judge(planes, centre, tilted, 25.0, ok, radius_given) is None
+    # A cylinder along the camera's depth through the same stripes' region: 80 deg off.
+    depth = np.cross(n, np.cross([0, 0, 1.0], n))
+    depth = 0.17 * n + depth / np.linalg.norm(depth)
+    why = _judge(planes, centre, depth, 25.0, [_stripe_on(centre, depth, 25.0, p) for p in planes], radius_given)
+    assert why is not None and why.startswith("implausible direction") and "at most 45" in why
+    # One stripe on a 10 mm tube behind the beam.
+    thin = [_stripe_on(centre, nominal, 25.0, planes[0]), _stripe_on(centre, nominal, 10.0, planes[1])]
+    why = _judge(planes, centre, nominal, 25.0 if radius_given else 17.5, thin, radius_given)
+    assert why is not None and why.startswith("implausible radius") and planes[1].name in why
+    # Stripes on the far side of the beam (what the camera cannot see).
+    far = [_stripe_on(centre, nominal, 25.0, p, facing=False) for p in planes]
+    why = _judge(planes, centre, nominal, 25.0, far, radius_given)
+    assert why is not None and why.startswith("implausible side")
