@@ -180,6 +180,7 @@ class ApprovalLoop:
         self.clock = clock
         self.state = State.MEASURING
         self.reason = ""
+        self.revision = 0  # changes with every change an operator sees (state, reason, auto, proposal)
         self.auto = False
         self.auto_steps = 0
         self.proposal: Proposal | None = None
@@ -262,6 +263,7 @@ class ApprovalLoop:
     def _stale_if_proposed(self, why: str) -> None:
         if self.proposal is not None and not self.proposal.stale and self.state == State.PROPOSED:
             self.proposal.stale = True
+            self.revision += 1
             self.audit.record("stale", proposal_id=self.proposal.id, reason=why)
             self.changed.notify_all()
 
@@ -404,6 +406,7 @@ class ApprovalLoop:
         with self._lock:
             self.auto = bool(on)
             self.auto_steps = 0
+            self.revision += 1
             self.audit.record("mode", who=who, auto=self.auto)
             if self.auto and self.state == State.PROPOSED and self.proposal and not self.proposal.stale:
                 self._approve_locked(self.proposal.id, "auto")
@@ -650,6 +653,7 @@ class ApprovalLoop:
     def _set_state(self, state: State, reason: str) -> None:
         self.state = state
         self.reason = reason
+        self.revision += 1
         self.changed.notify_all()
 
     # ----- views ------------------------------------------------------------------------

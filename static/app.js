@@ -9,12 +9,26 @@ const $ = (id) => document.getElementById(id);
 let proposal = null;
 let lastStatus = null;
 let frameUrl = null;
+// The page's truth about its own connection: when the last frame arrived, and whether the
+// station answers. Nothing shown may look live when it is not.
+let lastFrameAt = Date.now();  // a second of grace for the first frame
+let lostSince = null;
+let tokenRefused = false;
+const STALE_MS = 1000;
+const COMMANDS = ["approve", "reject", "release", "auto", "alignment", "hold", "method"];
 
 async function api(method, path, body) {
-  const res = await fetch(`/api/v1${path}`, {
-    method, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" },
-    body: body === undefined ? undefined : JSON.stringify(body),
-  });
+  let res;
+  try {
+    res = await fetch(`/api/v1${path}`, {
+      method, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" },
+      body: body === undefined ? undefined : JSON.stringify(body),
+    });
+  } catch (err) {
+    lost("the station does not answer");
+    throw new Error(`the station did not answer ${method} ${path}: use the hardware stop if the arms must stop`);
+  }
+  if (res.status === 401) refused("the station no longer accepts this page's token");
   const text = await res.text();
   const data = text ? JSON.parse(text) : null;
   if (!res.ok) throw new Error((data && data.detail) || `${res.status} ${res.statusText}`);
@@ -25,13 +39,63 @@ function showError(err) { $("error").textContent = err ? String(err.message || e
 
 function fmt(v, digits) { return v === null || v === undefined ? "-" : Number(v).toFixed(digits); }
 
+function lost(why) {
+  if (tokenRefused) return;
+  if (lostSince === null) lostSince = new Date();
+  const banner = $("connection");
+  banner.textContent = `Connection to the station lost since ${lostSince.toLocaleTimeString()} (${why}): ` +
+    "what this page shows is not live, and commands, the e-stop included, may not reach the station. " +
+    "Use the hardware emergency stop if the arms must stop.";
+  banner.hidden = false;
+  document.body.classList.add("stale");
+  for (const id of COMMANDS) $(id).disabled = true;
+  $("state").textContent = "disconnected";
+  $("state").className = "badge fault";
+}
+
+function refused(why) {
+  tokenRefused = true;
+  const banner = $("connection");
+  banner.textContent = `${why}: open the new URL that trussalign serve printed (the page has stopped retrying).`;
+  banner.hidden = false;
+  document.body.classList.add("stale");
+  for (const id of COMMANDS) $(id).disabled = true;
+  $("state").textContent = "no access";
+  $("state").className = "badge fault";
+}
+
+function live() {
+  if (lostSince === null || tokenRefused) return;
+  lostSince = null;
+  $("connection").hidden = true;
+  document.body.classList.remove("stale");
+  for (const id of ["alignment", "hold", "method", "auto", "release"]) $(id).disabled = false;
+}
+
+// The page's own watchdog: a frame older than STALE_MS, or a station that does not answer,
+// is shown as lost within a second.
+setInterval(() => {
+  if (tokenRefused) return;
+  if (Date.now() - lastFrameAt > STALE_MS) {
+    api("GET", "/status").then((st) => {
+      if (Date.now() - lastFrameAt > STALE_MS) lost(`no new frame for ${((Date.now() - lastFrameAt) / 1000).toFixed(1)} s; the station is ${st.state}${st.reason ? ": " + st.reason : ""}`);
+    }).catch(() => {});
+  }
+}, 250);
+
+function setState(state, reason) {
+  $("state").textContent = state;
+  $("state").className = `badge ${state}`;
+  $("reason").textContent = reason || "";
+  $("release").hidden = !(state === "estopped" || state === "fault");
+}
+
 function render(meta) {
+  lastFrameAt = Date.now();
+  live();
   const st = meta.status;
   lastStatus = st;
-  $("state").textContent = st.state;
-  $("state").className = `badge ${st.state}`;
-  $("reason").textContent = st.reason || "";
-  $("release").hidden = !(st.state === "estopped" || st.state === "fault");
+  setState(st.state, st.reason);
   $("frame-id").textContent = `frame ${meta.frame_id}`;
   $("fps").textContent = fmt(st.frame_rate_hz, 1);
   $("latency").textContent = fmt((Date.now() / 1000 - meta.timestamp) * 1000, 0);
@@ -98,9 +162,8 @@ function connect() {
     img.src = url;
   };
   ws.onclose = (ev) => {
-    $("state").textContent = ev.code === 4401 || ev.code === 4403 ? "no access" : "disconnected";
-    $("state").className = "badge fault";
-    if (ev.code === 4401 || ev.code === 4403) { showError(`the stream refused the token: ${ev.reason}`); return; }
+    if (ev.code === 4401 || ev.code === 4403) { refused(`the stream refused this page's token (${ev.reason})`); return; }
+    lost("the stream closed");
     setTimeout(connect, 1000);
   };
 }
@@ -118,8 +181,9 @@ async function loadAudit() {
 
 async function act(fn) { try { showError(null); await fn(); } catch (err) { showError(err); } }
 
-$("estop").onclick = () => act(() => api("POST", "/estop"));
-$("release").onclick = () => act(() => api("POST", "/estop/release"));
+// The state shown changes on the command's own answer, not on the next frame.
+$("estop").onclick = () => act(async () => { const r = await api("POST", "/estop"); setState(r.state, r.reason); });
+$("release").onclick = () => act(async () => { const r = await api("POST", "/estop/release"); setState(r.state, ""); });
 $("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); });
 $("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); });
 $("auto").onchange = (e) => act(() => api("PUT", "/mode", { auto: e.target.checked }));

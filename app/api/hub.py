@@ -41,7 +41,7 @@ class FrameHub:
         self.latest: Published | None = None
         self.error = ""
         self._version = 0
-        self._message: tuple[int, str] | None = None
+        self._message: tuple[tuple[int, int], str] | None = None
         self._stop = threading.Event()
         self._pending: MeasuredFrame | None = None
         self._cond = threading.Condition()
@@ -97,9 +97,11 @@ class FrameHub:
         return pub
 
     def message(self, pub: Published) -> str:
-        """The JSON text that goes with a published frame: made once, sent to every client."""
+        """The JSON text that goes with a published frame, with the station's status as it is
+        when sent: made once per frame and per change of the loop, sent to every client."""
+        key = (pub.version, self.station.loop.revision)
         cached = self._message
-        if cached is not None and cached[0] == pub.version:
+        if cached is not None and cached[0] == key:
             return cached[1]
         loop = self.station.loop
         proposal = loop.current_proposal()
@@ -109,7 +111,7 @@ class FrameHub:
                 "history": loop.history[-50:],
                 "moves": [m.to_json() for m in list(loop.moves.values())[-5:]]}
         text = json.dumps(meta, default=float)
-        self._message = (pub.version, text)
+        self._message = (key, text)
         return text
 
     def _wake(self) -> None:

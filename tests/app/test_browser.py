@@ -4,10 +4,12 @@ The test installs Chromium with apt-get when /usr/bin/chromium is missing (Playw
 browser download is not used)."""
 
 import os
+from contextlib import contextmanager
 import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -150,3 +152,48 @@ def test_calibrate_arms_through_the_running_station(server):
     out = subprocess.run([sys.executable, "-m", "app.cli", "calibrate", "arms", "--arm", "K", "--url", url,
                           "--token", "admin-token-000001"], capture_output=True, text=True)
     assert out.returncode == 2 and "409" in out.stderr and "estopped" in out.stderr
+
+
+@contextmanager
+def _served(config, port, env):
+    """``trussalign serve`` on ``port``; the process (killed at the end)."""
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(config), "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        for line in proc.stdout:
+            if "API documentation" in line:
+                break
+        for _ in range(200):  # the line comes just before uvicorn listens
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(tmp_path, page):
+    # A station of its own, killed under the page: the page must not look live.
+    port = _free_port()
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0002")
+    config = tmp_path / "station.toml"
+    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\n')
+    with _served(config, port, env) as proc:
+        page.goto(f"http://127.0.0.1:{port}/?token=operator-token-0002")
+        page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+        assert not page.is_visible("[data-testid=connection]")
+        proc.kill()
+        # The page's own watchdog looks every 250 ms for a frame older than 1 s.
+        page.wait_for_selector("[data-testid=connection]", state="visible", timeout=2500)
+        alert = page.text_content("[data-testid=connection]")
+        assert "lost" in alert and "hardware emergency stop" in alert
+        assert page.get_attribute("[data-testid=connection]", "role") == "alert"
+        assert page.is_disabled("[data-testid=approve]") and page.is_enabled("[data-testid=estop]")
+        assert page.text_content("[data-testid=state]") == "disconnected"
+    with _served(config, port, env):  # restarted: the page's old token is no longer valid
+        page.goto(f"http://127.0.0.1:{port}/?token=an-old-token-from-before")
+        page.wait_for_function("document.querySelector('[data-testid=connection]').textContent.includes('new URL')",
+                               timeout=10000)
+        assert page.text_content("[data-testid=state]") == "no access"
