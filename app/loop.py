@@ -186,6 +186,7 @@ class ApprovalLoop:
         self.proposal: Proposal | None = None
         self.moves: dict[str, MoveRecord] = {}
         self.history: list[dict] = []
+        self.averaged: dict | None = None  # the misalignment the loop decides on, its sigma, the tolerance
         self._window: list[dict[str, Axis]] = []
         self._verify_after = 0.0
         self._started_at = clock()
@@ -284,6 +285,17 @@ class ApprovalLoop:
         uncertainty = spread(unc)
         frame_sigma = spread({l: (float(np.mean([w[l].direction_sigma_deg for w in self._window])),
                                   float(np.mean([w[l].position_sigma_mm for w in self._window]))) for l in labels})
+        self.averaged = {"misalignment": before, "uncertainty": uncertainty,
+                         "tolerance": {"angle_deg": s.angle_tol_deg, "offset_mm": s.offset_tol_mm}}
+        if self.state == State.ALIGNED:
+            # ALIGNED holds until the averaged misalignment leaves the tolerance by a clear
+            # margin, never on noise: half the tolerance, or three of its standard deviations
+            # (noise and each pose's own bias) when they are larger.
+            sigma_angle = math.hypot(uncertainty["angle_deg"], frame_sigma["angle_deg"])
+            sigma_offset = math.hypot(uncertainty["offset_mm"], frame_sigma["offset_mm"])
+            if (before["angle_deg"] <= s.angle_tol_deg + max(0.5 * s.angle_tol_deg, 3 * sigma_angle) and
+                    before["offset_mm"] <= s.offset_tol_mm + max(0.5 * s.offset_tol_mm, 3 * sigma_offset)):
+                return
         if coaxial(before, angle_tol_deg=s.angle_tol_deg, offset_tol_mm=s.offset_tol_mm):
             if self.state != State.ALIGNED:
                 self.audit.record("aligned", misalignment=before, uncertainty=uncertainty)

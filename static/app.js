@@ -83,6 +83,8 @@ setInterval(() => {
   }
 }, 250);
 
+let answered = -1;  // the loop revision of the newest command answer shown
+
 function setState(state, reason) {
   $("state").textContent = state;
   $("state").className = `badge ${state}`;
@@ -95,13 +97,19 @@ function render(meta) {
   live();
   const st = meta.status;
   lastStatus = st;
-  setState(st.state, st.reason);
+  if (st.revision >= answered) setState(st.state, st.reason);  // never older news over an answer
   $("frame-id").textContent = `frame ${meta.frame_id}`;
   $("fps").textContent = fmt(st.frame_rate_hz, 1);
   $("latency").textContent = fmt((Date.now() / 1000 - meta.timestamp) * 1000, 0);
-  const mis = meta.measurement.misalignment;
+  // The numbers the loop decides on (averaged over its stable frames, with their standard
+  // deviation and the tolerance); this frame's alone only until the loop has an average.
+  const avg = st.averaged;
+  const mis = avg ? avg.misalignment : meta.measurement.misalignment;
   $("angle").textContent = mis ? fmt(mis.angle_deg, 3) : "-";
   $("offset").textContent = mis ? fmt(mis.offset_mm, 2) : "-";
+  $("decided").textContent = avg
+    ? `averaged: ± ${fmt(avg.uncertainty.angle_deg, 3)} deg, ± ${fmt(avg.uncertainty.offset_mm, 2)} mm · tolerance ${fmt(avg.tolerance.angle_deg, 3)} deg, ${fmt(avg.tolerance.offset_mm, 2)} mm`
+    : "this frame only (no average yet)";
   $("coaxial").textContent = st.state === "aligned" ? "coaxial within tolerance" : "";
   $("coaxial").className = st.state === "aligned" ? "tol ok" : "tol";
   $("beams").replaceChildren(...meta.measurement.cylinders.map((c) => {
@@ -182,8 +190,16 @@ async function loadAudit() {
 async function act(fn) { try { showError(null); await fn(); } catch (err) { showError(err); } }
 
 // The state shown changes on the command's own answer, not on the next frame.
-$("estop").onclick = () => act(async () => { const r = await api("POST", "/estop"); setState(r.state, r.reason); });
-$("release").onclick = () => act(async () => { const r = await api("POST", "/estop/release"); setState(r.state, ""); });
+$("estop").onclick = () => act(async () => {
+  const r = await api("POST", "/estop");
+  answered = r.revision;
+  setState(r.state, r.reason);
+});
+$("release").onclick = () => act(async () => {
+  const r = await api("POST", "/estop/release");
+  answered = r.revision;
+  setState(r.state, "");
+});
 $("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); });
 $("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); });
 $("auto").onchange = (e) => act(() => api("PUT", "/mode", { auto: e.target.checked }));

@@ -37,6 +37,15 @@ class Misalignment(BaseModel):
     offset_mm: float
 
 
+class Averaged(BaseModel):
+    """What the loop decides on: the misalignment averaged over its stable frames, its
+    standard deviation, and the tolerances it is held to."""
+
+    misalignment: Misalignment
+    uncertainty: Misalignment
+    tolerance: Misalignment
+
+
 class CameraStatus(BaseModel):
     source: str
     connected: bool
@@ -54,6 +63,7 @@ class SerialStatus(BaseModel):
 
 
 class StatusOut(BaseModel):
+    revision: int  # the loop's change counter: a status older than a command's answer is older news
     state: str
     reason: str
     estop: bool
@@ -66,7 +76,8 @@ class StatusOut(BaseModel):
     frame_rate_hz: float
     frame_id: int | None
     frame_age_ms: float | None
-    misalignment: Misalignment | None
+    misalignment: Misalignment | None  # the newest frame's
+    averaged: Averaged | None  # the loop's
     camera: CameraStatus
     serial: SerialStatus
     proposal_id: str | None
@@ -149,10 +160,12 @@ class MoveOut(BaseModel):
 class EstopOut(BaseModel):
     state: str
     reason: str
+    revision: int
 
 
 class ReleaseOut(BaseModel):
     state: str
+    revision: int
 
 
 class AuditEvent(BaseModel):

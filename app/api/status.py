@@ -17,13 +17,13 @@ def status_of(station: "Station") -> StatusOut:
     proposal = loop.current_proposal()
     errors = [e for e in (frames.error, station.hub.error, getattr(station.scene, "error", "")) if e]
     return StatusOut(
-        state=loop.state.value, reason=loop.reason, estop=loop.state.value == "estopped",
+        revision=loop.revision, state=loop.state.value, reason=loop.reason, estop=loop.state.value == "estopped",
         estop_confirmed=link.estop_confirmed, auto=loop.auto,
         auto_steps=loop.auto_steps, alignment_mode=loop.settings.mode, hold=loop.settings.hold,
         method=station.method, frame_rate_hz=round(frames.frame_rate_hz, 2),
         frame_id=latest.frame_id if latest else None,
         frame_age_ms=round(loop.frame_age_s * 1000, 1) if loop.frame_age_s is not None else None,
-        misalignment=latest.misalignment if latest else None,
+        misalignment=latest.misalignment if latest else None, averaged=loop.averaged,
         camera={**station.camera.status(), "error": frames.error},
         serial={"url": link.url, "connected": link.connected, "alarm": link.alarm, "reconnects": link.reconnects,
                 "last_error": link.last_error, "corrupt_lines": link.corrupt_lines},

@@ -90,6 +90,8 @@ def test_operator_workflow(server, page, tmp_path):
 
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
     before = float(page.text_content("[data-testid=angle]"))
+    decided = page.text_content("[data-testid=decided]")  # the loop's own numbers, not one frame's
+    assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
     assert "rotate L" in page.text_content("[data-testid=proposal]")
     page.click("[data-testid=approve]")
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes(': done')", timeout=60000)

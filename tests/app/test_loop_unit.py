@@ -338,3 +338,28 @@ def test_a_move_of_unknown_outcome_is_sent_stop_and_faults(rig):
     approve(loop.current_proposal().id)
     _wait_state(loop, State.FAULT)
     assert link.stops == 1 and "STOP sent" in loop.reason and "unknown" in loop.reason
+
+
+def test_aligned_holds_on_noise_and_leaves_on_a_real_change(rig):
+    loop, link, feed, approve = rig
+    feed(3)
+    approve(loop.current_proposal().id)
+    _wait_state(loop, State.VERIFYING)
+    feed(3)
+    _wait_state(loop, State.ALIGNED)
+    assert loop.averaged["tolerance"]["offset_mm"] == loop.settings.offset_tol_mm
+    assert loop.averaged["misalignment"]["offset_mm"] < 1e-6
+
+    offset_tol = loop.settings.offset_tol_mm
+
+    def shifted(mm):  # beam L moved across its axis (the angle unchanged)
+        return _bumped(link.world, mm)
+
+    # Just over the offset tolerance, inside the margin (half the tolerance): ALIGNED holds.
+    for _ in range(30):
+        feed(1, shifted(1.2 * offset_tol))
+    assert loop.state == State.ALIGNED
+    assert offset_tol < loop.averaged["misalignment"]["offset_mm"] < 1.5 * offset_tol
+    # A clear change: a proposal follows.
+    feed(6, shifted(5 * offset_tol))
+    assert loop.state == State.PROPOSED and loop.current_proposal() is not None

@@ -13,11 +13,12 @@ async def estop(station: StationDep, who: Viewer) -> EstopOut:
     client can fill stands before it. The byte goes to the controller before the answer;
     ``/status``'s ``estop_confirmed`` says when the controller has confirmed it."""
     station.loop.estop(who.name)
-    return EstopOut(state=station.loop.state.value, reason=station.loop.reason)
+    loop = station.loop
+    return EstopOut(state=loop.state.value, reason=loop.reason, revision=loop.revision)
 
 
 @router.post("/estop/release", responses=refusals(409))
 def release(station: StationDep, who: Operator) -> ReleaseOut:
     """Leave the e-stop (or fault) state; resets the controller's alarm. Operator role."""
     station.loop.release(who.name)
-    return ReleaseOut(state=station.loop.state.value)
+    return ReleaseOut(state=station.loop.state.value, revision=station.loop.revision)
