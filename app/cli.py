@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from vision.calibration import Calibration, CalibrationError
-from vision.measure import METHODS, ImageError, Pipeline, load_image
+from vision.measure import CHANNELS, METHODS, ImageError, Pipeline, load_image
 
 
 def _measure(args: argparse.Namespace) -> int:
@@ -24,7 +24,7 @@ def _measure(args: argparse.Namespace) -> int:
     dark = None
     if args.dark is not None:
         try:
-            dark = load_image(args.dark, shape=shape)
+            dark = load_image(args.dark, shape=shape, channel=args.channel)
         except ImageError as exc:
             print(f"trussalign measure: --dark: {exc}", file=sys.stderr)
             return 2
@@ -32,7 +32,7 @@ def _measure(args: argparse.Namespace) -> int:
     status = 0
     for path in args.images:
         try:
-            image = load_image(path, shape=shape)
+            image = load_image(path, shape=shape, channel=args.channel)
         except ImageError as exc:
             print(json.dumps({"image": path, "error": str(exc)}), flush=True)
             status = 2
@@ -188,8 +188,9 @@ def _calibrate(args: argparse.Namespace) -> int:
                 dark = p.with_name(p.stem + ".dark" + p.suffix)
                 if not dark.exists():
                     return fail(f"{path}: its projectors-off image {dark} is missing")
-                views.append((path, load_image(p, shape=(camera.height, camera.width)),
-                              load_image(dark, shape=(camera.height, camera.width))))
+                shape = (camera.height, camera.width)
+                views.append((path, load_image(p, shape=shape, channel=args.channel),
+                              load_image(dark, shape=shape, channel=args.channel)))
             result = calibrate_plane(camera, views, name=name, beam=beam, cols=cols, rows=rows,
                                      square_mm=args.square)
             print(f"plane {name} ({beam}): {result.poses} poses, {result.inliers}/{result.points} points, "
@@ -285,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--method", choices=METHODS, default="fit",
                    help="fit: robust cylinder fit (default); corners: the 1988 thesis' corner method")
     m.add_argument("--radius", type=float, metavar="MM", help="the beams' radius when known; the fit then holds it fixed")
+    m.add_argument("--channel", choices=CHANNELS, default="grey",
+                   help="grey (default), or the colour of the line lasers: a colour camera's red, green or blue "
+                        "channel, on which the stripes are measured")
     m.add_argument("images", nargs="+", metavar="IMAGE", help="frames with the projectors on")
     m.set_defaults(func=_measure)
 
@@ -322,12 +326,15 @@ def build_parser() -> argparse.ArgumentParser:
                      "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
                      "dark image, the stripe from the difference. Let the stripe run across the squares: it "
                      "is measured where it crosses white ones, clear of the black. "
-                     "Repeat --plane for each projector:\n"
+                     "Images in any format OpenCV reads; colour images with --channel. Repeat --plane for each projector:\n"
                      "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
     cp.add_argument("--camera", required=True, metavar="camera.json", help="from trussalign calibrate camera")
     _add_board(cp)
     cp.add_argument("--plane", action="append", nargs="+", required=True, metavar="NAME:CYLINDER IMAGE",
                     help="a plane's name, its beam's label, and its images (repeatable)")
+    cp.add_argument("--channel", choices=CHANNELS, default="grey",
+                    help="grey (default), or the lasers' colour channel of a colour camera (board and stripe "
+                         "are both read on it)")
     cp.add_argument("-o", "--output", required=True, metavar="calibration.json")
     cp.set_defaults(func=_calibrate)
 

@@ -7,6 +7,7 @@ beam_radius_mm = 25.0     # the beams' radius, held fixed by the fit
 [camera]
 source = "sim"            # "sim"; a device index ("0"); "/dev/video0"; a stream URL; a video
                           # file; or "replay:<folder or glob>"
+channel = "grey"          # or "red", "green", "blue": a colour camera's channel of the lasers
 rate_hz = 15.0
 background_subtraction = false   # alternate lit and dark frames, measure with the dark one
 record = ""               # folder to record every frame and its measurement to
@@ -102,6 +103,7 @@ Positive = Annotated[float, Field(gt=0)]
 
 class CameraConfig(_Section):
     source: str = "sim"
+    channel: Literal["grey", "red", "green", "blue"] = "grey"  # a colour camera's laser channel
     rate_hz: Positive = 15.0
     background_subtraction: bool = False
     record: str = ""

@@ -226,11 +226,11 @@ class Station:
                 raise ValueError('camera.source = "sim" needs the simulated controller (serial.url = "sim://")')
             source: CameraSource = self.sim.camera
         elif c.source.startswith("replay:"):
-            source = ReplaySource(c.source[len("replay:"):], rate_hz=c.rate_hz)
+            source = ReplaySource(c.source[len("replay:"):], rate_hz=c.rate_hz, channel=c.channel)
         else:
             dev = int(c.source) if c.source.isdigit() else c.source
             source = OpenCVCamera(dev, lit, width=c.width, height=c.height, fps=c.rate_hz,
-                                  exposure=c.exposure, gain=c.gain)
+                                  exposure=c.exposure, gain=c.gain, channel=c.channel)
         if c.background_subtraction:
             names = frozenset(self.config.projectors.enabled)
 

@@ -27,7 +27,7 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 
-from vision.measure import ImageError, load_image
+from vision.measure import ImageError, load_image, to_grey
 
 
 
@@ -86,12 +86,15 @@ class OpenCVCamera:
         lit_fn: Returns the names of the projectors now on (from the controller).
         width, height, fps, exposure, gain: Passed to the backend where it allows.
         reconnect_max_s: Longest back-off between reconnection attempts.
+        channel: ``grey``, or the lasers' colour channel of a colour camera (``to_grey``).
     """
 
     def __init__(self, source: int | str, lit_fn: Callable[[], frozenset[str]] = frozenset, *,
                  width: int | None = None, height: int | None = None, fps: float | None = None,
-                 exposure: float | None = None, gain: float | None = None, reconnect_max_s: float = 5.0):
+                 exposure: float | None = None, gain: float | None = None, reconnect_max_s: float = 5.0,
+                 channel: str = "grey"):
         self.name = f"opencv:{source}"
+        self.channel = channel
         self._source = source
         self._lit_fn = lit_fn
         self._props = {cv2.CAP_PROP_FRAME_WIDTH: width, cv2.CAP_PROP_FRAME_HEIGHT: height,
@@ -122,8 +125,10 @@ class OpenCVCamera:
             if self._cap is not None:
                 ok, img = self._cap.read()
                 if ok and img is not None:
-                    if img.ndim == 3:
-                        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                    try:
+                        img = to_grey(img, self.channel, name=str(self._source))
+                    except ImageError as exc:
+                        raise CameraError(str(exc)) from None
                     frame = Frame(self._next_id, time.time(), frozenset(self._lit_fn()), img)
                     self._next_id += 1
                     return frame
@@ -154,9 +159,11 @@ class ReplaySource:
             Outside recordings, ``name.dark.png`` beside ``name.png`` is its dark frame.
         loop: Start again after the last frame (else ``read`` raises ``CameraError``).
         rate_hz: Frames per second (0: as fast as read).
+        channel: ``grey``, or the lasers' colour channel of colour images (``to_grey``).
     """
 
-    def __init__(self, pattern: str | Path, *, loop: bool = True, rate_hz: float = 0.0):
+    def __init__(self, pattern: str | Path, *, loop: bool = True, rate_hz: float = 0.0, channel: str = "grey"):
+        self.channel = channel
         self.name = f"replay:{pattern}"
         path = Path(pattern)
         index = path / "index.jsonl"
@@ -195,8 +202,8 @@ class ReplaySource:
         e = self.entries[self._i]
         self._i += 1
         try:
-            image = load_image(e["image"])
-            dark = load_image(e["dark"]) if e["dark"] else None
+            image = load_image(e["image"], channel=self.channel)
+            dark = load_image(e["dark"], channel=self.channel) if e["dark"] else None
         except ImageError as exc:
             raise CameraError(str(exc)) from None
         frame = Frame(e["id"] if e["id"] is not None else self._next_id,

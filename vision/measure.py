@@ -33,8 +33,34 @@ class UnreadableImage(ImageError):
     """Not an image at all (empty, or no format OpenCV reads)."""
 
 
-def load_image(path: str | Path, *, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read an image file as an 8-bit grey frame (see ``decode_image``).
+CHANNELS = ("grey", "red", "green", "blue")
+
+
+def to_grey(img: np.ndarray, channel: str = "grey", *, name: str = "image") -> np.ndarray:
+    """The one colour conversion: an 8-bit frame of the stripe's channel.
+
+    Args:
+        img: (H, W) grey, or (H, W, 3|4) BGR(A) as OpenCV reads it.
+        channel: ``grey`` (luminance), or the colour of a line laser seen by a colour camera
+            (``red``, ``green``, ``blue``): the stripe measured on its own channel.
+        name: Names the image in messages.
+
+    Raises:
+        ImageError: an unknown channel, or a colour channel asked of a grey image.
+    """
+    if channel not in CHANNELS:
+        raise ImageError(f"{name}: channel: expected one of {', '.join(CHANNELS)}, got {channel!r}")
+    if img.ndim == 2:
+        if channel != "grey":
+            raise ImageError(f"{name}: the image is grey; channel {channel!r} needs a colour image")
+        return img
+    if channel == "grey":
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(img[:, :, {"blue": 0, "green": 1, "red": 2}[channel]])
+
+
+def load_image(path: str | Path, *, shape: tuple[int, int] | None = None, channel: str = "grey") -> np.ndarray:
+    """Read an image file as an 8-bit frame of ``channel`` (see ``decode_image``).
 
     Raises:
         ImageError: unreadable, or of another size than ``shape``.
@@ -43,7 +69,7 @@ def load_image(path: str | Path, *, shape: tuple[int, int] | None = None) -> np.
         data = Path(path).read_bytes()
     except OSError as exc:
         raise ImageError(f"{path}: cannot read image: {exc.strerror}") from None
-    return decode_image(data, str(path), shape=shape)
+    return decode_image(data, str(path), shape=shape, channel=channel)
 
 
 def image_size(data: bytes) -> tuple[int, int] | None:
@@ -105,11 +131,12 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 
 
 def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None,
-                 max_pixels: int | None = None) -> np.ndarray:
+                 max_pixels: int | None = None, channel: str = "grey") -> np.ndarray:
     """Decode an image file's bytes as an 8-bit grey frame: the one image loader of the
     CLI, the API and the replay camera.
 
-    Colour images are converted to grey; 16-bit images are scaled to 8 bits.
+    Colour images give the ``channel`` asked for (``to_grey``); 16-bit images are scaled to
+    8 bits.
 
     Args:
         data: The file's bytes (any format OpenCV reads).
@@ -135,12 +162,11 @@ def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:
         raise UnreadableImage(f"{name}: cannot read image (empty, or not an image format OpenCV reads)")
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ImageError(f"{name}: unsupported pixel type {img.dtype}; expected 8- or 16-bit")
+    img = to_grey(img, channel, name=name)
     if shape is not None and img.shape != tuple(shape):
         raise ImageError(
             f"{name}: image is {img.shape[1]}x{img.shape[0]} pixels, the calibration's camera is "

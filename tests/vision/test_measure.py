@@ -179,3 +179,26 @@ def test_plausibility_rejects_a_good_fit_to_the_wrong_stripes(station, radius_gi
     far = [_stripe_on(centre, nominal, 25.0, p, facing=False) for p in planes]
     why = _judge(planes, centre, nominal, 25.0, far, radius_given)
     assert why is not None and why.startswith("implausible side")
+
+
+def test_a_red_laser_on_a_colour_camera_is_measured_on_its_channel(station, station_frame, write_png):
+    # A colour frame: the stripes (and the scene) in red only; green and blue a bright,
+    # uneven room light that the grey conversion would mix into the stripes.
+    from vision.measure import ImageError, load_image
+
+    image, beams = station_frame
+    rng = np.random.default_rng(4)
+    room = np.clip(150 + 40 * np.sin(np.arange(image.shape[1]) / 37.0)[None, :] +
+                   rng.normal(0, 8, image.shape), 0, 255).astype(np.uint8)
+    bgr = np.dstack([room, room, image])
+    path = write_png("colour.png", bgr)
+    red = load_image(path, channel="red")
+    assert np.array_equal(red, image)  # the stripe's channel, untouched
+    m = Pipeline(station.calibration, radius_mm=25.0).measure(red)
+    for label, (angle, dist) in _errors(m, beams).items():
+        assert angle < 0.08 and dist < 0.2, (label, angle, dist)  # as the grey station frame above
+    grey = write_png("grey.png", image)
+    with pytest.raises(ImageError, match="needs a colour image"):
+        load_image(grey, channel="red")
+    with pytest.raises(ImageError, match="channel: expected one of"):
+        load_image(path, channel="violet")

@@ -27,7 +27,8 @@ async def _read(upload: UploadFile, what: str) -> bytes:
 async def measure(station: StationDep, request: Request, _: Annotated[Principal, Depends(limited("measure"))],
                   image: UploadFile = File(...), dark: UploadFile | None = File(None),
                   calibration: UploadFile | None = File(None), method: Literal["fit", "corners"] = Query("fit"),
-                  radius_mm: float | None = Query(None, gt=0, allow_inf_nan=False)) -> MeasureOut:
+                  radius_mm: float | None = Query(None, gt=0, allow_inf_nan=False),
+                  channel: Literal["grey", "red", "green", "blue"] = Query("grey")) -> MeasureOut:
     """Measure an uploaded image (and optional dark frame), with the station's calibration
     or an uploaded one, as ``trussalign measure`` would. Nothing reaches the arms. An image
     of another size than the calibration's camera is refused from its header, before it is
@@ -48,9 +49,9 @@ async def measure(station: StationDep, request: Request, _: Annotated[Principal,
 
     def work():
         pixels = shape[0] * shape[1]
-        img = decode_image(image_bytes, f"image {image.filename!r}", shape=shape, max_pixels=pixels)
-        dk = decode_image(dark_bytes, f"dark frame {dark.filename!r}", shape=shape, max_pixels=pixels) \
-            if dark_bytes is not None else None
+        img = decode_image(image_bytes, f"image {image.filename!r}", shape=shape, max_pixels=pixels, channel=channel)
+        dk = decode_image(dark_bytes, f"dark frame {dark.filename!r}", shape=shape, max_pixels=pixels,
+                          channel=channel) if dark_bytes is not None else None
         return Pipeline(cal, method=method, radius_mm=radius_mm).measure(img, dk)
 
     try:
