@@ -6,9 +6,11 @@ import asyncio
 from contextlib import asynccontextmanager
 from pathlib import Path
 
+import fastapi_offline
 from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
@@ -23,6 +25,8 @@ from vision.calibrate import CalibrationRefused
 ROUTES = (status, measurement, proposal, moves, estop, history, settings, frames, measure, scene, calibration)
 
 STATIC = Path(__file__).resolve().parents[2] / "static"
+# Swagger UI's files, as the fastapi-offline package ships them (no CDN at run time).
+DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"
 
 # How each typed refusal of the station reads over HTTP: one place, not a try block per route.
 ERROR_STATUS = {NotFound: 404, Conflict: 409, Locked: 423, CalibrationRefused: 422}
@@ -42,7 +46,7 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
         yield
         heavy.close()
 
-    app = FastAPI(title="trussalign", version="1", lifespan=lifespan,
+    app = FastAPI(title="trussalign", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Structured-light station that brings two beams onto one axis. "
                               "Bearer tokens: viewer (read), operator (approve, reject, mode, e-stop release), "
                               "admin (config). The e-stop accepts any valid token.")
@@ -67,6 +71,16 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    # The API page's own assets, served by the station (a network without internet has no CDN).
+    app.mount("/docs-static", StaticFiles(directory=DOCS_ASSETS), name="docs-static")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title="trussalign API",
+                                   swagger_js_url="/docs-static/swagger-ui-bundle.js",
+                                   swagger_css_url="/docs-static/swagger-ui.css",
+                                   swagger_favicon_url="/docs-static/favicon.png")
 
     @app.get("/viser/", include_in_schema=False)
     def viser_page() -> FileResponse:

@@ -181,6 +181,10 @@ def test_openapi_documents_the_api(client):
     spec = client.get("/openapi.json").json()
     for path in ("/api/v1/status", "/api/v1/proposal/{proposal_id}/approve", "/api/v1/estop", "/api/v1/measure"):
         assert path in spec["paths"]
+    page = client.get("/docs").text  # served with its own assets: nothing from a CDN
+    assert "/docs-static/swagger-ui-bundle.js" in page and "cdn" not in page.lower()
+    for asset in ("swagger-ui-bundle.js", "swagger-ui.css"):
+        assert client.get(f"/docs-static/{asset}").status_code == 200
 
 
 @pytest.mark.slow

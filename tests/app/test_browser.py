@@ -199,3 +199,13 @@ def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(t
         page.wait_for_function("document.querySelector('[data-testid=connection]').textContent.includes('new URL')",
                                timeout=10000)
         assert page.text_content("[data-testid=state]") == "no access"
+
+
+def test_the_api_page_renders_with_nothing_from_outside(server, page):
+    url, _ = server
+    outside = []
+    page.route("**/*", lambda route: (outside.append(route.request.url), route.abort())
+               if not route.request.url.startswith(url) else route.continue_())
+    page.goto(f"{url}/docs")
+    page.wait_for_selector(".swagger-ui .opblock", timeout=15000)  # the operations are listed
+    assert outside == []
