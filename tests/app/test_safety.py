@@ -187,6 +187,7 @@ def _proposal(station, timeout=20.0):
     return station.loop.current_proposal()
 
 
+@pytest.mark.slow
 def test_camera_loss_faults_the_station_and_refuses_approval(released):
     st = released.station
     p = _proposal(st)
