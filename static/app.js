@@ -39,13 +39,16 @@ function showError(err) { $("error").textContent = err ? String(err.message || e
 
 function fmt(v, digits) { return v === null || v === undefined ? "-" : Number(v).toFixed(digits); }
 
-function lost(why) {
+function lost(why, reachable = false) {
   if (tokenRefused) return;
   if (lostSince === null) lostSince = new Date();
   const banner = $("connection");
-  banner.textContent = `Connection to the station lost since ${lostSince.toLocaleTimeString()} (${why}): ` +
-    "what this page shows is not live, and commands, the e-stop included, may not reach the station. " +
-    "Use the hardware emergency stop if the arms must stop.";
+  banner.textContent = reachable
+    ? `The live image stopped at ${lostSince.toLocaleTimeString()} (${why}): what this page shows is not live. ` +
+      "The station still answers; the e-stop works."
+    : `Connection to the station lost since ${lostSince.toLocaleTimeString()} (${why}): ` +
+      "what this page shows is not live, and commands, the e-stop included, may not reach the station. " +
+      "Use the hardware emergency stop if the arms must stop.";
   banner.hidden = false;
   document.body.classList.add("stale");
   for (const id of COMMANDS) $(id).disabled = true;
@@ -78,7 +81,7 @@ setInterval(() => {
   if (tokenRefused) return;
   if (Date.now() - lastFrameAt > STALE_MS) {
     api("GET", "/status").then((st) => {
-      if (Date.now() - lastFrameAt > STALE_MS) lost(`no new frame for ${((Date.now() - lastFrameAt) / 1000).toFixed(1)} s; the station is ${st.state}${st.reason ? ": " + st.reason : ""}`);
+      if (Date.now() - lastFrameAt > STALE_MS) lost(`no new frame for ${((Date.now() - lastFrameAt) / 1000).toFixed(1)} s; the station is ${st.state}${st.reason ? ": " + st.reason : ""}`, true);
     }).catch(() => {});
   }
 }, 250);
