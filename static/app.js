@@ -93,6 +93,9 @@ function setState(state, reason) {
   $("state").className = `badge ${state}`;
   $("reason").textContent = reason || "";
   $("release").hidden = !(state === "estopped" || state === "fault");
+  // The e-stop shows when it is engaged; pressing it again stays possible.
+  $("estop").classList.toggle("engaged", state === "estopped");
+  $("estop").textContent = state === "estopped" ? "E-STOP ENGAGED" : "EMERGENCY STOP";
 }
 
 function render(meta) {
@@ -199,6 +202,8 @@ $("estop").onclick = () => act(async () => {
   setState(r.state, r.reason);
 });
 $("release").onclick = () => act(async () => {
+  // Released only on purpose: the arms may move again once a proposal is approved.
+  if (!confirm("Release the emergency stop? Check that the arms and the beams are clear first.")) return;
   const r = await api("POST", "/estop/release");
   answered = r.revision;
   setState(r.state, "");

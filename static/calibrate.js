@@ -55,5 +55,9 @@ async function act(fn) {
 $("cap-camera").onclick = () => act(() => api("POST", "/calibration/capture?kind=camera"));
 $("compute").onclick = () => act(async () => { show(await api("POST", "/calibration/compute")); $("save").disabled = false; });
 $("save").onclick = () => act(async () => { const r = await api("POST", "/calibration/save"); $("result").textContent += `\nsaved to ${r.path}`; });
-$("clear").onclick = () => act(async () => { await api("DELETE", "/calibration"); $("result").textContent = "no result yet"; });
+$("clear").onclick = () => act(async () => {
+  if (!confirm("Delete every capture and the computed result?")) return;
+  await api("DELETE", "/calibration");
+  $("result").textContent = "no result yet";
+});
 act(async () => {});

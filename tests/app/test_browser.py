@@ -110,7 +110,13 @@ def test_operator_workflow(server, page, tmp_path):
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
     assert page.is_visible("[data-testid=release]")
+    assert page.text_content("[data-testid=estop]") == "E-STOP ENGAGED"  # it shows when engaged
     page.wait_for_timeout(600)  # no release within half a second of an e-stop
+    page.once("dialog", lambda d: d.dismiss())  # the release asks first; declined, nothing happens
+    page.click("[data-testid=release]")
+    page.wait_for_timeout(300)
+    assert page.text_content("[data-testid=state]") == "estopped"
+    page.once("dialog", lambda d: d.accept())
     page.click("[data-testid=release]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent !== 'estopped'")
 
@@ -137,6 +143,7 @@ def test_a_viewer_cannot_approve_or_release(server, page):
     page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
     page.click("[data-testid=estop]")  # any valid token may stop
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
+    page.once("dialog", lambda d: d.accept())
     page.click("[data-testid=release]")
     page.wait_for_function("document.getElementById('error').textContent.includes('operator')")
     assert page.text_content("[data-testid=state]") == "estopped"
