@@ -94,12 +94,15 @@ class Proposal:
     uncertainty: dict[str, float]
     frame_sigma: dict[str, float]
     created: float
+    duration_s: float = 0.0  # at the arms' speeds
+    checked: str = ""  # what the plan was checked against
     stale: bool = False
     approved_by: str | None = None
 
     def to_json(self) -> dict:
         out = {"id": self.id, "frame_id": self.frame_id, **self.plan.to_json(), "measured": self.before,
-               "uncertainty": self.uncertainty}
+               "uncertainty": self.uncertainty, "created": self.created, "duration_s": round(self.duration_s, 2),
+               "checked": self.checked}
         for step, move in zip(out["steps"], self.moves):
             step["move"] = move_json(move.arm, move.rotvec_deg, move.translation_mm)
         return out
@@ -317,8 +320,11 @@ class ApprovalLoop:
         unknown = sorted({step.beam for step in result.steps} - set(self.T_cam_base))
         moves = () if unknown else tuple(BaseMove(step.beam, *step.in_base(self.T_cam_base[step.beam]))
                                          for step in result.steps)
+        lim = s.limits
         proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, moves, before, uncertainty, frame_sigma,
-                            self.clock())
+                            self.clock(), sum(self.link.expected_s(m.rotvec_deg, m.translation_mm) for m in moves),
+                            f"every step within {lim.max_step_deg:g} deg and {lim.max_step_mm:g} mm; each beam's "
+                            f"middle inside the workspace {list(lim.workspace_min_mm)} to {list(lim.workspace_max_mm)} mm")
         self.proposal = proposal
         self._set_state(State.PROPOSED, f"base pose of arm {', '.join(unknown)} unknown: calibrate arms to approve"
                         if unknown else "")

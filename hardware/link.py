@@ -344,8 +344,7 @@ class ControllerLink:
         rot = tuple(float(v) for v in rotvec_deg)
         trans = tuple(float(v) for v in translation_mm)
         move = Move(arm, rot, trans)
-        move.expected_s = max(float(np.linalg.norm(trans)) / self.speed_mm_s,
-                              float(np.linalg.norm(rot)) / self.speed_deg_s, 0.05)
+        move.expected_s = self.expected_s(rot, trans)
 
         def register(seq: int) -> None:
             move.seq = seq
@@ -365,6 +364,11 @@ class ControllerLink:
         else:
             move._set(MoveState.REFUSED, reply.text)
         return move
+
+    def expected_s(self, rotvec_deg, translation_mm) -> float:
+        """How long the arms take for a move at their speeds (the slower of turning and moving)."""
+        return max(float(np.linalg.norm(translation_mm)) / self.speed_mm_s,
+                   float(np.linalg.norm(rotvec_deg)) / self.speed_deg_s, 0.05)
 
     def wait(self, move: Move, timeout_s: float | None = None) -> MoveState:
         """Wait until the move is done, cancelled or known to be stuck.

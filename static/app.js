@@ -1,6 +1,6 @@
 // The operator page: one WebSocket for frames and state, REST for actions.
 // The token comes from the page's URL (?token=...), as printed by `trussalign serve`.
-import { describeSteps, drawPlot } from "/static/view.js";
+import { approveLabel, describeSteps, drawPlot } from "/static/view.js";
 
 const params = new URLSearchParams(location.search);
 const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
@@ -129,7 +129,10 @@ function render(meta) {
   $("camera-health").textContent = `camera ${st.camera.connected ? "ok" : "down"}${st.camera.error ? ": " + st.camera.error : ""}`;
   $("serial-health").textContent = `serial ${st.serial.connected ? "ok" : "down"}${st.serial.alarm ? " · alarm " + st.serial.alarm : ""}`;
   proposal = meta.proposal;
-  $("proposal").textContent = proposal ? describeSteps(proposal) : "none";
+  $("proposal").textContent = proposal
+    ? `${describeSteps(proposal)}\nchecked: ${proposal.checked}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
+    : "none";
+  $("approve").textContent = proposal ? approveLabel(proposal) : "Approve";
   $("approve").disabled = !proposal || st.auto;
   $("reject").disabled = !proposal || st.auto;
   $("auto").checked = st.auto;

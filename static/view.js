@@ -23,6 +23,26 @@ export function describeSteps(p) {
   return lines.join("\n");
 }
 
+// The Approve button says what it starts: per arm, the whole rotation and translation, and
+// the time at the arms' speeds ("Approve L: rotate 4.15 deg, move 51.9 mm, about 14 s").
+export function approveLabel(p) {
+  const arms = new Map();
+  for (const s of p.steps) {
+    const a = arms.get(s.cylinder) || { deg: 0, v: [0, 0, 0] };
+    if (s.kind === "rotate") a.deg += Math.abs(s.angle_deg);
+    else a.v = a.v.map((x, i) => x + s.vector_mm[i]);
+    arms.set(s.cylinder, a);
+  }
+  const parts = [...arms].map(([arm, a]) => {
+    const what = [];
+    if (a.deg > 0) what.push(`rotate ${a.deg.toFixed(2)} deg`);
+    const mm = Math.hypot(...a.v);
+    if (mm > 0) what.push(`move ${mm.toFixed(1)} mm`);
+    return `${arm}: ${what.join(", ")}`;
+  });
+  return `Approve ${parts.join("; ")}, about ${Math.max(1, Math.round(p.duration_s))} s`;
+}
+
 export function drawPlot(canvas, history) {
   const ctx = canvas.getContext("2d");
   const w = canvas.width, h = canvas.height;

@@ -137,6 +137,9 @@ class ProposalOut(BaseModel):
     predicted: Misalignment
     measured: Misalignment
     uncertainty: Misalignment
+    created: float  # seconds since the epoch
+    duration_s: float  # the moves' time at the arms' speeds
+    checked: str  # the limits and the workspace the plan was checked against
 
 
 class ApproveOut(BaseModel):

@@ -79,6 +79,28 @@ def _frame_number(page) -> int:
     return int(text.split()[-1]) if text.split() and text.split()[-1].isdigit() else -1
 
 
+def _approve_label_matches_the_proposal(page, url):
+    """The Approve button names each arm's whole move and its time, as the proposal has them."""
+    import json
+    import math
+    import urllib.request
+
+    req = urllib.request.Request(f"{url}/api/v1/proposal", headers={"Authorization": "Bearer operator-token-0001"})
+    p = json.loads(urllib.request.urlopen(req).read())
+    label = page.text_content("[data-testid=approve]")
+    for arm in sorted({s["cylinder"] for s in p["steps"]}):
+        deg = sum(abs(s["angle_deg"]) for s in p["steps"] if s["cylinder"] == arm and s["kind"] == "rotate")
+        v = [sum(s["vector_mm"][i] for s in p["steps"] if s["cylinder"] == arm and s["kind"] == "translate")
+             for i in range(3)]
+        if deg:
+            assert f"rotate {deg:.2f} deg" in label, (label, p["steps"])
+        if math.hypot(*v):
+            assert f"move {math.hypot(*v):.1f} mm" in label, (label, p["steps"])
+    seconds = max(1, math.floor(p["duration_s"] + 0.5))  # JavaScript's Math.round
+    assert label.startswith("Approve ") and f"about {seconds} s" in label
+    assert p["duration_s"] > 0 and "workspace" in p["checked"]
+
+
 def test_operator_workflow(server, page, tmp_path):
     url, lines = server
     assert not any("generated" in l for l in lines)  # tokens were set, none generated
@@ -89,6 +111,7 @@ def test_operator_workflow(server, page, tmp_path):
     assert page.get_attribute("[data-testid=frame]", "src").startswith("blob:")
 
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+    _approve_label_matches_the_proposal(page, url)
     before = float(page.text_content("[data-testid=angle]"))
     decided = page.text_content("[data-testid=decided]")  # the loop's own numbers, not one frame's
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided

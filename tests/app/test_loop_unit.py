@@ -55,6 +55,9 @@ class FakeLink:
         move._set(MoveState.DONE)
         return move.state
 
+    def expected_s(self, rotvec_deg, translation_mm) -> float:
+        return max(float(np.linalg.norm(translation_mm)) / 20.0, float(np.linalg.norm(rotvec_deg)) / 5.0)
+
     def estop(self) -> None:
         self.estops += 1
         if self.gate is not None:
