@@ -98,10 +98,6 @@ class FramePipeline:
         self.new_frame = threading.Condition()
 
     @property
-    def method(self) -> str:
-        return self.pipeline.method
-
-    @property
     def frame_rate_hz(self) -> float:
         """Frames measured per second over the last 2 s, as of now (0 when none came)."""
         now = time.monotonic()

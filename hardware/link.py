@@ -498,7 +498,3 @@ class ControllerLink:
                         self._estop_changed.acquire()
                 elif self._estop_generation != generation:
                     deadline = time.monotonic() + give_up_s
-
-    def estop_generation(self) -> int:
-        """How many e-stops were sent so far (a release checks none came while it ran)."""
-        return self._estop_generation
