@@ -612,7 +612,7 @@ class ApprovalLoop:
                 if move.state != MoveState.DONE:
                     record.reason = f"step {i + 1} of {len(proposal.plan.steps)} ({step.beam} {step.kind}): {move.state.value}" \
                                     + (f": {move.reason}" if move.reason else "")
-                    if self.state == State.ESTOPPED:
+                    if self.state in (State.ESTOPPED, State.FAULT):  # halted on purpose: its reason stays
                         record.state = "cancelled"
                     else:
                         record.state = "failed"

@@ -366,3 +366,21 @@ def test_aligned_holds_on_noise_and_leaves_on_a_real_change(rig):
     # A clear change: a proposal follows.
     feed(6, shifted(5 * offset_tol))
     assert loop.state == State.PROPOSED and loop.current_proposal() is not None
+
+
+def test_a_fault_mid_move_halts_it_and_keeps_its_reason(rig):
+    loop, link, feed, approve = rig
+    link.gate = threading.Event()
+
+    def stop():  # the controller halts the motion on STOP
+        link.stops += 1
+        link.estops += 1  # the gated wait then reports the move cancelled
+        link.gate.set()
+
+    link.stop = stop
+    feed(3)
+    move_id = approve(loop.current_proposal().id)
+    _wait_state(loop, State.EXECUTING)
+    loop.fault("no frame for 1.6 s: camera unplugged")
+    assert loop.wait_for(lambda l: l.moves[move_id].state == "cancelled", 5.0)
+    assert link.stops == 1 and loop.state == State.FAULT and loop.reason == "no frame for 1.6 s: camera unplugged"
