@@ -119,11 +119,13 @@ class MoveRecord:
     steps_done: int = 0
     reason: str = ""
     result: dict | None = None
+    duration_s: float = 0.0  # the moves' time at the arms' speeds
+    started_at: float | None = None  # when the first step was sent (seconds since the epoch)
 
     def to_json(self) -> dict:
         return {"id": self.id, "proposal_id": self.proposal_id, "state": self.state,
                 "steps_total": self.steps_total, "steps_done": self.steps_done, "reason": self.reason,
-                "result": self.result}
+                "result": self.result, "duration_s": round(self.duration_s, 2), "started_at": self.started_at}
 
 
 @dataclass
@@ -375,7 +377,7 @@ class ApprovalLoop:
         if len(p.moves) != len(p.plan.steps):
             raise Conflict(f"proposal {proposal_id} moves an arm whose base pose is unknown ({self.reason})")
         p.approved_by = who
-        record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps))
+        record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps), duration_s=p.duration_s)
         self.moves[record.id] = record
         self._executing = record
         self.audit.record("approval", proposal_id=p.id, move_id=record.id, who=who)
@@ -586,7 +588,7 @@ class ApprovalLoop:
                     self._set_state(State.MEASURING, f"not executed: {why}")
                 self.changed.notify_all()
                 return
-            record.state = "executing"
+            record.state, record.started_at = "executing", self.clock()
             self._set_state(State.EXECUTING, f"executing proposal {proposal.id}")
         for i, (step, base_move) in enumerate(zip(proposal.plan.steps, proposal.moves)):
             with self._lock:

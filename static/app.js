@@ -144,6 +144,14 @@ function render(meta) {
   hold.value = st.hold;
   const move = meta.moves.length ? meta.moves[meta.moves.length - 1] : null;
   $("move").textContent = move ? describeMove(move) : "";
+  // Executing: how far, and about how long is left at the arms' speeds (server clock).
+  const running = move && move.state === "executing" && move.started_at !== null;
+  $("progress").hidden = $("eta").hidden = !running;
+  if (running) {
+    $("progress").value = move.steps_done / move.steps_total;
+    const left = Math.max(0, move.started_at + move.duration_s - meta.sent_at);
+    $("eta").textContent = `step ${move.steps_done + 1} of ${move.steps_total}, about ${Math.ceil(left)} s left`;
+  }
   $("history").replaceChildren(...meta.history.map((h) => {
     const li = document.createElement("li");
     li.textContent = `${fmt(h.before.angle_deg, 3)} deg ${fmt(h.before.offset_mm, 2)} mm → measured ${fmt(h.measured.angle_deg, 3)} deg ${fmt(h.measured.offset_mm, 2)} mm (predicted ${fmt(h.predicted.angle_deg, 3)} deg ${fmt(h.predicted.offset_mm, 2)} mm)${h.surprise ? " — far from the prediction" : ""}`;

@@ -158,6 +158,8 @@ class MoveOut(BaseModel):
     steps_done: int
     reason: str
     result: dict[str, Any] | None
+    duration_s: float  # the moves' time at the arms' speeds
+    started_at: float | None  # seconds since the epoch; null until it executes
 
 
 class EstopOut(BaseModel):

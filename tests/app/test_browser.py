@@ -117,7 +117,10 @@ def test_operator_workflow(server, page, tmp_path):
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
     assert "rotate L" in page.text_content("[data-testid=proposal]")
     page.click("[data-testid=approve]")
+    page.wait_for_selector("[data-testid=progress]", state="visible", timeout=15000)  # executing: progress, ETA
+    assert "s left" in page.text_content("[data-testid=eta]")
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes(': done')", timeout=60000)
+    assert not page.is_visible("[data-testid=progress]")
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes('measured')", timeout=60000)
     page.wait_for_function(f"Number(document.querySelector('[data-testid=angle]').textContent) < {before / 5}", timeout=30000)
     latency = float(page.text_content("[data-testid=latency]"))

@@ -151,6 +151,9 @@ def test_proposal_after_stable_frames_executes_its_base_moves_once(rig):
         assert arm == "L" and np.allclose(C.R, R, atol=1e-9) and np.allclose(C.t, t, atol=1e-6)
     mis = misalignment(link.world["L"], link.world["K"])
     assert mis["angle_deg"] < 1e-6 and mis["offset_mm"] < 1e-6  # ideal arms: coaxial
+    record = next(iter(loop.moves.values())).to_json()
+    expected = sum(link.expected_s(r, t) for _, r, t in link.commands)  # the moves at the arms' speeds
+    assert record["started_at"] is not None and abs(record["duration_s"] - expected) < 0.01
     feed(3)
     _wait_state(loop, State.ALIGNED)
     assert loop.history[-1]["surprise"] is False
