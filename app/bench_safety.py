@@ -124,7 +124,17 @@ def served(seed: int = 1, faults: str = ""):
             else:
                 raise RuntimeError("trussalign serve did not start")
             threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
-            yield Server(port)  # listening since before the line was printed
+            server = Server(port)
+            deadline = time.monotonic() + 30
+            while True:  # the line comes just before uvicorn listens
+                try:
+                    server.status()
+                    break
+                except urllib.error.URLError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.05)
+            yield server
         finally:
             proc.terminate()
             proc.wait(timeout=30)

@@ -56,13 +56,6 @@ def serve(args: argparse.Namespace) -> int:
         return 2
     try:
         app = create_app(station, tokens)
-        # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
-        server = uvicorn.Config(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False,
-                                ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
-        # Listening before the URL is printed: whoever reads it can connect at once (the
-        # first requests wait in the socket's backlog until the server takes them).
-        listening = server.bind_socket()
-        listening.listen(server.backlog)
         where = f"{'https' if args.tls_cert else 'http'}://{args.host}:{args.port}/"
         if tokens.generated_operator:
             print(f"trussalign: operator page at {where}?token={tokens.generated_operator}", flush=True)
@@ -77,7 +70,9 @@ def serve(args: argparse.Namespace) -> int:
         # so that the arms are stopped and the port closed below.
         signal.signal(signal.SIGTERM, _interrupt)
         try:
-            uvicorn.Server(server).run(sockets=[listening])
+            # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
+            uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False,
+                        ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
         except KeyboardInterrupt:
             pass
     finally:

@@ -133,7 +133,6 @@ function render(meta) {
     ? `${describeSteps(proposal)}\nchecked: ${proposal.checked}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
     : "none";
   $("approve").textContent = proposal ? approveLabel(proposal) : "Approve";
-  $("approve").dataset.proposal = proposal ? proposal.id : "";
   $("approve").disabled = !proposal || st.auto;
   $("reject").disabled = !proposal || st.auto;
   $("auto").checked = st.auto;

@@ -1,5 +1,7 @@
 import json
-from typing import Annotated, Literal
+from typing import Literal
+
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 
