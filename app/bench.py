@@ -561,6 +561,15 @@ def _run_bench(args: argparse.Namespace) -> int:
             return 2
         groups.append((f"calibration {args.calibration}",
                        station_frames(rig, rng, args.poses, set_name="calibration", variants=(("plain", False, None, False),))))
+    code = 0
+    if "stress" in sets:
+        from app.bench_stress import stress_bench
+
+        print("rendering the stress set ...", file=sys.stderr, flush=True)
+        table, ok = stress_bench(args.seed)
+        print(table)
+        code = 0 if ok else 1
+        sets = [s for s in sets if s != "stress"]
     for name in sets:
         print(f"rendering the {name} set ...", file=sys.stderr, flush=True)
         frames = thesis_frames(rng) if name == "thesis" else station_frames(station_rig(), rng, args.poses)
@@ -571,4 +580,4 @@ def _run_bench(args: argparse.Namespace) -> int:
               f"{frames[0].rig.sensor.grey_levels} grey levels\n")
         print(format_table(rows))
     print()
-    return 0
+    return code

@@ -372,8 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=BENCH_HELP,
     )
-    b.add_argument("--set", dest="sets", action="append", choices=("thesis", "station"),
-                   help="scene set to run (repeatable; default: both)")
+    b.add_argument("--set", dest="sets", action="append", choices=("thesis", "station", "stress"),
+                   help="scene set to run (repeatable; default: thesis and station); stress: dirt, glints, blur, "
+                        "low contrast, distractors and more at three strengths, with gross errors and sigma coverage")
     b.add_argument("--calibration", metavar="CAL.json",
                    help="also bench this rig: beams posed across its light planes, rendered with its camera")
     b.add_argument("--poses", type=int, default=8, help="random poses per variant of the station set (default 8)")

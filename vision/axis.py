@@ -122,7 +122,7 @@ class CylinderFit:
 
 def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
                  radius0_mm: float, *, radius_fixed: bool = False, iterations: int = 30,
-                 weights: np.ndarray | None = None) -> CylinderFit:
+                 weights: np.ndarray | None = None, runs: np.ndarray | None = None) -> CylinderFit:
     """Robust least-squares cylinder through 3-D points.
 
     Gauss-Newton on the radial residuals ``|(x - p) x d| - r`` with Huber weights
@@ -142,6 +142,13 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         iterations: Most Gauss-Newton steps.
         weights: (N,) relative inverse variances of the points' radial residuals, or None
             for equal ones.
+        runs: (N,) stripe number of each point, the points of one stripe consecutive and
+            in order along it. Errors of neighbouring points along a stripe are correlated
+            (texture, dirt and speckle move the stripe's centre over several pixels); the
+            covariance then takes that in: per stripe, the weighted residuals' lag-one
+            correlation ``rho`` gives them an exponential correlation ``rho^|i - j|``, and
+            the covariance is the sandwich ``A^-1 J^T W^1/2 C W^1/2 J A^-1`` with
+            ``A = J^T W J`` (never less than the uncorrelated ``s^2 A^-1``).
 
     Returns:
         The fit.
@@ -184,17 +191,69 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     w = w0 * _huber_weights(res * s0, k_huber)
     dof = max(1, len(x) - n_par)
     s2 = float(np.sum(w * res * res)) / dof
-    cov = s2 * cv2.invert((jac * w[:, None]).T @ jac, flags=cv2.DECOMP_SVD)[1]  # a pseudo-inverse
+    a_inv = cv2.invert((jac * w[:, None]).T @ jac, flags=cv2.DECOMP_SVD)[1]  # a pseudo-inverse
+    var = s2 * np.diag(a_inv)
+    if runs is not None:
+        # The scatter of correlated errors is known from few independent points: widen it
+        # as Student's t does.
+        cov_runs, independent = _correlated_covariance(jac, res, w, runs, a_inv)
+        var = np.maximum(var, np.diag(cov_runs)) * student_factor(independent - n_par) ** 2
     kept = w > 0.5 * w0
     return CylinderFit(
         point_mm=p,
         direction=d,
         radius_mm=r,
         rms_mm=float(np.sqrt(np.mean(res[kept] ** 2))) if kept.any() else float("nan"),
-        direction_sigma_deg=math.degrees(math.sqrt(max(0.0, cov[0, 0] + cov[1, 1]))),
-        position_sigma_mm=math.sqrt(max(0.0, cov[2, 2] + cov[3, 3])),
+        direction_sigma_deg=math.degrees(math.sqrt(max(0.0, var[0] + var[1]))),
+        position_sigma_mm=math.sqrt(max(0.0, var[2] + var[3])),
         residuals_mm=res,
     )
+
+
+def _correlated_covariance(jac: np.ndarray, res: np.ndarray, w: np.ndarray, runs: np.ndarray,
+                           a_inv: np.ndarray) -> tuple[np.ndarray, float]:
+    """The fit's covariance for errors correlated along each run (stripe), and the
+    effective number of independent points behind it.
+
+    A fit absorbs the slow part of correlated errors (a stripe's mean offset moves the axis
+    instead), so the residuals' own variance and autocorrelation understate them. Their
+    variogram does not: ``g(k) = mean((z[i + k] - z[i])^2) / 2`` of the weighted residuals
+    ``z`` is blind to an offset, rises with the lag ``k`` and levels off at the errors'
+    variance ``s^2`` (its sill, the mean over the longer lags, up to a third of the run).
+    Its first step gives an exponential correlation ``rho^|i - j|`` with
+    ``rho = 1 - g(1) / s^2``. The covariance is the sandwich
+    ``A^-1 U^T C U A^-1`` with ``C = s^2 rho^|i - j|`` per run, ``U = W^1/2 J`` and
+    ``A^-1`` the normal matrix' inverse. A run of ``n`` points so correlated holds about
+    ``n (1 - rho) / (1 + rho)`` independent ones.
+    """
+    z = np.sqrt(w) * res
+    u = jac * np.sqrt(w)[:, None]
+    bounds = np.flatnonzero(np.diff(runs)) + 1
+    meat = np.zeros((jac.shape[1], jac.shape[1]))
+    independent = 0.0
+    for zr, ur in zip(np.split(z, bounds), np.split(u, bounds)):
+        n = len(zr)
+        lags = np.arange(1, max(2, n // 3) + 1)
+        gamma = np.array([0.5 * np.mean((zr[k:] - zr[:-k]) ** 2) for k in lags if k < n])
+        if len(gamma) < 2:
+            meat += float(zr @ zr) / max(n, 1) * ur.T @ ur
+            independent += n
+            continue
+        sill = max(float(np.mean(gamma[len(gamma) // 2:])), float(gamma[0]))
+        rho = float(np.clip(1 - gamma[0] / sill, 0.0, 0.95))
+        lag = np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
+        meat += sill * ur.T @ (rho ** lag) @ ur
+        independent += n * (1 - rho) / (1 + rho)
+    return a_inv @ meat @ a_inv, independent
+
+
+def student_factor(dof: float, z: float = 1.96) -> float:
+    """Student's t quantile over the normal one at the same level (``z``), for ``dof``
+    degrees of freedom (Cornish-Fisher expansion, within 1 % from 3 dof on): how much wider
+    an interval must be when its standard deviation is itself estimated from few data."""
+    v = max(float(dof), 1.0)
+    t = z + (z**3 + z) / (4 * v) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * v * v)
+    return t / z
 
 
 def _linearise(x: np.ndarray, centroid: np.ndarray, p: np.ndarray, d: np.ndarray, r: float, n_par: int

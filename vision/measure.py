@@ -23,6 +23,12 @@ from vision.geometry import Axis, line_plane_intersection, median, perpendicular
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
 
 METHODS = ("fit", "corners")
+# Broken stripes (``Pipeline._join``): at most this many pieces make one stripe, joined
+# among the longest candidates of a plane, and the joined circle's RMS at most this
+# fraction of its radius.
+MAX_PIECES = 3
+MAX_JOIN_CANDIDATES = 8
+JOIN_RMS_FRACTION = 0.03
 
 
 class ImageError(ValueError):
@@ -321,12 +327,53 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
 
 @dataclass(frozen=True)
 class _Candidate:
-    """One stripe triangulated on one light plane, with a circle fitted in that plane."""
+    """One stripe (or the pieces of one broken stripe, joined) triangulated on one light
+    plane, with a circle fitted in that plane."""
 
-    stripe_index: int
+    pieces: tuple[int, ...]  # indices of the detected stripes it is made of, in order along it
+    stripe: Stripe  # those stripes as one
     points_mm: np.ndarray
     centre_mm: np.ndarray
     radius_mm: float
+    rms_mm: float  # of the points about the circle, in the plane
+
+
+def _away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
+    """Which points of a stripe (in order along it) lie at least ``reach_px`` along it from
+    its ends and from any gap (consecutive points more than ``gap_px`` apart)."""
+    step = np.linalg.norm(np.diff(centre_px, axis=0), axis=1)
+    piece = np.concatenate([[0], np.cumsum(step > gap_px)])
+    arc = np.concatenate([[0.0], np.cumsum(np.where(step > gap_px, 0.0, step))])
+    first = np.searchsorted(piece, piece, side="left")
+    last = np.searchsorted(piece, piece, side="right") - 1
+    return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)
+
+
+def _reversed(stripe: Stripe) -> Stripe:
+    """A stripe with its points in the opposite order."""
+    return replace(stripe, centre_px=stripe.centre_px[::-1], normal_px=stripe.normal_px[::-1], peak=stripe.peak[::-1])
+
+
+def _circle(points_mm: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Kasa circle through points in a plane of normal ``normal``: ``(centre_mm, radius_mm,
+    rms_mm)``, the RMS of the points' distances from the circle."""
+    e1, e2 = perpendicular_basis(normal)
+    mean = points_mm.mean(axis=0)
+    ab = (points_mm - mean) @ np.stack([e1, e2], axis=1)
+    m = np.column_stack([2 * ab, np.ones(len(ab))])
+    sol, *_ = np.linalg.lstsq(m, (ab * ab).sum(axis=1), rcond=None)
+    r = math.sqrt(max(float(sol[2] + sol[0] ** 2 + sol[1] ** 2), 0.0))
+    dist = np.linalg.norm(ab - sol[:2], axis=1) - r
+    return mean + sol[0] * e1 + sol[1] * e2, r, float(np.sqrt(np.mean(dist * dist)))
+
+
+def _joined(stripes: list[Stripe]) -> Stripe:
+    """Pieces of one stripe (in order along it) as one stripe."""
+    boxes = np.array([s.bbox for s in stripes])
+    return Stripe(np.concatenate([s.centre_px for s in stripes]), np.concatenate([s.normal_px for s in stripes]),
+                  np.concatenate([s.peak for s in stripes]),
+                  (int(boxes[:, 0].min()), int(boxes[:, 1].min()), int(boxes[:, 2].max()), int(boxes[:, 3].max())),
+                  median(np.array([s.width_px for s in stripes])))
 
 
 @dataclass
@@ -353,6 +400,12 @@ class Pipeline:
     max_tilt_deg: float = 45.0
     # ... and each stripe at the beam's radius from the axis, within this fraction.
     radius_tolerance: float = 0.1
+    # A beam is reported found only when its axis is known well enough to act on: at four
+    # standard deviations, its direction within half a degree and its axis points within
+    # 2 mm (the bench's gross errors). A fit the data cannot support (dirt, texture, a free
+    # radius on a short arc) says so instead of giving a number.
+    max_direction_sigma_deg: float = 0.125
+    max_position_sigma_mm: float = 0.5
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -378,7 +431,7 @@ class Pipeline:
             cv2.undistortPoints(line_px.reshape(-1, 1, 2), cam.matrix, cam.distortion).reshape(-1, 2)))
         xy = _undistort_each(cam, [s.centre_px if s.traced else s.centre_px[:0] for s in stripes])
         curved = [i for i, p in enumerate(xy) if stripes[i].traced and not self._straight(p)]
-        candidates = self._candidates(curved, xy)
+        candidates = self._candidates(curved, xy, stripes)
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.beams
@@ -395,7 +448,7 @@ class Pipeline:
             if combo is None:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
-            used.update(c.stripe_index for c in combo)
+            used.update(i for c in combo for i in c.pieces)
             results[label] = self._measure_beam(label, combo, stripes, image, dark)
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
@@ -432,7 +485,7 @@ class Pipeline:
         spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < tolerance and abs(bow) < tolerance
 
-    def _candidates(self, indices: list[int], xy: list[np.ndarray]) -> dict[str, list[_Candidate]]:
+    def _candidates(self, indices: list[int], xy: list[np.ndarray], stripes: list[Stripe]) -> dict[str, list[_Candidate]]:
         """Triangulate stripes on every light plane and fit a circle to each in the plane (Kasa).
 
         All stripes on all planes at once: one triangulation per plane, and per stripe and
@@ -481,8 +534,78 @@ class Pipeline:
                     continue
                 if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
                     continue
-                out[plane.name].append(_Candidate(i, pts[k, starts[s]:starts[s] + counts[s]], centre[k, s], radius))
+                points = pts[k, starts[s]:starts[s] + counts[s]]
+                dist = np.linalg.norm(points - centre[k, s], axis=1) - radius
+                out[plane.name].append(_Candidate((i,), stripes[i], points, centre[k, s], radius,
+                                                  float(np.sqrt(np.mean(dist * dist)))))
+        for plane in planes:
+            out[plane.name] += self._join(plane, out[plane.name])
         return out
+
+    def _join(self, plane: LightPlane, cands: list[_Candidate]) -> list[_Candidate]:
+        """Broken stripes joined: pieces (dirt, a scratch, a narrow occluder) whose points lie
+        on one circle in this light plane, in turn along it without overlapping, become one
+        more candidate (up to ``MAX_PIECES`` pieces; the pieces stay candidates too).
+
+        Two pieces join when the circle through both fits them about as well as each alone
+        (RMS at most ``JOIN_RMS_FRACTION`` of the radius and at most twice the worse piece's
+        plus a tenth of a millimetre), with a radius within the radius tolerance of the
+        given one (or of each piece's own, free).
+        """
+        if len(cands) < 2:
+            return []
+        singles = sorted(cands, key=lambda c: -len(c.points_mm))[:MAX_JOIN_CANDIDATES]
+        seen: set[frozenset[int]] = set()
+        joined: list[_Candidate] = []
+        frontier = singles
+        for _ in range(MAX_PIECES - 1):
+            grown = []
+            for a in frontier:
+                for b in singles:
+                    key = frozenset(a.pieces + b.pieces)
+                    if b.pieces[0] in a.pieces or key in seen:
+                        continue
+                    seen.add(key)
+                    c = self._try_join(plane, a, b)
+                    if c is not None:
+                        grown.append(c)
+            joined += grown
+            frontier = grown
+        return joined
+
+    def _try_join(self, plane: LightPlane, a: _Candidate, b: _Candidate) -> _Candidate | None:
+        pts = np.concatenate([a.points_mm, b.points_mm])
+        centre, radius, rms = _circle(pts, plane.normal)
+        expected = self.radius_mm or 0.5 * (a.radius_mm + b.radius_mm)
+        if abs(radius - expected) > self.radius_tolerance * expected:
+            return None
+        if self.radius_mm is None and max(a.radius_mm, b.radius_mm) > (1 + self.radius_tolerance) * min(a.radius_mm, b.radius_mm):
+            return None
+        if rms > JOIN_RMS_FRACTION * radius or rms > 2 * max(a.rms_mm, b.rms_mm) + 0.1:
+            return None
+        # In turn along the circle: the angular ranges of the pieces do not overlap.
+        e1, e2 = perpendicular_basis(plane.normal)
+        ref = unit(a.points_mm.mean(axis=0) + b.points_mm.mean(axis=0) - 2 * centre)
+
+        def span(points):
+            v = points - centre
+            ang = np.arctan2(v @ np.cross(plane.normal, ref), v @ ref)
+            return float(ang.min()), float(ang.max())
+
+        (a0, a1), (b0, b1) = span(a.points_mm), span(b.points_mm)
+        if min(a1, b1) > max(a0, b0):
+            return None
+        first, second = (a, b) if a0 < b0 else (b, a)
+        # The pieces' own point order along each: the one that runs with the angle.
+        def along(c):
+            v = c.points_mm - centre
+            ang = np.arctan2(v @ np.cross(plane.normal, ref), v @ ref)
+            return ang[-1] >= ang[0]
+        order = [(first, along(first)), (second, along(second))]
+        pieces_stripes = [c.stripe if fwd else _reversed(c.stripe) for c, fwd in order]
+        pieces_points = [c.points_mm if fwd else c.points_mm[::-1] for c, fwd in order]
+        return _Candidate(first.pieces + second.pieces, _joined(pieces_stripes), np.concatenate(pieces_points),
+                          centre, radius, rms)
 
     def _assign(self, label: str, candidates: dict[str, list[_Candidate]], used: set[int],
                 ) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
@@ -496,12 +619,12 @@ class Pipeline:
         planes = self.calibration.planes_of(label)
         per_plane = []
         for plane in planes:
-            cands = [c for c in candidates[plane.name] if c.stripe_index not in used]
+            cands = [c for c in candidates[plane.name] if used.isdisjoint(c.pieces)]
             if not cands:
                 return math.inf, None, f"stripe of plane {plane.name} not found"
             per_plane.append(cands)
         combos = [combo for combo in itertools.product(*per_plane)
-                  if len({c.stripe_index for c in combo}) == len(combo)
+                  if len({i for c in combo for i in c.pieces}) == sum(len(c.pieces) for c in combo)
                   and max(c.radius_mm for c in combo) <= 1.6 * min(c.radius_mm for c in combo)]
         names = ", ".join(p.name for p in planes)
         if not combos:
@@ -561,10 +684,10 @@ class Pipeline:
             x0, y0 = stripe.bbox[:2]
             roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
             centre_px, _, peak = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
-            # Near the stripe's ends the sampled profile runs off the stripe: drop them.
+            # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
+            # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
-            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stripe.centre_px, axis=0), axis=1))])
-            keep = (arc >= reach) & (arc <= arc[-1] - reach)
+            keep = _away_from_ends(stripe.centre_px, reach)
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
@@ -590,7 +713,7 @@ class Pipeline:
         planes = self.calibration.planes_of(label)
         if self.method == "corners":
             return self._corners_beam(label, combo, stripes, image, dark)
-        parts = [PlaneStripe(plane, stripes[c.stripe_index], c.points_mm, stripes[c.stripe_index].centre_px, None, None)
+        parts = [PlaneStripe(plane, c.stripe, c.points_mm, c.stripe.centre_px, None, None)
                  for plane, c in zip(planes, combo)]
         # Start from the line through the stripes' circle centres (each a circle fitted in
         # its light plane, see ``_candidates``).
@@ -605,7 +728,7 @@ class Pipeline:
                 f"stripe of plane {short.plane.name} too short to measure ({len(short.points_mm)} points "
                 f"once its ends are dropped)"))
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
-                           weights=np.concatenate([p.weights for p in parts]))
+                           weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
@@ -616,6 +739,16 @@ class Pipeline:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
+        # The axis points' sigma: the position's at the data's centre, and the direction's
+        # over the lever arm to the farthest of them.
+        lever = float(np.linalg.norm(axis_points - fit.point_mm, axis=1).max())
+        sigma_points = math.hypot(fit.position_sigma_mm, math.radians(fit.direction_sigma_deg) * lever)
+        if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
+            return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
+                f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
+                f"(at most {self.max_direction_sigma_deg:g}), axis sigma {sigma_points:.2f} mm at the planes "
+                f"(at most {self.max_position_sigma_mm:g}); "
+                + ("dirt or texture on the stripes?" if fixed else "give the beams' radius?")))
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction
         return BeamMeasurement(
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
@@ -627,11 +760,11 @@ class Pipeline:
         """The 1988 method: each stripe's corner point, triangulated; the line through them."""
         planes = self.calibration.planes_of(label)
         cam = self.calibration.camera
-        found = [find_corners(stripe_contour(image, dark, stripes[cand.stripe_index])) for cand in combo]
+        found = [find_corners(stripe_contour(image, dark, cand.stripe)) for cand in combo]
         centres = [c.centre_px[None, :] if c is not None else np.zeros((0, 2)) for c in found]
         parts = []
         for plane, cand, corners, xy in zip(planes, combo, found, _undistort_each(cam, centres)):
-            stripe = stripes[cand.stripe_index]
+            stripe = cand.stripe
             corner_point = plane.triangulate(xy)[0] if len(xy) else None
             if corner_point is not None and np.isnan(corner_point).any():
                 corner_point = None

@@ -6,24 +6,56 @@ from a ``Scene`` and nothing else; the measurement pipeline never reads a scene'
 Model: rays are cast through ``supersample x supersample`` points of each pixel (the
 anti-aliasing) after inverting the lens distortion; a checkerboard's squares are
 box-filtered over each sample's footprint, so that its edges are integrated over the pixel
-as a sensor does. Surfaces are Lambertian solid
-cylinders with flat end caps and an optional flat wall. Each projector emits a slab of
-light about its plane with a flat top of ``thickness_mm`` and soft (logistic) edges;
-irradiance goes with the cosine of incidence, and any beam between a point and the
-projector casts a shadow. Ambient light is uniform with a mild view-dependent term so
-that the beams keep their shape on screen. The sensor adds shot and read noise,
-saturates at full scale and quantises to ``grey_levels`` levels (stored as 8-bit).
+as a sensor does. Surfaces are solid cylinders with flat end caps and an optional flat
+wall; a beam's ``Surface`` may add texture, dirt and a specular (Blinn-Phong) term to its
+diffuse reflectance. Each projector emits a slab of light about its plane with a flat top
+of ``thickness_mm`` and soft (logistic) edges; irradiance goes with the cosine of
+incidence, and any beam between a point and the projector casts a shadow. Room lamps
+(``Lamp``) light everything, projectors on or off, without shadows. Ambient light is
+uniform with a mild view-dependent term so that the beams keep their shape on screen.
+The lens (``Optics``) may blur (a Gaussian point-spread function), vignette and be
+over- or under-exposed. The sensor adds shot and read noise, saturates at full scale,
+quantises to ``grey_levels`` levels (stored as 8-bit) and may store the frame as JPEG.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import cv2
 import numpy as np
 
 from vision.calibration import Camera
-from vision.geometry import unit
+from vision.geometry import perpendicular_basis, unit
+
+
+@dataclass(frozen=True)
+class Surface:
+    """How a beam's surface departs from clean, matte paint: texture, dirt and shine.
+
+    The patterns are smooth random fields on the unrolled surface (along the axis by round
+    it), reproducible from ``seed``.
+
+    Attributes:
+        texture: Standard deviation of the multiplicative albedo noise (0.3: about 30 %).
+        texture_mm: Feature size of the texture.
+        dirt: Fraction of the surface under dark blotches.
+        dirt_mm: Feature size of the blotches.
+        dirt_albedo: Albedo factor under a blotch (0.1: nearly black).
+        specular: Specular reflectance (Blinn-Phong) for projectors and lamps; 0 is matte.
+        shininess: Blinn-Phong exponent (larger: a narrower highlight).
+        seed: Seed of the patterns.
+    """
+
+    texture: float = 0.0
+    texture_mm: float = 2.0
+    dirt: float = 0.0
+    dirt_mm: float = 5.0
+    dirt_albedo: float = 0.1
+    specular: float = 0.0
+    shininess: float = 80.0
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -37,6 +69,7 @@ class Beam:
         radius_mm: Radius.
         length_mm: Length along the axis.
         albedo: Diffuse reflectance in [0, 1].
+        surface: Texture, dirt and shine; None for clean matte paint.
     """
 
     label: str
@@ -45,6 +78,7 @@ class Beam:
     radius_mm: float
     length_mm: float
     albedo: float = 0.8
+    surface: Surface | None = None
 
 
 @dataclass(frozen=True)
@@ -67,6 +101,35 @@ class Projector:
     thickness_mm: float = 1.0
     edge_mm: float = 0.4
     power: float = 0.8
+
+
+@dataclass(frozen=True)
+class Lamp:
+    """A room light: a point source that lights every surface it faces (no shadows).
+
+    Attributes:
+        position_mm: (3,) where it is, camera frame.
+        power: Radiance of a white surface facing it, as a fraction of full scale.
+    """
+
+    position_mm: np.ndarray
+    power: float = 0.3
+
+
+@dataclass(frozen=True)
+class Optics:
+    """What the lens and the exposure do to the light before the sensor.
+
+    Attributes:
+        blur_px: Standard deviation of a Gaussian point-spread function (defocus), pixels.
+        vignetting: Fall-off at the image's corners (0.4: 40 % darker there), quadratic
+            in the distance from the centre.
+        gain: Exposure relative to the nominal (2: twice the light, so more saturates).
+    """
+
+    blur_px: float = 0.0
+    vignetting: float = 0.0
+    gain: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -113,12 +176,15 @@ class Sensor:
         shot_noise: Signal-dependent noise: standard deviation ``shot_noise * sqrt(value)``.
         grey_levels: Number of grey levels (256 for 8 bits, 16 for the 1988 digitiser).
         supersample: Rays per pixel along each image axis.
+        jpeg_quality: When given, the frame is stored as a JPEG of this quality (1-100)
+            and read back, as a camera or a file would deliver it.
     """
 
     read_noise: float = 0.01
     shot_noise: float = 0.01
     grey_levels: int = 256
     supersample: int = 2
+    jpeg_quality: int | None = None
 
 
 @dataclass(frozen=True)
@@ -132,6 +198,8 @@ class Scene:
     ambient: float = 0.08
     sensor: Sensor = field(default_factory=Sensor)
     board: Board | None = None
+    lamps: tuple[Lamp, ...] = ()
+    optics: Optics = field(default_factory=Optics)
 
 
 _RAY_CACHE: dict[tuple, np.ndarray] = {}
@@ -223,6 +291,58 @@ def _beam_normals(beam: Beam, p: np.ndarray) -> np.ndarray:
     normals = q / np.maximum(rho, 1e-12)[:, None]
     normals[on_cap] = np.sign(s[on_cap])[:, None] * a
     return normals
+
+
+def _smooth_field(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """A smooth random field of unit standard deviation on a grid, periodic in both axes
+    (so that it closes round the beam): white noise smoothed over about one cell."""
+    noise = rng.standard_normal(shape).astype(np.float32)
+    tiled = np.tile(noise, (3, 3))
+    smooth = cv2.GaussianBlur(tiled, (0, 0), 1.0)[shape[0]:2 * shape[0], shape[1]:2 * shape[1]]
+    return smooth / max(float(smooth.std()), 1e-6)
+
+
+def _sample_periodic(grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a periodic grid at (x, y) in cells (x along its columns)."""
+    n = len(x)
+    cols = 1024  # remap wants a two-dimensional map of moderate width
+    padded = np.zeros((-(-n // cols) * cols, 2), np.float32)
+    padded[:n, 0], padded[:n, 1] = np.mod(x, grid.shape[1]), np.mod(y, grid.shape[0])
+    maps = padded.reshape(-1, cols, 2)
+    return cv2.remap(grid, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
+
+
+def surface_albedo(beam: Beam, p: np.ndarray) -> np.ndarray:
+    """The beam's diffuse reflectance at surface points ``p`` (N, 3): its albedo times the
+    texture and the dirt of its ``Surface`` at the points' place on the unrolled surface."""
+    albedo = np.full(len(p), beam.albedo)
+    sf = beam.surface
+    if sf is None or (sf.texture <= 0 and sf.dirt <= 0):
+        return albedo
+    a = unit(beam.direction)
+    e1, e2 = perpendicular_basis(a)
+    v = p - beam.centre_mm
+    along = v @ a + beam.length_mm / 2
+    round_mm = np.arctan2(v @ e2, v @ e1) * beam.radius_mm  # arc length round the beam
+    rng = np.random.default_rng(sf.seed)
+    circumference = 2 * np.pi * beam.radius_mm
+    for kind, size in (("texture", sf.texture_mm), ("dirt", sf.dirt_mm)):
+        amount = getattr(sf, kind)
+        shape = (max(4, int(round(circumference / size))), max(4, int(np.ceil(beam.length_mm / size)) + 1))
+        grid = _smooth_field(rng, shape)
+        if amount <= 0:
+            continue
+        cell_round = circumference / shape[0]
+        value = _sample_periodic(grid, along / size, round_mm / cell_round)
+        if kind == "texture":
+            albedo *= np.clip(1 + amount * value, 0.05, 2.0)
+        else:
+            # Blotches where the field exceeds the level that this fraction of it exceeds,
+            # with soft edges.
+            level = NormalDist().inv_cdf(1 - min(max(amount, 1e-6), 1 - 1e-6))
+            cover = np.clip((value - level) / 0.2 + 0.5, 0, 1)
+            albedo *= 1 - cover * (1 - sf.dirt_albedo)
+    return albedo
 
 
 def _box_filtered(x: np.ndarray, width: np.ndarray, period: float) -> np.ndarray:
@@ -343,11 +463,15 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
     p = rays[idx] * t_hit[idx, None]
     normals = np.empty_like(p)
     albedo = np.empty(len(idx))
+    specular = np.zeros(len(idx))
+    shininess = np.ones(len(idx))
     ids = hit_id[idx]
     for i, beam in enumerate(scene.beams):
         m = ids == i
         normals[m] = _beam_normals(beam, p[m])
-        albedo[m] = beam.albedo
+        albedo[m] = surface_albedo(beam, p[m])
+        if beam.surface is not None and beam.surface.specular > 0:
+            specular[m], shininess[m] = beam.surface.specular, beam.surface.shininess
     if scene.wall is not None:
         m = ids == len(scene.beams)
         normals[m] = unit(scene.wall.normal)
@@ -360,6 +484,21 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
     view = -rays[idx] / np.linalg.norm(rays[idx], axis=1)[:, None]
     facing = np.clip(np.einsum("ij,ij->i", normals, view), 0, 1)
     radiance[idx] = scene.ambient * albedo * (0.5 + 0.5 * facing)
+    shiny = specular > 0
+
+    def glint(to_light: np.ndarray, sel: np.ndarray) -> np.ndarray:
+        """Blinn-Phong specular term of the points ``sel`` (a mask of the hit points) lit
+        from the unit directions ``to_light``."""
+        half = unit_rows(to_light + view[sel])
+        cos_h = np.clip(np.einsum("ij,ij->i", normals[sel], half), 0, 1)
+        return specular[sel] * cos_h ** shininess[sel]
+
+    for lamp in scene.lamps:
+        to_lamp = unit_rows(lamp.position_mm - p)
+        cos_in = np.clip(np.einsum("ij,ij->i", normals, to_lamp), 0, 1)
+        radiance[idx] += lamp.power * albedo * cos_in
+        if shiny.any():
+            radiance[idx[shiny]] += lamp.power * glint(to_lamp[shiny], shiny) * (cos_in[shiny] > 0)
 
     for proj in scene.projectors:
         if lit is not None and proj.name not in lit:
@@ -380,9 +519,33 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
             blocked = np.isfinite(_hit_beam(beam, start, seg, np.ones(len(seg))))
             cos_in[blocked] = 0
         radiance[idx[m]] += proj.power * albedo[m] * profile * cos_in
+        sm = shiny[m]
+        if sm.any():
+            sel = np.zeros(len(idx), bool)
+            sel[np.nonzero(m)[0][sm]] = True
+            radiance[idx[sel]] += proj.power * profile[sm] * glint(unit_rows(to_proj[sm]), sel) * (cos_in[sm] > 0)
 
     h, w = cam.height, cam.width
-    return radiance.reshape(h, s, w, s).mean(axis=(1, 3)).astype(np.float32)
+    return _optics(radiance.reshape(h, s, w, s).mean(axis=(1, 3)).astype(np.float32), scene.optics)
+
+
+def unit_rows(v: np.ndarray) -> np.ndarray:
+    """Each row of ``v`` (N, 3) scaled to unit length."""
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _optics(radiance: np.ndarray, optics: Optics) -> np.ndarray:
+    """The lens' blur and vignetting, and the exposure, applied to a radiance image."""
+    if optics.blur_px > 0:
+        radiance = cv2.GaussianBlur(radiance, (0, 0), optics.blur_px, borderType=cv2.BORDER_REPLICATE)
+    if optics.vignetting > 0:
+        h, w = radiance.shape
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        radiance = radiance * (1 - optics.vignetting * r2)
+    if optics.gain != 1.0:
+        radiance = radiance * np.float32(optics.gain)
+    return radiance
 
 
 def noise_sigma(radiance: np.ndarray, sensor: Sensor) -> np.ndarray:
@@ -418,6 +581,14 @@ def expose(radiance: np.ndarray, sensor: Sensor, rng: np.random.Generator | None
     return (q * (255 // top)).astype(np.uint8)
 
 
+def store(image: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """The frame as the camera delivers it: through a JPEG round trip when the sensor stores JPEG."""
+    if sensor.jpeg_quality is None:
+        return image
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(sensor.jpeg_quality)])
+    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+
+
 def render(scene: Scene, rng: np.random.Generator, lit: frozenset[str] | None = None) -> np.ndarray:
     """Render and expose one frame; ``lit`` as in ``render_radiance`` (empty: a dark frame)."""
-    return expose(render_radiance(scene, lit), scene.sensor, rng)
+    return store(expose(render_radiance(scene, lit), scene.sensor, rng), scene.sensor)

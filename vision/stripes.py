@@ -186,7 +186,8 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         if f > 1:
             region = cv2.resize(region, (region.shape[1] * f, region.shape[0] * f), interpolation=cv2.INTER_NEAREST)
         region = region[y0 % f:y0 % f + (y1 - y0), x0 % f:x0 % f + (x1 - x0)]
-        rois.append(cv2.copyMakeBorder(signal[y0:y1, x0:x1], pad, pad, pad, pad, cv2.BORDER_REFLECT_101))
+        rois.append(cv2.copyMakeBorder(_roofed(signal[y0:y1, x0:x1], image[y0:y1, x0:x1]),
+                                       pad, pad, pad, pad, cv2.BORDER_REFLECT_101))
         masks.append(cv2.dilate(region, np.ones((3, 3), np.uint8), iterations=f))
         boxes.append((x0, y0, x1, y1))
     if not rois:
@@ -204,6 +205,22 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         row += h
     owner = np.repeat(np.arange(len(rois)), [r.shape[0] for r in rois])
     return _centre_lines(mosaic, region_mask, owner, origin, boxes, sigma, params) + aside
+
+
+SATURATED = 254  # grey level from which a pixel is taken as clipped by the sensor
+
+
+def _roofed(signal: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """A window of the signal for the ridge search, where the sensor clipped turned from a
+    plateau into a roof: over-exposed, a stripe's top is flat and has no ridge, so each
+    clipped pixel is raised by its distance from the plateau's edge. Its centre line is
+    then the ridge; the centres are taken afterwards from the frame itself (a clipped
+    profile is still symmetric about it)."""
+    clipped = image >= SATURATED
+    if not clipped.any():
+        return signal
+    dist = cv2.distanceTransform(clipped.astype(np.uint8), cv2.DIST_L2, 3)
+    return signal.astype(np.float32) + 16.0 * dist
 
 
 def _long_and_thin(contour: np.ndarray) -> bool:

@@ -1,0 +1,345 @@
+"""``trussalign bench --set stress``: the measurement on renders of what real stations see.
+
+Each condition (dirt, glints, blur, low contrast, distractors, ...) is rendered at three
+strengths on the station rig, a few random beam poses at each, and measured with the
+beams' radius given and free. A beam is *found* or *not found*; a found beam is a *gross
+error* when it is more than ``GROSS_DEG`` or ``GROSS_MM`` off the truth (the station would
+act on it), and *covered* when its direction and axis errors are both within twice their
+reported standard deviations. A beam reported not found is never an error; a confident
+wrong axis is the worst one there is.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from app.bench import Frame
+from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
+from vision.measure import Pipeline
+from vision.render import Beam, Lamp, Optics, Scene, Surface, render
+from vision.rigs import Rig, misaligned_beam, station_rig
+
+GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the issue's gross error
+TARGET_DEG, TARGET_MM = 0.1, 0.5  # found beams, radius given
+TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One condition of the stress set.
+
+    Attributes:
+        name: Row name.
+        levels: Three strengths, in the unit of ``unit``.
+        unit: What a level is.
+        build: ``(rig, rng, level) -> (scene, truth beams, with a dark frame)``.
+        radius_mm: The beams' radius, when the condition changes it from the rig's.
+    """
+
+    name: str
+    levels: tuple[float, ...]
+    unit: str
+    build: Callable[[Rig, np.random.Generator, float], tuple[Scene, tuple[Beam, ...], bool]]
+
+
+def _poses(rig: Rig, rng: np.random.Generator, *, tilt_deg: float = 5.0, shift_mm: float = 15.0,
+           **beam) -> tuple[Beam, ...]:
+    return tuple(replace(misaligned_beam(rig, label, rng, max_tilt_deg=tilt_deg, max_shift_mm=shift_mm), **beam)
+                 for label in rig.nominal)
+
+
+def _surface(rng: np.random.Generator, **kw) -> Surface:
+    return Surface(seed=int(rng.integers(1 << 30)), **kw)
+
+
+def _textured(rig, rng, level):
+    sf = lambda: _surface(rng, texture=level, texture_mm=rng.uniform(1, 4))  # noqa: E731
+    beams = tuple(replace(b, surface=sf()) for b in _poses(rig, rng))
+    return rig.scene(beams), beams, False
+
+
+def _dirty(rig, rng, level):
+    sf = lambda: _surface(rng, texture=0.2, texture_mm=rng.uniform(1, 4), dirt=level,  # noqa: E731
+                          dirt_mm=rng.uniform(3, 8), dirt_albedo=rng.uniform(0.05, 0.2))
+    beams = tuple(replace(b, surface=sf()) for b in _poses(rig, rng))
+    return rig.scene(beams), beams, False
+
+
+def _lamp(rng) -> Lamp:
+    """A room light above and in front of the beams, somewhere."""
+    return Lamp(np.array([rng.uniform(-400, 400), rng.uniform(-800, -300), rng.uniform(-100, 300)]), power=0.2)
+
+
+def _shiny(dark: bool):
+    def build(rig, rng, level):
+        sf = lambda: _surface(rng, specular=level, shininess=rng.uniform(30, 150))  # noqa: E731
+        beams = tuple(replace(b, albedo=0.4, surface=sf()) for b in _poses(rig, rng))
+        return replace(rig.scene(beams), lamps=(_lamp(rng),)), beams, dark
+    return build
+
+
+def _optics(**fixed):
+    def build(rig, rng, level):
+        (key, _), = fixed.items()
+        beams = _poses(rig, rng)
+        return replace(rig.scene(beams), optics=Optics(**{key: level})), beams, False
+    return build
+
+
+def _low_contrast(dark: bool):
+    def build(rig, rng, level):
+        # About 150 grey levels of ambient light on the beams, the stripe ``level`` over it.
+        beams = _poses(rig, rng)
+        scene = rig.scene(beams, ambient=0.8)
+        projectors = tuple(replace(p, power=level / 255 / (0.8 * 0.7)) for p in scene.projectors)
+        return replace(scene, projectors=projectors), beams, dark
+    return build
+
+
+def _jpeg(rig, rng, level):
+    beams = _poses(rig, rng)
+    return replace(rig.scene(beams), sensor=replace(rig.sensor, jpeg_quality=int(level))), beams, False
+
+
+def _crossing(rig: Rig, beam: Beam, k: int) -> np.ndarray:
+    """Where the beam's axis crosses light plane ``k`` of the rig."""
+    proj = rig.projectors[k]
+    n = unit(proj.normal)
+    return beam.centre_mm + (n @ (proj.position_mm - beam.centre_mm)) / (n @ beam.direction) * beam.direction
+
+
+def _occluded(rig, rng, level):
+    """A gripper finger (a rod ``level`` mm in radius) just in front of one stripe, across it."""
+    beams = _poses(rig, rng)
+    k = int(rng.integers(len(rig.projectors)))
+    beam = next(b for b in beams if b.label == rig.labels[k])
+    crossing = _crossing(rig, beam, k)
+    ray = unit(crossing)
+    e1, _ = perpendicular_basis(ray)
+    # On the camera's ray to a point of the stripe's visible arc, 5-30 mm clear of the beam.
+    target = crossing + beam.radius_mm * rng.uniform(-0.7, 0.7) * unit(np.cross(beam.direction, ray))
+    centre = target - ray * (beam.radius_mm + level + rng.uniform(5, 30))
+    direction = rotation_about(ray, rng.uniform(-1.2, 1.2)) @ e1
+    finger = Beam("finger", centre, direction, level, 60.0, albedo=0.3)
+    return rig.scene(beams + (finger,)), beams, False
+
+
+def _distractor(rig, rng, level):
+    """A thinner tube ``level`` mm behind one beam, about parallel to it, half beside it."""
+    beams = _poses(rig, rng)
+    beam = beams[int(rng.integers(len(beams)))]
+    r = rng.uniform(8, 15)
+    side = unit(np.cross(beam.direction, unit(beam.centre_mm))) * rng.choice([-1, 1])
+    behind = unit(beam.centre_mm)
+    centre = beam.centre_mm + behind * (beam.radius_mm + r + level) + side * rng.uniform(0.5, 1.2) * beam.radius_mm
+    direction = rotation_about(unit(np.cross(beam.direction, side)), math.radians(rng.uniform(-4, 4))) @ beam.direction
+    tube = Beam("tube", centre, direction, r, rig.beam_length_mm * 1.2, albedo=0.7)
+    return rig.scene(beams + (tube,)), beams, False
+
+
+def _bolts(rig, rng, level):
+    """``level`` bolts (short rods about along the camera's depth) in the light planes near the beams."""
+    beams = _poses(rig, rng)
+    extra = []
+    for _ in range(int(level)):
+        k = int(rng.integers(len(rig.projectors)))
+        beam = next(b for b in beams if b.label == rig.labels[k])
+        crossing = _crossing(rig, beam, k)
+        offset = rng.choice([-1, 1]) * rng.uniform(beam.radius_mm + 15, beam.radius_mm + 90)
+        centre = crossing + np.array([rng.uniform(-3, 3), offset, rng.uniform(-20, 60)])
+        tilt = rotation_about(unit(np.array([rng.normal(), rng.normal(), 0.0])), math.radians(rng.uniform(0, 30)))
+        extra.append(Beam("bolt", centre, tilt @ np.array([0.0, 0.0, 1.0]), rng.uniform(4, 8), rng.uniform(15, 30),
+                          albedo=0.7))
+    return rig.scene(beams + tuple(extra)), beams, False
+
+
+def _tilted(rig, rng, level):
+    beams = _poses(rig, rng, tilt_deg=level, shift_mm=40.0)
+    return rig.scene(beams), beams, False
+
+
+def _mixed(rig, rng, level):
+    sf = lambda: _surface(rng, texture=0.2, texture_mm=rng.uniform(1, 4), dirt=0.08,  # noqa: E731
+                          dirt_mm=rng.uniform(3, 8), specular=level, shininess=rng.uniform(30, 150))
+    beams = tuple(replace(b, albedo=0.5, surface=sf()) for b in _poses(rig, rng))
+    scene = replace(rig.scene(beams), lamps=(_lamp(rng),), optics=Optics(blur_px=1.5, vignetting=0.3),
+                    sensor=replace(rig.sensor, jpeg_quality=75))
+    return scene, beams, False
+
+
+CONDITIONS = (
+    Condition("texture", (0.15, 0.25, 0.40), "albedo noise", _textured),
+    Condition("dirt", (0.05, 0.10, 0.15), "surface under blotches", _dirty),
+    Condition("glint", (1.0, 2.0, 4.0), "specular reflectance", _shiny(False)),
+    Condition("glint+dark", (1.0, 2.0, 4.0), "specular reflectance", _shiny(True)),
+    Condition("defocus", (1.0, 2.0, 3.0), "PSF sigma px", _optics(blur_px=None)),
+    Condition("low contrast", (30, 20, 15), "stripe grey levels over 150", _low_contrast(False)),
+    Condition("low contrast+dark", (30, 20, 15), "stripe grey levels over 150", _low_contrast(True)),
+    Condition("over-exposure", (2.0, 4.0, 8.0), "exposure gain", _optics(gain=None)),
+    Condition("vignetting", (0.3, 0.5, 0.7), "fall-off at the corners", _optics(vignetting=None)),
+    Condition("jpeg", (90, 75, 50), "quality", _jpeg),
+    Condition("occluder", (3.0, 5.0, 8.0), "finger radius mm", _occluded),
+    Condition("distractor tube", (60.0, 30.0, 10.0), "gap behind the beam mm", _distractor),
+    Condition("bolts", (2, 4, 6), "bolts in the planes", _bolts),
+    Condition("tilt", (10.0, 15.0, 23.0), "max tilt deg (shift 40 mm)", _tilted),
+    Condition("mixed", (1.0, 2.0, 3.0), "dirt, blur, JPEG, vignetting; specular", _mixed),
+)
+RADII_MM = (12.0, 50.0)  # other beam radii, rendered plain
+
+
+def stress_frames(rng: np.random.Generator, per_level: int, *, conditions=CONDITIONS) -> list[Frame]:
+    """Render every condition at each of its levels, ``per_level`` random poses each."""
+    rig = station_rig()
+    frames = []
+    for cond in conditions:
+        for level in cond.levels:
+            for _ in range(per_level):
+                scene, beams, dark = cond.build(rig, rng, level)
+                image = render(scene, rng)
+                dark_img = render(scene, rng, lit=frozenset()) if dark else None
+                frames.append(Frame(cond.name, f"{level:g}", rig, beams, image, dark_img))
+    for radius in RADII_MM:
+        r_rig = replace(rig, beam_radius_mm=radius)
+        for _ in range(per_level * 3):
+            beams = _poses(r_rig, rng)
+            frames.append(Frame(f"radius {radius:g} mm", "plain", r_rig, beams, render(r_rig.scene(beams), rng), None))
+    return frames
+
+
+@dataclass
+class StressRow:
+    """What one condition gave, with the radius given or free."""
+
+    name: str
+    found: int = 0
+    total: int = 0
+    gross: int = 0
+    covered: int = 0
+    beyond4: int = 0
+    angle: list[float] = field(default_factory=list)
+    axis: list[float] = field(default_factory=list)
+    reasons: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BeamOutcome:
+    """One beam of one frame, measured: its errors against the truth and in sigmas."""
+
+    found: bool
+    reason: str | None = None
+    angle_deg: float = math.nan
+    axis_mm: float = math.nan
+    angle_sigmas: float = math.nan
+    axis_sigmas: float = math.nan
+
+    @property
+    def gross(self) -> bool:
+        return self.found and (self.angle_deg > GROSS_DEG or self.axis_mm > GROSS_MM)
+
+
+def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
+    """Measure a frame and compare each true beam with what was reported for it.
+
+    The axis error is the largest distance of the reported axis points from the true axis;
+    its sigma the reported ``position_sigma_mm`` (at the data's centre) grown by the
+    direction's sigma over the lever arm to the farthest axis point.
+    """
+    pipeline = Pipeline(frame.rig.calibration, radius_mm=frame.rig.beam_radius_mm if radius_given else None)
+    m = pipeline.measure(frame.image, frame.dark)
+    out = []
+    for truth in frame.beams:
+        got = m.beam(truth.label)
+        if not got.found:
+            out.append(BeamOutcome(False, got.reason))
+            continue
+        angle = angle_between_deg(truth.direction, got.direction)
+        pts = np.asarray(got.axis_points_mm)
+        axis = float(distance_to_line(pts, truth.centre_mm, truth.direction).max())
+        lever = float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).max())
+        sigma_axis = math.hypot(got.position_sigma_mm, math.radians(got.direction_sigma_deg) * lever)
+        out.append(BeamOutcome(True, None, angle, axis, angle / max(got.direction_sigma_deg, 1e-12),
+                               axis / max(sigma_axis, 1e-12)))
+    return out
+
+
+def _short_reason(reason: str) -> str:
+    return reason.split(":")[0].split(" (")[0]
+
+
+def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
+    """Rows per condition (and one for the whole set), radius given (True) and free (False)."""
+    result = {}
+    for given in (True, False):
+        rows: dict[str, StressRow] = {}
+        for frame in frames:
+            for o in outcomes(frame, given):
+                for key in (frame.set_name, "all"):
+                    row = rows.setdefault(key, StressRow(key))
+                    row.total += 1
+                    if not o.found:
+                        why = _short_reason(o.reason or "")
+                        row.reasons[why] = row.reasons.get(why, 0) + 1
+                        continue
+                    row.found += 1
+                    row.gross += o.gross
+                    row.angle.append(o.angle_deg)
+                    row.axis.append(o.axis_mm)
+                    worst = max(o.angle_sigmas, o.axis_sigmas)
+                    row.covered += worst <= 2
+                    row.beyond4 += worst > 4
+        result[given] = list(rows.values())
+    return result
+
+
+def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
+    """The tables, the targets' verdicts, and whether every target is met."""
+    out, ok = [], True
+    for given, rows in result.items():
+        out += ["", f"radius {'given' if given else 'free'}:",
+                "condition            found    gross   deg mean   deg max   mm mean   mm max   in 2 sigma   beyond 4"]
+        out.append("-" * len(out[-1]))
+        for r in sorted(rows, key=lambda r: r.name == "all"):
+            f = lambda v, how, d: "-" if not v else f"{getattr(np, how)(v):.{d}f}"  # noqa: E731
+            cov = f"{r.covered}/{r.found}" if r.found else "-"
+            out.append(f"{r.name:<19} {r.found:>3}/{r.total:<4} {r.gross:>5}   {f(r.angle, 'mean', 4):>8}  "
+                       f"{f(r.angle, 'max', 4):>8}  {f(r.axis, 'mean', 3):>8} {f(r.axis, 'max', 3):>8}   "
+                       f"{cov:>10}   {r.beyond4:>8}")
+        total = next(r for r in rows if r.name == "all")
+        checks = [("no gross error", total.gross == 0, f"{total.gross} gross")]
+        if given:
+            checks += [(f"found >= {100 * TARGET_FOUND:.0f} %", total.found >= TARGET_FOUND * total.total,
+                        f"{100 * total.found / total.total:.1f} %"),
+                       (f"found within {TARGET_DEG} deg and {TARGET_MM} mm",
+                        max(total.angle, default=0) <= TARGET_DEG and max(total.axis, default=0) <= TARGET_MM,
+                        f"max {max(total.angle, default=0):.3f} deg, {max(total.axis, default=0):.3f} mm")]
+        checks += [(f"2-sigma coverage >= {100 * TARGET_COVERAGE:.0f} %",
+                    total.covered >= TARGET_COVERAGE * max(total.found, 1),
+                    f"{100 * total.covered / max(total.found, 1):.1f} %"),
+                   ("none beyond 4 sigma", total.beyond4 == 0, f"{total.beyond4} beyond")]
+        for what, met, figure in checks:
+            out.append(f"  {what:<45} {figure:<28} {'met' if met else 'NOT MET'}")
+            ok &= met
+        reasons = {}
+        for r in rows:
+            if r.name != "all":
+                for why, n in r.reasons.items():
+                    reasons.setdefault(why, []).append(f"{r.name} {n}")
+        for why, where in sorted(reasons.items()):
+            out.append(f"  not found, {why}: {', '.join(where)}")
+    return "\n".join(out), ok
+
+
+def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
+    frames = stress_frames(np.random.default_rng(seed), per_level)
+    beams = sum(len(f.beams) for f in frames)
+    head = [f"stress set: {len(frames)} frames ({beams} beams), station rig 1280x1024, seed {seed}; "
+            f"{len(CONDITIONS)} conditions at three strengths, {per_level} poses each, and radii "
+            f"{', '.join(f'{r:g}' for r in RADII_MM)} mm. Gross: found but more than {GROSS_DEG} deg or "
+            f"{GROSS_MM} mm off. In 2 sigma: both errors within twice their reported sigmas.",
+            "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
+    table, ok = format_stress(evaluate_stress(frames))
+    return "\n".join(head) + "\n" + table, ok
