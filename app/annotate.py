@@ -1,6 +1,8 @@
 """The annotated frame the operator sees: stripes, their sub-pixel centre lines, the 1988
 corner construction (as in the thesis' Plate 5), axis points, the fitted beams' outlines
-projected back into the image, and labels."""
+projected back into the image, and labels. A beam the measurement rejected is drawn in
+its own colour with why (its stripes, and the cylinder that was fitted to them), so that
+an operator sees a dirty beam or a tube behind it, not a station that does not work."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import numpy as np
 
 from vision.calibration import Camera
 from vision.geometry import unit
-from vision.measure import Measurement
+from vision.measure import Measurement, short_reason
 
 _SHIFT = 4  # sub-pixel drawing: coordinates times 16
 _BEAM_COLOURS = [(0, 165, 255), (255, 200, 0), (120, 255, 120), (255, 120, 255)]  # BGR
@@ -17,6 +19,7 @@ _UNASSIGNED = (110, 110, 110)
 _CORNER = (0, 255, 255)
 _CENTRE = (0, 0, 255)
 _AXIS_POINT = (255, 0, 255)
+_REJECTED = (60, 60, 255)
 
 
 def _pts(px: np.ndarray) -> np.ndarray:
@@ -56,8 +59,11 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
         if id(stripe) not in assigned:
             cv2.polylines(out, [_pts(stripe.centre_px)], False, _UNASSIGNED, 1, cv2.LINE_AA, _SHIFT)
     scale = max(1.0, image.shape[1] / 640)
+    lines = []
     for k, beam in enumerate(measurement.beams):
-        colour = _BEAM_COLOURS[k % len(_BEAM_COLOURS)]
+        colour = _BEAM_COLOURS[k % len(_BEAM_COLOURS)] if beam.found else _REJECTED
+        if not beam.found:
+            lines.append((f"{beam.label} not found: {short_reason(beam.reason or '')}", _REJECTED))
         for part in beam.stripes:
             if len(part.centre_px) == 0:
                 continue
@@ -72,6 +78,18 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
             cv2.putText(out, part.plane.name, (int(top[0]) + 4, int(top[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX,
                         0.4 * scale, colour, 1, cv2.LINE_AA)
         if not beam.found:
+            if beam.fit is not None and beam.stripes:
+                # The cylinder that was fitted and rejected, over its stripes.
+                pts = np.array([p.points_mm.mean(axis=0) for p in beam.stripes])
+                mid = beam.fit.point_mm + ((pts.mean(axis=0) - beam.fit.point_mm) @ beam.fit.direction) * beam.fit.direction
+                half = 0.5 * float(np.ptp((pts - mid) @ beam.fit.direction)) + 40.0
+                for line in beam_outline_px(camera, mid, beam.fit.direction, beam.fit.radius_mm, half)[:2]:
+                    if np.isfinite(line).all():
+                        cv2.polylines(out, [_pts(line)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+            if beam.stripes and len(beam.stripes[0].centre_px):
+                x, y = beam.stripes[0].centre_px[np.argmax(beam.stripes[0].centre_px[:, 1])]
+                cv2.putText(out, f"{beam.label}? {short_reason(beam.reason or '')}", (int(x) - 20, int(y) + int(18 * scale)),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, colour, 1, cv2.LINE_AA)
             continue
         pts = np.asarray(beam.axis_points_mm)
         mid = pts.mean(axis=0)
@@ -86,12 +104,12 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
         x, y = left[0]
         cv2.putText(out, beam.label, (int(x), int(y) - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.8 * scale, colour, 2,
                     cv2.LINE_AA)
-    lines = []
+    head = []
     if frame_id is not None:
-        lines.append(f"frame {frame_id}")
+        head.append((f"frame {frame_id}", (255, 255, 255)))
     if misalignment is not None:
-        lines.append(f"{misalignment['angle_deg']:.3f} deg  {misalignment['offset_mm']:.2f} mm")
-    for i, text in enumerate(lines):
+        head.append((f"{misalignment['angle_deg']:.3f} deg  {misalignment['offset_mm']:.2f} mm", (255, 255, 255)))
+    for i, (text, colour) in enumerate(head + lines):
         cv2.putText(out, text, (10, int(24 * scale * (i + 1))), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+                    colour, 1, cv2.LINE_AA)
     return out

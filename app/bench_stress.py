@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bench import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import Pipeline
+from vision.measure import Pipeline, short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
 
@@ -266,10 +266,6 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
     return out
 
 
-def _short_reason(reason: str) -> str:
-    return reason.split(":")[0].split(" (")[0]
-
-
 def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
     """Rows per condition (and one for the whole set), radius given (True) and free (False)."""
     result = {}
@@ -281,7 +277,7 @@ def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
                     row = rows.setdefault(key, StressRow(key))
                     row.total += 1
                     if not o.found:
-                        why = _short_reason(o.reason or "")
+                        why = short_reason(o.reason or "")
                         row.reasons[why] = row.reasons.get(why, 0) + 1
                         continue
                     row.found += 1

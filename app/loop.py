@@ -59,6 +59,9 @@ class State(str, Enum):
     FAULT = "fault"
 
 
+UNCERTAIN = "measurement too uncertain for the tolerances"
+
+
 class LoopError(RuntimeError):
     """A request the loop refuses, with the reason."""
 
@@ -301,6 +304,20 @@ class ApprovalLoop:
             if (before["angle_deg"] <= s.angle_tol_deg + max(0.5 * s.angle_tol_deg, 3 * sigma_angle) and
                     before["offset_mm"] <= s.offset_tol_mm + max(0.5 * s.offset_tol_mm, 3 * sigma_offset)):
                 return
+        # One frame's uncertainty includes what averaging frames of a still scene cannot take
+        # off (texture, dirt, a pose's own bias): beyond the tolerances themselves the
+        # station cannot tell coaxial from not, and proposes nothing.
+        if frame_sigma["angle_deg"] > s.angle_tol_deg or frame_sigma["offset_mm"] > s.offset_tol_mm:
+            why = (f"{UNCERTAIN}: angle sigma {frame_sigma['angle_deg']:.3f} deg (tolerance {s.angle_tol_deg:g}), "
+                   f"offset sigma {frame_sigma['offset_mm']:.3f} mm (tolerance {s.offset_tol_mm:g}); clean the beams, "
+                   "take a dark frame or widen the tolerances")
+            if self.state == State.MEASURING and self.reason.startswith(UNCERTAIN):
+                self.reason = why  # the same refusal, this frame's figures
+            else:
+                self._stale_if_proposed("measurement too uncertain")
+                self.proposal = None
+                self._set_state(State.MEASURING, why)
+            return
         if coaxial(before, angle_tol_deg=s.angle_tol_deg, offset_tol_mm=s.offset_tol_mm):
             if self.state != State.ALIGNED:
                 self.audit.record("aligned", misalignment=before, uncertainty=uncertainty)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.signal import lfilter
 
 from vision.geometry import median, perpendicular_basis, unit
 from vision.stripes import Stripe, stripe_signal
@@ -233,16 +234,20 @@ def _correlated_covariance(jac: np.ndarray, res: np.ndarray, w: np.ndarray, runs
     independent = 0.0
     for zr, ur in zip(np.split(z, bounds), np.split(u, bounds)):
         n = len(zr)
-        lags = np.arange(1, max(2, n // 3) + 1)
-        gamma = np.array([0.5 * np.mean((zr[k:] - zr[:-k]) ** 2) for k in lags if k < n])
-        if len(gamma) < 2:
+        top = n // 3
+        if top < 2:
             meat += float(zr @ zr) / max(n, 1) * ur.T @ ur
             independent += n
             continue
-        sill = max(float(np.mean(gamma[len(gamma) // 2:])), float(gamma[0]))
-        rho = float(np.clip(1 - gamma[0] / sill, 0.0, 0.95))
-        lag = np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
-        meat += sill * ur.T @ (rho ** lag) @ ur
+        # The first step, and the sill from a few of the longer lags (a third of the run at most).
+        sill_lags = np.unique(np.linspace(max(2, top // 2), top, 4).astype(int))
+        g1 = 0.5 * float(np.mean((zr[1:] - zr[:-1]) ** 2))
+        sill = max(float(np.mean([0.5 * np.mean((zr[k:] - zr[:-k]) ** 2) for k in sill_lags])), g1)
+        rho = float(np.clip(1 - g1 / sill, 0.0, 0.95))
+        # U^T R U for R = rho^|i - j|, through the running sums a_i = sum_{j<i} rho^(i-j) u_j.
+        a = lfilter([0.0, rho], [1.0, -rho], ur, axis=0)
+        cross = ur.T @ a
+        meat += sill * (ur.T @ ur + cross + cross.T)
         independent += n * (1 - rho) / (1 + rho)
     return a_inv @ meat @ a_inv, independent
 

@@ -180,6 +180,12 @@ def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None
     return img
 
 
+def short_reason(reason: str) -> str:
+    """The first words of a beam's reason for not being found, before its figures (for labels
+    and tallies): e.g. ``"implausible radius"``, ``"too uncertain to act on"``."""
+    return reason.split(":")[0].split(" (")[0]
+
+
 @dataclass(frozen=True)
 class PlaneStripe:
     """A stripe assigned to a light plane, with what was derived from it."""
@@ -687,7 +693,7 @@ class Pipeline:
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
-            keep = _away_from_ends(stripe.centre_px, reach)
+            keep = _away_from_ends(stripe.centre_px, reach, gap_px=max(3.0, reach))
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])

@@ -204,7 +204,7 @@ def detect_stripes(image: np.ndarray, dark: np.ndarray | None = None,
         origin[i] = (x0 - pad, y0 - pad - row)
         row += h
     owner = np.repeat(np.arange(len(rois)), [r.shape[0] for r in rois])
-    return _centre_lines(mosaic, region_mask, owner, origin, boxes, sigma, params) + aside
+    return _centre_lines(mosaic, region_mask, owner, origin, boxes, sigma, pad, params) + aside
 
 
 SATURATED = 254  # grey level from which a pixel is taken as clipped by the sensor
@@ -248,7 +248,7 @@ def _coarse_centre_line(outline: np.ndarray, f: int, step_px: float = 4.0) -> np
 
 
 def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray, origin: np.ndarray,
-                  boxes: list[tuple[int, int, int, int]], sigma: float, params: StripeParams) -> list[Stripe]:
+                  boxes: list[tuple[int, int, int, int]], sigma: float, pad: int, params: StripeParams) -> list[Stripe]:
     """Steger ridge points of the candidate regions, linked into ordered chains.
 
     ``owner[row]`` is the region whose window holds mosaic row ``row``; ``origin[i]`` is
@@ -274,14 +274,18 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
         t = -(gx * nx + gy * ny) / lam
     ok &= (np.abs(t * nx) <= 0.5) & (np.abs(t * ny) <= 0.5)
     # A ridge must be bright and curve clearly more than the noise does: relative to the
-    # strongest ridge in its region, a fifth of its smoothed signal and of its curvature.
-    region = owner[ys]  # non-decreasing: the mosaic is scanned row by row
-    starts = np.searchsorted(region, np.arange(len(boxes)))
-    lam_min = np.minimum.reduceat(np.where(ok, lam, np.inf), starts)
-    g_max = np.maximum.reduceat(np.where(ok, g_c, -np.inf), starts)
-    present = np.bincount(region, minlength=len(boxes)) > 0
-    lam_min[~present], g_max[~present] = -np.inf, np.inf  # reduceat's value for an empty segment is meaningless
-    ok &= (lam < 0.2 * lam_min[region]) & (g_c > 0.2 * g_max[region])
+    # strongest ridge near it (within ``pad``, so never in another region's window), a
+    # fifth of its smoothed signal and of its curvature. Near, not in the whole region: a
+    # glint along the beam may be far brighter than the stripe that crosses it.
+    k = 2 * pad + 1
+    lam_img = np.zeros(mosaic.shape, np.float32)
+    g_img = np.zeros(mosaic.shape, np.float32)
+    lam_img[ys[ok], xs[ok]] = lam[ok]
+    g_img[ys[ok], xs[ok]] = g_c[ok]
+    kernel = np.ones((k, k), np.uint8)
+    lam_near = cv2.erode(lam_img, kernel)[ys, xs]
+    g_near = cv2.dilate(g_img, kernel)[ys, xs]
+    ok &= (lam < 0.2 * lam_near) & (g_c > 0.2 * g_near)
     if ok.sum() < params.min_points:
         return []
     xs, ys, t = xs[ok], ys[ok], t[ok]
@@ -293,13 +297,7 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     peak = cv2.remap(mosaic, centre[:, :1].astype(np.float32), centre[:, 1:].astype(np.float32),
                      cv2.INTER_LINEAR).ravel()
 
-    # Link: ridge pixels that touch (8-neighbours, after closing one-pixel gaps); the
-    # windows' padding keeps regions apart.
-    ridge = np.zeros(mosaic.shape, np.uint8)
-    ridge[ys, xs] = 1
-    ridge = cv2.dilate(ridge, np.ones((3, 3), np.uint8))
-    _, lab = cv2.connectedComponentsWithAlgorithm(ridge, 8, cv2.CV_32S, cv2.CCL_BBDT)
-    chain = lab[ys, xs]
+    chain = _link(ys, xs, nvec, mosaic.shape)
     centre += origin[owner[ys]]
     # Order each chain along its principal direction (from its 2x2 scatter matrix).
     n = chain.max() + 1
@@ -334,6 +332,46 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
             width_px=median(widths[idx]),
         ))
     return out
+
+
+def _link(ys: np.ndarray, xs: np.ndarray, normals: np.ndarray, shape: tuple[int, int],
+          max_turn_deg: float = 30.0) -> np.ndarray:
+    """Chains of ridge pixels: pixels that touch (8-neighbours, after closing gaps of a
+    pixel or two), apart from those where the ridge turns at once (Steger's linking
+    asks the normals of linked pixels to agree).
+
+    A stripe's normal turns slowly along it; where a specular highlight running along the
+    beam meets a stripe, or a stripe crosses a bright edge, it turns at once. The ridge
+    pixels with a neighbour (within the linking reach) whose normal differs by more than
+    ``max_turn_deg`` are left out, which cuts the two apart (the stripe's pieces are
+    joined later if they lie on one curve in one light plane). The windows' padding keeps
+    regions apart.
+
+    Returns:
+        (N,) chain number of each pixel, 0 for the pixels left out.
+    """
+    reach = 3  # a dilation by one, then 8-neighbours: pixels up to 3 apart touch
+    h, w = shape
+    # The normal's orientation in tenths of a degree, [0, 1800), -1 off the ridge.
+    angle = np.full((h + reach, w + 2 * reach), -1, np.int16)
+    theta = np.rint(np.degrees(np.arctan2(normals[:, 1], normals[:, 0])) * 10).astype(np.int64) % 1800
+    angle[ys, xs + reach] = theta
+    dy, dx = np.mgrid[0:reach + 1, -reach:reach + 1].reshape(2, -1)
+    half = (dy > 0) | (dx > 0)  # half the neighbourhood: each pair of pixels once
+    other = angle[ys[:, None] + dy[half], xs[:, None] + dx[half] + reach].astype(np.int64)
+    diff = np.abs(other - theta[:, None]) % 1800
+    turn = (other >= 0) & (np.minimum(diff, 1800 - diff) > 10 * max_turn_deg)
+    # Both ends of a turning pair are left out.
+    cut = turn.any(axis=1)
+    rows, cols = np.nonzero(turn)
+    partner = np.zeros((h + reach, w + 2 * reach), bool)
+    partner[ys[rows] + dy[half][cols], xs[rows] + dx[half][cols] + reach] = True
+    cut |= partner[ys, xs + reach]
+    ridge = np.zeros(shape, np.uint8)
+    ridge[ys[~cut], xs[~cut]] = 1
+    ridge = cv2.dilate(ridge, np.ones((3, 3), np.uint8))
+    _, lab = cv2.connectedComponentsWithAlgorithm(ridge, 8, cv2.CV_32S, cv2.CCL_BBDT)
+    return np.where(cut, 0, lab[ys, xs])
 
 
 def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float

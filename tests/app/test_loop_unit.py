@@ -387,3 +387,19 @@ def test_a_fault_mid_move_halts_it_and_keeps_its_reason(rig):
     loop.fault("no frame for 1.6 s: camera unplugged")
     assert loop.wait_for(lambda l: l.moves[move_id].state == "cancelled", 5.0)
     assert link.stops == 1 and loop.state == State.FAULT and loop.reason == "no frame for 1.6 s: camera unplugged"
+
+
+def test_no_proposal_when_one_frame_is_more_uncertain_than_the_tolerances(rig):
+    """Texture or dirt: each frame's axis sigma exceeds what the tolerances allow. Averaging
+    frames of a still scene would shrink the scatter, not that bias; the loop says why and
+    proposes nothing, until the measurement is good again."""
+    loop, link, feed, approve = rig
+    tol = loop.settings.angle_tol_deg
+    uncertain = {lab: Axis(a.label, a.points_mm, a.direction, 2 * tol, a.position_sigma_mm)
+                 for lab, a in link.world.items()}
+    feed(5, uncertain)
+    assert loop.state == State.MEASURING and loop.current_proposal() is None
+    assert loop.reason.startswith("measurement too uncertain for the tolerances") and f"tolerance {tol:g}" in loop.reason
+    assert link.commands == []
+    feed(3)  # the same beams, measured well
+    assert loop.state == State.PROPOSED and loop.current_proposal() is not None
