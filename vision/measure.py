@@ -28,6 +28,7 @@ METHODS = ("fit", "corners")
 # fraction of its radius.
 MAX_PIECES = 3
 MAX_JOIN_CANDIDATES = 8
+SHORT_PIECE_POINTS = 48  # a straight stripe shorter than this may be a piece of a shallow arc
 JOIN_RMS_FRACTION = 0.03
 
 
@@ -436,8 +437,11 @@ class Pipeline:
         stripes = detect_stripes(image, dark, self.stripe_params, set_aside=lambda line_px: self._straight(
             cv2.undistortPoints(line_px.reshape(-1, 1, 2), cam.matrix, cam.distortion).reshape(-1, 2)))
         xy = _undistort_each(cam, [s.centre_px if s.traced else s.centre_px[:0] for s in stripes])
+        # Curved stripes may be a beam's; short straight ones only a piece of one (a short
+        # piece of a shallow arc looks straight), to be joined with others on its curve.
         curved = [i for i, p in enumerate(xy) if stripes[i].traced and not self._straight(p)]
-        candidates = self._candidates(curved, xy, stripes)
+        pieces = [i for i, p in enumerate(xy) if stripes[i].traced and i not in curved and len(p) < SHORT_PIECE_POINTS]
+        candidates = self._candidates(curved, pieces, xy, stripes)
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
         labels = self.calibration.beams
@@ -491,7 +495,8 @@ class Pipeline:
         spread = 1.4826 * median(np.abs(across - median(across)))
         return spread < tolerance and abs(bow) < tolerance
 
-    def _candidates(self, indices: list[int], xy: list[np.ndarray], stripes: list[Stripe]) -> dict[str, list[_Candidate]]:
+    def _candidates(self, curved: list[int], pieces: list[int], xy: list[np.ndarray], stripes: list[Stripe]
+                    ) -> dict[str, list[_Candidate]]:
         """Triangulate stripes on every light plane and fit a circle to each in the plane (Kasa).
 
         All stripes on all planes at once: one triangulation per plane, and per stripe and
@@ -502,12 +507,16 @@ class Pipeline:
             Per plane name, the stripes that can lie on that plane: their points meet it in
             front of the camera, their circle's centre lies beyond the arc (the camera sees
             the convex side of a beam) and, when the radius is given, the circle's radius is
-            within a factor of two of it.
+            within a factor of two of it. Broken stripes joined (``_join``) are among them;
+            ``pieces`` (and curved stripes that fail those tests alone, too short for them)
+            may be parts of a joined one, not candidates alone.
         """
         planes = self.calibration.planes
         out: dict[str, list[_Candidate]] = {plane.name: [] for plane in planes}
+        indices = curved + pieces
         if not indices:
             return out
+        alone_ok = set(curved)
         counts = np.array([len(xy[i]) for i in indices])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         rays = np.concatenate([xy[i] for i in indices])
@@ -532,21 +541,32 @@ class Pipeline:
         r2 = c + cx * cx + cy * cy
         centre = mean + np.einsum("pkj,psj->psk", basis, sol[..., :2])
         for k, plane in enumerate(planes):
+            pool = []
             for s, i in enumerate(indices):
-                if not (finite[k, s] and r2[k, s] > 0):
+                points = pts[k, starts[s]:starts[s] + counts[s]]
+                if not (finite[k, s] and r2[k, s] > 0 and (points[:, 2] > 0).all()):
                     continue
                 radius = math.sqrt(r2[k, s])
-                if (centre[k, s] - mean[k, s]) @ mean[k, s] <= 0:
-                    continue
-                if self.radius_mm is not None and not 0.5 * self.radius_mm < radius < 2.0 * self.radius_mm:
-                    continue
-                points = pts[k, starts[s]:starts[s] + counts[s]]
                 dist = np.linalg.norm(points - centre[k, s], axis=1) - radius
-                out[plane.name].append(_Candidate((i,), stripes[i], points, centre[k, s], radius,
-                                                  float(np.sqrt(np.mean(dist * dist)))))
-        for plane in planes:
-            out[plane.name] += self._join(plane, out[plane.name])
+                cand = _Candidate((i,), stripes[i], points, centre[k, s], radius, float(np.sqrt(np.mean(dist * dist))))
+                pool.append(cand)
+                if i in alone_ok and self._circle_fits(cand):
+                    out[plane.name].append(cand)
+            joined = [c for c in self._join(plane, pool) if self._circle_fits(c)]
+            # A stripe whose pieces join is taken whole: its parts are not candidates apart.
+            parts = [set(c.pieces) for c in joined]
+            out[plane.name] = [c for c in out[plane.name] + joined
+                               if not any(set(c.pieces) < other for other in parts)]
         return out
+
+    def _circle_fits(self, cand: _Candidate) -> bool:
+        """Whether a stripe's circle in its plane can be a beam's: its centre beyond the arc
+        (the camera sees the convex side of a beam) and, when the radius is given, its radius
+        within a factor of two of it."""
+        mean = cand.points_mm.mean(axis=0)
+        if (cand.centre_mm - mean) @ mean <= 0:
+            return False
+        return self.radius_mm is None or 0.5 * self.radius_mm < cand.radius_mm < 2.0 * self.radius_mm
 
     def _join(self, plane: LightPlane, cands: list[_Candidate]) -> list[_Candidate]:
         """Broken stripes joined: pieces (dirt, a scratch, a narrow occluder) whose points lie
@@ -556,7 +576,8 @@ class Pipeline:
         Two pieces join when the circle through both fits them about as well as each alone
         (RMS at most ``JOIN_RMS_FRACTION`` of the radius and at most twice the worse piece's
         plus a tenth of a millimetre), with a radius within the radius tolerance of the
-        given one (or of each piece's own, free).
+        given one; free, the joined stripe is judged with the others (``_assign``,
+        ``plausibility``).
         """
         if len(cands) < 2:
             return []
@@ -582,10 +603,7 @@ class Pipeline:
     def _try_join(self, plane: LightPlane, a: _Candidate, b: _Candidate) -> _Candidate | None:
         pts = np.concatenate([a.points_mm, b.points_mm])
         centre, radius, rms = _circle(pts, plane.normal)
-        expected = self.radius_mm or 0.5 * (a.radius_mm + b.radius_mm)
-        if abs(radius - expected) > self.radius_tolerance * expected:
-            return None
-        if self.radius_mm is None and max(a.radius_mm, b.radius_mm) > (1 + self.radius_tolerance) * min(a.radius_mm, b.radius_mm):
+        if self.radius_mm is not None and abs(radius - self.radius_mm) > self.radius_tolerance * self.radius_mm:
             return None
         if rms > JOIN_RMS_FRACTION * radius or rms > 2 * max(a.rms_mm, b.rms_mm) + 0.1:
             return None

@@ -1,0 +1,122 @@
+"""The measurement on every condition of the stress set (dirt, glints, blur, distractors,
+...), rendered here with other seeds than the bench's. The truth is the rendered beams;
+the limits are the issue's targets."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from app.bench_stress import CONDITIONS, GROSS_DEG, GROSS_MM, RADII_MM, TARGET_DEG, TARGET_MM, outcomes
+from app.bench import Frame
+from vision.render import render
+
+# Conditions the station must measure, not only refuse: the issue found them sound, or
+# this issue made them so.
+MUST_MEASURE = {"vignetting", "jpeg", "tilt", "over-exposure", "glint+dark", "distractor tube", "bolts"}
+
+
+def _frame(cond, rig, level, seed) -> Frame:
+    rng = np.random.default_rng(seed)
+    scene, beams, dark = cond.build(rig, rng, level)
+    return Frame(cond.name, f"{level:g}", rig, beams, render(scene, rng),
+                 render(scene, rng, lit=frozenset()) if dark else None)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cond", CONDITIONS, ids=[c.name for c in CONDITIONS])
+def test_each_condition_is_measured_right_or_refused_with_a_reason(station, cond):
+    """At its strongest level: never a confident wrong axis; a reason whenever a beam is not
+    found; the errors within four of their own sigmas (none beyond, the issue's target)."""
+    frame = _frame(cond, station, cond.levels[-1], 9100 + CONDITIONS.index(cond))
+    for given in (True, False):
+        for truth, o in zip(frame.beams, outcomes(frame, given)):
+            where = (cond.name, truth.label, "radius given" if given else "radius free")
+            if not o.found:
+                assert o.reason, where
+                assert not (given and cond.name in MUST_MEASURE), (where, o.reason)
+                continue
+            assert o.angle_deg <= GROSS_DEG and o.axis_mm <= GROSS_MM, (where, o)
+            assert o.angle_sigmas <= 4 and o.axis_sigmas <= 4, (where, o)
+            if given and cond.name in MUST_MEASURE:
+                assert o.angle_deg <= TARGET_DEG and o.axis_mm <= TARGET_MM, (where, o)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("radius_mm", RADII_MM)
+def test_other_radii_are_measured(station, radius_mm):
+    rig = replace(station, beam_radius_mm=radius_mm)
+    rng = np.random.default_rng(int(radius_mm))
+    beams = tuple(replace(rig.beam(lab), radius_mm=radius_mm) for lab in rig.nominal)
+    frame = Frame("radius", "plain", rig, beams, render(rig.scene(beams), rng), None)
+    for o in outcomes(frame, True):
+        assert o.found and o.angle_deg <= TARGET_DEG and o.axis_mm <= TARGET_MM, o
+
+
+def _nominal_frame(rig, extra=(), *, surface=None, lamps=(), seed=0):
+    beams = tuple(replace(rig.beam(lab), surface=surface, albedo=0.4 if surface else 0.8) for lab in rig.nominal)
+    scene = replace(rig.scene(beams + tuple(extra)), lamps=lamps)
+    return Frame("case", "", rig, beams, render(scene, np.random.default_rng(seed)), None)
+
+
+def test_a_stripe_broken_by_a_rod_in_front_is_joined(station):
+    """A 2 mm rod just in front of beam L cuts plane L1's stripe in two: both pieces are
+    measured, as one stripe."""
+    from vision.geometry import unit
+    from vision.measure import Pipeline
+    from vision.render import Beam
+
+    centre, direction = station.nominal["L"]
+    crossing = centre + (station.projectors[0].position_mm[0] - centre[0]) * direction
+    ray = unit(crossing)
+    rod = Beam("rod", crossing - ray * (25.0 + 2.0 + 10.0), np.array([1.0, 0.3, 0.0]), 2.0, 60.0, albedo=0.3)
+    frame = _nominal_frame(station, (rod,))
+    m = Pipeline(station.calibration, radius_mm=25.0).measure(frame.image)
+    beam = m.beam("L")
+    [o_l, _] = outcomes(frame, True)
+    assert beam.found and o_l.angle_deg <= TARGET_DEG and o_l.axis_mm <= TARGET_MM, (beam.reason, o_l)
+    stripe = next(p for p in beam.stripes if p.plane.name == "L1")
+    rod_v = station.camera.project(rod.centre_mm[None])[0][1]
+    v = stripe.centre_px[:, 1]
+    assert v.min() < rod_v - 10 and v.max() > rod_v + 10  # the stripe on both sides of the rod
+
+
+def test_a_glint_along_the_beam_through_its_stripes_is_not_a_stripe(station):
+    """Shiny aluminium, a lamp beside the camera: a highlight runs along each beam, through
+    both of its stripes, brighter than they are; no dark frame. The beams are measured."""
+    from vision.render import Lamp, Surface
+
+    frame = _nominal_frame(station, surface=Surface(specular=3.0, shininess=100.0),
+                           lamps=(Lamp(np.array([0.0, -150.0, 0.0]), power=0.3),))
+    for truth, o in zip(frame.beams, outcomes(frame, True)):
+        assert o.found and o.angle_deg <= TARGET_DEG and o.axis_mm <= TARGET_MM, (truth.label, o)
+
+
+def _reddish(bgr: np.ndarray) -> np.ndarray:
+    """Pixels of the rejected colour, or blends of it with the grey frame (anti-aliasing):
+    red at least twice green and blue (the beams' own colours are not)."""
+    b, g, r = (bgr[..., k].astype(int) for k in range(3))
+    return (r > 80) & (r > 2 * g) & (r > 2 * b)
+
+
+def test_the_annotated_image_shows_a_rejected_beam_and_why(station):
+    """A beam refused (here: any sigma is too much) is drawn in its own colour, with its
+    fitted cylinder and the reason, so the operator sees why it has no axis."""
+    from app.annotate import annotate
+    from vision.measure import Pipeline
+
+    frame = _nominal_frame(station)
+    m = Pipeline(station.calibration, radius_mm=25.0, max_direction_sigma_deg=1e-9).measure(frame.image)
+    assert all(not b.found and b.reason.startswith("too uncertain to act on") and b.fit is not None for b in m.beams)
+    out = annotate(frame.image, m, station.camera)
+    red = _reddish(out)
+    # The rejected cylinders' limbs: red along the beams' silhouettes, not only the labels.
+    for truth in frame.beams:
+        limb = truth.centre_mm + np.array([0.0, -truth.radius_mm, 0.0])
+        u, v = station.camera.project(limb[None])[0]
+        window = red[int(v) - 6:int(v) + 7, int(u) - 30:int(u) + 30]
+        assert window.any(), truth.label
+    good = annotate(frame.image, Pipeline(station.calibration, radius_mm=25.0).measure(frame.image), station.camera)
+    assert not _reddish(good).any()
