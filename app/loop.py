@@ -60,6 +60,7 @@ class State(str, Enum):
 
 
 UNCERTAIN = "measurement too uncertain for the tolerances"
+UNCERTAIN_TOLERANCES = 2.0  # one frame's sigma beyond this many tolerances: no proposal
 
 
 class LoopError(RuntimeError):
@@ -305,12 +306,16 @@ class ApprovalLoop:
                     before["offset_mm"] <= s.offset_tol_mm + max(0.5 * s.offset_tol_mm, 3 * sigma_offset)):
                 return
         # One frame's uncertainty includes what averaging frames of a still scene cannot take
-        # off (texture, dirt, a pose's own bias): beyond the tolerances themselves the
-        # station cannot tell coaxial from not, and proposes nothing.
-        if frame_sigma["angle_deg"] > s.angle_tol_deg or frame_sigma["offset_mm"] > s.offset_tol_mm:
-            why = (f"{UNCERTAIN}: angle sigma {frame_sigma['angle_deg']:.3f} deg (tolerance {s.angle_tol_deg:g}), "
-                   f"offset sigma {frame_sigma['offset_mm']:.3f} mm (tolerance {s.offset_tol_mm:g}); clean the beams, "
-                   "take a dark frame or widen the tolerances")
+        # off (texture, dirt, a pose's own bias). Averaging the window takes the sensor's
+        # noise down about three times; at twice the tolerances the rest could still be as
+        # large as the tolerance twice over, and the station cannot tell coaxial from not:
+        # it proposes nothing and says why.
+        if (frame_sigma["angle_deg"] > UNCERTAIN_TOLERANCES * s.angle_tol_deg
+                or frame_sigma["offset_mm"] > UNCERTAIN_TOLERANCES * s.offset_tol_mm):
+            why = (f"{UNCERTAIN}: one frame's angle sigma {frame_sigma['angle_deg']:.3f} deg, offset sigma "
+                   f"{frame_sigma['offset_mm']:.3f} mm (at most {UNCERTAIN_TOLERANCES:g} x the tolerances "
+                   f"{s.angle_tol_deg:g} deg, {s.offset_tol_mm:g} mm); clean the beams, take a dark frame or widen "
+                   "the tolerances")
             if self.state == State.MEASURING and self.reason.startswith(UNCERTAIN):
                 self.reason = why  # the same refusal, this frame's figures
             else:

@@ -123,7 +123,8 @@ class CylinderFit:
 
 def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
                  radius0_mm: float, *, radius_fixed: bool = False, iterations: int = 30,
-                 weights: np.ndarray | None = None, runs: np.ndarray | None = None) -> CylinderFit:
+                 weights: np.ndarray | None = None, runs: np.ndarray | None = None,
+                 run_offsets_mm: np.ndarray | None = None) -> CylinderFit:
     """Robust least-squares cylinder through 3-D points.
 
     Gauss-Newton on the radial residuals ``|(x - p) x d| - r`` with Huber weights
@@ -150,6 +151,10 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
             correlation ``rho`` gives them an exponential correlation ``rho^|i - j|``, and
             the covariance is the sandwich ``A^-1 J^T W^1/2 C W^1/2 J A^-1`` with
             ``A = J^T W J`` (never less than the uncorrelated ``s^2 A^-1``).
+        run_offsets_mm: (runs,) standard deviation of an offset common to each run's radial
+            residuals (a systematic error the residuals cannot show, such as blur on a
+            curved stripe), added to the covariance: ``A^-1 (sum_r s_r^2 g_r g_r^T) A^-1``
+            with ``g_r`` the sum of the run's weighted Jacobian rows.
 
     Returns:
         The fit.
@@ -199,6 +204,9 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         # as Student's t does.
         cov_runs, independent = _correlated_covariance(jac, res, w, runs, a_inv)
         var = np.maximum(var, np.diag(cov_runs)) * student_factor(independent - n_par) ** 2
+        if run_offsets_mm is not None:
+            g = np.stack([np.bincount(runs, jac[:, k] * w, len(run_offsets_mm)) for k in range(n_par)], axis=1)
+            var = var + np.diag(a_inv @ (g.T * run_offsets_mm ** 2) @ g @ a_inv)
     kept = w > 0.5 * w0
     return CylinderFit(
         point_mm=p,
@@ -240,9 +248,10 @@ def _correlated_covariance(jac: np.ndarray, res: np.ndarray, w: np.ndarray, runs
             independent += n
             continue
         # The first step, and the sill from a few of the longer lags (a third of the run at most).
-        sill_lags = np.unique(np.linspace(max(2, top // 2), top, 4).astype(int))
-        g1 = 0.5 * float(np.mean((zr[1:] - zr[:-1]) ** 2))
-        sill = max(float(np.mean([0.5 * np.mean((zr[k:] - zr[:-k]) ** 2) for k in sill_lags])), g1)
+        step = zr[1:] - zr[:-1]
+        g1 = 0.5 * float(step @ step) / (n - 1)
+        lags = range(max(2, top // 2), top + 1, max(1, (top - top // 2) // 3))
+        sill = max(g1, sum(0.5 * float((zr[k:] - zr[:-k]) @ (zr[k:] - zr[:-k])) / (n - k) for k in lags) / len(lags))
         rho = float(np.clip(1 - g1 / sill, 0.0, 0.95))
         # U^T R U for R = rho^|i - j|, through the running sums a_i = sum_{j<i} rho^(i-j) u_j.
         a = lfilter([0.0, rho], [1.0, -rho], ur, axis=0)

@@ -198,6 +198,9 @@ class PlaneStripe:
     corners: Corners | None
     corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
     weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
+    # Standard deviation of an offset common to the stripe's radial residuals, mm: what blur
+    # may do to the centres of a curved stripe (``Pipeline._blur_bias_mm``).
+    common_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -368,8 +371,9 @@ def _circle(points_mm: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, floa
     mean = points_mm.mean(axis=0)
     ab = (points_mm - mean) @ np.stack([e1, e2], axis=1)
     m = np.column_stack([2 * ab, np.ones(len(ab))])
-    sol, *_ = np.linalg.lstsq(m, (ab * ab).sum(axis=1), rcond=None)
-    r = math.sqrt(max(float(sol[2] + sol[0] ** 2 + sol[1] ** 2), 0.0))
+    ok, sol = cv2.solve(m.T @ m, (m.T @ (ab * ab).sum(axis=1))[:, None], flags=cv2.DECOMP_CHOLESKY)
+    sol = sol.ravel()
+    r = math.sqrt(max(float(sol[2] + sol[0] ** 2 + sol[1] ** 2), 0.0)) if ok else 0.0
     dist = np.linalg.norm(ab - sol[:2], axis=1) - r
     return mean + sol[0] * e1 + sol[1] * e2, r, float(np.sqrt(np.mean(dist * dist)))
 
@@ -601,35 +605,37 @@ class Pipeline:
         return joined
 
     def _try_join(self, plane: LightPlane, a: _Candidate, b: _Candidate) -> _Candidate | None:
+        """``a`` and ``b`` as one stripe, or None when they are not on one circle in turn."""
+        # Pieces of one stripe lie within a beam's width of each other (a stripe of another
+        # beam, triangulated on this plane, lies hundreds of millimetres away).
+        reach = 2.5 * (self.radius_mm or max(a.radius_mm, b.radius_mm))
+        ends_a, ends_b = a.points_mm[[0, -1]], b.points_mm[[0, -1]]
+        if np.min(np.linalg.norm(ends_a[:, None] - ends_b[None], axis=2)) > reach:
+            return None
         pts = np.concatenate([a.points_mm, b.points_mm])
         centre, radius, rms = _circle(pts, plane.normal)
         if self.radius_mm is not None and abs(radius - self.radius_mm) > self.radius_tolerance * self.radius_mm:
             return None
         if rms > JOIN_RMS_FRACTION * radius or rms > 2 * max(a.rms_mm, b.rms_mm) + 0.1:
             return None
-        # In turn along the circle: the angular ranges of the pieces do not overlap.
-        e1, e2 = perpendicular_basis(plane.normal)
+        # In turn along the circle: the pieces' angular ranges (about the circle's centre,
+        # from the direction of their joint middle) do not overlap.
         ref = unit(a.points_mm.mean(axis=0) + b.points_mm.mean(axis=0) - 2 * centre)
+        side = np.cross(plane.normal, ref)
 
-        def span(points):
-            v = points - centre
-            ang = np.arctan2(v @ np.cross(plane.normal, ref), v @ ref)
-            return float(ang.min()), float(ang.max())
-
-        (a0, a1), (b0, b1) = span(a.points_mm), span(b.points_mm)
-        if min(a1, b1) > max(a0, b0):
-            return None
-        first, second = (a, b) if a0 < b0 else (b, a)
-        # The pieces' own point order along each: the one that runs with the angle.
-        def along(c):
+        def angles(c: _Candidate) -> np.ndarray:
             v = c.points_mm - centre
-            ang = np.arctan2(v @ np.cross(plane.normal, ref), v @ ref)
-            return ang[-1] >= ang[0]
-        order = [(first, along(first)), (second, along(second))]
-        pieces_stripes = [c.stripe if fwd else _reversed(c.stripe) for c, fwd in order]
-        pieces_points = [c.points_mm if fwd else c.points_mm[::-1] for c, fwd in order]
-        return _Candidate(first.pieces + second.pieces, _joined(pieces_stripes), np.concatenate(pieces_points),
-                          centre, radius, rms)
+            return np.arctan2(v @ side, v @ ref)
+
+        ang_a, ang_b = angles(a), angles(b)
+        if min(ang_a.max(), ang_b.max()) > max(ang_a.min(), ang_b.min()):
+            return None
+        order = [(a, ang_a), (b, ang_b)] if ang_a.min() < ang_b.min() else [(b, ang_b), (a, ang_a)]
+        # Each piece's points in the order of the angle.
+        stripes_in_turn = [c.stripe if ang[-1] >= ang[0] else _reversed(c.stripe) for c, ang in order]
+        points_in_turn = [c.points_mm if ang[-1] >= ang[0] else c.points_mm[::-1] for c, ang in order]
+        return _Candidate(order[0][0].pieces + order[1][0].pieces, _joined(stripes_in_turn),
+                          np.concatenate(points_in_turn), centre, radius, rms)
 
     def _assign(self, label: str, candidates: dict[str, list[_Candidate]], used: set[int],
                 ) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
@@ -698,10 +704,11 @@ class Pipeline:
         gens = cam.image_shift(xy, (direction[:2] - xy * direction[2]) / x[:, 2:])
         gens /= np.linalg.norm(gens, axis=1, keepdims=True)
         counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
-        centres, peaks, dirs = [], [], []
+        centres, peaks, dirs, cosines = [], [], [], []
         for part, gen in zip(parts, np.split(gens, counts)):
             stripe = part.stripe
             cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
+            cosines.append(cos)
             # The profile along the generator spans the stripe's width over cos; reach past
             # it on both sides so that the baseline is taken off the stripe.
             half = (1.5 * stripe.width_px + 1.0) / cos
@@ -729,8 +736,34 @@ class Pipeline:
         with np.errstate(divide="ignore", invalid="ignore"):
             weights = (peak / s) ** 2
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
-        return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k])
-                for part, p, c, w, k in zip(parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok)))]
+        return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k],
+                        common_mm=self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
+                for part, p, c, w, k, sp, cos in zip(parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)),
+                                                     cosines)]
+
+    @staticmethod
+    def _blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> float:
+        """How far blur may have moved a curved stripe's centres, as a radial offset, mm.
+
+        Blurred by a point-spread function of variance ``sigma^2``, a curved line's centre
+        moves toward its centre of curvature by about ``kappa sigma^2 / 2`` (``kappa`` its
+        curvature in the image), the same way all along an arc: an offset the cylinder fit
+        takes for a deeper axis (or, free, a larger radius) and its residuals never show.
+        The stripe's width across, taken all as blur (``sigma = FWHM / 2.355``), bounds it;
+        along the generator the shift is that over ``cos``, and ``mm_per_px`` (the radial
+        residual's change per pixel there) carries it into millimetres.
+        """
+        if len(centre_px) < 5 or not np.isfinite(stripe.width_px):
+            return 0.0
+        # The image curvature: a circle through the centre points (Kasa, in pixels).
+        ab = centre_px - centre_px.mean(axis=0)
+        m = np.column_stack([2 * ab, np.ones(len(ab))])
+        ok, sol = cv2.solve(m.T @ m, (m.T @ (ab * ab).sum(axis=1))[:, None], flags=cv2.DECOMP_CHOLESKY)
+        r2 = float(sol[2, 0] + sol[0, 0] ** 2 + sol[1, 0] ** 2) if ok else 0.0
+        if not r2 > 0:
+            return 0.0
+        sigma2 = (stripe.width_px / 2.355) ** 2
+        return 0.5 * sigma2 / math.sqrt(r2) / cos * median(mm_per_px)
 
     def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
@@ -752,7 +785,11 @@ class Pipeline:
                 f"stripe of plane {short.plane.name} too short to measure ({len(short.points_mm)} points "
                 f"once its ends are dropped)"))
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
-                           weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]))
+                           weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
+                           # Free, the radius takes up a stripe's common offset (the radius and
+                           # the depth trade off on an arc seen from the front) and blur's bias
+                           # grows many times; given, it stays a bias of its own size.
+                           run_offsets_mm=None if fixed else np.array([p.common_mm for p in parts]))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(

@@ -274,17 +274,21 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
         t = -(gx * nx + gy * ny) / lam
     ok &= (np.abs(t * nx) <= 0.5) & (np.abs(t * ny) <= 0.5)
     # A ridge must be bright and curve clearly more than the noise does: relative to the
-    # strongest ridge near it (within ``pad``, so never in another region's window), a
-    # fifth of its smoothed signal and of its curvature. Near, not in the whole region: a
+    # strongest ridge near it (within about ``pad``, so never in another region's window),
+    # a fifth of its smoothed signal and of its curvature. Near, not in the whole region: a
     # glint along the beam may be far brighter than the stripe that crosses it.
-    k = 2 * pad + 1
-    lam_img = np.zeros(mosaic.shape, np.float32)
-    g_img = np.zeros(mosaic.shape, np.float32)
-    lam_img[ys[ok], xs[ok]] = lam[ok]
-    g_img[ys[ok], xs[ok]] = g_c[ok]
+    # On cells of ``cell`` pixels (the strongest in each), then over the cells within reach.
+    cell = 4
+    k = 2 * (pad // cell) + 1
+    shape = (mosaic.shape[0] // cell + 1, mosaic.shape[1] // cell + 1)
+    cy, cx = ys[ok] // cell, xs[ok] // cell
+    lam_cell = np.zeros(shape, np.float32)
+    g_cell = np.zeros(shape, np.float32)
+    np.minimum.at(lam_cell, (cy, cx), lam[ok].astype(np.float32))
+    np.maximum.at(g_cell, (cy, cx), g_c[ok].astype(np.float32))
     kernel = np.ones((k, k), np.uint8)
-    lam_near = cv2.erode(lam_img, kernel)[ys, xs]
-    g_near = cv2.dilate(g_img, kernel)[ys, xs]
+    lam_near = cv2.erode(lam_cell, kernel)[ys // cell, xs // cell]
+    g_near = cv2.dilate(g_cell, kernel)[ys // cell, xs // cell]
     ok &= (lam < 0.2 * lam_near) & (g_c > 0.2 * g_near)
     if ok.sum() < params.min_points:
         return []

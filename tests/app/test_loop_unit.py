@@ -395,11 +395,11 @@ def test_no_proposal_when_one_frame_is_more_uncertain_than_the_tolerances(rig):
     proposes nothing, until the measurement is good again."""
     loop, link, feed, approve = rig
     tol = loop.settings.angle_tol_deg
-    uncertain = {lab: Axis(a.label, a.points_mm, a.direction, 2 * tol, a.position_sigma_mm)
+    uncertain = {lab: Axis(a.label, a.points_mm, a.direction, 2.5 * tol, a.position_sigma_mm)
                  for lab, a in link.world.items()}
     feed(5, uncertain)
     assert loop.state == State.MEASURING and loop.current_proposal() is None
-    assert loop.reason.startswith("measurement too uncertain for the tolerances") and f"tolerance {tol:g}" in loop.reason
+    assert loop.reason.startswith("measurement too uncertain for the tolerances") and f"tolerances {tol:g} deg" in loop.reason
     assert link.commands == []
     feed(3)  # the same beams, measured well
     assert loop.state == State.PROPOSED and loop.current_proposal() is not None
