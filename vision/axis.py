@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.signal import lfilter
 
 from vision.geometry import median, perpendicular_basis, unit
 from vision.stripes import Stripe, stripe_signal
@@ -124,7 +123,7 @@ class CylinderFit:
 def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
                  radius0_mm: float, *, radius_fixed: bool = False, iterations: int = 30,
                  weights: np.ndarray | None = None, runs: np.ndarray | None = None,
-                 run_offsets_mm: np.ndarray | None = None) -> CylinderFit:
+                 bias_mm: np.ndarray | None = None) -> CylinderFit:
     """Robust least-squares cylinder through 3-D points.
 
     Gauss-Newton on the radial residuals ``|(x - p) x d| - r`` with Huber weights
@@ -151,10 +150,9 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
             correlation ``rho`` gives them an exponential correlation ``rho^|i - j|``, and
             the covariance is the sandwich ``A^-1 J^T W^1/2 C W^1/2 J A^-1`` with
             ``A = J^T W J`` (never less than the uncorrelated ``s^2 A^-1``).
-        run_offsets_mm: (runs,) standard deviation of an offset common to each run's radial
-            residuals (a systematic error the residuals cannot show, such as blur on a
-            curved stripe), added to the covariance: ``A^-1 (sum_r s_r^2 g_r g_r^T) A^-1``
-            with ``g_r`` the sum of the run's weighted Jacobian rows.
+        bias_mm: (N,) a pattern of systematic radial errors the data may carry (such as
+            blur on curved stripes), of unknown size up to this; the fit's response to it,
+            ``A^-1 J^T W b``, is added to the covariance as one more standard deviation.
 
     Returns:
         The fit.
@@ -204,9 +202,9 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         # as Student's t does.
         cov_runs, independent = _correlated_covariance(jac, res, w, runs, a_inv)
         var = np.maximum(var, np.diag(cov_runs)) * student_factor(independent - n_par) ** 2
-        if run_offsets_mm is not None:
-            g = np.stack([np.bincount(runs, jac[:, k] * w, len(run_offsets_mm)) for k in range(n_par)], axis=1)
-            var = var + np.diag(a_inv @ (g.T * run_offsets_mm ** 2) @ g @ a_inv)
+    if bias_mm is not None:
+        shift = a_inv @ (jac.T @ (w * bias_mm))
+        var = var + shift * shift
     kept = w > 0.5 * w0
     return CylinderFit(
         point_mm=p,
@@ -227,10 +225,10 @@ def _correlated_covariance(jac: np.ndarray, res: np.ndarray, w: np.ndarray, runs
     A fit absorbs the slow part of correlated errors (a stripe's mean offset moves the axis
     instead), so the residuals' own variance and autocorrelation understate them. Their
     variogram does not: ``g(k) = mean((z[i + k] - z[i])^2) / 2`` of the weighted residuals
-    ``z`` is blind to an offset, rises with the lag ``k`` and levels off at the errors'
-    variance ``s^2`` (its sill, the mean over the longer lags, up to a third of the run).
-    Its first step gives an exponential correlation ``rho^|i - j|`` with
-    ``rho = 1 - g(1) / s^2``. The covariance is the sandwich
+    ``z`` is blind to an offset, and for errors of variance ``s^2`` and exponential
+    correlation ``rho^|i - j|`` it is ``s^2 (1 - rho^k)``. Its first lag and its mean over
+    longer lags (up to a third of the run) give ``rho`` and ``s^2`` (``_exponential_rho``).
+    The covariance is the sandwich
     ``A^-1 U^T C U A^-1`` with ``C = s^2 rho^|i - j|`` per run, ``U = W^1/2 J`` and
     ``A^-1`` the normal matrix' inverse. A run of ``n`` points so correlated holds about
     ``n (1 - rho) / (1 + rho)`` independent ones.
@@ -247,18 +245,48 @@ def _correlated_covariance(jac: np.ndarray, res: np.ndarray, w: np.ndarray, runs
             meat += float(zr @ zr) / max(n, 1) * ur.T @ ur
             independent += n
             continue
-        # The first step, and the sill from a few of the longer lags (a third of the run at most).
+        # The first step, and a few of the longer lags (a third of the run at most); the
+        # exponential model through both gives rho and the sill.
         step = zr[1:] - zr[:-1]
         g1 = 0.5 * float(step @ step) / (n - 1)
-        lags = range(max(2, top // 2), top + 1, max(1, (top - top // 2) // 3))
-        sill = max(g1, sum(0.5 * float((zr[k:] - zr[:-k]) @ (zr[k:] - zr[:-k])) / (n - k) for k in lags) / len(lags))
-        rho = float(np.clip(1 - g1 / sill, 0.0, 0.95))
+        lags = np.arange(max(2, top // 2), top + 1, max(1, (top - top // 2) // 3))
+        g_long = sum(0.5 * float((zr[k:] - zr[:-k]) @ (zr[k:] - zr[:-k])) / (n - k) for k in lags) / len(lags)
+        rho = _exponential_rho(g_long / max(g1, 1e-300), lags)
+        sill = g1 / (1 - rho)
         # U^T R U for R = rho^|i - j|, through the running sums a_i = sum_{j<i} rho^(i-j) u_j.
-        a = lfilter([0.0, rho], [1.0, -rho], ur, axis=0)
+        a = _decaying_sums(ur, rho)
         cross = ur.T @ a
         meat += sill * (ur.T @ ur + cross + cross.T)
         independent += n * (1 - rho) / (1 + rho)
     return a_inv @ meat @ a_inv, independent
+
+
+def _exponential_rho(ratio: float, lags: np.ndarray, top: float = 0.98) -> float:
+    """The ``rho`` of an exponential correlation whose variogram's mean over ``lags``, over
+    its first lag, is ``ratio``: ``mean_k (1 - rho^k) / (1 - rho) = ratio`` (rising from 1
+    at ``rho = 0``), within [0, ``top``] (interpolated on a fine grid of ``rho``)."""
+    rho = np.linspace(0.0, top, 197)
+    model = np.mean((1 - rho[:, None] ** lags[None, :]) / (1 - rho[:, None]), axis=1)
+    return float(np.interp(ratio, model, rho))
+
+
+def _decaying_sums(u: np.ndarray, rho: float) -> np.ndarray:
+    """``a_i = sum_{j < i} rho^(i - j) u_j`` for the rows of ``u`` (an exponential filter,
+    ``a_i = rho (a_(i-1) + u_(i-1))``), by cumulative sums over chunks short enough that
+    ``rho^-chunk`` stays within 1e100."""
+    out = np.zeros_like(u)
+    if rho < 1e-6:
+        return out
+    chunk = int(min(128, max(2, 100 / -math.log10(rho)))) if rho < 1 else 128
+    carry = np.zeros(u.shape[1])
+    for start in range(0, len(u), chunk):
+        block = u[start:start + chunk]
+        k = np.arange(len(block))
+        scaled = block * (rho ** -k.astype(float))[:, None]
+        before = np.cumsum(scaled, axis=0) - scaled  # the sums over m < k
+        out[start:start + len(block)] = (rho ** k)[:, None] * (carry + before)
+        carry = rho * (out[start + len(block) - 1] + block[-1])  # a at the next chunk's start
+    return out
 
 
 def student_factor(dof: float, z: float = 1.96) -> float:

@@ -198,9 +198,9 @@ class PlaneStripe:
     corners: Corners | None
     corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
     weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
-    # Standard deviation of an offset common to the stripe's radial residuals, mm: what blur
-    # may do to the centres of a curved stripe (``Pipeline._blur_bias_mm``).
-    common_mm: float = 0.0
+    # (N,) what blur may do to the points' radial residuals, mm, all in one sense
+    # (``Pipeline._blur_bias_mm``); None when not estimated.
+    blur_mm: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -737,33 +737,37 @@ class Pipeline:
             weights = (peak / s) ** 2
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
         return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k],
-                        common_mm=self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
+                        blur_mm=self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
                 for part, p, c, w, k, sp, cos in zip(parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)),
                                                      cosines)]
 
     @staticmethod
-    def _blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> float:
-        """How far blur may have moved a curved stripe's centres, as a radial offset, mm.
+    def _blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> np.ndarray:
+        """What blur may do to each point of a curved stripe, as a radial offset, mm.
 
         Blurred by a point-spread function of variance ``sigma^2``, a curved line's centre
         moves toward its centre of curvature by about ``kappa sigma^2 / 2`` (``kappa`` its
-        curvature in the image), the same way all along an arc: an offset the cylinder fit
-        takes for a deeper axis (or, free, a larger radius) and its residuals never show.
-        The stripe's width across, taken all as blur (``sigma = FWHM / 2.355``), bounds it;
-        along the generator the shift is that over ``cos``, and ``mm_per_px`` (the radial
-        residual's change per pixel there) carries it into millimetres.
+        local curvature in the image: largest toward a beam's limbs), always to the same
+        side: a pattern the cylinder fit takes for a deeper axis or a larger radius, and
+        its residuals never show. The stripe's width across, taken all as blur
+        (``sigma = FWHM / 2.355``), bounds it; along the generator the shift is that over
+        ``cos``, and ``mm_per_px`` (the radial residual's change per pixel there) carries
+        it into millimetres.
         """
-        if len(centre_px) < 5 or not np.isfinite(stripe.width_px):
-            return 0.0
-        # The image curvature: a circle through the centre points (Kasa, in pixels).
-        ab = centre_px - centre_px.mean(axis=0)
-        m = np.column_stack([2 * ab, np.ones(len(ab))])
-        ok, sol = cv2.solve(m.T @ m, (m.T @ (ab * ab).sum(axis=1))[:, None], flags=cv2.DECOMP_CHOLESKY)
-        r2 = float(sol[2, 0] + sol[0, 0] ** 2 + sol[1, 0] ** 2) if ok else 0.0
-        if not r2 > 0:
-            return 0.0
+        n = len(centre_px)
+        if n < 8 or not np.isfinite(stripe.width_px):
+            return np.zeros(n)
+        # The local curvature: the stripe as a cubic across its principal direction.
+        mean = centre_px.mean(axis=0)
+        vx, vy = cv2.fitLine(centre_px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()[:2]
+        along = (centre_px - mean) @ (vx, vy)
+        across = (centre_px - mean) @ (-vy, vx)
+        c = np.polyfit(along, across, 3)
+        d1 = np.polyval(np.polyder(c, 1), along)
+        d2 = np.polyval(np.polyder(c, 2), along)
+        kappa = np.abs(d2) / (1 + d1 * d1) ** 1.5
         sigma2 = (stripe.width_px / 2.355) ** 2
-        return 0.5 * sigma2 / math.sqrt(r2) / cos * median(mm_per_px)
+        return 0.5 * sigma2 * kappa / cos * mm_per_px
 
     def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
@@ -789,7 +793,7 @@ class Pipeline:
                            # Free, the radius takes up a stripe's common offset (the radius and
                            # the depth trade off on an arc seen from the front) and blur's bias
                            # grows many times; given, it stays a bias of its own size.
-                           run_offsets_mm=None if fixed else np.array([p.common_mm for p in parts]))
+                           bias_mm=None if fixed else np.concatenate([p.blur_mm for p in parts]))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(

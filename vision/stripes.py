@@ -339,7 +339,7 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
 
 
 def _link(ys: np.ndarray, xs: np.ndarray, normals: np.ndarray, shape: tuple[int, int],
-          max_turn_deg: float = 30.0) -> np.ndarray:
+          max_turn_deg: float = 50.0) -> np.ndarray:
     """Chains of ridge pixels: pixels that touch (8-neighbours, after closing gaps of a
     pixel or two), apart from those where the ridge turns at once (Steger's linking
     asks the normals of linked pixels to agree).

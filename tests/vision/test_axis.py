@@ -109,3 +109,36 @@ def test_corners_of_a_drawn_quadrilateral():
 
 def test_corners_refuse_a_short_contour():
     assert find_corners(np.array([[0, 0], [1, 0], [1, 1], [0, 1]])) is None
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.8, 0.9])
+def test_sigmas_cover_errors_correlated_along_each_stripe(rho):
+    """Texture and dirt move a stripe's centres together over several pixels: radial errors
+    correlated along each arc (first-order autoregressive, correlation ``rho`` between
+    neighbours). Given each point's stripe, the reported sigmas cover the scatter over
+    repeats (the issue's 90 % within 2 sigma) without being inflated where the errors are
+    independent (the RMS error stays over half the sigma). ``rho`` 0.9 is a correlation over
+    about ten points, a dirt blotch's size on the station's stripes; at 0.95 (twenty points,
+    a third of a stripe: one or two independent points per stripe) it is 88 %, a limit of
+    estimating a correlation from one stripe."""
+    rng = np.random.default_rng(11)
+    d = unit(np.array([1.0, 0.0, 0.05]))
+    p0 = np.array([0.0, 0.0, 650.0])
+    n = 60
+    runs = np.repeat([0, 1], n)
+    ratio = []
+    for _ in range(150):
+        pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, planes=(-85.0, 85.0), n=n)
+        noise = np.empty(2 * n)
+        for k in range(2):
+            e = rng.standard_normal(n)
+            for i in range(1, n):
+                e[i] = rho * e[i - 1] + math.sqrt(1 - rho * rho) * e[i]
+            noise[k * n:(k + 1) * n] = 0.1 * e
+        radial = pts - p0 - np.outer((pts - p0) @ d, d)
+        pts = pts + noise[:, None] * radial / np.linalg.norm(radial, axis=1, keepdims=True)
+        fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, runs=runs)
+        ratio.append(angle_between_deg(fit.direction, d) / fit.direction_sigma_deg)
+    ratio = np.array(ratio)
+    assert np.mean(ratio <= 2) >= 0.9, np.percentile(ratio, [50, 90])
+    assert np.sqrt(np.mean(ratio ** 2)) > 0.5, np.percentile(ratio, [50, 90])
