@@ -12,6 +12,25 @@ async function api(method, path) {
   return data;
 }
 
+// The station's state and the e-stop, here too: an arm can move during a calibration (the
+// simulated board, hand-eye poses), and the stop must be at hand on every page.
+function showState(state) {
+  $("state").textContent = state;
+  $("state").className = `badge ${state}`;
+  $("estop").classList.toggle("engaged", state === "estopped");
+  $("estop").textContent = state === "estopped" ? "E-STOP ENGAGED" : "EMERGENCY STOP";
+}
+
+async function pollState() {
+  try { showState((await api("GET", "/status")).state); } catch (err) { $("state").textContent = "no connection"; }
+}
+
+$("estop").onclick = async () => {
+  try { showState((await api("POST", "/estop")).state); } catch (err) { $("error").textContent = `e-stop: ${err.message}: use the hardware stop`; }
+};
+setInterval(pollState, 1000);
+pollState();
+
 async function thumb(c) {
   const res = await fetch(`/api/v1/calibration/captures/${c.id}.jpg`, { headers: { Authorization: `Bearer ${token}` } });
   const fig = document.createElement("figure");

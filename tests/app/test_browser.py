@@ -161,6 +161,13 @@ def test_calibration_page(server, page):
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('needed')")
     page.goto(f"{url}/calibrate?token=viewer-token-00001")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('admin')")
+    # The e-stop is on this page too, for any token, and the page shows the station's state
+    # from the stop's own answer (the next test, a viewer's, finds the station stopped).
+    page.wait_for_function("!['…', 'no connection', 'estopped'].includes("
+                           "document.querySelector('[data-testid=state]').textContent)")
+    page.click("[data-testid=estop]")
+    page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'", timeout=2000)
+    assert page.text_content("[data-testid=estop]") == "E-STOP ENGAGED"
 
 
 def test_a_viewer_cannot_approve_or_release(server, page):
