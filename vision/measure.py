@@ -199,7 +199,7 @@ class PlaneStripe:
     corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
     weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
     # (N,) what blur may do to the points' radial residuals, mm, all in one sense
-    # (``Pipeline._blur_bias_mm``); None when not estimated.
+    # (``Pipeline._blur_bias_mm``); None when not estimated (the radius given).
     blur_mm: np.ndarray | None = None
 
 
@@ -737,7 +737,8 @@ class Pipeline:
             weights = (peak / s) ** 2
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
         return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k],
-                        blur_mm=self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
+                        blur_mm=None if self.radius_mm is not None else
+                        self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
                 for part, p, c, w, k, sp, cos in zip(parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)),
                                                      cosines)]
 
