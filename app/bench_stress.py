@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bench import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import Pipeline, short_reason
+from vision.measure import Pipeline, axis_points_sigma_mm, short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
 
@@ -37,7 +37,6 @@ class Condition:
         levels: Three strengths, in the unit of ``unit``.
         unit: What a level is.
         build: ``(rig, rng, level) -> (scene, truth beams, with a dark frame)``.
-        radius_mm: The beams' radius, when the condition changes it from the rig's.
     """
 
     name: str
@@ -82,11 +81,11 @@ def _shiny(dark: bool):
     return build
 
 
-def _optics(**fixed):
+def _optics(field_name: str):
+    """The plain scene with one of the lens' ``Optics`` fields set to the level."""
     def build(rig, rng, level):
-        (key, _), = fixed.items()
         beams = _poses(rig, rng)
-        return replace(rig.scene(beams), optics=Optics(**{key: level})), beams, False
+        return replace(rig.scene(beams), optics=Optics(**{field_name: level})), beams, False
     return build
 
 
@@ -176,11 +175,11 @@ CONDITIONS = (
     Condition("dirt", (0.05, 0.10, 0.15), "surface under blotches", _dirty),
     Condition("glint", (1.0, 2.0, 4.0), "specular reflectance", _shiny(False)),
     Condition("glint+dark", (1.0, 2.0, 4.0), "specular reflectance", _shiny(True)),
-    Condition("defocus", (1.0, 2.0, 3.0), "PSF sigma px", _optics(blur_px=None)),
+    Condition("defocus", (1.0, 2.0, 3.0), "PSF sigma px", _optics("blur_px")),
     Condition("low contrast", (30, 20, 15), "stripe grey levels over 150", _low_contrast(False)),
     Condition("low contrast+dark", (30, 20, 15), "stripe grey levels over 150", _low_contrast(True)),
-    Condition("over-exposure", (2.0, 4.0, 8.0), "exposure gain", _optics(gain=None)),
-    Condition("vignetting", (0.3, 0.5, 0.7), "fall-off at the corners", _optics(vignetting=None)),
+    Condition("over-exposure", (2.0, 4.0, 8.0), "exposure gain", _optics("gain")),
+    Condition("vignetting", (0.3, 0.5, 0.7), "fall-off at the corners", _optics("vignetting")),
     Condition("jpeg", (90, 75, 50), "quality", _jpeg),
     Condition("occluder", (3.0, 5.0, 8.0), "finger radius mm", _occluded),
     Condition("distractor tube", (60.0, 30.0, 10.0), "gap behind the beam mm", _distractor),
@@ -245,8 +244,7 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
     """Measure a frame and compare each true beam with what was reported for it.
 
     The axis error is the largest distance of the reported axis points from the true axis;
-    its sigma the reported ``position_sigma_mm`` (at the data's centre) grown by the
-    direction's sigma over the lever arm to the farthest axis point.
+    its sigma ``axis_points_sigma_mm`` (the one the measurement itself is judged by).
     """
     pipeline = Pipeline(frame.rig.calibration, radius_mm=frame.rig.beam_radius_mm if radius_given else None)
     m = pipeline.measure(frame.image, frame.dark)
@@ -257,10 +255,8 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
             out.append(BeamOutcome(False, got.reason))
             continue
         angle = angle_between_deg(truth.direction, got.direction)
-        pts = np.asarray(got.axis_points_mm)
-        axis = float(distance_to_line(pts, truth.centre_mm, truth.direction).max())
-        lever = float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).max())
-        sigma_axis = math.hypot(got.position_sigma_mm, math.radians(got.direction_sigma_deg) * lever)
+        axis = float(distance_to_line(np.asarray(got.axis_points_mm), truth.centre_mm, truth.direction).max())
+        sigma_axis = axis_points_sigma_mm(got.fit, got.axis_points_mm)
         out.append(BeamOutcome(True, None, angle, axis, angle / max(got.direction_sigma_deg, 1e-12),
                                axis / max(sigma_axis, 1e-12)))
     return out

@@ -181,6 +181,14 @@ def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None
     return img
 
 
+def axis_points_sigma_mm(fit: CylinderFit, axis_points_mm: np.ndarray) -> float:
+    """Standard deviation of a fit's axis points (where it crosses the light planes), mm:
+    the position's at the data's centre, and the direction's over the lever arm to the
+    farthest of them."""
+    lever = float(np.linalg.norm(np.asarray(axis_points_mm) - fit.point_mm, axis=1).max())
+    return math.hypot(fit.position_sigma_mm, math.radians(fit.direction_sigma_deg) * lever)
+
+
 def short_reason(reason: str) -> str:
     """The first words of a beam's reason for not being found, before its figures (for labels
     and tallies): e.g. ``"implausible radius"``, ``"too uncertain to act on"``."""
@@ -805,10 +813,7 @@ class Pipeline:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
-        # The axis points' sigma: the position's at the data's centre, and the direction's
-        # over the lever arm to the farthest of them.
-        lever = float(np.linalg.norm(axis_points - fit.point_mm, axis=1).max())
-        sigma_points = math.hypot(fit.position_sigma_mm, math.radians(fit.direction_sigma_deg) * lever)
+        sigma_points = axis_points_sigma_mm(fit, axis_points)
         if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
