@@ -16,6 +16,7 @@ let lostSince = null;
 let tokenRefused = false;
 const STALE_MS = 1000;
 const COMMANDS = ["approve", "reject", "release", "auto", "alignment", "hold", "method"];
+let shownMethod = "fit";  // the station's method as last shown (a declined switch goes back to it)
 
 async function api(method, path, body) {
   let res;
@@ -137,7 +138,7 @@ function render(meta) {
   $("reject").disabled = !proposal || st.auto;
   $("auto").checked = st.auto;
   $("alignment").value = st.alignment_mode;
-  $("method").value = st.method;
+  $("method").value = shownMethod = st.method;
   const hold = $("hold");
   const labels = meta.measurement.cylinders.map((c) => c.label);
   if (hold.options.length !== labels.length) hold.replaceChildren(...labels.map((l) => new Option(l, l)));
@@ -221,10 +222,24 @@ $("release").onclick = () => act(async () => {
 });
 $("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); });
 $("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); });
-$("auto").onchange = (e) => act(() => api("PUT", "/mode", { auto: e.target.checked }));
+// Risky switches ask first; a switch declined goes back to what the station says.
+$("auto").onchange = (e) => act(async () => {
+  const on = e.target.checked;
+  if (on && !confirm("Switch to auto mode? Each proposal will then be executed without your approval, " +
+                     "until coaxial, a fault, an e-stop or the step limit.")) { e.target.checked = false; return; }
+  e.target.closest("label").classList.add("pending");  // until the station's answer
+  try { await api("PUT", "/mode", { auto: on }); } finally { e.target.closest("label").classList.remove("pending"); }
+});
 $("alignment").onchange = (e) => act(() => api("PUT", "/mode", { alignment_mode: e.target.value }));
 $("hold").onchange = (e) => act(() => api("PUT", "/mode", { hold: e.target.value }));
-$("method").onchange = (e) => act(() => api("PUT", "/mode", { method: e.target.value }));
+$("method").onchange = (e) => act(async () => {
+  if (e.target.value === "corners" && !confirm("Switch to the 1988 corners method? It is far less accurate " +
+      "(about 0.6 deg and 20 mm on the station bench, against 0.007 deg and 0.02 mm): for comparison, not for alignment.")) {
+    e.target.value = shownMethod;
+    return;
+  }
+  await api("PUT", "/mode", { method: e.target.value });
+});
 $("glb").onclick = (e) => act(async () => {
   e.preventDefault();
   const res = await fetch("/api/v1/scene.glb", { headers: { Authorization: `Bearer ${token}` } });

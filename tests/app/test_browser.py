@@ -3,6 +3,7 @@
 The test installs Chromium with apt-get when /usr/bin/chromium is missing (Playwright's own
 browser download is not used)."""
 
+import json
 import os
 from contextlib import contextmanager
 import shutil
@@ -10,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -81,9 +83,7 @@ def _frame_number(page) -> int:
 
 def _approve_label_matches_the_proposal(page, url):
     """The Approve button names each arm's whole move and its time, as the proposal has them."""
-    import json
     import math
-    import urllib.request
 
     req = urllib.request.Request(f"{url}/api/v1/proposal", headers={"Authorization": "Bearer operator-token-0001"})
     p = json.loads(urllib.request.urlopen(req).read())
@@ -145,6 +145,18 @@ def test_operator_workflow(server, page, tmp_path):
     page.once("dialog", lambda d: d.accept())
     page.click("[data-testid=release]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent !== 'estopped'")
+    # Auto mode and the 1988 method ask first; declined, the station is as it was.
+    messages = []
+    page.once("dialog", lambda d: (messages.append(d.message), d.dismiss()))
+    page.click("[data-testid=auto]")
+    page.once("dialog", lambda d: (messages.append(d.message), d.dismiss()))
+    page.select_option("#method", "corners")
+    page.wait_for_timeout(300)
+    assert "without your approval" in messages[0] and "less accurate" in messages[1]
+    assert not page.is_checked("[data-testid=auto]") and page.input_value("#method") == "fit"
+    req = urllib.request.Request(f"{url}/api/v1/status", headers={"Authorization": "Bearer operator-token-0001"})
+    status = json.loads(urllib.request.urlopen(req).read())
+    assert status["auto"] is False and status["method"] == "fit"
 
 
 def test_calibration_page(server, page):
