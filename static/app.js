@@ -240,15 +240,19 @@ $("method").onchange = (e) => act(async () => {
   }
   await api("PUT", "/mode", { method: e.target.value });
 });
-$("glb").onclick = (e) => act(async () => {
-  e.preventDefault();
-  const res = await fetch("/api/v1/scene.glb", { headers: { Authorization: `Bearer ${token}` } });
-  if (!res.ok) throw new Error(`scene: ${res.status}`);
-  const a = document.createElement("a");
-  a.href = URL.createObjectURL(await res.blob());
-  a.download = "trussalign-scene.glb";
-  a.click();
-});
+// Downloads (the token goes in the header, never in a link): the 3-D scene, the history
+// and the audit log (CSV and JSON), the current frame as the camera gave it.
+for (const link of document.querySelectorAll("[data-download]")) {
+  link.onclick = (e) => act(async () => {
+    e.preventDefault();
+    const res = await fetch(`/api/v1${link.dataset.download}`, { headers: { Authorization: `Bearer ${token}` } });
+    if (!res.ok) throw new Error(`${link.textContent}: ${res.status}`);
+    const a = document.createElement("a");
+    a.href = URL.createObjectURL(await res.blob());
+    a.download = link.dataset.file;
+    a.click();
+  });
+}
 
 // The 3-D view loads on demand (or with ?scene=1): without a GPU it costs the browser most
 // of its time and the live image would fall behind.

@@ -135,6 +135,36 @@ def test_frame_jpeg_and_scene_glb(client):
     assert b"beams_L" in glb.content and b"planes_K2" in glb.content
 
 
+def test_downloads_history_audit_and_the_raw_frame(client):
+    """The CSV files read back as the JSON history says; the PNG is the captured frame itself."""
+    import csv
+    import io
+
+    _wait(lambda: client.station.frames.latest)
+    png = client.get("/api/v1/frame.png", headers=V)
+    assert png.headers["content-type"] == "image/png" and "frame-" in png.headers["content-disposition"]
+    img = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    frame_id = int(png.headers["x-frame-id"])
+    latest = client.station.frames.latest
+    assert img.shape == (1024, 1280) and img.dtype == np.uint8
+    if latest.frame_id == frame_id:  # lossless: the very pixels the camera gave
+        assert np.array_equal(img, latest.frame.image)
+    hist = client.get("/api/v1/history?limit=50", headers=V).json()
+    audit = client.get("/api/v1/history.csv?table=audit&limit=50", headers=V)
+    assert audit.headers["content-type"].startswith("text/csv")
+    rows = list(csv.DictReader(io.StringIO(audit.text)))
+    newest = hist["audit"]
+    assert [int(r["id"]) for r in rows][-len(newest):] == sorted(e["id"] for e in newest)  # oldest first
+    assert all(json.loads(r["detail"]) == e["detail"] for r, e in zip(reversed(rows), newest))
+    steps = client.get("/api/v1/history.csv?table=steps", headers=V)
+    step_rows = list(csv.DictReader(io.StringIO(steps.text)))
+    assert len(step_rows) == len(client.station.loop.history)
+    for row, step in zip(step_rows, client.station.loop.history):
+        assert float(row["before.angle_deg"]) == pytest.approx(step["before"]["angle_deg"])
+    assert client.get("/api/v1/history.csv?table=nonsense", headers=V).status_code == 422
+    assert client.get("/api/v1/history.csv").status_code == 401
+
+
 def test_stream_pushes_measurements_and_frames(client):
     with client.websocket_connect("/api/v1/stream?token=v") as ws:
         ids = []

@@ -157,6 +157,14 @@ def test_operator_workflow(server, page, tmp_path):
     req = urllib.request.Request(f"{url}/api/v1/status", headers={"Authorization": "Bearer operator-token-0001"})
     status = json.loads(urllib.request.urlopen(req).read())
     assert status["auto"] is False and status["method"] == "fit"
+    # Downloads carry the token in their header: the frame as a PNG, the audit log as CSV.
+    with page.expect_download() as got:
+        page.click("[data-testid=dl-frame]")
+    assert got.value.suggested_filename == "trussalign-frame.png"
+    assert Path(got.value.path()).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with page.expect_download() as got:
+        page.click("[data-testid=dl-audit]")
+    assert Path(got.value.path()).read_text().startswith("id,ts,kind,")
 
 
 def test_calibration_page(server, page):

@@ -1,5 +1,7 @@
 import asyncio
 
+import cv2
+
 from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
 from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
@@ -16,6 +18,19 @@ def frame_jpg(station: StationDep, _: Viewer) -> Response:
         raise HTTPException(503, "no frame yet")
     return Response(pub.jpeg, media_type="image/jpeg",
                     headers={"X-Frame-Id": str(pub.meta["frame_id"]), "Cache-Control": "no-store"})
+
+
+@router.get("/frame.png", response_class=Response, responses={200: {"content": {"image/png": {}}}, **refusals(503)})
+def frame_png(station: StationDep, _: Viewer) -> Response:
+    """The latest captured frame as the camera gave it (not annotated), lossless: for
+    ``trussalign measure`` or a bug report."""
+    measured = station.frames.latest
+    if measured is None or measured.frame is None:
+        raise HTTPException(503, "no frame yet")
+    ok, data = cv2.imencode(".png", measured.frame.image)
+    return Response(data.tobytes(), media_type="image/png",
+                    headers={"X-Frame-Id": str(measured.frame_id), "Cache-Control": "no-store",
+                             "Content-Disposition": f'attachment; filename="frame-{measured.frame_id}.png"'})
 
 
 @router.websocket("/stream")
