@@ -296,20 +296,11 @@ class ApprovalLoop:
                                   float(np.mean([w[l].position_sigma_mm for w in self._window]))) for l in labels})
         self.averaged = {"misalignment": before, "uncertainty": uncertainty,
                          "tolerance": {"angle_deg": s.angle_tol_deg, "offset_mm": s.offset_tol_mm}}
-        if self.state == State.ALIGNED:
-            # ALIGNED holds until the averaged misalignment leaves the tolerance by a clear
-            # margin, never on noise: half the tolerance, or three of its standard deviations
-            # (noise and each pose's own bias) when they are larger.
-            sigma_angle = math.hypot(uncertainty["angle_deg"], frame_sigma["angle_deg"])
-            sigma_offset = math.hypot(uncertainty["offset_mm"], frame_sigma["offset_mm"])
-            if (before["angle_deg"] <= s.angle_tol_deg + max(0.5 * s.angle_tol_deg, 3 * sigma_angle) and
-                    before["offset_mm"] <= s.offset_tol_mm + max(0.5 * s.offset_tol_mm, 3 * sigma_offset)):
-                return
         # One frame's uncertainty includes what averaging frames of a still scene cannot take
         # off (texture, dirt, a pose's own bias). Averaging the window takes the sensor's
         # noise down about three times; at twice the tolerances the rest could still be as
         # large as the tolerance twice over, and the station cannot tell coaxial from not:
-        # it proposes nothing and says why.
+        # it proposes nothing (and no longer says ALIGNED) and says why.
         if (frame_sigma["angle_deg"] > UNCERTAIN_TOLERANCES * s.angle_tol_deg
                 or frame_sigma["offset_mm"] > UNCERTAIN_TOLERANCES * s.offset_tol_mm):
             why = (f"{UNCERTAIN}: one frame's angle sigma {frame_sigma['angle_deg']:.3f} deg, offset sigma "
@@ -323,6 +314,15 @@ class ApprovalLoop:
                 self.proposal = None
                 self._set_state(State.MEASURING, why)
             return
+        if self.state == State.ALIGNED:
+            # ALIGNED holds until the averaged misalignment leaves the tolerance by a clear
+            # margin, never on noise: half the tolerance, or three of its standard deviations
+            # (noise and each pose's own bias) when they are larger.
+            sigma_angle = math.hypot(uncertainty["angle_deg"], frame_sigma["angle_deg"])
+            sigma_offset = math.hypot(uncertainty["offset_mm"], frame_sigma["offset_mm"])
+            if (before["angle_deg"] <= s.angle_tol_deg + max(0.5 * s.angle_tol_deg, 3 * sigma_angle) and
+                    before["offset_mm"] <= s.offset_tol_mm + max(0.5 * s.offset_tol_mm, 3 * sigma_offset)):
+                return
         if coaxial(before, angle_tol_deg=s.angle_tol_deg, offset_tol_mm=s.offset_tol_mm):
             if self.state != State.ALIGNED:
                 self.audit.record("aligned", misalignment=before, uncertainty=uncertainty)
