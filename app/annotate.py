@@ -41,6 +41,14 @@ def beam_outline_px(camera: Camera, point_mm: np.ndarray, direction: np.ndarray,
     return camera.project(c + radius_mm * side), camera.project(c - radius_mm * side), camera.project(c)
 
 
+def _draw_lines(out: np.ndarray, lines, colour) -> None:
+    """Polylines in distorted pixels, sub-pixel and anti-aliased; a line with a point the
+    lens model could not place (behind the camera) is left out."""
+    for line in lines:
+        if np.isfinite(line).all():
+            cv2.polylines(out, [_pts(line)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+
+
 def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
              misalignment: dict[str, float] | None = None, frame_id: int | None = None) -> np.ndarray:
     """Draw the measurement onto a copy of the frame.
@@ -83,9 +91,7 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
                 pts = np.array([p.points_mm.mean(axis=0) for p in beam.stripes])
                 mid = beam.fit.point_mm + ((pts.mean(axis=0) - beam.fit.point_mm) @ beam.fit.direction) * beam.fit.direction
                 half = 0.5 * float(np.ptp((pts - mid) @ beam.fit.direction)) + 40.0
-                for line in beam_outline_px(camera, mid, beam.fit.direction, beam.fit.radius_mm, half)[:2]:
-                    if np.isfinite(line).all():
-                        cv2.polylines(out, [_pts(line)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+                _draw_lines(out, beam_outline_px(camera, mid, beam.fit.direction, beam.fit.radius_mm, half)[:2], colour)
             if beam.stripes and len(beam.stripes[0].centre_px):
                 x, y = beam.stripes[0].centre_px[np.argmax(beam.stripes[0].centre_px[:, 1])]
                 cv2.putText(out, f"{beam.label}? {short_reason(beam.reason or '')}", (int(x) - 20, int(y) + int(18 * scale)),
@@ -95,9 +101,7 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
         mid = pts.mean(axis=0)
         half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 40.0
         left, right, axis = beam_outline_px(camera, mid, beam.direction, beam.radius_mm, half)
-        for line in (left, right):
-            cv2.polylines(out, [_pts(line)], False, colour, 1, cv2.LINE_AA, _SHIFT)
-        cv2.polylines(out, [_pts(axis)], False, colour, 1, cv2.LINE_AA, _SHIFT)
+        _draw_lines(out, (left, right, axis), colour)
         for p in camera.project(pts):
             cv2.circle(out, tuple(np.rint(p * (1 << _SHIFT)).astype(int)), int(4 * scale) << _SHIFT,
                        _AXIS_POINT, -1, cv2.LINE_AA, _SHIFT)

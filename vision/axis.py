@@ -146,10 +146,11 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         runs: (N,) stripe number of each point, the points of one stripe consecutive and
             in order along it. Errors of neighbouring points along a stripe are correlated
             (texture, dirt and speckle move the stripe's centre over several pixels); the
-            covariance then takes that in: per stripe, the weighted residuals' lag-one
-            correlation ``rho`` gives them an exponential correlation ``rho^|i - j|``, and
-            the covariance is the sandwich ``A^-1 J^T W^1/2 C W^1/2 J A^-1`` with
-            ``A = J^T W J`` (never less than the uncorrelated ``s^2 A^-1``).
+            covariance then takes that in: per stripe, the weighted residuals' variogram
+            gives them an exponential correlation ``rho^|i - j|``, the covariance is the
+            sandwich ``A^-1 J^T W^1/2 C W^1/2 J A^-1`` with ``A = J^T W J`` (never less
+            than the uncorrelated ``s^2 A^-1``), widened as Student's t for the few
+            independent points it rests on (``_correlated_covariance``).
         bias_mm: (N,) a pattern of systematic radial errors the data may carry (such as
             blur on curved stripes), of unknown size up to this; the fit's response to it,
             ``A^-1 J^T W b``, is added to the covariance as one more standard deviation.

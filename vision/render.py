@@ -302,14 +302,15 @@ def _smooth_field(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarra
     return smooth / max(float(smooth.std()), 1e-6)
 
 
-def _sample_periodic(grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a periodic grid at (x, y) in cells (x along its columns)."""
+def _remap_at(grid: np.ndarray, x: np.ndarray, y: np.ndarray, border: int, value: float = 0.0) -> np.ndarray:
+    """Bilinear samples of ``grid`` at the points (x, y), in cells (x along its columns)."""
     n = len(x)
     cols = 1024  # remap wants a two-dimensional map of moderate width
     padded = np.zeros((-(-n // cols) * cols, 2), np.float32)
-    padded[:n, 0], padded[:n, 1] = np.mod(x, grid.shape[1]), np.mod(y, grid.shape[0])
+    padded[:n, 0], padded[:n, 1] = x, y
     maps = padded.reshape(-1, cols, 2)
-    return cv2.remap(grid, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
+    return cv2.remap(grid, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=border,
+                     borderValue=value).ravel()[:n]
 
 
 def surface_albedo(beam: Beam, p: np.ndarray) -> np.ndarray:
@@ -333,7 +334,8 @@ def surface_albedo(beam: Beam, p: np.ndarray) -> np.ndarray:
         if amount <= 0:
             continue
         cell_round = circumference / shape[0]
-        value = _sample_periodic(grid, along / size, round_mm / cell_round)
+        value = _remap_at(grid, np.mod(along / size, shape[1]), np.mod(round_mm / cell_round, shape[0]),
+                          cv2.BORDER_WRAP)
         if kind == "texture":
             albedo *= np.clip(1 + amount * value, 0.05, 2.0)
         else:
@@ -370,13 +372,8 @@ def _texture_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.
     sigma_px = 0.5 * float(np.median(extent_mm)) * px_per_mm
     if sigma_px > 0.3:
         tex = cv2.GaussianBlur(tex, (0, 0), sigma_px)
-    n = len(xy_mm)
-    cols = 1024  # remap wants a two-dimensional map of moderate width
-    padded = np.zeros((-(-n // cols) * cols, 2), np.float32)
-    padded[:n] = xy_mm * px_per_mm - 0.5
-    maps = padded.reshape(-1, cols, 2)
-    out = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return out.ravel()[:n]
+    uv = xy_mm * px_per_mm - 0.5
+    return _remap_at(tex, uv[:, 0], uv[:, 1], cv2.BORDER_CONSTANT, 0.0)
 
 
 def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
@@ -481,7 +478,7 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
         m = ids == board_id
         normals[m] = b.R[:, 2] * np.sign(-(p[m] @ b.R[:, 2]))[:, None]  # the side the camera sees
         albedo[m] = b.white - (b.white - b.black) * _board_darkness(b, grid, idx[m])
-    view = -rays[idx] / np.linalg.norm(rays[idx], axis=1)[:, None]
+    view = -unit_rows(rays[idx])
     facing = np.clip(np.einsum("ij,ij->i", normals, view), 0, 1)
     radiance[idx] = scene.ambient * albedo * (0.5 + 0.5 * facing)
     shiny = specular > 0
