@@ -3,23 +3,20 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from vision.calibration import Calibration, CalibrationError
-from vision.geometry import Axis, angle_between_deg, distance_to_line, unit
+from vision.geometry import angle_between_deg, distance_to_line, unit
 from vision.measure import Pipeline
-from vision.planner import misalignment
 from vision.render import Beam, Projector, Sensor, render
-from vision.rigs import (Rig, camera_calibration_views, misaligned_beam, plane_calibration_views, station_rig,
-                         thesis_angles_deg, thesis_direction, thesis_rig)
+from vision.rigs import Rig, misaligned_beam, station_rig, thesis_angles_deg, thesis_direction, thesis_rig
 
 # The thesis' Table 1 settings (ALPHA, BETA), degrees.
 THESIS_POSES_DEG = ((0, 0), (0, -20), (0, 15), (-10, 0), (5, 0), (5, -8), (-10, -10), (-12, 15), (5, 17))
@@ -374,129 +371,6 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     return "\n".join(lines)
 
 
-CHECK_FIGURES = ("fx %", "fy %", "cx px", "cy px", "turn deg", "plane deg", "plane mm",
-                 "dir x", "axis x", "mis-angle x", "mis-offset x")
-
-
-def calibration_check(views: int = 30, poses: int = 12, seed: int = 2026, frames_per_variant: int = 4,
-                      draws: int = 1) -> str:
-    """``draws`` calibration checks (seeds ``seed``, ``seed + 1``, ...), two at a time: the
-    first one's full report, then each draw's figures against the targets, their median
-    and worst (the figures depend on the board poses drawn)."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    seeds = [seed + k for k in range(draws)]
-    if draws == 1:
-        results = [_calibration_draw(views, poses, seed, frames_per_variant)]
-    else:
-        with ProcessPoolExecutor(max_workers=2) as pool:
-            results = list(pool.map(_calibration_draw, [views] * draws, [poses] * draws, seeds,
-                                    [frames_per_variant] * draws))
-    report, _ = results[0]
-    if draws == 1:
-        return report
-    targets = (0.2, 0.2, 1.0, 1.0, None, 0.05, 0.1, 2.0, 2.0, 2.0, 2.0)
-    table = np.array([[fig[k] for k in CHECK_FIGURES] for _, fig in results])
-    lines = [report, "", f"{draws} draws (seeds {seeds[0]}-{seeds[-1]}); planes: the worst of the four; "
-             "x: recovered / true calibration (dir and axis in the camera frame)",
-             "seed    " + "".join(f"{k:>13}" for k in CHECK_FIGURES)]
-    for sd, row in zip(seeds, table):
-        lines.append(f"{sd:<8}" + "".join(f"{v:>13.3g}" for v in row))
-    lines.append("median  " + "".join(f"{v:>13.3g}" for v in np.median(table, axis=0)))
-    lines.append("worst   " + "".join(f"{v:>13.3g}" for v in table.max(axis=0)))
-    lines.append("target  " + "".join(f"{'-' if t is None else t:>13}" for t in targets))
-    lines.append("met     " + "".join(f"{'' if t is None else f'{int((table[:, k] <= t).sum())}/{draws}':>13}"
-                                    for k, t in enumerate(targets)))
-    return "\n".join(lines)
-
-
-def _calibration_draw(views: int, poses: int, seed: int, frames_per_variant: int) -> tuple[str, dict[str, float]]:
-    """Calibrate the station from rendered images and compare with the truth: camera
-    intrinsics, each light plane, and the measurement error with the recovered file on
-    the station bench set (every variant). Returns the report and its key figures."""
-    from vision.calibrate import calibrate_camera, calibrate_plane, frame_turn, plane_error
-
-    rng = np.random.default_rng(seed)
-    rig = station_rig()
-    truth = rig.calibration
-    camera_views = camera_calibration_views(rig, rng, views, min_tilt_deg=25.0, max_tilt_deg=60.0)
-    plane_views = [plane_calibration_views(rig, i, rng, poses) for i in range(len(truth.planes))]
-    # The planes' boards (their dark frames) join the camera views, as the CLI's help advises.
-    boards = [(f"{name}.dark", dark) for views_of_plane in plane_views for name, _, dark in views_of_plane]
-    cam = calibrate_camera(camera_views + boards, cols=9, rows=6, square_mm=30.0)
-    suspects = cam.suspects
-    if suspects:  # as an operator would: leave out the views that spoil the fit, once
-        cam = calibrate_camera(camera_views + boards, cols=9, rows=6, square_mm=30.0, drop=tuple(suspects))
-    K, K0 = cam.camera.matrix, truth.camera.matrix
-    R_true_rec, ray_rms_px = frame_turn(cam.camera, truth.camera)
-    turn_deg = math.degrees(math.acos(min(1.0, (np.trace(R_true_rec) - 1) / 2)))
-    fx_pct, fy_pct = (100 * abs(K[i, i] / K0[i, i] - 1) for i in (0, 1))
-    cx_px, cy_px = (abs(K[i, 2] - K0[i, 2]) for i in (0, 1))
-    lines = [f"camera from {len(cam.views_used)} views of a 9x6 board ({len(camera_views)} camera views and the "
-             f"{len(boards)} planes' boards, where found; {len(suspects)} suspect view(s) dropped), "
-             f"reprojection RMS {cam.rms_px:.3f} px",
-             f"  fx {K[0, 0]:.2f} (truth {K0[0, 0]:.2f}, {fx_pct:.3f} %)   "
-             f"fy {K[1, 1]:.2f} ({fy_pct:.3f} %)   target 0.2 %",
-             f"  cx {K[0, 2]:.2f} ({cx_px:.2f} px)   cy {K[1, 2]:.2f} ({cy_px:.2f} px)"
-             f"   target 1 px",
-             f"  the fit's standard deviations: fx {cam.sigma['fx']:.3f}, fy {cam.sigma['fy']:.3f}, "
-             f"cx {cam.sigma['cx']:.3f}, cy {cam.sigma['cy']:.3f} px",
-             f"  the recovered camera frame is turned {turn_deg:.4f} deg from the true one; after that turn its",
-             f"  rays differ from the true rays by {ray_rms_px:.3f} px RMS over the image",
-             "plane   angle deg   offset mm   rms mm   inliers   turned back: angle deg   offset mm",
-             "        (targets 0.05 deg, 0.1 mm; the offset is taken where the beams cross the plane)"]
-    planes, worst_plane = [], (0.0, 0.0)
-    for i, plane in enumerate(truth.planes):
-        pc = calibrate_plane(cam.camera, plane_views[i], name=plane.name,
-                             beam=plane.beam, cols=9, rows=6, square_mm=30.0)
-        at = rig.nominal[plane.beam][0]
-        at = at + (plane.offset_mm - plane.normal @ at) * plane.normal
-        angle, offset = plane_error(pc.plane, plane, at)
-        turned = replace(pc.plane, normal=R_true_rec @ pc.plane.normal, point=R_true_rec @ pc.plane.point)
-        angle_t, offset_t = plane_error(turned, plane, at)
-        lines.append(f"{plane.name:<6}  {angle:>9.4f}   {offset:>9.3f}   {pc.rms_mm:>6.3f}   {pc.inliers:>4}/{pc.points:<4}"
-                     f"  {angle_t:>20.4f}   {offset_t:>9.3f}")
-        planes.append(pc.plane)
-        worst_plane = (max(worst_plane[0], angle), max(worst_plane[1], offset))
-    recovered = Calibration(cam.camera, tuple(planes))
-    frames = station_frames(rig, rng, frames_per_variant)
-    errs = {}
-    for name, cal, R in (("true", truth, np.eye(3)), ("recovered", recovered, R_true_rec)):
-        d, d_turned, a, a_turned, mis_angle, mis_offset = [], [], [], [], [], []
-        for f in frames:
-            m = Pipeline(cal, radius_mm=rig.beam_radius_mm).measure(f.image, f.dark)
-            for b in f.beams:
-                got = m.beam(b.label)
-                if got.found:
-                    d.append(angle_between_deg(b.direction, got.direction))
-                    d_turned.append(angle_between_deg(b.direction, R @ got.direction))
-                    a.extend(distance_to_line(got.axis_points_mm, b.centre_mm, b.direction).tolist())
-                    a_turned.extend(distance_to_line(got.axis_points_mm @ R.T, b.centre_mm, b.direction).tolist())
-            if all(c.found for c in m.beams):
-                # What alignment needs does not depend on the camera frame: the beams'
-                # misalignment, measured against the true one at the same axis points.
-                axes = {c.label: Axis(c.label, np.asarray(c.axis_points_mm), c.direction) for c in m.beams}
-                true_axes = {b.label: Axis(b.label, np.array([b.centre_mm + ((p - b.centre_mm) @ b.direction) * b.direction
-                                                              for p in axes[b.label].points_mm @ R.T]), b.direction)
-                             for b in f.beams}
-                got_mis, true_mis = misalignment(*axes.values()), misalignment(*true_axes.values())
-                mis_angle.append(abs(got_mis["angle_deg"] - true_mis["angle_deg"]))
-                mis_offset.append(abs(got_mis["offset_mm"] - true_mis["offset_mm"]))
-        errs[name] = [float(np.mean(v)) for v in (d, a, d_turned, a_turned, mis_angle, mis_offset)]
-    t, r = errs["true"], errs["recovered"]
-    ratio = [x / y for x, y in zip(r, t)]
-    lines += [f"measurement on the station set ({len(frames)} frames: {', '.join(v[0] for v in STATION_VARIANTS)}), "
-              "radius given, mean errors",
-              "                         camera frame:        turned back:         misalignment:",
-              "                         dir deg   axis mm    dir deg   axis mm    angle deg   offset mm"]
-    for label, v, digits in (("true calibration", t, 4), ("recovered calibration", r, 4), ("ratio (target <= 2)", ratio, 2)):
-        lines.append(f"  {label:<22} {v[0]:>7.{digits}f}   {v[1]:>7.{digits}f}    {v[2]:>7.{digits}f}   {v[3]:>7.{digits}f}"
-                     f"    {v[4]:>9.{digits}f}   {v[5]:>9.{digits}f}")
-    figures = dict(zip(CHECK_FIGURES, (fx_pct, fy_pct, cx_px, cy_px, turn_deg, *worst_plane,
-                                       ratio[0], ratio[1], ratio[4], ratio[5])))
-    return "\n".join(lines), figures
-
-
 def run_bench(args: argparse.Namespace) -> int:
     """Run the bench ``args`` asks for; with ``--markdown FILE`` also write what it printed
     there, under the command that made it and the machine it ran on, so that the tables in
@@ -533,8 +407,12 @@ def _run_bench(args: argparse.Namespace) -> int:
         print(table)
         return 0 if " NO" not in table else 1
     if args.calibration_check:
-        print(calibration_check(poses=args.plane_poses, seed=args.seed, draws=args.draws))
-        return 0
+        from app.bench_calibration import calibration_check
+
+        print("rendering and calibrating the calibration-check draws ...", file=sys.stderr, flush=True)
+        table, ok = calibration_check(draws=args.draws, seed=args.seed)
+        print(table)
+        return 0 if ok else 1
     if args.serve:
         print(serve_bench())
         return 0

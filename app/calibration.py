@@ -22,9 +22,11 @@ from app.audit import AuditLog
 from app.frames import FramePipeline, NoFrame
 from app.loop import ApprovalLoop, Conflict
 from hardware.link import ControllerLink
-from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, find_board
+from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration import Calibration
+from vision.quality import COVERAGE_GRID, coverage_advice, coverage_map
 from vision.stripes import detect_stripes
+from vision.targets import Target
 
 
 @dataclass
@@ -82,6 +84,7 @@ class CalibrationSession:
 
     name = "calibration"
     cols, rows, square_mm = 9, 6, 30.0
+    target = Target("checkerboard", cols, rows, square_mm)
 
     def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, link: ControllerLink, audit: AuditLog,
                  calibration: Calibration, projectors_enabled: list[str], data_dir: Path,
@@ -142,7 +145,8 @@ class CalibrationSession:
                     link.set_projector(name, name in enabled)
                 if self.board_holder is not None:
                     self.board_holder.set_board(None)
-        corners = find_board(dark if dark is not None else image, self.cols, self.rows)
+        seen = self.target.find(dark if dark is not None else image)
+        corners = None if seen is None else seen[1]
         stripe = None
         if dark is not None:
             stripes = detect_stripes(image, dark)
@@ -154,30 +158,48 @@ class CalibrationSession:
                                   plane=plane, corners=info["corners"], stripe_points=info["stripe_points"])
         return cap.summary()
 
+    def coverage(self) -> dict:
+        """Where the captures' target points fell in the image (live, before computing):
+        per cell of the coverage grid, how many; and the image zones no capture reached."""
+        cam = self.frames_camera()
+        cols, rows = COVERAGE_GRID
+        grid = np.zeros((rows, cols), int)
+        for c in self.captures.values():
+            if c.corners is not None:
+                i = np.clip((c.corners[:, 1] / cam[1] * rows).astype(int), 0, rows - 1)
+                j = np.clip((c.corners[:, 0] / cam[0] * cols).astype(int), 0, cols - 1)
+                np.add.at(grid, (i, j), 1)
+        cov = {"grid": grid.tolist(), "cells_covered": float((grid > 0).mean())}
+        return {**cov, "empty_zones": coverage_advice(cov), "map": coverage_map(cov)}
+
+    def frames_camera(self) -> tuple[int, int]:
+        """The image's width and height (of the captures)."""
+        for c in self.captures.values():
+            return c.image.shape[1], c.image.shape[0]
+        return 1, 1
+
     def compute(self) -> dict:
-        """Calibrate from the captures; the figures, and a calibration ready to save."""
+        """Calibrate from the captures (the camera from its views, then camera, poses and
+        planes together); the figures, the calibration's quality, and a calibration ready to save."""
         cams = [(f"capture {c.id}", c.image) for c in self.captures.values() if c.kind == "camera"]
-        # The planes' boards (their dark frames) join the camera views: they constrain the
-        # camera where the beams are measured (README, Calibration).
-        cams += [(f"capture {c.id} (plane {c.plane})", c.dark) for c in self.captures.values()
-                 if c.kind == "plane" and c.corners is not None]
-        cam = calibrate_camera(cams, cols=self.cols, rows=self.rows, square_mm=self.square_mm)
-        planes, figures = [], []
-        for p in self.planes:
-            views = [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
-                     if c.kind == "plane" and c.plane == p.name]
-            pc = calibrate_plane(cam.camera, views, name=p.name, beam=p.beam, cols=self.cols,
-                                 rows=self.rows, square_mm=self.square_mm)
-            planes.append(pc.plane)
-            figures.append({"plane": p.name, "poses": pc.poses, "rms_mm": pc.rms_mm, "inliers": pc.inliers,
-                            "points": pc.points})
-        self.calibration = Calibration(cam.camera, tuple(planes))
-        K = cam.camera.matrix
+        cam = calibrate_camera(cams, target=self.target)
+        plane_views = [(p.name, p.beam, [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
+                                         if c.kind == "plane" and c.plane == p.name]) for p in self.planes]
+        pc = calibrate_planes(cam.camera, plane_views, target=self.target, camera_views=cam.refinement.views)
+        self.calibration = pc.calibration
+        K = pc.calibration.camera.matrix
+        ref = pc.refinement
+        sd = dict(zip(ref.parameter_names, np.sqrt(np.diag(ref.covariance)).tolist()))
         self.result = {"camera": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
-                                  "distortion": cam.camera.distortion.tolist(), "rms_px": cam.rms_px, "sigma": cam.sigma,
-                                  "per_view_px": dict(zip(cam.views_used, cam.per_view_px)),
-                                  "suspects": cam.suspects, "without_board": cam.views_without_board},
-                       "planes": figures}
+                                  "distortion": pc.calibration.camera.distortion.tolist(), "rms_px": ref.target_rms_px,
+                                  "sigma": {k: sd[k] for k in ("fx", "fy", "cx", "cy")},
+                                  "per_view_px": ref.view_rms, "dropped": ref.dropped,
+                                  "without_board": cam.views_without_target, "distortion_model": ref.model_note},
+                       "planes": [{"plane": f.plane.name, "poses": f.poses,
+                                   "rms_mm": pc.quality["planes"][f.plane.name]["rms_mm"], "inliers": f.inliers,
+                                   "points": f.points} for f in pc.planes],
+                       "predicted": pc.quality["predicted"], "warnings": pc.warnings,
+                       "coverage": {**pc.quality["coverage"], "map": coverage_map(pc.quality["coverage"])}}
         return self.result
 
     def save(self, who: str) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -137,7 +138,7 @@ def _board(text: str) -> tuple[int, int]:
 
 
 def _charuco(text: str):
-    from vision.calibrate import Charuco
+    from vision.targets import Charuco
 
     name, _, marker = text.partition(":")
     try:
@@ -148,9 +149,46 @@ def _charuco(text: str):
     return Charuco(name, marker_mm)
 
 
+def _target(args: argparse.Namespace):
+    from vision.targets import Target
+
+    cols, rows = args.board
+    if args.circles:
+        if getattr(args, "charuco", None):
+            raise CalibrationRefusedArg("--circles and --charuco: give one target")
+        return Target(args.circles, cols, rows, args.square)
+    if getattr(args, "charuco", None):
+        return Target("charuco", cols, rows, args.square, charuco=args.charuco)
+    return Target("checkerboard", cols, rows, args.square)
+
+
+class CalibrationRefusedArg(ValueError):
+    """Options that do not make one target."""
+
+
+def _print_quality(quality: dict, warnings: list[str]) -> None:
+    from vision.quality import coverage_map
+
+    cov = quality["coverage"]
+    depth = cov["depth_mm"]
+    print(f"coverage of the image by the target's points ({100 * cov['cells_covered']:.0f} % of cells; "
+          f"targets at {depth[0]:.0f}-{depth[1]:.0f} mm):", file=sys.stderr)
+    for line in coverage_map(cov).splitlines():
+        print("  " + line, file=sys.stderr)
+    pred = quality.get("predicted")
+    if pred:
+        print(f"predicted misalignment sigma from the calibration alone (beams {pred['beams'][0]}, "
+              f"{pred['beams'][1]} of radius {pred['radius_mm']:g} mm where the stripes were calibrated): "
+              f"angle {pred['angle_deg']:.4f} deg, offset {pred['offset_mm']:.4f} mm", file=sys.stderr)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+
+
 def _calibrate(args: argparse.Namespace) -> int:
-    from vision.calibrate import MIN_CHARUCO_CORNERS, CalibrationRefused, calibrate_camera, calibrate_plane
-    from vision.calibration import Calibration, camera_from_dict
+    from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes, camera_prior, camera_quality
+    from vision.calibration import camera_from_dict
+    from vision.quality import coverage
+    from vision.targets import MIN_CHARUCO_CORNERS
 
     def fail(msg: str) -> int:
         print(f"trussalign calibrate {args.what}: {msg}", file=sys.stderr)
@@ -158,52 +196,113 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     if args.what == "arms":
         return _calibrate_arms(args, fail)
-    cols, rows = args.board
+    if args.what == "verify":
+        return _calibrate_verify(args, fail)
     try:
+        target = _target(args)
         if args.what == "camera":
-            images = [(str(p), load_image(p)) for p in args.images]
-            result = calibrate_camera(images, cols=cols, rows=rows, square_mm=args.square, drop=tuple(args.drop),
-                                      charuco=args.charuco)
+            images = [(str(p), load_image(p, channel=args.channel)) for p in args.images]
+            result = calibrate_camera(images, target=target, drop=tuple(args.drop))
             for name, err in zip(result.views_used, result.per_view_px):
-                flag = "  <- spoils the fit; consider --drop" if name in result.suspects else ""
-                print(f"{name}: {err:.3f} px{flag}", file=sys.stderr)
-            for name in result.views_without_board:
-                why = (f"fewer than {MIN_CHARUCO_CORNERS} ChArUco corners found" if args.charuco
-                       else f"no {cols}x{rows} board found")
+                print(f"{name}: {err:.3f} px", file=sys.stderr)
+            for name, why in result.dropped.items():
+                print(f"{name}: left out: {why}", file=sys.stderr)
+            for name in result.views_without_target:
+                why = (f"fewer than {MIN_CHARUCO_CORNERS} ChArUco corners found" if target.kind == "charuco"
+                       else f"no {target.describe()} found")
                 print(f"{name}: {why} (not used)", file=sys.stderr)
-            print(f"reprojection RMS {result.rms_px:.3f} px over {len(result.views_used)} views", file=sys.stderr)
+            print(f"reprojection RMS {result.rms_px:.3f} px over {len(result.views_used)} views; "
+                  f"{result.refinement.model_note}", file=sys.stderr)
             print("standard deviations: " + "  ".join(f"{k} {v:.2g}" for k, v in result.sigma.items())
                   + " (px for fx fy cx cy)", file=sys.stderr)
-            Path(args.output).write_text(json.dumps({"units": "mm", "camera": result.camera.to_dict()}, indent=2) + "\n")
+            quality = camera_quality(result)
+            quality["coverage"] = coverage(result.camera, result.refinement)
+            _print_quality(quality, [])
+            Path(args.output).write_text(json.dumps({"units": "mm", "camera": result.camera.to_dict(),
+                                                     "quality": quality}, indent=2) + "\n")
             return 0
-        camera = camera_from_dict(json.loads(Path(args.camera).read_text()), source=args.camera)
-        planes = []
+        data = json.loads(Path(args.camera).read_text())
+        camera = camera_from_dict(data, source=args.camera)
+        prior = camera_prior(data, camera)
+        if prior is None:
+            print(f"warning: {args.camera} has no 'quality' (an older camera file): the camera is refined from the "
+                  "planes' views alone; run calibrate camera again to give it its own views", file=sys.stderr)
+        plane_views = []
+        shape = (camera.height, camera.width)
         for spec in args.plane:
             name, _, beam = spec[0].partition(":")
             if not name or not beam:
-                return fail(f"--plane: expected NAME:CYLINDER then its images, got {spec[0]!r}")
+                return fail(f"--plane: expected NAME:BEAM then its images, got {spec[0]!r}")
+            if len(spec) < 2:
+                return fail(f"--plane {spec[0]}: no images given")
             views = []
             for path in spec[1:]:
                 p = Path(path)
                 dark = p.with_name(p.stem + ".dark" + p.suffix)
                 if not dark.exists():
-                    return fail(f"{path}: its projectors-off image {dark} is missing")
-                shape = (camera.height, camera.width)
+                    print(f"{path}: no {dark.name} beside it: target and stripe both taken from the lit view",
+                          file=sys.stderr)
                 views.append((path, load_image(p, shape=shape, channel=args.channel),
-                              load_image(dark, shape=shape, channel=args.channel)))
-            result = calibrate_plane(camera, views, name=name, beam=beam, cols=cols, rows=rows,
-                                     square_mm=args.square)
-            print(f"plane {name} ({beam}): {result.poses} poses, {result.inliers}/{result.points} points, "
-                  f"RMS {result.rms_mm:.3f} mm", file=sys.stderr)
-            planes.append(result.plane)
-        Calibration.from_dict(Calibration(camera, tuple(planes)).to_dict(), source=args.output).save(args.output)
+                              load_image(dark, shape=shape, channel=args.channel) if dark.exists() else None))
+            plane_views.append((name, beam, views))
+        result = calibrate_planes(camera, plane_views, target=target, prior=prior,
+                                  circle_radius_mm=float((data.get("quality") or {}).get("circle_radius_mm", 0.0)),
+                                  beam_radius_mm=args.beam_radius)
+        for fit in result.planes:
+            q = result.quality["planes"][fit.plane.name]
+            print(f"plane {fit.plane.name} ({fit.plane.beam}): {fit.poses} poses, {fit.inliers}/{fit.points} points; "
+                  f"refined with the camera: RMS {q['rms_mm']:.3f} mm", file=sys.stderr)
+            for problem in fit.problems:
+                print(f"  {problem} (not used)", file=sys.stderr)
+        ref = result.refinement
+        for name, why in ref.dropped.items():
+            print(f"{name}: left out: {why}", file=sys.stderr)
+        print(f"joint refinement: {len(ref.views)} views, target RMS {ref.target_rms_px:.3f} px, "
+              f"distortion {ref.model}", file=sys.stderr)
+        _print_quality(result.quality, result.warnings)
+        result.calibration.save(args.output)
         return 0
-    except (CalibrationRefused, CalibrationError, ImageError) as exc:
+    except (CalibrationRefused, CalibrationError, ImageError, CalibrationRefusedArg) as exc:
         return fail(str(exc))
     except OSError as exc:
         return fail(f"{exc.filename}: {exc.strerror}")
     except json.JSONDecodeError as exc:
         return fail(f"{args.camera}: not valid JSON: {exc}")
+
+
+def _calibrate_verify(args: argparse.Namespace, fail) -> int:
+    """Measure a straight bar across every plane in several poses; print the health figures."""
+    from vision.verify import verify
+
+    try:
+        calibration = Calibration.load(args.calibration)
+        shape = (calibration.camera.height, calibration.camera.width)
+        frames = []
+        for path in args.images:
+            p = Path(path)
+            dark = p.with_name(p.stem + ".dark" + p.suffix)
+            frames.append((path, load_image(p, shape=shape, channel=args.channel),
+                           load_image(dark, shape=shape, channel=args.channel) if dark.exists() else None))
+        report = verify(calibration, frames, radius_mm=args.radius)
+    except (CalibrationError, ImageError, ValueError) as exc:
+        return fail(str(exc))
+    for pose in report.poses:
+        if not pose.found:
+            print(f"{pose.name}: not measured: {pose.reason}", file=sys.stderr)
+            continue
+        radius = "".join(f", radius {lab} {e:+.3f} mm" for lab, e in (pose.radius_error_mm or {}).items())
+        verdict = "FAILED: " + "; ".join(pose.failed) if pose.failed else "ok"
+        print(f"{pose.name}: angle {pose.angle_deg:.4f} deg (sigma {pose.angle_sigma_deg:.4f}), offset "
+              f"{pose.offset_mm:.4f} mm (sigma {pose.offset_sigma_mm:.4f}){radius}: {verdict}", file=sys.stderr)
+    summary = report.summary()
+    print(json.dumps(summary))
+    if not report.healthy:
+        print("calibration check FAILED: the straight bar does not measure straight"
+              + (" and of its radius" if args.radius else "") + " within what the calibration claims; calibrate "
+              "again (a plane or the camera may have moved)" if report.measured else
+              "calibration check: the bar was measured in no image", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _calibrate_arms(args: argparse.Namespace, fail) -> int:
@@ -243,10 +342,27 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _add_board(parser: argparse.ArgumentParser) -> None:
-    """The checkerboard's options, the same for every calibration step."""
+    """The target's options, the same for every calibration step."""
     parser.add_argument("--board", type=_board, required=True, metavar="COLSxROWS",
-                        help="inner corners, as OpenCV counts them")
-    parser.add_argument("--square", type=float, required=True, metavar="MM", help="side of a square")
+                        help="a checkerboard's inner corners, or with --circles the circles per row and the rows, "
+                             "as OpenCV counts them")
+    parser.add_argument("--square", type=_positive_mm, required=True, metavar="MM",
+                        help="a checkerboard's square; a symmetric grid's centre spacing; an asymmetric grid's "
+                             "spacing between rows (centres in a row twice that apart: centre (row i, column j) "
+                             "at ((2j + i mod 2) MM, i MM), OpenCV's convention)")
+    parser.add_argument("--circles", choices=("symmetric", "asymmetric"),
+                        help="the target is a grid of dark circles on white (symmetric: rows of circles one above "
+                             "the other; asymmetric: every other row offset by half a spacing)")
+
+
+def _positive_mm(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive length in mm, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -296,47 +412,72 @@ def build_parser() -> argparse.ArgumentParser:
     csub = c.add_subparsers(dest="what", required=True)
     cc = csub.add_parser(
         "camera", formatter_class=argparse.RawDescriptionHelpFormatter,
-        help="camera intrinsics and distortion from checkerboard images",
-        description=("Calibrate the camera (OpenCV/Zhang, distortion k1 k2 p1 p2 k3) and write the 'camera' part "
-                     "of a calibration file.\n\nImages to take: 15 to 30 views of a flat checkerboard filling a "
-                     "good part of the image, tilted by 20 to 60 deg in different directions, at several "
-                     "distances, reaching the image corners; sharp, evenly lit, the whole board in view "
-                     "(with a ChArUco board, --charuco, part of it is enough: take it into the corners). "
-                     "Give the light planes' board images too (the NAME.dark.png of 'calibrate planes'): "
-                     "they hold the board where the beams are measured (on the calibration check they pin "
-                     "the camera better where it matters; README, Calibration, gives the figures). "
-                     "Views whose error spoils the fit are pointed out; leave them out with --drop."))
+        help="camera intrinsics and distortion from images of a checkerboard, ChArUco board or circle grid",
+        description=("Calibrate the camera and write the 'camera' part of a calibration file, with its quality "
+                     "(the fit's covariance, which 'calibrate planes' takes on).\n\nImages to take: 15 to 30 "
+                     "views of a flat target filling a good part of the image, tilted by 20 to 60 deg in "
+                     "different directions, at several distances, reaching the image corners; sharp, evenly lit, "
+                     "the whole target in view (with a ChArUco board, --charuco, part of it is enough: take it "
+                     "into the corners). OpenCV's (Zhang's) calibration starts it; a joint refinement then "
+                     "chooses the distortion model the views support (k3 only when they reach the image "
+                     "corners), fits circle centres where their images centre, and leaves out views that "
+                     "disagree (named). Printed: each view's error, the standard deviations, a map of where "
+                     "the target's points fell (. none, 1-9 more)."))
     _add_board(cc)
     cc.add_argument("--charuco", type=_charuco, metavar="DICTIONARY:MARKER_MM",
                     help="the board is a ChArUco board (OpenCV's layout: COLS+1 x ROWS+1 squares, the one at "
                          "the top left black) with markers of this dictionary and side, e.g. DICT_4X4_50:22; "
                          "views that show only part of it count")
+    cc.add_argument("--channel", choices=CHANNELS, default="grey",
+                    help="grey (default), or the channel of a colour camera's images to read")
     cc.add_argument("--drop", action="append", default=[], metavar="IMAGE", help="leave this view out (repeatable)")
     cc.add_argument("-o", "--output", required=True, metavar="camera.json")
     cc.add_argument("images", nargs="+", metavar="IMAGE")
     cc.set_defaults(func=_calibrate)
     cp = csub.add_parser(
         "planes", formatter_class=argparse.RawDescriptionHelpFormatter,
-        help="each light plane from its stripe on the checkerboard at three or more poses",
-        description=("Calibrate light planes and write a calibration file (camera and planes).\n\n"
-                     "Images to take, per projector: the checkerboard where that projector's stripe crosses it, "
-                     "at three or more poses (different depths and tilts; twelve, their boards also given to "
-                     "'calibrate camera', is what the calibration check takes; README, Calibration, gives "
-                     "what that reaches and what eight reach), with only that projector on "
-                     "(NAME.png) and with it off (NAME.dark.png beside it); the board's pose comes from the "
-                     "dark image, the stripe from the difference. Let the stripe run across the squares: it "
-                     "is measured where it crosses white ones, clear of the black. "
-                     "Images in any format OpenCV reads; colour images with --channel. Repeat --plane for each projector:\n"
+        help="the light planes, each from its stripe on the target at three or more poses, refined with the camera",
+        description=("Calibrate light planes (any number; a beam needs two to be measured) and write a "
+                     "calibration file with its quality.\n\nImages to take, per projector: the target (a "
+                     "checkerboard or a circle grid) where that projector's stripe crosses it, at three or more "
+                     "poses (eight or more: different depths and tilts, where the beams are measured), with "
+                     "only that projector on (NAME.EXT) and, best, with it off (NAME.dark.EXT beside it: the "
+                     "target is found on it, the stripe on the difference). Without the dark view both come "
+                     "from the lit one (the stripe painted out to find the target; docs/calibration.md gives "
+                     "what that costs). Let the stripe run across the target's white: it is measured there, "
+                     "clear of the marks. Images in any format OpenCV reads; a colour camera's lasers with "
+                     "--channel. The camera, every target pose and the planes are then refined together (the "
+                     "camera file's covariance as the camera's prior), and the calibration's uncertainty is "
+                     "carried to the misalignment the station acts on: printed, stored in the file's "
+                     "'quality', and a warning with the views to add when it exceeds a third of the "
+                     "tolerances (0.05 deg, 0.1 mm). Repeat --plane for each projector:\n"
                      "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
     cp.add_argument("--camera", required=True, metavar="camera.json", help="from trussalign calibrate camera")
     _add_board(cp)
-    cp.add_argument("--plane", action="append", nargs="+", required=True, metavar="NAME:CYLINDER IMAGE",
+    cp.add_argument("--plane", action="append", nargs="+", required=True, metavar="NAME:BEAM IMAGE",
                     help="a plane's name, its beam's label, and its images (repeatable)")
     cp.add_argument("--channel", choices=CHANNELS, default="grey",
-                    help="grey (default), or the lasers' colour channel of a colour camera (board and stripe "
+                    help="grey (default), or the lasers' colour channel of a colour camera (target and stripe "
                          "are both read on it)")
+    cp.add_argument("--beam-radius", type=_positive_mm, default=25.0, metavar="MM",
+                    help="the beams' radius, for the predicted misalignment sigma (default 25)")
     cp.add_argument("-o", "--output", required=True, metavar="calibration.json")
     cp.set_defaults(func=_calibrate)
+
+    cv = csub.add_parser(
+        "verify", help="check a calibration with a straight reference bar of known radius (every morning)",
+        description=("Measure a straight reference bar laid across every light plane (both beams' planes) in "
+                     "several poses (IMAGE, and IMAGE.dark.EXT beside it when taken). A straight bar is one axis: "
+                     "the part each beam's planes see must measure coaxial with the other's, and of the bar's "
+                     "radius. Prints per pose the angle and offset between the parts with their standard "
+                     "deviations (the measurement's and the calibration's own), the radius errors (--radius), "
+                     "then a JSON summary: the worst figures and their spread between poses. Exit status 1 "
+                     "when a pose is off by more than 4 sigma (its radius: and 0.2 %): calibrate again."))
+    cv.add_argument("--calibration", required=True, metavar="CAL.json")
+    cv.add_argument("--radius", type=_positive_mm, metavar="MM", help="the bar's radius")
+    cv.add_argument("--channel", choices=CHANNELS, default="grey", help="grey (default) or a colour channel")
+    cv.add_argument("images", nargs="+", metavar="IMAGE")
+    cv.set_defaults(func=_calibrate)
 
     ca = csub.add_parser(
         "arms", help="an arm's base frame in camera coordinates (hand-eye), on the running station",
@@ -390,12 +531,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench the e-stop and the station's faults against a served simulated station "
                         "(latency alone and under abuse, lost e-stop byte, camera loss, NaN config, release race)")
     b.add_argument("--calibration-check", action="store_true",
-                   help="calibrate the station from rendered board images and compare with the truth")
-    b.add_argument("--draws", type=int, default=1,
-                   help="--calibration-check: draws of board poses and noise (seeds --seed, --seed + 1, ...), "
-                        "each draw's figures with their median and worst (default 1)")
-    b.add_argument("--plane-poses", type=int, default=12,
-                   help="--calibration-check: board poses per light plane (default 12)")
+                   help="follow the calibration procedure on rendered views of three rigs (the station, a wide-angle "
+                        "one with strong distortion, a circle grid with a red laser on a colour camera as JPEG) and "
+                        "compare with the truth: 8 and 12 poses per plane, lit views alone, predicted sigma against "
+                        "the observed error")
+    b.add_argument("--draws", type=int, default=2,
+                   help="--calibration-check: draws per rig (seeds --seed, --seed + 1, ...; default 2)")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.add_argument("--markdown", metavar="FILE.md",
                    help="also write what the bench prints to this Markdown file, under the command and the machine "

@@ -40,7 +40,7 @@ from app.audit import AuditLog
 from app.frames import MeasuredFrame
 from hardware.link import ControllerLink, LinkError, MoveState
 from vision.geometry import Axis, Transform, angle_between_deg, unit
-from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, move_json, plan
+from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, misalignment_sigma, move_json, plan
 
 log = logging.getLogger("trussalign")
 
@@ -146,6 +146,9 @@ class LoopSettings:
     actuation_tolerance: float = 0.08
     max_frame_age_s: float = 1.5  # older: camera lost or pipeline stuck, the station faults
     verify_timeout_s: float = 10.0  # no verification within this after a move: fault
+    # The misalignment's sigmas the calibration alone leaves (its file's quality): a bias
+    # that no averaging of frames takes off, added to every uncertainty the loop judges by.
+    calibration_sigma: dict[str, float] | None = None
 
 
 def _average(window: list[dict[str, Axis]]):
@@ -281,19 +284,17 @@ class ApprovalLoop:
         s = self.settings
         labels = list(mean)
         before = misalignment(mean[labels[0]], mean[labels[1]])
-        # The offset is read off one beam's axis line carried to the other beam's axis
-        # points: a direction error counts with that lever.
-        lever = max(float(np.linalg.norm(p - mean[other].midpoint_mm)) for lab in labels
-                    for other in labels if other != lab for p in mean[lab].points_mm)
 
         def spread(per_beam: dict[str, tuple[float, float]]) -> dict[str, float]:
-            return {"angle_deg": math.hypot(per_beam[labels[0]][0], per_beam[labels[1]][0]),
-                    "offset_mm": math.sqrt(sum(per_beam[l][1] ** 2 + (math.radians(per_beam[l][0]) * lever) ** 2
-                                               for l in labels))}
+            return misalignment_sigma(mean[labels[0]], mean[labels[1]], per_beam[labels[0]], per_beam[labels[1]])
 
         uncertainty = spread(unc)
         frame_sigma = spread({l: (float(np.mean([w[l].direction_sigma_deg for w in self._window])),
                                   float(np.mean([w[l].position_sigma_mm for w in self._window]))) for l in labels})
+        if s.calibration_sigma:
+            for sig in (uncertainty, frame_sigma):
+                for key in sig:
+                    sig[key] = math.hypot(sig[key], s.calibration_sigma[key])
         self.averaged = {"misalignment": before, "uncertainty": uncertainty,
                          "tolerance": {"angle_deg": s.angle_tol_deg, "offset_mm": s.offset_tol_mm}}
         # One frame's uncertainty includes what averaging frames of a still scene cannot take
@@ -305,8 +306,10 @@ class ApprovalLoop:
                 or frame_sigma["offset_mm"] > UNCERTAIN_TOLERANCES * s.offset_tol_mm):
             why = (f"{UNCERTAIN}: one frame's angle sigma {frame_sigma['angle_deg']:.3f} deg, offset sigma "
                    f"{frame_sigma['offset_mm']:.3f} mm (at most {UNCERTAIN_TOLERANCES:g} x the tolerances "
-                   f"{s.angle_tol_deg:g} deg, {s.offset_tol_mm:g} mm); clean the beams, take a dark frame or widen "
-                   "the tolerances")
+                   f"{s.angle_tol_deg:g} deg, {s.offset_tol_mm:g} mm"
+                   + (f"; the calibration alone {s.calibration_sigma['angle_deg']:.3f} deg, "
+                      f"{s.calibration_sigma['offset_mm']:.3f} mm" if s.calibration_sigma else "")
+                   + "); clean the beams, take a dark frame, calibrate again or widen the tolerances")
             if self.state == State.MEASURING and self.reason.startswith(UNCERTAIN):
                 self.reason = why  # the same refusal, this frame's figures
             else:

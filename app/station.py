@@ -98,7 +98,8 @@ def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettin
         target_mm=np.array(a.target_mm) if a.target_mm else None, limits=config.limits.planner,
         angle_tol_deg=a.angle_tol_deg, offset_tol_mm=a.offset_tol_mm, stable_frames=lp.stable_frames,
         max_auto_steps=lp.max_auto_steps, actuation_tolerance=lp.actuation_tolerance,
-        max_frame_age_s=lp.max_frame_age_s, verify_timeout_s=lp.verify_timeout_s)
+        max_frame_age_s=lp.max_frame_age_s, verify_timeout_s=lp.verify_timeout_s,
+        calibration_sigma=calibration.predicted_sigma)
 
 
 class Watchdog:

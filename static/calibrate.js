@@ -43,8 +43,25 @@ async function thumb(c) {
   return fig;
 }
 
+// The coverage map, live: each cell of the image shaded by how many target points fell in it.
+function showCoverage(cov) {
+  const top = Math.max(1, ...cov.grid.flat());
+  const cells = cov.grid.flatMap((row) => row.map((n) => {
+    const td = document.createElement("span");
+    td.className = n ? "cell" : "cell empty";
+    td.style.opacity = n ? String(0.35 + 0.65 * n / top) : "";
+    td.title = `${n} points`;
+    return td;
+  }));
+  $("coverage").style.gridTemplateColumns = `repeat(${cov.grid[0].length}, 1fr)`;
+  $("coverage").replaceChildren(...cells);
+  $("coverage-note").textContent = `${Math.round(100 * cov.cells_covered)} % of the image reached` +
+    (cov.empty_zones.length ? `; no target yet in the ${cov.empty_zones.join(", ")}` : "");
+}
+
 async function refresh() {
   const s = await api("GET", "/calibration");
+  showCoverage(s.coverage);
   $("captures").replaceChildren(...(await Promise.all(s.captures.slice().reverse().map(thumb))));
   if (!$("plane-buttons").children.length) {
     for (const p of s.planes) {
@@ -62,8 +79,13 @@ function show(r) {
   const pm = (k) => `${c[k].toFixed(2)} \u00b1 ${c.sigma[k].toFixed(2)}`;
   const lines = [`camera: fx ${pm("fx")}  fy ${pm("fy")}  cx ${pm("cx")}  cy ${pm("cy")} px`,
     `distortion ${c.distortion.map((v) => v.toFixed(4)).join(" ")}`, `reprojection RMS ${c.rms_px.toFixed(3)} px`,
-    ...Object.entries(c.per_view_px).map(([k, v]) => `  ${k}: ${v.toFixed(3)} px${c.suspects.includes(k) ? "  <- spoils the fit" : ""}`),
-    ...r.planes.map((p) => `plane ${p.plane}: ${p.poses} poses, RMS ${p.rms_mm.toFixed(3)} mm, ${p.inliers}/${p.points} points`)];
+    c.distortion_model,
+    ...Object.entries(c.per_view_px).map(([k, v]) => `  ${k}: ${v.toFixed(3)} px`),
+    ...Object.entries(c.dropped).map(([k, why]) => `  ${k}: left out: ${why}`),
+    ...r.planes.map((p) => `plane ${p.plane}: ${p.poses} poses, RMS ${p.rms_mm.toFixed(3)} mm, ${p.inliers}/${p.points} points`),
+    r.predicted ? `predicted misalignment sigma (calibration alone): angle ${r.predicted.angle_deg.toFixed(4)} deg, ` +
+      `offset ${r.predicted.offset_mm.toFixed(4)} mm` : "no misalignment predicted (fewer than two beams of two planes)",
+    ...r.warnings.map((w) => `WARNING: ${w}`)];
   $("result").textContent = lines.join("\n");
 }
 

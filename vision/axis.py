@@ -109,6 +109,7 @@ class CylinderFit:
         direction_sigma_deg: Standard deviation of the direction (both tilts combined).
         position_sigma_mm: Standard deviation of ``point_mm`` across the axis.
         residuals_mm: (N,) signed radial residual of every point.
+        radius_sigma_mm: Standard deviation of the radius (0 when it was held fixed).
     """
 
     point_mm: np.ndarray
@@ -118,6 +119,7 @@ class CylinderFit:
     direction_sigma_deg: float
     position_sigma_mm: float
     residuals_mm: np.ndarray
+    radius_sigma_mm: float = 0.0
 
 
 def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
@@ -215,6 +217,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         direction_sigma_deg=math.degrees(math.sqrt(max(0.0, var[0] + var[1]))),
         position_sigma_mm=math.sqrt(max(0.0, var[2] + var[3])),
         residuals_mm=res,
+        radius_sigma_mm=0.0 if radius_fixed else math.sqrt(max(0.0, var[4])),
     )
 
 

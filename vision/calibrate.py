@@ -5,306 +5,260 @@ the Ciclop/Horus scanner do."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from vision.calibration import Camera, LightPlane
-from vision.geometry import angle_between_deg, unit
+from vision.geometry import angle_between_deg, perpendicular_basis, unit
 from vision.stripes import detect_stripes
-
-
-class CalibrationRefused(ValueError):
-    """Images that cannot give a trustworthy calibration; the message says why."""
-
-
-_SUBPIX = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-
-
-def board_points(cols: int, rows: int, square_mm: float) -> np.ndarray:
-    """(rows * cols, 3) inner corners in the board frame, row by row (OpenCV's order)."""
-    j, i = np.mgrid[1:rows + 1, 1:cols + 1]
-    return np.stack([i.ravel() * square_mm, j.ravel() * square_mm, np.zeros(i.size)], axis=1).astype(np.float32)
-
-
-@dataclass(frozen=True)
-class Charuco:
-    """A ChArUco board: the checkerboard with an ArUco marker in each white square, so that
-    each corner is known by the markers beside it and a partly visible board still counts.
-
-    Attributes:
-        dictionary: OpenCV's name of the marker dictionary, e.g. ``"DICT_4X4_50"``.
-        marker_mm: Side of a marker (smaller than the square).
-    """
-
-    dictionary: str
-    marker_mm: float
-
-    def board(self, cols: int, rows: int, square_mm: float):
-        """OpenCV's board of ``(cols + 1) x (rows + 1)`` squares (``cols x rows`` inner corners)."""
-        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
-            raise CalibrationRefused(f"ChArUco dictionary {self.dictionary!r} is not one of OpenCV's "
-                                     "(e.g. DICT_4X4_50, DICT_5X5_100)")
-        if not 0 < self.marker_mm < square_mm:
-            raise CalibrationRefused(f"ChArUco marker side {self.marker_mm} mm: expected more than 0 and "
-                                     f"less than the square's {square_mm} mm")
-        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard((cols + 1, rows + 1), square_mm, self.marker_mm, d)
-
-
-MIN_CHARUCO_CORNERS = 8
-
-
-def find_charuco(image: np.ndarray, board) -> tuple[np.ndarray, np.ndarray] | None:
-    """The ChArUco corners seen in a view: (ids (N,), sub-pixel corners (N, 2)), or None when
-    fewer than ``MIN_CHARUCO_CORNERS`` are found."""
-    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(image)
-    if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
-        return None
-    # Only the strip between a corner and the markers beside it holds the corner alone.
-    clear = (board.getSquareLength() - board.getMarkerLength()) / 2 / board.getSquareLength()
-    return ids.ravel(), saddle_points(image, corners.reshape(-1, 2).astype(np.float64), clear_fraction=0.8 * clear)
-
-
-def find_board(image: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
-    """Sub-pixel inner corners of a checkerboard, (rows * cols, 2), or None."""
-    found, corners = cv2.findChessboardCorners(image, (cols, rows),
-                                               cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-    if not found:
-        return None
-    corners = cv2.cornerSubPix(image, corners, (5, 5), (-1, -1), _SUBPIX).reshape(-1, 2)
-    return saddle_points(image, corners.astype(np.float64))
-
-
-def _saddle_fit(radius_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Window offsets and the weighted least-squares solver of the quadric
-    ``a dx^2 + b dx dy + c dy^2 + d dx + e dy + f`` over a (2r+1)^2 window."""
-    dy, dx = (o.ravel() for o in np.mgrid[-radius_px:radius_px + 1, -radius_px:radius_px + 1])
-    A = np.stack([dx * dx, dx * dy, dy * dy, dx, dy, np.ones(dx.size)], axis=1).astype(np.float64)
-    w = np.exp(-(dx * dx + dy * dy) / (2 * (radius_px / 1.5) ** 2))
-    solver = np.linalg.pinv(A * w[:, None]) * w[None, :]
-    return dx, dy, solver
-
-
-def saddle_points(image: np.ndarray, corners_px: np.ndarray, *, iterations: int = 4,
-                  clear_fraction: float = 0.25) -> np.ndarray:
-    """Checkerboard corners refined as the saddle points of the smoothed image.
-
-    A blurred X-junction is a saddle of the intensity surface; a quadric fitted to a small
-    window around each corner of the smoothed image puts it at the saddle point (Lucchese and
-    Mitra, 2002). Measured on the station's rendered boards it halves cornerSubPix's mean
-    error (0.051 to 0.022 px without noise, 0.057 to 0.030 px with it). The window is a quarter of the
-    board's squares (at most 4 px) so that only the four edges meeting at the corner fall in
-    it. A corner whose fit is no saddle, or moves it more than a pixel, keeps its input.
-
-    Args:
-        image: The board image, 8-bit or 16-bit single channel.
-        corners_px: (N, 2) corners from cornerSubPix, of one board (their spacing sizes the window).
-        clear_fraction: Fraction of the square's side around a corner that holds nothing but
-            the four squares' edges (a quarter for a checkerboard; less beside ChArUco markers).
-
-    Returns:
-        (N, 2) refined corners, float64.
-    """
-    spacing_px = 16.0
-    if len(corners_px) > 1:
-        apart = np.linalg.norm(corners_px[:, None] - corners_px[None], axis=2)
-        np.fill_diagonal(apart, np.inf)
-        spacing_px = float(np.median(apart.min(axis=1)))
-    r = int(np.clip(spacing_px * clear_fraction, 2, 4))
-    smooth = cv2.GaussianBlur(image.astype(np.float32), (0, 0), r / 2.7)
-    dx, dy, solver = _saddle_fit(r)
-    h, w = smooth.shape
-    out = corners_px.copy()
-    centre = np.rint(corners_px).astype(int)
-    inside = (centre[:, 0] >= r) & (centre[:, 0] < w - r) & (centre[:, 1] >= r) & (centre[:, 1] < h - r)
-    for _ in range(iterations):
-        c = centre[inside]
-        coef = smooth[c[:, 1, None] + dy, c[:, 0, None] + dx] @ solver.T
-        a, b, cc, d, e = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
-        det = 4 * a * cc - b * b
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sx = (b * e - 2 * cc * d) / det
-            sy = (b * d - 2 * a * e) / det
-        new = c + np.stack([sx, sy], axis=1)
-        ok = (det < 0) & (np.linalg.norm(new - corners_px[inside], axis=1) < 1.0)
-        idx = np.nonzero(inside)[0]
-        out[idx[ok]] = new[ok]
-        out[idx[~ok]] = corners_px[idx[~ok]]
-        moved = np.rint(out).astype(int)
-        inside &= (moved[:, 0] >= r) & (moved[:, 0] < w - r) & (moved[:, 1] >= r) & (moved[:, 1] < h - r)
-        centre = np.where(inside[:, None], moved, centre)
-    return out
-
-
-SIGMA_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+from vision.calibration import Calibration
+from vision.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
+from vision.refine import MODELS, Refinement, View, reach_fraction, refine
+from vision.targets import CalibrationRefused, Target, circle_radius_mm
 
 
 @dataclass(frozen=True)
 class CameraCalibration:
+    """A camera calibrated from views of a target.
+
+    Attributes:
+        camera: The camera (the joint refinement's, see ``vision.refine``).
+        rms_px: The target points' reprojection RMS over the views used.
+        per_view_px: Per view used, its reprojection RMS.
+        views_used: The views used, in order.
+        views_without_target: Views where the target was not found.
+        dropped: Views left out by the refinement (residuals far above the others'), with why.
+        sigma: Standard deviations of ``fx fy cx cy`` (px) and the free distortion terms.
+        refinement: The refinement itself (its covariance, model, poses).
+        circle_radius_mm: A circle grid's circles' radius, as read from the views (else 0).
+    """
+
     camera: Camera
     rms_px: float
     per_view_px: list[float]
     views_used: list[str]
-    views_without_board: list[str]
-    suspects: list[str]  # views whose error spoils the fit (more than 3x the median)
-    sigma: dict[str, float]  # standard deviations of fx fy cx cy (px) and k1 k2 p1 p2 k3, from the fit
+    views_without_target: list[str]
+    dropped: dict[str, str]
+    sigma: dict[str, float]
+    refinement: Refinement
+    circle_radius_mm: float = 0.0
 
 
-def calibrate_camera(images: list[tuple[str, np.ndarray]], *, cols: int, rows: int, square_mm: float,
-                     drop: tuple[str, ...] = (), min_views: int = 4,
-                     charuco: Charuco | None = None) -> CameraCalibration:
-    """OpenCV (Zhang) calibration with ``k1, k2, p1, p2, k3``.
+def calibrate_camera(images: list[tuple[str, np.ndarray]], *, target: Target, drop: tuple[str, ...] = (),
+                     min_views: int = 4) -> CameraCalibration:
+    """The camera from views of a target: OpenCV's (Zhang's) calibration to start, then the
+    joint refinement (``vision.refine``), which chooses the distortion model the views
+    support, fits circle centres where their images really centre, and leaves out views
+    that disagree.
 
     Args:
-        images: ``(name, grey image)`` views of the board at varied poses.
-        drop: Names of views to leave out (e.g. suspects of an earlier run).
-        charuco: The board is a ChArUco board: views that show part of it count (at least
-            ``MIN_CHARUCO_CORNERS`` corners); otherwise a plain checkerboard, all of it in view.
+        images: ``(name, grey image)`` views of the target at varied poses.
+        target: The target (a ChArUco board counts in views that show part of it, at least
+            ``MIN_CHARUCO_CORNERS`` corners; the others must be wholly in view).
+        drop: Names of views to leave out.
 
     Raises:
-        CalibrationRefused: too few views with the board, mixed image sizes, or poses that
-            do not constrain the intrinsics (all boards nearly parallel).
+        CalibrationRefused: too few views with the target, mixed image sizes, or poses that
+            do not constrain the intrinsics (all targets nearly parallel).
     """
     if not images:
         raise CalibrationRefused("no images given")
     shapes = {img.shape for _, img in images}
     if len(shapes) > 1:
         raise CalibrationRefused(f"the images have different sizes: {sorted(shapes)}")
-    obj = board_points(cols, rows, square_mm)
-    charuco_board = None if charuco is None else charuco.board(cols, rows, square_mm)
-    used, found_pts, found_obj, missing = [], [], [], []
+    obj = target.points().astype(np.float32)
+    used, found, missing = [], [], []
     for name, img in images:
         if name in drop:
             continue
-        if charuco_board is None:
-            corners, seen = find_board(img, cols, rows), slice(None)
-        else:
-            found = find_charuco(img, charuco_board)
-            corners, seen = (None, None) if found is None else (found[1], found[0])
-        if corners is None:
+        seen = target.find(img)
+        if seen is None:
             missing.append(name)
         else:
-            used.append(name)
-            found_pts.append(corners.astype(np.float32))
-            found_obj.append(obj[seen])
-    kind = f"{cols}x{rows} {'ChArUco ' if charuco else ''}board"
+            used.append((name, img))
+            found.append(seen)
     if len(used) < min_views:
         raise CalibrationRefused(
-            f"the {kind} was found in {len(used)} view(s), {min_views} or more are needed"
+            f"the {target.describe()} was found in {len(used)} view(s), {min_views} or more are needed"
             + (f"; not found in: {', '.join(missing)}" if missing else ""))
     h, w = images[0][1].shape[:2]
-    # Degenerate views (boards all parallel) are judged under a nominal pinhole camera, not
+    found_obj = [obj[ids] for ids, _ in found]
+    found_pts = [px.astype(np.float32) for _, px in found]
+    # Degenerate views (targets all parallel) are judged under a nominal pinhole camera, not
     # the fit they would spoil: its solution, undetermined, can show any tilts.
     nominal = np.array([[max(w, h), 0, (w - 1) / 2], [0, max(w, h), (h - 1) / 2], [0, 0, 1.0]])
     normals = [cv2.Rodrigues(cv2.solvePnP(o, c, nominal, None)[1])[0][:, 2] for o, c in zip(found_obj, found_pts)]
     spread = max(angle_between_deg(a, b) for a in normals for b in normals)
     if spread < 10.0:
         raise CalibrationRefused(
-            f"the board's poses differ by at most {spread:.1f} deg; tilt it (by 20 deg or more) between views")
-    rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(found_obj, found_pts, (w, h), None, None)
-    sigma = dict(zip(SIGMA_NAMES, std.ravel()[:len(SIGMA_NAMES)].astype(float).tolist()))
-    per_view = []
-    for o, c, r, t in zip(found_obj, found_pts, rvecs, tvecs):
-        proj, _ = cv2.projectPoints(o, r, t, K, dist)
-        per_view.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - c) ** 2, axis=1)))))
-    med = float(np.median(per_view))
-    suspects = [n for n, e in zip(used, per_view) if e > 3 * max(med, 0.05)]
-    camera = Camera(w, h, K, dist.ravel()[:5].astype(float))
-    return CameraCalibration(camera, float(rms), per_view, used, missing, suspects, sigma)
+            f"the target's poses differ by at most {spread:.1f} deg; tilt it (by 20 deg or more) between views")
+    _, K, dist, rvecs, tvecs = cv2.calibrateCamera(found_obj, found_pts, (w, h), None, None)
+    start = Camera(w, h, K, dist.ravel()[:5].astype(float))
+    poses = [(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs, tvecs)]
+    radius = 0.0
+    if target.circles:
+        radius = float(np.median([circle_radius_mm(start, R, t, img, target)
+                                  for (R, t), (_, img) in zip(poses, used)]))
+    views = [View(name, ids, px, R, t) for (name, _), (ids, px), (R, t) in zip(used, found, poses)]
+    ref = refine(start, target, views, circle_radius_mm=radius)
+    names = [v.name for v in ref.views]
+    sd = np.sqrt(np.diag(ref.covariance))
+    sigma = {n: float(v) for n, v in zip(ref.parameter_names, sd)}
+    return CameraCalibration(ref.camera, ref.target_rms_px, [ref.view_rms[n] for n in names], names, missing,
+                             ref.dropped, sigma, ref, radius)
 
 
 @dataclass(frozen=True)
 class PlaneCalibration:
+    """One light plane from its stripe on the target (before the joint refinement).
+
+    Attributes:
+        plane: The plane (RANSAC, then SVD on the inliers).
+        rms_mm: The inliers' RMS distance from it.
+        inliers, points: Stripe points kept, and found.
+        poses: Views used.
+        views: Those views, for the joint refinement (their stripe points the inliers).
+        problems: Views not used, with why.
+    """
+
     plane: LightPlane
     rms_mm: float
     inliers: int
     points: int
     poses: int
+    views: list[View]
+    problems: list[str]
 
 
-def _board_plane(camera: Camera, image: np.ndarray, cols: int, rows: int, square_mm: float):
-    corners = find_board(image, cols, rows)
-    if corners is None:
-        return None
-    ok, rvec, tvec = cv2.solvePnP(board_points(cols, rows, square_mm), corners, camera.matrix, camera.distortion,
+def _pose(camera: Camera, target: Target, ids: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    ok, rvec, tvec = cv2.solvePnP(target.points()[ids], px, camera.matrix, camera.distortion,
                                   flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok:
-        return None
-    return cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return (cv2.Rodrigues(rvec)[0], tvec.ravel()) if ok else None
 
 
 def _onto_board(camera: Camera, R: np.ndarray, t_mm: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
-    """Image points back-projected onto the board: (N, 3) in the board frame, mm (z = 0)."""
+    """Image points back-projected onto the target: (N, 3) in the target's frame, mm (z = 0)."""
     rays = np.column_stack([camera.undistort(uv_px), np.ones(len(uv_px))])
     n = R[:, 2]
     return (rays * ((n @ t_mm) / (rays @ n))[:, None] - t_mm) @ R
 
 
-def _black_parity(camera: Camera, R: np.ndarray, t_mm: np.ndarray, image: np.ndarray,
-                  cols: int, rows: int, square_mm: float) -> int:
-    """Which squares of the board are black: 0 when the square at the board frame's origin
-    is, and those with an even sum of indices; 1 otherwise (boards differ)."""
-    j, i = np.mgrid[0:rows + 1, 0:cols + 1]
-    centres = np.stack([(i.ravel() + 0.5) * square_mm, (j.ravel() + 0.5) * square_mm, np.zeros(i.size)], axis=1)
-    uv = np.rint(camera.project(centres @ R.T + t_mm)).astype(int)
-    h, w = image.shape[:2]
-    seen = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    grey = image[uv[seen, 1], uv[seen, 0]].astype(float)
-    even = ((i.ravel() + j.ravel()) % 2 == 0)[seen]
-    return 0 if grey[even].mean() < grey[~even].mean() else 1
+LIT_ONLY_CLEAR_PX = 8.0  # target points this near the stripe's line (beyond its half width) are not used, lit-only
 
 
-def _on_white(xy_mm: np.ndarray, margin_mm: np.ndarray, parity: int, cols: int, rows: int,
-              square_mm: float) -> np.ndarray:
-    """Points of the board (board frame, mm) with no black square within their margin."""
-    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    ring = np.concatenate([[[0.0, 0.0]], np.stack([np.cos(a), np.sin(a)], axis=1)])
-    cell = np.floor((xy_mm[:, None, :] + margin_mm[:, None, None] * ring[None]) / square_mm).astype(int)
-    inside = (cell[..., 0] >= 0) & (cell[..., 0] <= cols) & (cell[..., 1] >= 0) & (cell[..., 1] <= rows)
-    black = inside & ((cell[..., 0] + cell[..., 1]) % 2 == parity)
-    return ~black.any(axis=1)
+def _stripe_line(camera: Camera, centre_px: np.ndarray, shape: tuple[int, int], seed: int = 0):
+    """The straight line a stripe makes on a flat target (in undistorted coordinates), by
+    RANSAC through its centre points: which points are on it (within 1.5 px), and the line
+    drawn across the whole image (distorted pixels), where the stripe may be too faint to
+    detect (on black squares) but still there."""
+    xy = camera.undistort(centre_px)
+    f = float(camera.matrix[0, 0])
+    rng = np.random.default_rng(seed)
+    best = np.zeros(len(xy), bool)
+    for _ in range(100):
+        a, b = xy[rng.choice(len(xy), 2, replace=False)]
+        d = b - a
+        if np.linalg.norm(d) < 1e-9:
+            continue
+        n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+        inl = np.abs((xy - a) @ n) * f < 1.5
+        if inl.sum() > best.sum():
+            best = inl
+    p0 = xy[best].mean(axis=0)
+    d = np.linalg.svd(xy[best] - p0)[2][0]
+    span = 2.0 * max(shape) / f
+    line = camera.distort(p0 + np.linspace(-span, span, 400)[:, None] * d)
+    h, w = shape
+    inside = np.isfinite(line).all(axis=1) & (line[:, 0] > -w) & (line[:, 0] < 2 * w) & (line[:, 1] > -h) & (line[:, 1] < 2 * h)
+    return best, line[inside]
 
 
-def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarray]], *, name: str,
-                    beam: str, cols: int, rows: int, square_mm: float, min_poses: int = 3,
-                    ransac_mm: float = 0.5, seed: int = 0) -> PlaneCalibration:
-    """One light plane from its stripe on the board at several poses.
+def _stripe_painted_out(lit: np.ndarray, line_px: np.ndarray, width_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """A lit view with the stripe's line painted out (inpainted), for finding the target on
+    it, and the distance (px) of every pixel from the line, to tell which target points it covers."""
+    poly = [np.rint(line_px).astype(np.int32).reshape(-1, 1, 2)]
+    mask = np.zeros(lit.shape[:2], np.uint8)
+    cv2.polylines(mask, poly, False, 255, thickness=int(np.ceil(2 * width_px)) + 5)
+    painted = cv2.inpaint(lit, mask, 5, cv2.INPAINT_TELEA)
+    centre = np.zeros_like(mask)
+    cv2.polylines(centre, poly, False, 255, 1)
+    return painted, cv2.distanceTransform(255 - centre, cv2.DIST_L2, 5)
 
-    Each view is ``(name, lit image, dark image)``: the board with only this projector on,
-    and with it off (the board's pose comes from the dark image, the stripe from their
-    difference). The stripe's sub-pixel centre points are back-projected onto the board's
-    plane; a plane is fitted to all of them by RANSAC, then refined by SVD on the inliers.
+
+def plane_view(camera: Camera, target: Target, view_name: str, plane: str, lit: np.ndarray,
+               dark: np.ndarray | None) -> View | str:
+    """One view of the target crossed by a plane's stripe, ready for the plane's fit: the
+    target's points and pose, and the stripe's centre points on white, clear of the target's
+    marks by the stripe's width (where a mark's edge crosses the stripe it cuts the profile
+    and pulls the centre). With a dark view (projector off) the target is found on it and
+    the stripe on the difference; without, both on the lit view, the stripe painted out for
+    the target and the target points near it left out. Returns why, when it cannot be used."""
+    stripes = [s for s in detect_stripes(lit, dark) if s.traced]
+    if not stripes:
+        return f"{view_name}: no stripe"
+    centre = np.concatenate([s.centre_px for s in stripes])
+    # The stripe's full width at half its peak, either side of each centre point.
+    half = np.concatenate([s.normal_px * (s.width_px / 2) for s in stripes])
+    if dark is not None:
+        seen = target.find(dark)
+    else:
+        on_line, line = _stripe_line(camera, centre, lit.shape[:2])
+        if on_line.sum() < 20:
+            return f"{view_name}: no straight stripe"
+        centre, half = centre[on_line], half[on_line]
+        width = 2 * float(np.median(np.linalg.norm(half, axis=1)))
+        painted, distance = _stripe_painted_out(lit, line, width)
+        seen = target.find(painted)
+        if seen is not None:
+            ids, px = seen
+            xy = np.clip(np.rint(px).astype(int), 0, [lit.shape[1] - 1, lit.shape[0] - 1])
+            clear = distance[xy[:, 1], xy[:, 0]] > width / 2 + LIT_ONLY_CLEAR_PX
+            seen = (ids[clear], px[clear]) if clear.sum() >= 6 else None
+    if seen is None:
+        return f"{view_name}: no {target.describe()}"
+    ids, px = seen
+    pose = _pose(camera, target, ids, px)
+    if pose is None:
+        return f"{view_name}: the {target.describe()}'s pose cannot be solved"
+    R, t0 = pose
+    on_board = [_onto_board(camera, R, t0, c) for c in (centre, centre - half, centre + half)]
+    margin_mm = np.linalg.norm(on_board[2] - on_board[1], axis=1)
+    keep = target.clear_of_marks(camera, R, t0, dark if dark is not None else lit, on_board[0][:, :2], margin_mm)
+    size = target.size_mm()
+    keep &= (on_board[0][:, 0] > -10) & (on_board[0][:, 0] < size[0] + 10) & \
+            (on_board[0][:, 1] > -10) & (on_board[0][:, 1] < size[1] + 10)  # on the target, not beside it
+    if keep.sum() < 8:
+        return f"{view_name}: the stripe is not on the target's white"
+    return View(view_name, ids, px, R, t0, plane, centre[keep])
+
+
+def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarray | None]], *, name: str,
+                    beam: str, target: Target, min_poses: int = 3, ransac_mm: float = 0.5,
+                    seed: int = 0) -> PlaneCalibration:
+    """One light plane from its stripe on the target at several poses, the camera held.
+
+    Each view is ``(name, lit image, dark image or None)``: the target with only this
+    projector on, and with it off (``plane_view``). The stripe's centre points are
+    back-projected onto the target's plane; a plane is fitted to all of them by RANSAC,
+    then refined by SVD on the inliers. ``calibrate_planes`` then refines it with the camera.
 
     Raises:
-        CalibrationRefused: fewer than ``min_poses`` usable views (board or stripe missing),
+        CalibrationRefused: fewer than ``min_poses`` usable views (target or stripe missing),
             or poses that leave the plane undetermined (all stripe points on one line).
     """
-    pts_all, problems = [], []
+    used, problems = [], []
     for view_name, lit, dark in views:
-        board = _board_plane(camera, dark, cols, rows, square_mm)
-        if board is None:
-            problems.append(f"{view_name}: no {cols}x{rows} board")
-            continue
-        stripes = detect_stripes(lit, dark)
-        if not stripes:
-            problems.append(f"{view_name}: no stripe")
-            continue
-        R, t0 = board
-        centre = np.concatenate([s.centre_px for s in stripes])
-        # The stripe's full width at half its peak, either side of each centre point.
-        half = np.concatenate([s.normal_px * (s.width_px / 2) for s in stripes])
-        on_board = [_onto_board(camera, R, t0, c) for c in (centre, centre - half, centre + half)]
-        margin_mm = np.linalg.norm(on_board[2] - on_board[1], axis=1)
-        parity = _black_parity(camera, R, t0, dark, cols, rows, square_mm)
-        keep = _on_white(on_board[0][:, :2], margin_mm, parity, cols, rows, square_mm)
-        pts_all.append(on_board[0][keep] @ R.T + t0)
-    if len(pts_all) < min_poses:
+        v = plane_view(camera, target, view_name, name, lit, dark)
+        (problems if isinstance(v, str) else used).append(v)
+    if len(used) < min_poses:
         raise CalibrationRefused(
-            f"plane {name}: {len(pts_all)} usable view(s), {min_poses} or more target poses are needed"
+            f"plane {name}: {len(used)} usable view(s), {min_poses} or more target poses are needed"
             + (f" ({'; '.join(problems)})" if problems else ""))
-    pts = np.concatenate(pts_all)
+    per_view = [_onto_board(camera, v.R, v.t_mm, v.stripe_px) @ v.R.T + v.t_mm for v in used]
+    pts = np.concatenate(per_view)
     centred = pts - pts.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)
     if sv[1] < 0.05 * sv[0]:
@@ -328,7 +282,163 @@ def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarra
         dist = np.abs((pts - mean) @ normal)
         best = dist < min(ransac_mm, 3.5 * 1.4826 * float(np.median(dist[best])))
     rms = float(np.sqrt(np.mean(dist[best] ** 2)))
-    return PlaneCalibration(LightPlane(name, beam, normal, mean), rms, int(best.sum()), len(pts), len(pts_all))
+    split = np.cumsum([len(p) for p in per_view])[:-1]
+    views_in = [replace(v, stripe_px=v.stripe_px[m]) for v, m in zip(used, np.split(best, split)) if m.sum() >= 8]
+    return PlaneCalibration(LightPlane(name, beam, normal, mean), rms, int(best.sum()), len(pts), len(used),
+                            views_in, problems)
+
+
+@dataclass(frozen=True)
+class PlanesCalibration:
+    """Light planes refined with the camera, and what the calibration knows of itself.
+
+    Attributes:
+        calibration: Camera and planes, its ``extra["quality"]`` the figures below.
+        planes: Each plane's own fit before the joint refinement.
+        refinement: The joint refinement.
+        quality: ``planes`` (per plane: residual RMS, views, points), ``target_rms_px``,
+            ``views_used``, ``dropped``, ``distortion``, ``coverage``, ``predicted``
+            (the misalignment's standard deviations at beams of ``beam_radius_mm``).
+        warnings: What the user must know (a beam with one plane, a calibration that is
+            not good enough for the tolerances and what views to add).
+    """
+
+    calibration: Calibration
+    planes: list[PlaneCalibration]
+    refinement: Refinement
+    quality: dict
+    warnings: list[str]
+
+
+def camera_prior(data: dict, camera: Camera) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """The camera's parameters and covariance from a camera file's ``quality`` (``calibrate
+    camera`` writes it), for the joint refinement; None when the file has none."""
+    q = data.get("quality")
+    if not isinstance(q, dict) or "covariance" not in q:
+        return None
+    model = q["distortion"]
+    free = MODELS[model]
+    K = camera.matrix
+    mean = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera.distortion[list(free)]])
+    return mean, np.asarray(q["covariance"], dtype=float), model
+
+
+def camera_quality(cc: CameraCalibration) -> dict:
+    """What a camera file stores of its calibration: the figures and the covariance the
+    planes' joint refinement takes as the camera's prior."""
+    ref = cc.refinement
+    n = 4 + len(MODELS[ref.model])
+    return {"target_rms_px": cc.rms_px, "views_used": len(cc.views_used), "dropped": cc.dropped,
+            "distortion": ref.model, "distortion_note": ref.model_note, "sigma": cc.sigma,
+            "parameters": list(ref.parameter_names[:n]), "covariance": ref.covariance[:n, :n].tolist(),
+            "circle_radius_mm": cc.circle_radius_mm}
+
+
+def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tuple[str, np.ndarray, np.ndarray | None]]]],
+                     *, target: Target, prior: tuple[np.ndarray, np.ndarray, str] | None = None,
+                     camera_views: list[View] = (), circle_radius_mm: float = 0.0, beam_radius_mm: float = 25.0,
+                     angle_tol_deg: float = 0.05, offset_tol_mm: float = 0.1) -> PlanesCalibration:
+    """Light planes (any number, one included) and the camera refined together.
+
+    Each plane is first fitted with the camera held (``calibrate_plane``); then the camera,
+    every view's target pose and the planes are refined together (``vision.refine``), the
+    camera either with its prior from ``calibrate camera`` or with its own views
+    (``camera_views``, e.g. the guided page's). The covariance is carried to the
+    misalignment the station acts on (``vision.quality``).
+
+    Args:
+        plane_views: ``(plane name, beam label, [(view name, lit, dark or None), ...])`` per plane.
+        prior: The camera's parameters and covariance (``camera_prior``).
+        camera_views: Views of the target alone, with their poses (a ``CameraCalibration``'s).
+        circle_radius_mm: A circle grid's circles' radius (0: read from the plane views).
+        beam_radius_mm: The beams' radius at which the misalignment's sigma is predicted.
+
+    Raises:
+        CalibrationRefused: a plane's views cannot give it (see ``calibrate_plane``), or
+            the views leave the calibration undetermined.
+    """
+    if not plane_views:
+        raise CalibrationRefused("no light plane given")
+    names = [n for n, _, _ in plane_views]
+    for n in names:
+        if names.count(n) > 1:
+            raise CalibrationRefused(f"plane {n!r} is given more than once")
+    fits = [calibrate_plane(camera, views, name=name, beam=beam, target=target) for name, beam, views in plane_views]
+    views = list(camera_views) + [v for f in fits for v in f.views]
+    if target.circles and not circle_radius_mm:
+        circle_radius_mm = float(np.median([circle_radius_mm_of(camera, target, v, plane_views) for v in views
+                                            if v.plane is not None]))
+    ref = refine(camera, target, views, tuple(f.plane for f in fits), circle_radius_mm=circle_radius_mm,
+                 prior=prior, model=None if prior is not None or camera_views else "k1 k2 p1 p2")
+    predicted = predicted_misalignment(ref, beam_radius_mm=beam_radius_mm)
+    cov = coverage(ref.camera, ref)
+    index = {n: i for i, n in enumerate(ref.parameter_names)}
+
+    centroids = {k: v.mean(axis=0) for k, v in stripe_points_mm(ref).items()}
+
+    def plane_sigmas(name: str) -> dict[str, float]:
+        """A plane's standard deviations, the camera's uncertainty included (the joint
+        covariance's marginal): its normal's angle (the larger of its two turns), and its
+        position along its normal where its stripes were calibrated (where beams cross it)."""
+        k = [p.name for p in ref.planes].index(name)
+        i = [index[f"{name}.turn1"], index[f"{name}.turn2"], index[f"{name}.offset"]]
+        C = ref.covariance[np.ix_(i, i)]
+        e1, e2 = perpendicular_basis(ref.planes[k].normal)
+        at = centroids[name]
+        g = np.array([e1 @ at, e2 @ at, -1.0])  # d(n . at - d) / d(turn1, turn2, offset)
+        return {"angle_sigma_deg": math.degrees(float(np.sqrt(np.linalg.eigvalsh(C[:2, :2]).max()))),
+                "offset_sigma_mm": float(np.sqrt(g @ C @ g))}
+
+    quality = {
+        "planes": {p.name: {"rms_mm": ref.plane_rms_mm.get(p.name, 0.0),
+                            "views": sum(v.plane == p.name for v in ref.views),
+                            "points": int(sum(len(v.stripe_px) for v in ref.views if v.plane == p.name)),
+                            **plane_sigmas(p.name)}
+                   for p in ref.planes},
+        "target_rms_px": ref.target_rms_px, "views_used": len(ref.views), "dropped": ref.dropped,
+        "distortion": ref.model, "coverage": cov, "predicted": predicted,
+    }
+    warnings = []
+    for label in dict.fromkeys(p.beam for p in ref.planes):
+        if sum(p.beam == label for p in ref.planes) < 2:
+            warnings.append(f"beam {label!r} has one light plane: the station cannot measure it (two or more needed)")
+    reach = reach_fraction(ref.camera, ref.views)
+    corner = math.hypot(ref.camera.width / 2, ref.camera.height / 2)
+    for name, pts in stripe_pixels(ref).items():
+        beyond = float(np.linalg.norm(pts - ref.camera.matrix[:2, 2], axis=1).max()) / corner
+        if beyond > reach:
+            warnings.append(f"plane {name}'s stripes reach {100 * beyond:.0f} % of the way to the image corners, the "
+                            f"target's points only {100 * reach:.0f} %: the lens' distortion is extrapolated there; "
+                            "add views with the target nearer the corners")
+    if predicted is not None and (predicted["angle_deg"] > angle_tol_deg / 3 or predicted["offset_mm"] > offset_tol_mm / 3):
+        empty = coverage_advice(cov)
+        warnings.append(
+            f"not good enough for the tolerances ({angle_tol_deg:g} deg, {offset_tol_mm:g} mm): the calibration alone "
+            f"leaves the misalignment uncertain by {predicted['angle_deg']:.3f} deg and {predicted['offset_mm']:.3f} mm "
+            f"(one standard deviation; at most a third of the tolerances is needed). Add views"
+            + (f" with the target in the image's {', '.join(empty)}" if empty else "")
+            + " and more poses of each plane's target, tilted and at the depths where the beams are measured")
+    extra = {"quality": quality}
+    calibration = Calibration(ref.camera, ref.planes, extra)
+    return PlanesCalibration(calibration, fits, ref, quality, warnings)
+
+
+def stripe_pixels(ref: Refinement) -> dict[str, np.ndarray]:
+    """Per plane, the image points of its calibration stripes."""
+    out: dict[str, list[np.ndarray]] = {}
+    for v in ref.views:
+        if v.plane is not None:
+            out.setdefault(v.plane, []).append(v.stripe_px)
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def circle_radius_mm_of(camera: Camera, target: Target, view: View, plane_views) -> float:
+    """The circles' radius read from a plane view's image (its dark image, else the lit one)."""
+    for _, _, vs in plane_views:
+        for name, lit, dark in vs:
+            if name == view.name:
+                return circle_radius_mm(camera, view.R, view.t_mm, dark if dark is not None else lit, target)
+    raise KeyError(view.name)
 
 
 def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tuple[float, float]:
@@ -338,21 +448,24 @@ def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tupl
     return angle, abs(float(found.normal @ p) - found.offset_mm)
 
 
-def frame_turn(recovered: Camera, truth: Camera, step_px: int = 16) -> tuple[np.ndarray, float]:
+def frame_turn(recovered: Camera, truth: Camera, step_px: int = 16, *,
+               pixels: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """The rotation that best takes a recovered camera's frame onto the true camera's.
 
     Intrinsics that are slightly off (a principal point half a pixel away, traded against
     the tangential distortion) turn the whole camera frame a little: every ray, plane and
     axis found with them is turned alike, which changes nothing that alignment needs. The
     rotation is the Kabsch fit of the recovered rays onto the true rays of the same pixels
-    over the image.
+    over the image (or at the ``pixels`` given: where the stripes fall).
 
     Returns:
         ``(R_true_recovered, rms_px)``: the rotation, and the RMS ray error left after it,
         in pixels (what really differs between the two cameras).
     """
-    v, u = np.mgrid[0:truth.height:step_px, 0:truth.width:step_px]
-    px = np.stack([u.ravel(), v.ravel()], axis=1).astype(float)
+    if pixels is None:
+        v, u = np.mgrid[0:truth.height:step_px, 0:truth.width:step_px]
+        pixels = np.stack([u.ravel(), v.ravel()], axis=1)
+    px = np.asarray(pixels, dtype=float)
     rays = [np.hstack([cam.undistort(px), np.ones((len(px), 1))]) for cam in (recovered, truth)]
     ok = np.isfinite(rays[0]).all(axis=1) & np.isfinite(rays[1]).all(axis=1)
     a, b = (r[ok] / np.linalg.norm(r[ok], axis=1, keepdims=True) for r in rays)

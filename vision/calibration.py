@@ -16,6 +16,7 @@ Unknown extra keys are kept (``Calibration.extra``) and written back unchanged.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -219,6 +220,14 @@ class Calibration:
         """Beam labels in the order they first appear among the planes."""
         return list(dict.fromkeys(p.beam for p in self.planes))
 
+    @property
+    def predicted_sigma(self) -> dict[str, float] | None:
+        """The misalignment's standard deviations the calibration alone leaves (``angle_deg``,
+        ``offset_mm``; its ``quality``, written by ``calibrate planes``), or None."""
+        q = self.extra.get("quality")
+        p = q.get("predicted") if isinstance(q, dict) else None
+        return None if p is None else {"angle_deg": float(p["angle_deg"]), "offset_mm": float(p["offset_mm"])}
+
     def planes_of(self, beam: str) -> list[LightPlane]:
         """The light planes of one beam, in the calibration's order."""
         return [p for p in self.planes if p.beam == beam]
@@ -291,10 +300,13 @@ class Calibration:
         for name in names:
             if names.count(name) > 1:
                 raise fail("planes", f"plane name {name!r} appears more than once")
-        for label in dict.fromkeys(p.beam for p in planes):
-            if sum(p.beam == label for p in planes) < 2:
-                raise fail("planes", f"beam {label!r} has one light plane; each beam needs two or more")
         extra = {k: v for k, v in data.items() if k not in ("units", "camera", "planes")}
+        predicted = extra.get("quality", {}).get("predicted") if isinstance(extra.get("quality"), dict) else None
+        if predicted is not None:
+            for key in ("angle_deg", "offset_mm"):
+                value = predicted.get(key) if isinstance(predicted, dict) else None
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+                    raise fail(f"quality.predicted.{key}", f"expected a finite number >= 0, got {value!r}")
         return cls(camera, tuple(planes), extra)
 
 

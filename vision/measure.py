@@ -655,6 +655,9 @@ class Pipeline:
             candidates in plane order, or ``(inf, None, reason)``.
         """
         planes = self.calibration.planes_of(label)
+        if len(planes) < 2:
+            return math.inf, None, (f"beam {label!r} has {len(planes)} light plane in the calibration; two or more "
+                                    "are needed to measure it")
         per_plane = []
         for plane in planes:
             cands = [c for c in candidates[plane.name] if used.isdisjoint(c.pieces)]

@@ -158,6 +158,17 @@ def misalignment(a: Axis, b: Axis) -> dict[str, float]:
     return {"angle_deg": angle_between_deg(a.direction, b.direction), "offset_mm": offset}
 
 
+def misalignment_sigma(a: Axis, b: Axis, sigma_a: tuple[float, float], sigma_b: tuple[float, float]) -> dict[str, float]:
+    """Standard deviations of ``misalignment(a, b)`` from each axis' own (direction deg,
+    position mm): the angle's from both directions; the offset's from both positions and
+    from each direction error at its lever (the offset is read off one beam's axis line
+    carried to the other beam's axis points)."""
+    lever = max(float(np.linalg.norm(p - other.midpoint_mm)) for axis, other in ((a, b), (b, a))
+                for p in axis.points_mm)
+    return {"angle_deg": math.hypot(sigma_a[0], sigma_b[0]),
+            "offset_mm": math.sqrt(sum(s[1] ** 2 + (math.radians(s[0]) * lever) ** 2 for s in (sigma_a, sigma_b)))}
+
+
 def coaxial(mis: dict[str, float], *, angle_tol_deg: float = 0.05, offset_tol_mm: float = 0.1) -> bool:
     return mis["angle_deg"] < angle_tol_deg and mis["offset_mm"] < offset_tol_mm
 

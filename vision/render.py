@@ -28,6 +28,7 @@ import numpy as np
 
 from vision.calibration import Camera
 from vision.geometry import perpendicular_basis, unit
+from vision.targets import Target
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,9 @@ class Board:
         margin_mm: White border around the checker area.
         texture: Optional (H, W) darkness (0 white, 1 black) covering the checker area, row
             0 at board y = 0, in place of the plain checker: a ChArUco board's printout.
+        circles: ``symmetric`` or ``asymmetric``: a grid of black circles of
+            ``circle_radius_mm`` in place of the checker (``cols x rows`` circles, the
+            layout of ``vision.targets.Target``, ``square_mm`` its spacing).
     """
 
     R: np.ndarray
@@ -165,6 +169,12 @@ class Board:
     white: float = 0.85
     black: float = 0.06
     texture: np.ndarray | None = None
+    circles: str | None = None
+    circle_radius_mm: float = 0.0
+
+    def target(self) -> Target:
+        """The target's layout (its points, its area)."""
+        return Target(self.circles or "checkerboard", self.cols, self.rows, self.square_mm)
 
 
 @dataclass(frozen=True)
@@ -376,6 +386,18 @@ def _texture_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.
     return _remap_at(tex, uv[:, 0], uv[:, 1], cv2.BORDER_CONSTANT, 0.0)
 
 
+def _circle_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.ndarray:
+    """A circle grid's darkness at the samples: the fraction of each footprint inside the
+    nearest circle, as a linear ramp across the footprint's width (the box filter of a
+    straight edge, which a circle's edge is on the scale of a sample)."""
+    centres = b.target().points()[:, :2]
+    nearest = np.empty(len(xy_mm))
+    for k in range(0, len(xy_mm), 16384):
+        nearest[k:k + 16384] = np.linalg.norm(xy_mm[k:k + 16384, None, :] - centres[None], axis=2).min(axis=1)
+    width = np.maximum(np.hypot(extent_mm[:, 0], extent_mm[:, 1]) / np.sqrt(2), 1e-6)
+    return np.clip((b.circle_radius_mm - nearest) / width + 0.5, 0.0, 1.0)
+
+
 def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
     """Fraction of each sample's footprint on the board's black squares (0 white, 1 black).
 
@@ -398,6 +420,8 @@ def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
     extent = np.abs(step_u[:, :2]) + np.abs(step_v[:, :2])  # footprint's board-frame box
     if b.texture is not None:
         return _texture_darkness(b, local[:, :2], extent)
+    if b.circles is not None:
+        return _circle_darkness(b, local[:, :2], extent)
     q = 2 * b.square_mm
     fx = _box_filtered(local[:, 0], extent[:, 0], q)
     fy = _box_filtered(local[:, 1], extent[:, 1], q)
@@ -448,7 +472,7 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
             t = (n @ b.t) / (rays @ n)
         ok = (t > 0) & (t < t_hit)
         local = (rays[ok] * t[ok, None] - b.t) @ b.R
-        w, h = (b.cols + 1) * b.square_mm, (b.rows + 1) * b.square_mm
+        w, h = b.target().size_mm()
         inside = (local[:, 0] > -b.margin_mm) & (local[:, 0] < w + b.margin_mm) & \
                  (local[:, 1] > -b.margin_mm) & (local[:, 1] < h + b.margin_mm)
         sel = np.nonzero(ok)[0][inside]

@@ -144,6 +144,29 @@ def thesis_angles_deg(direction_cam: np.ndarray) -> tuple[float, float]:
     return math.degrees(math.asin(np.clip(d[2], -1, 1))), math.degrees(math.atan2(-d[0], d[1]))
 
 
+def _two_beam_rig(name: str, camera: Camera, planes_x_mm: tuple[float, ...], projector_yz_mm: tuple[float, float],
+                  beam_x_mm: float, depth_mm: float, length_mm: float, wall_mm: float) -> Rig:
+    """Two 50 mm beams along x at ``depth_mm``, L at ``-beam_x_mm`` and K at ``+beam_x_mm``,
+    and four light planes x = const (L1, L2, K1, K2) from projectors above and in front."""
+    x_axis = np.array([1.0, 0.0, 0.0])
+    projectors = tuple(
+        Projector(label, np.array([x, *projector_yz_mm]), x_axis, thickness_mm=2.5, edge_mm=0.5, power=0.8)
+        for label, x in zip(("L1", "L2", "K1", "K2"), planes_x_mm)
+    )
+    return Rig(
+        name=name,
+        camera=camera,
+        projectors=projectors,
+        labels=("L", "L", "K", "K"),
+        beam_radius_mm=25.0,
+        beam_length_mm=length_mm,
+        nominal={"L": (np.array([-beam_x_mm, 0.0, depth_mm]), x_axis), "K": (np.array([beam_x_mm, 0.0, depth_mm]), x_axis)},
+        sensor=Sensor(read_noise=0.01, shot_noise=0.01, grey_levels=256, supersample=2),
+        ambient=0.08,
+        wall=Wall(np.array([0.0, 0.0, wall_mm]), np.array([0.0, 0.0, -1.0]), albedo=0.5),
+    )
+
+
 def station_rig() -> Rig:
     """This project's default station: two beams end to end, four stripes, one camera.
 
@@ -154,28 +177,18 @@ def station_rig() -> Rig:
     16 to 32 deg off the camera's rays, the triangulation angle that sets depth resolution
     (pixel footprint / tan(angle), as in the 1984 CMU sensor).
     """
-    camera = Camera(
-        1280, 1024,
-        np.array([[900.0, 0, 641.7], [0, 900.0, 509.8], [0, 0, 1.0]]),
-        np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]),
-    )
-    x_axis = np.array([1.0, 0.0, 0.0])
-    projectors = tuple(
-        Projector(name, np.array([x, -330.0, 100.0]), x_axis, thickness_mm=2.5, edge_mm=0.5, power=0.8)
-        for name, x in (("L1", -320.0), ("L2", -150.0), ("K1", 150.0), ("K2", 320.0))
-    )
-    return Rig(
-        name="station",
-        camera=camera,
-        projectors=projectors,
-        labels=("L", "L", "K", "K"),
-        beam_radius_mm=25.0,
-        beam_length_mm=380.0,
-        nominal={"L": (np.array([-210.0, 0.0, 520.0]), x_axis), "K": (np.array([210.0, 0.0, 520.0]), x_axis)},
-        sensor=Sensor(read_noise=0.01, shot_noise=0.01, grey_levels=256, supersample=2),
-        ambient=0.08,
-        wall=Wall(np.array([0.0, 0.0, 900.0]), np.array([0.0, 0.0, -1.0]), albedo=0.5),
-    )
+    camera = Camera(1280, 1024, np.array([[900.0, 0, 641.7], [0, 900.0, 509.8], [0, 0, 1.0]]),
+                    np.array([-0.12, 0.03, 0.0004, -0.0003, 0.0]))
+    return _two_beam_rig("station", camera, (-320.0, -150.0, 150.0, 320.0), (-330.0, 100.0), 210.0, 520.0, 380.0, 900.0)
+
+
+def wide_rig() -> Rig:
+    """A wide-angle station with strong barrel distortion, its stripes toward the image's
+    edges: a 1280x1024 camera (f = 640 px, k1 = -0.3) 480 mm from two beams along x, the
+    four light planes at x = -400, -220, 220, 400 mm, where the lens bends most."""
+    camera = Camera(1280, 1024, np.array([[640.0, 0, 636.2], [0, 640.0, 515.3], [0, 0, 1.0]]),
+                    np.array([-0.30, 0.09, -0.0006, 0.0004, -0.012]))
+    return _two_beam_rig("wide", camera, (-400.0, -220.0, 220.0, 400.0), (-300.0, 90.0), 250.0, 480.0, 400.0, 850.0)
 
 
 def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
@@ -197,13 +210,16 @@ def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
 
 def board_at(rng: np.random.Generator, centre_mm: np.ndarray, *, cols: int = 9, rows: int = 6,
              square_mm: float = 30.0, min_tilt_deg: float = 10.0, max_tilt_deg: float = 40.0,
-             texture: np.ndarray | None = None):
-    """A checkerboard centred at ``centre_mm``, tilted at random (facing the camera)."""
+             texture: np.ndarray | None = None, circles: str | None = None, circle_radius_mm: float = 0.0):
+    """A calibration target centred at ``centre_mm``, tilted at random (facing the camera):
+    a checkerboard, or with ``circles`` a circle grid (``Board``)."""
     axis = unit(np.array([rng.normal(), rng.normal(), 0.0]))
     R = rotation_about(axis, math.radians(rng.uniform(min_tilt_deg, max_tilt_deg)))
     R = R @ rotation_about(np.array([0, 0, 1.0]), math.radians(rng.uniform(-20, 20)))
-    size = np.array([(cols + 1) * square_mm, (rows + 1) * square_mm, 0.0])
-    return Board(R, centre_mm - R @ (size / 2), cols, rows, square_mm, texture=texture)
+    board = Board(R, np.zeros(3), cols, rows, square_mm, texture=texture, circles=circles,
+                  circle_radius_mm=circle_radius_mm)
+    size = np.array([*board.target().size_mm(), 0.0])
+    return replace(board, t=centre_mm - R @ (size / 2))
 
 
 def charuco_texture(board, px_per_square: int = 64) -> np.ndarray:

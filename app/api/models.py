@@ -251,11 +251,22 @@ class BoardOut(BaseModel):
     square_mm: float
 
 
+class CoverageOut(BaseModel):
+    """Where the captures' target points fell: counts per cell of a grid over the image (rows
+    top to bottom), the fraction of cells reached, the zones (of a 3 x 3 split) not reached."""
+
+    grid: list[list[int]]
+    cells_covered: float
+    empty_zones: list[str]
+    map: str
+
+
 class CalibrationSessionOut(BaseModel):
     board: BoardOut
     captures: list[CaptureOut]
     result: dict[str, Any] | None
     planes: list[str]
+    coverage: CoverageOut
 
 
 class SavedOut(BaseModel):

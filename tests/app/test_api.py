@@ -265,10 +265,20 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     path = client.post("/api/v1/calibration/save", headers=A).json()["path"]
     from vision.calibration import Calibration
     saved = Calibration.load(path)
+    quality = saved.extra["quality"]
     for got, truth in zip(saved.planes, client.station.calibration.planes):
-        angle, _ = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
-        # Four poses of the live (not anti-aliased, unseeded) simulated camera: 0.1-0.2 deg
-        # seen over runs; with three, up to 0.32.
-        assert angle < 0.3
+        # Within what the calibration says of itself (4 sigma).
+        q = quality["planes"][got.name]
+        angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
+        assert angle < 4 * q["angle_sigma_deg"] and offset < 4 * q["offset_sigma_mm"], (got.name, angle, offset, q)
+    # The page gets the predicted misalignment sigma, the coverage map, and a warning when
+    # four poses per plane are not enough for the tolerances.
+    body = result.json()
+    assert body["predicted"]["angle_deg"] > 0 and body["coverage"]["map"].count("\n") == 5
+    pred = body["predicted"]
+    assert (pred["angle_deg"] > 0.05 / 3 or pred["offset_mm"] > 0.1 / 3) == any("not good enough" in w for w in body["warnings"])
+    assert saved.predicted_sigma == {"angle_deg": pred["angle_deg"], "offset_mm": pred["offset_mm"]}
+    live = client.get("/api/v1/calibration", headers=A).json()["coverage"]
+    assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
     assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}

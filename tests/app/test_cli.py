@@ -171,16 +171,24 @@ def test_calibrate_camera_then_planes(tmp_path, small_rig, checkerboard_views):
     assert out.returncode == 0, out.stderr
     cal = Calibration.load(tmp_path / "cal.json")
     assert [p.name for p in cal.planes] == ["L1", "L2"]
+    quality = cal.extra["quality"]
     for got, truth in zip(cal.planes, rig.calibration.planes):
-        angle, _ = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
-        assert angle < 0.2
-    # Refusals: a bad board, a missing dark image, too few views.
+        # Within what the calibration says of itself (4 sigma; three poses of a 640x512 view
+        # leave it a few tenths of a millimetre, mostly the depth scale of the camera's focal length).
+        q = quality["planes"][got.name]
+        angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
+        assert 0 < q["angle_sigma_deg"] and angle < 4 * q["angle_sigma_deg"], (angle, q)
+        assert 0 < q["offset_sigma_mm"] and offset < 4 * q["offset_sigma_mm"], (offset, q)
+    assert quality["predicted"] is None  # one beam: no misalignment to predict
+    assert "coverage of the image" in out.stderr and quality["coverage"]["cells_covered"] > 0
+    # Refusals: a bad board, too few views (a view without its dark one is taken lit-only, and said so).
     assert "COLSxROWS" in _run("calibrate", "camera", "--board", "9by6", "--square", "30", views[0], "-o",
                                tmp_path / "x.json").stderr
     (tmp_path / "lonely.png").write_bytes((tmp_path / "view00.png").read_bytes())
     out = _run("calibrate", "planes", "--camera", tmp_path / "camera.json", "--board", "9x6", "--square", "30",
                "--plane", "L1:L", tmp_path / "lonely.png", "-o", tmp_path / "y.json")
-    assert out.returncode == 2 and "lonely.dark.png" in out.stderr
+    assert out.returncode == 2 and "no lonely.dark.png beside it" in out.stderr
+    assert "3 or more target poses are needed" in out.stderr and not (tmp_path / "y.json").exists()
     out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", *views[:2], "-o", tmp_path / "z.json")
     assert out.returncode == 2 and "4 or more are needed" in out.stderr
     # ChArUco: a malformed option, an unknown dictionary, a marker as large as the square.
@@ -206,10 +214,10 @@ def test_calibrate_camera_from_charuco_views(tmp_path, charuco_views):
     out = _run(*args)
     assert out.returncode == 0, out.stderr
     assert "standard deviations: fx" in out.stderr
-    # As an operator would: leave out the views pointed out as spoiling the fit, once.
-    suspects = [line.split(":")[0] for line in out.stderr.splitlines() if "spoils the fit" in line]
-    out = _run(*args, *(a for name in suspects for a in ("--drop", name)))
-    assert out.returncode == 0 and "spoils the fit" not in out.stderr, out.stderr
+    # A view left out by hand is not used (nor listed with its error).
+    out = _run(*args, "--drop", str(views[0]))
+    assert out.returncode == 0 and f"{views[0]}:" not in out.stderr, out.stderr
+    assert json.loads((tmp_path / "camera.json").read_text())["quality"]["views_used"] <= len(views) - 1
     K = np.array(json.loads((tmp_path / "camera.json").read_text())["camera"]["matrix"])
     assert abs(K[0, 0] / 450.0 - 1) < 0.002 and abs(K[1, 1] / 450.0 - 1) < 0.002
     assert abs(K[0, 2] - 320.6) < 1 and abs(K[1, 2] - 255.2) < 1

@@ -7,6 +7,9 @@ import numpy as np
 import pytest
 
 from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, frame_turn, plane_error
+from vision.targets import Target
+
+BOARD = Target("checkerboard", 9, 6, 30.0)
 from vision.calibration import Camera
 from vision.geometry import rotation_about
 from vision.render import Board, render
@@ -16,7 +19,7 @@ from vision.rigs import camera_calibration_views, plane_calibration_views
 @pytest.mark.slow
 def test_camera_intrinsics_are_recovered(small_rig, checkerboard_views):
     views = checkerboard_views
-    result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0)
+    result = calibrate_camera(views, target=BOARD)
     K, K0 = result.camera.matrix, small_rig.camera.matrix
     assert abs(K[0, 0] / K0[0, 0] - 1) < 0.002 and abs(K[1, 1] / K0[1, 1] - 1) < 0.002  # the targets
     assert abs(K[0, 2] - K0[0, 2]) < 1 and abs(K[1, 2] - K0[1, 2]) < 1
@@ -31,10 +34,10 @@ def test_camera_refusals(small_rig):
     rng = np.random.default_rng(2)
     blank = [(f"blank{k}", np.full((512, 640), 40, np.uint8)) for k in range(5)]
     with pytest.raises(CalibrationRefused, match="found in 0 view"):
-        calibrate_camera(blank, cols=9, rows=6, square_mm=30.0)
+        calibrate_camera(blank, target=BOARD)
     few = camera_calibration_views(small_rig, rng, 2)
     with pytest.raises(CalibrationRefused, match="2 view"):
-        calibrate_camera(few, cols=9, rows=6, square_mm=30.0)
+        calibrate_camera(few, target=BOARD)
     # All boards parallel to each other: the intrinsics are not determined.
     R = rotation_about(np.array([1.0, 0, 0]), math.radians(15))
     parallel = []
@@ -43,16 +46,16 @@ def test_camera_refusals(small_rig):
         scene = dataclasses.replace(small_rig.scene(()), board=board, ambient=0.7)
         parallel.append((f"p{k}", render(scene, rng, lit=frozenset())))
     with pytest.raises(CalibrationRefused, match="differ by at most"):
-        calibrate_camera(parallel, cols=9, rows=6, square_mm=30.0)
+        calibrate_camera(parallel, target=BOARD)
     with pytest.raises(CalibrationRefused, match="different sizes"):
-        calibrate_camera([few[0], ("small", np.zeros((10, 10), np.uint8))], cols=9, rows=6, square_mm=30.0)
+        calibrate_camera([few[0], ("small", np.zeros((10, 10), np.uint8))], target=BOARD)
 
 
 def test_a_light_plane_is_recovered(small_rig):
     rng = np.random.default_rng(3)
     truth = small_rig.calibration.planes[1]
     views = plane_calibration_views(small_rig, 1, rng, 3)
-    result = calibrate_plane(small_rig.camera, views, name="L2", beam="L", cols=9, rows=6, square_mm=30.0)
+    result = calibrate_plane(small_rig.camera, views, name="L2", beam="L", target=BOARD)
     at = np.array([truth.point[0], 0.0, 520.0])
     angle, offset = plane_error(result.plane, truth, at)
     assert angle < 0.05 and offset < 0.05  # the targets are 0.05 deg and 0.1 mm
@@ -64,15 +67,15 @@ def test_plane_refusals(small_rig):
     views = plane_calibration_views(small_rig, 2, rng, 3)
     no_stripe = [(n, dark, dark) for n, _, dark in views]
     with pytest.raises(CalibrationRefused, match="no stripe"):
-        calibrate_plane(small_rig.camera, no_stripe, name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, no_stripe, name="K1", beam="K", target=BOARD)
     with pytest.raises(CalibrationRefused, match="3 or more target poses"):
-        calibrate_plane(small_rig.camera, views[:2], name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, views[:2], name="K1", beam="K", target=BOARD)
     same = [views[0]] * 3  # one target pose three times: the stripe points lie on one line
     with pytest.raises(CalibrationRefused, match="one line"):
-        calibrate_plane(small_rig.camera, same, name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, same, name="K1", beam="K", target=BOARD)
     blank = [(n, lit, np.full_like(dark, 30)) for n, lit, dark in views]
     with pytest.raises(CalibrationRefused, match="no 9x6 board"):
-        calibrate_plane(small_rig.camera, blank, name="K1", beam="K", cols=9, rows=6, square_mm=30.0)
+        calibrate_plane(small_rig.camera, blank, name="K1", beam="K", target=BOARD)
 
 
 def test_frame_turn_of_a_shifted_principal_point_is_a_turn_about_y():
@@ -114,7 +117,7 @@ def test_saddle_points_put_corners_at_the_drawn_junctions():
     # A sheared, turned board drawn with exact area sampling: its inner corners are at
     # origin + A @ (i, j); the refinement must find them far below a pixel, from a start
     # a third of a pixel off.
-    from vision.calibrate import saddle_points
+    from vision.targets import saddle_points
 
     turn = math.radians(17.0)
     A = 19.0 * np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]]) @ np.array([[1.0, 0.25], [0, 0.8]])
@@ -131,7 +134,7 @@ def test_saddle_points_put_corners_at_the_drawn_junctions():
 
 def test_plane_points_are_kept_only_clear_of_black_squares():
     # Board frame, 30 mm squares, the square at the origin black (parity 0) or white (1).
-    from vision.calibrate import _on_white
+    from vision.targets import _on_white
 
     xy = np.array([[45.0, 15.0],    # middle of the white square (1, 0)
                    [31.0, 15.0],    # on white, 1 mm from the black square (0, 0)
@@ -150,7 +153,7 @@ def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig, c
     # give the ChArUco detector their visible corners, and the calibration meets the
     # issue's targets.
     from tests.conftest import CHARUCO
-    from vision.calibrate import board_points, find_board, find_charuco
+    from vision.targets import board_points, find_board, find_charuco
     from vision.rigs import board_at, charuco_texture
 
     charuco = CHARUCO
@@ -162,7 +165,7 @@ def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig, c
         if find_board(img, 9, 6) is None:
             partial += find_charuco(img, board) is not None
     assert partial >= 3
-    result = calibrate_camera(views, cols=9, rows=6, square_mm=30.0, charuco=charuco)
+    result = calibrate_camera(views, target=Target("charuco", 9, 6, 30.0, charuco=charuco))
     K, K0 = result.camera.matrix, small_rig.camera.matrix
     assert abs(K[0, 0] / K0[0, 0] - 1) < 0.002 and abs(K[1, 1] / K0[1, 1] - 1) < 0.002
     assert abs(K[0, 2] - K0[0, 2]) < 1 and abs(K[1, 2] - K0[1, 2]) < 1
@@ -177,7 +180,7 @@ def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig, c
 
 
 def test_charuco_refusals():
-    from vision.calibrate import Charuco
+    from vision.targets import Charuco
 
     with pytest.raises(CalibrationRefused, match="DICT_9X9"):
         Charuco("DICT_9X9", 20.0).board(9, 6, 30.0)
@@ -185,4 +188,4 @@ def test_charuco_refusals():
         Charuco("DICT_4X4_50", 30.0).board(9, 6, 30.0)
     blank = [(f"blank{k}", np.full((512, 640), 40, np.uint8)) for k in range(5)]
     with pytest.raises(CalibrationRefused, match="ChArUco board was found in 0 view"):
-        calibrate_camera(blank, cols=9, rows=6, square_mm=30.0, charuco=Charuco("DICT_4X4_50", 18.0))
+        calibrate_camera(blank, target=Target("charuco", 9, 6, 30.0, charuco=Charuco("DICT_4X4_50", 18.0)))

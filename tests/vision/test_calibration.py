@@ -44,7 +44,9 @@ def test_round_trip_keeps_extra_keys_and_normalises(tmp_path):
     (lambda d: d["planes"][1].update(normal=[0, 0, 0]), "planes[1].normal"),
     (lambda d: d["planes"][0].update(point="here"), "planes[0].point"),
     (lambda d: d["planes"][0].pop("cylinder"), "planes[0].beam"),
-    (lambda d: d["planes"].pop(), "planes"),
+    (lambda d: d.update(quality={"predicted": {"angle_deg": float("nan"), "offset_mm": 0.1}}),
+     "quality.predicted.angle_deg"),
+    (lambda d: d.update(quality={"predicted": {"angle_deg": 0.01, "offset_mm": -1}}), "quality.predicted.offset_mm"),
     (lambda d: d.update(units="inch"), "units"),
     (lambda d: d["planes"][1].update(name="A1"), "planes"),
 ])
@@ -102,3 +104,18 @@ def test_first_order_shifts_match_the_lens():
     assert np.abs(cam.distort(cam.undistort_shift(xy, shift_px)) - cam.distort(exact)).max() < 1e-4
     shift_norm = exact - xy
     assert np.abs(cam.image_shift(xy, shift_norm) - shift_px).max() < 1e-4
+
+
+def test_a_beam_with_one_plane_loads_and_is_reported_unmeasurable(station, station_frame):
+    # calibrate planes may write a file where a beam has one plane (with a warning); the
+    # station loads it and says, for that beam, why it cannot be measured.
+    from vision.measure import Pipeline
+
+    doc = station.calibration.to_dict()
+    doc["planes"] = [p for p in doc["planes"] if p["name"] != "K2"]
+    cal = Calibration.from_dict(doc, source="x.json")
+    image, _ = station_frame
+    m = Pipeline(cal, radius_mm=25.0).measure(image)
+    k = m.beam("K")
+    assert not k.found and "1 light plane" in k.reason and "two or more" in k.reason
+    assert m.beam("L").found

@@ -23,7 +23,7 @@ def get_session(station: StationDep, _: Admin) -> CalibrationSessionOut:
     s = station.calibration_session
     return CalibrationSessionOut(board={"cols": s.cols, "rows": s.rows, "square_mm": s.square_mm},
                                  captures=[c.summary() for c in s.captures.values()], result=s.result,
-                                 planes=[p.name for p in s.planes])
+                                 planes=[p.name for p in s.planes], coverage=s.coverage())
 
 
 @router.post("/calibration/capture", responses=refusals(409))
