@@ -146,6 +146,7 @@ def _onto_board(camera: Camera, R: np.ndarray, t_mm: np.ndarray, uv_px: np.ndarr
     return (rays * ((n @ t_mm) / (rays @ n))[:, None] - t_mm) @ R
 
 
+LIT_ONLY_OPENING_PX = 9  # wider than a stripe, narrower than a target's squares and circles
 LIT_ONLY_CLEAR_PX = 8.0  # target points this near the stripe's line (beyond its half width) are not used, lit-only
 
 
@@ -176,14 +177,17 @@ def _stripe_line(camera: Camera, centre_px: np.ndarray, shape: tuple[int, int], 
     return best, line[inside]
 
 
-def _stripe_painted_out(lit: np.ndarray, line_px: np.ndarray, width_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """A lit view with the stripe's line painted out (inpainted), for finding the target on
-    it, and the distance (px) of every pixel from the line, to tell which target points it covers."""
+def _stripe_painted_out(lit: np.ndarray, line_px: np.ndarray, band_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """A lit view with a band along the stripe's line painted out (inpainted; 0: none), for
+    finding the target on it, and the distance (px) of every pixel from the line, to tell
+    which target points it covers."""
     poly = [np.rint(line_px).astype(np.int32).reshape(-1, 1, 2)]
-    mask = np.zeros(lit.shape[:2], np.uint8)
-    cv2.polylines(mask, poly, False, 255, thickness=int(np.ceil(2 * width_px)) + 5)
-    painted = cv2.inpaint(lit, mask, 5, cv2.INPAINT_TELEA)
-    centre = np.zeros_like(mask)
+    painted = lit
+    if band_px > 0:
+        mask = np.zeros(lit.shape[:2], np.uint8)
+        cv2.polylines(mask, poly, False, 255, thickness=int(np.ceil(band_px)))
+        painted = cv2.inpaint(lit, mask, 5, cv2.INPAINT_TELEA)
+    centre = np.zeros(lit.shape[:2], np.uint8)
     cv2.polylines(centre, poly, False, 255, 1)
     return painted, cv2.distanceTransform(255 - centre, cv2.DIST_L2, 5)
 
@@ -196,7 +200,11 @@ def plane_view(camera: Camera, target: Target, view_name: str, plane: str, lit: 
     and pulls the centre). With a dark view (projector off) the target is found on it and
     the stripe on the difference; without, both on the lit view, the stripe painted out for
     the target and the target points near it left out. Returns why, when it cannot be used."""
-    stripes = [s for s in detect_stripes(lit, dark) if s.traced]
+    # Without a dark view, the lit one with its thin bright lines opened away stands in for it:
+    # the target's squares and circles, wider than the opening, stay.
+    background = dark if dark is not None else cv2.morphologyEx(
+        lit, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (LIT_ONLY_OPENING_PX,) * 2))
+    stripes = [s for s in detect_stripes(lit, background) if s.traced]
     if not stripes:
         return f"{view_name}: no stripe"
     centre = np.concatenate([s.centre_px for s in stripes])
@@ -210,8 +218,15 @@ def plane_view(camera: Camera, target: Target, view_name: str, plane: str, lit: 
             return f"{view_name}: no straight stripe"
         centre, half = centre[on_line], half[on_line]
         width = 2 * float(np.median(np.linalg.norm(half, axis=1)))
-        painted, distance = _stripe_painted_out(lit, line, width)
-        seen = target.find(painted)
+        # Painted out, the stripe no longer cuts a checkerboard's squares; where a wide band
+        # of paint takes circles of a fine grid with it, a band the stripe's width, then the
+        # lit view itself (its points on the line are left out below either way).
+        seen = None
+        for band_px in (2 * width + 5, width + 2, 0):
+            painted, distance = _stripe_painted_out(lit, line, band_px)
+            seen = target.find(painted)
+            if seen is not None:
+                break
         if seen is not None:
             ids, px = seen
             xy = np.clip(np.rint(px).astype(int), 0, [lit.shape[1] - 1, lit.shape[0] - 1])

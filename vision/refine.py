@@ -11,10 +11,14 @@ covariance: ``s^2 (J^T J)^-1`` at the solution, in the parameters ``fx fy cx cy`
 the distortion's free terms, and per plane its normal's two small turns (rad) and its
 offset (mm). ``vision.quality`` carries that to what the station acts on.
 
-The distortion model is chosen from the views (Schwarz's criterion, BIC, over ``k1 k2``,
-``+ p1 p2`` and ``+ k3``): a term enters only where the views support it. Within the
-radius the views reach it is then constrained; beyond it, extrapolated (a sixth-order term
-as it likes), which the planes' step reports when a stripe lies out there. Views whose residuals are far above the others' (more than 3 times
+The distortion model is chosen from the views: ``k1 k2 p1 p2``, and ``k3`` only where
+Schwarz's criterion (BIC) says the views support it. The tangential terms are always
+fitted: left out where a lens has them (a criterion can find them not worth their
+parameters on a few views), the principal point takes their place and turns the camera
+frame by several of its own standard deviations. Within the radius the views reach the
+model is constrained; beyond it, extrapolated (a sixth-order term as it likes), which the
+planes' step reports when a stripe lies out there.
+Views whose residuals are far above the others' (more than 3 times
 the median view's RMS, and above 2 sigma) are left out and named.
 """
 
@@ -30,7 +34,7 @@ from vision.calibration import Camera, LightPlane
 from vision.geometry import perpendicular_basis
 from vision.targets import CalibrationRefused, Target, ellipse_centres
 
-MODELS = {"k1 k2": (0, 1), "k1 k2 p1 p2": (0, 1, 2, 3), "k1 k2 p1 p2 k3": (0, 1, 2, 3, 4)}
+MODELS = {"k1 k2 p1 p2": (0, 1, 2, 3), "k1 k2 p1 p2 k3": (0, 1, 2, 3, 4)}
 OUTLIER_VIEW = 3.0  # a view this many times the median view's RMS (and above 2 sigma) is left out
 
 
@@ -194,6 +198,22 @@ def _choose_model(camera, target, views, planes, circle_radius_mm) -> Refinement
     return replace(fits[best], model_note="; ".join(notes))
 
 
+def _design_effect(per_view: list[np.ndarray]) -> float:
+    """How much a plane's stripe points, grouped by view, count for less than independent
+    points: a stripe's error on one target pose is partly shared by all its points (the
+    target's print, its flatness, the stripe's profile on it), seen as view means that
+    scatter more than the points' own scatter explains. Kish's design effect
+    ``1 + (n - 1) rho``, the intra-view correlation ``rho`` from the variance components."""
+    if len(per_view) < 2:
+        return 1.0
+    n = np.array([len(d) for d in per_view], float)
+    means = np.array([d.mean() for d in per_view])
+    within = float(np.mean([d.var(ddof=1) for d in per_view if len(d) > 1]))
+    between = max(0.0, float(means.var(ddof=1)) - within * float(np.mean(1 / n)))
+    rho = between / max(between + within, 1e-18)
+    return 1.0 + (float(n.mean()) - 1.0) * rho
+
+
 def reach_fraction(camera: Camera, views: list[View]) -> float:
     """How far toward the image corners the views' target points reach (1: the corners)."""
     corner = math.hypot(camera.width / 2, camera.height / 2)
@@ -339,7 +359,7 @@ def _solve(camera: Camera, target: Target, views: list[View], planes: tuple[Ligh
     for name in plane_names:
         d = [sd for v, (_, sd) in zip(views, p) if v.plane == name]
         if d:
-            sigma[name] = max(1e-4, float(np.sqrt(np.mean(np.concatenate(d) ** 2))))
+            sigma[name] = max(1e-4, float(np.sqrt(np.mean(np.concatenate(d) ** 2)))) * math.sqrt(_design_effect(d))
     x, r, J, w = levenberg_marquardt(x)
     A = J.T @ (w[:, None] * J)
     s2 = float(np.sum(w * r * r)) / max(1, len(r) - len(x))

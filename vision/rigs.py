@@ -15,6 +15,7 @@ import numpy as np
 from vision.calibration import Calibration, Camera, LightPlane
 from vision.geometry import perpendicular_basis, rotation_about, unit
 from vision.render import Beam, Board, Projector, Scene, Sensor, Wall, render
+from vision.targets import Target
 
 
 @dataclass(frozen=True)
@@ -191,6 +192,24 @@ def wide_rig() -> Rig:
     return _two_beam_rig("wide", camera, (-400.0, -220.0, 220.0, 400.0), (-300.0, 90.0), 250.0, 480.0, 400.0, 850.0)
 
 
+def bar_frames(rig: Rig, n: int, rng: np.random.Generator, *, length_mm: float = 900.0,
+               max_tilt_deg: float = 3.0, max_shift_mm: float = 15.0) -> list[tuple[Beam, np.ndarray]]:
+    """``n`` renders of a straight reference bar of the rig's beam radius laid across all its
+    light planes (centred between the beams, along their mean direction), tilted and shifted
+    a little at random per pose, for ``calibrate verify``; with the bar of each."""
+    centre0 = np.mean([c for c, _ in rig.nominal.values()], axis=0)
+    d0 = unit(np.sum([d for _, d in rig.nominal.values()], axis=0))
+    e1, e2 = perpendicular_basis(d0)
+    out = []
+    for _ in range(n):
+        axis = unit(rng.normal() * e1 + rng.normal() * e2)
+        d = rotation_about(axis, math.radians(rng.uniform(0, max_tilt_deg))) @ d0
+        centre = centre0 + rng.uniform(-max_shift_mm, max_shift_mm) * e1 + rng.uniform(-max_shift_mm, max_shift_mm) * e2
+        bar = Beam("bar", centre, d, rig.beam_radius_mm, length_mm)
+        out.append((bar, render(rig.scene((bar,)), rng)))
+    return out
+
+
 def misaligned_beam(rig: Rig, label: str, rng: np.random.Generator, *,
                     max_tilt_deg: float, max_shift_mm: float) -> Beam:
     """A beam of ``rig`` tilted and shifted at random from its nominal pose.
@@ -248,7 +267,11 @@ def plane_board(rig: Rig, index: int, rng: np.random.Generator, **board):
     nominal = np.mean([c for c, _ in rig.nominal.values()], axis=0)
     crossing = nominal + (proj.normal @ (proj.position_mm - nominal)) * proj.normal
     inward = -np.sign(proj.normal @ crossing) * proj.normal
-    c = crossing + inward * rng.uniform(40, 110) + np.array([0, rng.uniform(-60, 60), rng.uniform(-70, 180)])
+    # A board's centre 40 to 110 mm inward of the plane for the 300 mm wide 9x6 board, in
+    # proportion for another: the stripe crosses it at a fifth to a third of its width.
+    width = Target(board.get("circles") or "checkerboard", board.get("cols", 9), board.get("rows", 6),
+                   board.get("square_mm", 30.0)).size_mm()[0]
+    c = crossing + inward * rng.uniform(40, 110) * width / 300.0 + np.array([0, rng.uniform(-60, 60), rng.uniform(-70, 180)])
     return board_at(rng, c, **{"max_tilt_deg": 30.0, **board})
 
 

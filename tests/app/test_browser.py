@@ -177,6 +177,12 @@ def test_calibration_page(server, page):
     page.click("[data-testid=cap-L1]")
     page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 2", timeout=30000)
     assert "stripe points" in page.text_content("[data-testid=captures]")
+    # The coverage map follows the captures: 8 x 6 cells, those the two boards' corners
+    # reached shaded, and the note names the zones not reached yet.
+    cells = page.locator("[data-testid=coverage] .cell")
+    assert cells.count() == 48
+    reached = 48 - page.locator("[data-testid=coverage] .cell.empty").count()
+    assert 0 < reached < 48 and "no target yet in the" in page.text_content("[data-testid=coverage-note]")
     page.click("[data-testid=compute]")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('needed')")
     page.goto(f"{url}/calibrate?token=viewer-token-00001")

@@ -221,3 +221,68 @@ def test_calibrate_camera_from_charuco_views(tmp_path, charuco_views):
     K = np.array(json.loads((tmp_path / "camera.json").read_text())["camera"]["matrix"])
     assert abs(K[0, 0] / 450.0 - 1) < 0.002 and abs(K[1, 1] / 450.0 - 1) < 0.002
     assert abs(K[0, 2] - 320.6) < 1 and abs(K[1, 2] - 255.2) < 1
+
+
+@pytest.mark.slow
+def test_calibrate_on_a_circle_grid_then_verify_with_a_bar(tmp_path, small_rig):
+    # The whole procedure on an asymmetric circle grid (OpenCV's 4x11, 20 mm rows), with one
+    # plane's views lit-only; then the gauge check with the true calibration and with a
+    # plane moved by a millimetre.
+    from vision.calibration import Calibration
+    from vision.calibrate import plane_error
+    from vision.rigs import bar_frames, camera_calibration_views, plane_calibration_views
+
+    rig = small_rig
+    rng = np.random.default_rng(21)
+    board = dict(cols=4, rows=11, square_mm=20.0, circles="asymmetric", circle_radius_mm=5.0)
+    grid = ("--board", "4x11", "--square", "20", "--circles", "asymmetric")
+    views = []
+    for name, img in camera_calibration_views(rig, rng, 10, min_tilt_deg=25, max_tilt_deg=55, **board):
+        views.append(tmp_path / f"{name}.png")
+        cv2.imwrite(str(views[-1]), img)
+    out = _run("calibrate", "camera", *grid, *views, "-o", tmp_path / "camera.json")
+    assert out.returncode == 0, out.stderr
+    assert "coverage of the image" in out.stderr and "way to the image corners" in out.stderr
+    camera = json.loads((tmp_path / "camera.json").read_text())
+    assert abs(camera["quality"]["circle_radius_mm"] - 5.0) < 0.15  # read from the views
+    args = []
+    for i in (1, 2):  # the inner planes, whose boards the 640x512 view holds whole
+        p = rig.calibration.planes[i]
+        args += ["--plane", f"{p.name}:{p.beam}"]
+        for name, lit, dark in plane_calibration_views(rig, i, rng, 3, **board):
+            cv2.imwrite(str(tmp_path / f"{name}.png"), lit)
+            if i == 2:  # K1's views with their dark views; L2's lit-only
+                cv2.imwrite(str(tmp_path / f"{name}.dark.png"), dark)
+            args.append(tmp_path / f"{name}.png")
+    out = _run("calibrate", "planes", "--camera", tmp_path / "camera.json", *grid, *args, "-o", tmp_path / "cal.json")
+    assert out.returncode == 0, out.stderr
+    assert "L2-0.png: no L2-0.dark.png beside it" in out.stderr and "K1-0.dark" not in out.stderr
+    assert "has one light plane: the station cannot measure it" in out.stderr
+    cal = Calibration.load(tmp_path / "cal.json")
+    for got, truth in zip(cal.planes, rig.calibration.planes[1:3]):
+        q = cal.extra["quality"]["planes"][got.name]
+        angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
+        assert angle < 4 * q["angle_sigma_deg"] and offset < 4 * q["offset_sigma_mm"], (got.name, angle, offset, q)
+    # The gauge: a straight bar across all four planes, three poses.
+    for k, (_, image) in enumerate(bar_frames(rig, 3, np.random.default_rng(5))):
+        cv2.imwrite(str(tmp_path / f"bar{k}.png"), image)
+    bars = [tmp_path / f"bar{k}.png" for k in range(3)]
+    rig.calibration.save(tmp_path / "true.json")
+    out = _run("calibrate", "verify", "--calibration", tmp_path / "true.json", "--radius", "25", *bars)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["healthy"] and summary["measured"] == 3
+    moved = rig.calibration.to_dict()
+    moved["planes"][3]["point"] = (np.array(moved["planes"][3]["point"]) + np.array(moved["planes"][3]["normal"])).tolist()
+    (tmp_path / "moved.json").write_text(json.dumps(moved))
+    out = _run("calibrate", "verify", "--calibration", tmp_path / "moved.json", "--radius", "25", *bars)
+    assert out.returncode == 1 and "calibration check FAILED" in out.stderr and "FAILED: angle" in out.stderr
+    assert not json.loads(out.stdout)["healthy"]
+    # Refusals: a calibration of one beam; a target given twice over.
+    one = rig.calibration.to_dict()
+    one["planes"] = one["planes"][:2]
+    (tmp_path / "one.json").write_text(json.dumps(one))
+    out = _run("calibrate", "verify", "--calibration", tmp_path / "one.json", *bars)
+    assert out.returncode == 2 and "fewer than two beams of two planes" in out.stderr
+    out = _run("calibrate", "camera", *grid, "--charuco", "DICT_4X4_50:10", *views, "-o", tmp_path / "x.json")
+    assert out.returncode == 2 and "--circles and --charuco: give one target" in out.stderr

@@ -403,3 +403,21 @@ def test_no_proposal_when_one_frame_is_more_uncertain_than_the_tolerances(rig):
     assert link.commands == []
     feed(3)  # the same beams, measured well
     assert loop.state == State.PROPOSED and loop.current_proposal() is not None
+
+
+def test_the_calibrations_own_sigma_counts_in_every_uncertainty(rig):
+    """A calibration that leaves the misalignment uncertain by more than the tolerances can
+    judge (its file's quality): the loop proposes nothing and says the calibration is why;
+    a good one adds to the uncertainty of the proposal in quadrature."""
+    loop, link, feed, approve = rig
+    s = loop.settings
+    s.calibration_sigma = {"angle_deg": 2.5 * s.angle_tol_deg, "offset_mm": 0.0}
+    feed(5)
+    assert loop.state == State.MEASURING and loop.current_proposal() is None
+    assert "the calibration alone" in loop.reason and "calibrate again" in loop.reason
+    s.calibration_sigma = {"angle_deg": 0.004, "offset_mm": 0.03}
+    feed(5)
+    p = loop.current_proposal()
+    assert loop.state == State.PROPOSED and p is not None
+    # One frame's sigma now at least the calibration's (the fake world's fits report theirs).
+    assert p.frame_sigma["angle_deg"] >= 0.004 and p.frame_sigma["offset_mm"] >= 0.03

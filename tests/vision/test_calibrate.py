@@ -3,6 +3,8 @@
 import dataclasses
 import math
 
+import cv2
+
 import numpy as np
 import pytest
 
@@ -189,3 +191,44 @@ def test_charuco_refusals():
     blank = [(f"blank{k}", np.full((512, 640), 40, np.uint8)) for k in range(5)]
     with pytest.raises(CalibrationRefused, match="ChArUco board was found in 0 view"):
         calibrate_camera(blank, target=Target("charuco", 9, 6, 30.0, charuco=Charuco("DICT_4X4_50", 18.0)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind, with_dark, colour", [
+    ("checkerboard", False, False),   # no dark view: the stripe's line painted out to find the target
+    ("asymmetric", True, False),      # a circle grid
+    ("checkerboard", True, True),     # a red laser on a colour camera, stored as JPEG, read on its red channel
+])
+def test_a_light_plane_from_other_targets_and_views(small_rig, kind, with_dark, colour):
+    from vision.calibrate import plane_view
+    from vision.measure import decode_image
+
+    rng = np.random.default_rng(11)
+    truth = small_rig.calibration.planes[1]
+    circles = kind == "asymmetric"
+    board = dict(cols=4, rows=11, square_mm=20.0, circles="asymmetric", circle_radius_mm=5.0) if circles else {}
+    target = Target(kind, 4, 11, 20.0) if circles else BOARD
+    views = plane_calibration_views(small_rig, 1, rng, 4, **board)
+    if colour:
+        def red(lit, dark):
+            data = cv2.imencode(".jpg", np.dstack([dark, dark, lit]), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+            return decode_image(data, "v.jpg", channel="red")
+        views = [(n, red(lit, dark), red(dark, dark)) for n, lit, dark in views]
+    if not with_dark:
+        views = [(n, lit, None) for n, lit, _ in views]
+    result = calibrate_plane(small_rig.camera, views, name="L2", beam="L", target=target)
+    at = np.array([truth.point[0], 0.0, 520.0])
+    angle, offset = plane_error(result.plane, truth, at)
+    assert result.poses == 4 and angle < 0.05 and offset < 0.15  # the plane targets, with the true camera
+    if not with_dark:
+        # The target points under the stripe's line are left out of the pose: none of those
+        # used lies within the clearance of the line through the stripe's points.
+        from vision.calibrate import LIT_ONLY_CLEAR_PX
+
+        dark_views = plane_calibration_views(small_rig, 1, np.random.default_rng(11), 4)
+        for (n, lit, _), (_, _, dark) in zip(views, dark_views):
+            lit_only, with_dark_view = (plane_view(small_rig.camera, target, n, "L2", lit, d) for d in (None, dark))
+            assert len(lit_only.ids) < len(with_dark_view.ids)
+            p0, d = lit_only.stripe_px.mean(axis=0), np.linalg.svd(lit_only.stripe_px - lit_only.stripe_px.mean(axis=0))[2][0]
+            across = np.abs((lit_only.points_px - p0) @ np.array([-d[1], d[0]]))
+            assert across.min() > LIT_ONLY_CLEAR_PX

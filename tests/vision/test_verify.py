@@ -2,28 +2,17 @@
 and is flagged with a plane moved by a millimetre."""
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
 
 from vision.calibration import Calibration
-from vision.geometry import rotation_about
-from vision.render import Beam, render
+from vision.rigs import bar_frames
 from vision.verify import verify
 
 
 def _bar_frames(rig, n=3, seed=5):
-    """A 25 mm bar 900 mm long across all four planes, tilted and shifted a little per pose."""
-    rng = np.random.default_rng(seed)
-    frames = []
-    for k in range(n):
-        d = rotation_about(np.array([0, rng.normal(), rng.normal()]) / 1.5, math.radians(rng.uniform(0, 3))) @ [1.0, 0, 0]
-        centre = np.array([0.0, rng.uniform(-10, 10), 520.0 + rng.uniform(-15, 15)])
-        bar = Beam("bar", centre, d / np.linalg.norm(d), rig.beam_radius_mm, 900.0)
-        scene = rig.scene((bar,))
-        frames.append((f"pose{k}", render(scene, rng), None))
-    return frames
+    return [(f"pose{k}", image, None) for k, (_, image) in enumerate(bar_frames(rig, n, np.random.default_rng(seed)))]
 
 
 @pytest.mark.slow
