@@ -27,6 +27,7 @@ from vision.calibration import Calibration
 from vision.quality import COVERAGE_GRID, coverage_advice, coverage_map
 from vision.stripes import detect_stripes
 from vision.targets import Target
+from vision.verify import verify
 
 
 @dataclass
@@ -65,6 +66,8 @@ class BoardHolder(Protocol):
     def hold_board(self, plane: str | None, rng: np.random.Generator, *, cols: int, rows: int,
                    square_mm: float) -> None: ...
 
+    def hold_bar(self, rng: np.random.Generator) -> None: ...
+
     def set_board(self, board) -> None: ...
 
 
@@ -91,6 +94,7 @@ class CalibrationSession:
                  board_holder: BoardHolder | None = None):
         self.frames, self.loop, self.link, self.audit = frames, loop, link, audit
         self.planes = calibration.planes
+        self.in_force = calibration
         self.projectors_enabled = list(projectors_enabled)
         self.data_dir = Path(data_dir)
         self.board_holder = board_holder
@@ -125,16 +129,19 @@ class CalibrationSession:
         names = [p.name for p in self.planes]
         if kind == "plane" and plane not in names:
             raise CalibrationRefused(f"plane: expected one of {', '.join(names)}, got {plane!r}")
-        if kind not in ("camera", "plane"):
-            raise CalibrationRefused(f"kind: expected camera or plane, got {kind!r}")
+        if kind not in ("camera", "plane", "bar"):
+            raise CalibrationRefused(f"kind: expected camera, plane or bar, got {kind!r}")
         enabled = set(self.projectors_enabled)
         with self._lock, self.loop.suspended("calibration capture", who):
             try:
-                if self.board_holder is not None:
+                if self.board_holder is not None and kind == "bar":
+                    self.board_holder.hold_bar(self._rng)
+                elif self.board_holder is not None:
                     self.board_holder.hold_board(plane if kind == "plane" else None, self._rng, cols=self.cols,
                                                  rows=self.rows, square_mm=self.square_mm)
                 for name in names:
-                    link.set_projector(name, kind == "plane" and name == plane)
+                    # A bar is seen by every plane at once; a plane's view by its own alone.
+                    link.set_projector(name, kind == "bar" or (kind == "plane" and name == plane))
                 image = self._frame()
                 dark = None
                 if kind == "plane":
@@ -145,10 +152,13 @@ class CalibrationSession:
                     link.set_projector(name, name in enabled)
                 if self.board_holder is not None:
                     self.board_holder.set_board(None)
-        seen = self.target.find(dark if dark is not None else image)
+        seen = None if kind == "bar" else self.target.find(dark if dark is not None else image)
         corners = None if seen is None else seen[1]
         stripe = None
-        if dark is not None:
+        if kind == "bar":
+            stripes = detect_stripes(image, None)
+            stripe = np.concatenate([s.centre_px for s in stripes]) if stripes else None
+        elif dark is not None:
             stripes = detect_stripes(image, dark)
             stripe = np.concatenate([s.centre_px for s in stripes]) if stripes else None
         cap = Capture(next(self._ids), kind, plane, image, dark, corners, stripe)
@@ -201,6 +211,23 @@ class CalibrationSession:
                        "predicted": pc.quality["predicted"], "warnings": pc.warnings,
                        "coverage": {**pc.quality["coverage"], "map": coverage_map(pc.quality["coverage"])}}
         return self.result
+
+    def check(self, radius_mm: float | None) -> dict:
+        """The calibration in force checked with a straight bar across every plane
+        (``vision.verify``), on the bar captures; its figures per pose and the summary."""
+        bars = [(f"capture {c.id}", c.image, None) for c in self.captures.values() if c.kind == "bar"]
+        if not bars:
+            raise CalibrationRefused("no bar captured: lay a straight bar across every light plane and capture "
+                                     "three poses or more")
+        try:
+            report = verify(self.in_force, bars, radius_mm=radius_mm)
+        except ValueError as exc:
+            raise CalibrationRefused(str(exc)) from None
+        poses = [{"capture": p.name, "found": p.found, "reason": p.reason, "angle_deg": p.angle_deg,
+                  "offset_mm": p.offset_mm, "angle_sigma_deg": p.angle_sigma_deg,
+                  "offset_sigma_mm": p.offset_sigma_mm, "radius_error_mm": p.radius_error_mm, "failed": list(p.failed)}
+                 for p in report.poses]
+        return {"summary": report.summary(), "poses": poses}
 
     def save(self, who: str) -> str:
         if self.calibration is None:

@@ -37,7 +37,8 @@ async function thumb(c) {
   const img = document.createElement("img");
   img.src = URL.createObjectURL(await res.blob());
   const cap = document.createElement("figcaption");
-  cap.textContent = `#${c.id} ${c.kind}${c.plane ? " " + c.plane : ""}: ${c.corners ? c.corners + " corners" : "no board"}` +
+  cap.textContent = c.kind === "bar" ? `#${c.id} bar: ${c.stripe_points} stripe points` :
+    `#${c.id} ${c.kind}${c.plane ? " " + c.plane : ""}: ${c.corners ? c.corners + " corners" : "no board"}` +
     (c.kind === "plane" ? `, ${c.stripe_points} stripe points` : "");
   fig.append(img, cap);
   return fig;
@@ -93,6 +94,26 @@ async function act(fn) {
   try { $("error").textContent = ""; await fn(); await refresh(); } catch (err) { $("error").textContent = err.message; }
 }
 
+function showCheck(r) {
+  const s = r.summary;
+  const f = (v, d) => (v === null || v === undefined ? "-" : v.toFixed(d));
+  const lines = r.poses.map((p) => p.found
+    ? `${p.capture}: angle ${f(p.angle_deg, 4)} deg (sigma ${f(p.angle_sigma_deg, 4)}), offset ${f(p.offset_mm, 3)} mm ` +
+      `(sigma ${f(p.offset_sigma_mm, 3)})` +
+      (p.radius_error_mm ? Object.entries(p.radius_error_mm).map(([k, v]) => `, radius ${k} ${v >= 0 ? "+" : ""}${v.toFixed(3)} mm`).join("") : "") +
+      (p.failed.length ? `: FAILED: ${p.failed.join("; ")}` : ": ok")
+    : `${p.capture}: not measured: ${p.reason}`);
+  lines.push(s.healthy ? `HEALTHY: ${s.measured} poses within what the calibration claims`
+    : "CALIBRATION CHECK FAILED: calibrate again (a plane or the camera may have moved)");
+  $("check-result").textContent = lines.join("\n");
+  $("check-result").className = `proposal ${s.healthy ? "" : "error"}`;
+}
+
+$("cap-bar").onclick = () => act(() => api("POST", "/calibration/capture?kind=bar"));
+$("check").onclick = () => act(async () => {
+  const r = $("bar-radius").value;
+  showCheck(await api("POST", `/calibration/check${r ? `?radius_mm=${encodeURIComponent(r)}` : ""}`));
+});
 $("cap-camera").onclick = () => act(() => api("POST", "/calibration/capture?kind=camera"));
 $("compute").onclick = () => act(async () => { show(await api("POST", "/calibration/compute")); $("save").disabled = false; });
 $("save").onclick = () => act(async () => { const r = await api("POST", "/calibration/save"); $("result").textContent += `\nsaved to ${r.path}`; });

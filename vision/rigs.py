@@ -192,20 +192,26 @@ def wide_rig() -> Rig:
     return _two_beam_rig("wide", camera, (-400.0, -220.0, 220.0, 400.0), (-300.0, 90.0), 250.0, 480.0, 400.0, 850.0)
 
 
-def bar_frames(rig: Rig, n: int, rng: np.random.Generator, *, length_mm: float = 900.0,
-               max_tilt_deg: float = 3.0, max_shift_mm: float = 15.0) -> list[tuple[Beam, np.ndarray]]:
-    """``n`` renders of a straight reference bar of the rig's beam radius laid across all its
-    light planes (centred between the beams, along their mean direction), tilted and shifted
-    a little at random per pose, for ``calibrate verify``; with the bar of each."""
+def reference_bar(rig: Rig, rng: np.random.Generator, *, max_tilt_deg: float = 3.0,
+                  max_shift_mm: float = 15.0) -> Beam:
+    """A straight reference bar of the rig's beam radius laid across all its light planes
+    (centred between the beams, along their mean direction, reaching 60 mm past the outer
+    planes), tilted and shifted a little at random, for ``calibrate verify``."""
     centre0 = np.mean([c for c, _ in rig.nominal.values()], axis=0)
     d0 = unit(np.sum([d for _, d in rig.nominal.values()], axis=0))
     e1, e2 = perpendicular_basis(d0)
+    axis = unit(rng.normal() * e1 + rng.normal() * e2)
+    d = rotation_about(axis, math.radians(rng.uniform(0, max_tilt_deg))) @ d0
+    centre = centre0 + rng.uniform(-max_shift_mm, max_shift_mm) * e1 + rng.uniform(-max_shift_mm, max_shift_mm) * e2
+    span = max(abs(p.offset_mm - centre0 @ p.normal) for p in rig.calibration.planes)
+    return Beam("bar", centre, d, rig.beam_radius_mm, 2 * span + 120.0)
+
+
+def bar_frames(rig: Rig, n: int, rng: np.random.Generator) -> list[tuple[Beam, np.ndarray]]:
+    """``n`` renders of the reference bar (``reference_bar``) at random poses, with the bar of each."""
     out = []
     for _ in range(n):
-        axis = unit(rng.normal() * e1 + rng.normal() * e2)
-        d = rotation_about(axis, math.radians(rng.uniform(0, max_tilt_deg))) @ d0
-        centre = centre0 + rng.uniform(-max_shift_mm, max_shift_mm) * e1 + rng.uniform(-max_shift_mm, max_shift_mm) * e2
-        bar = Beam("bar", centre, d, rig.beam_radius_mm, length_mm)
+        bar = reference_bar(rig, rng)
         out.append((bar, render(rig.scene((bar,)), rng)))
     return out
 

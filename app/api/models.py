@@ -239,7 +239,7 @@ class ArmCalibrationOut(BaseModel):
 
 class CaptureOut(BaseModel):
     id: int
-    kind: Literal["camera", "plane"]
+    kind: Literal["camera", "plane", "bar"]
     plane: str | None
     corners: int
     stripe_points: int

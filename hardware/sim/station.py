@@ -19,8 +19,8 @@ from hardware.sim.arms import SimArms
 from hardware.sim.camera import SimCamera
 from hardware.sim.controller import FirmwareLimits, SimController
 from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
-from vision.render import Board, Scene
-from vision.rigs import Rig, camera_board, misaligned_beam, plane_board, station_rig
+from vision.render import Beam, Board, Scene
+from vision.rigs import Rig, camera_board, misaligned_beam, plane_board, reference_bar, station_rig
 
 # Running simulations by the name in their URL (``sim://NAME``; ``sim://`` is "station").
 _RUNNING: dict[str, "SimStation"] = {}
@@ -60,6 +60,7 @@ class SimStation:
     wall: bool
     name: str = "station"
     board: Board | None = None
+    bar: Beam | None = None  # a reference bar laid across the planes (calibrate verify), in place of the beams
 
     @property
     def url(self) -> str:
@@ -67,8 +68,16 @@ class SimStation:
         return f"sim://{self.name}"
 
     def set_board(self, board: Board | None) -> None:
-        """Put a calibration board in the scene (None takes it away); the camera renders anew."""
+        """Put a calibration board in the scene (None takes it, and a bar, away); the camera renders anew."""
         self.board = board
+        if board is None:
+            self.bar = None
+        self.arms.version += 1
+
+    def hold_bar(self, rng: np.random.Generator) -> None:
+        """Lay a straight reference bar across every light plane (the beams out of the way),
+        tilted and shifted a little, as a person checking the calibration would."""
+        self.bar = reference_bar(self.rig, rng, max_tilt_deg=2.0, max_shift_mm=10.0)
         self.arms.version += 1
 
     def hold_board(self, plane: str | None, rng: np.random.Generator, *, cols: int, rows: int,
@@ -90,6 +99,8 @@ class SimStation:
         self.set_board(board)
 
     def scene(self) -> Scene:
+        if self.bar is not None:
+            return self.rig.scene((self.bar,), wall=self.wall)
         if self.board is None:
             return self.rig.scene(self.arms.beams_cam(), wall=self.wall)
         # Calibration is done with the beams out of the way and the room lights on.

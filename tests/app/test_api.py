@@ -282,3 +282,24 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
     assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}
+
+
+@pytest.mark.slow
+def test_calibration_check_with_a_bar_on_the_simulated_station(client):
+    # The simulated person lays a straight bar across every plane for each bar capture; the
+    # calibration in force (the simulation's true one) passes, straight and of its radius.
+    r = client.post("/api/v1/calibration/check", headers=A)
+    assert r.status_code == 422 and "no bar captured" in r.json()["detail"]
+    for _ in range(3):
+        r = client.post("/api/v1/calibration/capture?kind=bar", headers=A)
+        assert r.status_code == 200 and r.json()["kind"] == "bar" and r.json()["stripe_points"] > 100, r.text
+    assert client.post("/api/v1/calibration/check?radius_mm=nan", headers=A).status_code == 422
+    r = client.post("/api/v1/calibration/check?radius_mm=25", headers=A)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["summary"]["healthy"] and body["summary"]["measured"] == 3, body
+    for pose in body["poses"]:
+        assert pose["angle_deg"] < 4 * pose["angle_sigma_deg"] and set(pose["radius_error_mm"]) == {"L", "K"}
+    # The beams come back after the captures, and the projectors are as they were.
+    assert client.station.sim.bar is None
+    assert client.post("/api/v1/calibration/check", headers=O).status_code == 403

@@ -185,6 +185,14 @@ def test_calibration_page(server, page):
     assert 0 < reached < 48 and "no target yet in the" in page.text_content("[data-testid=coverage-note]")
     page.click("[data-testid=compute]")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('needed')")
+    # The gauge check: one pose of the bar across every plane, checked with its radius.
+    page.click("[data-testid=cap-bar]")
+    page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 3", timeout=30000)
+    page.fill("[data-testid=bar-radius]", "25")
+    page.click("[data-testid=check]")
+    page.wait_for_function("document.querySelector('[data-testid=check-result]').textContent.includes('HEALTHY')",
+                           timeout=30000)
+    assert "radius L" in page.text_content("[data-testid=check-result]")
     page.goto(f"{url}/calibrate?token=viewer-token-00001")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('admin')")
     # The e-stop is on this page too, for any token, and the page shows the station's state

@@ -1,3 +1,5 @@
+import math
+
 from fastapi import APIRouter, HTTPException, Request, Response
 
 from app.api.deps import Admin, StationDep
@@ -28,7 +30,8 @@ def get_session(station: StationDep, _: Admin) -> CalibrationSessionOut:
 
 @router.post("/calibration/capture", responses=refusals(409))
 def capture(station: StationDep, who: Admin, kind: str = "camera", plane: str | None = None) -> CaptureOut:
-    """Capture a camera view (projectors off) or a plane's lit/dark pair (admin)."""
+    """Capture a camera view (projectors off), a plane's lit/dark pair, or a pose of a
+    straight bar across every plane (``bar``: all projectors on) (admin)."""
     return CaptureOut(**station.calibration_session.capture(kind, plane, who.name))
 
 
@@ -47,6 +50,17 @@ async def compute(station: StationDep, request: Request, _: Admin) -> dict:
     """Calibrate the camera and every light plane from the captures; the figures (in the
     station's worker for heavy requests)."""
     return await request.app.state.heavy.run(station.calibration_session.compute)
+
+
+@router.post("/calibration/check", responses=refusals(422, 503))
+async def check(station: StationDep, request: Request, _: Admin, radius_mm: float | None = None) -> dict:
+    """Check the calibration in force with a straight bar laid across every light plane:
+    the bar captures (``capture?kind=bar``), each measured as two beams that must be coaxial
+    and, with ``radius_mm``, of that radius (``calibrate verify``); per pose the figures and
+    what failed, and the summary (``healthy``)."""
+    if radius_mm is not None and not (math.isfinite(radius_mm) and radius_mm > 0):
+        raise HTTPException(422, f"radius_mm: expected a positive number, got {radius_mm}")
+    return await request.app.state.heavy.run(lambda: station.calibration_session.check(radius_mm))
 
 
 @router.post("/calibration/save", responses=refusals(409))
