@@ -223,7 +223,10 @@ def _calibrate(args: argparse.Namespace) -> int:
             return 0
         data = json.loads(Path(args.camera).read_text())
         camera = camera_from_dict(data, source=args.camera)
-        prior = camera_prior(data, camera)
+        try:
+            prior = camera_prior(data, camera)
+        except CalibrationRefused as exc:
+            return fail(f"{args.camera}: {exc}")
         if prior is None:
             print(f"warning: {args.camera} has no 'quality' (an older camera file): the camera is refined from the "
                   "planes' views alone; run calibrate camera again to give it its own views", file=sys.stderr)

@@ -1,6 +1,6 @@
 // The operator page: one WebSocket for frames and state, REST for actions.
 // The token comes from the page's URL (?token=...), as printed by `trussalign serve`.
-import { approveLabel, describeSteps, drawPlot } from "/static/view.js";
+import { approveLabel, describeSteps, directionAngles, drawPlot } from "/static/view.js";
 
 const params = new URLSearchParams(location.search);
 const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
@@ -117,12 +117,14 @@ function render(meta) {
   $("decided").textContent = avg
     ? `averaged: ± ${fmt(avg.uncertainty.angle_deg, 3)} deg, ± ${fmt(avg.uncertainty.offset_mm, 2)} mm · tolerance ${fmt(avg.tolerance.angle_deg, 3)} deg, ${fmt(avg.tolerance.offset_mm, 2)} mm`
     : "this frame only (no average yet)";
+  const cs = st.calibration_sigma;
+  $("decided").textContent += cs ? ` · the calibration alone ± ${fmt(cs.angle_deg, 3)} deg, ± ${fmt(cs.offset_mm, 2)} mm` : "";
   $("coaxial").textContent = st.state === "aligned" ? "coaxial within tolerance" : "";
   $("coaxial").className = st.state === "aligned" ? "tol ok" : "tol";
   $("beams").replaceChildren(...meta.measurement.cylinders.map((c) => {
     const tr = document.createElement("tr");
     const cells = c.found
-      ? [c.label, c.direction.map((x) => x.toFixed(4)).join(", "), fmt(c.direction_sigma_deg, 4), fmt(c.radius_mm, 2), fmt(c.position_sigma_mm, 3)]
+      ? [c.label, angles(c.direction), fmt(c.direction_sigma_deg, 4), fmt(c.radius_mm, 2), fmt(c.position_sigma_mm, 3)]
       : [c.label, `not found: ${c.reason}`, "", "", ""];
     for (const v of cells) { const td = document.createElement("td"); td.textContent = v; tr.append(td); }
     return tr;
@@ -158,7 +160,12 @@ function render(meta) {
     li.textContent = `${fmt(h.before.angle_deg, 3)} deg ${fmt(h.before.offset_mm, 2)} mm → measured ${fmt(h.measured.angle_deg, 3)} deg ${fmt(h.measured.offset_mm, 2)} mm (predicted ${fmt(h.predicted.angle_deg, 3)} deg ${fmt(h.predicted.offset_mm, 2)} mm)${h.surprise ? " — far from the prediction" : ""}`;
     return li;
   }));
-  drawPlot($("plot"), meta.history);
+  drawPlot($("plot"), meta.history, st.tolerance);
+}
+
+function angles(d) {
+  const a = directionAngles(d);
+  return `yaw ${a.yaw >= 0 ? "+" : ""}${a.yaw.toFixed(3)}°, pitch ${a.pitch >= 0 ? "+" : ""}${a.pitch.toFixed(3)}°`;
 }
 
 function describeMove(m) {

@@ -43,12 +43,21 @@ export function approveLabel(p) {
   return `Approve ${parts.join("; ")}, about ${Math.max(1, Math.round(p.duration_s))} s`;
 }
 
-export function drawPlot(canvas, history) {
+// A beam's direction as two angles an operator can picture: its yaw (turn about the
+// camera's vertical axis, from the camera's x axis toward its optical axis) and its pitch
+// (up from the camera's horizontal plane), the sign of the direction taken along +x.
+export function directionAngles(d) {
+  const [x, y, z] = d[0] < 0 ? d.map((v) => -v) : d;
+  const deg = 180 / Math.PI;
+  return { yaw: Math.atan2(z, x) * deg, pitch: Math.atan2(-y, Math.hypot(x, z)) * deg };
+}
+
+export function drawPlot(canvas, history, tolerance) {
   const ctx = canvas.getContext("2d");
   const w = canvas.width, h = canvas.height;
   ctx.clearRect(0, 0, w, h);
   ctx.font = "11px system-ui, sans-serif";
-  ctx.fillStyle = "#8b93a0";
+  ctx.fillStyle = "#b8bfca";
   if (!history.length) { ctx.fillText("no steps yet", 8, 16); return; }
   // Log scale: misalignment falls by orders of magnitude per step.
   const series = [
@@ -56,16 +65,25 @@ export function drawPlot(canvas, history) {
     { key: "offset_mm", colour: "#36a2eb", label: "offset mm" },
   ];
   const vals = history.flatMap((s) => [s.before, s.measured]).flatMap((m) => [m.angle_deg, m.offset_mm]).filter((v) => v > 0);
-  const lo = Math.log10(Math.min(...vals, 0.01)), hi = Math.log10(Math.max(...vals, 1));
-  const x = (i) => 24 + (i * (w - 32)) / Math.max(1, history.length);
+  const tols = tolerance ? [tolerance.angle_deg, tolerance.offset_mm] : [];
+  const lo = Math.log10(Math.min(...vals, ...tols, 0.01)), hi = Math.log10(Math.max(...vals, 1));
+  const x = (i) => 24 + (i * (w - 96)) / Math.max(1, history.length);
   const y = (v) => h - 14 - ((Math.log10(Math.max(v, 1e-4)) - lo) / (hi - lo || 1)) * (h - 24);
   series.forEach((s, k) => {
     ctx.strokeStyle = s.colour; ctx.fillStyle = s.colour; ctx.beginPath();
     const pts = [history[0].before[s.key], ...history.map((st) => st.measured[s.key])];
     pts.forEach((v, i) => (i ? ctx.lineTo(x(i), y(v)) : ctx.moveTo(x(i), y(v))));
     ctx.stroke();
-    ctx.fillText(s.label, w - 80, 12 + 12 * k);
+    // Each point's value beside it, the last one at the right edge with the series' name.
+    pts.forEach((v, i) => ctx.fillText(v.toFixed(s.key === "angle_deg" ? 3 : 2), x(i) + 3, y(v) - 3));
+    ctx.fillText(s.label, w - 70, 12 + 12 * k);
+    if (tolerance) {  // the tolerance, dashed in the series' colour
+      ctx.setLineDash([4, 3]); ctx.beginPath();
+      ctx.moveTo(24, y(tolerance[s.key])); ctx.lineTo(w - 72, y(tolerance[s.key])); ctx.stroke();
+      ctx.setLineDash([]);
+      ctx.fillText(`tol ${tolerance[s.key]}`, w - 70, y(tolerance[s.key]) + 4);
+    }
   });
-  ctx.fillStyle = "#8b93a0";
+  ctx.fillStyle = "#b8bfca";
   ctx.fillText("step", 4, h - 2);
 }

@@ -331,11 +331,23 @@ def camera_prior(data: dict, camera: Camera) -> tuple[np.ndarray, np.ndarray, st
     q = data.get("quality")
     if not isinstance(q, dict) or "covariance" not in q:
         return None
-    model = q["distortion"]
+    model = q.get("distortion")
+    if model not in MODELS:
+        raise CalibrationRefused(f"field 'quality.distortion': expected one of {', '.join(map(repr, MODELS))}, "
+                                 f"got {model!r}")
     free = MODELS[model]
+    n = 4 + len(free)
+    try:
+        cov = np.asarray(q["covariance"], dtype=float)
+    except (TypeError, ValueError):
+        cov = np.zeros(0)
+    if cov.shape != (n, n) or not np.isfinite(cov).all() or not np.allclose(cov, cov.T) \
+            or np.linalg.eigvalsh(cov).min() <= 0:
+        raise CalibrationRefused(f"field 'quality.covariance': expected a finite, symmetric, positive definite "
+                                 f"{n}x{n} matrix (fx fy cx cy and the {model} terms)")
     K = camera.matrix
     mean = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera.distortion[list(free)]])
-    return mean, np.asarray(q["covariance"], dtype=float), model
+    return mean, cov, model
 
 
 def camera_quality(cc: CameraCalibration) -> dict:

@@ -78,6 +78,8 @@ class StatusOut(BaseModel):
     frame_age_ms: float | None
     misalignment: Misalignment | None  # the newest frame's
     averaged: Averaged | None  # the loop's
+    tolerance: Misalignment  # the coaxial tolerances the loop holds the beams to
+    calibration_sigma: Misalignment | None  # what the calibration alone leaves uncertain (its file's quality)
     camera: CameraStatus
     serial: SerialStatus
     proposal_id: str | None

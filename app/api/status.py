@@ -24,6 +24,8 @@ def status_of(station: "Station") -> StatusOut:
         frame_id=latest.frame_id if latest else None,
         frame_age_ms=round(loop.frame_age_s * 1000, 1) if loop.frame_age_s is not None else None,
         misalignment=latest.misalignment if latest else None, averaged=loop.averaged,
+        tolerance={"angle_deg": loop.settings.angle_tol_deg, "offset_mm": loop.settings.offset_tol_mm},
+        calibration_sigma=loop.settings.calibration_sigma,
         camera={**station.camera.status(), "error": frames.error},
         serial={"url": link.url, "connected": link.connected, "alarm": link.alarm, "reconnects": link.reconnects,
                 "last_error": link.last_error, "corrupt_lines": link.corrupt_lines},

@@ -101,6 +101,25 @@ def _approve_label_matches_the_proposal(page, url):
     assert p["duration_s"] > 0 and "workspace" in p["checked"]
 
 
+def _directions_are_shown_as_angles(page, url):
+    """Each beam's direction as yaw and pitch in the camera frame, computed here from the
+    measured unit vector (independently of the page), within what two frames differ by."""
+    import math
+    import re
+
+    req = urllib.request.Request(f"{url}/api/v1/measurement", headers={"Authorization": "Bearer viewer-token-00001"})
+    beams = {c["label"]: c for c in json.loads(urllib.request.urlopen(req, timeout=5).read())["cylinders"]}
+    rows = page.locator("#beams tr")
+    for k in range(rows.count()):
+        text = rows.nth(k).text_content()
+        label = text[0]
+        x, y, z = beams[label]["direction"]
+        if x < 0:
+            x, y, z = -x, -y, -z
+        yaw, pitch = (float(v) for v in re.search(r"yaw ([-+0-9.]+)°, pitch ([-+0-9.]+)°", text).groups())
+        assert abs(yaw - math.degrees(math.atan2(z, x))) < 0.05 and abs(pitch - math.degrees(math.atan2(-y, math.hypot(x, z)))) < 0.05
+
+
 def test_operator_workflow(server, page, tmp_path):
     url, lines = server
     assert not any("generated" in l for l in lines)  # tokens were set, none generated
@@ -116,6 +135,7 @@ def test_operator_workflow(server, page, tmp_path):
     decided = page.text_content("[data-testid=decided]")  # the loop's own numbers, not one frame's
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
     assert "rotate L" in page.text_content("[data-testid=proposal]")
+    _directions_are_shown_as_angles(page, url)
     page.click("[data-testid=approve]")
     page.wait_for_selector("[data-testid=progress]", state="visible", timeout=15000)  # executing: progress, ETA
     assert "s left" in page.text_content("[data-testid=eta]")

@@ -232,3 +232,22 @@ def test_a_light_plane_from_other_targets_and_views(small_rig, kind, with_dark, 
             p0, d = lit_only.stripe_px.mean(axis=0), np.linalg.svd(lit_only.stripe_px - lit_only.stripe_px.mean(axis=0))[2][0]
             across = np.abs((lit_only.points_px - p0) @ np.array([-d[1], d[0]]))
             assert across.min() > LIT_ONLY_CLEAR_PX
+
+
+def test_planes_and_camera_file_refusals(small_rig):
+    from vision.calibrate import calibrate_planes, camera_prior
+
+    cam = small_rig.camera
+    with pytest.raises(CalibrationRefused, match="no light plane given"):
+        calibrate_planes(cam, [], target=BOARD)
+    with pytest.raises(CalibrationRefused, match="plane 'L1' is given more than once"):
+        calibrate_planes(cam, [("L1", "L", []), ("L1", "L", [])], target=BOARD)
+    assert camera_prior({"camera": {}}, cam) is None  # an older camera file: no prior
+    good = {"distortion": "k1 k2 p1 p2", "covariance": np.diag([0.01] * 4 + [1e-6] * 4).tolist()}
+    mean, cov, model = camera_prior({"quality": good}, cam)
+    assert model == "k1 k2 p1 p2" and mean[0] == cam.matrix[0, 0] and cov.shape == (8, 8)
+    with pytest.raises(CalibrationRefused, match="'quality.distortion'"):
+        camera_prior({"quality": {**good, "distortion": "k9"}}, cam)
+    for bad in (np.eye(3).tolist(), [[float("nan")] * 8] * 8, (-np.eye(8)).tolist(), "diagonal"):
+        with pytest.raises(CalibrationRefused, match="'quality.covariance'.*8x8"):
+            camera_prior({"quality": {**good, "covariance": bad}}, cam)
