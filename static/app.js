@@ -55,6 +55,7 @@ function lost(why, reachable = false) {
   for (const id of COMMANDS) $(id).disabled = true;
   $("state").textContent = "disconnected";
   $("state").className = "badge fault";
+  showBanner("disconnected", why);
 }
 
 function refused(why) {
@@ -89,9 +90,29 @@ setInterval(() => {
 
 let answered = -1;  // the loop revision of the newest command answer shown
 
+// The banner says every state in words, readable from across the room.
+const STATE_WORDS = {
+  measuring: "measuring: no move proposed",
+  proposed: "a move is proposed: it waits for your approval",
+  approved: "approved: the arms are about to move",
+  executing: "the arms are moving: EMERGENCY STOP halts them",
+  verifying: "verifying the move on the next frames",
+  aligned: "coaxial within tolerance",
+  estopped: "E-STOP ENGAGED: nothing moves until it is released",
+  fault: "FAULT: nothing moves until it is released",
+  disconnected: "DISCONNECTED: what this page shows is not live",
+};
+
+function showBanner(state, reason) {
+  $("banner").className = `banner ${state}`;
+  $("banner-state").textContent = state.toUpperCase();
+  $("banner-words").textContent = (STATE_WORDS[state] || "") + (reason ? ` · ${reason}` : "");
+}
+
 function setState(state, reason) {
   $("state").textContent = state;
   $("state").className = `badge ${state}`;
+  showBanner(state, reason);
   $("reason").textContent = reason || "";
   $("release").hidden = !(state === "estopped" || state === "fault");
   // The e-stop shows when it is engaged; pressing it again stays possible.

@@ -166,9 +166,9 @@ def refine(camera: Camera, target: Target, views: list[View], planes: tuple[Ligh
         return _choose_model(camera, target, views, planes, circle_radius_mm)
     kept = list(views)
     dropped: dict[str, str] = {}
-    for _ in range(3):
+    for attempt in range(4):
         result = _solve(camera, target, kept, planes, circle_radius_mm, prior, model)
-        worst = _outlier_views(result)
+        worst = _outlier_views(result) if attempt < 3 else {}  # at most three rounds of leaving out
         if not worst:
             break
         for name, why in worst.items():

@@ -131,6 +131,7 @@ def test_operator_workflow(server, page, tmp_path):
 
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
     _approve_label_matches_the_proposal(page, url)
+    assert "waits for your approval" in page.text_content("[data-testid=banner]")
     before = float(page.text_content("[data-testid=angle]"))
     decided = page.text_content("[data-testid=decided]")  # the loop's own numbers, not one frame's
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
@@ -230,6 +231,11 @@ def test_a_viewer_cannot_approve_or_release(server, page):
     page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
     page.click("[data-testid=estop]")  # any valid token may stop
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
+    # The banner across the page says it in words, in the stop's colour.
+    box = page.locator("[data-testid=banner]").bounding_box()
+    assert box["width"] >= 0.95 * page.viewport_size["width"]
+    assert "E-STOP ENGAGED" in page.text_content("[data-testid=banner]")
+    assert "estopped" in page.get_attribute("[data-testid=banner]", "class")
     page.once("dialog", lambda d: d.accept())
     page.click("[data-testid=release]")
     page.wait_for_function("document.getElementById('error').textContent.includes('operator')")

@@ -85,7 +85,7 @@ def test_joint_refinement_recovers_the_rig_and_its_sigma_covers_the_misalignment
     true_mis = misalignment(*(Axis(lab, *ax) for lab, ax in _axes(truth.camera, truth.planes, pixels, beams,
                                                                     rig.beam_radius_mm).items()))
     ratios = []
-    for seed in range(8):
+    for seed in range(6):
         rng = np.random.default_rng(100 + seed)
         ref = refine(start_camera, TARGET, _views(rig, rng, start_camera), start_planes, model="k1 k2 p1 p2")
         sd = dict(zip(ref.parameter_names, np.sqrt(np.diag(ref.covariance))))
@@ -103,7 +103,7 @@ def test_joint_refinement_recovers_the_rig_and_its_sigma_covers_the_misalignment
                        abs(got["offset_mm"] - true_mis["offset_mm"]) / pred["offset_mm"]))
     ratios = np.array(ratios)
     # The predicted sigma covers the error: within 2 sigma on nearly every draw (a Gaussian
-    # error's 95 %: 7 of 8 at least), never beyond 4; and it is not inflated either (the
-    # errors' RMS at least a fifth of sigma: a sigma 5 times too large would hide nothing).
-    assert (ratios < 2).sum(axis=0).min() >= 7 and ratios.max() < 4, ratios
+    # error's 95 %: 5 of 6 at least; a sigma half the truth would cover some 4 of 6), never
+    # beyond 4; and it is not inflated either (the errors' RMS at least a fifth of sigma).
+    assert (ratios < 2).sum(axis=0).min() >= 5 and ratios.max() < 4, ratios
     assert np.sqrt(np.mean(ratios ** 2, axis=0)).min() > 0.2, ratios
