@@ -7,7 +7,8 @@ light plane, through the same camera and pose. Levenberg-Marquardt (scipy's
 ``least_squares``, sparse finite-difference Jacobian, soft-L1 loss so that a stray point
 cannot pull the fit) minimises them all, each residual divided by its own scatter (re-read
 from the residuals, per kind and per plane). Its result is the calibration and its
-covariance: ``s^2 (J^T J)^-1`` at the solution, in the parameters ``fx fy cx cy`` (px),
+covariance: ``s^2 (J^T J)^-1`` at the solution, widened where the covariance clustered by
+view (errors a view's points share) is larger, in the parameters ``fx fy cx cy`` (px),
 the distortion's free terms, and per plane its normal's two small turns (rad) and its
 offset (mm). ``vision.quality`` carries that to what the station acts on.
 
@@ -198,6 +199,15 @@ def _choose_model(camera, target, views, planes, circle_radius_mm) -> Refinement
     return replace(fits[best], model_note="; ".join(notes))
 
 
+def _dominating(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest covariance no less than either ``a`` or ``b`` in every direction: in
+    ``a``'s whitened frame, ``b``'s eigenvalues raised to 1 where below."""
+    L = np.linalg.cholesky(a)
+    Li = np.linalg.inv(L)
+    lam, V = np.linalg.eigh(Li @ b @ Li.T)
+    return L @ (V * np.maximum(lam, 1.0)) @ V.T @ L.T
+
+
 def _design_effect(per_view: list[np.ndarray]) -> float:
     """How much a plane's stripe points, grouped by view, count for less than independent
     points: a stripe's error on one target pose is partly shared by all its points (the
@@ -370,6 +380,17 @@ def _solve(camera: Camera, target: Target, views: list[View], planes: tuple[Ligh
     if not np.isfinite(cov_all).all() or np.linalg.cond(A) > 1e18:
         raise CalibrationRefused("the views leave the calibration undetermined; add views at other poses")
     keep = np.r_[0:n_cam, o_plane:len(x)]
+    # Errors a view's points share (the print, the blur of a circle's edge, JPEG's blocks)
+    # are not independent: the covariance clustered by view (each view's score, the prior
+    # its own cluster) shows where they count for more, and the covariance used is never
+    # less than either.
+    A_inv = np.linalg.inv(A)
+    scores = [J[rows].T @ (w[rows] * r[rows]) for rows in rows_of_view]
+    if prior is not None:
+        scores.append(J[row:].T @ (w[row:] * r[row:]))
+    G = np.array(scores)
+    clustered = A_inv @ (G.T @ G) @ A_inv * len(G) / max(1, len(G) - 1)
+    cov = _dominating(cov_all[np.ix_(keep, keep)], clustered[np.ix_(keep, keep)])
     names = ("fx", "fy", "cx", "cy", *(("k1", "k2", "p1", "p2", "k3")[i] for i in free),
              *(f"{p}.{q}" for p in plane_names for q in ("turn1", "turn2", "offset")))
     cam, poses, pl = unpack(x)
@@ -381,7 +402,7 @@ def _solve(camera: Camera, target: Target, views: list[View], planes: tuple[Ligh
         view_rms[v.name] = float(np.sqrt(np.mean(np.sum(tr ** 2, axis=1))))
     stripes = {n: np.concatenate([sd for v, (_, sd) in zip(views, p) if v.plane == n]) for n in plane_names
                if any(v.plane == n for v in views)}
-    return Refinement(cam, pl, model, cov_all[np.ix_(keep, keep)], names, refined_views, view_rms, {},
+    return Refinement(cam, pl, model, cov, names, refined_views, view_rms, {},
                       float(np.sqrt(np.mean(np.sum(np.concatenate([tr for tr, _ in p]) ** 2, axis=1)))),
                       {n: sigma[n] for n in plane_names}, "",
                       np.concatenate([tr for tr, _ in p]), stripes, view_sigmas)

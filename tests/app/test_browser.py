@@ -120,6 +120,23 @@ def _directions_are_shown_as_angles(page, url):
         assert abs(yaw - math.degrees(math.atan2(z, x))) < 0.05 and abs(pitch - math.degrees(math.atan2(-y, math.hypot(x, z)))) < 0.05
 
 
+_CONTRAST = """() => {
+  // WCAG's contrast ratio of each visible, enabled button's text on its background.
+  const lum = (c) => {
+    const [r, g, b] = c.match(/[0-9.]+/g).slice(0, 3).map((v) => {
+      v = Number(v) / 255;
+      return v <= 0.04045 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4;
+    });
+    return 0.2126 * r + 0.7152 * g + 0.0722 * b;
+  };
+  return [...document.querySelectorAll("button")].filter((b) => b.offsetParent && !b.disabled).map((b) => {
+    const s = getComputedStyle(b);
+    const [hi, lo] = [lum(s.color), lum(s.backgroundColor)].sort((x, y) => y - x);
+    return [b.id, (hi + 0.05) / (lo + 0.05)];
+  });
+}"""
+
+
 def test_operator_workflow(server, page, tmp_path):
     url, lines = server
     assert not any("generated" in l for l in lines)  # tokens were set, none generated
@@ -132,6 +149,9 @@ def test_operator_workflow(server, page, tmp_path):
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
     _approve_label_matches_the_proposal(page, url)
     assert "waits for your approval" in page.text_content("[data-testid=banner]")
+    ratios = page.evaluate(_CONTRAST)
+    assert {"approve", "estop", "reject"} <= {b for b, _ in ratios}
+    assert all(r >= 4.5 for _, r in ratios), ratios  # WCAG AA for text
     before = float(page.text_content("[data-testid=angle]"))
     decided = page.text_content("[data-testid=decided]")  # the loop's own numbers, not one frame's
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
