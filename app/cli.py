@@ -150,20 +150,17 @@ def _charuco(text: str):
 
 
 def _target(args: argparse.Namespace):
-    from vision.targets import Target
+    """The target the options describe (CalibrationRefused for two at once)."""
+    from vision.targets import CalibrationRefused, Target
 
     cols, rows = args.board
     if args.circles:
         if getattr(args, "charuco", None):
-            raise CalibrationRefusedArg("--circles and --charuco: give one target")
+            raise CalibrationRefused("--circles and --charuco: give one target")
         return Target(args.circles, cols, rows, args.square)
     if getattr(args, "charuco", None):
         return Target("charuco", cols, rows, args.square, charuco=args.charuco)
     return Target("checkerboard", cols, rows, args.square)
-
-
-class CalibrationRefusedArg(ValueError):
-    """Options that do not make one target."""
 
 
 def _print_quality(quality: dict, warnings: list[str]) -> None:
@@ -265,7 +262,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         _print_quality(result.quality, result.warnings)
         result.calibration.save(args.output)
         return 0
-    except (CalibrationRefused, CalibrationError, ImageError, CalibrationRefusedArg) as exc:
+    except (CalibrationRefused, CalibrationError, ImageError) as exc:
         return fail(str(exc))
     except OSError as exc:
         return fail(f"{exc.filename}: {exc.strerror}")

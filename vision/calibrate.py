@@ -16,8 +16,8 @@ from vision.geometry import angle_between_deg, perpendicular_basis, unit
 from vision.stripes import detect_stripes
 from vision.calibration import Calibration
 from vision.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
-from vision.refine import MODELS, Refinement, View, reach_fraction, refine
-from vision.targets import CalibrationRefused, Target, circle_radius_mm
+from vision.refine import MODELS, Refinement, View, on_target, reach_fraction, refine
+from vision.targets import CalibrationRefused, Target, read_circle_radius_mm
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ def calibrate_camera(images: list[tuple[str, np.ndarray]], *, target: Target, dr
     poses = [(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvecs, tvecs)]
     radius = 0.0
     if target.circles:
-        radius = float(np.median([circle_radius_mm(start, R, t, img, target)
+        radius = float(np.median([read_circle_radius_mm(start, R, t, img, target)
                                   for (R, t), (_, img) in zip(poses, used)]))
     views = [View(name, ids, px, R, t) for (name, _), (ids, px), (R, t) in zip(used, found, poses)]
     ref = refine(start, target, views, circle_radius_mm=radius)
@@ -141,9 +141,7 @@ def _pose(camera: Camera, target: Target, ids: np.ndarray, px: np.ndarray) -> tu
 
 def _onto_board(camera: Camera, R: np.ndarray, t_mm: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
     """Image points back-projected onto the target: (N, 3) in the target's frame, mm (z = 0)."""
-    rays = np.column_stack([camera.undistort(uv_px), np.ones(len(uv_px))])
-    n = R[:, 2]
-    return (rays * ((n @ t_mm) / (rays @ n))[:, None] - t_mm) @ R
+    return (on_target(camera, R, t_mm, uv_px) - t_mm) @ R
 
 
 LIT_ONLY_OPENING_PX = 9  # wider than a stripe, narrower than a target's squares and circles
@@ -272,7 +270,7 @@ def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarra
         raise CalibrationRefused(
             f"plane {name}: {len(used)} usable view(s), {min_poses} or more target poses are needed"
             + (f" ({'; '.join(problems)})" if problems else ""))
-    per_view = [_onto_board(camera, v.R, v.t_mm, v.stripe_px) @ v.R.T + v.t_mm for v in used]
+    per_view = [on_target(camera, v.R, v.t_mm, v.stripe_px) for v in used]
     pts = np.concatenate(per_view)
     centred = pts - pts.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)
@@ -393,8 +391,9 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
     fits = [calibrate_plane(camera, views, name=name, beam=beam, target=target) for name, beam, views in plane_views]
     views = list(camera_views) + [v for f in fits for v in f.views]
     if target.circles and not circle_radius_mm:
-        circle_radius_mm = float(np.median([circle_radius_mm_of(camera, target, v, plane_views) for v in views
-                                            if v.plane is not None]))
+        images = {n: lit if dark is None else dark for _, _, vs in plane_views for n, lit, dark in vs}
+        circle_radius_mm = float(np.median([read_circle_radius_mm(camera, v.R, v.t_mm, images[v.name], target)
+                                            for v in views if v.plane is not None]))
     ref = refine(camera, target, views, tuple(f.plane for f in fits), circle_radius_mm=circle_radius_mm,
                  prior=prior, model=None if prior is not None or camera_views else "k1 k2 p1 p2")
     predicted = predicted_misalignment(ref, beam_radius_mm=beam_radius_mm)
@@ -457,15 +456,6 @@ def stripe_pixels(ref: Refinement) -> dict[str, np.ndarray]:
         if v.plane is not None:
             out.setdefault(v.plane, []).append(v.stripe_px)
     return {k: np.concatenate(v) for k, v in out.items()}
-
-
-def circle_radius_mm_of(camera: Camera, target: Target, view: View, plane_views) -> float:
-    """The circles' radius read from a plane view's image (its dark image, else the lit one)."""
-    for _, _, vs in plane_views:
-        for name, lit, dark in vs:
-            if name == view.name:
-                return circle_radius_mm(camera, view.R, view.t_mm, dark if dark is not None else lit, target)
-    raise KeyError(view.name)
 
 
 def plane_error(found: LightPlane, truth: LightPlane, at_mm: np.ndarray) -> tuple[float, float]:

@@ -23,7 +23,7 @@ import numpy as np
 from vision.axis import fit_cylinder
 from vision.calibration import Camera, LightPlane
 from vision.geometry import perpendicular_basis, unit
-from vision.refine import Refinement
+from vision.refine import Refinement, on_target
 
 ARC_POINTS = 120
 
@@ -41,9 +41,7 @@ def stripe_points_mm(ref: Refinement) -> dict[str, np.ndarray]:
     for v in ref.views:
         if v.plane is None:
             continue
-        rays = np.column_stack([ref.camera.undistort(v.stripe_px), np.ones(len(v.stripe_px))])
-        n = v.R[:, 2]
-        out.setdefault(v.plane, []).append(rays * ((n @ v.t_mm) / (rays @ n))[:, None])
+        out.setdefault(v.plane, []).append(on_target(ref.camera, v.R, v.t_mm, v.stripe_px))
     return {k: np.concatenate(v) for k, v in out.items()}
 
 

@@ -231,12 +231,17 @@ def reach_fraction(camera: Camera, views: list[View]) -> float:
     return max(float(np.linalg.norm(v.points_px - centre, axis=1).max()) for v in views) / corner
 
 
+def on_target(camera: Camera, R: np.ndarray, t_mm: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+    """Where the rays through image points meet a target of pose ``(R, t_mm)``: (N, 3),
+    camera frame, mm."""
+    rays = np.column_stack([camera.undistort(uv_px), np.ones(len(uv_px))])
+    n = R[:, 2]
+    return rays * ((n @ t_mm) / (rays @ n))[:, None]
+
+
 def _stripe_distances(camera: Camera, view: View, plane: LightPlane) -> np.ndarray:
     """The stripe points' distances from the light plane, where their rays meet the target."""
-    rays = np.column_stack([camera.undistort(view.stripe_px), np.ones(len(view.stripe_px))])
-    n = view.R[:, 2]
-    p = rays * ((n @ view.t_mm) / (rays @ n))[:, None]
-    return p @ plane.normal - plane.offset_mm
+    return on_target(camera, view.R, view.t_mm, view.stripe_px) @ plane.normal - plane.offset_mm
 
 
 def _outlier_views(f: Refinement) -> dict[str, str]:

@@ -254,7 +254,7 @@ class Target:
         if self.kind == "checkerboard":
             parity = _black_parity(camera, R, t_mm, image, self.cols, self.rows, self.spacing_mm)
             return _on_white(xy_mm, margin_mm, parity, self.cols, self.rows, self.spacing_mm)
-        radius_mm = circle_radius_mm(camera, R, t_mm, image, self)
+        radius_mm = read_circle_radius_mm(camera, R, t_mm, image, self)
         centres = self.points()[:, :2]
         d = np.linalg.norm(xy_mm[:, None, :] - centres[None], axis=2).min(axis=1)
         return d > radius_mm + margin_mm
@@ -328,7 +328,7 @@ def ellipse_centres(camera: Camera, R: np.ndarray, t_mm: np.ndarray, centres_mm:
     return camera.project(np.column_stack([xy, np.ones(len(xy))]))
 
 
-def circle_radius_mm(camera: Camera, R: np.ndarray, t_mm: np.ndarray, image: np.ndarray, target: Target) -> float:
+def read_circle_radius_mm(camera: Camera, R: np.ndarray, t_mm: np.ndarray, image: np.ndarray, target: Target) -> float:
     """The circles' radius on the target, from their area in a view whose pose is known:
     each circle's dark area (pixels darker than halfway between its window's white and
     black), carried onto the target by the local scale of the projection; the median."""

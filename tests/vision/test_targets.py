@@ -12,7 +12,7 @@ import pytest
 from vision.calibration import Camera
 from vision.render import render
 from vision.rigs import board_at
-from vision.targets import CalibrationRefused, Charuco, Target, circle_radius_mm, ellipse_centres
+from vision.targets import CalibrationRefused, Charuco, Target, ellipse_centres, read_circle_radius_mm
 
 GRIDS = (("symmetric", 7, 5, 35.0, 10.0), ("asymmetric", 4, 9, 20.0, 5.0))
 
@@ -42,7 +42,7 @@ def test_circle_grids_are_found_where_their_images_centre(small_rig, kind, cols,
         proj = cv2.projectPoints(pts, rvec, tvec, small_rig.camera.matrix, small_rig.camera.distortion)[0]
         assert ok and np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - px) ** 2, axis=1))) < 0.2
         # The circles' radius read back from the view, its pose known.
-        assert abs(circle_radius_mm(small_rig.camera, b.R, b.t, img, target) - radius) < 0.03 * radius
+        assert abs(read_circle_radius_mm(small_rig.camera, b.R, b.t, img, target) - radius) < 0.03 * radius
 
 
 def test_ellipse_centres_against_a_fit_to_the_projected_circle():
