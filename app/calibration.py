@@ -24,7 +24,7 @@ from app.loop import ApprovalLoop, Conflict
 from hardware.link import ControllerLink
 from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration import Calibration
-from vision.quality import COVERAGE_GRID, coverage_advice, coverage_map
+from vision.quality import coverage_advice, coverage_map, coverage_of
 from vision.stripes import detect_stripes
 from vision.targets import Target
 from vision.verify import verify
@@ -171,22 +171,10 @@ class CalibrationSession:
     def coverage(self) -> dict:
         """Where the captures' target points fell in the image (live, before computing):
         per cell of the coverage grid, how many; and the image zones no capture reached."""
-        cam = self.frames_camera()
-        cols, rows = COVERAGE_GRID
-        grid = np.zeros((rows, cols), int)
-        for c in self.captures.values():
-            if c.corners is not None:
-                i = np.clip((c.corners[:, 1] / cam[1] * rows).astype(int), 0, rows - 1)
-                j = np.clip((c.corners[:, 0] / cam[0] * cols).astype(int), 0, cols - 1)
-                np.add.at(grid, (i, j), 1)
-        cov = {"grid": grid.tolist(), "cells_covered": float((grid > 0).mean())}
+        caps = [c for c in self.captures.values() if c.corners is not None]
+        h, w = caps[0].image.shape[:2] if caps else (1, 1)
+        cov = coverage_of(w, h, [c.corners for c in caps])
         return {**cov, "empty_zones": coverage_advice(cov), "map": coverage_map(cov)}
-
-    def frames_camera(self) -> tuple[int, int]:
-        """The image's width and height (of the captures)."""
-        for c in self.captures.values():
-            return c.image.shape[1], c.image.shape[0]
-        return 1, 1
 
     def compute(self) -> dict:
         """Calibrate from the captures (the camera from its views, then camera, poses and

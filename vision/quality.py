@@ -143,18 +143,22 @@ COVERAGE_GRID = (8, 6)  # cells across and down the image
 
 
 def coverage(camera: Camera, ref: Refinement) -> dict:
-    """Where the target's points fell: per cell of an 8 x 6 grid over the image, how many
-    (camera and plane views), the fraction of cells with any, and the targets' depths."""
+    """Where the refinement's target points fell (camera and plane views), and the targets' depths."""
+    return coverage_of(camera.width, camera.height, [v.points_px for v in ref.views],
+                       [float(v.t_mm[2]) for v in ref.views])
+
+
+def coverage_of(width: int, height: int, points_px: list[np.ndarray], depths_mm: list[float] = ()) -> dict:
+    """Per cell of an 8 x 6 grid over the image, how many of the points fell in it; the
+    fraction of cells with any; the depths' range (None without depths)."""
     cols, rows = COVERAGE_GRID
     grid = np.zeros((rows, cols), int)
-    depths = []
-    for v in ref.views:
-        c = np.clip((v.points_px[:, 0] / camera.width * cols).astype(int), 0, cols - 1)
-        r = np.clip((v.points_px[:, 1] / camera.height * rows).astype(int), 0, rows - 1)
+    for pts in points_px:
+        c = np.clip((pts[:, 0] / width * cols).astype(int), 0, cols - 1)
+        r = np.clip((pts[:, 1] / height * rows).astype(int), 0, rows - 1)
         np.add.at(grid, (r, c), 1)
-        depths.append(float(v.t_mm[2]))
     return {"grid": grid.tolist(), "cells_covered": float((grid > 0).mean()),
-            "depth_mm": [min(depths), max(depths)] if depths else None}
+            "depth_mm": [min(depths_mm), max(depths_mm)] if depths_mm else None}
 
 
 _ZONES = (("top left", "top", "top right"), ("left", "middle", "right"), ("bottom left", "bottom", "bottom right"))
