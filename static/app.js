@@ -109,7 +109,11 @@ function showBanner(state, reason) {
   $("banner-words").textContent = (STATE_WORDS[state] || "") + (reason ? ` · ${reason}` : "");
 }
 
+let shownState = null;
+
 function setState(state, reason) {
+  if (state !== shownState) for (const m of document.querySelectorAll(".msg")) m.remove();
+  shownState = state;
   $("state").textContent = state;
   $("state").className = `badge ${state}`;
   showBanner(state, reason);
@@ -233,23 +237,39 @@ async function loadAudit() {
   } catch (err) { showError(err); }
 }
 
-async function act(fn) { try { showError(null); await fn(); } catch (err) { showError(err); } }
+// A command's error is shown at its control, time-stamped, until the state changes.
+function showAt(control, err) {
+  const host = control.closest(".buttons, label, header") || control;
+  let msg = host.nextElementSibling;
+  if (!msg || !msg.classList.contains("msg")) {
+    msg = document.createElement("p");
+    msg.className = "msg error";
+    msg.setAttribute("role", "alert");
+    host.after(msg);
+  }
+  msg.dataset.testid = `msg-${control.id}`;
+  msg.textContent = `${new Date().toLocaleTimeString()} ${control.id}: ${String(err.message || err)}`;
+}
+
+async function act(fn, control) {
+  try { showError(null); await fn(); } catch (err) { if (control) showAt(control, err); else showError(err); }
+}
 
 // The state shown changes on the command's own answer, not on the next frame.
 $("estop").onclick = () => act(async () => {
   const r = await api("POST", "/estop");
   answered = r.revision;
   setState(r.state, r.reason);
-});
+}, $("estop"));
 $("release").onclick = () => act(async () => {
   // Released only on purpose: the arms may move again once a proposal is approved.
   if (!confirm("Release the emergency stop? Check that the arms and the beams are clear first.")) return;
   const r = await api("POST", "/estop/release");
   answered = r.revision;
   setState(r.state, "");
-});
-$("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); });
-$("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); });
+}, $("release"));
+$("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); }, $("approve"));
+$("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); }, $("reject"));
 // Risky switches ask first; a switch declined goes back to what the station says.
 $("auto").onchange = (e) => act(async () => {
   const on = e.target.checked;
@@ -257,9 +277,9 @@ $("auto").onchange = (e) => act(async () => {
                      "until coaxial, a fault, an e-stop or the step limit.")) { e.target.checked = false; return; }
   e.target.closest("label").classList.add("pending");  // until the station's answer
   try { await api("PUT", "/mode", { auto: on }); } finally { e.target.closest("label").classList.remove("pending"); }
-});
-$("alignment").onchange = (e) => act(() => api("PUT", "/mode", { alignment_mode: e.target.value }));
-$("hold").onchange = (e) => act(() => api("PUT", "/mode", { hold: e.target.value }));
+}, $("auto"));
+$("alignment").onchange = (e) => act(() => api("PUT", "/mode", { alignment_mode: e.target.value }), $("alignment"));
+$("hold").onchange = (e) => act(() => api("PUT", "/mode", { hold: e.target.value }), $("hold"));
 $("method").onchange = (e) => act(async () => {
   if (e.target.value === "corners" && !confirm("Switch to the 1988 corners method? It is far less accurate " +
       "(about 0.6 deg and 20 mm on the station bench, against 0.007 deg and 0.02 mm): for comparison, not for alignment.")) {
@@ -267,7 +287,7 @@ $("method").onchange = (e) => act(async () => {
     return;
   }
   await api("PUT", "/mode", { method: e.target.value });
-});
+}, $("method"));
 // Downloads (the token goes in the header, never in a link): the 3-D scene, the history
 // and the audit log (CSV and JSON), the current frame as the camera gave it.
 for (const link of document.querySelectorAll("[data-download]")) {

@@ -258,7 +258,14 @@ def test_a_viewer_cannot_approve_or_release(server, page):
     assert "estopped" in page.get_attribute("[data-testid=banner]", "class")
     page.once("dialog", lambda d: d.accept())
     page.click("[data-testid=release]")
-    page.wait_for_function("document.getElementById('error').textContent.includes('operator')")
+    # The refusal is shown at the control that was refused, time-stamped, right under the
+    # header that holds it (not at the foot of the sidebar).
+    page.wait_for_function("(document.querySelector('[data-testid=msg-release]') || {}).textContent?.includes('operator')")
+    import re
+
+    msg = page.locator("[data-testid=msg-release]")
+    assert re.match(r"\d{1,2}:\d{2}:\d{2}", msg.text_content()) and msg.get_attribute("role") == "alert"
+    assert msg.bounding_box()["y"] - page.locator("[data-testid=release]").bounding_box()["y"] < 120
     assert page.text_content("[data-testid=state]") == "estopped"
 
 
