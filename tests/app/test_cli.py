@@ -278,11 +278,6 @@ def test_calibrate_on_a_circle_grid_then_verify_with_a_bar(tmp_path, small_rig):
     out = _run("calibrate", "verify", "--calibration", tmp_path / "moved.json", "--radius", "25", *bars)
     assert out.returncode == 1 and "calibration check FAILED" in out.stderr and "FAILED: angle" in out.stderr
     assert not json.loads(out.stdout)["healthy"]
-    # Refusals: a calibration of one beam; a target given twice over.
-    one = rig.calibration.to_dict()
-    one["planes"] = one["planes"][:2]
-    (tmp_path / "one.json").write_text(json.dumps(one))
-    out = _run("calibrate", "verify", "--calibration", tmp_path / "one.json", *bars)
-    assert out.returncode == 2 and "fewer than two beams of two planes" in out.stderr
+    # Refusal: a target given twice over (a calibration of one beam: tests/vision/test_verify.py).
     out = _run("calibrate", "camera", *grid, "--charuco", "DICT_4X4_50:10", *views, "-o", tmp_path / "x.json")
     assert out.returncode == 2 and "--circles and --charuco: give one target" in out.stderr
