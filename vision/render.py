@@ -315,6 +315,8 @@ def _smooth_field(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarra
 def _remap_at(grid: np.ndarray, x: np.ndarray, y: np.ndarray, border: int, value: float = 0.0) -> np.ndarray:
     """Bilinear samples of ``grid`` at the points (x, y), in cells (x along its columns)."""
     n = len(x)
+    if n == 0:
+        return np.zeros(0, grid.dtype)
     cols = 1024  # remap wants a two-dimensional map of moderate width
     padded = np.zeros((-(-n // cols) * cols, 2), np.float32)
     padded[:n, 0], padded[:n, 1] = x, y
@@ -374,16 +376,11 @@ def _box_filtered_step(x: np.ndarray, width: np.ndarray, lo: float, hi: float) -
     return np.clip((np.minimum(x + w / 2, hi) - np.maximum(x - w / 2, lo)) / w, 0, 1)
 
 
-def _texture_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.ndarray:
-    """A textured board's darkness at the samples: the texture smoothed to the samples'
-    median footprint, then interpolated (white outside the checker area)."""
-    tex = b.texture.astype(np.float32)
-    px_per_mm = tex.shape[1] / ((b.cols + 1) * b.square_mm)
-    sigma_px = 0.5 * float(np.median(extent_mm)) * px_per_mm
-    if sigma_px > 0.3:
-        tex = cv2.GaussianBlur(tex, (0, 0), sigma_px)
-    uv = xy_mm * px_per_mm - 0.5
-    return _remap_at(tex, uv[:, 0], uv[:, 1], cv2.BORDER_CONSTANT, 0.0)
+def _texture_darkness(b: Board, xy_mm: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """A textured board's darkness at the samples: its ``texture`` (smoothed by
+    ``_smoothed_texture``) interpolated (white outside the checker area)."""
+    uv = xy_mm * (texture.shape[1] / ((b.cols + 1) * b.square_mm)) - 0.5
+    return _remap_at(texture, uv[:, 0], uv[:, 1], cv2.BORDER_CONSTANT, 0.0)
 
 
 def _circle_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.ndarray:
@@ -398,28 +395,56 @@ def _circle_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.n
     return np.clip((b.circle_radius_mm - nearest) / width + 0.5, 0.0, 1.0)
 
 
-def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
+def _smoothed_texture(b: Board | None, grid: np.ndarray) -> np.ndarray | None:
+    """A textured board's texture smoothed to the samples' footprint (half its median, read
+    on every 8th row and column of the ray grid where it meets the board, the same for every
+    band of rows); ``None`` for any other board."""
+    if b is None or b.texture is None:
+        return None
+    tex = b.texture.astype(np.float32)
+    h, w = grid.shape[:2]
+    rows, cols = np.meshgrid(np.arange(0, h, 8), np.arange(0, w, 8), indexing="ij")
+    flat = (rows * w + cols).ravel()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        local = _on_board(b, grid.reshape(-1, 3)[flat])
+    width, height = b.target().size_mm()
+    on = np.isfinite(local).all(axis=1) & (local[:, 0] > 0) & (local[:, 0] < width) & \
+        (local[:, 1] > 0) & (local[:, 1] < height)
+    if not on.any():
+        return tex
+    sigma_px = 0.5 * float(np.median(_footprint(b, grid, flat[on]))) * tex.shape[1] / ((b.cols + 1) * b.square_mm)
+    return cv2.GaussianBlur(tex, (0, 0), sigma_px) if sigma_px > 0.3 else tex
+
+
+def _on_board(b: Board, rays: np.ndarray) -> np.ndarray:
+    """Board-frame points where ``rays`` (N, 3) from the camera meet the board's plane."""
+    n = b.R[:, 2]
+    return ((rays * ((n @ b.t) / (rays @ n))[:, None]) - b.t) @ b.R
+
+
+def _footprint(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Board-frame extent (N, 2) of the step to the next sample along each image axis, for
+    the ray-grid samples ``flat`` (flat indices)."""
+    h, w = grid.shape[:2]
+    rays = grid.reshape(-1, 3)
+    row, col = np.divmod(flat, w)
+    local = _on_board(b, rays[flat])
+    step_u = _on_board(b, rays[row * w + np.minimum(col + 1, w - 1)]) - local
+    step_v = _on_board(b, rays[np.minimum(row + 1, h - 1) * w + col]) - local
+    return np.abs(step_u[:, :2]) + np.abs(step_v[:, :2])
+
+
+def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray, texture: np.ndarray | None) -> np.ndarray:
     """Fraction of each sample's footprint on the board's black squares (0 white, 1 black).
 
     The checker is box-filtered over the sample's footprint on the board (the board-frame
     extent of the step to the next sample along each image axis), so that a pixel's samples
     together integrate its area, as a sensor does, rather than point-sampling the edges
     (which biases the corners by up to a quarter of the sample spacing)."""
-    h, w = grid.shape[:2]
-    n = b.R[:, 2]
-    rays = grid.reshape(-1, 3)
-
-    def on_board(k):
-        r = rays[k]
-        return ((r * ((n @ b.t) / (r @ n))[:, None]) - b.t) @ b.R
-
-    row, col = np.divmod(flat, w)
-    local = on_board(flat)
-    step_u = on_board(row * w + np.minimum(col + 1, w - 1)) - local
-    step_v = on_board(np.minimum(row + 1, h - 1) * w + col) - local
-    extent = np.abs(step_u[:, :2]) + np.abs(step_v[:, :2])  # footprint's board-frame box
-    if b.texture is not None:
-        return _texture_darkness(b, local[:, :2], extent)
+    local = _on_board(b, grid.reshape(-1, 3)[flat])
+    extent = _footprint(b, grid, flat)  # footprint's board-frame box
+    if texture is not None:
+        return _texture_darkness(b, local[:, :2], texture)
     if b.circles is not None:
         return _circle_darkness(b, local[:, :2], extent)
     q = 2 * b.square_mm
@@ -442,14 +467,35 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
     """
     cam, s = scene.camera, scene.sensor.supersample
     grid = camera_rays(cam, s)
-    rays = grid.reshape(-1, 3)
+    texture = _smoothed_texture(scene.board, grid)
+    boxes = [_image_box(beam, cam, s) for beam in scene.beams]
+    radiance = np.empty(grid.shape[:2])
+    # In bands of rows: temporaries of a few megabytes, which the allocator reuses, where
+    # whole-image ones (hundreds of megabytes per render) cost a page fault per page.
+    for r0 in range(0, grid.shape[0], _BAND):
+        r1 = min(r0 + _BAND, grid.shape[0])
+        radiance[r0:r1] = _radiance_band(scene, lit, grid, r0, r1, boxes, texture).reshape(r1 - r0, -1)
+    h, w = cam.height, cam.width
+    return _optics(radiance.reshape(h, s, w, s).mean(axis=(1, 3)).astype(np.float32), scene.optics)
+
+
+_BAND = 48  # ray-grid rows rendered at a time
+
+
+def _radiance_band(scene: Scene, lit: frozenset[str] | None, grid: np.ndarray, r0: int, r1: int,
+                   boxes: list[tuple[int, int, int, int]], texture: np.ndarray | None) -> np.ndarray:
+    """Radiance of the ray-grid rows ``r0:r1`` (flattened), as ``render_radiance``."""
+    band = grid[r0:r1]
+    rays = band.reshape(-1, 3)
     origin = np.zeros(3)
-    t_hit = np.full(grid.shape[:2], np.inf)
-    hit_id = np.full(grid.shape[:2], -1, dtype=np.int32)
-    for i, beam in enumerate(scene.beams):
+    t_hit = np.full(band.shape[:2], np.inf)
+    hit_id = np.full(band.shape[:2], -1, dtype=np.int32)
+    for i, (beam, (y0, y1, x0, x1)) in enumerate(zip(scene.beams, boxes)):
         # Only the rays within the beam's image bounding box can meet it.
-        y0, y1, x0, x1 = _image_box(beam, cam, s)
-        block = grid[y0:y1, x0:x1].reshape(-1, 3)
+        y0, y1 = max(y0, r0) - r0, max(min(y1, r1), r0) - r0
+        if y1 <= y0 or x1 <= x0:
+            continue
+        block = band[y0:y1, x0:x1].reshape(-1, 3)
         t = _hit_beam(beam, origin, block, np.full(len(block), np.inf)).reshape(y1 - y0, x1 - x0)
         sub_t, sub_id = t_hit[y0:y1, x0:x1], hit_id[y0:y1, x0:x1]
         closer = t < sub_t
@@ -489,6 +535,8 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
     ids = hit_id[idx]
     for i, beam in enumerate(scene.beams):
         m = ids == i
+        if not m.any():
+            continue
         normals[m] = _beam_normals(beam, p[m])
         albedo[m] = surface_albedo(beam, p[m])
         if beam.surface is not None and beam.surface.specular > 0:
@@ -501,7 +549,7 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
         b = scene.board
         m = ids == board_id
         normals[m] = b.R[:, 2] * np.sign(-(p[m] @ b.R[:, 2]))[:, None]  # the side the camera sees
-        albedo[m] = b.white - (b.white - b.black) * _board_darkness(b, grid, idx[m])
+        albedo[m] = b.white - (b.white - b.black) * _board_darkness(b, grid, idx[m] + r0 * grid.shape[1], texture)
     view = -unit_rows(rays[idx])
     facing = np.clip(np.einsum("ij,ij->i", normals, view), 0, 1)
     radiance[idx] = scene.ambient * albedo * (0.5 + 0.5 * facing)
@@ -533,7 +581,7 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
         pm, nm = p[m], normals[m]
         profile = 1 / (1 + np.exp((np.abs(delta[m]) - proj.thickness_mm / 2) / proj.edge_mm))
         to_proj = proj.position_mm - pm
-        cos_in = np.clip(np.einsum("ij,ij->i", nm, to_proj) / np.linalg.norm(to_proj, axis=1), 0, 1)
+        cos_in = np.clip(np.einsum("ij,ij->i", nm, unit_rows(to_proj)), 0, 1)
         start = pm + 1e-4 * nm
         seg = proj.position_mm - start
         for beam in scene.beams:
@@ -546,13 +594,12 @@ def render_radiance(scene: Scene, lit: frozenset[str] | None = None) -> np.ndarr
             sel[np.nonzero(m)[0][sm]] = True
             radiance[idx[sel]] += proj.power * profile[sm] * glint(unit_rows(to_proj[sm]), sel) * (cos_in[sm] > 0)
 
-    h, w = cam.height, cam.width
-    return _optics(radiance.reshape(h, s, w, s).mean(axis=(1, 3)).astype(np.float32), scene.optics)
+    return radiance
 
 
 def unit_rows(v: np.ndarray) -> np.ndarray:
     """Each row of ``v`` (N, 3) scaled to unit length."""
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
+    return v / np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]  # no (N, 3) temporary of squares
 
 
 def _optics(radiance: np.ndarray, optics: Optics) -> np.ndarray:
