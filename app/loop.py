@@ -196,6 +196,7 @@ class ApprovalLoop:
         self.auto = False
         self.auto_steps = 0
         self.proposal: Proposal | None = None
+        self.fraction = 1.0  # of the whole move the next proposals make (an operator's smaller step)
         self.moves: dict[str, MoveRecord] = {}
         self.history: list[dict] = []
         self.averaged: dict | None = None  # the misalignment the loop decides on, its sigma, the tolerance
@@ -336,7 +337,7 @@ class ApprovalLoop:
             return
         try:
             result = plan(mean, mode=s.mode, hold=s.hold, reference=s.reference, target_mm=s.target_mm,
-                          limits=s.limits)
+                          limits=s.limits, fraction=self.fraction)
         except PlanError as exc:
             self.proposal = None
             self._set_state(State.FAULT, f"no plan: {exc}")
@@ -402,6 +403,7 @@ class ApprovalLoop:
         if len(p.moves) != len(p.plan.steps):
             raise Conflict(f"proposal {proposal_id} moves an arm whose base pose is unknown ({self.reason})")
         p.approved_by = who
+        self.fraction = 1.0  # a smaller step holds until one is approved
         record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps), duration_s=p.duration_s)
         self.moves[record.id] = record
         self._executing = record
@@ -414,15 +416,26 @@ class ApprovalLoop:
         self._worker.start()
         return record.id
 
-    def reject(self, proposal_id: str, who: str) -> None:
+    def reject(self, proposal_id: str, who: str, reason: str = "", fraction: float = 1.0) -> None:
+        """Reject the open proposal, with the operator's reason (may be empty); the proposals
+        that follow make ``fraction`` of the whole move (a smaller step) until one is approved.
+
+        Raises:
+            Conflict: not the open proposal.
+            ValueError: ``fraction`` outside (0, 1].
+        """
+        if not (math.isfinite(fraction) and 0 < fraction <= 1):
+            raise ValueError(f"fraction: expected a number in (0, 1], got {fraction!r}")
         with self._lock:
             p = self.proposal
             if p is None or p.id != proposal_id or p.stale or p.approved_by is not None:
                 raise Conflict(f"proposal {proposal_id} is not the open proposal")
             p.stale = True
-            self.audit.record("rejection", proposal_id=p.id, who=who)
+            self.fraction = fraction
+            self.audit.record("rejection", proposal_id=p.id, who=who, reason=reason, fraction=fraction)
             self._window.clear()
-            self._set_state(State.MEASURING, f"proposal rejected by {who}")
+            step = f"; the next proposals make {fraction:.0%} of the move" if fraction < 1 else ""
+            self._set_state(State.MEASURING, f"proposal rejected by {who}" + (f": {reason}" if reason else "") + step)
 
     def apply_settings(self, settings: LoopSettings, sections: list[str]) -> None:
         """Take the new settings of the config ``sections`` given (``alignment``, ``limits``,

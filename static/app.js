@@ -111,8 +111,23 @@ function showBanner(state, reason) {
 
 let shownState = null;
 
+// What just happened, for a few seconds (the banner keeps saying the state).
+function toast(text, kind = "") {
+  const t = document.createElement("div");
+  t.className = `toast ${kind}`;
+  t.dataset.testid = "toast";
+  t.textContent = `${new Date().toLocaleTimeString()} ${text}`;
+  t.onclick = () => t.remove();
+  $("toasts").append(t);
+  setTimeout(() => t.remove(), kind === "bad" ? 12000 : 6000);
+}
+
 function setState(state, reason) {
   if (state !== shownState) for (const m of document.querySelectorAll(".msg")) m.remove();
+  if (shownState !== null && state !== shownState) {
+    if (state === "estopped") toast("E-STOP ENGAGED: nothing moves until it is released", "bad");
+    if (state === "fault") toast(`FAULT: ${reason || "see the banner"}`, "bad");
+  }
   shownState = state;
   $("state").textContent = state;
   $("state").className = `badge ${state}`;
@@ -156,9 +171,12 @@ function render(meta) {
   }));
   $("camera-health").textContent = `camera ${st.camera.connected ? "ok" : "down"}${st.camera.error ? ": " + st.camera.error : ""}`;
   $("serial-health").textContent = `serial ${st.serial.connected ? "ok" : "down"}${st.serial.alarm ? " · alarm " + st.serial.alarm : ""}`;
+  noteChanges(meta, st);
+  if (!meta.proposal || !proposal || meta.proposal.id !== proposal.id) $("reject-form").hidden = true;
   proposal = meta.proposal;
   $("proposal").textContent = proposal
-    ? `${describeSteps(proposal)}\nchecked: ${proposal.checked}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
+    ? `${describeSteps(proposal)}${proposal.fraction < 1 ? `\n${Math.round(proposal.fraction * 100)} % of the whole move (a smaller step was asked for)` : ""}` +
+      `\nchecked: ${proposal.checked}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
     : "none";
   $("approve").textContent = proposal ? approveLabel(proposal) : "Approve";
   $("approve").disabled = !proposal || st.auto;
@@ -186,6 +204,24 @@ function render(meta) {
     return li;
   }));
   drawPlot($("plot"), meta.history, st.tolerance);
+}
+
+// Toasts for what changed since the last frame: a move done (or far from its prediction,
+// or failed), auto mode stopped. Nothing for what happened before the page opened.
+const seenMoves = new Map();
+let seenAuto = null;
+function noteChanges(meta, st) {
+  for (const m of meta.moves) {
+    const now = `${m.state}${m.result ? " measured" : ""}`;  // a move's result comes after it is done
+    const was = seenMoves.get(m.id);
+    seenMoves.set(m.id, now);
+    if (seenAuto === null || was === now || !(m.state === "failed" || m.result)) continue;
+    if (m.state === "failed") toast(`move ${m.id} failed: ${m.reason}`, "bad");
+    else if (m.result && m.result.surprise) toast(`move ${m.id} done, far from its prediction: measured ${fmt(m.result.measured.angle_deg, 3)} deg ${fmt(m.result.measured.offset_mm, 2)} mm, predicted ${fmt(m.result.predicted.angle_deg, 3)} deg ${fmt(m.result.predicted.offset_mm, 2)} mm`, "warn");
+    else if (m.result) toast(`move ${m.id} done: now ${fmt(m.result.measured.angle_deg, 3)} deg, ${fmt(m.result.measured.offset_mm, 2)} mm`, "good");
+  }
+  if (seenAuto === true && !st.auto) toast(st.reason && st.reason.startsWith("auto mode stopped") ? st.reason : "auto mode off", "warn");
+  seenAuto = st.auto;
 }
 
 function angles(d) {
@@ -269,7 +305,23 @@ $("release").onclick = () => act(async () => {
   setState(r.state, "");
 }, $("release"));
 $("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); }, $("approve"));
-$("reject").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/reject`); }, $("reject"));
+// Reject asks why (optional) and whether the next proposal should make a smaller step.
+$("reject").onclick = () => {
+  $("reject-form").hidden = false;
+  $("reject-reason").focus();
+};
+$("reject-cancel").onclick = () => { $("reject-form").hidden = true; };
+$("reject-form").onsubmit = (e) => {
+  e.preventDefault();
+  const id = proposal && proposal.id;
+  act(async () => {
+    if (!id) throw new Error("no open proposal to reject");
+    await api("POST", `/proposal/${id}/reject`, { reason: $("reject-reason").value, fraction: Number($("reject-fraction").value) });
+    $("reject-form").hidden = true;
+    $("reject-reason").value = "";
+    $("reject-fraction").value = "1";  // a smaller step is asked for each time
+  }, $("reject"));
+};
 // Risky switches ask first; a switch declined goes back to what the station says.
 $("auto").onchange = (e) => act(async () => {
   const on = e.target.checked;

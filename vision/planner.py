@@ -105,11 +105,13 @@ class Plan:
     target_mm: np.ndarray | None = None
     reference: np.ndarray | None = None
     axes_after: dict[str, Axis] = field(default_factory=dict)
+    axes_before: dict[str, Axis] = field(default_factory=dict)
+    fraction: float = 1.0  # of the whole move that the steps make
 
     def to_json(self, T_cam_base: dict[str, Transform] | None = None) -> dict[str, Any]:
         T = T_cam_base or {}
         return {"mode": self.mode, "steps": [s.to_json(T.get(s.beam)) for s in self.steps],
-                "predicted": {k: round(v, 6) for k, v in self.predicted.items()}}
+                "predicted": {k: round(v, 6) for k, v in self.predicted.items()}, "fraction": self.fraction}
 
 
 def _r(v, digits):
@@ -204,7 +206,8 @@ def _rotation_onto(axis: Axis, target_dir: np.ndarray) -> Step | None:
 
 
 def plan(axes: dict[str, Axis], *, mode: str = "reference", reference: np.ndarray | None = None,
-         hold: str | None = None, target_mm: np.ndarray | None = None, limits: Limits = Limits()) -> Plan:
+         hold: str | None = None, target_mm: np.ndarray | None = None, limits: Limits = Limits(),
+         fraction: float = 1.0) -> Plan:
     """Plan the moves that make two measured beams coaxial.
 
     Args:
@@ -215,10 +218,16 @@ def plan(axes: dict[str, Axis], *, mode: str = "reference", reference: np.ndarra
         target_mm: A point H on the alignment line (``reference`` mode; default halfway
             between the beams' midpoints).
         limits: Step limits and the workspace box.
+        fraction: Of the whole move, to make in this plan (0 < fraction <= 1): each rotation
+            and translation scaled by it, for an operator who asked for a smaller step; the
+            prediction is then what that part leaves.
 
     Raises:
-        PlanError: not two beams, an unknown mode or beam, or a move leaving the workspace.
+        PlanError: not two beams, an unknown mode or beam, a fraction outside (0, 1], or a
+            move leaving the workspace.
     """
+    if not (math.isfinite(fraction) and 0 < fraction <= 1):
+        raise PlanError(f"fraction: expected a number in (0, 1], got {fraction!r}")
     if mode not in MODES:
         raise PlanError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
     if len(axes) != 2:
@@ -257,6 +266,9 @@ def plan(axes: dict[str, Axis], *, mode: str = "reference", reference: np.ndarra
         raw.append(Step(mover, "translate", vector_mm=v))
         r = None
         h = None
+    if fraction < 1:
+        raw = [Step(s.beam, "rotate", s.axis_point_mm, s.axis_direction, s.angle_deg * fraction) if s.kind == "rotate"
+               else Step(s.beam, "translate", vector_mm=s.vector_mm * fraction) for s in raw]
     steps = [part for s in raw for part in _split(s, limits) if not _negligible(part)]
     final = dict(axes)
     lo, hi = np.asarray(limits.workspace_min_mm), np.asarray(limits.workspace_max_mm)
@@ -267,7 +279,7 @@ def plan(axes: dict[str, Axis], *, mode: str = "reference", reference: np.ndarra
             raise PlanError(f"beam {s.beam} would leave the workspace: its middle would be at "
                             f"{np.round(m, 1).tolist()} mm, outside {lo.tolist()}..{hi.tolist()}")
     predicted = misalignment(final[labels[0]], final[labels[1]])
-    return Plan(mode, tuple(steps), predicted, h, r, final)
+    return Plan(mode, tuple(steps), predicted, h, r, final, dict(axes), fraction)
 
 
 def _negligible(step: Step) -> bool:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, StrictBool
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
 from app.config import (AlignmentConfig, CalibrationConfig, CameraConfig, LimitsConfig, LoopConfig, ProjectorsConfig,
                         SerialConfig, SimConfig, ArmConfig)
@@ -142,10 +142,19 @@ class ProposalOut(BaseModel):
     created: float  # seconds since the epoch
     duration_s: float  # the moves' time at the arms' speeds
     checked: str  # the limits and the workspace the plan was checked against
+    fraction: float  # of the whole move that the steps make (below 1 after "a smaller step")
 
 
 class ApproveOut(BaseModel):
     move_id: str
+
+
+class RejectIn(_In):
+    """Why (optional, kept in the audit log), and how much of the whole move the proposals
+    that follow make until one is approved (1: all of it; 0.5: half the way)."""
+
+    reason: str = Field("", max_length=500)
+    fraction: float = Field(1.0, gt=0, le=1)
 
 
 class RejectOut(BaseModel):

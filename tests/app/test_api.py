@@ -75,11 +75,35 @@ def test_approve_once_then_move_finishes(client):
     assert any(e["kind"] == "approval" and e["who"] == "operator" for e in h["audit"])
 
 
+def _move_size(p):
+    """A proposal's whole rotation (deg) and translation (mm), summed over its steps."""
+    deg = sum(abs(s["angle_deg"]) for s in p["steps"] if s["kind"] == "rotate")
+    mm = float(np.linalg.norm(np.sum([s["vector_mm"] for s in p["steps"] if s["kind"] == "translate"], axis=0)))
+    return deg, mm
+
+
 def test_reject_and_stale(client):
     p = _proposal(client)
     assert client.post(f"/api/v1/proposal/{p['id']}/reject", headers=O).json() == {"rejected": p["id"]}
     assert client.post(f"/api/v1/proposal/{p['id']}/approve", headers=O).status_code == 409
     assert client.post(f"/api/v1/proposal/{p['id']}/reject", headers=O).status_code == 409
+    # A reason, and a smaller step: the next proposal goes half the way (nothing moved, so
+    # half of the whole move the first one made), and says what it leaves.
+    whole = _proposal(client)
+    for bad in ({"fraction": 0}, {"fraction": 1.5}, {"fraction": "half"}, {"reason": "x" * 501}, {"why": "no"}):
+        r = client.post(f"/api/v1/proposal/{whole['id']}/reject", headers=O, json=bad)
+        assert r.status_code == 422 and next(iter(bad)) in r.text, (bad, r.text)
+    r = client.post(f"/api/v1/proposal/{whole['id']}/reject", headers=O,
+                    json={"reason": "too far at once", "fraction": 0.5})
+    assert r.status_code == 200, r.text
+    half = _proposal(client)
+    assert whole["fraction"] == 1 and half["fraction"] == 0.5
+    (deg, mm), (half_deg, half_mm) = _move_size(whole), _move_size(half)
+    assert abs(half_deg - deg / 2) < 0.05 * deg + 0.02 and abs(half_mm - mm / 2) < 0.05 * mm + 0.1, (deg, mm, half_deg, half_mm)
+    assert half["predicted"]["offset_mm"] > 0.3 * whole["measured"]["offset_mm"]  # half the way is left
+    audit = client.get("/api/v1/history", headers=V).json()["audit"]
+    rejection = next(e for e in audit if e["kind"] == "rejection" and e["proposal_id"] == whole["id"])
+    assert rejection["detail"] == {"reason": "too far at once", "fraction": 0.5}
 
 
 def test_estop_from_any_token_release_needs_operator(client):

@@ -147,6 +147,22 @@ def test_operator_workflow(server, page, tmp_path):
     assert page.get_attribute("[data-testid=frame]", "src").startswith("blob:")
 
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+    # Reject asks why and whether to make a smaller step; the next proposal says it is half.
+    page.click("[data-testid=reject]")
+    page.fill("[data-testid=reject-reason]", "check the clamp first")
+    page.select_option("[data-testid=reject-fraction]", "0.5")
+    page.click("[data-testid=reject-confirm]")
+    page.wait_for_function("document.querySelector('[data-testid=proposal]').textContent.includes('50 % of the whole move')",
+                           timeout=30000)
+    assert not page.is_visible("[data-testid=reject-form]")
+    req = urllib.request.Request(f"{url}/api/v1/history", headers={"Authorization": "Bearer viewer-token-00001"})
+    audit = json.loads(urllib.request.urlopen(req).read())["audit"]
+    assert any(e["kind"] == "rejection" and e["detail"]["reason"] == "check the clamp first" for e in audit)
+    page.click("[data-testid=reject]")  # and back to the whole move
+    page.click("[data-testid=reject-confirm]")
+    page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled && "
+                           "!document.querySelector('[data-testid=proposal]').textContent.includes('% of the whole move')",
+                           timeout=30000)
     _approve_label_matches_the_proposal(page, url)
     assert "waits for your approval" in page.text_content("[data-testid=banner]")
     ratios = page.evaluate(_CONTRAST)
@@ -163,6 +179,7 @@ def test_operator_workflow(server, page, tmp_path):
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes(': done')", timeout=60000)
     assert not page.is_visible("[data-testid=progress]")
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes('measured')", timeout=60000)
+    page.wait_for_selector("[data-testid=toast]:has-text('done')", timeout=5000)  # said where the eye is
     page.wait_for_function(f"Number(document.querySelector('[data-testid=angle]').textContent) < {before / 5}", timeout=30000)
     latency = float(page.text_content("[data-testid=latency]"))
     assert latency > 0  # capture precedes display: zero or less is a clock or stamping error
@@ -176,6 +193,7 @@ def test_operator_workflow(server, page, tmp_path):
 
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
+    assert page.is_visible("[data-testid=toast]:has-text('E-STOP ENGAGED')")
     assert page.is_visible("[data-testid=release]")
     assert page.text_content("[data-testid=estop]") == "E-STOP ENGAGED"  # it shows when engaged
     page.wait_for_timeout(600)  # no release within half a second of an e-stop

@@ -137,3 +137,25 @@ def test_measurements_with_a_missing_beam_are_refused():
             {"label": "K", "found": False, "reason": "stripe of plane K2 not found"}]})
     with pytest.raises(PlanError, match="malformed"):
         axes_from_measurement({"cylinders": [{"label": "L", "found": True}]})
+
+
+@pytest.mark.parametrize("mode", ["hold", "reference"])
+def test_a_smaller_step_goes_that_fraction_of_the_way(axes, mode):
+    """Half the way, by independent kinematics: each beam's direction turned half the angle
+    and its middle moved half the distance of the whole plan; what is left is predicted."""
+    kw = dict(mode=mode, reference=np.array([1.0, 0.0, 0.0]))
+    whole, half = plan(axes, **kw), plan(axes, fraction=0.5, **kw)
+    assert half.fraction == 0.5 and half.to_json()["fraction"] == 0.5
+    full_state, half_state = _final(axes, whole.to_json()["steps"]), _final(axes, half.to_json()["steps"])
+    for label, a in axes.items():
+        (p_full, d_full), (p_half, d_half) = full_state[label], half_state[label]
+        assert math.isclose(angle_between_deg(a.direction, d_half), angle_between_deg(a.direction, d_full) / 2,
+                            abs_tol=1e-5)  # the JSON's rounding
+        mid, mid_full, mid_half = a.points_mm.mean(axis=0), p_full.mean(axis=0), p_half.mean(axis=0)
+        assert np.allclose(mid_half, (mid + mid_full) / 2, atol=1e-3)
+    left = misalignment(*(Axis(k, p, d) for k, (p, d) in half_state.items()))
+    assert math.isclose(half.predicted["angle_deg"], left["angle_deg"], abs_tol=1e-5)
+    assert half.predicted["offset_mm"] > 0.1 * misalignment(*axes.values())["offset_mm"]
+    for bad in (0.0, 1.5, float("nan"), -0.5):
+        with pytest.raises(PlanError, match="fraction"):
+            plan(axes, fraction=bad, **kw)

@@ -1,7 +1,7 @@
 from fastapi import APIRouter, Response
 
 from app.api.deps import Operator, StationDep, Viewer
-from app.api.models import ApproveOut, ProposalOut, RejectOut, refusals
+from app.api.models import ApproveOut, ProposalOut, RejectIn, RejectOut, refusals
 
 router = APIRouter(tags=["proposal"])
 
@@ -25,7 +25,10 @@ def approve(proposal_id: str, station: StationDep, who: Operator) -> ApproveOut:
 
 
 @router.post("/proposal/{proposal_id}/reject", responses=refusals(409))
-def reject(proposal_id: str, station: StationDep, who: Operator) -> RejectOut:
-    """Reject the proposal; a new one follows from the next stable frames."""
-    station.loop.reject(proposal_id, who.name)
+def reject(proposal_id: str, station: StationDep, who: Operator, body: RejectIn | None = None) -> RejectOut:
+    """Reject the proposal, with a reason if given (kept in the audit log); a new one follows
+    from the next stable frames, making ``fraction`` of the whole move if asked for a
+    smaller step (until one is approved)."""
+    body = body or RejectIn()
+    station.loop.reject(proposal_id, who.name, body.reason, body.fraction)
     return RejectOut(rejected=proposal_id)
