@@ -2,7 +2,11 @@
 corner construction (as in the thesis' Plate 5), axis points, the fitted beams' outlines
 projected back into the image, and labels. A beam the measurement rejected is drawn in
 its own colour with why (its stripes, and the cylinder that was fitted to them), so that
-an operator sees a dirty beam or a tube behind it, not a station that does not work."""
+an operator sees a dirty beam or a tube behind it, not a station that does not work.
+
+With a plan (the open proposal, or the move being made), each moving beam is drawn where
+the plan leaves it (a dashed outline, "L after"), with the way there: the arc its end
+sweeps in each rotation (its sense) and an arrow per translation, chained."""
 
 from __future__ import annotations
 
@@ -10,8 +14,9 @@ import cv2
 import numpy as np
 
 from vision.calibration import Camera
-from vision.geometry import unit
+from vision.geometry import rotation_about, unit
 from vision.measure import Measurement, short_reason
+from vision.planner import Plan
 
 _SHIFT = 4  # sub-pixel drawing: coordinates times 16
 _BEAM_COLOURS = [(0, 165, 255), (255, 200, 0), (120, 255, 120), (255, 120, 255)]  # BGR
@@ -49,14 +54,72 @@ def _draw_lines(out: np.ndarray, lines, colour) -> None:
             cv2.polylines(out, [_pts(line)], False, colour, 1, cv2.LINE_AA, _SHIFT)
 
 
+def _draw_dashed(out: np.ndarray, line: np.ndarray, colour) -> None:
+    """A polyline drawn as dashes: every other one of its segments."""
+    if not np.isfinite(line).all():
+        return
+    for k in range(0, len(line) - 1, 2):
+        cv2.line(out, tuple(_pts(line[k])[0, 0]), tuple(_pts(line[k + 1])[0, 0]), colour, 2, cv2.LINE_AA, _SHIFT)
+
+
+def _arrow(out: np.ndarray, path_px: np.ndarray, colour, scale: float) -> None:
+    """A polyline with an arrowhead at its end (a fixed size in pixels)."""
+    if len(path_px) < 2 or not np.isfinite(path_px).all():
+        return
+    cv2.polylines(out, [_pts(path_px)], False, colour, 2, cv2.LINE_AA, _SHIFT)
+    tip, tail = path_px[-1], path_px[-2]
+    n = float(np.linalg.norm(tip - tail))
+    if n < 1e-6:
+        return
+    back = (tail - tip) / n * 9 * scale
+    for sign in (1, -1):
+        c, s = np.cos(sign * 0.45), np.sin(sign * 0.45)
+        wing = tip + np.array([c * back[0] - s * back[1], s * back[0] + c * back[1]])
+        cv2.line(out, tuple(_pts(tip)[0, 0]), tuple(_pts(wing)[0, 0]), colour, 2, cv2.LINE_AA, _SHIFT)
+
+
+def _draw_plan(out: np.ndarray, plan: Plan, camera: Camera, radii: dict[str, float], colours: dict[str, tuple],
+               scale: float) -> None:
+    for label, before in plan.axes_before.items():
+        steps = [s for s in plan.steps if s.beam == label]
+        if not steps:
+            continue
+        colour = colours.get(label, (255, 255, 255))
+        half = 0.5 * float(np.linalg.norm(before.points_mm[-1] - before.points_mm[0])) + 40.0
+        mid = before.midpoint_mm
+        end = mid + half * before.direction  # its end sweeps each rotation's arc
+        for step in steps:
+            if step.kind == "rotate":
+                arc = []
+                for t in np.linspace(0.0, 1.0, 9):
+                    R = rotation_about(step.axis_direction, np.radians(step.angle_deg * t))
+                    arc.append(R @ (end - step.axis_point_mm) + step.axis_point_mm)
+                _arrow(out, camera.project(np.array(arc)), colour, scale)
+                R = rotation_about(step.axis_direction, np.radians(step.angle_deg))
+                end, mid = arc[-1], R @ (mid - step.axis_point_mm) + step.axis_point_mm
+            else:
+                _arrow(out, camera.project(np.array([mid, mid + step.vector_mm])), colour, scale)
+                mid, end = mid + step.vector_mm, end + step.vector_mm
+        after = plan.axes_after[label]
+        left, right, _ = beam_outline_px(camera, after.midpoint_mm, after.direction, radii.get(label, 25.0), half)
+        _draw_dashed(out, left, colour)
+        _draw_dashed(out, right, colour)
+        if np.isfinite(right[-1]).all():
+            x, y = right[-1]
+            cv2.putText(out, f"{label} after", (int(x) + 6, int(y) + int(16 * scale)), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.55 * scale, colour, 1, cv2.LINE_AA)
+
+
 def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
-             misalignment: dict[str, float] | None = None, frame_id: int | None = None) -> np.ndarray:
+             misalignment: dict[str, float] | None = None, frame_id: int | None = None,
+             plan: Plan | None = None) -> np.ndarray:
     """Draw the measurement onto a copy of the frame.
 
     Args:
         image: (H, W) uint8 frame.
         measurement: What the pipeline found in it.
         camera: The calibration's camera (to project 3-D results back into the image).
+        plan: The move to preview: each moving beam where it will end up and the way there.
 
     Returns:
         (H, W, 3) uint8 BGR image.
@@ -108,6 +171,10 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
         x, y = left[0]
         cv2.putText(out, beam.label, (int(x), int(y) - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.8 * scale, colour, 2,
                     cv2.LINE_AA)
+    if plan is not None:
+        colours = {b.label: _BEAM_COLOURS[k % len(_BEAM_COLOURS)] for k, b in enumerate(measurement.beams)}
+        radii = {b.label: b.radius_mm for b in measurement.beams if b.found}
+        _draw_plan(out, plan, camera, radii, colours, scale)
     head = []
     if frame_id is not None:
         head.append((f"frame {frame_id}", (255, 255, 255)))

@@ -716,6 +716,15 @@ class ApprovalLoop:
 
     # ----- views ------------------------------------------------------------------------
 
+    def preview(self) -> Plan | None:
+        """The plan to draw in the image: the open proposal's, or the one being made."""
+        with self._lock:
+            p = self.proposal
+            if p is None or not (self.state == State.PROPOSED and not p.stale or
+                                 self.state in (State.APPROVED, State.EXECUTING) and p.approved_by is not None):
+                return None
+            return p.plan
+
     def current_proposal(self) -> Proposal | None:
         with self._lock:
             p = self.proposal

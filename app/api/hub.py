@@ -85,7 +85,8 @@ class FrameHub:
 
     def publish(self, measured: MeasuredFrame) -> Published:
         image = annotate(measured.frame.image, measured.measurement, self.station.calibration.camera,
-                         misalignment=measured.misalignment, frame_id=measured.frame_id)
+                         misalignment=measured.misalignment, frame_id=measured.frame_id,
+                         plan=self.station.loop.preview())
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         self._version += 1
         pub = Published(self._version, buf.tobytes(), {
