@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 
 from vision.calibration import Camera
-from vision.geometry import rotation_about, unit
+from vision.geometry import unit
 from vision.measure import Measurement, short_reason
-from vision.planner import Plan
+from vision.planner import Plan, step_paths
 
 _SHIFT = 4  # sub-pixel drawing: coordinates times 16
 _BEAM_COLOURS = [(0, 165, 255), (255, 200, 0), (120, 255, 120), (255, 120, 255)]  # BGR
@@ -80,28 +80,13 @@ def _arrow(out: np.ndarray, path_px: np.ndarray, colour, scale: float) -> None:
 
 def _draw_plan(out: np.ndarray, plan: Plan, camera: Camera, radii: dict[str, float], colours: dict[str, tuple],
                scale: float) -> None:
-    for label, before in plan.axes_before.items():
-        steps = [s for s in plan.steps if s.beam == label]
-        if not steps:
-            continue
-        colour = colours.get(label, (255, 255, 255))
+    for step, path in step_paths(plan):
+        _arrow(out, camera.project(path), colours.get(step.beam, (255, 255, 255)), scale)
+    for label in sorted({s.beam for s in plan.steps}):
+        before, after = plan.axes_before[label], plan.axes_after[label]
         half = 0.5 * float(np.linalg.norm(before.points_mm[-1] - before.points_mm[0])) + 40.0
-        mid = before.midpoint_mm
-        end = mid + half * before.direction  # its end sweeps each rotation's arc
-        for step in steps:
-            if step.kind == "rotate":
-                arc = []
-                for t in np.linspace(0.0, 1.0, 9):
-                    R = rotation_about(step.axis_direction, np.radians(step.angle_deg * t))
-                    arc.append(R @ (end - step.axis_point_mm) + step.axis_point_mm)
-                _arrow(out, camera.project(np.array(arc)), colour, scale)
-                R = rotation_about(step.axis_direction, np.radians(step.angle_deg))
-                end, mid = arc[-1], R @ (mid - step.axis_point_mm) + step.axis_point_mm
-            else:
-                _arrow(out, camera.project(np.array([mid, mid + step.vector_mm])), colour, scale)
-                mid, end = mid + step.vector_mm, end + step.vector_mm
-        after = plan.axes_after[label]
         left, right, _ = beam_outline_px(camera, after.midpoint_mm, after.direction, radii.get(label, 25.0), half)
+        colour = colours.get(label, (255, 255, 255))
         _draw_dashed(out, left, colour)
         _draw_dashed(out, right, colour)
         if np.isfinite(right[-1]).all():

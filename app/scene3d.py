@@ -1,10 +1,13 @@
-"""The 3-D scene engineers inspect: one geometry, shown live in viser and exported as GLB.
+"""The 3-D scene engineers inspect: shown live in viser and exported as GLB.
 
-Camera frame, metres. Camera frustum (viser, with the live image), the light planes
-(translucent), the triangulated stripe points, the fitted beams as meshes coloured by
-their direction uncertainty (green 0 to red 0.05 deg), each axis as a line, the target
-alignment line, the proposal's rotations (arc arrows about G) and translations (arrows),
-a ghost of each beam where the proposal will put it, and each arm's base frame.
+Camera frame, metres. The light planes (faint), the triangulated stripe points, the fitted
+beams coloured by their direction uncertainty (green 0 to red 0.05 deg) and labelled, each
+axis as a line, the target alignment line, the proposal's rotations (the arc each beam's
+end sweeps, at its real angle) and translations (arrows, chained, above the beam), a ghost
+of each beam where the proposal leaves it, each arm's base frame, a 100 mm bar and a
+legend; the camera's frustum with its image on request. The live view keeps one handle
+per item and updates it (pose, size, colour, points) rather than adding meshes anew; the
+proposal's items change only with the proposal.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from app.loop import ApprovalLoop
 from vision.calibration import Calibration
 from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
 from vision.measure import Measurement
-from vision.planner import Plan
+from vision.planner import Plan, step_paths
 
 MM = 1e-3
 
@@ -70,7 +73,7 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
         size = 120.0
         corners = np.array([centre + size * (sx * e1 + sy * e2) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
         quad = trimesh.Trimesh(corners * MM, [[0, 1, 2], [0, 2, 3], [2, 1, 0], [3, 2, 0]], process=False)
-        quad.visual.face_colors = [255, 60, 60, 60]
+        quad.visual.face_colors = [255, 60, 60, 28]
         out[f"planes/{plane.name}"] = quad
     for label, beam in beams.items():
         pts = np.asarray(beam.axis_points_mm)
@@ -101,15 +104,13 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
                 line_pt, line_dir = axes_after[held[0]].points_mm.mean(axis=0), axes_after[held[0]].direction
         out["target_line"] = _cylinder((line_pt - 600 * unit(line_dir)) * MM, (line_pt + 600 * unit(line_dir)) * MM,
                                        0.0015, [0, 200, 255, 255], 8)
-        for i, step in enumerate(plan.steps):
+        radii = {k: (b.radius_mm or radius_mm) for k, b in beams.items()}
+        for i, (step, path) in enumerate(step_paths(plan)):
+            lifted = (path + _lift(step.beam, plan, radii)) * MM
             if step.kind == "rotate":
-                out[f"steps/{i}_rotate_{step.beam}"] = _arc_arrow(step.axis_point_mm, step.axis_direction,
-                                                                      step.angle_deg, radius_mm * 2.2)
+                out[f"steps/{i}_rotate_{step.beam}"] = _path_arrow(lifted, [255, 60, 200, 255])
             else:
-                start = beams[step.beam].axis_points_mm if step.beam in beams else None
-                origin = np.asarray(start).mean(axis=0) if start is not None else np.zeros(3)
-                out[f"steps/{i}_translate_{step.beam}"] = _arrow(origin * MM, (origin + step.vector_mm) * MM,
-                                                                     0.0015, [255, 140, 0, 255])
+                out[f"steps/{i}_translate_{step.beam}"] = _arrow(lifted[0], lifted[-1], 0.0015, [255, 140, 0, 255])
     for label, T_cb in T_cam_base.items():
         frame = trimesh.creation.axis(origin_size=0.006, axis_length=0.08)
         T = np.eye(4)
@@ -119,15 +120,25 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
     return out
 
 
-def _arc_arrow(centre_mm: np.ndarray, axis: np.ndarray, angle_deg: float, radius_mm: float) -> trimesh.Trimesh:
-    """An arc about the rotation axis G, swept by the step's angle (at least 30 deg to be seen)."""
-    e1, e2 = perpendicular_basis(unit(axis))
-    sweep = math.radians(max(30.0, abs(angle_deg))) * (1 if angle_deg >= 0 else -1)
-    ts = np.linspace(0, sweep, 24)
-    pts = [centre_mm + radius_mm * (math.cos(t) * e1 + math.sin(t) * e2) for t in ts]
-    parts = [_cylinder(pts[i] * MM, pts[i + 1] * MM, 0.0015, [255, 60, 200, 255], 8) for i in range(len(pts) - 2)]
-    parts.append(_arrow(pts[-2] * MM, pts[-1] * MM + (pts[-1] - pts[-2]) * MM * 2, 0.0015, [255, 60, 200, 255]))
-    return trimesh.util.concatenate(parts)
+def _lift(beam: str, plan: Plan, radii: dict[str, float]) -> np.ndarray:
+    """Where a beam's step arrows are drawn: clear of it, 1.8 radii above its axis (camera
+    -y, perpendicular to the beam), so that they are not hidden inside it."""
+    d = unit(plan.axes_before[beam].direction)
+    up = np.array([0.0, -1.0, 0.0])
+    up = up - (up @ d) * d
+    n = float(np.linalg.norm(up))
+    up = up / n if n > 1e-6 else perpendicular_basis(d)[0]
+    return 1.8 * radii.get(beam, 25.0) * up
+
+
+def _path_arrow(path_m: np.ndarray, colour) -> trimesh.Trimesh:
+    """A polyline (metres) as thin cylinders, with an arrowhead at its end."""
+    parts = [_cylinder(path_m[i], path_m[i + 1], 0.0015, colour, 8) for i in range(len(path_m) - 2)
+             if np.linalg.norm(path_m[i + 1] - path_m[i]) > 1e-9]
+    tail, tip = path_m[-2], path_m[-1]
+    if np.linalg.norm(tip - tail) > 1e-9:
+        parts.append(_arrow(tail, tip + 0.004 * unit(tip - tail), 0.0015, colour))
+    return trimesh.util.concatenate(parts) if parts else _cylinder(path_m[0], path_m[0] + 1e-6, 0.0015, colour, 8)
 
 
 def to_glb(geometry: dict) -> bytes:
@@ -169,9 +180,32 @@ class StationScene:
         pass
 
 
+LEGEND = """**3-D scene** (camera frame, metres, y down)
+
+- **beams**: the measured cylinders, green to red as their direction's sigma goes from 0 to 0.05 deg
+- **yellow**: the triangulated stripe points; **red, faint**: the light planes
+- **blue, translucent**: where the proposal leaves each moving beam
+- **orange arrows**: its translations, chained, drawn above the beam; **magenta arcs**: its
+  rotations, the arc each beam's end sweeps, at the real angle
+- **cyan**: the alignment line; **axes**: the arms' base frames; **dark bar**: 100 mm
+"""
+
+
+def _wxyz_z_to(d: np.ndarray) -> np.ndarray:
+    """The quaternion (w, x, y, z) that turns +z onto the unit vector ``d``."""
+    z = np.array([0.0, 0.0, 1.0])
+    axis, c = np.cross(z, d), float(np.clip(z @ d, -1.0, 1.0))
+    n = float(np.linalg.norm(axis))
+    if n < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0]) if c > 0 else np.array([0.0, 1.0, 0.0, 0.0])
+    half = 0.5 * math.acos(c)
+    return np.concatenate([[math.cos(half)], math.sin(half) * axis / n])
+
+
 class LiveScene(StationScene):
     """The same scene in viser, beside FastAPI on its own port, refreshed with the frames
-    (at most ``rate_hz``), in a thread of its own."""
+    (at most ``rate_hz``), in a thread of its own. Framed on the beams when they are first
+    found; the camera's frustum (with the live image) and the planes behind switches."""
 
     name = "viser"
 
@@ -182,7 +216,10 @@ class LiveScene(StationScene):
         self._period = 1.0 / rate_hz
         self._stop = threading.Event()
         self._new = threading.Event()
-        self._names: set[str] = set()
+        self._beams: dict[str, dict] = {}  # label -> its handles (mesh, axis, points, label)
+        self._plan: Plan | None = None
+        self._plan_nodes: list = []
+        self._framed = False
         self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
         self.frames.subscribe(self.on_frame)
 
@@ -198,39 +235,138 @@ class LiveScene(StationScene):
         # Its share button's request would open a public tunnel: refused, whoever sends it.
         self.server.request_share_url = lambda verbose=True: None
         self.server.scene.set_up_direction("-y")
-        # Start behind and above the camera, looking at the beams (camera frame, metres).
-        self.server.initial_camera.up = (0.0, -1.0, 0.0)
-        self.server.initial_camera.position = (0.0, -0.45, -0.35)
-        self.server.initial_camera.look_at = (0.0, 0.0, 0.52)
+        self._frame_on(np.array([0.0, 0.0, 500.0]), 400.0)  # until the beams are found
+        self._add_static()
         self._thread.start()
 
-    def _run(self) -> None:
+    def _frame_on(self, centre_mm: np.ndarray, span_mm: float) -> None:
+        """Look at ``centre_mm`` from above and in front of the beams (between them and the
+        camera, a little to the side), from far enough to see ``span_mm`` across."""
+        look = centre_mm * MM
+        eye = look + max(0.35, 0.75 * span_mm * MM) * unit(np.array([0.2, -0.6, -0.6]))
+        cam = self.server.initial_camera
+        cam.up, cam.look_at, cam.position = (0.0, -1.0, 0.0), tuple(look), tuple(eye)
+        for client in self.server.get_clients().values():
+            client.camera.up_direction, client.camera.look_at, client.camera.position = (0.0, -1.0, 0.0), look, eye
+
+    def _add_static(self) -> None:
+        scene, gui = self.server.scene, self.server.gui
         cam = self.calibration.camera
-        fov = 2 * math.atan(cam.height / 2 / cam.matrix[1, 1])
+        gui.add_markdown(LEGEND)
+        show_camera = gui.add_checkbox("camera frustum and image", initial_value=False)
+        show_planes = gui.add_checkbox("light planes", initial_value=True)
+        self._frustum = scene.add_camera_frustum(
+            "/camera", fov=2 * math.atan(cam.height / 2 / cam.matrix[1, 1]), aspect=cam.width / cam.height,
+            scale=0.08, visible=False)
+        show_camera.on_update(lambda _: setattr(self._frustum, "visible", show_camera.value))
+        self._planes = []  # added where the stripes fall, with the first beams found
+        self._show_planes = show_planes
+        show_planes.on_update(lambda _: [setattr(h, "visible", show_planes.value) for h in self._planes])
+        for label, T_cb in self.loop.T_cam_base.items():
+            scene.add_frame(f"/bases/{label}", wxyz=_wxyz_of(T_cb.R), position=T_cb.t * MM, axes_length=0.08,
+                            axes_radius=0.002)
+            scene.add_label(f"/bases/{label}/name", f"arm {label} base", position=(0.0, 0.0, 0.0))
+        self._scale = scene.add_line_segments("/scale/bar", np.zeros((1, 2, 3)), (40, 40, 40), thickness=0.002)
+        self._scale_label = scene.add_label("/scale/label", "100 mm")
+
+    def update(self) -> None:
+        """Bring the scene to the newest measurement and the current plan."""
+        latest = self.frames.latest
+        m = latest.measurement if latest is not None else None
+        found = {b.label: b for b in (m.beams if m else ()) if b.found}
+        scene = self.server.scene
+        if found and not self._framed:
+            mids = np.array([np.mean(b.axis_points_mm, axis=0) for b in found.values()])
+            ends = np.concatenate([np.asarray(b.axis_points_mm) for b in found.values()])
+            self._frame_on(mids.mean(axis=0), float(np.ptp(ends, axis=0).max()) + 200.0)
+            below = mids.mean(axis=0) + np.array([-50.0, 90.0, 0.0])
+            self._scale.points = (np.array([[below, below + np.array([100.0, 0.0, 0.0])]]) * MM).astype(np.float32)
+            self._scale_label.position = tuple(below * MM)
+            for name, quad in build(self.calibration, m, None, {}).items():
+                if name.startswith("planes/"):
+                    self._planes.append(scene.add_mesh_simple(
+                        "/" + name, np.asarray(quad.vertices), np.asarray(quad.faces)[:2], color=(255, 60, 60),
+                        opacity=0.1, side="double", visible=self._show_planes.value))
+            self._framed = True
+        for label, beam in found.items():
+            pts = np.asarray(beam.axis_points_mm)
+            d = unit(np.asarray(beam.direction))
+            mid = pts.mean(axis=0)
+            half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 60.0
+            radius = (beam.radius_mm or self.radius_mm) * MM
+            colour = tuple(_uncertainty_colour(beam.direction_sigma_deg)[:3])
+            h = self._beams.get(label)
+            if h is None:
+                h = self._beams[label] = {
+                    "mesh": scene.add_cylinder(f"/beams/{label}", radius=radius, height=2 * half * MM, color=colour,
+                                               opacity=0.85),
+                    "axis": scene.add_line_segments(f"/axes/{label}", np.zeros((1, 2, 3), np.float32), (30, 30, 30),
+                                                    thickness=0.0015),
+                    "points": scene.add_point_cloud(f"/points/{label}", np.zeros((1, 3), np.float32), (255, 255, 0),
+                                                    point_size=0.002),
+                    "label": scene.add_label(f"/labels/{label}", label, font_screen_scale=1.2),
+                }
+            h["mesh"].position, h["mesh"].wxyz = tuple(mid * MM), _wxyz_z_to(d)
+            h["mesh"].radius, h["mesh"].height, h["mesh"].color = radius, 2 * half * MM, colour
+            h["axis"].points = (np.array([[mid - 2 * half * d, mid + 2 * half * d]]) * MM).astype(np.float32)
+            stripe = [p.points_mm for p in beam.stripes if len(p.points_mm)]
+            if stripe:
+                h["points"].points = (np.concatenate(stripe) * MM).astype(np.float32)
+            h["label"].text = f"{label}  ± {beam.direction_sigma_deg:.3f} deg"
+            h["label"].position = tuple((mid + np.array([0.0, -2.2 * radius / MM, 0.0])) * MM)
+        for label, h in self._beams.items():
+            for handle in h.values():
+                handle.visible = label in found
+        if self._frustum.visible and latest is not None:
+            small = latest.frame.image[::4, ::4]
+            self._frustum.image = np.repeat(small[:, :, None], 3, axis=2)
+        plan = self.loop.preview()
+        if plan is not self._plan:
+            self._show_plan(plan, found)
+
+    def _show_plan(self, plan: Plan | None, found: dict) -> None:
+        """The proposal's items, added anew only when the proposal changes."""
+        for node in self._plan_nodes:
+            node.remove()
+        self._plan_nodes, self._plan = [], plan
+        if plan is None:
+            return
+        scene = self.server.scene
+        geometry = build(self.calibration, None, plan, {}, self.radius_mm)
+        radii = {k: (b.radius_mm or self.radius_mm) for k, b in found.items()}
+        for label in sorted({s.beam for s in plan.steps}):
+            after = plan.axes_after[label]
+            mid = after.midpoint_mm
+            half = 0.5 * float(np.linalg.norm(after.points_mm[-1] - after.points_mm[0])) + 60.0
+            self._plan_nodes.append(scene.add_cylinder(
+                f"/plan/ghosts/{label}", radius=radii.get(label, self.radius_mm) * MM, height=2 * half * MM,
+                color=(120, 160, 255), opacity=0.3, position=tuple(mid * MM), wxyz=_wxyz_z_to(unit(after.direction))))
+            self._plan_nodes.append(scene.add_label(f"/plan/ghosts/{label}_name", f"{label} after",
+                                                    position=tuple((mid + half * unit(after.direction)) * MM)))
+        if "target_line" in geometry:
+            self._plan_nodes.append(scene.add_mesh_trimesh("/plan/target_line", geometry["target_line"]))
+        for i, (step, path) in enumerate(step_paths(plan)):
+            lifted = ((path + _lift(step.beam, plan, radii)) * MM).astype(np.float32)
+            if step.kind == "rotate":
+                segments = np.stack([lifted[:-1], lifted[1:]], axis=1)
+                self._plan_nodes.append(scene.add_line_segments(f"/plan/steps/{i}_arc", segments, (255, 60, 200),
+                                                                thickness=0.003))
+                self._plan_nodes.append(scene.add_arrows(f"/plan/steps/{i}_head", lifted[None, -2:], (255, 60, 200),
+                                                         shaft_radius=0.0015, head_radius=0.005, head_length=0.012))
+                text = f"{step.beam} {step.angle_deg:+.2f} deg"
+            else:
+                self._plan_nodes.append(scene.add_arrows(f"/plan/steps/{i}_move", lifted[None], (255, 140, 0),
+                                                         shaft_radius=0.0015, head_radius=0.005, head_length=0.012))
+                text = f"{step.beam} {float(np.linalg.norm(step.vector_mm)):.1f} mm"
+            self._plan_nodes.append(scene.add_label(f"/plan/steps/{i}_text", text, position=tuple(lifted[-1])))
+
+    def _run(self) -> None:
         while not self._stop.wait(self._period):
             if not self._new.wait(self._period):
                 continue
             self._new.clear()
             try:
-                geometry = self.geometry()
-                latest = self.frames.latest
-                if latest is not None:
-                    small = latest.frame.image[::4, ::4]
-                    self.server.scene.add_camera_frustum(
-                        "/camera", fov=fov, aspect=cam.width / cam.height, scale=0.08,
-                        image=np.repeat(small[:, :, None], 3, axis=2))
-                names = set()
-                for name, geom in geometry.items():
-                    key = "/" + name
-                    names.add(key)
-                    if isinstance(geom, trimesh.PointCloud):
-                        self.server.scene.add_point_cloud(key, points=np.asarray(geom.vertices, dtype=np.float32),
-                                                          colors=(255, 255, 0), point_size=0.002)
-                    else:
-                        self.server.scene.add_mesh_trimesh(key, geom)
-                for gone in self._names - names:
-                    self.server.scene.remove_by_name(gone)
-                self._names = names
+                self.update()
                 self.error = ""
             except Exception as exc:  # the 3-D view must never take the station down; say why
                 self.error = f"3-D scene update failed: {exc!r}"
@@ -242,3 +378,12 @@ class LiveScene(StationScene):
             self._thread.join(timeout=2)
         if self.server is not None:
             self.server.stop()
+
+
+def _wxyz_of(R: np.ndarray) -> np.ndarray:
+    """The quaternion (w, x, y, z) of a rotation matrix."""
+    w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    return np.array([w, x, y, z])

@@ -15,6 +15,8 @@ let lastFrameAt = Date.now();  // a second of grace for the first frame
 let lostSince = null;
 let tokenRefused = false;
 const STALE_MS = 1000;
+const LAG_MS = 500;  // an image older than this is said to be late
+const shownAt = [];  // when the last frames were shown (the page's display rate)
 const COMMANDS = ["approve", "reject", "release", "auto", "alignment", "hold", "method"];
 let shownMethod = "fit";  // the station's method as last shown (a declined switch goes back to it)
 
@@ -147,7 +149,17 @@ function render(meta) {
   if (st.revision >= answered) setState(st.state, st.reason);  // never older news over an answer
   $("frame-id").textContent = `frame ${meta.frame_id}`;
   $("fps").textContent = fmt(st.frame_rate_hz, 1);
-  $("latency").textContent = fmt((Date.now() / 1000 - meta.timestamp) * 1000, 0);
+  // The page's own display rate (frames shown over the last 2 s), and a warning when the
+  // image shown is older than LAG_MS: the 3-D view or a slow link can hold the page back.
+  const now = Date.now();
+  shownAt.push(now);
+  while (shownAt.length && shownAt[0] < now - 2000) shownAt.shift();
+  const rate = shownAt.length > 1 ? (shownAt.length - 1) / ((now - shownAt[0]) / 1000) : 0;
+  $("display-rate").textContent = fmt(rate, 1);
+  const age = now - meta.timestamp * 1000;
+  $("latency").textContent = fmt(age, 0);
+  $("lag").hidden = !(age > LAG_MS);
+  if (age > LAG_MS) $("lag").textContent = `The image is ${(age / 1000).toFixed(1)} s old: this page shows ${fmt(rate, 1)} frames/s of the station's ${fmt(st.frame_rate_hz, 1)}${$("viser").hidden ? "" : " (the 3-D view takes the browser's time; close it to catch up)"}.`;
   // The numbers the loop decides on (averaged over its stable frames, with their standard
   // deviation and the tolerance); this frame's alone only until the loop has an average.
   const avg = st.averaged;

@@ -282,6 +282,29 @@ def plan(axes: dict[str, Axis], *, mode: str = "reference", reference: np.ndarra
     return Plan(mode, tuple(steps), predicted, h, r, final, dict(axes), fraction)
 
 
+def step_paths(plan: Plan, beyond_mm: float = 40.0) -> list[tuple[Step, np.ndarray]]:
+    """How each step moves its beam, as a path to draw (camera frame, mm), chained step
+    after step: a translation, the straight path of the beam's middle; a rotation, the
+    arc (at its real angle) that the beam's end, ``beyond_mm`` past its last axis point,
+    sweeps about G."""
+    mids = {k: a.midpoint_mm for k, a in plan.axes_before.items()}
+    ends = {k: a.midpoint_mm + (0.5 * float(np.linalg.norm(a.points_mm[-1] - a.points_mm[0])) + beyond_mm) * a.direction
+            for k, a in plan.axes_before.items()}
+    out = []
+    for step in plan.steps:
+        mid, end = mids[step.beam], ends[step.beam]
+        if step.kind == "rotate":
+            path = np.array([rotation_about(step.axis_direction, math.radians(step.angle_deg * t)) @
+                             (end - step.axis_point_mm) + step.axis_point_mm for t in np.linspace(0, 1, 9)])
+            R, t = step.matrix()
+            mids[step.beam], ends[step.beam] = R @ mid + t, path[-1]
+        else:
+            path = np.array([mid, mid + step.vector_mm])
+            mids[step.beam], ends[step.beam] = mid + step.vector_mm, end + step.vector_mm
+        out.append((step, path))
+    return out
+
+
 def _negligible(step: Step) -> bool:
     if step.kind == "rotate":
         return abs(step.angle_deg) < 1e-9

@@ -226,6 +226,38 @@ def test_operator_workflow(server, page, tmp_path):
     assert Path(got.value.path()).read_text().startswith("id,ts,kind,")
 
 
+SIZES = {"1920x1080": (1920, 1080), "1366x768": (1366, 768), "1024x768": (1024, 768), "phone": (390, 844)}
+
+
+def test_the_console_fits_each_screen(server, page):
+    """At each size the e-stop is on screen and nothing scrolls sideways; on the desktops the
+    image fits the viewport's height beside the sidebar, below 1100 px one column. With
+    TRUSSALIGN_SCREENSHOTS=DIR the page is saved at each size (docs/screenshots/)."""
+    url, _ = server
+    page.goto(f"{url}/?token=operator-token-0001")
+    page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+    shots = os.environ.get("TRUSSALIGN_SCREENSHOTS")
+    for name, (w, h) in SIZES.items():
+        page.set_viewport_size({"width": w, "height": h})
+        page.wait_for_timeout(400)
+        img, aside = page.locator("[data-testid=frame]").bounding_box(), page.locator("aside").bounding_box()
+        stop = page.locator("[data-testid=estop]").bounding_box()
+        assert 0 <= stop["y"] and stop["y"] + stop["height"] <= h and stop["x"] + stop["width"] <= w, (name, stop)
+        assert page.evaluate("document.documentElement.scrollWidth") <= w, name
+        if w >= 1366:
+            assert img["y"] + img["height"] <= h and aside["x"] >= img["x"] + img["width"], (name, img, aside)
+        else:
+            assert aside["y"] >= img["y"] + img["height"] - 1, (name, img, aside)
+        if shots:
+            Path(shots).mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(Path(shots) / f"console-{name}.png"))
+    if shots:  # and the 3-D view (software rendering: slow, so only for the pictures)
+        page.set_viewport_size({"width": 1920, "height": 1080})
+        page.click("[data-testid=show-scene]")
+        page.wait_for_timeout(12000)
+        page.locator("#viser").screenshot(path=str(Path(shots) / "scene-3d.png"))
+
+
 def test_calibration_page(server, page):
     url, _ = server
     page.goto(f"{url}/calibrate?token=admin-token-000001")

@@ -1,0 +1,103 @@
+"""The live 3-D view, read from the viser server's own handles: framed on the beams, faint
+planes, no frustum until asked, one handle per beam updated in place, the proposal's arcs
+at their real angle and its translations chained and clear of the beam."""
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from app.config import StationConfig
+from app.scene3d import MM
+from app.station import Station
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(check, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if check():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _line_distance(p, a, d):
+    v = p - a
+    return float(np.linalg.norm(v - (v @ d) * d))
+
+
+@pytest.fixture
+def station(tmp_path):
+    # Small step limits: the rotation and the translation each split in parts, to chain.
+    config = StationConfig.model_validate({"sim": {"seed": 5}, "loop": {"stable_frames": 4},
+                                           "limits": {"max_step_deg": 2.0, "max_step_mm": 4.0}})
+    st = Station(config, tmp_path / "data", viser=("127.0.0.1", _free_port())).start()
+    yield st
+    st.stop()
+
+
+def test_the_live_scene_is_framed_labelled_and_updated_in_place(station):
+    scene = station.scene
+    assert _wait(lambda: scene._plan is not None and "L" in scene._beams, 30), (station.loop.state, scene.error)
+    assert not scene._frustum.visible  # the frustum only on request
+    assert scene._planes and all(h.opacity <= 0.15 for h in scene._planes)  # faint
+    mesh = scene._beams["L"]["mesh"]
+    frame = station.frames.latest.frame_id
+    assert _wait(lambda: station.frames.latest.frame_id > frame + 2, 10)
+    time.sleep(3 * scene._period)
+    assert scene._beams["L"]["mesh"] is mesh  # the same handle, moved, not a new mesh
+    beams = {b.label: b for b in station.frames.latest.measurement.beams if b.found}
+    mid = np.mean(beams["L"].axis_points_mm, axis=0)
+    assert np.linalg.norm(np.asarray(mesh.position) / MM - mid) < 5.0
+    assert "L" in scene._beams["L"]["label"].text and "deg" in scene._beams["L"]["label"].text
+    # Framed on the beams: looking at their middle from in front of the camera.
+    cam = scene.server.initial_camera
+    centre = np.mean([np.mean(b.axis_points_mm, axis=0) for b in beams.values()], axis=0)
+    assert np.linalg.norm(np.asarray(cam.look_at) / MM - centre) < 30.0 and cam.position[2] > 0
+
+    plan = scene._plan
+    kinds = [s.kind for s in plan.steps]
+    assert kinds.count("rotate") >= 2 and kinds.count("translate") >= 2, kinds
+    nodes = {n.name: n for n in scene._plan_nodes}
+    radius = beams["L"].radius_mm
+    for i, step in enumerate(plan.steps):
+        if step.kind == "rotate":
+            # The arc is the one the beam's end sweeps: its chord is 2 R sin(angle / 2), R
+            # the end's distance from G (the arc is lifted clear of the beam as a whole).
+            arc = np.asarray(nodes[f"/plan/steps/{i}_arc"].points, float) / MM
+            before = plan.axes_before[step.beam]
+            chord = float(np.linalg.norm(arc[-1, 1] - arc[0, 0]))
+            end = _ends(plan)[i]
+            r = _line_distance(end, step.axis_point_mm, step.axis_direction)
+            assert math.isclose(chord, 2 * r * math.sin(math.radians(abs(step.angle_deg)) / 2), rel_tol=1e-3), (chord, r)
+            assert _line_distance(arc[0, 0], before.midpoint_mm, before.direction) > 1.5 * radius
+    moves = [(i, s) for i, s in enumerate(plan.steps) if s.kind == "translate"]
+    for (i, s), (j, _) in zip(moves, moves[1:]):  # chained: each starts where the one before ends
+        a = np.asarray(nodes[f"/plan/steps/{i}_move"].points, float)[0] / MM
+        b = np.asarray(nodes[f"/plan/steps/{j}_move"].points, float)[0] / MM
+        assert np.allclose(a[1], b[0], atol=0.01) and np.allclose(a[1] - a[0], s.vector_mm, atol=0.01)
+    for i, s in moves:
+        start = np.asarray(nodes[f"/plan/steps/{i}_move"].points, float)[0, 0] / MM
+        assert _line_distance(start, plan.axes_before[s.beam].midpoint_mm, plan.axes_before[s.beam].direction) > 1.5 * radius
+
+
+def _ends(plan):
+    """Independently of the scene: each step's start position of its beam's end (40 mm past
+    its last axis point), by applying the steps one after the other."""
+    out = []
+    state = {k: (a.midpoint_mm, a.direction, 0.5 * float(np.linalg.norm(a.points_mm[-1] - a.points_mm[0])))
+             for k, a in plan.axes_before.items()}
+    for s in plan.steps:
+        mid, d, half = state[s.beam]
+        out.append(mid + (half + 40.0) * d)
+        R, t = s.matrix()
+        state[s.beam] = (R @ mid + t, R @ d, half)
+    return out
