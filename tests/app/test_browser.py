@@ -258,6 +258,17 @@ def test_the_console_fits_each_screen(server, page):
         page.locator("#viser").screenshot(path=str(Path(shots) / "scene-3d.png"))
 
 
+def test_a_late_image_is_said_to_be_late(server, page):
+    """The page's clock runs 2 s ahead of the station's: every image looks 2 s old, and the
+    page says so (with its own display rate) instead of looking live."""
+    url, _ = server
+    page.add_init_script("{ const now = Date.now; Date.now = () => now() + 2000; }")
+    page.goto(f"{url}/?token=viewer-token-00001")
+    page.wait_for_selector("[data-testid=lag]", state="visible", timeout=15000)
+    assert "s old" in page.text_content("[data-testid=lag]") and "frames/s" in page.text_content("[data-testid=lag]")
+    assert float(page.text_content("[data-testid=display-rate]")) > 0
+
+
 def test_calibration_page(server, page):
     url, _ = server
     page.goto(f"{url}/calibrate?token=admin-token-000001")
