@@ -153,9 +153,10 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
             sandwich ``A^-1 J^T W^1/2 C W^1/2 J A^-1`` with ``A = J^T W J`` (never less
             than the uncorrelated ``s^2 A^-1``), widened as Student's t for the few
             independent points it rests on (``_correlated_covariance``).
-        bias_mm: (N,) a pattern of systematic radial errors the data may carry (such as
-            blur on curved stripes), of unknown size up to this; the fit's response to it,
-            ``A^-1 J^T W b``, is added to the covariance as one more standard deviation.
+        bias_mm: (N,) or (K, N): patterns of systematic radial errors the data may carry
+            (such as blur on curved stripes, or one stripe's centre shifted as a whole), of
+            unknown size up to these, independent of each other; the fit's response to
+            each, ``A^-1 J^T W b``, is added to the covariance as one more standard deviation.
 
     Returns:
         The fit.
@@ -206,8 +207,8 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         cov_runs, independent = _correlated_covariance(jac, res, w, runs, a_inv)
         var = np.maximum(var, np.diag(cov_runs)) * student_factor(independent - n_par) ** 2
     if bias_mm is not None:
-        shift = a_inv @ (jac.T @ (w * bias_mm))
-        var = var + shift * shift
+        shifts = a_inv @ (jac.T @ (w * np.atleast_2d(bias_mm)).T)  # (n_par, K)
+        var = var + (shifts * shifts).sum(axis=1)
     kept = w > 0.5 * w0
     return CylinderFit(
         point_mm=p,

@@ -209,6 +209,9 @@ class PlaneStripe:
     # (N,) what blur may do to the points' radial residuals, mm, all in one sense
     # (``Pipeline._blur_bias_mm``); None when not estimated (the radius given).
     blur_mm: np.ndarray | None = None
+    # (N,) what the profiles' mean skew along this stripe does to its points' radial
+    # residuals, mm: the stripe's centre shifted by it as a whole, which no residual shows.
+    skew_mm: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -715,7 +718,7 @@ class Pipeline:
         gens = cam.image_shift(xy, (direction[:2] - xy * direction[2]) / x[:, 2:])
         gens /= np.linalg.norm(gens, axis=1, keepdims=True)
         counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
-        centres, peaks, dirs, cosines = [], [], [], []
+        centres, peaks, dirs, cosines, skews = [], [], [], [], []
         for part, gen in zip(parts, np.split(gens, counts)):
             stripe = part.stripe
             cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
@@ -725,7 +728,7 @@ class Pipeline:
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
             roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
-            centre_px, _, peak = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
+            centre_px, _, peak, skew = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
@@ -733,6 +736,7 @@ class Pipeline:
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
+            skews.append(float(np.mean(skew[keep])) if keep.any() else 0.0)
         step_px = 0.5
         centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
         xy = cam.undistort(centre_px)
@@ -749,9 +753,25 @@ class Pipeline:
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
         return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k],
                         blur_mm=None if self.radius_mm is not None else
-                        self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
-                for part, p, c, w, k, sp, cos in zip(parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)),
-                                                     cosines)]
+                        self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos),
+                        skew_mm=skew * sp[k])
+                for part, p, c, w, k, sp, cos, skew in zip(
+                    parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)), cosines, skews)]
+
+    @staticmethod
+    def _bias_patterns(parts: list[PlaneStripe], fixed: bool) -> np.ndarray:
+        """The systematic errors the fit's covariance takes in, one row each (K, N): each
+        stripe's mean profile skew (a shift of that stripe alone), and with the radius free
+        blur's pattern over all of them."""
+        sizes = [len(p.points_mm) for p in parts]
+        rows = []
+        for k, part in enumerate(parts):
+            row = np.zeros(sum(sizes))
+            row[sum(sizes[:k]):sum(sizes[:k + 1])] = part.skew_mm
+            rows.append(row)
+        if not fixed:
+            rows.append(np.concatenate([p.blur_mm for p in parts]))
+        return np.array(rows)
 
     @staticmethod
     def _blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> np.ndarray:
@@ -805,7 +825,7 @@ class Pipeline:
                            # Free, the radius takes up a stripe's common offset (the radius and
                            # the depth trade off on an arc seen from the front) and blur's bias
                            # grows many times; given, it stays a bias of its own size.
-                           bias_mm=None if fixed else np.concatenate([p.blur_mm for p in parts]))
+                           bias_mm=self._bias_patterns(parts, fixed))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(

@@ -295,7 +295,7 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     xs, ys, t = xs[ok], ys[ok], t[ok]
     nvec = np.stack([nx[ok], ny[ok]], axis=1)
     centre = np.stack([xs + t * nvec[:, 0], ys + t * nvec[:, 1]], axis=1)
-    centred, widths, _ = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
+    centred, widths, _, _ = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
     if params.centre == "centroid":
         centre = centred
     peak = cv2.remap(mosaic, centre[:, :1].astype(np.float32), centre[:, 1:].astype(np.float32),
@@ -406,7 +406,7 @@ def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
-                   half_width_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   half_width_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Re-centre points by the weighted centroid of the profile along given directions.
 
     The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
@@ -422,9 +422,12 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         half_width_px: Half-length of the sampled profile.
 
     Returns:
-        ``(points, widths, peaks)``: (N, 2) re-centred points, each moved along its own
-        direction only, (N,) the profiles' widths at half their peak, px along the
-        directions, and (N,) their peaks above the baseline.
+        ``(points, widths, peaks, skews)``: (N, 2) re-centred points, each moved along its
+        own direction only, (N,) the profiles' widths at half their peak, px along the
+        directions, (N,) their peaks above the baseline, and (N,) how far each centroid lies
+        from the middle of its profile's half-peak crossings, px (zero on a symmetric
+        profile; texture, a glint or a neighbour's light under the stripe move the two
+        apart: a measure of what they do to the centre).
     """
     steps = np.arange(-half_width_px, half_width_px + 1e-9, 0.5, dtype=np.float32)
     sx = (points_px[:, 0:1] + steps[None, :] * directions[:, 0:1]).astype(np.float32)
@@ -436,5 +439,19 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     wts = np.clip(prof - 0.25 * peak, 0, None)
     total = wts.sum(axis=1)
     shift = np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
-    widths = 0.5 * np.count_nonzero(prof > 0.5 * peak, axis=1)
-    return points_px + shift[:, None] * directions, widths, peak[:, 0]
+    above = prof > 0.5 * peak
+    widths = 0.5 * np.count_nonzero(above, axis=1)
+    # The half-peak crossings nearest the ends, each interpolated between its two samples.
+    n, rows = prof.shape[1], np.arange(len(prof))
+    first = np.clip(np.argmax(above, axis=1), 1, n - 1)
+    last = np.clip(n - 1 - np.argmax(above[:, ::-1], axis=1), 0, n - 2)
+    half = 0.5 * peak[:, 0]
+
+    def crossing(i, j):  # where the profile passes half its peak between samples i and j
+        a, b = prof[rows, i], prof[rows, j]
+        t = np.clip(np.where(b != a, (half - a) / np.where(b != a, b - a, 1), 0.5), 0, 1)
+        return steps[i] + t * (steps[j] - steps[i])
+
+    middle = 0.5 * (crossing(first - 1, first) + crossing(last + 1, last))
+    skews = np.where(above.any(axis=1), shift - middle, 0.0)
+    return points_px + shift[:, None] * directions, widths, peak[:, 0], skews

@@ -142,3 +142,27 @@ def test_sigmas_cover_errors_correlated_along_each_stripe(rho):
     ratio = np.array(ratio)
     assert np.mean(ratio <= 2) >= 0.9, np.percentile(ratio, [50, 90])
     assert np.sqrt(np.mean(ratio ** 2)) > 0.5, np.percentile(ratio, [50, 90])
+
+
+def test_a_stripe_shifted_as_a_whole_is_in_the_sigma_by_its_size():
+    """One stripe's points all moved outward by b (what a skewed profile may do): the fit's
+    direction and position move by what the bias term adds to their variance (its response
+    is linear), checked by fitting the shifted points, radius given."""
+    rng = np.random.default_rng(4)
+    d, p0, r = unit(np.array([1.0, 0.05, -0.03])), np.array([0.0, 10.0, 600.0]), 25.0
+    pts = _cylinder_points(rng, p0=p0, d=d, r=r, noise=0.03)  # the same noise in both fits
+    n = len(pts) // 2
+    v = pts - p0
+    radial = v - np.outer(v @ d, d)
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    b = 0.05  # mm, the first stripe only
+    pattern = np.zeros(len(pts))
+    pattern[:n] = b
+    runs = np.repeat([0, 1], n)
+    clean = fit_cylinder(pts, p0, d, r, radius_fixed=True, runs=runs)
+    with_bias = fit_cylinder(pts, p0, d, r, radius_fixed=True, runs=runs, bias_mm=np.vstack([pattern, 0 * pattern]))
+    moved = pts + pattern[:, None] * radial
+    shifted = fit_cylinder(moved, p0, d, r, radius_fixed=True, runs=runs)
+    added_deg = math.sqrt(with_bias.direction_sigma_deg ** 2 - clean.direction_sigma_deg ** 2)
+    assert math.isclose(added_deg, angle_between_deg(shifted.direction, clean.direction), rel_tol=0.02)
+    assert with_bias.position_sigma_mm > clean.position_sigma_mm

@@ -77,3 +77,30 @@ def test_centring_signal_takes_off_ambient_light_but_not_the_dark_frames_noise()
     # Its noise is the lit frame's (4 grey levels), not lit and dark together (5.7).
     assert 3.7 < float(roi.std()) < 4.4
     assert np.array_equal(centring_signal(lit, None, box, 3.0), lit[50:150, 100:200].astype(np.float32))
+
+
+def test_a_skewed_profile_is_measured_as_skewed():
+    """The centroid against the middle of the half-peak crossings: zero on a symmetric
+    stripe wherever it lies between pixels; with a shoulder on one side (a glint's or a
+    neighbour's light under the stripe) what the continuous profile gives, to within the
+    half-pixel sampling of an image's pixels."""
+    from vision.stripes import centroid_along
+
+    x = np.arange(40, dtype=np.float32)
+    rows = []
+    for c in (19.0, 19.3, 19.5):
+        rows.append(100 * np.exp(-0.5 * ((x - c) / 1.5) ** 2))
+    shoulder = 100 * np.exp(-0.5 * ((x - 19.0) / 1.5) ** 2) + 40 * np.exp(-0.5 * ((x - 21.5) / 1.0) ** 2)
+    rows.append(shoulder)
+    signal = np.repeat(np.array(rows, np.float32)[:, None, :], 3, axis=1).reshape(-1, 40)[1::3]
+    pts = np.array([[19.0, k] for k in range(len(rows))], np.float32)
+    _, _, _, skews = centroid_along(signal, pts, np.array([[1.0, 0.0]] * len(rows)), 8.0)
+    assert np.abs(skews[:3]).max() < 0.02
+    # Independently: the centroid (above a quarter of the peak) and the half-peak crossings
+    # of the shoulder's profile, on a fine grid.
+    fine = np.linspace(11, 27, 16001)
+    prof = 100 * np.exp(-0.5 * ((fine - 19.0) / 1.5) ** 2) + 40 * np.exp(-0.5 * ((fine - 21.5) / 1.0) ** 2)
+    w = np.clip(prof - 0.25 * prof.max(), 0, None)
+    above = fine[prof > 0.5 * prof.max()]
+    expected = (w * fine).sum() / w.sum() - 0.5 * (above[0] + above[-1])
+    assert abs(expected) > 0.03 and 0.5 < skews[3] / expected < 1.5, (skews[3], expected)
