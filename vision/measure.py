@@ -209,8 +209,9 @@ class PlaneStripe:
     # (N,) what blur may do to the points' radial residuals, mm, all in one sense
     # (``Pipeline._blur_bias_mm``); None when not estimated (the radius given).
     blur_mm: np.ndarray | None = None
-    # (N,) what the profiles' mean skew along this stripe does to its points' radial
-    # residuals, mm: the stripe's centre shifted by it as a whole, which no residual shows.
+    # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
+    # its profiles' mean skew and what dividing by the albedo moved them (``_recentre``): a
+    # shift no residual shows.
     skew_mm: np.ndarray | None = None
 
 
@@ -728,7 +729,13 @@ class Pipeline:
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
             roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
-            centre_px, _, peak, skew = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)
+            centre_px, _, peak, skew = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
+                                                      albedo=dark is None)
+            # What dividing by the albedo moved each point by: the ends it was read at need
+            # not be what lies under the stripe, so the stripe may be off by as much (its
+            # RMS, as a shift of the whole stripe, with the profiles' mean skew).
+            plain = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)[0] if dark is None else centre_px
+            moved = np.einsum("ij,ij->i", centre_px - plain, gen)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
@@ -736,7 +743,7 @@ class Pipeline:
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
-            skews.append(float(np.mean(skew[keep])) if keep.any() else 0.0)
+            skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2))) if keep.any() else 0.0)
         step_px = 0.5
         centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
         xy = cam.undistort(centre_px)

@@ -405,8 +405,46 @@ def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float
     return ys, xs, [c, 0.5 * (right - left), 0.5 * (down - up), right - 2 * c + left, down - 2 * c + up, 0.25 * cross]
 
 
+def _grey_step(signal: np.ndarray) -> float:
+    """The smallest step between the grey levels in an image (17 for 16 levels on 0..255)."""
+    levels = np.unique(signal)
+    gaps = np.diff(levels)
+    return float(gaps.min()) if len(gaps) else 0.0
+
+
+def _albedo_scale(prof: np.ndarray, steps: np.ndarray, grey_step: float) -> np.ndarray | float:
+    """The inverse of a textured surface's albedo across each profile, or 1 on a plain one.
+
+    In room light the baseline of a profile is the surface's albedo, lit by the room, and
+    the stripe's light is scaled by the same albedo: its slope across the stripe moves the
+    centroid (by the slope times the profile's variance), and dividing by it takes that off.
+    Each end's albedo is read from its outer three samples. On a plain surface the ends
+    differ by their noise only and the division would add it: it is made only where the
+    ends' differences along the stripe vary more than twice what their noise (read from
+    samples a pixel apart at the ends, and never less than the image's quantisation,
+    ``grey_step^2 / 12``) would give.
+    """
+    left, right = prof[:, :3].mean(axis=1), prof[:, -3:].mean(axis=1)
+    if len(prof) < 8 or min(float(np.median(left)), float(np.median(right))) < ALBEDO_MIN_LIGHT:
+        return 1.0
+    near = np.concatenate([prof[:, 0] - prof[:, 2], prof[:, -1] - prof[:, -3]])
+    noise2 = max((1.4826 * median(np.abs(near - median(near)))) ** 2 / 2,  # one sample's variance
+                 grey_step ** 2 / 12)
+    diff = right - left
+    spread2 = (1.4826 * median(np.abs(diff - median(diff)))) ** 2
+    if not spread2 > 4 * 1.2 * noise2:  # 1.2: the variance of a difference of two 3-sample means
+        return 1.0
+    albedo = left[:, None] + (right - left)[:, None] * (steps - steps[1]) / (steps[-2] - steps[1])
+    return np.where(np.minimum(left, right)[:, None] > ALBEDO_MIN_LIGHT,
+                    albedo.mean(axis=1, keepdims=True) / np.maximum(albedo, 1e-3), 1.0)
+
+
+ALBEDO_MIN_LIGHT = 8.0  # grey levels of room light on the surface below which albedo is not read
+
+
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
-                   half_width_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                   half_width_px: float, *, albedo: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Re-centre points by the weighted centroid of the profile along given directions.
 
     The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
@@ -434,7 +472,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     sy = (points_px[:, 1:2] + steps[None, :] * directions[:, 1:2]).astype(np.float32)
     prof = cv2.remap(signal, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     base = prof[:, :1] + (prof[:, -1:] - prof[:, :1]) * (steps - steps[0]) / (steps[-1] - steps[0])
-    prof = prof - base
+    scale = _albedo_scale(prof, steps, _grey_step(signal)) if albedo else 1.0
+    prof = (prof - base) * scale
     peak = prof.max(axis=1, keepdims=True)
     wts = np.clip(prof - 0.25 * peak, 0, None)
     total = wts.sum(axis=1)

@@ -104,3 +104,29 @@ def test_a_skewed_profile_is_measured_as_skewed():
     above = fine[prof > 0.5 * prof.max()]
     expected = (w * fine).sum() / w.sum() - 0.5 * (above[0] + above[-1])
     assert abs(expected) > 0.03 and 0.5 < skews[3] / expected < 1.5, (skews[3], expected)
+
+
+def test_room_light_on_a_textured_surface_is_divided_out_of_the_centre():
+    """Each profile is a stripe on a surface whose albedo slopes across it (texture), lit
+    also by the room: the albedo scales both. The centroid moves by the slope times the
+    profile's variance; divided by the albedo read at the ends, the true centre comes back.
+    On a plain surface with noise only, nothing is divided (the same centres)."""
+    from vision.stripes import centroid_along
+
+    rng = np.random.default_rng(3)
+    x = np.arange(40, dtype=np.float64)
+    n, centre = 60, 19.25
+    slopes = rng.uniform(-0.06, 0.06, n)  # albedo change per pixel (texture at a few mm)
+    albedo = 1.0 + slopes[:, None] * (x - centre)
+    rows = albedo * (60.0 + 120.0 * np.exp(-0.5 * ((x - centre) / 1.6) ** 2))
+    signal = rows.astype(np.float32)
+    pts = np.column_stack([np.full(n, 19.0), np.arange(n)]).astype(np.float32)
+    dirs = np.array([[1.0, 0.0]] * n)
+    plain, *_ = centroid_along(signal, pts, dirs, 8.0)
+    divided, *_ = centroid_along(signal, pts, dirs, 8.0, albedo=True)
+    assert np.abs(plain[:, 0] - centre).max() > 0.1  # the slope times the variance: up to 0.15 px
+    assert np.abs(divided[:, 0] - centre).max() < 0.03
+    flat = (60.0 + 120.0 * np.exp(-0.5 * ((x - centre) / 1.6) ** 2))[None] + rng.normal(0, 2.0, (n, 40))
+    a, *_ = centroid_along(flat.astype(np.float32), pts, dirs, 8.0)
+    b, *_ = centroid_along(flat.astype(np.float32), pts, dirs, 8.0, albedo=True)
+    assert np.array_equal(a, b)
