@@ -729,13 +729,11 @@ class Pipeline:
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
             roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
-            centre_px, _, peak, skew = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
-                                                      albedo=dark is None)
+            centre_px, _, peak, skew, moved = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
+                                                             albedo=dark is None)
             # What dividing by the albedo moved each point by: the ends it was read at need
             # not be what lies under the stripe, so the stripe may be off by as much (its
             # RMS, as a shift of the whole stripe, with the profiles' mean skew).
-            plain = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half)[0] if dark is None else centre_px
-            moved = np.einsum("ij,ij->i", centre_px - plain, gen)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -295,7 +296,7 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     xs, ys, t = xs[ok], ys[ok], t[ok]
     nvec = np.stack([nx[ok], ny[ok]], axis=1)
     centre = np.stack([xs + t * nvec[:, 0], ys + t * nvec[:, 1]], axis=1)
-    centred, widths, _, _ = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))
+    centred, widths = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))[:2]
     if params.centre == "centroid":
         centre = centred
     peak = cv2.remap(mosaic, centre[:, :1].astype(np.float32), centre[:, 1:].astype(np.float32),
@@ -412,8 +413,8 @@ def _grey_step(signal: np.ndarray) -> float:
     return float(gaps.min()) if len(gaps) else 0.0
 
 
-def _albedo_scale(prof: np.ndarray, steps: np.ndarray, grey_step: float) -> np.ndarray | float:
-    """The inverse of a textured surface's albedo across each profile, or 1 on a plain one.
+def _albedo_scale(prof: np.ndarray, steps: np.ndarray, signal: np.ndarray) -> np.ndarray | None:
+    """The inverse of a textured surface's albedo across each profile (None on a plain one).
 
     In room light the baseline of a profile is the surface's albedo, lit by the room, and
     the stripe's light is scaled by the same albedo: its slope across the stripe moves the
@@ -421,19 +422,22 @@ def _albedo_scale(prof: np.ndarray, steps: np.ndarray, grey_step: float) -> np.n
     Each end's albedo is read from its outer three samples. On a plain surface the ends
     differ by their noise only and the division would add it: it is made only where the
     ends' differences along the stripe vary more than twice what their noise (read from
-    samples a pixel apart at the ends, and never less than the image's quantisation,
-    ``grey_step^2 / 12``) would give.
+    samples a pixel apart at the ends, and never less than the quantisation of the image
+    ``signal``, its grey step squared over 12) would give.
     """
     left, right = prof[:, :3].mean(axis=1), prof[:, -3:].mean(axis=1)
     if len(prof) < 8 or min(float(np.median(left)), float(np.median(right))) < ALBEDO_MIN_LIGHT:
-        return 1.0
+        return None
     near = np.concatenate([prof[:, 0] - prof[:, 2], prof[:, -1] - prof[:, -3]])
-    noise2 = max((1.4826 * median(np.abs(near - median(near)))) ** 2 / 2,  # one sample's variance
-                 grey_step ** 2 / 12)
+    noise2 = (1.4826 * median(np.abs(near - median(near)))) ** 2 / 2  # one sample's variance
     diff = right - left
     spread2 = (1.4826 * median(np.abs(diff - median(diff)))) ** 2
-    if not spread2 > 4 * 1.2 * noise2:  # 1.2: the variance of a difference of two 3-sample means
-        return 1.0
+
+    def plain(noise2):  # 1.2: the variance of a difference of two 3-sample means
+        return not spread2 > 4 * 1.2 * noise2
+
+    if plain(noise2) or plain(_grey_step(signal) ** 2 / 12):  # the step only read when it may matter
+        return None
     albedo = left[:, None] + (right - left)[:, None] * (steps - steps[1]) / (steps[-2] - steps[1])
     return np.where(np.minimum(left, right)[:, None] > ALBEDO_MIN_LIGHT,
                     albedo.mean(axis=1, keepdims=True) / np.maximum(albedo, 1e-3), 1.0)
@@ -443,8 +447,7 @@ ALBEDO_MIN_LIGHT = 8.0  # grey levels of room light on the surface below which a
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
-                   half_width_px: float, *, albedo: bool = False
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                   half_width_px: float, *, albedo: bool = False) -> "Centred":
     """Re-centre points by the weighted centroid of the profile along given directions.
 
     The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
@@ -459,25 +462,30 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         directions: (N, 2) unit sampling directions.
         half_width_px: Half-length of the sampled profile.
 
+        albedo: Divide each profile by the surface's albedo read at its ends where the
+            stripe is on a textured surface in room light (``_albedo_scale``).
+
     Returns:
-        ``(points, widths, peaks, skews)``: (N, 2) re-centred points, each moved along its
-        own direction only, (N,) the profiles' widths at half their peak, px along the
-        directions, (N,) their peaks above the baseline, and (N,) how far each centroid lies
-        from the middle of its profile's half-peak crossings, px (zero on a symmetric
-        profile; texture, a glint or a neighbour's light under the stripe move the two
-        apart: a measure of what they do to the centre).
+        ``Centred``: (N, 2) re-centred points, each moved along its own direction only,
+        (N,) the profiles' widths at half their peak, px along the directions, (N,) their
+        peaks above the baseline, (N,) how far each centroid lies from the middle of its
+        profile's half-peak crossings, px (zero on a symmetric profile; a glint or a
+        neighbour's light under the stripe moves the two apart), and (N,) what dividing by
+        the albedo moved each centroid, px (zero where nothing was divided).
     """
     steps = np.arange(-half_width_px, half_width_px + 1e-9, 0.5, dtype=np.float32)
     sx = (points_px[:, 0:1] + steps[None, :] * directions[:, 0:1]).astype(np.float32)
     sy = (points_px[:, 1:2] + steps[None, :] * directions[:, 1:2]).astype(np.float32)
     prof = cv2.remap(signal, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     base = prof[:, :1] + (prof[:, -1:] - prof[:, :1]) * (steps - steps[0]) / (steps[-1] - steps[0])
-    scale = _albedo_scale(prof, steps, _grey_step(signal)) if albedo else 1.0
-    prof = (prof - base) * scale
+    prof = prof - base
+    scale = _albedo_scale(prof + base, steps, signal) if albedo else None
+    plain_shift = None
+    if scale is not None:
+        plain_shift = _centroid_shift(prof, steps)
+        prof = prof * scale
     peak = prof.max(axis=1, keepdims=True)
-    wts = np.clip(prof - 0.25 * peak, 0, None)
-    total = wts.sum(axis=1)
-    shift = np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
+    shift = _centroid_shift(prof, steps)
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
     # The half-peak crossings nearest the ends, each interpolated between its two samples.
@@ -493,4 +501,23 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
 
     middle = 0.5 * (crossing(first - 1, first) + crossing(last + 1, last))
     skews = np.where(above.any(axis=1), shift - middle, 0.0)
-    return points_px + shift[:, None] * directions, widths, peak[:, 0], skews
+    return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0], skews,
+                   np.zeros(len(prof)) if plain_shift is None else shift - plain_shift)
+
+
+def _centroid_shift(prof: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Each profile's centroid (its part above a quarter of its peak), along ``steps``."""
+    peak = prof.max(axis=1, keepdims=True)
+    wts = np.clip(prof - 0.25 * peak, 0, None)
+    total = wts.sum(axis=1)
+    return np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
+
+
+class Centred(NamedTuple):
+    """What ``centroid_along`` gives: see there."""
+
+    points_px: np.ndarray
+    widths_px: np.ndarray
+    peaks: np.ndarray
+    skews_px: np.ndarray
+    albedo_shift_px: np.ndarray

@@ -94,7 +94,7 @@ def test_a_skewed_profile_is_measured_as_skewed():
     rows.append(shoulder)
     signal = np.repeat(np.array(rows, np.float32)[:, None, :], 3, axis=1).reshape(-1, 40)[1::3]
     pts = np.array([[19.0, k] for k in range(len(rows))], np.float32)
-    _, _, _, skews = centroid_along(signal, pts, np.array([[1.0, 0.0]] * len(rows)), 8.0)
+    skews = centroid_along(signal, pts, np.array([[1.0, 0.0]] * len(rows)), 8.0).skews_px
     assert np.abs(skews[:3]).max() < 0.02
     # Independently: the centroid (above a quarter of the peak) and the half-peak crossings
     # of the shoulder's profile, on a fine grid.
