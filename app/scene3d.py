@@ -88,9 +88,10 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
         if stripe_pts:
             cloud = trimesh.PointCloud(np.concatenate(stripe_pts) * MM, colors=[255, 255, 0, 255])
             out[f"points/{label}"] = cloud
-    if plan is not None and beams:
+    if plan is not None:
         axes_after = plan.axes_after
-        for label, ax in axes_after.items():
+        for label in sorted({s.beam for s in plan.steps}):  # the beams that move
+            ax = axes_after[label]
             pts = ax.points_mm
             mid, d = pts.mean(axis=0), unit(ax.direction)
             half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 60.0

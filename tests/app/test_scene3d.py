@@ -67,6 +67,7 @@ def test_the_live_scene_is_framed_labelled_and_updated_in_place(station):
     kinds = [s.kind for s in plan.steps]
     assert kinds.count("rotate") >= 2 and kinds.count("translate") >= 2, kinds
     nodes = {n.name: n for n in scene._plan_nodes}
+    assert "/plan/target_line" in nodes and "/plan/ghosts/L" in nodes and "/plan/ghosts/K" not in nodes  # K is held
     radius = beams["L"].radius_mm
     for i, step in enumerate(plan.steps):
         if step.kind == "rotate":
