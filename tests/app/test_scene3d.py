@@ -80,6 +80,9 @@ def test_the_live_scene_is_framed_labelled_and_updated_in_place(station):
             r = _line_distance(end, step.axis_point_mm, step.axis_direction)
             assert math.isclose(chord, 2 * r * math.sin(math.radians(abs(step.angle_deg)) / 2), rel_tol=1e-3), (chord, r)
             assert _line_distance(arc[0, 0], before.midpoint_mm, before.direction) > 1.5 * radius
+    deg = sum(abs(s.angle_deg) for s in plan.steps if s.kind == "rotate")
+    mm = float(np.linalg.norm(sum(s.vector_mm for s in plan.steps if s.kind == "translate")))
+    assert nodes["/plan/steps/L_text"].text == f"L: rotate {deg:.2f} deg, move {mm:.1f} mm"
     moves = [(i, s) for i, s in enumerate(plan.steps) if s.kind == "translate"]
     for (i, s), (j, _) in zip(moves, moves[1:]):  # chained: each starts where the one before ends
         a = np.asarray(nodes[f"/plan/steps/{i}_move"].points, float)[0] / MM
