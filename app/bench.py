@@ -290,15 +290,14 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     import asyncio
     import json
     import os
-    import socket
     import subprocess
     import sys
 
     import websockets
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    from app.serve import free_port
+
+    port = free_port()
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench-operator-token")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

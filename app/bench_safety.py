@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import random
-import socket
 import struct
 import subprocess
 import sys
@@ -29,6 +28,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from app.serve import free_port
 
 OPERATOR, VIEWER, ADMIN = "bench-operator-token", "bench-viewer-token-1", "bench-admin-token-01"
 
@@ -107,9 +108,7 @@ class Server:
 
 @contextmanager
 def served(seed: int = 1, faults: str = ""):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "station.toml"
         config.write_text(f'data_dir = "{tmp}/data"\n' + STATION.format(seed=seed, faults=faults))

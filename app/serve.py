@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import argparse
 import signal
+import socket
 import sys
 
 from app.config import ConfigError, load_config
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (for a station the benches and tests start)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def _interrupt(signum, frame) -> None:

@@ -1,5 +1,6 @@
 """A served simulated station for the API's tests: its REST client with three tokens."""
 
+import time
 from contextlib import contextmanager
 
 from fastapi.testclient import TestClient
@@ -27,3 +28,14 @@ def served_station(data_dir, *, seed: int):
             yield client
     finally:
         station.stop()
+
+
+def wait_until(fn, timeout: float = 20.0, what: str = "the condition"):
+    """``fn()``'s first truthy value, polled every 50 ms; AssertionError after ``timeout`` s."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        value = fn()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")

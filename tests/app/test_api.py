@@ -10,7 +10,7 @@ import pytest
 from app.api import routes
 from app.api.guard import RateLimit
 from app.loop import RELEASE_HOLDOFF_S
-from tests.app.conftest import A, O, V, served_station
+from tests.app.conftest import A, O, V, served_station, wait_until
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
@@ -18,18 +18,8 @@ def client(tmp_path_factory):
         yield c
 
 
-def _wait(fn, timeout=20.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        value = fn()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError("timed out")
-
-
 def _proposal(client):
-    r = _wait(lambda: (lambda r: r if r.status_code == 200 else None)(client.get("/api/v1/proposal", headers=V)))
+    r = wait_until(lambda: (lambda r: r if r.status_code == 200 else None)(client.get("/api/v1/proposal", headers=V)))
     return r.json()
 
 
@@ -46,7 +36,7 @@ def test_tokens_and_roles(client):
 
 
 def test_status_and_measurement(client):
-    _wait(lambda: client.station.latest)
+    wait_until(lambda: client.station.latest)
     s = client.get("/api/v1/status", headers=V).json()
     assert s["camera"]["connected"] and s["serial"]["connected"] and not s["estop"]
     assert s["frame_id"] >= 1 and s["method"] == "fit" and s["alignment_mode"] == "hold"
@@ -66,7 +56,7 @@ def test_approve_once_then_move_finishes(client):
     assert again.status_code == 409, again.text
     now = client.get("/api/v1/proposal", headers=V)
     assert now.status_code == 204 or now.json()["id"] != p["id"]  # the approved proposal is no longer open
-    done = _wait(lambda: (lambda m: m if m["state"] in ("done", "failed") else None)(
+    done = wait_until(lambda: (lambda m: m if m["state"] in ("done", "failed") else None)(
         client.get(f"/api/v1/moves/{move_id}", headers=V).json()), 30)
     assert done["state"] == "done" and done["steps_done"] == len(p["steps"]), done
     assert client.get("/api/v1/moves/nosuch", headers=V).status_code == 404
@@ -149,7 +139,7 @@ def test_mode_and_config(client):
 
 
 def test_frame_jpeg_and_scene_glb(client):
-    _wait(lambda: client.station.hub.latest)
+    wait_until(lambda: client.station.hub.latest)
     r = client.get("/api/v1/frame.jpg", headers=V)
     assert r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
@@ -164,7 +154,7 @@ def test_downloads_history_audit_and_the_raw_frame(client):
     import csv
     import io
 
-    _wait(lambda: client.station.frames.latest)
+    wait_until(lambda: client.station.frames.latest)
     png = client.get("/api/v1/frame.png", headers=V)
     assert png.headers["content-type"] == "image/png" and "frame-" in png.headers["content-disposition"]
     img = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_UNCHANGED)

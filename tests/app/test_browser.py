@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from app.serve import free_port
+
 CHROMIUM = "/usr/bin/chromium"
 
 pytestmark = pytest.mark.slow  # a real browser
@@ -31,21 +33,15 @@ def _ensure_chromium() -> None:
     subprocess.run(["apt-get", "install", "-y", "-qq", "chromium"], check=True, env=env)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     _ensure_chromium()
     d = tmp_path_factory.mktemp("serve")
     (d / "station.toml").write_text(
         f'data_dir = "{d / "data"}"\n[sim]\nseed = 2\nspeed_mm_s = 60.0\nspeed_deg_s = 15.0\n[loop]\nstable_frames = 4\n')
-    port = _free_port()
-    while port + 1 == _free_port():
-        port = _free_port()
+    port = free_port()
+    while port + 1 == free_port():
+        port = free_port()
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0001", TRUSSALIGN_VIEWER_TOKEN="viewer-token-00001",
                TRUSSALIGN_ADMIN_TOKEN="admin-token-000001")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(d / "station.toml"),
@@ -366,7 +362,7 @@ def _served(config, port, env):
 
 def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(tmp_path, page):
     # A station of its own, killed under the page: the page must not look live.
-    port = _free_port()
+    port = free_port()
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0002")
     config = tmp_path / "station.toml"
     config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\n')

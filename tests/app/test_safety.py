@@ -233,18 +233,16 @@ def test_sim_faults_from_the_config(tmp_path):
 def test_the_3d_view_has_one_door(tmp_path):
     # viser listens on loopback; the page's connection goes through the server, with a token
     # and this server's own Origin; the share tunnel is refused.
-    import socket
-
     import viser
+
+    from app.serve import free_port
 
     from app.api.deps import Tokens as T
     from fastapi.testclient import TestClient
     from app.api.main import create_app
     from starlette.websockets import WebSocketDisconnect
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     st = Station(StationConfig(), tmp_path, viser=("0.0.0.0", port)).start()
     try:
         assert st.scene.server.get_host() == "127.0.0.1"

@@ -3,7 +3,6 @@ planes, no frustum until asked, one handle per beam updated in place, the propos
 at their real angle and its translations chained and clear of the beam."""
 
 import math
-import socket
 import time
 
 import numpy as np
@@ -12,21 +11,8 @@ import pytest
 from app.config import StationConfig
 from app.scene3d import MM
 from app.station import Station
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(check, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if check():
-            return True
-        time.sleep(0.05)
-    return False
+from app.serve import free_port
+from tests.app.conftest import wait_until
 
 
 def _line_distance(p, a, d):
@@ -39,19 +25,19 @@ def station(tmp_path):
     # Small step limits: the rotation and the translation each split in parts, to chain.
     config = StationConfig.model_validate({"sim": {"seed": 5}, "loop": {"stable_frames": 4},
                                            "limits": {"max_step_deg": 2.0, "max_step_mm": 4.0}})
-    st = Station(config, tmp_path / "data", viser=("127.0.0.1", _free_port())).start()
+    st = Station(config, tmp_path / "data", viser=("127.0.0.1", free_port())).start()
     yield st
     st.stop()
 
 
 def test_the_live_scene_is_framed_labelled_and_updated_in_place(station):
     scene = station.scene
-    assert _wait(lambda: scene._plan is not None and "L" in scene._beams, 30), (station.loop.state, scene.error)
+    wait_until(lambda: scene._plan is not None and "L" in scene._beams, 30, "a plan in the scene")
     assert not scene._frustum.visible  # the frustum only on request
     assert scene._planes and all(h.opacity <= 0.15 for h in scene._planes)  # faint
     mesh = scene._beams["L"]["mesh"]
     frame = station.frames.latest.frame_id
-    assert _wait(lambda: station.frames.latest.frame_id > frame + 2, 10)
+    wait_until(lambda: station.frames.latest.frame_id > frame + 2, 10, "three more frames")
     time.sleep(3 * scene._period)
     assert scene._beams["L"]["mesh"] is mesh  # the same handle, moved, not a new mesh
     beams = {b.label: b for b in station.frames.latest.measurement.beams if b.found}
