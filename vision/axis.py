@@ -110,6 +110,10 @@ class CylinderFit:
         position_sigma_mm: Standard deviation of ``point_mm`` across the axis.
         residuals_mm: (N,) signed radial residual of every point.
         radius_sigma_mm: Standard deviation of the radius (0 when it was held fixed).
+        covariance: (4, 4) or (5, 5) of the parameters: two small rotations of
+            ``direction`` toward ``e1, e2 = perpendicular_basis(direction)`` (rad), two
+            offsets of ``point_mm`` along them (mm), and the radius when free; None when
+            not known.
     """
 
     point_mm: np.ndarray
@@ -120,6 +124,18 @@ class CylinderFit:
     position_sigma_mm: float
     residuals_mm: np.ndarray
     radius_sigma_mm: float = 0.0
+    covariance: np.ndarray | None = None
+
+    def sigma_at_mm(self, points_mm: np.ndarray) -> np.ndarray:
+        """Standard deviation of the axis at points along it (N,), mm: the position's and
+        the direction's over each point's lever from ``point_mm``, and their covariance
+        (which the two alone leave out: data on one side of the middle tie them)."""
+        t = (np.atleast_2d(points_mm) - self.point_mm) @ self.direction
+        if self.covariance is None:
+            return np.hypot(self.position_sigma_mm, math.radians(self.direction_sigma_deg) * t)
+        c = self.covariance
+        var = c[2, 2] + c[3, 3] + 2 * t * (c[0, 2] + c[1, 3]) + t * t * (c[0, 0] + c[1, 1])
+        return np.sqrt(np.maximum(var, 0.0))
 
 
 def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.ndarray,
@@ -200,15 +216,19 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     dof = max(1, len(x) - n_par)
     s2 = float(np.sum(w * res * res)) / dof
     a_inv = cv2.invert((jac * w[:, None]).T @ jac, flags=cv2.DECOMP_SVD)[1]  # a pseudo-inverse
-    var = s2 * np.diag(a_inv)
+    cov = s2 * a_inv
     if runs is not None:
-        # The scatter of correlated errors is known from few independent points: widen it
-        # as Student's t does.
+        # The larger of each variance, with the correlated errors' correlations between the
+        # parameters; their scatter is known from few independent points: widened as
+        # Student's t does.
         cov_runs, independent = _correlated_covariance(jac, res, w, runs, a_inv)
-        var = np.maximum(var, np.diag(cov_runs)) * student_factor(independent - n_par) ** 2
+        sd_runs = np.sqrt(np.maximum(np.diag(cov_runs), 1e-300))
+        sd = np.sqrt(np.maximum(np.diag(cov), np.diag(cov_runs)))
+        cov = cov_runs / np.outer(sd_runs, sd_runs) * np.outer(sd, sd) * student_factor(independent - n_par) ** 2
     if bias_mm is not None:
         shifts = a_inv @ (jac.T @ (w * np.atleast_2d(bias_mm)).T)  # (n_par, K)
-        var = var + (shifts * shifts).sum(axis=1)
+        cov = cov + shifts @ shifts.T
+    var = np.diag(cov)
     kept = w > 0.5 * w0
     return CylinderFit(
         point_mm=p,
@@ -219,6 +239,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         position_sigma_mm=math.sqrt(max(0.0, var[2] + var[3])),
         residuals_mm=res,
         radius_sigma_mm=0.0 if radius_fixed else math.sqrt(max(0.0, var[4])),
+        covariance=cov,
     )
 
 

@@ -183,10 +183,8 @@ def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None
 
 def axis_points_sigma_mm(fit: CylinderFit, axis_points_mm: np.ndarray) -> float:
     """Standard deviation of a fit's axis points (where it crosses the light planes), mm:
-    the position's at the data's centre, and the direction's over the lever arm to the
-    farthest of them."""
-    lever = float(np.linalg.norm(np.asarray(axis_points_mm) - fit.point_mm, axis=1).max())
-    return math.hypot(fit.position_sigma_mm, math.radians(fit.direction_sigma_deg) * lever)
+    the largest of theirs (``CylinderFit.sigma_at_mm``)."""
+    return float(fit.sigma_at_mm(np.asarray(axis_points_mm)).max())
 
 
 def short_reason(reason: str) -> str:

@@ -166,3 +166,29 @@ def test_a_stripe_shifted_as_a_whole_is_in_the_sigma_by_its_size():
     added_deg = math.sqrt(with_bias.direction_sigma_deg ** 2 - clean.direction_sigma_deg ** 2)
     assert math.isclose(added_deg, angle_between_deg(shifted.direction, clean.direction), rel_tol=0.02)
     assert with_bias.position_sigma_mm > clean.position_sigma_mm
+
+
+def test_the_axis_points_sigma_carries_the_position_direction_covariance():
+    """One stripe four times as precise as the other (weighted so): the fit's position at
+    the data's middle and its direction are correlated, and the axis where it crosses each
+    plane scatters as ``sigma_at_mm`` says, over noisy repeats, at both planes; the position
+    and direction sigmas alone (their hypot over the lever) miss it at one of them."""
+    rng = np.random.default_rng(7)
+    d = unit(np.array([1.0, 0.03, 0.05]))
+    p0 = np.array([0.0, 0.0, 650.0])
+    planes = (-80.0, 80.0)
+    noise = np.repeat([0.12, 0.03], 60)
+    crossing = np.array([p0 + s * d for s in planes])
+    errs, sigmas, hypots = [], [], []
+    for _ in range(150):
+        pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, planes=planes)
+        pts = pts + noise[:, None] * rng.standard_normal(pts.shape)
+        fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, weights=1 / noise ** 2)
+        t = (crossing - fit.point_mm) @ fit.direction
+        on_axis = fit.point_mm + t[:, None] * fit.direction
+        errs.append(distance_to_line(on_axis, p0, d))
+        sigmas.append(fit.sigma_at_mm(crossing))
+        hypots.append(np.hypot(fit.position_sigma_mm, math.radians(fit.direction_sigma_deg) * np.abs(t)))
+    rms = np.sqrt(np.mean(np.square(errs), axis=0))
+    assert rms == pytest.approx(np.mean(sigmas, axis=0), rel=0.2)
+    assert (np.abs(np.mean(hypots, axis=0) / rms - 1) > 0.25).any()  # what the hypot alone says
