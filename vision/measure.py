@@ -227,6 +227,7 @@ class BeamMeasurement:
     rms_mm: float | None = None
     direction_sigma_deg: float | None = None
     position_sigma_mm: float | None = None
+    axis_points_sigma_mm: np.ndarray | None = None  # (k,) the axis' sigma where it crosses each plane
     stripes: tuple[PlaneStripe, ...] = ()
     fit: CylinderFit | None = None
 
@@ -243,6 +244,7 @@ class BeamMeasurement:
             "rms_mm": _round(self.rms_mm, 4),
             "direction_sigma_deg": _round(self.direction_sigma_deg, 5),
             "position_sigma_mm": _round(self.position_sigma_mm, 5),
+            "axis_points_sigma_mm": None if self.axis_points_sigma_mm is None else _round(self.axis_points_sigma_mm, 5),
         }
 
     def axis(self) -> Axis:
@@ -839,7 +841,8 @@ class Pipeline:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
-        sigma_points = axis_points_sigma_mm(fit, axis_points)
+        at_planes = fit.sigma_at_mm(axis_points)
+        sigma_points = float(at_planes.max())
         if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
@@ -850,7 +853,7 @@ class Pipeline:
         return BeamMeasurement(
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
             radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
-            position_sigma_mm=fit.position_sigma_mm, stripes=tuple(parts), fit=fit)
+            position_sigma_mm=fit.position_sigma_mm, axis_points_sigma_mm=at_planes, stripes=tuple(parts), fit=fit)
 
     def _corners_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:

@@ -99,6 +99,7 @@ class BeamOut(BaseModel):
     rms_mm: float | None = None
     direction_sigma_deg: float | None = None
     position_sigma_mm: float | None = None
+    axis_points_sigma_mm: list[float] | None = None  # the axis' sigma at each of axis_points
 
 
 class MeasureOut(BaseModel):

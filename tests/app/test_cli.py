@@ -38,7 +38,8 @@ def test_measure_prints_one_line_per_image_in_order(files):
     for c, truth in zip(first["cylinders"], beams):
         assert c["found"] and c["method"] == "fit"
         assert set(c) == {"label", "found", "method", "direction", "axis_points", "radius_mm", "rms_mm",
-                          "direction_sigma_deg", "position_sigma_mm"}
+                          "direction_sigma_deg", "position_sigma_mm", "axis_points_sigma_mm"}
+        assert len(c["axis_points_sigma_mm"]) == 2 and min(c["axis_points_sigma_mm"]) > 0
         assert len(c["axis_points"]) == 2 and len(c["axis_points"][0]) == 3
         assert angle_between_deg(np.array(c["direction"]), truth.direction) < 0.1
 
