@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bench import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import Pipeline, axis_points_sigma_mm, short_reason
+from vision.measure import Pipeline, short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
 
@@ -244,7 +244,8 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
     """Measure a frame and compare each true beam with what was reported for it.
 
     The axis error is the largest distance of the reported axis points from the true axis;
-    its sigma ``axis_points_sigma_mm`` (the one the measurement itself is judged by).
+    its sigma the largest of the beam's ``axis_points_sigma_mm`` (the one the measurement
+    itself is judged by).
     """
     pipeline = Pipeline(frame.rig.calibration, radius_mm=frame.rig.beam_radius_mm if radius_given else None)
     m = pipeline.measure(frame.image, frame.dark)
@@ -256,7 +257,7 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
             continue
         angle = angle_between_deg(truth.direction, got.direction)
         axis = float(distance_to_line(np.asarray(got.axis_points_mm), truth.centre_mm, truth.direction).max())
-        sigma_axis = axis_points_sigma_mm(got.fit, got.axis_points_mm)
+        sigma_axis = float(got.axis_points_sigma_mm.max())
         out.append(BeamOutcome(True, None, angle, axis, angle / max(got.direction_sigma_deg, 1e-12),
                                axis / max(sigma_axis, 1e-12)))
     return out

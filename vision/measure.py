@@ -181,12 +181,6 @@ def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None
     return img
 
 
-def axis_points_sigma_mm(fit: CylinderFit, axis_points_mm: np.ndarray) -> float:
-    """Standard deviation of a fit's axis points (where it crosses the light planes), mm:
-    the largest of theirs (``CylinderFit.sigma_at_mm``)."""
-    return float(fit.sigma_at_mm(np.asarray(axis_points_mm)).max())
-
-
 def short_reason(reason: str) -> str:
     """The first words of a beam's reason for not being found, before its figures (for labels
     and tallies): e.g. ``"implausible radius"``, ``"too uncertain to act on"``."""
@@ -731,9 +725,6 @@ class Pipeline:
             roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
             centre_px, _, peak, skew, moved = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
                                                              albedo=dark is None)
-            # What dividing by the albedo moved each point by: the ends it was read at need
-            # not be what lies under the stripe, so the stripe may be off by as much (its
-            # RMS, as a shift of the whole stripe, with the profiles' mean skew).
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
@@ -741,6 +732,9 @@ class Pipeline:
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
+            # The stripe shifted as a whole by its profiles' mean skew and by what dividing by
+            # the albedo moved its points (the ends it was read at need not be what lies
+            # under the stripe, so it may be off by as much: its RMS).
             skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2))) if keep.any() else 0.0)
         step_px = 0.5
         centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
@@ -766,8 +760,8 @@ class Pipeline:
     @staticmethod
     def _bias_patterns(parts: list[PlaneStripe], fixed: bool) -> np.ndarray:
         """The systematic errors the fit's covariance takes in, one row each (K, N): each
-        stripe's mean profile skew (a shift of that stripe alone), and with the radius free
-        blur's pattern over all of them."""
+        stripe shifted alone (``PlaneStripe.skew_mm``), and with the radius free blur's
+        pattern over all of them."""
         sizes = [len(p.points_mm) for p in parts]
         rows = []
         for k, part in enumerate(parts):

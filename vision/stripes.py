@@ -478,8 +478,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     sy = (points_px[:, 1:2] + steps[None, :] * directions[:, 1:2]).astype(np.float32)
     prof = cv2.remap(signal, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     base = prof[:, :1] + (prof[:, -1:] - prof[:, :1]) * (steps - steps[0]) / (steps[-1] - steps[0])
+    scale = _albedo_scale(prof, steps, signal) if albedo else None
     prof = prof - base
-    scale = _albedo_scale(prof + base, steps, signal) if albedo else None
     plain_shift = None
     if scale is not None:
         plain_shift = _centroid_shift(prof, steps)
