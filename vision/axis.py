@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -291,9 +292,62 @@ def _exponential_rho(ratio: float, lags: np.ndarray, top: float = 0.98) -> float
     """The ``rho`` of an exponential correlation whose variogram's mean over ``lags``, over
     its first lag, is ``ratio``: ``mean_k (1 - rho^k) / (1 - rho) = ratio`` (rising from 1
     at ``rho = 0``), within [0, ``top``] (interpolated on a fine grid of ``rho``)."""
-    rho = np.linspace(0.0, top, 197)
-    model = np.mean((1 - rho[:, None] ** lags[None, :]) / (1 - rho[:, None]), axis=1)
+    rho, model = _exponential_grid(tuple(int(k) for k in lags), top)
     return float(np.interp(ratio, model, rho))
+
+
+@functools.lru_cache(maxsize=256)
+def _exponential_grid(lags: tuple[int, ...], top: float) -> tuple[np.ndarray, np.ndarray]:
+    """``_exponential_rho``'s grid of ``rho`` and its model's ratio at each (the same lags
+    recur for stripes of the same length)."""
+    rho = np.linspace(0.0, top, 197)
+    return rho, np.mean((1 - rho[:, None] ** np.array(lags)[None, :]) / (1 - rho[:, None]), axis=1)
+
+
+def variogram_model(z: np.ndarray) -> tuple[float, float, float]:
+    """White noise plus exponentially correlated errors along a sequence: ``(n0, c, rho)``.
+
+    The variogram ``n0 + c (1 - rho^k)`` nearest (least squares, ``n0, c >= 0``) to that of
+    ``z`` at about eight lags from 1 to a third of its length, ``rho`` on a grid within
+    [0.02, 0.98] (or ``rho = 0``, white noise alone, when that is nearer): ``n0`` the white
+    part's variance, ``c`` the correlated part's and ``rho`` its correlation from one
+    sample to the next.
+
+    Args:
+        z: (N,) the sequence, N >= 6.
+    """
+    n = len(z)
+    ahead, behind, lag_of_pair, pairs, rho, x, xc, sxx, xx = _variogram_grid(n)
+    step = z[ahead] - z[behind]
+    g = 0.5 * np.bincount(lag_of_pair, weights=step * step) / pairs
+    # Least squares for every rho at once: g ~ n0 + c x, x = 1 - rho^k.
+    gm = float(g.mean())
+    c = (xc @ (g - gm)) / sxx
+    n0 = gm - c * x.mean(axis=1)
+    alone = n0 < 0  # no white part: the correlated one alone
+    c = np.where(alone, (x @ g) / xx, c)
+    n0 = np.where(alone, 0.0, n0)
+    sse = np.where(c >= 0, (((n0[:, None] + c[:, None] * x) - g) ** 2).sum(axis=1), np.inf)
+    k = int(np.argmin(sse))
+    if not sse[k] < float(np.sum((g - gm) ** 2)):
+        return gm, 0.0, 0.0
+    return float(n0[k]), float(c[k]), float(rho[k])
+
+
+@functools.lru_cache(maxsize=256)
+def _variogram_grid(n: int):
+    """``variogram_model``'s pairs of samples at each of its lags for a sequence of ``n``,
+    and its grid of ``rho`` with the model's ``1 - rho^k`` there and the sums its least
+    squares take of them."""
+    lags = np.unique(np.round(np.geomspace(1, n // 3, 8)).astype(int))
+    # Every pair (i + k, i) at every lag k, and which lag it is at.
+    ahead = np.concatenate([np.arange(k, n) for k in lags])
+    behind = np.concatenate([np.arange(n - k) for k in lags])
+    lag_of_pair = np.repeat(np.arange(len(lags)), n - lags)
+    rho = np.linspace(0.02, 0.98, 49)
+    x = 1 - rho[:, None] ** lags[None, :]
+    xc = x - x.mean(axis=1, keepdims=True)
+    return ahead, behind, lag_of_pair, n - lags, rho, x, xc, (xc * xc).sum(axis=1), (x * x).sum(axis=1)
 
 
 def _decaying_sums(u: np.ndarray, rho: float) -> np.ndarray:

@@ -17,7 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour
+from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour, variogram_model
 from vision.calibration import Calibration, LightPlane
 from vision.geometry import Axis, line_plane_intersection, median, perpendicular_basis, unit
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
@@ -202,8 +202,8 @@ class PlaneStripe:
     # (``Pipeline._blur_bias_mm``); None when not estimated (the radius given).
     blur_mm: np.ndarray | None = None
     # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
-    # its profiles' mean skew and what dividing by the albedo moved them (``_recentre``): a
-    # shift no residual shows.
+    # its profiles' mean skew, what dividing by the albedo moved them and what texture may
+    # move it by (``_recentre``, ``_texture_shift_px``): a shift no residual shows.
     skew_mm: np.ndarray | None = None
 
 
@@ -363,6 +363,53 @@ def _away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0)
     first = np.searchsorted(piece, piece, side="left")
     last = np.searchsorted(piece, piece, side="right") - 1
     return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)
+
+
+def _texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarray, px_per_mm: np.ndarray
+                      ) -> float:
+    """How far texture on the surface may move a stripe's centre as a whole, px along the
+    generator (one standard deviation).
+
+    The stripe's light is scaled by the surface's albedo: a slope ``b`` of its logarithm
+    (per mm) across the stripe moves each profile's centroid by ``b`` times the profile's
+    variance, and the fit never sees the part common to the whole stripe (it moves the axis
+    instead; with a slow texture that part is most of it). Texture is as rough along the
+    stripe as across it, so the stripe's own peaks tell: their logarithm along the stripe,
+    less a smooth trend (the light's fall-off toward the limbs), is the sensor's white noise
+    plus texture of variance ``c`` correlated over ``l`` mm (``variogram_model``). Its
+    slopes are about ``sqrt(c) / l``, weighted by ``l^2 / (l^2 + w^2)`` (texture finer than
+    the profile's width ``w`` averages out within it, and the correlation that neighbouring
+    profiles' shared pixels give their noise is that fine), and their mean over the stripe's
+    ``n (1 - rho) / (1 + rho)`` independent stretches is what moves it as a whole. Where the
+    albedo was divided out (``centroid_along``) this bounds what is left.
+
+    Args:
+        points_mm: (N, 3) the stripe's points, in order along it.
+        peak: (N,) its profiles' peaks above their baselines.
+        width_px: (N,) their widths at half the peak, px along the generator.
+        px_per_mm: (N,) the image's scale along the generator at each point.
+    """
+    ok = peak > 0
+    if not ok.all():
+        points_mm, peak, width_px, px_per_mm = points_mm[ok], peak[ok], width_px[ok], px_per_mm[ok]
+    n = len(peak)
+    if n < 12:
+        return 0.0
+    arc = np.zeros(n)
+    np.cumsum(np.sqrt((np.diff(points_mm, axis=0) ** 2).sum(axis=1)), out=arc[1:])
+    log_peak = np.log(peak.astype(np.float64))
+    t = arc / max(arc[-1], 1e-9)
+    trend = np.column_stack([t * t, t, np.ones(n)])
+    _, coef = cv2.solve(trend, log_peak[:, None], flags=cv2.DECOMP_SVD)  # the quadratic trend
+    _, c, rho = variogram_model(log_peak - (trend @ coef).ravel())
+    if not (c > 0 and 0 < rho < 1):
+        return 0.0
+    corr_mm = -(arc[-1] / (n - 1)) / math.log(rho)
+    variance_px = (median(width_px) / 2.355) ** 2
+    scale = float(px_per_mm.mean())
+    slope_per_mm = (math.sqrt(c) / corr_mm * corr_mm ** 2 / (corr_mm ** 2 + variance_px / scale ** 2)
+                    / math.sqrt(max(1.0, n * (1 - rho) / (1 + rho))))
+    return variance_px * slope_per_mm / scale
 
 
 def _reversed(stripe: Stripe) -> Stripe:
@@ -711,10 +758,11 @@ class Pipeline:
         # (x/z, y/z) along the axis direction.
         xy = x[:, :2] / x[:, 2:]
         gens = cam.image_shift(xy, (direction[:2] - xy * direction[2]) / x[:, 2:])
-        gens /= np.linalg.norm(gens, axis=1, keepdims=True)
+        px_per_mm = np.linalg.norm(gens, axis=1)  # along the generator
+        gens /= px_per_mm[:, None]
         counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
         centres, peaks, dirs, cosines, skews = [], [], [], [], []
-        for part, gen in zip(parts, np.split(gens, counts)):
+        for part, gen, scale in zip(parts, np.split(gens, counts), np.split(px_per_mm, counts)):
             stripe = part.stripe
             cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
             cosines.append(cos)
@@ -723,8 +771,8 @@ class Pipeline:
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
             roi = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
-            centre_px, _, peak, skew, moved = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
-                                                             albedo=dark is None)
+            centre_px, widths, peak, skew, moved = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
+                                                                  albedo=dark is None)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
@@ -732,10 +780,12 @@ class Pipeline:
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
-            # The stripe shifted as a whole by its profiles' mean skew and by what dividing by
-            # the albedo moved its points (the ends it was read at need not be what lies
-            # under the stripe, so it may be off by as much: its RMS).
-            skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2))) if keep.any() else 0.0)
+            # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
+            # albedo moved its points (the ends it was read at need not be what lies under the
+            # stripe, so it may be off by as much: its RMS) and by texture's common slope.
+            skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2)),
+                                    _texture_shift_px(part.points_mm[keep], peak[keep], widths[keep], scale[keep]))
+                         if keep.any() else 0.0)
         step_px = 0.5
         centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
         xy = cam.undistort(centre_px)

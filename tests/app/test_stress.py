@@ -34,19 +34,12 @@ def _frame(cond, rig, level, seed) -> Frame:
                  render(scene, rng, lit=frozenset()) if dark else None)
 
 
-# Known shortfall (issue 15, left open): a 3 px defocus with the radius free moves the
-# axis about 1 mm, more than four of its sigmas; the blur-bias term does not cover it yet.
-KNOWN_SHORT = {("defocus", False)}
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("given", [True, False], ids=["radius given", "radius free"])
 @pytest.mark.parametrize("cond", CONDITIONS, ids=[c.name for c in CONDITIONS])
-def test_each_condition_is_measured_right_or_refused_with_a_reason(cond, given, request):
+def test_each_condition_is_measured_right_or_refused_with_a_reason(cond, given):
     """At its strongest level: never a confident wrong axis; a reason whenever a beam is not
     found; the errors within four of their own sigmas (none beyond, the issue's target)."""
-    if (cond.name, given) in KNOWN_SHORT:
-        request.applymarker(pytest.mark.xfail(strict=True, reason="blur bias with the radius free: issue 15"))
     frame = _strongest(CONDITIONS.index(cond))
     for truth, o in zip(frame.beams, outcomes(frame, given)):
         where = (cond.name, truth.label, "radius given" if given else "radius free")

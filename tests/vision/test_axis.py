@@ -192,3 +192,20 @@ def test_the_axis_points_sigma_carries_the_position_direction_covariance():
     rms = np.sqrt(np.mean(np.square(errs), axis=0))
     assert rms == pytest.approx(np.mean(sigmas, axis=0), rel=0.2)
     assert (np.abs(np.mean(hypots, axis=0) / rms - 1) > 0.25).any()  # what the hypot alone says
+
+
+def test_variogram_model_separates_white_noise_from_a_correlated_part():
+    """A sensor's white noise (variance 1) over an exponentially correlated error (variance 4,
+    rho 0.8): the model gives back each part, whose mix a single exponential would blur."""
+    from vision.axis import variogram_model
+
+    rng = np.random.default_rng(3)
+    n, rho = 3000, 0.8
+    slow = np.zeros(n)
+    for i in range(1, n):
+        slow[i] = rho * slow[i - 1] + math.sqrt(1 - rho * rho) * rng.standard_normal()
+    n0, c, got = variogram_model(rng.standard_normal(n) + 2.0 * slow)
+    assert n0 == pytest.approx(1.0, rel=0.25) and c == pytest.approx(4.0, rel=0.25)
+    assert got == pytest.approx(rho, abs=0.06)
+    n0, c, _ = variogram_model(rng.standard_normal(n))  # white alone
+    assert c < 0.1 and n0 == pytest.approx(1.0, rel=0.1)

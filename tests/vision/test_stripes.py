@@ -1,5 +1,6 @@
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -130,3 +131,34 @@ def test_room_light_on_a_textured_surface_is_divided_out_of_the_centre():
     a, *_ = centroid_along(flat.astype(np.float32), pts, dirs, 8.0)
     b, *_ = centroid_along(flat.astype(np.float32), pts, dirs, 8.0, albedo=True)
     assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("corr_px", [4.0, 8.0, 16.0])
+def test_a_textured_stripes_whole_shift_is_foreseen_from_its_peaks(corr_px):
+    """Texture scales a stripe's light: its slope across each profile moves the centroid, and
+    the part common to the whole stripe moves the axis unseen. Simulated profiles (a Gaussian
+    stripe on an isotropic log-normal texture, 25 % at several grains, and sensor noise): the
+    whole-stripe shift the peaks foretell (``_texture_shift_px``) is within a factor of two of
+    the centroids' real mean shift over 80 stripes (an estimate half the truth would turn the
+    target's 4 sigma into 2), and a plain stripe's is a fraction of it."""
+    from vision.measure import _texture_shift_px
+
+    rng = np.random.default_rng(int(corr_px))
+    sigma_px, px_per_mm = 4.0, 4.0
+    x = np.arange(64) - 32.0
+
+    def one(amount):
+        field = cv2.GaussianBlur(rng.standard_normal((384, 64)).astype(np.float32), (0, 0), corr_px)[32:-32]
+        albedo = np.exp(amount * field / field.std())
+        prof = albedo[::4] * np.exp(-0.5 * (x / sigma_px) ** 2) + 0.03 * rng.standard_normal((80, 64))
+        w = np.clip(prof - 0.25 * prof.max(axis=1, keepdims=True), 0, None)
+        shift = float(((w * x).sum(axis=1) / w.sum(axis=1)).mean())
+        points_mm = np.column_stack([np.arange(80.0), np.zeros(80), np.zeros(80)])  # a profile each mm
+        return shift, _texture_shift_px(points_mm, prof.max(axis=1), np.full(80, 2.355 * sigma_px),
+                                        np.full(80, px_per_mm))
+
+    shifts, foreseen = np.array([one(0.25) for _ in range(80)]).T
+    ratio = math.sqrt(np.mean(foreseen ** 2) / np.mean(shifts ** 2))
+    assert 0.5 < ratio < 2.0, ratio
+    plain = np.array([one(0.0)[1] for _ in range(20)])
+    assert math.sqrt(np.mean(plain ** 2)) < 0.2 * math.sqrt(np.mean(foreseen ** 2))
