@@ -296,7 +296,7 @@ def _centre_lines(mosaic: np.ndarray, region_mask: np.ndarray, owner: np.ndarray
     xs, ys, t = xs[ok], ys[ok], t[ok]
     nvec = np.stack([nx[ok], ny[ok]], axis=1)
     centre = np.stack([xs + t * nvec[:, 0], ys + t * nvec[:, 1]], axis=1)
-    centred, widths = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px))[:2]
+    centred, widths = centroid_along(mosaic, centre, nvec, max(2.0, 0.5 * params.max_width_px), skews=False)[:2]
     if params.centre == "centroid":
         centre = centred
     peak = cv2.remap(mosaic, centre[:, :1].astype(np.float32), centre[:, 1:].astype(np.float32),
@@ -425,8 +425,8 @@ def _albedo_scale(prof: np.ndarray, steps: np.ndarray, signal: np.ndarray) -> np
     samples a pixel apart at the ends, and never less than the quantisation of the image
     ``signal``, its grey step squared over 12) would give.
     """
-    left, right = prof[:, :3].mean(axis=1), prof[:, -3:].mean(axis=1)
-    if len(prof) < 8 or min(float(np.median(left)), float(np.median(right))) < ALBEDO_MIN_LIGHT:
+    left, right = prof[:, :3].sum(axis=1) / 3, prof[:, -3:].sum(axis=1) / 3
+    if len(prof) < 8 or min(median(left), median(right)) < ALBEDO_MIN_LIGHT:
         return None
     near = np.concatenate([prof[:, 0] - prof[:, 2], prof[:, -1] - prof[:, -3]])
     noise2 = (1.4826 * median(np.abs(near - median(near)))) ** 2 / 2  # one sample's variance
@@ -447,7 +447,7 @@ ALBEDO_MIN_LIGHT = 8.0  # grey levels of room light on the surface below which a
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
-                   half_width_px: float, *, albedo: bool = False) -> "Centred":
+                   half_width_px: float, *, albedo: bool = False, skews: bool = True) -> "Centred":
     """Re-centre points by the weighted centroid of the profile along given directions.
 
     The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
@@ -464,6 +464,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
 
         albedo: Divide each profile by the surface's albedo read at its ends where the
             stripe is on a textured surface in room light (``_albedo_scale``).
+        skews: Find the profiles' skews (else zeros: the ridge tracer needs only the
+            centres and widths, of every ridge point).
 
     Returns:
         ``Centred``: (N, 2) re-centred points, each moved along its own direction only,
@@ -488,6 +490,9 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     shift = _centroid_shift(prof, steps)
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
+    moved = np.zeros(len(prof)) if plain_shift is None else shift - plain_shift
+    if not skews:
+        return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0], np.zeros(len(prof)), moved)
     # The half-peak crossings nearest the ends, each interpolated between its two samples.
     n, rows = prof.shape[1], np.arange(len(prof))
     first = np.clip(np.argmax(above, axis=1), 1, n - 1)
@@ -500,9 +505,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         return steps[i] + t * (steps[j] - steps[i])
 
     middle = 0.5 * (crossing(first - 1, first) + crossing(last + 1, last))
-    skews = np.where(above.any(axis=1), shift - middle, 0.0)
-    return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0], skews,
-                   np.zeros(len(prof)) if plain_shift is None else shift - plain_shift)
+    return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0],
+                   np.where(above.any(axis=1), shift - middle, 0.0), moved)
 
 
 def _centroid_shift(prof: np.ndarray, steps: np.ndarray) -> np.ndarray:
