@@ -415,6 +415,17 @@ def _run_bench(args: argparse.Namespace) -> int:
     if args.serve:
         print(serve_bench())
         return 0
+    if args.speed_against:
+        from app.bench_speed import speed_against
+
+        print(f"timing the pipeline against {args.speed_against} ...", file=sys.stderr, flush=True)
+        try:
+            table, ok = speed_against(args.speed_against, seed=args.seed)
+        except ValueError as exc:
+            print(f"trussalign bench: {exc}", file=sys.stderr)
+            return 2
+        print(table)
+        return 0 if ok else 1
     if args.loop:
         table, ok = loop_bench(args.starts)
         print(table)

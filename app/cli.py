@@ -538,6 +538,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--draws", type=int, default=2,
                    help="--calibration-check: draws per rig (seeds --seed, --seed + 1, ...; default 2)")
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
+    b.add_argument("--speed-against", metavar="REV",
+                   help="time the pipeline per frame against git revision REV's (both loaded in one process, the "
+                        "same station frames in alternation), radius given and free; target at most 1.2x")
     b.add_argument("--markdown", metavar="FILE.md",
                    help="also write what the bench prints to this Markdown file, under the command and the machine "
                         "(the tables in docs/ are made this way)")

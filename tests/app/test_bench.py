@@ -21,3 +21,26 @@ def test_a_rig_from_a_calibration_finds_every_beam(station):
             got = m.beam(truth.label)
             assert got.found, got.reason
             assert angle_between_deg(got.direction, truth.direction) < 0.05
+
+
+def test_the_speed_bench_loads_a_revisions_pipeline_beside_this_one(station, station_frame, tmp_path):
+    """``--speed-against`` times two pipelines in one process: the revision's package loads as
+    ``vision_base`` and measures what this one does (HEAD against HEAD: the same numbers), and
+    a revision git does not know is refused by name."""
+    import pytest
+
+    from app.bench_speed import ROOT, _base_package
+
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    base_measure, base_calibration = _base_package("HEAD", tmp_path)
+    assert base_measure.__name__ == "vision_base.measure"
+    image, _ = station_frame
+    now = Pipeline(station.calibration, radius_mm=25.0).measure(image)
+    then = base_measure.Pipeline(base_calibration.Calibration.from_dict(station.calibration.to_dict()),
+                                 radius_mm=25.0).measure(image)
+    for a, b in zip(now.beams, then.beams):
+        assert a.found and b.found
+        assert np.allclose(a.axis_points_mm, b.axis_points_mm)
+    with pytest.raises(ValueError, match="no-such-revision"):
+        _base_package("no-such-revision", tmp_path / "other")
