@@ -274,11 +274,10 @@ def _correlated_covariance(jac: np.ndarray, res: np.ndarray, w: np.ndarray, runs
             continue
         # The first step, and a few of the longer lags (a third of the run at most); the
         # exponential model through both gives rho and the sill.
-        step = zr[1:] - zr[:-1]
-        g1 = 0.5 * float(step @ step) / (n - 1)
         lags = np.arange(max(2, top // 2), top + 1, max(1, (top - top // 2) // 3))
-        g_long = sum(0.5 * float((zr[k:] - zr[:-k]) @ (zr[k:] - zr[:-k])) / (n - k) for k in lags) / len(lags)
-        rho = _exponential_rho(g_long / max(g1, 1e-300), lags)
+        g = _semivariances(zr, (1, *lags.tolist()))
+        g1 = float(g[0])
+        rho = _exponential_rho(float(g[1:].mean()) / max(g1, 1e-300), lags)
         sill = g1 / (1 - rho)
         # U^T R U for R = rho^|i - j|, through the running sums a_i = sum_{j<i} rho^(i-j) u_j.
         a = _decaying_sums(ur, rho)
@@ -316,10 +315,8 @@ def variogram_model(z: np.ndarray) -> tuple[float, float, float]:
     Args:
         z: (N,) the sequence, N >= 6.
     """
-    n = len(z)
-    ahead, behind, lag_of_pair, pairs, rho, x, xc, sxx, xx = _variogram_grid(n)
-    step = z[ahead] - z[behind]
-    g = 0.5 * np.bincount(lag_of_pair, weights=step * step) / pairs
+    lags, rho, x, xc, sxx, xx = _variogram_grid(len(z))
+    g = _semivariances(z, lags)
     # Least squares for every rho at once: g ~ n0 + c x, x = 1 - rho^k.
     gm = float(g.mean())
     c = (xc @ (g - gm)) / sxx
@@ -335,19 +332,30 @@ def variogram_model(z: np.ndarray) -> tuple[float, float, float]:
 
 
 @functools.lru_cache(maxsize=256)
-def _variogram_grid(n: int):
-    """``variogram_model``'s pairs of samples at each of its lags for a sequence of ``n``,
-    and its grid of ``rho`` with the model's ``1 - rho^k`` there and the sums its least
-    squares take of them."""
-    lags = np.unique(np.round(np.geomspace(1, n // 3, 8)).astype(int))
-    # Every pair (i + k, i) at every lag k, and which lag it is at.
-    ahead = np.concatenate([np.arange(k, n) for k in lags])
-    behind = np.concatenate([np.arange(n - k) for k in lags])
-    lag_of_pair = np.repeat(np.arange(len(lags)), n - lags)
+def _variogram_grid(n: int) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``variogram_model``'s lags for a sequence of ``n`` and its grid of ``rho``, with the
+    model's ``1 - rho^k`` there and the sums its least squares take of them."""
+    lags = tuple(int(k) for k in np.unique(np.round(np.geomspace(1, n // 3, 8)).astype(int)))
     rho = np.linspace(0.02, 0.98, 49)
-    x = 1 - rho[:, None] ** lags[None, :]
+    x = 1 - rho[:, None] ** np.array(lags)[None, :]
     xc = x - x.mean(axis=1, keepdims=True)
-    return ahead, behind, lag_of_pair, n - lags, rho, x, xc, (xc * xc).sum(axis=1), (x * x).sum(axis=1)
+    return lags, rho, x, xc, (xc * xc).sum(axis=1), (x * x).sum(axis=1)
+
+
+def _semivariances(z: np.ndarray, lags: tuple[int, ...]) -> np.ndarray:
+    """The variogram of a sequence at ``lags``: ``g(k) = mean((z[i + k] - z[i])^2) / 2``."""
+    ahead, behind, lag_of_pair, pairs = _lag_pairs(len(z), lags)
+    step = z[ahead] - z[behind]
+    return 0.5 * np.bincount(lag_of_pair, weights=step * step, minlength=len(lags)) / pairs
+
+
+@functools.lru_cache(maxsize=1024)
+def _lag_pairs(n: int, lags: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair of samples ``(i + k, i)`` of a sequence of ``n`` at each lag ``k``, which
+    lag each is at, and how many pairs each lag has."""
+    k = np.array(lags)
+    return (np.concatenate([np.arange(lag, n) for lag in lags]), np.concatenate([np.arange(n - lag) for lag in lags]),
+            np.repeat(np.arange(len(lags)), n - k), n - k)
 
 
 def _decaying_sums(u: np.ndarray, rho: float) -> np.ndarray:

@@ -1,6 +1,7 @@
 """The bench's rig for a user's calibration, measured end to end against its own truth."""
 
 import numpy as np
+import pytest
 
 from app.bench import rig_from_calibration, station_frames
 from vision.geometry import angle_between_deg
@@ -27,8 +28,6 @@ def test_the_speed_bench_loads_a_revisions_pipeline_beside_this_one(station, sta
     """``--speed-against`` times two pipelines in one process: the revision's package loads as
     ``vision_base`` and measures what this one does (HEAD against HEAD: the same numbers), and
     a revision git does not know is refused by name."""
-    import pytest
-
     from app.bench_speed import ROOT, _base_package
 
     if not (ROOT / ".git").exists():
