@@ -25,6 +25,7 @@ _CORNER = (0, 255, 255)
 _CENTRE = (0, 0, 255)
 _AXIS_POINT = (255, 0, 255)
 _REJECTED = (60, 60, 255)
+BEAM_MARGIN_MM = 40.0  # a beam's outline reaches this far past its outer light planes
 
 
 def _pts(px: np.ndarray) -> np.ndarray:
@@ -84,7 +85,7 @@ def _draw_plan(out: np.ndarray, plan: Plan, camera: Camera, radii: dict[str, flo
         _arrow(out, camera.project(path), colours.get(step.beam, (255, 255, 255)), scale)
     for label in sorted({s.beam for s in plan.steps}):
         before, after = plan.axes_before[label], plan.axes_after[label]
-        half = 0.5 * float(np.linalg.norm(before.points_mm[-1] - before.points_mm[0])) + 40.0
+        half = before.half_span_mm + BEAM_MARGIN_MM
         left, right, _ = beam_outline_px(camera, after.midpoint_mm, after.direction, radii.get(label, 25.0), half)
         colour = colours.get(label, (255, 255, 255))
         _draw_dashed(out, left, colour)
@@ -138,7 +139,7 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
                 # The cylinder that was fitted and rejected, over its stripes.
                 pts = np.array([p.points_mm.mean(axis=0) for p in beam.stripes])
                 mid = beam.fit.point_mm + ((pts.mean(axis=0) - beam.fit.point_mm) @ beam.fit.direction) * beam.fit.direction
-                half = 0.5 * float(np.ptp((pts - mid) @ beam.fit.direction)) + 40.0
+                half = 0.5 * float(np.ptp((pts - mid) @ beam.fit.direction)) + BEAM_MARGIN_MM
                 _draw_lines(out, beam_outline_px(camera, mid, beam.fit.direction, beam.fit.radius_mm, half)[:2], colour)
             if beam.stripes and len(beam.stripes[0].centre_px):
                 x, y = beam.stripes[0].centre_px[np.argmax(beam.stripes[0].centre_px[:, 1])]
@@ -147,7 +148,7 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
             continue
         pts = np.asarray(beam.axis_points_mm)
         mid = pts.mean(axis=0)
-        half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 40.0
+        half = beam.axis().half_span_mm + BEAM_MARGIN_MM
         left, right, axis = beam_outline_px(camera, mid, beam.direction, beam.radius_mm, half)
         _draw_lines(out, (left, right, axis), colour)
         for p in camera.project(pts):

@@ -27,6 +27,7 @@ from vision.measure import Measurement
 from vision.planner import Plan, step_paths
 
 MM = 1e-3
+BEAM_MARGIN_MM = 60.0  # a beam is drawn this far past its outer light planes
 
 
 def _cylinder(a: np.ndarray, b: np.ndarray, radius: float, colour, sections: int = 24) -> trimesh.Trimesh:
@@ -79,7 +80,7 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
         pts = np.asarray(beam.axis_points_mm)
         d = unit(np.asarray(beam.direction))
         mid = pts.mean(axis=0)
-        half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 60.0
+        half = beam.axis().half_span_mm + BEAM_MARGIN_MM
         a, b = (mid - half * d) * MM, (mid + half * d) * MM
         colour = _uncertainty_colour(beam.direction_sigma_deg, 200)
         out[f"beams/{label}"] = _cylinder(a, b, (beam.radius_mm or radius_mm) * MM, colour, 32)
@@ -94,7 +95,7 @@ def build(calibration: Calibration, measurement: Measurement | None, plan: Plan 
             ax = axes_after[label]
             pts = ax.points_mm
             mid, d = pts.mean(axis=0), unit(ax.direction)
-            half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 60.0
+            half = ax.half_span_mm + BEAM_MARGIN_MM
             out[f"ghosts/{label}"] = _cylinder((mid - half * d) * MM, (mid + half * d) * MM, radius_mm * MM,
                                                [120, 160, 255, 70], 32)
         line_dir = plan.reference if plan.reference is not None else next(iter(axes_after.values())).direction
@@ -293,7 +294,7 @@ class LiveScene(StationScene):
             pts = np.asarray(beam.axis_points_mm)
             d = unit(np.asarray(beam.direction))
             mid = pts.mean(axis=0)
-            half = 0.5 * float(np.linalg.norm(pts[-1] - pts[0])) + 60.0
+            half = beam.axis().half_span_mm + BEAM_MARGIN_MM
             radius = (beam.radius_mm or self.radius_mm) * MM
             colour = tuple(_uncertainty_colour(beam.direction_sigma_deg)[:3])
             h = self._beams.get(label)
@@ -338,7 +339,7 @@ class LiveScene(StationScene):
         for label in sorted({s.beam for s in plan.steps}):
             after = plan.axes_after[label]
             mid = after.midpoint_mm
-            half = 0.5 * float(np.linalg.norm(after.points_mm[-1] - after.points_mm[0])) + 60.0
+            half = after.half_span_mm + BEAM_MARGIN_MM
             self._plan_nodes.append(scene.add_cylinder(
                 f"/plan/ghosts/{label}", radius=radii.get(label, self.radius_mm) * MM, height=2 * half * MM,
                 color=(120, 160, 255), opacity=0.3, position=tuple(mid * MM), wxyz=_wxyz_z_to(unit(after.direction))))

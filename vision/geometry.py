@@ -139,3 +139,8 @@ class Axis:
     @property
     def midpoint_mm(self) -> np.ndarray:
         return 0.5 * (self.points_mm[0] + self.points_mm[-1])
+
+    @property
+    def half_span_mm(self) -> float:
+        """Half the distance between the axis' first and last light-plane crossings."""
+        return 0.5 * float(np.linalg.norm(self.points_mm[-1] - self.points_mm[0]))
