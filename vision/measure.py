@@ -357,9 +357,14 @@ class _Candidate:
 def _away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
     """Which points of a stripe (in order along it) lie at least ``reach_px`` along it from
     its ends and from any gap (consecutive points more than ``gap_px`` apart)."""
-    step = np.linalg.norm(np.diff(centre_px, axis=0), axis=1)
-    piece = np.concatenate([[0], np.cumsum(step > gap_px)])
-    arc = np.concatenate([[0.0], np.cumsum(np.where(step > gap_px, 0.0, step))])
+    step = np.sqrt((np.diff(centre_px, axis=0) ** 2).sum(axis=1))
+    gap = step > gap_px
+    arc = np.zeros(len(centre_px))
+    if not gap.any():  # one piece: the common case
+        np.cumsum(step, out=arc[1:])
+        return (arc >= reach_px) & (arc[-1] - arc >= reach_px)
+    piece = np.concatenate([[0], np.cumsum(gap)])
+    np.cumsum(np.where(gap, 0.0, step), out=arc[1:])
     first = np.searchsorted(piece, piece, side="left")
     last = np.searchsorted(piece, piece, side="right") - 1
     return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)

@@ -484,10 +484,10 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     prof = prof - base
     plain_shift = None
     if scale is not None:
-        plain_shift = _centroid_shift(prof, steps)
+        plain_shift = _centroid_shift(prof, steps, prof.max(axis=1, keepdims=True))
         prof = prof * scale
     peak = prof.max(axis=1, keepdims=True)
-    shift = _centroid_shift(prof, steps)
+    shift = _centroid_shift(prof, steps, peak)
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
     moved = np.zeros(len(prof)) if plain_shift is None else shift - plain_shift
@@ -509,10 +509,9 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
                    np.where(above.any(axis=1), shift - middle, 0.0), moved)
 
 
-def _centroid_shift(prof: np.ndarray, steps: np.ndarray) -> np.ndarray:
-    """Each profile's centroid (its part above a quarter of its peak), along ``steps``."""
-    peak = prof.max(axis=1, keepdims=True)
-    wts = np.clip(prof - 0.25 * peak, 0, None)
+def _centroid_shift(prof: np.ndarray, steps: np.ndarray, peak: np.ndarray) -> np.ndarray:
+    """Each profile's centroid (its part above a quarter of its ``peak``, (N, 1)), along ``steps``."""
+    wts = np.maximum(prof - 0.25 * peak, 0)
     total = wts.sum(axis=1)
     return np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
 
