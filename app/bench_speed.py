@@ -52,6 +52,8 @@ def _base_package(rev: str, into: Path):
     try:
         import vision_base.calibration as base_calibration
         import vision_base.measure as base_measure
+    except Exception as exc:  # a revision from before the pipeline took its present shape
+        raise ValueError(f"--speed-against {rev}: its vision package does not load: {exc}") from exc
     finally:
         sys.path.remove(str(into))
     return base_measure, base_calibration
@@ -76,7 +78,11 @@ def speed_against(rev: str, *, poses: int = 3, seed: int = 2026, passes: int = 1
             for _ in range(3):
                 for frame in frames:
                     radius = frame.rig.beam_radius_mm if given else None
-                    base_cal = base_calibration.Calibration.from_dict(frame.rig.calibration.to_dict())
+                    try:
+                        base_cal = base_calibration.Calibration.from_dict(frame.rig.calibration.to_dict())
+                    except Exception as exc:
+                        raise ValueError(f"--speed-against {rev}: its pipeline does not take this calibration: "
+                                         f"{exc}") from exc
                     pipes = (Pipeline(frame.rig.calibration, radius_mm=radius),
                              base_measure.Pipeline(base_cal, radius_mm=radius))
                     best = [np.inf, np.inf]
