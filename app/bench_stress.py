@@ -61,6 +61,13 @@ def _textured(rig, rng, level):
     return rig.scene(beams), beams, False
 
 
+def _textured_in_room_light(rig, rng, level):
+    """Textured beams in strong room light, where a station takes a dark frame."""
+    sf = lambda: _surface(rng, texture=level, texture_mm=rng.uniform(1, 4))  # noqa: E731
+    beams = tuple(replace(b, surface=sf()) for b in _poses(rig, rng))
+    return rig.scene(beams, ambient=0.3), beams, True
+
+
 def _dirty(rig, rng, level):
     sf = lambda: _surface(rng, texture=0.2, texture_mm=rng.uniform(1, 4), dirt=level,  # noqa: E731
                           dirt_mm=rng.uniform(3, 8), dirt_albedo=rng.uniform(0.05, 0.2))
@@ -186,6 +193,7 @@ CONDITIONS = (
     Condition("bolts", (2, 4, 6), "bolts in the planes", _bolts),
     Condition("tilt", (10.0, 15.0, 23.0), "max tilt deg (shift 40 mm)", _tilted),
     Condition("mixed", (1.0, 2.0, 3.0), "dirt, blur, JPEG, vignetting; specular", _mixed),
+    Condition("texture+dark", (0.15, 0.25, 0.40), "albedo noise, room light 0.3", _textured_in_room_light),
 )
 RADII_MM = (12.0, 50.0)  # other beam radii, rendered plain
 

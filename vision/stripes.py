@@ -81,6 +81,32 @@ def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
     return image if dark is None else cv2.subtract(image, dark)
 
 
+def textured_albedo(dark: np.ndarray, bbox: tuple[int, int, int, int], smooth_px: float) -> np.ndarray | None:
+    """A dark frame within a box as the albedo of a textured surface lit by the room, or
+    None where the surface is plain (or the room too dark to tell).
+
+    The stripe's light is scaled by the albedo, and a dark frame shows it under the stripe
+    itself: the frame lightly smoothed (Gaussian, 0.7 px: texture a few pixels across is
+    kept, its noise halved). Plain means the texture's part of it, the light smoothing less
+    the ``smooth_px`` one, varies by less than three times what its noise would: dividing
+    by it would then add noise and take nothing off.
+    """
+    x0, y0, x1, y1 = bbox
+    r = int(math.ceil(3 * smooth_px))
+    wx0, wy0 = max(0, x0 - r), max(0, y0 - r)
+    window = dark[wy0:min(dark.shape[0], y1 + r), wx0:min(dark.shape[1], x1 + r)].astype(np.float32)
+    fine = cv2.GaussianBlur(window, (0, 0), 0.7)
+    coarse = cv2.GaussianBlur(window, (0, 0), smooth_px)
+    inside = (slice(y0 - wy0, y1 - wy0), slice(x0 - wx0, x1 - wx0))
+    lit = coarse[inside] > 2 * ALBEDO_MIN_LIGHT
+    if lit.sum() < 64:
+        return None
+    noise = 1.4826 * median(np.abs((window - fine)[inside][lit]))  # one pixel's, nearly
+    texture = 1.4826 * median(np.abs((fine - coarse)[inside][lit]))
+    # A 0.7 px Gaussian leaves about 0.4 of white noise; what it takes off is about 0.9 of it.
+    return fine[inside] if texture > 3 * 0.4 * noise / 0.9 else None
+
+
 def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int, int, int, int],
                     smooth_px: float) -> np.ndarray:
     """The light within a box for the fine centring of stripes: the frame minus its dark
@@ -447,7 +473,8 @@ ALBEDO_MIN_LIGHT = 8.0  # grey levels of room light on the surface below which a
 
 
 def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.ndarray,
-                   half_width_px: float, *, albedo: bool = False, skews: bool = True) -> "Centred":
+                   half_width_px: float, *, albedo: bool = False, albedo_image: np.ndarray | None = None,
+                   skews: bool = True) -> "Centred":
     """Re-centre points by the weighted centroid of the profile along given directions.
 
     The profile is sampled (bilinear) at half-pixel steps over ``+/- half_width_px``, a
@@ -464,6 +491,9 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
 
         albedo: Divide each profile by the surface's albedo read at its ends where the
             stripe is on a textured surface in room light (``_albedo_scale``).
+        albedo_image: (H, W) float32 the surface lit by the room alone (a dark frame, see
+            ``textured_albedo``), or None: each profile is divided by it as sampled along
+            the same line (normalised to its mean), the albedo seen under the stripe itself.
         skews: Find the profiles' skews (else zeros: the ridge tracer needs only the
             centres and widths, of every ridge point).
 
@@ -481,6 +511,10 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     prof = cv2.remap(signal, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     base = prof[:, :1] + (prof[:, -1:] - prof[:, :1]) * (steps - steps[0]) / (steps[-1] - steps[0])
     scale = _albedo_scale(prof, steps, signal) if albedo else None
+    if albedo_image is not None:
+        seen = np.maximum(cv2.remap(albedo_image, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
+                          ALBEDO_MIN_LIGHT)
+        scale = seen.mean(axis=1, keepdims=True) / seen
     prof = prof - base
     plain_shift = None
     if scale is not None:
@@ -490,7 +524,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
     shift = _centroid_shift(prof, steps, peak)
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
-    moved = np.zeros(len(prof)) if plain_shift is None else shift - plain_shift
+    # What a division guessed from the profile's ends moved (a seen albedo's is no guess).
+    moved = np.zeros(len(prof)) if plain_shift is None or albedo_image is not None else shift - plain_shift
     if not skews:
         return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0], np.zeros(len(prof)), moved)
     # The half-peak crossings nearest the ends, each interpolated between its two samples.

@@ -17,7 +17,7 @@ from vision.rigs import station_rig
 
 # Conditions the station must measure, not only refuse: the issue found them sound, or
 # this issue made them so.
-MUST_MEASURE = {"vignetting", "jpeg", "tilt", "over-exposure", "glint+dark", "distractor tube", "bolts"}
+MUST_MEASURE = {"vignetting", "jpeg", "tilt", "over-exposure", "glint+dark", "distractor tube", "bolts", "texture+dark"}
 
 
 @functools.cache

@@ -97,6 +97,31 @@ def test_strong_ambient_with_dark_frame(station):
         assert angle < 0.08 and dist < 0.2, label
 
 
+def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
+    """Textured beams (30 % albedo noise, 2 mm grain) in strong room light with a dark frame:
+    the stripe's light is scaled by the albedo under it, which the dark frame shows; divided
+    by it, every beam is measured within the issue's targets (0.1 deg, 0.5 mm). On the same
+    scene with plain beams the dark frame is not read as texture (nothing divided)."""
+    from dataclasses import replace
+
+    from vision.render import Surface
+    from vision.stripes import textured_albedo
+
+    rng = np.random.default_rng(12)
+    plain = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
+    for texture in (0.0, 0.3):
+        beams = tuple(replace(b, surface=Surface(texture=texture, texture_mm=2.0, seed=40 + i))
+                      for i, b in enumerate(plain))
+        scene = station.scene(beams, ambient=0.3)
+        image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
+        m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
+        seen = [textured_albedo(dark, s.bbox, 0.25 * Pipeline(station.calibration).stripe_params.max_width_px)
+                for b in m.beams for s in (p.stripe for p in b.stripes)]
+        assert all((a is not None) == (texture > 0) for a in seen), texture
+        for label, (angle, dist) in _errors(m, beams).items():
+            assert angle < 0.1 and dist < 0.5, (texture, label, angle, dist)
+
+
 def test_no_beams_in_view(station):
     rng = np.random.default_rng(8)
     image = render(station.scene((), wall=True), rng)
