@@ -20,7 +20,7 @@ import numpy as np
 from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour, variogram_model
 from vision.calibration import Calibration, LightPlane
 from vision.geometry import Axis, line_plane_intersection, median, perpendicular_basis, unit
-from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes, textured_albedo
+from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
 
 METHODS = ("fit", "corners")
 # Broken stripes (``Pipeline._join``): at most this many pieces make one stripe, joined
@@ -775,11 +775,7 @@ class Pipeline:
             # it on both sides so that the baseline is taken off the stripe.
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
-            smooth_px = 0.25 * self.stripe_params.max_width_px
-            seen = None if dark is None else textured_albedo(dark, stripe.bbox, smooth_px)
-            # A textured surface's room light is taken off as finely as its albedo is read.
-            roi = (centring_signal(image, dark, stripe.bbox, smooth_px) if seen is None
-                   else image[y0:stripe.bbox[3], x0:stripe.bbox[2]].astype(np.float32) - seen)
+            roi, seen = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
             centre_px, widths, peak, skew, moved = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
                                                                   albedo=dark is None, albedo_image=seen)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs

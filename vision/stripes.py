@@ -81,41 +81,22 @@ def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
     return image if dark is None else cv2.subtract(image, dark)
 
 
-def textured_albedo(dark: np.ndarray, bbox: tuple[int, int, int, int], smooth_px: float) -> np.ndarray | None:
-    """A dark frame within a box as the albedo of a textured surface lit by the room, or
-    None where the surface is plain (or the room too dark to tell).
-
-    The stripe's light is scaled by the albedo, and a dark frame shows it under the stripe
-    itself: the frame lightly smoothed (Gaussian, 0.7 px: texture a few pixels across is
-    kept, its noise halved). Plain means the texture's part of it, the light smoothing less
-    the ``smooth_px`` one, varies by less than three times what its noise would: dividing
-    by it would then add noise and take nothing off.
-    """
-    x0, y0, x1, y1 = bbox
-    r = int(math.ceil(3 * smooth_px))
-    wx0, wy0 = max(0, x0 - r), max(0, y0 - r)
-    window = dark[wy0:min(dark.shape[0], y1 + r), wx0:min(dark.shape[1], x1 + r)].astype(np.float32)
-    fine = cv2.GaussianBlur(window, (0, 0), 0.7)
-    coarse = cv2.GaussianBlur(window, (0, 0), smooth_px)
-    inside = (slice(y0 - wy0, y1 - wy0), slice(x0 - wx0, x1 - wx0))
-    lit = coarse[inside] > 2 * ALBEDO_MIN_LIGHT
-    if lit.sum() < 64:
-        return None
-    noise = 1.4826 * median(np.abs((window - fine)[inside][lit]))  # one pixel's, nearly
-    texture = 1.4826 * median(np.abs((fine - coarse)[inside][lit]))
-    # A 0.7 px Gaussian leaves about 0.4 of white noise; what it takes off is about 0.9 of it.
-    return fine[inside] if texture > 3 * 0.4 * noise / 0.9 else None
-
-
 def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int, int, int, int],
-                    smooth_px: float) -> np.ndarray:
-    """The light within a box for the fine centring of stripes: the frame minus its dark
-    frame smoothed, or the frame itself.
+                    smooth_px: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The light within a box for the fine centring of stripes, and the albedo of a textured
+    surface under it when a dark frame shows one.
 
-    Subtracting the dark frame as it is would add its noise to every centre (on the station
-    set in strong ambient light, 20 % more direction error). Smoothed (Gaussian, sigma
-    ``smooth_px``) it still takes off ambient light that varies over a stripe's width or
-    more; the centroid's straight baseline (``centroid_along``) takes off the rest.
+    Without a dark frame: the frame itself, no albedo. With one: subtracting it as it is
+    would add its noise to every centre (on the station set in strong ambient light, 20 %
+    more direction error), so the frame minus its dark frame smoothed (Gaussian, sigma
+    ``smooth_px``), which still takes off ambient light that varies over a stripe's width or
+    more; the centroid's straight baseline (``centroid_along``) takes off the rest. But the
+    stripe's light is scaled by the albedo, and on a textured surface the dark frame shows
+    it under the stripe itself: lightly smoothed (0.7 px: texture a few pixels across kept,
+    its noise halved) it is then both what is subtracted and the albedo returned, for
+    ``centroid_along(albedo_image=)`` to divide by. Textured means that the light smoothing
+    less the ``smooth_px`` one varies by more than three times what its noise would; on a
+    plain surface (or in a room too dark to tell) dividing would add noise, take nothing off.
 
     Args:
         image: (H, W) uint8 frame.
@@ -124,18 +105,27 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
         smooth_px: Smoothing of the dark frame.
 
     Returns:
-        (y1 - y0, x1 - x0) float32.
+        ``(signal, albedo)``: (y1 - y0, x1 - x0) float32, and the same or None.
     """
     x0, y0, x1, y1 = bbox
     out = image[y0:y1, x0:x1].astype(np.float32)
     if dark is None:
-        return out
+        return out, None
     # Smooth over the box widened by the kernel's reach, so its border is not mirrored in.
     r = int(math.ceil(3 * smooth_px))
     wx0, wy0 = max(0, x0 - r), max(0, y0 - r)
     window = dark[wy0:min(dark.shape[0], y1 + r), wx0:min(dark.shape[1], x1 + r)].astype(np.float32)
+    inside = (slice(y0 - wy0, y1 - wy0), slice(x0 - wx0, x1 - wx0))
     ambient = cv2.GaussianBlur(window, (0, 0), smooth_px)
-    return out - ambient[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
+    lit = ambient[inside] > 2 * ALBEDO_MIN_LIGHT
+    if lit.sum() >= 64:
+        fine = cv2.GaussianBlur(window, (0, 0), 0.7)
+        noise = 1.4826 * median(np.abs((window - fine)[inside][lit]))  # one pixel's, nearly
+        texture = 1.4826 * median(np.abs((fine - ambient)[inside][lit]))
+        # A 0.7 px Gaussian leaves about 0.4 of white noise; what it takes off is about 0.9 of it.
+        if texture > 3 * 0.4 * noise / 0.9:
+            return out - fine[inside], fine[inside]
+    return out - ambient[inside], None
 
 
 def _reduction(shape: tuple[int, int]) -> int:
@@ -492,7 +482,7 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         albedo: Divide each profile by the surface's albedo read at its ends where the
             stripe is on a textured surface in room light (``_albedo_scale``).
         albedo_image: (H, W) float32 the surface lit by the room alone (a dark frame, see
-            ``textured_albedo``), or None: each profile is divided by it as sampled along
+            ``centring_signal``), or None: each profile is divided by it as sampled along
             the same line (normalised to its mean), the albedo seen under the stripe itself.
         skews: Find the profiles' skews (else zeros: the ridge tracer needs only the
             centres and widths, of every ridge point).

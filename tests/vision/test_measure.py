@@ -105,7 +105,7 @@ def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
     from dataclasses import replace
 
     from vision.render import Surface
-    from vision.stripes import textured_albedo
+    from vision.stripes import centring_signal
 
     rng = np.random.default_rng(12)
     plain = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
@@ -115,7 +115,7 @@ def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
         scene = station.scene(beams, ambient=0.3)
         image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
         m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
-        seen = [textured_albedo(dark, s.bbox, 0.25 * Pipeline(station.calibration).stripe_params.max_width_px)
+        seen = [centring_signal(image, dark, s.bbox, 0.25 * Pipeline(station.calibration).stripe_params.max_width_px)[1]
                 for b in m.beams for s in (p.stripe for p in b.stripes)]
         assert all((a is not None) == (texture > 0) for a in seen), texture
         for label, (angle, dist) in _errors(m, beams).items():
