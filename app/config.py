@@ -9,7 +9,9 @@ source = "sim"            # "sim"; a device index ("0"); "/dev/video0"; a stream
                           # file; or "replay:<folder or glob>"
 channel = "grey"          # or "red", "green", "blue": a colour camera's channel of the lasers
 rate_hz = 15.0
-background_subtraction = false   # alternate lit and dark frames, measure with the dark one
+background_subtraction = false   # alternate lit and dark frames, measure with the dark one:
+                          # in room light, and on dirty or textured beams (whose albedo the
+                          # dark frame shows, and the measurement divides out)
 record = ""               # folder to record every frame and its measurement to
 # width, height, exposure, gain: passed to OpenCV where the backend allows
 

@@ -893,11 +893,13 @@ class Pipeline:
         at_planes = fit.sigma_at_mm(axis_points)
         sigma_points = float(at_planes.max())
         if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
+            hint = "give the beams' radius?" if not fixed else "dirt or texture on the stripes?"
+            if fixed and dark is None:  # a dark frame shows the albedo under the stripes
+                hint += " In room light a dark frame divides it out (measure --dark, [camera] background_subtraction)."
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
                 f"(at most {self.max_direction_sigma_deg:g}), axis sigma {sigma_points:.2f} mm at the planes "
-                f"(at most {self.max_position_sigma_mm:g}); "
-                + ("dirt or texture on the stripes?" if fixed else "give the beams' radius?")))
+                f"(at most {self.max_position_sigma_mm:g}); {hint}"))
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction
         return BeamMeasurement(
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
