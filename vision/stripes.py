@@ -506,16 +506,17 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
                           ALBEDO_MIN_LIGHT)
         scale = seen.mean(axis=1, keepdims=True) / seen
     prof = prof - base
-    plain_shift = None
+    plain_shift = None  # the centroid before a division guessed from the profile's ends
     if scale is not None:
-        plain_shift = _centroid_shift(prof, steps, prof.max(axis=1, keepdims=True))
+        if albedo_image is None:
+            plain_shift = _centroid_shift(prof, steps, prof.max(axis=1, keepdims=True))
         prof = prof * scale
     peak = prof.max(axis=1, keepdims=True)
     shift = _centroid_shift(prof, steps, peak)
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
-    # What a division guessed from the profile's ends moved (a seen albedo's is no guess).
-    moved = np.zeros(len(prof)) if plain_shift is None or albedo_image is not None else shift - plain_shift
+    # What that guess moved (a seen albedo's division is no guess).
+    moved = np.zeros(len(prof)) if plain_shift is None else shift - plain_shift
     if not skews:
         return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0], np.zeros(len(prof)), moved)
     # The half-peak crossings nearest the ends, each interpolated between its two samples.
