@@ -262,6 +262,9 @@ def test_a_late_image_is_said_to_be_late(server, page):
     page.goto(f"{url}/?token=viewer-token-00001")
     page.wait_for_selector("[data-testid=lag]", state="visible", timeout=15000)
     assert "s old" in page.text_content("[data-testid=lag]") and "frames/s" in page.text_content("[data-testid=lag]")
+    # The display rate needs two frames shown; the notice comes with the first.
+    page.wait_for_function("parseFloat(document.querySelector('[data-testid=display-rate]').textContent) > 0",
+                           timeout=15000)
     assert float(page.text_content("[data-testid=display-rate]")) > 0
 
 
