@@ -198,8 +198,9 @@ class PlaneStripe:
     corners: Corners | None
     corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
     weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
-    # (N,) what blur may do to the points' radial residuals, mm, all in one sense
-    # (``Pipeline._blur_bias_mm``); None when not estimated (the radius given).
+    # (K, N) what blur may do to the points' radial residuals, mm, a pattern per row: where
+    # the stripe's light changes along it (``_blur_slope_px``) and, with the radius free,
+    # the curved line's pull toward its centre of curvature (``Pipeline._blur_bias_mm``).
     blur_mm: np.ndarray | None = None
     # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
     # its profiles' mean skew, what dividing by the albedo moved them and what texture may
@@ -368,6 +369,47 @@ def _away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0)
     first = np.searchsorted(piece, piece, side="left")
     last = np.searchsorted(piece, piece, side="right") - 1
     return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)
+
+
+def _blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur_var_px: float,
+                   span: int = 3) -> np.ndarray:
+    """How far blur may move each centre of a stripe along the generator where the stripe's
+    light changes along it, px (signed, along ``gen``).
+
+    A Gaussian point-spread function of variance ``sigma^2`` mixes into each point the
+    light of its neighbours across the generator. Where the stripe runs obliquely to the
+    generator, those neighbours' centres lie ahead and behind along it, and where the
+    stripe's light changes along the stripe (toward the limbs, where it fades, and at the
+    edges of dirt) the brighter side weighs more: the centre moves along the generator by
+    about ``sigma^2 (g . t) d ln(peak) / du``, ``t`` the stripe's tangent and ``u`` the
+    length along it (a straight stripe's exact shift is that over ``1 - (g . t)^2``; on
+    noise-free renders of beams, blur of 3 px against none, the stripes' ends moved 0.2-0.6
+    px, 0.9 to 1.3 times the product without that factor, and in its sense). The ends so
+    moved turn the axis or push it back, which the residuals never show. ``sigma^2`` is not
+    known (the stripe's width is the light sheet's and the blur's together):
+    ``blur_var_px``, the whole width taken as blur, bounds it, loosely where the blur is
+    slight.
+
+    Args:
+        centre_px: (N, 2) the stripe's centres, in order along it.
+        gen: (N, 2) the generator's unit image direction at each.
+        peak: (N,) their profiles' peaks.
+        blur_var_px: The blur's variance, px^2, or a bound of it.
+        span: The slopes are taken over this many points either side.
+    """
+    n = len(peak)
+    if n < 2 * span + 1 or not np.isfinite(blur_var_px):
+        return np.zeros(n)
+    arc = np.zeros(n)
+    np.cumsum(np.sqrt((np.diff(centre_px, axis=0) ** 2).sum(axis=1)), out=arc[1:])
+    log_peak = np.log(np.maximum(peak.astype(np.float64), 1e-3))
+    idx = np.arange(n)
+    ahead, behind = np.minimum(idx + span, n - 1), np.maximum(idx - span, 0)
+    du = arc[ahead] - arc[behind]
+    slope = np.where(du > 0, (log_peak[ahead] - log_peak[behind]) / np.where(du > 0, du, 1.0), 0.0)
+    tangent = centre_px[ahead] - centre_px[behind]
+    tangent /= np.maximum(np.sqrt((tangent ** 2).sum(axis=1, keepdims=True)), 1e-9)
+    return blur_var_px * np.einsum("ij,ij->i", gen, tangent) * slope
 
 
 def _texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarray, px_per_mm: np.ndarray
@@ -805,26 +847,28 @@ class Pipeline:
         with np.errstate(divide="ignore", invalid="ignore"):
             weights = (peak / s) ** 2
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
-        return [replace(part, points_mm=p[k], centre_px=c[k], weights=w[k],
-                        blur_mm=None if self.radius_mm is not None else
-                        self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos),
-                        skew_mm=skew * sp[k])
-                for part, p, c, w, k, sp, cos, skew in zip(
-                    parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)), cosines, skews)]
+        out = []
+        for part, p, c, w, k, sp, g, pk, cos, skew in zip(
+                parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews):
+            blur = [_blur_slope_px(c[k], g[k], pk[k], (part.stripe.width_px / 2.355) ** 2) * sp[k]]
+            if self.radius_mm is None:
+                blur.append(self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
+            out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=np.array(blur),
+                               skew_mm=skew * sp[k]))
+        return out
 
     @staticmethod
-    def _bias_patterns(parts: list[PlaneStripe], fixed: bool) -> np.ndarray:
+    def _bias_patterns(parts: list[PlaneStripe]) -> np.ndarray:
         """The systematic errors the fit's covariance takes in, one row each (K, N): each
-        stripe shifted alone (``PlaneStripe.skew_mm``), and with the radius free blur's
-        pattern over all of them."""
+        stripe shifted alone (``PlaneStripe.skew_mm``), and blur's patterns over all of
+        them (``PlaneStripe.blur_mm``)."""
         sizes = [len(p.points_mm) for p in parts]
         rows = []
         for k, part in enumerate(parts):
             row = np.zeros(sum(sizes))
             row[sum(sizes[:k]):sum(sizes[:k + 1])] = part.skew_mm
             rows.append(row)
-        if not fixed:
-            rows.append(np.concatenate([p.blur_mm for p in parts]))
+        rows.extend(np.concatenate([p.blur_mm for p in parts], axis=1))
         return np.array(rows)
 
     @staticmethod
@@ -877,9 +921,10 @@ class Pipeline:
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
                            weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
                            # Free, the radius takes up a stripe's common offset (the radius and
-                           # the depth trade off on an arc seen from the front) and blur's bias
-                           # grows many times; given, it stays a bias of its own size.
-                           bias_mm=self._bias_patterns(parts, fixed))
+                           # the depth trade off on an arc seen from the front) and blur's pull
+                           # toward the centre of curvature grows many times; given, it stays a
+                           # bias of its own size and is left out (``_recentre``).
+                           bias_mm=self._bias_patterns(parts))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(

@@ -162,3 +162,37 @@ def test_a_textured_stripes_whole_shift_is_foreseen_from_its_peaks(corr_px):
     assert 0.5 < ratio < 2.0, ratio
     plain = np.array([one(0.0)[1] for _ in range(20)])
     assert math.sqrt(np.mean(plain ** 2)) < 0.2 * math.sqrt(np.mean(foreseen ** 2))
+
+
+def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
+    """Blur mixes into each centre the light of its neighbours across the generator; on a
+    stripe oblique to the generator whose light fades along it (as toward a beam's limbs)
+    the brighter side weighs more and the centre moves along the generator. A straight
+    stripe, oblique (g . t = 0.4), its light changing across the generator as a shaded
+    cylinder's does, blurred by 2.5 px: the shift ``_blur_slope_px`` foresees from the
+    blurred stripe's peaks and the blur's variance is within a factor of two of the real
+    one (blurred centres less sharp ones) and in its sense (the exact one here is 1.19 times
+    it, ``1 / (1 - (g . t)^2)``)."""
+    from vision.measure import _blur_slope_px
+    from vision.stripes import centroid_along
+
+    h, w, sigma = 240, 320, 2.5
+    c = np.array([w / 2 + 0.3, h / 2 - 0.2])
+    g = np.array([0.0, 1.0])  # the generator's image direction
+    t = np.array([math.sqrt(1 - 0.4 ** 2), 0.4])  # the stripe's, g . t = 0.4
+    n = np.array([-t[1], t[0]])
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    across = (xs - c[0]) * n[0] + (ys - c[1]) * n[1]
+    # Shading varies around the beam, not along it: across the generator only.
+    sharp = (200.0 * np.exp(0.03 * (xs - c[0])) / math.e * np.exp(-0.5 * (across / 1.7) ** 2)).astype(np.float32)
+    blurred = cv2.GaussianBlur(sharp, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    pts = c + np.arange(-60.0, 61.0)[:, None] * t
+    dirs = np.tile(g, (len(pts), 1))
+    before = centroid_along(sharp, pts, dirs, 12.0)
+    after = centroid_along(blurred, pts, dirs, 12.0)
+    moved = (after.points_px - before.points_px) @ g
+    foreseen = _blur_slope_px(after.points_px, dirs, after.peaks, sigma ** 2)
+    middle = slice(10, -10)
+    ratio = np.median(moved[middle] / foreseen[middle])
+    assert 0.5 < ratio < 2.0, ratio
+    assert np.median(np.abs(moved[middle])) > 0.05  # a shift worth foreseeing (px)
