@@ -445,10 +445,16 @@ def _texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndar
     arc = np.zeros(n)
     np.cumsum(np.sqrt((np.diff(points_mm, axis=0) ** 2).sum(axis=1)), out=arc[1:])
     log_peak = np.log(peak.astype(np.float64))
+    # Less its quadratic trend, by the normal equations (t in [0, 1]: well conditioned).
     t = arc / max(arc[-1], 1e-9)
-    trend = np.column_stack([t * t, t, np.ones(n)])
-    _, coef = cv2.solve(trend, log_peak[:, None], flags=cv2.DECOMP_SVD)  # the quadratic trend
-    _, c, rho = variogram_model(log_peak - (trend @ coef).ravel())
+    t2 = t * t
+    s0, s1, s2, s3, s4 = float(n), float(t.sum()), float(t2.sum()), float(t2 @ t), float(t2 @ t2)
+    ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
+                         np.array([[t2 @ log_peak], [t @ log_peak], [log_peak.sum()]]), flags=cv2.DECOMP_CHOLESKY)
+    if not ok:
+        return 0.0
+    a, b, c0 = coef.ravel()
+    _, c, rho = variogram_model(log_peak - (a * t2 + b * t + c0))
     if not (c > 0 and 0 < rho < 1):
         return 0.0
     corr_mm = -(arc[-1] / (n - 1)) / math.log(rho)

@@ -371,28 +371,38 @@ def _link(ys: np.ndarray, xs: np.ndarray, normals: np.ndarray, shape: tuple[int,
     Returns:
         (N,) chain number of each pixel, 0 for the pixels left out.
     """
-    reach = 3  # a dilation by one, then 8-neighbours: pixels up to 3 apart touch
+    reach, dy, dx = _LINK_REACH, _LINK_DY, _LINK_DX
     h, w = shape
     # The normal's orientation in tenths of a degree, [0, 1800), -1 off the ridge.
     angle = np.full((h + reach, w + 2 * reach), -1, np.int16)
-    theta = np.rint(np.degrees(np.arctan2(normals[:, 1], normals[:, 0])) * 10).astype(np.int64) % 1800
+    theta = (np.rint(np.degrees(np.arctan2(normals[:, 1], normals[:, 0])) * 10).astype(np.int64) % 1800
+             ).astype(np.int16)
     angle[ys, xs + reach] = theta
-    dy, dx = np.mgrid[0:reach + 1, -reach:reach + 1].reshape(2, -1)
-    half = (dy > 0) | (dx > 0)  # half the neighbourhood: each pair of pixels once
-    other = angle[ys[:, None] + dy[half], xs[:, None] + dx[half] + reach].astype(np.int64)
-    diff = np.abs(other - theta[:, None]) % 1800
+    other = angle[ys[:, None] + dy, xs[:, None] + dx + reach]
+    diff = np.abs(other - theta[:, None]) % 1800  # within int16: |other - theta| < 3600
     turn = (other >= 0) & (np.minimum(diff, 1800 - diff) > 10 * max_turn_deg)
     # Both ends of a turning pair are left out.
     cut = turn.any(axis=1)
     rows, cols = np.nonzero(turn)
     partner = np.zeros((h + reach, w + 2 * reach), bool)
-    partner[ys[rows] + dy[half][cols], xs[rows] + dx[half][cols] + reach] = True
+    partner[ys[rows] + dy[cols], xs[rows] + dx[cols] + reach] = True
     cut |= partner[ys, xs + reach]
     ridge = np.zeros(shape, np.uint8)
     ridge[ys[~cut], xs[~cut]] = 1
     ridge = cv2.dilate(ridge, np.ones((3, 3), np.uint8))
     _, lab = cv2.connectedComponentsWithAlgorithm(ridge, 8, cv2.CV_32S, cv2.CCL_BBDT)
     return np.where(cut, 0, lab[ys, xs])
+
+
+def _half_neighbourhood(reach: int) -> tuple[np.ndarray, np.ndarray]:
+    """The offsets ``(dy, dx)`` of half the pixels within ``reach`` (each pair once)."""
+    dy, dx = np.mgrid[0:reach + 1, -reach:reach + 1].reshape(2, -1)
+    half = (dy > 0) | (dx > 0)
+    return dy[half], dx[half]
+
+
+_LINK_REACH = 3  # ``_link``'s: a dilation by one, then 8-neighbours: pixels up to 3 apart touch
+_LINK_DY, _LINK_DX = _half_neighbourhood(_LINK_REACH)
 
 
 def _ridge_candidates(image: np.ndarray, region_mask: np.ndarray, sigma: float
