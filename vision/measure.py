@@ -198,9 +198,10 @@ class PlaneStripe:
     corners: Corners | None
     corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
     weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
-    # (K, N) what blur may do to the points' radial residuals, mm, a pattern per row: where
-    # the stripe's light changes along it (``_blur_slope_px``) and, with the radius free,
-    # the curved line's pull toward its centre of curvature (``Pipeline._blur_bias_mm``).
+    # (2, N) what blur may do to the points' radial residuals with the radius free, mm, a
+    # pattern per row: the curved line's pull toward its centre of curvature
+    # (``Pipeline._blur_bias_mm``) and its shift where the stripe's light changes along it
+    # (``_blur_slope_px``); None with the radius given.
     blur_mm: np.ndarray | None = None
     # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
     # its profiles' mean skew, what dividing by the albedo moved them and what texture may
@@ -856,25 +857,26 @@ class Pipeline:
         out = []
         for part, p, c, w, k, sp, g, pk, cos, skew in zip(
                 parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews):
-            blur = [_blur_slope_px(c[k], g[k], pk[k], (part.stripe.width_px / 2.355) ** 2) * sp[k]]
-            if self.radius_mm is None:
-                blur.append(self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos))
-            out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=np.array(blur),
+            blur = None if self.radius_mm is not None else np.array([
+                self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos),
+                _blur_slope_px(c[k], g[k], pk[k], (part.stripe.width_px / 2.355) ** 2) * sp[k]])
+            out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=blur,
                                skew_mm=skew * sp[k]))
         return out
 
     @staticmethod
     def _bias_patterns(parts: list[PlaneStripe]) -> np.ndarray:
         """The systematic errors the fit's covariance takes in, one row each (K, N): each
-        stripe shifted alone (``PlaneStripe.skew_mm``), and blur's patterns over all of
-        them (``PlaneStripe.blur_mm``)."""
+        stripe shifted alone (``PlaneStripe.skew_mm``), and with the radius free blur's
+        patterns over all of them (``PlaneStripe.blur_mm``)."""
         sizes = [len(p.points_mm) for p in parts]
         rows = []
         for k, part in enumerate(parts):
             row = np.zeros(sum(sizes))
             row[sum(sizes[:k]):sum(sizes[:k + 1])] = part.skew_mm
             rows.append(row)
-        rows.extend(np.concatenate([p.blur_mm for p in parts], axis=1))
+        if parts[0].blur_mm is not None:
+            rows.extend(np.concatenate([p.blur_mm for p in parts], axis=1))
         return np.array(rows)
 
     @staticmethod
@@ -927,9 +929,8 @@ class Pipeline:
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
                            weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
                            # Free, the radius takes up a stripe's common offset (the radius and
-                           # the depth trade off on an arc seen from the front) and blur's pull
-                           # toward the centre of curvature grows many times; given, it stays a
-                           # bias of its own size and is left out (``_recentre``).
+                           # the depth trade off on an arc seen from the front) and blur's bias
+                           # grows many times; given, it stays a bias of its own size.
                            bias_mm=self._bias_patterns(parts))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
