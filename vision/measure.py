@@ -356,6 +356,13 @@ class _Candidate:
     rms_mm: float  # of the points about the circle, in the plane
 
 
+def _arc_length(points: np.ndarray) -> np.ndarray:
+    """The length along a polyline (N, D) from its first point to each of its points, (N,)."""
+    arc = np.zeros(len(points))
+    np.cumsum(np.sqrt((np.diff(points, axis=0) ** 2).sum(axis=1)), out=arc[1:])
+    return arc
+
+
 def _away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
     """Which points of a stripe (in order along it) lie at least ``reach_px`` along it from
     its ends and from any gap (consecutive points more than ``gap_px`` apart)."""
@@ -401,8 +408,7 @@ def _blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blu
     n = len(peak)
     if n < 2 * span + 1 or not np.isfinite(blur_var_px):
         return np.zeros(n)
-    arc = np.zeros(n)
-    np.cumsum(np.sqrt((np.diff(centre_px, axis=0) ** 2).sum(axis=1)), out=arc[1:])
+    arc = _arc_length(centre_px)
     log_peak = np.log(np.maximum(peak.astype(np.float64), 1e-3))
     idx = np.arange(n)
     ahead, behind = np.minimum(idx + span, n - 1), np.maximum(idx - span, 0)
@@ -443,8 +449,7 @@ def _texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndar
     n = len(peak)
     if n < 12:
         return 0.0
-    arc = np.zeros(n)
-    np.cumsum(np.sqrt((np.diff(points_mm, axis=0) ** 2).sum(axis=1)), out=arc[1:])
+    arc = _arc_length(points_mm)
     log_peak = np.log(peak.astype(np.float64))
     # Less its quadratic trend, by the normal equations (t in [0, 1]: well conditioned).
     t = arc / max(arc[-1], 1e-9)
