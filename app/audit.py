@@ -69,10 +69,11 @@ class AuditLog:
 
     def unfinished_commands(self) -> list[dict]:
         """The move commands with no outcome recorded and not yet reconciled (a stop, or a
-        kill, while they ran), oldest first, each with the sequence number its ``ack`` gave."""
+        kill, while they ran), oldest first, each with the sequence number its ``ack`` gave and
+        the boot id of the controller it was sent to."""
         query = """
             SELECT c.id, c.ts, c.proposal_id, c.move_id, json_extract(c.detail, '$.step'),
-                   json_extract(c.detail, '$.arm'),
+                   json_extract(c.detail, '$.arm'), json_extract(c.detail, '$.boot'),
                    (SELECT json_extract(a.detail, '$.seq') FROM events a WHERE a.kind = 'ack'
                         AND a.move_id = c.move_id AND json_extract(a.detail, '$.step') = json_extract(c.detail, '$.step'))
             FROM events c
@@ -82,8 +83,8 @@ class AuditLog:
             ORDER BY c.id"""
         with self._read_lock:
             rows = self._reader.execute(query).fetchall()
-        return [{"id": r[0], "ts": r[1], "proposal_id": r[2], "move_id": r[3], "step": r[4], "arm": r[5], "seq": r[6]}
-                for r in rows]
+        return [{"id": r[0], "ts": r[1], "proposal_id": r[2], "move_id": r[3], "step": r[4], "arm": r[5],
+                 "boot": r[6], "seq": r[7]} for r in rows]
 
     def close(self) -> None:
         with self._read_lock:

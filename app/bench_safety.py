@@ -7,7 +7,10 @@ while a viewer uploads decompression bombs, loops on ``/scene.glb`` and 20 more 
 watch the stream, the move stopped before its next step; with the controller missing the
 e-stop byte, the motion still halted within 1 s; camera loss with a proposal open: the
 approval refused and ``fault`` within 2 s; a NaN in the config refused (422); a release
-never clears an e-stop pressed after it began (50 trials).
+never clears an e-stop pressed after it began (50 trials). The controllers issue: with a
+controller per arm, each confirms the e-stop (the slowest within 200 ms); a controller
+that restarts mid-move (its ``ok`` lost too) puts the station in fault, the restart
+named, and the motion log shows no motion started twice.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ start_tilt_deg = 6.0
 start_shift_mm = 15.0
 speed_mm_s = 2.0
 speed_deg_s = 0.5
+{sim}
 [sim.faults]
 {faults}
 [limits]
@@ -48,6 +52,17 @@ max_step_deg = 1.0
 max_step_mm = 4.0
 [loop]
 stable_frames = 4
+{extra}
+"""
+
+# A controller per arm, both arms moving (the 1988 procedure).
+PER_ARM = """
+[alignment]
+mode = "reference"
+[arms.L]
+controller = "sim://bench-L"
+[arms.K]
+controller = "sim://bench-K"
 """
 
 
@@ -107,11 +122,12 @@ class Server:
 
 
 @contextmanager
-def served(seed: int = 1, faults: str = ""):
+def served(seed: int = 1, faults: str = "", extra: str = "", sim: str = ""):
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "station.toml"
-        config.write_text(f'data_dir = "{tmp}/data"\n' + STATION.format(seed=seed, faults=faults))
+        config.write_text(f'data_dir = "{tmp}/data"\n' + STATION.format(seed=seed, faults=faults, extra=extra,
+                                                                         sim=sim.format(tmp=tmp)))
         env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN=OPERATOR, TRUSSALIGN_VIEWER_TOKEN=VIEWER,
                    TRUSSALIGN_ADMIN_TOKEN=ADMIN)
         proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(config), "--port",
@@ -124,6 +140,7 @@ def served(seed: int = 1, faults: str = ""):
                 raise RuntimeError("trussalign serve did not start")
             threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
             server = Server(port)
+            server.tmp = tmp
             deadline = time.monotonic() + 30
             while True:  # the line comes just before uvicorn listens
                 try:
@@ -297,6 +314,34 @@ def run(trials: int = 50, presses: int = 5) -> str:
         dt = (time.perf_counter() - t0) * 1000
         row("e-stop byte lost: halted (confirmed)", f"after {dt:.0f} ms" if halted else "never", "1000",
             bool(halted) and dt <= 1000)
+
+    with served(seed=4, extra=PER_ARM) as server:
+        # Each controller is e-stopped and confirms it; the slowest confirmation counts.
+        p = server.proposal()
+        status, body, _ = server.call("POST", f"/proposal/{p['id']}/approve") if p else (None, None, 0)
+        time.sleep(1.5)
+        t0 = time.perf_counter()
+        _, _, latency = server.call("POST", "/estop", VIEWER)
+        confirmed = server.until(lambda st: st["controllers"] and all(c["estop_confirmed"] for c in st["controllers"]),
+                                 5.0, 0.005)
+        dt = (time.perf_counter() - t0) * 1000
+        n = len(confirmed["controllers"]) if confirmed else 0
+        row("e-stop, a controller per arm", f"answered {latency:.0f} ms; {n} confirmed, slowest {dt:.0f} ms"
+            if confirmed else "not confirmed by every controller", "50/200", bool(confirmed) and n == 2
+            and latency <= 200 and dt <= 200)
+
+    with served(seed=5, faults="restart_mid_move = true\nlose_next_ok = true",
+                sim='motion_log = "{tmp}/motions.jsonl"') as server:
+        p = server.proposal()
+        server.call("POST", f"/proposal/{p['id']}/approve") if p else None
+        fault = server.until(lambda st: st["state"] == "fault", 20.0, 0.01)
+        named = bool(fault) and "restarted" in fault["reason"] and "not sent again" in fault["reason"]
+        log = Path(server.tmp) / "motions.jsonl"
+        starts = [json.loads(x)["seq"] for x in log.read_text().splitlines() if '"start"' in x] if log.exists() else []
+        row("controller restarts mid-move (ok lost)", "fault, restart named" if named else
+            f"{fault['state'] if fault else 'no fault'}: {fault['reason'] if fault else ''}"[:39], "fault", named)
+        row("  motions started (motion log)", f"{len(starts)}, {len(starts) - len(set(starts))} run twice", "0 twice",
+            bool(starts) and len(starts) == len(set(starts)))
 
     with served(seed=3, faults="camera_loss_at_s = 12.0") as server:
         p = server.proposal()

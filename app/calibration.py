@@ -21,7 +21,7 @@ import numpy as np
 from app.audit import AuditLog
 from app.frames import FramePipeline, NoFrame
 from app.loop import ApprovalLoop, Conflict
-from hardware.link import ControllerLink
+from hardware.controllers import Controllers
 from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration import Calibration
 from vision.quality import coverage_advice, coverage_map, coverage_of
@@ -77,7 +77,7 @@ class CalibrationSession:
     Args:
         frames: The frame pipeline (captures are its next fresh frames).
         loop: The approval loop, suspended during each capture.
-        link: The controller link that switches the projectors.
+        controllers: The controllers (one of them switches the projectors).
         audit: The audit log.
         calibration: The calibration in force (its light planes are calibrated anew).
         projectors_enabled: The projectors lit in normal operation (restored after a capture).
@@ -89,10 +89,10 @@ class CalibrationSession:
     cols, rows, square_mm = 9, 6, 30.0
     target = Target("checkerboard", cols, rows, square_mm)
 
-    def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, link: ControllerLink, audit: AuditLog,
+    def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, controllers: Controllers, audit: AuditLog,
                  calibration: Calibration, projectors_enabled: list[str], data_dir: Path,
                  board_holder: BoardHolder | None = None):
-        self.frames, self.loop, self.link, self.audit = frames, loop, link, audit
+        self.frames, self.loop, self.controllers, self.audit = frames, loop, controllers, audit
         self.planes = calibration.planes
         self.in_force = calibration
         self.projectors_enabled = list(projectors_enabled)
@@ -125,7 +125,7 @@ class CalibrationSession:
         """
         if len(self.captures) >= MAX_CAPTURES:
             raise Conflict(f"{MAX_CAPTURES} captures are kept already: compute and save, or clear, first")
-        link = self.link
+        link = self.controllers
         names = [p.name for p in self.planes]
         if kind == "plane" and plane not in names:
             raise CalibrationRefused(f"plane: expected one of {', '.join(names)}, got {plane!r}")

@@ -113,10 +113,12 @@ def _sim(args: argparse.Namespace) -> int:
     for name in ("drop_rx", "corrupt_rx", "corrupt_tx", "drop_tx", "delay_s"):
         setattr(faults, name, getattr(args, name))
     faults.lose_next_done = args.lose_next_done
+    faults.lose_next_ok = args.lose_next_ok
     faults.stick_next_move = args.stick_next_move
     faults.disconnect_mid_move = args.disconnect_mid_move
-    print(f"simulated controller on {station.port}" + (f" and socket://127.0.0.1:{args.tcp}" if args.tcp else ""),
-          flush=True)
+    faults.restart_mid_move = args.restart_mid_move
+    print(f"simulated controller on {station.port}" + (f" and socket://127.0.0.1:{args.tcp}" if args.tcp else "")
+          + f" (protocol 3, boot {station.controller.boot}, arms {config.sim.arm_kind})", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
@@ -563,6 +565,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lose-next-done", action="store_true", help="drop the first done line")
     s.add_argument("--stick-next-move", action="store_true", help="the first motion never finishes")
     s.add_argument("--disconnect-mid-move", action="store_true", help="drop the TCP client halfway through the first motion")
+    s.add_argument("--lose-next-ok", action="store_true", help="drop the ok of the first MOVE or MOVETO")
+    s.add_argument("--restart-mid-move", action="store_true",
+                   help="restart halfway through the first motion (new boot id, outcomes and session lost, "
+                        "the port gone and back)")
     s.set_defaults(func=_sim)
     return parser
 

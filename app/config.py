@@ -16,18 +16,24 @@ record = ""               # folder to record every frame and its measurement to
 # width, height, exposure, gain: passed to OpenCV where the backend allows
 
 [serial]
-url = "sim://"            # any pyserial URL: "/dev/ttyUSB0", "socket://host:port"; "sim://"
-                          # starts the simulated station ([sim]) and opens its controller
+url = "sim://"            # the controller of both arms: any pyserial URL ("/dev/ttyACM0",
+                          # "socket://host:port"); "sim://" starts the simulated station
+                          # ([sim]) and opens its controller. [arms.L] controller overrides it
 reply_timeout_s = 0.5
 retries = 3
+heartbeat_ms = 250        # the dead-man period asked of a protocol 3 controller: it halts the
+                          # arms when the host is silent this long while they move (0: none)
 
 [calibration]
 file = ""                 # "": the simulated station's own calibration
 
 [arms.L]                  # the pose of arm L's base in the camera frame (hand-eye:
-rotvec_deg = [90.0, 0.0, 0.0]               #   trussalign calibrate arms); without [arms],
-translation_mm = [-520.0, 300.0, 520.0]     #   the simulated arms' true poses, and on a real
+rotvec_deg = [90.0, 0.0, 0.0]               #   trussalign calibrate arms); without it, the
+translation_mm = [-520.0, 300.0, 520.0]     #   simulated arm's true pose, and on a real
                                             #   station no move of that arm is approved
+controller = ""           # this arm's own controller: a pyserial URL, "sim://NAME" (a
+                          #   simulated controller of its own), or "ur://HOST" (a Universal
+                          #   Robots e-Series arm, pip install -e '.[ur]'); "": [serial] url
 
 [limits]
 max_step_deg = 5.0        # larger steps are split
@@ -69,11 +75,17 @@ start_shift_mm = 10.0     #   much on each axis across it (seeded)
 speed_mm_s = 20.0
 speed_deg_s = 5.0
 actuation_error = 0.02
+arm_kind = "cartesian"    # or "joint": each arm the reference 4-axis positioner (two tilts,
+                          #   two cross shifts, soft limits, homed after each start)
+motion_log = ""           # file: one JSON line per motion the simulated controllers start,
+                          #   finish or halt (the truth of what the arms did)
 
 [sim.faults]              # faults for demos and tests: line faults (probabilities per line),
-drop_rx = 0.0             #   delay_s, lose_next_done, stick_next_move, ignore_estop_bytes (how
-corrupt_rx = 0.0          #   many "!" bytes the controller misses), camera_loss_at_s and
-ignore_estop_bytes = 0    #   camera_loss_for_s (the camera delivers nothing in that window)
+drop_rx = 0.0             #   delay_s, lose_next_done, lose_next_ok, stick_next_move,
+corrupt_rx = 0.0          #   restart_mid_move (the controller restarts halfway through the
+ignore_estop_bytes = 0    #   next motion), ignore_estop_bytes (how many "!" bytes the
+                          #   controller misses), camera_loss_at_s and camera_loss_for_s
+                          #   (the camera delivers nothing in that window)
 ```
 
 A bad value is refused at start with a message naming the file and the key.
@@ -85,7 +97,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from vision.geometry import Transform
 from vision.planner import Limits
@@ -115,10 +127,14 @@ class CameraConfig(_Section):
     gain: float | None = None
 
 
+CONTROLLER_SCHEMES = ("sim://", "ur://")  # besides pyserial's own URLs and device paths
+
+
 class SerialConfig(_Section):
     url: str = "sim://"
     reply_timeout_s: Positive = 0.5
     retries: int = Field(default=3, ge=0, le=20)
+    heartbeat_ms: int = Field(default=250, ge=0, le=10000)
 
 
 class CalibrationConfig(_Section):
@@ -126,11 +142,20 @@ class CalibrationConfig(_Section):
 
 
 class ArmConfig(_Section):
-    rotvec_deg: Vec3
-    translation_mm: Vec3
+    rotvec_deg: Vec3 | None = None
+    translation_mm: Vec3 | None = None
+    controller: str = ""  # "": the [serial] url
+
+    @model_validator(mode="after")
+    def _both_or_neither(self) -> "ArmConfig":
+        if (self.rotvec_deg is None) != (self.translation_mm is None):
+            raise ValueError("rotvec_deg and translation_mm go together (the arm base's pose), or neither")
+        return self
 
     @property
-    def T_cam_base(self) -> Transform:
+    def T_cam_base(self) -> Transform | None:
+        if self.rotvec_deg is None:
+            return None
         return Transform.from_rotvec_deg(self.rotvec_deg, self.translation_mm)
 
 
@@ -180,7 +205,10 @@ class SimFaultsConfig(_Section):
     drop_tx: Probability = 0.0
     delay_s: float = Field(default=0.0, ge=0, le=10)
     lose_next_done: bool = False
+    lose_next_ok: bool = False
     stick_next_move: bool = False
+    restart_mid_move: bool = False
+    restart_keeps_port: bool = False
     ignore_estop_bytes: int = Field(default=0, ge=0)
     camera_loss_at_s: float | None = Field(default=None, ge=0)  # the camera stops this long after start
     camera_loss_for_s: float = Field(default=1e9, gt=0)  # for this long (default: for good)
@@ -194,6 +222,8 @@ class SimConfig(_Section):
     speed_mm_s: Positive = 20.0
     speed_deg_s: Positive = 5.0
     actuation_error: float = Field(default=0.02, ge=0, le=0.5)
+    arm_kind: Literal["cartesian", "joint"] = "cartesian"
+    motion_log: str = ""
     faults: SimFaultsConfig = SimFaultsConfig()
 
 
@@ -229,10 +259,30 @@ class StationConfig(_Section):
     data_dir: str = "data"
     beam_radius_mm: float | None = Field(default=25.0, gt=0)  # None: the fit frees the radius
 
+    @model_validator(mode="after")
+    def _controllers(self) -> "StationConfig":
+        urls = self.controller_urls()
+        sims = [u.lower().startswith("sim://") for u in urls.values()]
+        if any(sims) and not all(sims):
+            keys = ", ".join("serial.url" if not arm else f"arms.{arm}.controller" for arm in urls)
+            raise ValueError(f"{keys}: all controllers simulated (sim://) or none, got "
+                             f"{', '.join(repr(u) for u in urls.values())}")
+        return self
+
+    def controller_urls(self) -> dict[str, str]:
+        """Each arm named in ``[arms]`` with its controller's URL (``[serial] url`` unless
+        its own); the key ``""`` stands for the arms no section names, on ``[serial] url``
+        (left out when every named arm has a controller of its own and the url is not set)."""
+        urls = {label: arm.controller or self.serial.url for label, arm in self.arms.items()}
+        own = [arm.controller for arm in self.arms.values()]
+        if not any(own) or not all(own) or "url" in self.serial.model_fields_set:
+            urls[""] = self.serial.url
+        return urls
+
     @property
     def simulated(self) -> bool:
-        """Whether the controller is the simulated one (a ``sim://`` URL)."""
-        return self.serial.url.lower().startswith("sim://")
+        """Whether the controllers are simulated ones (``sim://`` URLs)."""
+        return all(u.lower().startswith("sim://") for u in self.controller_urls().values())
 
 
 def load_config(path: str | Path | None) -> StationConfig:
@@ -258,10 +308,14 @@ def load_config(path: str | Path | None) -> StationConfig:
 
 def describe(exc: ValidationError) -> str:
     """``key.path: what is wrong; ...`` for every problem in a config."""
-    return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+    def one(e) -> str:
+        msg = e["msg"].removeprefix("Value error, ")
+        return f"{'.'.join(str(p) for p in e['loc'])}: {msg}" if e["loc"] else msg
+
+    return "; ".join(one(e) for e in exc.errors())
 
 
 def arm_transforms(config: StationConfig) -> dict[str, Transform]:
-    """Each arm's base pose in the camera frame, from the config."""
-    return {label: arm.T_cam_base for label, arm in config.arms.items()}
+    """Each arm's base pose in the camera frame, of those the config gives."""
+    return {label: arm.T_cam_base for label, arm in config.arms.items() if arm.T_cam_base is not None}
 

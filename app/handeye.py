@@ -10,12 +10,13 @@ import numpy as np
 from app.audit import AuditLog
 from app.frames import FramePipeline, NoFrame
 from app.loop import ApprovalLoop, Conflict, NotFound
-from hardware.link import ControllerLink, MoveState
+from hardware.controllers import Controllers
+from hardware.link import MoveState
 from vision.calibrate import ArmObservation, solve_hand_eye
 from vision.geometry import Transform, rotation_from_rotvec_deg, rotvec_deg_from_rotation, unit
 
 
-def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, link: ControllerLink, audit: AuditLog,
+def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, controllers: Controllers, audit: AuditLog,
                   who: str, rotation_deg: float = 5.0, translation_mm: float = 20.0, averaged: int = 6) -> dict:
     """Find arm ``label``'s base frame in camera coordinates from known moves.
 
@@ -35,8 +36,13 @@ def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, link
             beam was not measured.
         CalibrationRefused: the observations do not determine the pose.
     """
+    link = controllers
     if label not in link.arms:
-        raise NotFound(f"no arm {label!r} (the controller has {', '.join(link.arms) or 'none'})")
+        raise NotFound(f"no arm {label!r} (the controllers drive {', '.join(link.arms) or 'none'})")
+    if link.models[label].kind != "cartesian":
+        raise Conflict(f"arm {label} is a {link.models[label].mechanism} joint arm: hand-eye calibration by its "
+                       f"base's axes needs a cartesian arm; give [arms.{label}] rotvec_deg and translation_mm "
+                       "from the mechanism's drawing")
 
     def axis_now(after_s: float) -> tuple[np.ndarray, np.ndarray]:
         got = []
@@ -93,7 +99,7 @@ def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, link
                 move(D.rotvec_deg, D.t)
     result = solve_hand_eye(observations)
     T_cam_base = Transform(result.R_cam_base, result.t_cam_base)
-    loop.T_cam_base[label] = T_cam_base
+    loop.set_base_pose(label, T_cam_base)
     out = {"arm": label, "rotvec_deg": T_cam_base.rotvec_deg.tolist(), "translation_mm": T_cam_base.t.tolist(),
            "rms_deg": result.rms_deg, "rms_mm": result.rms_mm, "moves": len(observations)}
     audit.record("calibration", who=who, phase="done", **out)

@@ -30,7 +30,7 @@ import threading
 import time
 import uuid
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Callable
 
@@ -38,9 +38,11 @@ import numpy as np
 
 from app.audit import AuditLog
 from app.frames import MeasuredFrame
-from hardware.link import ControllerLink, LinkError, MoveState
+from hardware.controllers import Controllers
+from hardware.link import LinkError, MoveState
 from vision.geometry import Axis, Transform, angle_between_deg, unit
 from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, misalignment_sigma, move_json, plan
+from vision.positioner import ArmMove, LimitsError, realise
 
 log = logging.getLogger("trussalign")
 
@@ -79,21 +81,12 @@ class Locked(LoopError):
     """The emergency stop is engaged."""
 
 
-@dataclass(frozen=True)
-class BaseMove:
-    """One step of a plan as the arm's controller gets it: a rigid delta in its base frame."""
-
-    arm: str
-    rotvec_deg: np.ndarray
-    translation_mm: np.ndarray
-
-
 @dataclass
 class Proposal:
     id: str
     frame_id: int
     plan: Plan
-    moves: tuple[BaseMove, ...]  # one per plan step, computed once when proposed
+    moves: tuple[ArmMove, ...]  # one per plan step as its arm makes it, computed once when proposed
     before: dict[str, float]
     uncertainty: dict[str, float]
     frame_sigma: dict[str, float]
@@ -108,7 +101,9 @@ class Proposal:
                "uncertainty": self.uncertainty, "created": self.created, "duration_s": round(self.duration_s, 2),
                "checked": self.checked}
         for step, move in zip(out["steps"], self.moves):
-            step["move"] = move_json(move.arm, move.rotvec_deg, move.translation_mm)
+            step["move"] = {**move_json(move.arm, move.rotvec_deg, move.translation_mm),
+                            "position_from": [round(float(v), 6) for v in move.q_from],
+                            "position_to": [round(float(v), 6) for v in move.q_to]}
         return out
 
 
@@ -173,7 +168,7 @@ class ApprovalLoop:
     """See the module docstring.
 
     Args:
-        link: The controller link the moves go through.
+        controllers: The arms' controllers the moves go through.
         T_cam_base: Each arm's base pose in the camera frame (hand-eye); a plan that moves an
             arm without one is shown but cannot be approved.
         settings: Alignment, tolerance and loop settings.
@@ -183,9 +178,9 @@ class ApprovalLoop:
 
     name = "loop"
 
-    def __init__(self, link: ControllerLink, T_cam_base: dict[str, Transform],
+    def __init__(self, controllers: Controllers, T_cam_base: dict[str, Transform],
                  settings: LoopSettings, audit: AuditLog, *, clock: Callable[[], float] = time.time):
-        self.link = link
+        self.controllers = controllers
         self.T_cam_base = T_cam_base
         self.settings = settings
         self.audit = audit
@@ -345,17 +340,33 @@ class ApprovalLoop:
             return
         if self.proposal is not None and not self.proposal.stale:
             self.proposal.stale = True
-        unknown = sorted({step.beam for step in result.steps} - set(self.T_cam_base))
-        moves = () if unknown else tuple(BaseMove(step.beam, *step.in_base(self.T_cam_base[step.beam]))
-                                         for step in result.steps)
+        moving = sorted({step.beam for step in result.steps})
+        unknown = [arm for arm in moving if arm not in self.T_cam_base]
+        moves: tuple[ArmMove, ...] = ()
+        notes: tuple[str, ...] = ()
+        if not unknown:
+            # Each step as its arm can make it: within its degrees of freedom and soft
+            # limits, the prediction from what the arms will really do.
+            try:
+                made = realise(result, self.T_cam_base, self.controllers.models,
+                               {arm: self.controllers.position(arm) for arm in moving})
+            except LimitsError as exc:
+                self.proposal = None
+                self._set_state(State.MEASURING, f"no proposal: {exc}")
+                return
+            result = replace(result, predicted=made.predicted, axes_after=made.axes_after)
+            moves, notes = made.moves, made.notes
         lim = s.limits
         proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, moves, before, uncertainty, frame_sigma,
-                            self.clock(), sum(self.link.expected_s(m.rotvec_deg, m.translation_mm) for m in moves),
+                            self.clock(), sum(m.duration_s for m in moves),
                             f"every step within {lim.max_step_deg:g} deg and {lim.max_step_mm:g} mm; each beam's "
-                            f"middle inside the workspace {list(lim.workspace_min_mm)} to {list(lim.workspace_max_mm)} mm")
+                            f"middle inside the workspace {list(lim.workspace_min_mm)} to {list(lim.workspace_max_mm)} mm"
+                            + "; each arm within its soft limits" + "".join(f"; {n}" for n in notes))
         self.proposal = proposal
+        not_homed = [arm for arm in moving if not self.controllers.homed(arm)]
         self._set_state(State.PROPOSED, f"base pose of arm {', '.join(unknown)} unknown: calibrate arms to approve"
-                        if unknown else "")
+                        if unknown else f"arm {', '.join(not_homed)} not homed: home it to approve" if not_homed
+                        else "")
         self.audit.record("proposal", proposal_id=proposal.id, frame_id=frame_id, plan=proposal.to_json()["steps"],
                           measured=before, uncertainty=uncertainty)
         if self.auto:
@@ -402,6 +413,9 @@ class ApprovalLoop:
             raise Conflict(f"proposal {proposal_id} is stale (the beams moved or a newer measurement came)")
         if len(p.moves) != len(p.plan.steps):
             raise Conflict(f"proposal {proposal_id} moves an arm whose base pose is unknown ({self.reason})")
+        not_homed = sorted({m.arm for m in p.moves if not self.controllers.homed(m.arm)})
+        if not_homed:
+            raise Conflict(f"arm {', '.join(not_homed)} not homed: home it first")
         p.approved_by = who
         self.fraction = 1.0  # a smaller step holds until one is approved
         record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps), duration_s=p.duration_s)
@@ -451,6 +465,13 @@ class ApprovalLoop:
             if any(section in fields for section in sections):
                 self.invalidate("the settings changed")
 
+    def set_base_pose(self, arm: str, T_cam_base: Transform) -> None:
+        """A new pose of an arm's base in the camera frame (hand-eye): the open proposal,
+        planned with the old one, goes stale."""
+        with self._lock:
+            self.T_cam_base[arm] = T_cam_base
+            self.invalidate(f"the base pose of arm {arm} changed")
+
     def invalidate(self, why: str) -> None:
         """The open proposal, made under settings no longer in force, goes stale; a new one
         follows from fresh frames."""
@@ -481,7 +502,7 @@ class ApprovalLoop:
         """Emergency stop from any state: the realtime byte first, then the bookkeeping.
         The link goes on resending until the controller confirms (``link.estop_confirmed``)."""
         try:
-            self.link.estop()
+            self.controllers.estop()
             sent = ""
         except LinkError as exc:  # the state changes whatever the link says
             sent = f" (e-stop byte not sent: {exc}; use the hardware stop)"
@@ -515,20 +536,27 @@ class ApprovalLoop:
                 raise Conflict(f"an emergency stop was pressed {since:.2f} s ago; release again in a moment")
             estops = self._estops
         try:
-            self.link.reset()
-            controller = self.link.status()
+            self.controllers.reset()
+            controller = self.controllers.status()
         except LinkError as exc:
             raise Conflict(f"not released: the controller did not answer ({exc})") from None
         with self._lock:
             if self._estops != estops:
                 try:
-                    self.link.estop()  # the RESET may have cleared the later e-stop's alarm: stop again
+                    self.controllers.estop()  # the RESET may have cleared the later e-stop's alarm: stop again
                 except LinkError:
                     pass  # the reason already says the e-stop's byte was not sent
                 raise Conflict("not released: an emergency stop came while releasing")
             if controller["state"] != "idle" or controller["alarm"]:
                 raise Conflict(f"not released: the controller is {controller['state']}"
                                + (f" (alarm {controller['alarm']})" if controller["alarm"] else ""))
+            restart = self.controllers.restart
+            if restart and not (self.state == State.FAULT and restart in self.reason):
+                # A restart the operator has not been shown yet: shown now, released next.
+                self._set_state(State.FAULT, restart)
+                self.audit.record("fault", reason=restart)
+                raise Conflict(f"not released: {restart}")
+            self.controllers.acknowledge_restart()
             self.audit.record("release", who=who, previous=self.state.value)
             self._window.clear()
             self.proposal = None
@@ -554,7 +582,7 @@ class ApprovalLoop:
             self.audit.record("fault", reason=reason)
         if moving:
             try:
-                self.link.stop()
+                self.controllers.stop()
             except LinkError as exc:
                 with self._lock:
                     self._set_state(State.FAULT, f"{reason}; STOP not sent: {exc}")
@@ -612,12 +640,24 @@ class ApprovalLoop:
                 record.state, record.reason = "failed", f"move thread failed: {exc!r}"
             self.fault(record.reason)
 
+    def _refresh_positions(self) -> None:
+        """Where the arms are after a move: the next proposal starts from there."""
+        try:
+            self.controllers.status()
+        except LinkError as exc:
+            log.warning("trussalign: positions not read after the move: %s", exc)
+
     def _execute_steps(self, proposal: Proposal, record: MoveRecord) -> None:
         with self._lock:
             self.changed.wait_for(lambda: self._present is not None or self.state != State.APPROVED,
                                   self.settings.max_frame_age_s)
-            if self.state != State.APPROVED or self._present != "":
-                why = self._present or ("no frame after the approval" if self.state == State.APPROVED else self.reason)
+            present = self._present
+        # Each arm must be where the proposal found it (read now, outside the lock).
+        drift = self._drift(proposal) if present == "" and self.state == State.APPROVED else ""
+        with self._lock:
+            if self.state != State.APPROVED or self._present != "" or drift:
+                why = self._present or drift or ("no frame after the approval" if self.state == State.APPROVED
+                                                 else self.reason)
                 record.state, record.reason = "cancelled", why
                 proposal.stale = True
                 self.audit.record("stale", proposal_id=proposal.id, move_id=record.id, reason=why)
@@ -628,30 +668,44 @@ class ApprovalLoop:
                 return
             record.state, record.started_at = "executing", self.clock()
             self._set_state(State.EXECUTING, f"executing proposal {proposal.id}")
+        moved: set[str] = set()
         for i, (step, base_move) in enumerate(zip(proposal.plan.steps, proposal.moves)):
             with self._lock:
                 if self.state != State.EXECUTING:
                     record.state, record.reason = "cancelled", self.reason
                     return
             self.audit.record("command", proposal_id=proposal.id, move_id=record.id, step=i, arm=base_move.arm,
-                              rotvec_deg=base_move.rotvec_deg, translation_mm=base_move.translation_mm)
-            move = self.link.move(base_move.arm, base_move.rotvec_deg, base_move.translation_mm)
+                              rotvec_deg=base_move.rotvec_deg, translation_mm=base_move.translation_mm,
+                              position_to=base_move.q_to,
+                              boot=getattr(self.controllers.controller_of(base_move.arm), "boot", None))
+            # The first step of an arm starts where the proposal found it (a MOVETO refuses
+            # if it is not there); each later one where the arm is after the step before:
+            # its target is absolute, so an actuation error does not carry on.
+            start = base_move.q_from if base_move.arm not in moved else self._readback(base_move.arm)
+            moved.add(base_move.arm)
+            move = self.controllers.move(base_move.arm, base_move.rotvec_deg, base_move.translation_mm,
+                                         target=base_move.q_to, start=start, tol=base_move.tol)
             self.audit.record("ack", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
                               state=move.state.value, reason=move.reason)
             if move.state == MoveState.ACCEPTED:
-                self.link.wait(move)
+                self.controllers.wait(move)
             if move.state == MoveState.UNKNOWN:  # it may still be moving: halt it before anything else
                 try:
-                    self.link.stop()
+                    self.controllers.stop()
                     move.reason += " (STOP sent)"
                 except LinkError as exc:
                     move.reason += f" (STOP not sent: {exc})"
             self.audit.record("outcome", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
                               state=move.state.value, reason=move.reason)
+            if move.state != MoveState.DONE:
+                self._refresh_positions()
             with self._lock:
                 if move.state != MoveState.DONE:
                     record.reason = f"step {i + 1} of {len(proposal.plan.steps)} ({step.beam} {step.kind}): {move.state.value}" \
                                     + (f": {move.reason}" if move.reason else "")
+                    restart = self.controllers.restart
+                    if restart:  # the restart named in full: what it affected, what to do
+                        record.reason += f"; {restart}"
                     if self.state in (State.ESTOPPED, State.FAULT):  # halted on purpose: its reason stays
                         record.state = "cancelled"
                     else:
@@ -663,11 +717,41 @@ class ApprovalLoop:
                     return
                 record.steps_done = i + 1
                 self.changed.notify_all()
+        self._refresh_positions()
         with self._lock:
             record.state = "done"
             self._verify_after = self.clock()
             self._window.clear()
             self._set_state(State.VERIFYING, f"waiting for frames after proposal {proposal.id}")
+
+    def _drift(self, proposal: Proposal) -> str:
+        """Why the proposal no longer fits where the arms are (moved by hand, by another
+        client, or the controller lost its position), or "" when each is where it was."""
+        try:
+            positions = self.controllers.status()["positions"]
+        except LinkError:
+            return ""  # the MOVETO's own FROM check stands guard
+        seen = set()
+        for m in proposal.moves:
+            if m.arm in seen or m.arm not in positions:
+                continue
+            seen.add(m.arm)
+            model = self.controllers.models[m.arm]
+            tol = np.array([m.tol[0] if u == "deg" else m.tol[1] for u in model.units])
+            off = np.abs(positions[m.arm] - m.q_from)
+            if np.any(off > tol):
+                k = int(np.argmax(off / tol))
+                return (f"arm {m.arm} is not where the proposal found it ({model.axes[k]} off by "
+                        f"{off[k]:.3f} {model.units[k]}); measuring afresh")
+        return ""
+
+    def _readback(self, arm: str) -> np.ndarray:
+        """The arm's position as its controller reads it now (its last known, if it does
+        not answer: the MOVETO then refuses or the move fails with the reason)."""
+        try:
+            return self.controllers.status()["positions"][arm]
+        except (LinkError, KeyError):
+            return self.controllers.position(arm)
 
     def _verify(self, frame_id: int, mean: dict[str, Axis], unc: dict[str, tuple[float, float]]) -> None:
         p, record = self.proposal, self._executing

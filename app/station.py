@@ -1,11 +1,11 @@
 """The station: config in, components started in order and stopped in reverse (as
 Moonraker's components are), each measured frame handed once, typed, to its subscribers.
 
-    camera -> pipeline -> (loop, recorder, stream, 3-D scene) ; loop -> link -> arms
+    camera -> pipeline -> (loop, recorder, stream, 3-D scene) ; loop -> controllers -> arms
 
-Components, in start order: audit log, simulation (when ``serial.url`` is ``sim://``),
-controller link, camera, frame pipeline, approval loop, recorder, stream hub, 3-D scene,
-guided calibration. Each has a ``name``, ``start()`` and ``stop()``; a failure while
+Components, in start order: audit log, simulation (when the controllers are ``sim://``),
+controllers (one for both arms, or one per arm), camera, frame pipeline, approval loop,
+recorder, stream hub, 3-D scene, guided calibration, watchdog. Each has a ``name``, ``start()`` and ``stop()``; a failure while
 stopping one is logged, recorded and kept in ``stop_errors``, and the others still stop.
 """
 
@@ -25,6 +25,7 @@ from app.config import StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
 from app.loop import ApprovalLoop, LoopSettings, State
 from hardware.camera import BackgroundSubtraction, CameraSource, OpenCVCamera, Recorder, ReplaySource
+from hardware.controllers import Controller, Controllers
 from hardware.link import ControllerLink, LinkError
 from vision.calibration import Calibration
 from vision.geometry import Transform
@@ -56,22 +57,23 @@ def _nothing() -> None:
 
 
 def arm_base_poses(config: StationConfig) -> dict[str, Transform]:
-    """Each arm's base pose in the camera frame: the config's ``[arms]``; without them, on
-    the simulated station, the simulated arms' true poses; else none (no move approved)."""
-    if config.arms:
-        return arm_transforms(config)
+    """Each arm's base pose in the camera frame: the config's ``[arms]``; for an arm it
+    does not give, on the simulated station, the simulated arm's true pose; else none (no
+    move of it approved)."""
+    poses = arm_transforms(config)
     if config.simulated:
         from hardware.sim import DEFAULT_T_CAM_BASE
 
-        return dict(DEFAULT_T_CAM_BASE)
-    return {}
+        return {**DEFAULT_T_CAM_BASE, **poses}
+    return poses
 
 
-def reconcile(link: ControllerLink, audit: AuditLog, loop: ApprovalLoop) -> None:
-    """What the last run left: an e-stopped or alarmed controller stays so (latched), and
-    every command of the audit log without an outcome (a kill mid-move) is asked of the
-    controller, recorded as ``interrupted``, and makes the station start in fault."""
-    controller = link.status()
+def reconcile(controllers: Controllers, audit: AuditLog, loop: ApprovalLoop) -> None:
+    """What the last run left: an e-stopped or alarmed controller stays so (latched); every
+    command of the audit log without an outcome (a kill mid-move) is asked of its
+    controller (unless that controller has restarted since: then its fate is unknown),
+    recorded as ``interrupted``, and makes the station start in fault."""
+    controller = controllers.status()
     if controller["state"] == "alarm":
         if controller["alarm"] == "estop":
             loop.start_stopped(State.ESTOPPED, "the controller is e-stopped (pressed before this start)")
@@ -79,7 +81,13 @@ def reconcile(link: ControllerLink, audit: AuditLog, loop: ApprovalLoop) -> None
             loop.start_stopped(State.FAULT, f"the controller is in alarm: {controller['alarm']}")
     interrupted = []
     for c in audit.unfinished_commands():
-        state = link.query(int(c["seq"])) if c["seq"] is not None else None
+        state = None
+        if c["seq"] is not None and c["arm"] in controllers.arms:
+            now_boot = getattr(controllers.controller_of(c["arm"]), "boot", None)
+            if c.get("boot") and now_boot and c["boot"] != now_boot:
+                state = f"unknown: the controller restarted since (boot {c['boot']} -> {now_boot})"
+            else:
+                state = controllers.query(int(c["seq"]), c["arm"])
         audit.record("interrupted", proposal_id=c["proposal_id"], move_id=c["move_id"], step=c["step"], arm=c["arm"],
                      seq=c["seq"], controller_state=state or "no answer")
         interrupted.append(f"move {c['move_id']} step {c['step'] + 1} of arm {c['arm']}: "
@@ -87,6 +95,24 @@ def reconcile(link: ControllerLink, audit: AuditLog, loop: ApprovalLoop) -> None
     if interrupted and loop.state != State.ESTOPPED:
         loop.start_stopped(State.FAULT, "interrupted by the last stop: " + "; ".join(interrupted)
                            + "; check the beams, then release")
+
+
+def sim_name(url: str) -> str:
+    """The name in a ``sim://NAME`` URL ("" for a bare ``sim://``)."""
+    return url.split("://", 1)[1].strip("/")
+
+
+def sim_controllers(config: StationConfig) -> dict[str, tuple[str, ...] | None]:
+    """The simulated controllers to start: name -> the arms it drives (None: the arms no
+    ``[arms.L] controller`` names); the name "" is the simulation's own."""
+    out: dict[str, tuple[str, ...] | None] = {}
+    for arm, url in config.controller_urls().items():
+        name = sim_name(url)
+        if not arm:
+            out[name] = None
+        elif out.get(name, ()) is not None:
+            out[name] = (*out.get(name, ()), arm)
+    return out
 
 
 def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettings:
@@ -103,8 +129,9 @@ def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettin
 
 
 class Watchdog:
-    """Looks at the frames a few times a second: a frame too old (camera lost, pipeline
-    stuck), a dead frame thread or an overdue verification makes the loop ``fault``."""
+    """Looks at the frames and the controllers a few times a second: a frame too old
+    (camera lost, pipeline stuck), a dead frame thread, an overdue verification or a
+    controller's restart makes the loop ``fault``."""
 
     name = "watchdog"
 
@@ -122,11 +149,14 @@ class Watchdog:
         self._thread.join(timeout=2)
 
     def _run(self) -> None:
-        frames, loop = self.station.frames, self.station.loop
+        frames, loop, controllers = self.station.frames, self.station.loop, self.station.controllers
         while not self._stop.wait(self.period_s):
             try:
                 if not frames.alive and not self._stop.is_set():
                     loop.fault(frames.error or "the frame thread ended")
+                restart = controllers.restart
+                if restart:
+                    loop.fault(restart)
                 loop.check(frames.error)
             except Exception as exc:  # the watchdog itself failing is a fault too
                 log.exception("the watchdog failed")
@@ -178,26 +208,24 @@ class Station:
         if c.simulated:
             from hardware.sim import start_sim_station
 
-            # sim://NAME names it; a bare sim:// takes the first free name (tests run several).
+            # sim://NAME names a controller; a bare sim:// takes the first free name (tests run several).
             self.sim = start_sim_station(**c.sim.model_dump(), rate_hz=c.camera.rate_hz,
-                                         name=c.serial.url.split("://", 1)[1].strip("/") or None)
+                                         name=sim_name(c.serial.url) or None, controllers=sim_controllers(c))
             self._add(Device("simulation", _nothing, self.sim.close))
         elif not c.calibration.file:
             raise ValueError("calibration.file: a real station needs its calibration file "
                              "(trussalign calibrate camera, then planes)")
         self.calibration = Calibration.load(c.calibration.file) if c.calibration.file else self.sim.rig.calibration
-        url = self.sim.url if self.sim is not None else c.serial.url
-        self.link = ControllerLink(url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
-                                   speed_mm_s=c.sim.speed_mm_s, speed_deg_s=c.sim.speed_deg_s)
-        self._add(Device("link", self.link.connect, self.link.close))
-        for name in self.link.projectors or c.projectors.enabled:
-            self.link.set_projector(name, name in c.projectors.enabled)
+        self.controllers = Controllers(self._controllers())
+        self._add(Device("controllers", self.controllers.connect, self.controllers.close))
+        for name in self.controllers.projectors or c.projectors.enabled:
+            self.controllers.set_projector(name, name in c.projectors.enabled)
         self.camera = self._camera()
         self._add(Device("camera", _nothing, self.camera.close))
         self.frames = FramePipeline(self.camera, self._pipeline(self.method), on_error=self._record_error)
-        self.loop = ApprovalLoop(self.link, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
+        self.loop = ApprovalLoop(self.controllers, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
-        reconcile(self.link, self.audit, self.loop)
+        reconcile(self.controllers, self.audit, self.loop)
         if c.camera.record:
             self.recorder = Recorder(c.camera.record)
             self.frames.subscribe(lambda m: self.recorder.write(m.frame, m.json))
@@ -209,12 +237,37 @@ class Station:
         self.scene = LiveScene(host=self.viser[0], port=self.viser[1], **scene_args) if self.viser \
             else StationScene(**scene_args)
         self.calibration_session = CalibrationSession(
-            frames=self.frames, loop=self.loop, link=self.link, audit=self.audit, calibration=self.calibration,
+            frames=self.frames, loop=self.loop, controllers=self.controllers, audit=self.audit, calibration=self.calibration,
             projectors_enabled=c.projectors.enabled, data_dir=self.data_dir, board_holder=self.sim)
         self.watchdog = Watchdog(self)
         # The consumers first, so that none misses a frame; the pipeline, then its watchdog, last.
         for component in (self.loop, self.hub, self.scene, self.calibration_session, self.frames, self.watchdog):
             self._add(component)
+
+    def _controllers(self) -> list[tuple[Controller, tuple[str, ...]]]:
+        """A controller per distinct URL, with the arms the config names for it."""
+        c = self.config
+        by_url: dict[str, list[str]] = {}
+        for arm, url in c.controller_urls().items():
+            if self.sim is not None:
+                url = f"sim://{sim_name(url) or self.sim.name}"
+            by_url.setdefault(url, [])
+            if arm:
+                by_url[url].append(arm)
+        out: list[tuple[Controller, tuple[str, ...]]] = []
+        for url, arms in by_url.items():
+            if url.lower().startswith("ur://"):
+                from hardware.ur import URController
+
+                if len(arms) != 1:
+                    raise ValueError(f"controller {url!r}: a Universal Robots arm drives one arm; name it "
+                                     f"in [arms.LABEL] controller")
+                out.append((URController(url, arm=arms[0]), tuple(arms)))
+                continue
+            out.append((ControllerLink(url, reply_timeout_s=c.serial.reply_timeout_s, retries=c.serial.retries,
+                                       speed_mm_s=c.sim.speed_mm_s, speed_deg_s=c.sim.speed_deg_s,
+                                       heartbeat_ms=c.serial.heartbeat_ms), tuple(arms)))
+        return out
 
     def _pipeline(self, method: str) -> Pipeline:
         return Pipeline(self.calibration, method=method, radius_mm=self.config.beam_radius_mm)
@@ -237,7 +290,7 @@ class Station:
 
             def set_projectors(on: frozenset[str]) -> None:
                 for name in sorted(names):
-                    self.link.set_projector(name, name in on)
+                    self.controllers.set_projector(name, name in on)
 
             source = BackgroundSubtraction(source, set_projectors, names)
         return source
@@ -264,9 +317,9 @@ class Station:
 
     def stop(self) -> None:
         """Halt the arms' motion, then stop every component started, in reverse order."""
-        link = getattr(self, "link", None)
-        if link is not None and link.connected:
-            self._stop_one("arms", link.stop)
+        controllers = getattr(self, "controllers", None)
+        if controllers is not None and controllers.arms and controllers.connected:
+            self._stop_one("arms", controllers.stop)
         while self.components:
             component = self.components.pop()
             if component.name == "audit":

@@ -3,6 +3,12 @@
 ``ControllerLink(url)`` opens ``/dev/tty*``, ``socket://host:port`` or ``loop://`` alike
 (``serial.serial_for_url``). Every outcome becomes a clear state: a move is queued,
 sent, accepted, done, refused, cancelled or unknown, with the reason.
+
+With a version 3 controller (PROTOCOL.md) the link also knows what it drives (``CAPS``:
+``models``), sends absolute guarded moves (``MOVETO``), homes (``home``), writes the
+dead-man heartbeat from a thread of its own, and tells a restarted controller from the
+same one by its boot id: a restart makes every move not yet final ``unknown``, never
+resent, and sets ``restart``, the reason the station faults with.
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ from enum import Enum
 import numpy as np
 import serial
 
-from hardware.protocol import (ERR_HALTED, ESTOP_BYTE, PROTOCOL_VERSION, Command, FrameError, Reply, parse_pose,
-                               parse_reply, unframe)
+from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_HALTED, ERR_NO_SESSION, ESTOP_BYTE, HEARTBEAT_BYTE,
+                               PROTOCOL_VERSION, Command, FrameError, Reply, format_numbers, parse_numbers,
+                               parse_pose, parse_reply, unframe)
+from vision.positioner import ArmModel, CapsError, free_model
 
 
 class MoveState(str, Enum):
@@ -47,9 +55,15 @@ class Move:
     state: MoveState = MoveState.QUEUED
     reason: str = ""
     expected_s: float = 0.0
+    kind: str = "MOVE"  # or MOVETO, HOME
+    target: tuple[float, ...] | None = None  # MOVETO's position
     changed: threading.Event = field(default_factory=threading.Event, repr=False)
+    settled: bool = False  # its outcome was decided by a controller's restart: nothing changes it
 
-    def _set(self, state: MoveState, reason: str = "") -> None:
+    def _set(self, state: MoveState, reason: str = "", *, settle: bool = False) -> None:
+        if self.settled:
+            return
+        self.settled = settle
         if self.state.final and state != MoveState.UNKNOWN:
             # A late, definite answer may resolve an unknown outcome, nothing else changes.
             if self.state != MoveState.UNKNOWN:
@@ -62,6 +76,10 @@ class LinkError(RuntimeError):
     """The controller did not answer within the retries."""
 
 
+class ControllerRestarted(LinkError):
+    """The controller started anew (another boot id): nothing in flight is sent again."""
+
+
 class ControllerLink:
     """A connection to the arms' controller.
 
@@ -71,14 +89,32 @@ class ControllerLink:
         retries: Resends after ``rs`` or an ``unknown`` query, and unanswered queries,
             before giving up on a command.
         speed_mm_s, speed_deg_s: The arms' speeds, to expect when a ``done`` is due.
+            (A version 3 controller's ``CAPS`` replaces them.)
         done_margin, done_slack_s: A ``done`` is overdue after ``expected * margin + slack``.
         reconnect_s: Longest wait for the port to come back before a command fails.
+        heartbeat_ms: The dead-man period asked of a version 3 controller (0: none).
+        write_timeout_s: A write that blocks this long (a controller that stops reading)
+            fails, and the link says so, instead of holding anything up.
     """
 
     def __init__(self, url: str, *, reply_timeout_s: float = 0.5, retries: int = 3,
                  speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, done_margin: float = 3.0,
-                 done_slack_s: float = 2.0, reconnect_s: float = 5.0, baudrate: int = 115200):
+                 done_slack_s: float = 2.0, reconnect_s: float = 5.0, baudrate: int = 115200,
+                 heartbeat_ms: int = DEFAULT_HEARTBEAT_MS, write_timeout_s: float = 0.5):
         self.url = url
+        self.heartbeat_ms = heartbeat_ms
+        self.write_timeout_s = write_timeout_s
+        self.boot: str | None = None  # the controller's boot id (version 3), from HELLO
+        self.restart: str | None = None  # why the station must fault: a restart seen, until acknowledged
+        self.restarts = 0
+        self.models: dict[str, ArmModel] = {}
+        self.homed: dict[str, bool] = {}
+        self._positions: dict[str, np.ndarray] = {}
+        self._acked = 0  # the highest sequence number the controller answered
+        self._heartbeat: threading.Thread | None = None
+        self._keeper: threading.Thread | None = None
+        self._reopened = threading.Event()
+        self._restart_lock = threading.Lock()
         self.reply_timeout_s = reply_timeout_s
         self.retries = retries
         self.speed_mm_s = speed_mm_s
@@ -118,7 +154,83 @@ class ControllerLink:
         self._reader.start()
         with self._cmd_lock:
             self._hello()
+        self._learn()
+        self._keeper = threading.Thread(target=self._keep, name="controller-keeper", daemon=True)
+        self._keeper.start()
+        if self.protocol >= 3 and self.heartbeat > 0:
+            self._heartbeat = threading.Thread(target=self._beat, name="controller-heartbeat", daemon=True)
+            self._heartbeat.start()
         return self.info
+
+    @property
+    def heartbeat(self) -> float:
+        """The dead-man period in force, in seconds (0: none)."""
+        return int(self.info.get("heartbeat_ms", "0")) / 1000.0
+
+    def _learn(self) -> None:
+        """What each arm is (``CAPS``, or a free model for a version 2 controller) and where."""
+        for arm in self.arms:
+            if self.protocol >= 3:
+                reply = self._request("CAPS", arm)
+                if reply.kind != "ok":
+                    raise LinkError(f"{self.url}: CAPS {arm}: {reply.text}")
+                try:
+                    self.models[arm] = ArmModel.from_caps(reply.fields)
+                except CapsError as exc:
+                    raise LinkError(f"{self.url}: {exc}") from None
+            else:
+                self.models[arm] = replace_speeds(free_model(arm), self.speed_deg_s, self.speed_mm_s)
+        self.status()
+
+    def _beat(self) -> None:
+        """The dead-man heartbeat, every third of its period, past any command in flight."""
+        period = self.heartbeat / 3
+        while not self._closing.wait(period):
+            port = self._port
+            if port is None or not self._connected.is_set() or self.protocol < 3:
+                continue
+            try:
+                with self._write_lock:
+                    port.write(HEARTBEAT_BYTE)
+            except (OSError, serial.SerialException) as exc:
+                self.last_error = f"heartbeat: {exc}"
+
+    def _keep(self) -> None:
+        """After the port came back, shake hands at once: a controller that restarted
+        meanwhile (a USB device re-enumerating) is known now, not at the next command."""
+        while not self._closing.is_set():
+            if not self._reopened.wait(0.5):
+                continue
+            self._reopened.clear()
+            try:
+                with self._cmd_lock:
+                    if self._needs_hello and not self._closing.is_set():
+                        self._hello()
+            except LinkError as exc:
+                self.last_error = f"handshake after reconnecting: {exc}"
+
+    def position(self, arm: str) -> np.ndarray:
+        """The arm's position as its controller last reported it (``STATUS``; a ``MOVETO``'s
+        target once done), in the arm's own terms (``models[arm]``)."""
+        return self._positions[arm].copy()
+
+    def describe(self) -> dict:
+        """The controller as ``/status`` shows it."""
+        arms = []
+        for arm, model in self.models.items():
+            q = self._positions.get(arm)
+            arms.append({"arm": arm, "kind": model.kind, "mechanism": model.mechanism, "axes": list(model.axes),
+                         "homed": self.homed.get(arm, not model.homing),
+                         "position": None if q is None else [round(float(v), 6) for v in q]})
+        return {"url": self.url, "kind": "serial", "protocol": self.protocol, "boot": self.boot,
+                "build": self.info.get("build"), "connected": self.connected, "alarm": self.alarm,
+                "estop_confirmed": self.estop_confirmed, "heartbeat_ms": int(self.heartbeat * 1000),
+                "reconnects": self.reconnects, "corrupt_lines": self.corrupt_lines, "last_error": self.last_error,
+                "restart": self.restart, "arms": arms}
+
+    def acknowledge_restart(self) -> None:
+        """The operator has seen the restart (a release): the link forgets it."""
+        self.restart = None
 
     @property
     def connected(self) -> bool:
@@ -144,9 +256,13 @@ class ControllerLink:
                 pass
         if self._reader is not None:
             self._reader.join(timeout=2)
+        for thread in (self._heartbeat, self._keeper):
+            if thread is not None:
+                thread.join(timeout=2)
 
     def _open(self) -> None:
-        port = serial.serial_for_url(self.url, do_not_open=True, baudrate=self.baudrate, timeout=0.05)
+        port = serial.serial_for_url(self.url, do_not_open=True, baudrate=self.baudrate, timeout=0.05,
+                                     write_timeout=self.write_timeout_s)
         # No reset on open: boards that reset on DTR (Arduino style) keep running.
         port.dtr = False
         port.rts = False
@@ -165,6 +281,7 @@ class ControllerLink:
                     self.reconnects += 1
                     backoff = 0.1
                     buf = b""
+                    self._reopened.set()
                 except (OSError, serial.SerialException) as exc:
                     self.last_error = f"reconnecting: {exc}"
                     time.sleep(backoff)
@@ -214,16 +331,25 @@ class ControllerLink:
         try:
             reply = parse_reply(unframe(line, self.protocol))
         except FrameError:
-            try:  # the answer to HELLO comes in version 1's framing
+            try:  # HELLO's answer, a restarted controller's boot line and E10 come in version 1's framing
                 reply = parse_reply(unframe(line, 1))
-                if not (reply.kind in ("ok", "err") and reply.seq == 0):
-                    raise FrameError("only HELLO's answer in version 1 framing")
+                if not (reply.kind in ("ok", "err") and reply.seq == 0 or reply.kind == "boot"
+                        or reply.kind == "err" and reply.code == ERR_NO_SESSION):
+                    raise FrameError("only HELLO's answer, boot and E10 in version 1 framing")
             except FrameError:
                 self.corrupt_lines += 1  # an answer we cannot trust is one we did not get
                 return
         if reply.kind == "ok" and reply.seq == 0:
             # Switch here, in the reader, before the next line the controller sends.
             self.protocol = int(reply.fields.get("protocol", "1"))
+        if reply.kind == "boot" or reply.kind == "err" and reply.code == ERR_NO_SESSION:
+            words = dict(w.split("=", 1) for w in reply.text.split() if "=" in w)
+            self._restarted(reply.text.split()[0] if reply.kind == "boot" else words.get("boot"))
+            self.protocol = 1  # its session is gone: HELLO again, in version 1 framing
+            if reply.kind == "boot":
+                return
+        if reply.kind in ("ok", "err", "done") and reply.seq:
+            self._acked = max(self._acked, reply.seq)
         if reply.kind == "alarm":
             self.alarm = reply.text
             if reply.text == "estop":
@@ -272,41 +398,92 @@ class ControllerLink:
             with self._reply_cond:
                 self._pending = None
 
+    def _restarted(self, boot: str | None, evidence: str = "") -> None:
+        """A controller that started anew: every move not final is unknown, for good.
+
+        Args:
+            boot: Its new boot id (None: a version 2 controller, which has none).
+            evidence: How it was told, when not by the boot id.
+        """
+        with self._restart_lock:
+            if boot is not None and boot == self.boot:
+                return
+            why = f"controller {self.url} restarted ({evidence or f'boot {self.boot or 0} -> {boot}'})"
+            self.boot = boot
+            self.restarts += 1
+            self._needs_hello = True
+            affected = [m for m in self._moves.values() if not m.state.final]
+            for m in affected:
+                m._set(MoveState.UNKNOWN, f"{why} during this move: not sent again; check the arm", settle=True)
+            moves = ", ".join(f"N{m.seq} {m.kind} of arm {m.arm}" for m in affected) or "none in progress"
+            self.restart = f"{why}; moves affected: {moves}; re-measure before anything moves again"
+            self.last_error = why
+
     def _hello(self) -> None:
         asked = str(PROTOCOL_VERSION)
         for _ in range(self.retries + 1):
-            reply = self._exchange(0, Command(0, "HELLO", (asked,) if asked != "1" else ()).encode(1))
+            args = (asked, f"heartbeat_ms={self.heartbeat_ms}") if asked == "3" else (asked,) if asked != "1" else ()
+            reply = self._exchange(0, Command(0, "HELLO", args).encode(1))
             if reply is not None and reply.kind == "err":
                 asked = "1"  # an old controller that takes no version: plain HELLO, version 1
                 continue
             if reply is not None and reply.kind == "ok":
                 self.info = reply.fields
                 nxt = int(self.info.get("next", "1"))
+                boot = self.info.get("boot")
+                if boot is not None and self.boot is not None and boot != self.boot:
+                    self._restarted(boot)
+                elif boot is None and nxt <= self._acked:
+                    # A version 2 controller has no boot id, but one that forgot the numbers it
+                    # answered has restarted all the same.
+                    self._restarted(None, f"it says next={nxt} after answering N{self._acked}; "
+                                          "a version 2 controller has no boot id")
+                self.boot = boot
+                self._acked = min(self._acked, nxt - 1)
                 self._seq = itertools.count(max(nxt, next(self._seq)))
                 self._needs_hello = False
                 return
         raise LinkError(f"{self.url}: no answer to HELLO")
 
     def _query_state(self, seq: int) -> str | None:
-        """The controller's record of an earlier command, or None if it does not answer."""
+        """The controller's record of an earlier command, or None if it does not answer.
+
+        Raises:
+            ControllerRestarted: the controller has restarted since (its boot id changed):
+                what it says of the command says nothing of its fate.
+        """
         for attempt in range(self.retries + 1):
             q = next(self._seq)
             # A slow line gets slower answers: wait longer at each try.
             reply = self._exchange(q, Command(q, "QUERY", (str(seq),)).encode(self.protocol),
                                    self.reply_timeout_s * 2 ** (attempt + 1))
             if reply is not None and reply.kind == "ok":
+                boot = reply.fields.get("boot")
+                if boot is not None and boot != self.boot:
+                    self._restarted(boot)
+                if self.restart is not None and self._moves.get(seq) is not None and self._moves[seq].settled:
+                    raise ControllerRestarted(self.restart)
                 return reply.fields.get("state")
+            if reply is not None and reply.code == ERR_NO_SESSION:
+                raise ControllerRestarted(self.restart or f"controller {self.url} restarted")
         return None
 
-    def _request(self, name: str, *args: str, on_seq=None) -> Reply:
+    def _request(self, name: str, *args: str, on_seq=None, motion: bool = False) -> Reply:
         """Send one command exactly once and return its ok/err reply.
 
+        Args:
+            motion: A command that moves an arm: after a controller's restart it is never
+                sent again (others are sent again once the session is back).
+
         Raises:
+            ControllerRestarted: a motion command met a restarted controller.
             LinkError: no definite answer after the retries; the outcome is unknown.
         """
         with self._cmd_lock:
             if self._needs_hello:
                 self._hello()
+            if motion and self.restart is not None:
+                raise ControllerRestarted(f"not sent: {self.restart} (release after checking the arms)")
             seq = next(self._seq)
             if on_seq is not None:
                 on_seq(seq)
@@ -316,6 +493,17 @@ class ControllerLink:
             while True:
                 reply = self._exchange(seq, line)
                 sends += 1
+                if reply is not None and reply.code == ERR_NO_SESSION:
+                    # The controller restarted: this line was not executed. A motion is
+                    # never sent again; anything else, once the session is back.
+                    self._hello()
+                    if motion or sends > self.retries:
+                        raise ControllerRestarted(self.restart or f"controller {self.url} restarted")
+                    seq = next(self._seq)
+                    if on_seq is not None:
+                        on_seq(seq)
+                    line = Command(seq, name, args).encode(self.protocol)
+                    continue
                 if reply is not None and reply.kind in ("ok", "err"):
                     return reply
                 if reply is not None and reply.kind == "rs":
@@ -325,6 +513,9 @@ class ControllerLink:
                 # Timeout: never resend blindly; ask what became of it first.
                 if self._needs_hello:
                     self._hello()
+                if motion and self.restart is not None and self._moves.get(seq) is not None \
+                        and self._moves[seq].settled:
+                    raise ControllerRestarted(self.restart)
                 state = self._query_state(seq)
                 if state is None:
                     raise LinkError(f"N{seq} {command}: no answer, and no answer to QUERY")
@@ -339,20 +530,51 @@ class ControllerLink:
                 return Reply("ok", seq)
 
     # ----- commands -----------------------------------------------------------------
-    def move(self, arm: str, rotvec_deg, translation_mm) -> Move:
-        """Send a move; returns once it is accepted, refused or of unknown outcome."""
+    def move(self, arm: str, rotvec_deg, translation_mm, *, target=None, start=None,
+             tol: tuple[float, float] = (1e-3, 1e-3)) -> Move:
+        """Send a move; returns once it is accepted, refused or of unknown outcome.
+
+        Args:
+            arm: The arm.
+            rotvec_deg, translation_mm: The base-frame delta (``MOVE``).
+            target, start: The arm's position after and before (its own terms): sent as
+                ``MOVETO target FROM start TOL`` when the controller speaks version 3.
+            tol: ``MOVETO``'s ``TOL``, (deg, mm): how far from ``start`` the arm may be.
+        """
         rot = tuple(float(v) for v in rotvec_deg)
         trans = tuple(float(v) for v in translation_mm)
         move = Move(arm, rot, trans)
-        move.expected_s = self.expected_s(rot, trans)
+        if self.protocol >= 3 and target is not None:
+            move.kind, move.target = "MOVETO", tuple(float(v) for v in target)
+            args = (arm, format_numbers(target), "FROM", format_numbers(start), "TOL", f"{tol[0]:.6f}", f"{tol[1]:.6f}")
+            move.expected_s = self.models[arm].duration_s(start, target)
+        else:
+            args = (arm, *(f"{v:.6f}" for v in (*rot, *trans)))
+            move.expected_s = self.expected_s(rot, trans)
+        return self._motion(move, args)
 
+    def home(self, arm: str) -> Move:
+        """Home an arm (version 3): returns once accepted, refused or of unknown outcome."""
+        model = self.models[arm]
+        move = Move(arm, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), kind="HOME")
+        span = np.asarray(model.upper) - np.asarray(model.lower)
+        move.expected_s = model.duration_s(np.zeros(len(span)), np.where(np.isfinite(span), span, 0.0))
+        return self._motion(move, (arm,))
+
+    def _motion(self, move: Move, args: tuple[str, ...]) -> Move:
         def register(seq: int) -> None:
             move.seq = seq
             self._moves[seq] = move
             move._set(MoveState.SENT)
 
         try:
-            reply = self._request("MOVE", arm, *(f"{v:.6f}" for v in (*rot, *trans)), on_seq=register)
+            reply = self._request(move.kind, *args, on_seq=register, motion=True)
+        except ControllerRestarted as exc:
+            if move.state == MoveState.QUEUED:  # never sent
+                move._set(MoveState.REFUSED, str(exc), settle=True)
+            elif not move.state.final:
+                move._set(MoveState.UNKNOWN, str(exc), settle=True)
+            return move
         except LinkError as exc:
             move._set(MoveState.UNKNOWN, str(exc))
             return move
@@ -366,7 +588,7 @@ class ControllerLink:
         return move
 
     def expected_s(self, rotvec_deg, translation_mm) -> float:
-        """How long the arms take for a move at their speeds (the slower of turning and moving)."""
+        """How long the arms take for a delta move at their speeds (the slower of turning and moving)."""
         return max(float(np.linalg.norm(translation_mm)) / self.speed_mm_s,
                    float(np.linalg.norm(rotvec_deg)) / self.speed_deg_s, 0.05)
 
@@ -387,11 +609,17 @@ class ControllerLink:
                 move.changed.wait(wake - now)
                 move.changed.clear()
                 continue
+            if move.state.final:
+                break
             try:
                 with self._cmd_lock:
                     if self._needs_hello:
                         self._hello()
+                    if move.state.final:
+                        break
                     state = self._query_state(move.seq)
+            except ControllerRestarted:
+                break  # the move is unknown for good (set when the restart was seen)
             except LinkError as exc:
                 state, self.last_error = None, str(exc)
             if state == "done":
@@ -405,15 +633,35 @@ class ControllerLink:
         return move.state
 
     def status(self) -> dict:
-        """The controller's STATUS, parsed: state, done, queue, alarm, poses, projectors."""
+        """The controller's STATUS, parsed: state, done, queue, alarm, each arm's position
+        (and a cartesian arm's pose), homed, projectors; it refreshes ``position``.
+
+        Raises:
+            LinkError: no answer, or an answer that is not a STATUS (named).
+        """
         reply = self._request("STATUS")
         f = reply.fields
+        boot = f.get("boot")
+        if boot is not None and self.boot is not None and boot != self.boot:
+            self._restarted(boot)
         out = {"state": f.get("state"), "done": int(f.get("done", 0)), "queue": int(f.get("queue", 0)),
-               "alarm": None if f.get("alarm", "-") == "-" else f.get("alarm"), "poses": {},
-               "projectors": {}}
-        for key, value in f.items():
-            if key not in ("state", "done", "queue", "alarm", "proj") and "," in value:
-                out["poses"][key] = parse_pose(value)
+               "alarm": None if f.get("alarm", "-") == "-" else f.get("alarm"), "poses": {}, "positions": {},
+               "homed": {}, "projectors": {}}
+        for arm in self.arms:
+            if arm not in f:
+                continue
+            try:
+                q = np.array(parse_numbers(f[arm]))
+            except ValueError as exc:
+                raise LinkError(f"{self.url}: STATUS position of arm {arm}: {exc}") from None
+            out["positions"][arm] = q
+            self._positions[arm] = q
+            if len(q) == 6 and (arm not in self.models or self.models[arm].kind == "cartesian"):
+                out["poses"][arm] = parse_pose(f[arm])
+        for item in f.get("homed", "").split(","):
+            if ":" in item:
+                arm, h = item.split(":")
+                out["homed"][arm] = self.homed[arm] = h == "1"
         for item in f.get("proj", "").split(","):
             if ":" in item:
                 name, on = item.split(":")
@@ -428,10 +676,13 @@ class ControllerLink:
                 self._hello()
             return self._query_state(seq)
 
-    def set_projector(self, name: str, on: bool) -> None:
+    def set_projector(self, name: str, on: bool) -> dict[str, int]:
+        """Switch a projector; returns what version 3 answers of the switch (``exposures``,
+        the camera trigger's counter, and ``t_us``, the controller's clock), else {}."""
         reply = self._request("PROJ", name, str(int(on)))
         if reply.kind != "ok":
             raise LinkError(f"projector {name}: {reply.text}")
+        return {k: int(v) for k, v in reply.fields.items() if k in ("exposures", "t_us") and v.isdigit()}
 
     def stop(self) -> None:
         self._request("STOP")
@@ -498,3 +749,10 @@ class ControllerLink:
                         self._estop_changed.acquire()
                 elif self._estop_generation != generation:
                     deadline = time.monotonic() + give_up_s
+
+
+def replace_speeds(model: ArmModel, speed_deg_s: float, speed_mm_s: float) -> ArmModel:
+    """A free model with the host's own speed settings (a version 2 controller says none)."""
+    from dataclasses import replace
+
+    return replace(model, speed=(speed_deg_s,) * 3 + (speed_mm_s,) * 3)

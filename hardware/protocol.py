@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
-PROTOCOL_VERSION = 2  # the newest version spoken; version 1 is still spoken (old controllers)
+PROTOCOL_VERSION = 3  # the newest version spoken; versions 2 and 1 are still spoken (old controllers)
 ESTOP_BYTE = b"!"
+HEARTBEAT_BYTE = b"&"  # version 3's dead-man heartbeat, outside any line
+DEFAULT_HEARTBEAT_MS = 250
 
 ERR_FORMAT = "E1"
 ERR_UNKNOWN = "E2"
@@ -15,6 +18,9 @@ ERR_STEP = "E4"
 ERR_WORKSPACE = "E5"
 ERR_ALARM = "E6"
 ERR_HALTED = "E7"
+ERR_NOT_AT = "E8"  # MOVETO: the arm is not where the host believes
+ERR_NOT_HOMED = "E9"
+ERR_NO_SESSION = "E10"  # the controller started since the host's HELLO
 
 
 class FrameError(ValueError):
@@ -96,7 +102,8 @@ def parse_command(body: str) -> Command:
 
 @dataclass(frozen=True)
 class Reply:
-    """A controller line: ``kind`` is ok, done, err, rs or alarm."""
+    """A controller line: ``kind`` is ok, done, err, rs, alarm or boot (a controller that
+    has just started: ``text`` is its boot id and build)."""
 
     kind: str
     seq: int | None
@@ -112,14 +119,15 @@ class Reply:
         return dict(w.split("=", 1) for w in self.text.split() if "=" in w)
 
     def encode(self, version: int = 1) -> bytes:
-        if self.kind == "alarm":
-            return frame(f"alarm {self.text}", version)
+        if self.kind in ("alarm", "boot"):
+            return frame(f"{self.kind} {self.text}", version)
         return frame(f"{self.kind} N{self.seq}" + (f" {self.text}" if self.text else ""), version)
 
 
 def parse_reply(body: str) -> Reply:
-    if body.startswith("alarm "):
-        return Reply("alarm", None, body[6:])
+    for kind in ("alarm", "boot"):
+        if body.startswith(kind + " "):
+            return Reply(kind, None, body[len(kind) + 1:])
     m = _REPLY.match(body)
     if not m:
         raise FrameError(f"not a reply: {body!r}")
@@ -131,7 +139,27 @@ def format_pose(rotvec_deg, translation_mm) -> str:
 
 
 def parse_pose(text: str) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    v = [float(x) for x in text.split(",")]
-    if len(v) != 6:
-        raise ValueError(f"pose needs 6 numbers, got {text!r}")
+    v = parse_numbers(text, 6)
     return (v[0], v[1], v[2]), (v[3], v[4], v[5])
+
+
+def format_numbers(values) -> str:
+    """A position (a pose or a joint arm's axis values) as the protocol writes it."""
+    return ",".join(f"{float(v):.6f}" for v in values)
+
+
+def parse_numbers(text: str, count: int | None = None) -> tuple[float, ...]:
+    """Comma-separated finite numbers (a position, a CAPS list).
+
+    Raises:
+        ValueError: not numbers, not finite, or not ``count`` of them.
+    """
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
+    if count is not None and len(v) != count:
+        raise ValueError(f"expected {count} numbers, got {text!r}")
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"expected finite numbers, got {text!r}")
+    return v

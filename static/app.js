@@ -184,6 +184,7 @@ function render(meta) {
   }));
   $("camera-health").textContent = `camera ${st.camera.connected ? "ok" : "down"}${st.camera.error ? ": " + st.camera.error : ""}`;
   $("serial-health").textContent = `serial ${st.serial.connected ? "ok" : "down"}${st.serial.alarm ? " · alarm " + st.serial.alarm : ""}`;
+  showControllers(st);
   noteChanges(meta, st);
   if (!meta.proposal || !proposal || meta.proposal.id !== proposal.id) $("reject-form").hidden = true;
   proposal = meta.proposal;
@@ -298,6 +299,42 @@ function showAt(control, err) {
   }
   msg.dataset.testid = `msg-${control.id}`;
   msg.textContent = `${new Date().toLocaleTimeString()} ${control.id}: ${String(err.message || err)}`;
+}
+
+// Each controller and its arms: protocol, boot id, heartbeat, homed; a Home button for an
+// arm that lost its position; an e-stop a controller has not confirmed, said loudly.
+let shownControllers = "";
+function showControllers(st) {
+  const waiting = st.estop && st.estop_unconfirmed.length ? st.estop_unconfirmed : [];
+  $("estop-unconfirmed").hidden = !waiting.length;
+  $("estop-unconfirmed").textContent = waiting.length
+    ? `E-STOP NOT CONFIRMED by controller ${waiting.join(", ")}: use the hardware stop` : "";
+  const key = JSON.stringify(st.controllers.map((c) => [c.url, c.protocol, c.boot, c.connected, c.alarm, c.arms.map((a) => [a.arm, a.homed])]));
+  if (key === shownControllers) return;
+  shownControllers = key;
+  $("controllers").replaceChildren(...st.controllers.map((c) => {
+    const li = document.createElement("li");
+    const what = c.kind === "ur" ? "Universal Robots arm" : `protocol ${c.protocol}${c.boot ? ` · boot ${c.boot}` : ""}${c.heartbeat_ms ? ` · heartbeat ${c.heartbeat_ms} ms` : ""}`;
+    li.textContent = `${c.url}: ${c.connected ? "connected" : "DOWN"} · ${what}${c.alarm ? ` · alarm ${c.alarm}` : ""} · arms `;
+    for (const a of c.arms) {
+      const span = document.createElement("span");
+      span.textContent = `${a.arm} (${a.kind === "joint" ? a.mechanism + ", " + a.axes.join(" ") : "6 axes"}${a.homed ? "" : ", NOT HOMED"}) `;
+      li.append(span);
+      if (!a.homed) {
+        const b = document.createElement("button");
+        b.id = `home-${a.arm}`;
+        b.dataset.testid = `home-${a.arm}`;
+        b.className = "secondary";
+        b.textContent = `Home arm ${a.arm}`;
+        b.onclick = () => act(async () => {
+          if (!confirm(`Home arm ${a.arm}? It drives its axes to their reference switches: check that its path is clear.`)) return;
+          await api("POST", `/arms/${a.arm}/home`);
+        }, b);
+        li.append(b);
+      }
+    }
+    return li;
+  }));
 }
 
 async function act(fn, control) {

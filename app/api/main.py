@@ -16,13 +16,13 @@ from fastapi.staticfiles import StaticFiles
 from app.api.deps import Tokens
 from app.api.guard import HeavyWork, RequestGuard, rate_limits
 from app.api.models import refusals
-from app.api.routes import (calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
+from app.api.routes import (arms, calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
 from app.loop import Conflict, Locked, NotFound
 from app.station import Station
 from vision.calibrate import CalibrationRefused
 
-ROUTES = (status, measurement, proposal, moves, estop, history, settings, frames, measure, scene, calibration)
+ROUTES = (status, measurement, proposal, moves, arms, estop, history, settings, frames, measure, scene, calibration)
 
 STATIC = Path(__file__).resolve().parents[2] / "static"
 # Swagger UI's files, as the fastapi-offline package ships them (no CDN at run time).

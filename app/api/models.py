@@ -62,6 +62,39 @@ class SerialStatus(BaseModel):
     corrupt_lines: int
 
 
+class ArmStatus(BaseModel):
+    arm: str
+    kind: Literal["cartesian", "joint"]
+    mechanism: str
+    axes: list[str]
+    homed: bool
+    position: list[float] | None  # in its own terms (a cartesian arm's pose, a joint arm's axes)
+
+
+class HomeOut(BaseModel):
+    arm: str
+    state: Literal["done"]
+
+
+class ControllerStatus(BaseModel):
+    """One controller: what it is, its session and its health."""
+
+    url: str
+    kind: Literal["serial", "ur"]
+    protocol: int | None  # the protocol version in use (serial controllers)
+    boot: str | None  # its boot id (protocol 3; a UR arm: none)
+    build: str | None
+    connected: bool
+    alarm: str | None
+    estop_confirmed: bool | None
+    heartbeat_ms: int
+    reconnects: int
+    corrupt_lines: int
+    last_error: str
+    restart: str | None  # a restart seen and not yet released
+    arms: list[ArmStatus]
+
+
 class StatusOut(BaseModel):
     revision: int  # the loop's change counter: a status older than a command's answer is older news
     state: str
@@ -81,7 +114,9 @@ class StatusOut(BaseModel):
     tolerance: Misalignment  # the coaxial tolerances the loop holds the beams to
     calibration_sigma: Misalignment | None  # what the calibration alone leaves uncertain (its file's quality)
     camera: CameraStatus
-    serial: SerialStatus
+    serial: SerialStatus  # every controller together
+    controllers: list[ControllerStatus]  # each controller
+    estop_unconfirmed: list[str]  # the controllers that have not confirmed the last e-stop
     proposal_id: str | None
     errors: list[str]
 
@@ -120,6 +155,8 @@ class BaseMoveOut(BaseModel):
     frame: str
     rotvec_deg: list[float]
     translation_mm: list[float]
+    position_from: list[float] | None = None  # the arm's position before and after, in its own
+    position_to: list[float] | None = None  # terms (a cartesian arm's pose, a joint arm's axes)
 
 
 class StepOut(BaseModel):

@@ -12,7 +12,8 @@ if TYPE_CHECKING:
 
 def status_of(station: "Station") -> StatusOut:
     """State, reason, e-stop, modes, frame rate and age, misalignment, camera and serial link."""
-    loop, link, frames = station.loop, station.link, station.frames
+    loop, link, frames = station.loop, station.controllers, station.frames
+    each = link.describe()
     latest = frames.latest
     proposal = loop.current_proposal()
     errors = [e for e in (frames.error, station.hub.error, getattr(station.scene, "error", "")) if e]
@@ -27,6 +28,9 @@ def status_of(station: "Station") -> StatusOut:
         tolerance={"angle_deg": loop.settings.angle_tol_deg, "offset_mm": loop.settings.offset_tol_mm},
         calibration_sigma=loop.settings.calibration_sigma,
         camera={**station.camera.status(), "error": frames.error},
-        serial={"url": link.url, "connected": link.connected, "alarm": link.alarm, "reconnects": link.reconnects,
-                "last_error": link.last_error, "corrupt_lines": link.corrupt_lines},
+        serial={"url": ", ".join(c["url"] for c in each), "connected": link.connected, "alarm": link.alarm,
+                "reconnects": sum(c["reconnects"] for c in each),
+                "last_error": "; ".join(c["last_error"] for c in each if c["last_error"]),
+                "corrupt_lines": sum(c["corrupt_lines"] for c in each)},
+        controllers=each, estop_unconfirmed=link.unconfirmed(),
         proposal_id=proposal.id if proposal else None, errors=errors)

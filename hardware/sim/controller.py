@@ -1,15 +1,27 @@
-"""The simulated controller: two arms behind the protocol of PROTOCOL.md.
+"""The simulated controller: arms behind the protocol of PROTOCOL.md (versions 1 to 3).
 
 It is reached through a pseudo-terminal (the host opens the pty's path with pyserial,
 exactly as it opens ``/dev/ttyUSB0``) and, optionally, a TCP port for ``socket://``.
 Motions take time and carry an actuation error; faults can be injected from tests and
-from the command line.
+from the command line, among them what real controllers do: a restart mid-move (a new
+boot id, the outcome table, the queue and open-loop positions lost, the port gone and
+back as a USB device re-enumerates), a lost ``ok``, a missed heartbeat.
+
+Each arm is a cartesian arm (its position is the beam's pose, read back as a robot's
+encoders give it: the actuation error shows in the readback) or a ``gonio4`` joint arm
+(two tilts, two cross shifts on steppers: its position is the step count, exact, while
+the mechanism carries the error; after a restart it must be homed).
+
+``motion_log``: one JSON line per motion started, finished or halted, with the boot id and
+the fraction made: the truth of what the arms did, for tests and for anyone checking.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import secrets
 import select
 import socket
 import threading
@@ -20,11 +32,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.protocol import (ERR_ALARM, ERR_ARGS, ERR_FORMAT, ERR_HALTED, ERR_STEP, ERR_UNKNOWN,
-                               ERR_WORKSPACE, ESTOP_BYTE, PROTOCOL_VERSION, FrameError, Reply,
-                               format_pose, parse_command, unframe)
+from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_ALARM, ERR_ARGS, ERR_FORMAT, ERR_HALTED, ERR_NO_SESSION,
+                               ERR_NOT_AT, ERR_NOT_HOMED, ERR_STEP, ERR_UNKNOWN, ERR_WORKSPACE, ESTOP_BYTE,
+                               HEARTBEAT_BYTE, PROTOCOL_VERSION, FrameError, Reply, format_numbers, parse_command,
+                               parse_numbers, unframe)
 from hardware.sim.arms import SimArms
 from vision.geometry import Transform, angle_between_deg, rotation_from_rotvec_deg
+from vision.positioner import ArmModel
+
+BUILD_ID = "trussalign-sim-3"
 
 
 @dataclass
@@ -42,6 +58,13 @@ class Faults:
         disconnect_mid_move: Halfway through the next motion, drop the TCP connection
             (the motion goes on, as a real controller's would).
         ignore_estop_bytes: How many of the next ``!`` bytes are lost on the line.
+        restart_mid_move: Halfway through the next motion the controller restarts: the
+            motion stops where it is, the queue, the outcome table and the negotiated
+            session are lost, open-loop arms lose their position, the boot id is new, and
+            the port goes away and comes back (a USB device re-enumerating; with
+            ``restart_keeps_port`` it stays, as behind a USB-serial chip, and only the
+            controller's unasked ``boot`` line and its ``E10`` refusals tell).
+        lose_next_ok: The ``ok`` of the next ``MOVE`` or ``MOVETO`` is lost (the motion runs).
     """
 
     drop_rx: float = 0.0
@@ -53,6 +76,9 @@ class Faults:
     stick_next_move: bool = False
     disconnect_mid_move: bool = False
     ignore_estop_bytes: int = 0
+    restart_mid_move: bool = False
+    restart_keeps_port: bool = False
+    lose_next_ok: bool = False
 
 
 @dataclass(frozen=True)
@@ -65,18 +91,38 @@ class FirmwareLimits:
     max_tilt_deg: float = 30.0  # beam axis within this angle of its home direction
 
 
+def joint_model(arm: str, centre_mm, *, speed_deg_s: float, speed_mm_s: float, tilt_deg: float = 10.0,
+                shift_mm: float = 60.0) -> ArmModel:
+    """The reference positioner (PROTOCOL.md's ``gonio4``): two goniometers about base z and
+    y through ``centre_mm`` on a y-z stage, steppers at 0.001 deg and 0.001 mm per step,
+    homed at each start."""
+    return ArmModel(arm, "joint", "gonio4", ("a", "b", "y", "z"), ("deg", "deg", "mm", "mm"),
+                    frozenset({"ry", "rz", "ty", "tz"}), (0.001, 0.001, 0.001, 0.001),
+                    (-tilt_deg, -tilt_deg, -shift_mm, -shift_mm), (tilt_deg, tilt_deg, shift_mm, shift_mm),
+                    (speed_deg_s, speed_deg_s, speed_mm_s, speed_mm_s),
+                    (4 * speed_deg_s, 4 * speed_deg_s, 4 * speed_mm_s, 4 * speed_mm_s), 16, True,
+                    tuple(float(c) for c in centre_mm))
+
+
 @dataclass
 class Motion:
-    """One accepted move."""
+    """One accepted move (``MOVE``, ``MOVETO`` or ``HOME``)."""
 
     seq: int
     arm: str
-    commanded: Transform
+    commanded: Transform | None = None  # MOVE: the delta
+    target: np.ndarray | None = None  # MOVETO: the position
+    home: bool = False
     actual: Transform = None
     jitter: Transform = None
     start_pose: Transform = None
+    q_from: np.ndarray | None = None  # a joint arm's counts at the start, and at the end
+    q_to: np.ndarray | None = None
+    q_phys_from: np.ndarray | None = None  # where its mechanism really is, and goes
+    q_phys_to: np.ndarray | None = None
     started_s: float = 0.0
     duration_s: float = 0.0
+    fraction: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -105,7 +151,8 @@ class SimController:
     def __init__(self, arms: SimArms, *, limits: FirmwareLimits = FirmwareLimits(),
                  speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
                  noise_mm: float = 0.01, noise_deg: float = 0.001, seed: int = 0, projectors: tuple[str, ...] = ("L1", "L2", "K1", "K2"),
-                 max_protocol: int = PROTOCOL_VERSION):
+                 max_protocol: int = PROTOCOL_VERSION, serves: tuple[str, ...] | None = None,
+                 arm_kind: str = "cartesian", motion_log: str = "", name: str = "trussalign-sim"):
         self.arms = arms
         self.limits = limits
         self.speed_mm_s = speed_mm_s
@@ -134,8 +181,45 @@ class SimController:
         self._thread: threading.Thread | None = None
         self._pty_master: int | None = None
         self._pty_slave: int | None = None
+        self.pty_path: str | None = None
         self._server: socket.socket | None = None
         self._client: socket.socket | None = None
+        self.labels = list(serves) if serves is not None else list(arms.labels)
+        self.name = name
+        self.arm_kind = arm_kind
+        self.models = {lab: self._model(lab) for lab in self.labels}
+        # A joint arm's step counts (its position as the controller knows it); its mechanism's
+        # real axis values, which carry the actuation error; the beam's pose at q = 0.
+        self._counts = {lab: np.zeros(4) for lab in self.labels if arm_kind == "joint"}
+        self._q_phys = {lab: np.zeros(4) for lab in self.labels if arm_kind == "joint"}
+        self._T_home = {lab: arms.pose(lab) for lab in self.labels}
+        self.homed = {lab: not self.models[lab].homing for lab in self.labels}
+        self.motion_log = motion_log
+        self.boot = secrets.token_hex(4)
+        self.restarts = 0
+        self.session = True  # False from a restart until the next HELLO (protocol 3)
+        self.heartbeat_s = 0.0
+        self._last_heard = time.monotonic()
+        self._boot_t = time.monotonic()
+        self.exposures = 0  # the camera trigger output's pulses (none in this simulation)
+
+    def _model(self, arm: str) -> ArmModel:
+        if self.arm_kind == "joint":
+            return joint_model(arm, self.arms.pose(arm).t, speed_deg_s=self.speed_deg_s, speed_mm_s=self.speed_mm_s)
+        # A cartesian arm reports its translations' box about its home (the firmware also
+        # keeps the beam's axis within max_tilt_deg of its home direction).
+        t = self.arms.home[arm].t
+        w = self.limits.workspace_mm
+        return ArmModel(arm, speed=(self.speed_deg_s,) * 3 + (self.speed_mm_s,) * 3,
+                        lower=(-math.inf,) * 3 + tuple(t - w), upper=(math.inf,) * 3 + tuple(t + w), queue=64)
+
+    def position(self, arm: str) -> np.ndarray:
+        """The arm's position as the controller reads it (a cartesian arm's encoders: the
+        beam's pose; a joint arm's step counts)."""
+        if self.arm_kind == "joint":
+            return self._counts[arm].copy()
+        T = self.arms.pose(arm)
+        return np.concatenate([T.rotvec_deg, T.t])
 
     # ----- transports -------------------------------------------------------------
     def start_pty(self) -> str:
@@ -144,8 +228,9 @@ class SimController:
         tty.setraw(slave)
         tty.setraw(master)
         self._pty_master, self._pty_slave = master, slave
+        self.pty_path = os.ttyname(slave)
         self._ensure_thread()
-        return os.ttyname(slave)
+        return self.pty_path
 
     def start_tcp(self, port: int = 0, host: str = "127.0.0.1") -> int:
         """Listen on a TCP port (``socket://host:port``); returns the port."""
@@ -183,7 +268,10 @@ class SimController:
                 fds.append(self._server)
             if self._client is not None:
                 fds.append(self._client)
-            readable, _, _ = select.select(fds, [], [], 0.005)
+            try:
+                readable, _, _ = select.select(fds, [], [], 0.005)
+            except (OSError, ValueError):  # a pty replaced by a restart meanwhile
+                continue
             for fd in readable:
                 if fd is self._server:
                     self._accept()
@@ -218,7 +306,10 @@ class SimController:
 
     def _write(self, data: bytes) -> None:
         if self._pty_master is not None:
-            os.write(self._pty_master, data)
+            try:
+                os.write(self._pty_master, data)
+            except OSError:
+                pass
         if self._client is not None:
             try:
                 self._client.sendall(data)
@@ -254,6 +345,9 @@ class SimController:
                         continue
                     self.emergency_stop()
                     continue
+                if byte == HEARTBEAT_BYTE:
+                    self._last_heard = time.monotonic()
+                    continue
                 self._rx += byte
                 if byte == b"\n":
                     line, self._rx = self._rx, b""
@@ -283,15 +377,33 @@ class SimController:
                 if cmd.name != "HELLO":
                     raise FrameError("only HELLO in version 1 framing")
             except FrameError:
+                if not self.session:
+                    cmd = self._any_framing(line)
+                    if cmd is not None:
+                        self._send(Reply("err", cmd.seq, f"{ERR_NO_SESSION} no session boot={self.boot}"), version=1)
+                        return
                 self._send(Reply("rs", self._last_seq + 1))
                 return
+        self._last_heard = time.monotonic()
         if cmd.name == "HELLO":
             asked = int(cmd.args[0]) if cmd.args and cmd.args[0].isdigit() else 1
             chosen = max(1, min(asked, self.max_protocol))
+            extra = ""
+            if chosen >= 3:
+                asked_hb = [a.split("=", 1)[1] for a in cmd.args[1:] if a.startswith("heartbeat_ms=")]
+                hb = int(asked_hb[0]) if asked_hb and asked_hb[0].isdigit() else DEFAULT_HEARTBEAT_MS
+                self.heartbeat_s = hb / 1000.0
+                extra = f" boot={self.boot} build={BUILD_ID} heartbeat_ms={hb}"
+            else:
+                self.heartbeat_s = 0.0
             self._send(Reply("ok", cmd.seq, (
-                f"trussalign-sim protocol={chosen} next={self._last_seq + 1} "
-                f"arms={','.join(self.arms.labels)} projectors={','.join(self.projectors)}")), version=1)
+                f"{self.name} protocol={chosen} next={self._last_seq + 1} "
+                f"arms={','.join(self.labels)} projectors={','.join(self.projectors)}{extra}")), version=1)
             self.protocol = chosen  # from the next line on, both ways
+            self.session = True
+            return
+        if not self.session:
+            self._send(Reply("err", cmd.seq, f"{ERR_NO_SESSION} no session boot={self.boot}"), version=1)
             return
         if cmd.seq in self._replies:  # seen before: never execute twice, repeat the answer
             self._send(self._replies[cmd.seq])
@@ -306,43 +418,171 @@ class SimController:
             "STATUS": self._status, "QUERY": self._query, "MOVE": self._move, "PROJ": self._proj,
             "STOP": self._stop_cmd, "RESET": self._reset,
         }.get(cmd.name)
+        if self.protocol >= 3:
+            handler = handler or {"MOVETO": self._moveto, "CAPS": self._caps, "HOME": self._home}.get(cmd.name)
+        if handler is not None and cmd.name in ("MOVE", "MOVETO", "HOME") and self.state == "alarm":
+            self._reply(Reply("err", cmd.seq, f"{ERR_ALARM} alarm {self.alarm}: send RESET"))
+            return
         if handler is None:
             self._reply(Reply("err", cmd.seq, f"{ERR_UNKNOWN} unknown command {cmd.name}"))
             return
         handler(cmd)
 
-    def _reply(self, reply: Reply) -> None:
+    def _any_framing(self, line: bytes):
+        for version in (3, 2, 1):
+            try:
+                return parse_command(unframe(line, version))
+            except FrameError:
+                continue
+        return None
+
+    def _reply(self, reply: Reply, lose: bool = False) -> None:
         """Send and remember the answer to a sequence number (for duplicates)."""
         self._replies[reply.seq] = reply
         if reply.kind == "err":
             self._outcomes.setdefault(reply.seq, "refused")
-        self._send(reply)
+        if not lose:
+            self._send(reply)
         if len(self._replies) > 10000:
             for seq in sorted(self._replies)[:5000]:
                 self._replies.pop(seq, None)
                 self._outcomes.pop(seq, None)
 
     def _status(self, cmd) -> None:
-        poses = " ".join(f"{lab}={format_pose(self.arms.pose(lab).rotvec_deg, self.arms.pose(lab).t)}"
-                         for lab in self.arms.labels)
+        poses = " ".join(f"{lab}={format_numbers(self.position(lab))}" for lab in self.labels)
         proj = ",".join(f"{k}:{int(v)}" for k, v in self.projectors.items())
+        extra = ""
+        if self.protocol >= 3:
+            extra = (f" boot={self.boot} homed={','.join(f'{a}:{int(h)}' for a, h in self.homed.items())}"
+                     f" exposures={self.exposures}")
         self._send(Reply("ok", cmd.seq, (
             f"state={self.state} done={self._last_done} queue={len(self._queue)} alarm={self.alarm} "
-            f"{poses} proj={proj}")))
+            f"{poses} proj={proj}{extra}")))
 
     def _query(self, cmd) -> None:
         if len(cmd.args) != 1 or not cmd.args[0].isdigit():
             self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} QUERY takes one sequence number"))
             return
         q = int(cmd.args[0])
-        self._send(Reply("ok", cmd.seq, f"seq={q} state={self._outcomes.get(q, 'unknown')}"))
+        extra = f" boot={self.boot}" if self.protocol >= 3 else ""
+        self._send(Reply("ok", cmd.seq, f"seq={q} state={self._outcomes.get(q, 'unknown')}{extra}"))
+
+    def _caps(self, cmd) -> None:
+        if len(cmd.args) != 1 or cmd.args[0] not in self.labels:
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} CAPS takes an arm ({','.join(self.labels)})"))
+            return
+        arm = cmd.args[0]
+        self._send(Reply("ok", cmd.seq, self.models[arm].to_caps(self.homed[arm])))
+
+    def _home(self, cmd) -> None:
+        if len(cmd.args) != 1 or cmd.args[0] not in self.labels:
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} HOME takes an arm ({','.join(self.labels)})"))
+            return
+        self._outcomes[cmd.seq] = "queued"
+        self._queue.append(Motion(cmd.seq, cmd.args[0], home=True))
+        self._reply(Reply("ok", cmd.seq))
+
+    def _planned(self, arm: str) -> np.ndarray:
+        """The arm's position after every motion already accepted for it."""
+        q = self.position(arm)
+        for m in ([self._current] if self._current else []) + list(self._queue):
+            if m.arm != arm:
+                continue
+            if m.home:
+                q = np.zeros_like(q) if self.arm_kind == "joint" else q
+            elif m.target is not None:
+                q = m.target
+            elif self.arm_kind != "joint":
+                T = m.commanded @ self.models[arm].hand(q)
+                q = np.concatenate([T.rotvec_deg, T.t])
+        return q
+
+    def _moveto(self, cmd) -> None:
+        a = cmd.args
+        if len(a) != 7 or a[0] not in self.labels or a[2] != "FROM" or a[4] != "TOL":
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} MOVETO takes an arm ({','.join(self.labels)}), "
+                                              "a position, FROM, a position, TOL and two numbers"))
+            return
+        arm = a[0]
+        model = self.models[arm]
+        try:
+            target = np.array(parse_numbers(a[1], len(model.axes)))
+            start = np.array(parse_numbers(a[3], len(model.axes)))
+            tol_deg, tol_mm = (float(x) for x in a[5:7])
+            if not (math.isfinite(tol_deg) and math.isfinite(tol_mm) and tol_deg >= 0 and tol_mm >= 0):
+                raise ValueError("TOL must be two finite numbers of zero or more")
+        except ValueError as exc:
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} MOVETO: {exc}"))
+            return
+        if not self.homed[arm]:
+            self._reply(Reply("err", cmd.seq, f"{ERR_NOT_HOMED} arm {arm} not homed: send HOME {arm}"))
+            return
+        tol = np.array([tol_deg if u == "deg" else tol_mm for u in model.units])
+        now = self._planned(arm)
+        if np.all(np.abs(now - target) <= tol):  # there already: a repeat does nothing
+            self._outcomes[cmd.seq] = "done"
+            self._reply(Reply("ok", cmd.seq))
+            self._send(Reply("done", cmd.seq))
+            return
+        if np.any(np.abs(now - start) > tol):
+            self._reply(Reply("err", cmd.seq, f"{ERR_NOT_AT} arm {arm} not at FROM: at {format_numbers(now)}"))
+            return
+        beyond = model.outside(target)
+        if beyond:
+            self._reply(Reply("err", cmd.seq, f"{ERR_WORKSPACE} beyond the soft limits of arm {arm}: {'; '.join(beyond)}"))
+            return
+        D = model.motion(now, target)
+        if self._refuse_step(cmd.seq, arm, D):
+            return
+        self._outcomes[cmd.seq] = "queued"
+        self._queue.append(Motion(cmd.seq, arm, target=target))
+        self._reply(Reply("ok", cmd.seq), lose=self._take_lose_ok())
+
+    def _take_lose_ok(self) -> bool:
+        if self.faults.lose_next_ok:
+            self.faults.lose_next_ok = False
+            return True
+        return False
+
+    def _refuse_step(self, seq: int, arm: str, delta: Transform) -> bool:
+        """The firmware's own checks of a step, whatever the host sent: its size, and the
+        beam's place after it (box about its home, tilt from its home direction)."""
+        angle, dist = float(np.linalg.norm(delta.rotvec_deg)), float(np.linalg.norm(delta.t))
+        lim = self.limits
+        if angle > lim.max_step_deg or dist > lim.max_step_mm:
+            self._reply(Reply("err", seq, (
+                f"{ERR_STEP} step {angle:.2f} deg {dist:.2f} mm exceeds {lim.max_step_deg} deg {lim.max_step_mm} mm")))
+            return True
+        if self.arm_kind == "joint":
+            return False  # its soft limits bound it
+        pose = self.arms.pose(arm)
+        if self._current is not None and self._current.arm == arm:
+            pose = self._end_pose(self._current, pose)
+        for m in self._queue:
+            if m.arm == arm:
+                pose = self._end_pose(m, pose)
+        target = delta @ pose
+        home = self.arms.home[arm]
+        if np.abs(target.t - home.t).max() > lim.workspace_mm or \
+                angle_between_deg(target.R[:, 0], home.R[:, 0]) > lim.max_tilt_deg:
+            self._reply(Reply("err", seq, f"{ERR_WORKSPACE} move would leave the workspace of arm {arm}"))
+            return True
+        return False
+
+    def _end_pose(self, m: Motion, pose: Transform) -> Transform:
+        if m.target is not None:
+            return self.models[m.arm].hand(m.target)
+        return pose if m.home else m.commanded @ pose
 
     def _move(self, cmd) -> None:
-        if self.state == "alarm":
-            self._reply(Reply("err", cmd.seq, f"{ERR_ALARM} alarm {self.alarm}: send RESET"))
+        if len(cmd.args) != 7 or cmd.args[0] not in self.labels:
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} MOVE takes an arm ({','.join(self.labels)}) and 6 numbers"))
             return
-        if len(cmd.args) != 7 or cmd.args[0] not in self.arms.labels:
-            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} MOVE takes an arm ({','.join(self.arms.labels)}) and 6 numbers"))
+        if self.arm_kind == "joint":
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} MOVE: arm {cmd.args[0]} is a joint arm; send MOVETO"))
+            return
+        if not self.homed[cmd.args[0]]:
+            self._reply(Reply("err", cmd.seq, f"{ERR_NOT_HOMED} arm {cmd.args[0]} not homed: send HOME {cmd.args[0]}"))
             return
         try:
             v = [float(x) for x in cmd.args[1:]]
@@ -353,29 +593,12 @@ class SimController:
             self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} MOVE: numbers must be finite"))
             return
         delta = Transform.from_rotvec_deg(v[:3], v[3:])
-        angle, dist = float(np.linalg.norm(v[:3])), float(np.linalg.norm(v[3:]))
-        lim = self.limits
-        if angle > lim.max_step_deg or dist > lim.max_step_mm:
-            self._reply(Reply("err", cmd.seq, (
-                f"{ERR_STEP} step {angle:.2f} deg {dist:.2f} mm exceeds {lim.max_step_deg} deg {lim.max_step_mm} mm")))
-            return
         arm = cmd.args[0]
-        # Check the pose after every move already accepted for this arm.
-        pose = self.arms.pose(arm)
-        if self._current is not None and self._current.arm == arm:
-            pose = self._current.commanded @ self._current.start_pose
-        for m in self._queue:
-            if m.arm == arm:
-                pose = m.commanded @ pose
-        target = delta @ pose
-        home = self.arms.home[arm]
-        if np.abs(target.t - home.t).max() > lim.workspace_mm or \
-                angle_between_deg(target.R[:, 0], home.R[:, 0]) > lim.max_tilt_deg:
-            self._reply(Reply("err", cmd.seq, f"{ERR_WORKSPACE} move would leave the workspace of arm {arm}"))
+        if self._refuse_step(cmd.seq, arm, delta):
             return
         self._outcomes[cmd.seq] = "queued"
         self._queue.append(Motion(cmd.seq, arm, delta))
-        self._reply(Reply("ok", cmd.seq))
+        self._reply(Reply("ok", cmd.seq), lose=self._take_lose_ok())
 
     def _proj(self, cmd) -> None:
         if len(cmd.args) != 2 or cmd.args[0] not in self.projectors or cmd.args[1] not in ("0", "1"):
@@ -384,7 +607,9 @@ class SimController:
         self.projectors[cmd.args[0]] = cmd.args[1] == "1"
         self.arms.version += 1
         self._outcomes[cmd.seq] = "done"
-        self._reply(Reply("ok", cmd.seq))
+        at = f"exposures={self.exposures} t_us={int((time.monotonic() - self._boot_t) * 1e6)}" \
+            if self.protocol >= 3 else ""
+        self._reply(Reply("ok", cmd.seq, at))
 
     def _stop_cmd(self, cmd) -> None:
         self._halt("stopped")
@@ -416,6 +641,7 @@ class SimController:
         halted = ([self._current] if self._current else []) + list(self._queue)
         if self._current is not None:
             self.executed.append(ExecutedMotion(self._current.seq, self._current.arm, completed=False))
+            self._log(self._current, "halt", why=why)
         self._current = None
         self._queue.clear()
         for m in halted:
@@ -429,28 +655,133 @@ class SimController:
         """Advance the motion in progress; start the next queued one."""
         with self._lock:
             m = self._current
+            if m is not None and self.heartbeat_s > 0 and now - self._last_heard > self.heartbeat_s:
+                # The dead-man: a host silent this long while an arm moves is frozen or cut off.
+                self._halt("heartbeat missed")
+                self.state, self.alarm = "alarm", "heartbeat"
+                self._send(Reply("alarm", None, "heartbeat"))
+                return
             if m is None and self._queue and self.state != "alarm":
                 m = self._queue.popleft()
                 self._begin(m, now)
+                self._last_heard = max(self._last_heard, now)
             if m is None:
                 return
             s = 1.0 if m.duration_s <= 0 else min(1.0, (now - m.started_s) / m.duration_s)
-            self.arms.set_pose(m.arm, _interpolate(m.actual, s) @ m.start_pose @ _interpolate(m.jitter, s))
+            m.fraction = s
+            self._place(m, s)
             if self.faults.disconnect_mid_move and s >= 0.5 and self._client is not None:
                 self.faults.disconnect_mid_move = False
                 self._drop_client()
+            if self.faults.restart_mid_move and s >= 0.5:
+                self.faults.restart_mid_move = False
+                self.restart()
+                return
             if s >= 1.0:
                 self._current = None
                 self._outcomes[m.seq] = "done"
                 self._last_done = m.seq
                 self.executed.append(ExecutedMotion(m.seq, m.arm, completed=True))
+                self._log(m, "finish")
+                if m.home:
+                    self.homed[m.arm] = True
+                if m.q_to is not None:
+                    self._counts[m.arm] = m.q_to.copy()
                 self.state = "idle" if not self._queue else "moving"
                 if self.faults.lose_next_done:
                     self.faults.lose_next_done = False
                 else:
                     self._send(Reply("done", m.seq))
 
+    def _place(self, m: Motion, s: float) -> None:
+        """The arm's beam at fraction ``s`` of motion ``m``."""
+        if m.q_phys_from is not None:
+            q = m.q_phys_from + s * (m.q_phys_to - m.q_phys_from)
+            self._q_phys[m.arm] = q
+            self.arms.set_pose(m.arm, self.models[m.arm].hand(q) @ self._T_home[m.arm] @ _interpolate(m.jitter, s))
+        else:
+            self.arms.set_pose(m.arm, _interpolate(m.actual, s) @ m.start_pose @ _interpolate(m.jitter, s))
+
+    def restart(self) -> None:
+        """The controller restarts (watchdog, brown-out): the motion stops where it is; the
+        queue, the outcome table, the session and a joint arm's step counts are lost; the
+        boot id is new; the port goes away and comes back (unless ``restart_keeps_port``),
+        and the first line is ``boot``."""
+        with self._lock:
+            if self._current is not None:
+                self.executed.append(ExecutedMotion(self._current.seq, self._current.arm, completed=False))
+                self._log(self._current, "halt", why="restart")
+            self._current = None
+            self._queue.clear()
+            self._outcomes.clear()
+            self._replies.clear()
+            self._out.clear()
+            self._last_seq = self._last_done = 0
+            self.state, self.alarm = "idle", "-"
+            self.boot = secrets.token_hex(4)
+            self.restarts += 1
+            self.session = self.max_protocol < 3
+            self.protocol = 1
+            self.heartbeat_s = 0.0
+            self._boot_t = time.monotonic()
+            for arm in self.labels:
+                if self.models[arm].homing:
+                    self.homed[arm] = False
+                    self._counts[arm] = np.zeros(4)
+            if not self.faults.restart_keeps_port:
+                self._drop_client()
+            if self._pty_master is not None and not self.faults.restart_keeps_port:
+                old = (self._pty_master, self._pty_slave)
+                self.start_pty()
+                for fd in old:
+                    os.close(fd)
+            if self.max_protocol >= 3:
+                self._send(Reply("boot", None, f"{self.boot} build={BUILD_ID}"), version=1)
+
+    def _log(self, m: Motion, event: str, **extra) -> None:
+        if not self.motion_log:
+            return
+        rec = {"t": round(time.time(), 4), "boot": self.boot, "controller": self.name, "arm": m.arm, "seq": m.seq,
+               "event": event, "kind": "home" if m.home else "moveto" if m.target is not None else "move",
+               "fraction": round(m.fraction, 4), **extra}
+        with open(self.motion_log, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
     def _begin(self, m: Motion, now: float) -> None:
+        if self.arm_kind == "joint":
+            self._begin_joint(m, now)
+        else:
+            self._begin_cartesian(m, now)
+        self._current = m
+        self._outcomes[m.seq] = "moving"
+        self.state = "moving"
+        self._log(m, "start")
+
+    def _begin_joint(self, m: Motion, now: float) -> None:
+        model = self.models[m.arm]
+        m.q_from = self._counts[m.arm].copy()
+        m.q_phys_from = self._q_phys[m.arm].copy()
+        if m.home:  # to the switches: the mechanism's real zero, whatever the counts said
+            m.q_to, m.q_phys_to = np.zeros(4), np.zeros(4)
+            m.duration_s = model.duration_s(m.q_phys_from, m.q_phys_to)
+        else:
+            m.q_to = np.round(m.target / np.asarray(model.resolution)) * np.asarray(model.resolution)
+            # Each axis off by a few per cent of its travel (screw pitch, gearing).
+            scale = 1 + self.actuation_error * self._rng.standard_normal(4)
+            m.q_phys_to = m.q_phys_from + (m.q_to - m.q_from) * scale
+            m.duration_s = model.duration_s(m.q_from, m.q_to)
+        m.jitter = Transform.from_rotvec_deg(self.noise_deg * self._rng.standard_normal(3),
+                                             self.noise_mm * self._rng.standard_normal(3))
+        m.started_s = now
+        if self.faults.stick_next_move:
+            self.faults.stick_next_move = False
+            m.duration_s = math.inf
+
+    def _begin_cartesian(self, m: Motion, now: float) -> None:
+        if m.home:
+            m.commanded = Transform.identity()
+        elif m.target is not None:
+            m.commanded = self.models[m.arm].hand(m.target) @ self.arms.pose(m.arm).inverse()
         rotvec = m.commanded.rotvec_deg
         angle = float(np.linalg.norm(rotvec))
         e = self.actuation_error
@@ -467,9 +798,6 @@ class SimController:
         if self.faults.stick_next_move:
             self.faults.stick_next_move = False
             m.duration_s = math.inf
-        self._current = m
-        self._outcomes[m.seq] = "moving"
-        self.state = "moving"
 
 
 def _interpolate(delta: Transform, s: float) -> Transform:

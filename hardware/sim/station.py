@@ -22,8 +22,10 @@ from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
 from vision.render import Beam, Board, Scene
 from vision.rigs import Rig, camera_board, misaligned_beam, plane_board, reference_bar, station_rig
 
-# Running simulations by the name in their URL (``sim://NAME``; ``sim://`` is "station").
+# Running simulations by name, and their controllers by the name in their URL
+# (``sim://NAME``; a bare ``sim://`` is the first free "station", "station-2", ...).
 _RUNNING: dict[str, "SimStation"] = {}
+_CONTROLLERS: dict[str, SimController] = {}
 
 # Where the simulated arms' bases stand, seen from the camera (the hand-eye truth):
 # L's base up and to the left, turned 90 deg about the camera's x; K's mirrored.
@@ -48,24 +50,37 @@ class SimStation:
     Attributes:
         rig: The station design (camera, projectors, beams' size).
         arms: The beams' poses in their arms.
-        controller: The controller, reached at ``port`` (a pty path).
+        controllers: Each controller by the name in its URL; the first switches the projectors.
         camera: The rendering camera.
     """
 
     rig: Rig
     arms: SimArms
-    controller: SimController
+    controllers: dict[str, SimController]
     camera: SimCamera
-    port: str
     wall: bool
     name: str = "station"
     board: Board | None = None
     bar: Beam | None = None  # a reference bar laid across the planes (calibrate verify), in place of the beams
 
     @property
+    def controller(self) -> SimController:
+        """The first controller (the one of both arms, when there is one)."""
+        return next(iter(self.controllers.values()))
+
+    @property
+    def port(self) -> str:
+        """The first controller's pseudo-terminal."""
+        return self.controller.pty_path
+
+    @property
     def url(self) -> str:
-        """The controller's serial URL (pyserial), ``sim://NAME``."""
-        return f"sim://{self.name}"
+        """The first controller's serial URL (pyserial), ``sim://NAME``."""
+        return f"sim://{next(iter(self.controllers))}"
+
+    def url_of(self, arm: str) -> str:
+        """The serial URL of the controller of ``arm``."""
+        return next(f"sim://{n}" for n, c in self.controllers.items() if arm in c.labels)
 
     def set_board(self, board: Board | None) -> None:
         """Put a calibration board in the scene (None takes it, and a bar, away); the camera renders anew."""
@@ -110,29 +125,39 @@ class SimStation:
     def close(self) -> None:
         if _RUNNING.get(self.name) is self:
             del _RUNNING[self.name]
-        self.controller.close()
+        for name, controller in self.controllers.items():
+            if _CONTROLLERS.get(name) is controller:
+                del _CONTROLLERS[name]
+            controller.close()
         self.camera.close()
 
 
-def running(url: str) -> SimStation:
-    """The started simulation a ``sim://NAME`` URL names.
+def sim_name(url: str) -> str:
+    """The name in a ``sim://NAME`` URL ("" for a bare ``sim://``)."""
+    return url.split("://", 1)[1].strip("/")
+
+
+def running(url: str) -> SimController:
+    """The started simulated controller a ``sim://NAME`` URL names.
 
     Raises:
         ValueError: none of that name runs in this process.
     """
-    name = url.split("://", 1)[1].strip("/") or "station"
-    if name not in _RUNNING:
-        raise ValueError(f"serial.url {url!r}: no simulated controller {name!r} runs in this process "
-                         f"(running: {', '.join(_RUNNING) or 'none'})")
-    return _RUNNING[name]
+    name = sim_name(url) or "station"
+    if name not in _CONTROLLERS:
+        raise ValueError(f"controller {url!r}: no simulated controller {name!r} runs in this process "
+                         f"(running: {', '.join(_CONTROLLERS) or 'none'})")
+    return _CONTROLLERS[name]
 
 
 def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.0,
                       start_tilt_deg: float = 5.0, start_shift_mm: float = 15.0,
                       T_cam_base: dict[str, Transform] | None = None, supersample: int = 1,
                       speed_mm_s: float = 20.0, speed_deg_s: float = 5.0, actuation_error: float = 0.02,
-                      faults: dict | None = None, limits: FirmwareLimits = FirmwareLimits(),
-                      tcp_port: int | None = None, name: str | None = None) -> SimStation:
+                      faults: dict | None = None, arm_kind: str = "cartesian", motion_log: str = "",
+                      limits: FirmwareLimits = FirmwareLimits(), tcp_port: int | None = None,
+                      name: str | None = None,
+                      controllers: dict[str, tuple[str, ...] | None] | None = None) -> SimStation:
     """Start the simulated station, visibly misaligned (seeded), and its pty.
 
     The keyword arguments up to ``faults`` are the station config's ``[sim]`` section,
@@ -143,15 +168,25 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
         wall: Put the wall behind the beams.
         start_tilt_deg, start_shift_mm: Range of each beam's starting misalignment.
         tcp_port: Also serve the controller on this TCP port (0: any free port).
-        faults: The controller's ``Faults`` to set, by name, and the camera's
+        faults: The controllers' ``Faults`` to set, by name, and the camera's
             ``camera_loss_at_s`` / ``camera_loss_for_s`` (seconds after start).
-        name: Its URL is ``sim://NAME``; None: "station", or the first free "station-N".
+        arm_kind: ``cartesian`` (6 degrees of freedom, encoders) or ``joint`` (the
+            ``gonio4`` positioner on steppers: 4 degrees of freedom, soft limits, homing).
+        motion_log: File to append one JSON line to per motion started, finished or halted.
+        tcp_port: Also serve the (first) controller on this TCP port (0: any free port).
+        name: The simulation's name, and its single controller's (``sim://NAME``); None:
+            "station", or the first free "station-N".
+        controllers: Controller name -> the arms it drives (a controller per arm; None:
+            the arms no other names; the name "" is ``name``); None: one controller, named
+            ``name``, of both arms.
 
     Raises:
-        ValueError: a simulation of that name runs already.
+        ValueError: a simulation or a controller of that name runs already, or an arm
+            is driven by no controller or by two.
     """
     if name is None:
-        name = next(n for n in ("station", *(f"station-{k}" for k in range(2, 1000))) if n not in _RUNNING)
+        name = next(n for n in ("station", *(f"station-{k}" for k in range(2, 1000)))
+                    if n not in _RUNNING and n not in _CONTROLLERS)
     if name in _RUNNING:
         raise ValueError(f"a simulated station {name!r} runs already in this process")
     rig = station_rig()
@@ -163,25 +198,44 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
         beam = misaligned_beam(rig, label, rng, max_tilt_deg=start_tilt_deg, max_shift_mm=start_shift_mm)
         start[label] = T_cam_base[label].inverse() @ beam_frame(beam.centre_mm, beam.direction)
     arms = SimArms(T_cam_base, start, radius_mm=rig.beam_radius_mm, length_mm=rig.beam_length_mm)
-    controller = SimController(arms, limits=limits, speed_mm_s=speed_mm_s, speed_deg_s=speed_deg_s,
-                               actuation_error=actuation_error, seed=seed,
-                               projectors=tuple(p.name for p in rig.projectors))
+    served = {name: tuple(rig.nominal)}
+    if controllers:
+        named = {a for labels in controllers.values() if labels for a in labels}
+        served = {(n or name): tuple(labels) if labels is not None else tuple(a for a in rig.nominal if a not in named)
+                  for n, labels in controllers.items()}
+        served = {n: labels for n, labels in served.items() if labels}
+    every = [a for labels in served.values() for a in labels]
+    if sorted(every) != sorted(rig.nominal):
+        raise ValueError(f"sim controllers {served}: each of the arms {', '.join(rig.nominal)} needs exactly one")
+    taken = [n for n in served if n in _CONTROLLERS]
+    if taken:
+        raise ValueError(f"a simulated controller {taken[0]!r} runs already in this process")
     faults = dict(faults or {})
     loss_at, loss_for = faults.pop("camera_loss_at_s", None), faults.pop("camera_loss_for_s", 1e9)
-    for key, value in faults.items():
-        if not hasattr(controller.faults, key):
-            raise ValueError(f"sim.faults.{key}: no such fault")
-        setattr(controller.faults, key, value)
-    port = controller.start_pty()
+    made: dict[str, SimController] = {}
+    for k, (cname, labels) in enumerate(served.items()):
+        # The first controller switches the projectors; each has its own actuation errors.
+        controller = SimController(arms, limits=limits, speed_mm_s=speed_mm_s, speed_deg_s=speed_deg_s,
+                                   actuation_error=actuation_error, seed=seed + 7919 * k,
+                                   projectors=tuple(p.name for p in rig.projectors) if k == 0 else (),
+                                   serves=tuple(labels), arm_kind=arm_kind, motion_log=motion_log, name=cname)
+        for key, value in faults.items():
+            if not hasattr(controller.faults, key):
+                raise ValueError(f"sim.faults.{key}: no such fault")
+            setattr(controller.faults, key, value)
+        controller.start_pty()
+        made[cname] = controller
+    first = next(iter(made.values()))
     if tcp_port is not None:
-        controller.start_tcp(tcp_port)
-    station = SimStation(rig, arms, controller, None, port, wall, name)
+        first.start_tcp(tcp_port)
+    station = SimStation(rig, arms, made, None, wall, name)
     station.camera = SimCamera(
         scene_fn=station.scene,
         version_fn=lambda: arms.version,
-        lit_fn=lambda: frozenset(k for k, on in controller.projectors.items() if on),
+        lit_fn=lambda: frozenset(k for k, on in first.projectors.items() if on),
         rate_hz=rate_hz, seed=seed + 1,
         loss=None if loss_at is None else (time.time() + loss_at, time.time() + loss_at + loss_for),
     )
     _RUNNING[name] = station
+    _CONTROLLERS.update(made)
     return station

@@ -34,6 +34,11 @@ def test_a_file_overrides_what_it_names(tmp_path):
     ("[limits]\nmax_step_mm = \"far\"\n", "limits.max_step_mm"),
     ("[arms.L]\nrotvec_deg = [0, 0]\ntranslation_mm = [0, 0, 0]\n", "arms.L.rotvec_deg"),
     ("[serial]\nretries = 100\n", "serial.retries"),
+    ("[serial]\nheartbeat_ms = -1\n", "serial.heartbeat_ms"),
+    ("[arms.L]\nrotvec_deg = [0, 0, 0]\n", "arms.L: rotvec_deg and translation_mm go together"),
+    ('[serial]\nurl = "sim://"\n[arms.L]\ncontroller = "/dev/ttyACM0"\n',
+     "arms.L.controller, serial.url: all controllers simulated"),
+    ('[sim]\narm_kind = "scara"\n', "sim.arm_kind"),
 ])
 def test_bad_values_name_the_key(tmp_path, text, key):
     path = tmp_path / "bad.toml"

@@ -185,10 +185,12 @@ def test_projectors_follow_the_config(tmp_path):
 
 def test_a_restart_latches_the_controllers_estop_and_flags_an_interrupted_move(tmp_path):
     # What a host killed mid-move leaves: a command and its ack in the audit log, no outcome;
-    # the controller (which outlives the host) still moving, then e-stopped by someone.
+    # the controller (which outlives the host) halted the motion when the heartbeat stopped,
+    # then someone e-stopped it.
     from app.audit import AuditLog
     from app.loop import ApprovalLoop, LoopSettings
     from app.station import reconcile
+    from hardware.controllers import Controllers
     from hardware.link import ControllerLink
     from hardware.sim.arms import SimArms
     from hardware.sim.controller import SimController
@@ -199,18 +201,21 @@ def test_a_restart_latches_the_controllers_estop_and_flags_an_interrupted_move(t
     first.connect()
     audit = AuditLog(tmp_path / "audit.sqlite3")
     move = first.move("L", [0, 0, 0], [30.0, 0, 0])
-    audit.record("command", proposal_id="p1", move_id="m1", step=0, arm="L", rotvec_deg=[0, 0, 0],
-                 translation_mm=[30.0, 0, 0])
-    audit.record("ack", proposal_id="p1", move_id="m1", step=0, seq=move.seq, state="accepted", reason="")
+    for m in ("m1", "m2"):
+        audit.record("command", proposal_id="p1", move_id=m, step=0, arm="L", rotvec_deg=[0, 0, 0],
+                     translation_mm=[30.0, 0, 0], boot=first.boot if m == "m1" else "0badb007")
+        audit.record("ack", proposal_id="p1", move_id=m, step=0, seq=move.seq, state="accepted", reason="")
     first.close()  # the host dies here; the motion goes on
     try:
-        second = ControllerLink(first.url, reply_timeout_s=0.3)
+        second = Controllers([(ControllerLink(first.url, reply_timeout_s=0.3), ())])
         second.connect()
         loop = ApprovalLoop(second, {}, LoopSettings(), audit)
         reconcile(second, audit, loop)
-        assert loop.state == State.FAULT and "interrupted" in loop.reason and "moving" in loop.reason
-        flagged = audit.events(kind="interrupted")
-        assert len(flagged) == 1 and flagged[0]["move_id"] == "m1" and flagged[0]["detail"]["controller_state"] == "moving"
+        assert ctl.alarm == "heartbeat" and not ctl.executed[0].completed  # the dead-man held
+        assert loop.state == State.FAULT and "interrupted" in loop.reason and "cancelled" in loop.reason
+        flagged = {e["move_id"]: e["detail"]["controller_state"] for e in audit.events(kind="interrupted")}
+        # m2 was sent to a controller that has restarted since: what it says now is no answer.
+        assert flagged["m1"] == "cancelled" and flagged["m2"].startswith("unknown: the controller restarted")
         assert audit.unfinished_commands() == []  # flagged once, not at every start
         ctl.emergency_stop()
         loop2 = ApprovalLoop(second, {}, LoopSettings(), audit)

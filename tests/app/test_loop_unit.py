@@ -16,6 +16,7 @@ from hardware.link import Move, MoveState
 from hardware.protocol import ERR_STEP
 from vision.geometry import Axis, Transform, rotation_about, unit
 from vision.planner import misalignment
+from vision.positioner import free_model
 
 T_CAM_BASE = {"L": Transform(rotation_about(np.array([1.0, 0, 0]), math.radians(90)), np.array([-500.0, 300, 500])),
               "K": Transform(rotation_about(np.array([0, 1.0, 0]), math.radians(180)), np.array([500.0, 300, 500]))}
@@ -34,7 +35,25 @@ class FakeLink:
         self.stops = 0
         self.status_state = "idle"
 
-    def move(self, arm, rotvec_deg, translation_mm) -> Move:
+    restart = None  # a controller restart seen (never, here)
+
+    @property
+    def models(self):
+        return {arm: free_model(arm) for arm in self.world}
+
+    def position(self, arm) -> np.ndarray:
+        return np.zeros(6)  # a free model moves by the delta whatever the position
+
+    def homed(self, arm) -> bool:
+        return True
+
+    def controller_of(self, arm):
+        return self
+
+    def acknowledge_restart(self) -> None:
+        pass
+
+    def move(self, arm, rotvec_deg, translation_mm, **_) -> Move:
         m = Move(arm, tuple(rotvec_deg), tuple(translation_mm))
         self.commands.append((arm, np.asarray(rotvec_deg, float), np.asarray(translation_mm, float)))
         m._set(MoveState.REFUSED, f"{ERR_STEP} step too large") if self.refuse else m._set(MoveState.ACCEPTED)
@@ -55,9 +74,6 @@ class FakeLink:
         move._set(MoveState.DONE)
         return move.state
 
-    def expected_s(self, rotvec_deg, translation_mm) -> float:
-        return max(float(np.linalg.norm(translation_mm)) / 20.0, float(np.linalg.norm(rotvec_deg)) / 5.0)
-
     def estop(self) -> None:
         self.estops += 1
         if self.gate is not None:
@@ -70,7 +86,7 @@ class FakeLink:
         self.stops += 1
 
     def status(self) -> dict:
-        return {"state": self.status_state, "alarm": None}
+        return {"state": self.status_state, "alarm": None, "positions": {arm: np.zeros(6) for arm in self.world}}
 
 
 def _axis(label, centre, direction, sigma_deg=0.002, sigma_mm=0.005):
@@ -152,7 +168,9 @@ def test_proposal_after_stable_frames_executes_its_base_moves_once(rig):
     mis = misalignment(link.world["L"], link.world["K"])
     assert mis["angle_deg"] < 1e-6 and mis["offset_mm"] < 1e-6  # ideal arms: coaxial
     record = next(iter(loop.moves.values())).to_json()
-    expected = sum(link.expected_s(r, t) for _, r, t in link.commands)  # the moves at the arms' speeds
+    # The moves at the arms' speeds: each axis of the position at its own (a free model:
+    # 5 deg/s, 20 mm/s, no acceleration limit), the slowest.
+    expected = sum(max(*(abs(m.q_to - m.q_from)[:3] / 5.0), *(abs(m.q_to - m.q_from)[3:] / 20.0), 0.05) for m in p.moves)
     assert record["started_at"] is not None and abs(record["duration_s"] - expected) < 0.01
     feed(3)
     _wait_state(loop, State.ALIGNED)

@@ -87,7 +87,8 @@ def test_an_old_controller_is_spoken_to_in_version_1():
 
 def test_handshake_and_move(station):
     ctl, link, arms = station
-    assert link.info["protocol"] == "2" and link.protocol == 2 and link.info["arms"] == "L,K"
+    assert link.info["protocol"] == "3" and link.protocol == 3 and link.info["arms"] == "L,K"
+    assert len(link.boot) == 8 and link.info["heartbeat_ms"] == "250"
     move = link.move("L", [0, 0, 2.0], [10.0, -5.0, 0])
     assert move.state == MoveState.ACCEPTED
     assert link.wait(move) == MoveState.DONE
@@ -230,22 +231,31 @@ def test_injected_alarm(station):
 
 
 @pytest.mark.slow
-def test_disconnect_mid_move_over_tcp():
+@pytest.mark.parametrize("version", [2, 3])
+def test_disconnect_mid_move_over_tcp(version):
+    # A cut cable: a version 2 controller moves on (the host learns the outcome after
+    # reconnecting); a version 3 one halts as soon as the heartbeat stops (the dead-man),
+    # and the host learns that instead.
     arms = _arms()
-    ctl = SimController(arms, speed_mm_s=20.0, seed=2)
+    ctl = SimController(arms, speed_mm_s=20.0, seed=2, max_protocol=version)
     port = ctl.start_tcp()
-    link = ControllerLink(f"socket://127.0.0.1:{port}", reply_timeout_s=0.3)
+    link = ControllerLink(f"socket://127.0.0.1:{port}", reply_timeout_s=0.3, heartbeat_ms=100)
     try:
         link.connect()
         ctl.faults.disconnect_mid_move = True
         move = link.move("L", [0, 0, 0], [10.0, 0, 0])
         assert move.state == MoveState.ACCEPTED
-        assert link.wait(move) == MoveState.DONE
+        if version == 2:
+            assert link.wait(move) == MoveState.DONE
+            assert _completed(ctl) == [move.seq]
+        else:
+            assert link.wait(move) == MoveState.CANCELLED
+            assert ctl.executed[0].seq == move.seq and not ctl.executed[0].completed and ctl.alarm == "heartbeat"
+            link.reset()
         assert link.reconnects >= 1
-        assert _completed(ctl) == [move.seq]
         nxt = link.move("L", [0, 0, 0], [-10.0, 0, 0])
         assert link.wait(nxt) == MoveState.DONE
-        assert _completed(ctl) == [move.seq, nxt.seq]
+        assert _completed(ctl)[-1] == nxt.seq
     finally:
         link.close()
         ctl.close()

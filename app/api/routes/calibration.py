@@ -15,7 +15,7 @@ def calibrate_arm(label: str, station: StationDep, who: Admin) -> ArmCalibration
     translations of 20 mm along them), measure the beam before and after each, solve for the
     base's pose in camera coordinates, undo the moves, and use the result (admin). Returns the
     pose (``rotvec_deg``, ``translation_mm``, as in ``[arms.LABEL]``) and the residuals."""
-    return ArmCalibrationOut(**hand_eye(label, frames=station.frames, loop=station.loop, link=station.link,
+    return ArmCalibrationOut(**hand_eye(label, frames=station.frames, loop=station.loop, controllers=station.controllers,
                                         audit=station.audit, who=who.name))
 
 
