@@ -343,9 +343,11 @@ class ControllerLink:
             # Switch here, in the reader, before the next line the controller sends.
             self.protocol = int(reply.fields.get("protocol", "1"))
         if reply.kind == "boot" or reply.kind == "err" and reply.code == ERR_NO_SESSION:
-            words = dict(w.split("=", 1) for w in reply.text.split() if "=" in w)
-            self._restarted(reply.text.split()[0] if reply.kind == "boot" else words.get("boot"))
-            self.protocol = 1  # its session is gone: HELLO again, in version 1 framing
+            # Before this host's first HELLO, a boot line is only the controller's start.
+            if self.boot is not None:
+                words = dict(w.split("=", 1) for w in reply.text.split() if "=" in w)
+                self._restarted(reply.text.split()[0] if reply.kind == "boot" else words.get("boot"))
+                self.protocol = 1  # its session is gone: HELLO again, in version 1 framing
             if reply.kind == "boot":
                 return
         if reply.kind in ("ok", "err", "done") and reply.seq:
