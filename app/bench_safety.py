@@ -335,7 +335,7 @@ def run(trials: int = 50, presses: int = 5) -> str:
         p = server.proposal()
         server.call("POST", f"/proposal/{p['id']}/approve") if p else None
         fault = server.until(lambda st: st["state"] == "fault", 20.0, 0.01)
-        named = bool(fault) and "restarted" in fault["reason"] and "not sent again" in fault["reason"]
+        named = bool(fault) and "restarted" in fault["reason"] and "moves affected" in fault["reason"]
         log = Path(server.tmp) / "motions.jsonl"
         starts = [json.loads(x)["seq"] for x in log.read_text().splitlines() if '"start"' in x] if log.exists() else []
         row("controller restarts mid-move (ok lost)", "fault, restart named" if named else

@@ -217,6 +217,10 @@ class SimController:
         """The arm's position as the controller reads it (a cartesian arm's encoders: the
         beam's pose; a joint arm's step counts)."""
         if self.arm_kind == "joint":
+            m = self._current
+            if m is not None and m.arm == arm and m.q_to is not None and not m.home:
+                res = np.asarray(self.models[arm].resolution)  # the steps made so far
+                return np.round((m.q_from + m.fraction * (m.q_to - m.q_from)) / res) * res
             return self._counts[arm].copy()
         T = self.arms.pose(arm)
         return np.concatenate([T.rotvec_deg, T.t])
@@ -642,6 +646,7 @@ class SimController:
         if self._current is not None:
             self.executed.append(ExecutedMotion(self._current.seq, self._current.arm, completed=False))
             self._log(self._current, "halt", why=why)
+            self._count_halted(self._current)
         self._current = None
         self._queue.clear()
         for m in halted:
@@ -692,6 +697,11 @@ class SimController:
                     self.faults.lose_next_done = False
                 else:
                     self._send(Reply("done", m.seq))
+
+    def _count_halted(self, m: Motion) -> None:
+        """A joint arm's counts where its halted motion stopped: the steps made so far."""
+        if m.q_to is not None and not m.home:
+            self._counts[m.arm] = self.position(m.arm)
 
     def _place(self, m: Motion, s: float) -> None:
         """The arm's beam at fraction ``s`` of motion ``m``."""
