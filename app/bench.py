@@ -443,6 +443,13 @@ def _run_bench(args: argparse.Namespace) -> int:
     if args.camera:
         print(camera_bench())
         return 0
+    if args.firmware:
+        from app.bench_firmware import firmware_bench
+
+        print("building the firmware and running its AVR build under simavr ...", file=sys.stderr, flush=True)
+        table, ok = firmware_bench()
+        print(table)
+        return 0 if ok else 1
     rng = np.random.default_rng(args.seed)
     sets = args.sets or (["thesis", "station"] if args.calibration is None else [])
     groups: list[tuple[str, list[Frame]]] = []

@@ -97,12 +97,11 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    import signal
-    import threading
-
     from app.config import ConfigError, load_config
     from hardware.sim import start_sim_station
 
+    if args.firmware:
+        return _sim_firmware(args.firmware)
     try:
         config = load_config(args.config)
     except ConfigError as exc:
@@ -119,13 +118,41 @@ def _sim(args: argparse.Namespace) -> int:
     faults.restart_mid_move = args.restart_mid_move
     print(f"simulated controller on {station.port}" + (f" and socket://127.0.0.1:{args.tcp}" if args.tcp else "")
           + f" (protocol 3, boot {station.controller.boot}, arms {config.sim.arm_kind})", flush=True)
+    _serve_until_stopped()
+    station.close()
+    return 0
+
+
+def _serve_until_stopped() -> None:
+    """Until Ctrl-C or SIGTERM."""
+    import signal
+    import threading
+
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         stop.wait()
     except KeyboardInterrupt:
         pass
-    station.close()
+
+
+def _sim_firmware(kind: str) -> int:
+    """The reference firmware's build on a pty, until Ctrl-C (its pins file in a temporary
+    folder: the mechanism starts off its reference switches, so HOME first)."""
+    import tempfile
+
+    from hardware.boards import Board, BuildError, build
+
+    try:
+        builds = build()
+        with tempfile.TemporaryDirectory() as tmp:
+            board = Board(kind, builds, Path(tmp) / "pins.bin")
+            print(f"reference firmware ({kind} build) on {board.url}; pins in {board.pins_path}", flush=True)
+            _serve_until_stopped()
+            board.close()
+    except BuildError as exc:
+        print(f"trussalign sim: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -532,6 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--safety", action="store_true",
                    help="bench the e-stop and the station's faults against a served simulated station "
                         "(latency alone and under abuse, lost e-stop byte, camera loss, NaN config, release race)")
+    b.add_argument("--firmware", action="store_true",
+                   help="bench the reference firmware's AVR build under simavr: flash and RAM, the e-stop byte to the "
+                        "last step edge, a silent host to the heartbeat's alarm")
     b.add_argument("--calibration-check", action="store_true",
                    help="follow the calibration procedure on rendered views of three rigs (the station, a wide-angle "
                         "one with strong distortion, a circle grid with a red laser on a colour camera as JPEG) and "
@@ -556,6 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "open the path as it would /dev/ttyUSB0. Faults can be switched on for testing."),
     )
     s.add_argument("--config", metavar="STATION.toml", help="station config (its [sim] section is used)")
+    s.add_argument("--firmware", choices=("host", "avr"),
+                   help="run the reference firmware instead: its host build, or its AVR build under simavr "
+                        "(built with make; Debian: gcc-avr avr-libc libsimavr-dev libelf-dev)")
     s.add_argument("--tcp", type=int, metavar="PORT", help="also serve on socket://127.0.0.1:PORT")
     s.add_argument("--drop-rx", type=float, default=0.0, metavar="P", help="probability a received line loses a byte")
     s.add_argument("--corrupt-rx", type=float, default=0.0, metavar="P", help="probability a received line has a bit flipped")

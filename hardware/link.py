@@ -647,6 +647,7 @@ class ControllerLink:
         if boot is not None and self.boot is not None and boot != self.boot:
             self._restarted(boot)
         out = {"state": f.get("state"), "done": int(f.get("done", 0)), "queue": int(f.get("queue", 0)),
+               "exposures": int(f["exposures"]) if f.get("exposures", "").isdigit() else None,
                "alarm": None if f.get("alarm", "-") == "-" else f.get("alarm"), "poses": {}, "positions": {},
                "homed": {}, "projectors": {}}
         for arm in self.arms:
@@ -685,6 +686,12 @@ class ControllerLink:
         if reply.kind != "ok":
             raise LinkError(f"projector {name}: {reply.text}")
         return {k: int(v) for k, v in reply.fields.items() if k in ("exposures", "t_us") and v.isdigit()}
+
+    def trigger(self, period_ms: int) -> None:
+        """Pulse the camera trigger output every ``period_ms`` (0: off; version 3)."""
+        reply = self._request("TRIG", str(int(period_ms)))
+        if reply.kind != "ok":
+            raise LinkError(f"camera trigger: {reply.text}")
 
     def stop(self) -> None:
         self._request("STOP")

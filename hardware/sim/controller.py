@@ -201,7 +201,8 @@ class SimController:
         self.heartbeat_s = 0.0
         self._last_heard = time.monotonic()
         self._boot_t = time.monotonic()
-        self.exposures = 0  # the camera trigger output's pulses (none in this simulation)
+        self._exposures_before = 0
+        self._trigger: tuple[float, float] | None = None  # (since, period_s) of the camera trigger
 
     def _model(self, arm: str) -> ArmModel:
         if self.arm_kind == "joint":
@@ -423,7 +424,8 @@ class SimController:
             "STOP": self._stop_cmd, "RESET": self._reset,
         }.get(cmd.name)
         if self.protocol >= 3:
-            handler = handler or {"MOVETO": self._moveto, "CAPS": self._caps, "HOME": self._home}.get(cmd.name)
+            handler = handler or {"MOVETO": self._moveto, "CAPS": self._caps, "HOME": self._home,
+                                  "TRIG": self._trig}.get(cmd.name)
         if handler is not None and cmd.name in ("MOVE", "MOVETO", "HOME") and self.state == "alarm":
             self._reply(Reply("err", cmd.seq, f"{ERR_ALARM} alarm {self.alarm}: send RESET"))
             return
@@ -470,6 +472,24 @@ class SimController:
         q = int(cmd.args[0])
         extra = f" boot={self.boot}" if self.protocol >= 3 else ""
         self._send(Reply("ok", cmd.seq, f"seq={q} state={self._outcomes.get(q, 'unknown')}{extra}"))
+
+    @property
+    def exposures(self) -> int:
+        """The camera trigger output's pulses so far."""
+        if self._trigger is None:
+            return self._exposures_before
+        since, period = self._trigger
+        return self._exposures_before + int((time.monotonic() - since) / period)
+
+    def _trig(self, cmd) -> None:
+        if len(cmd.args) != 1 or not cmd.args[0].isdigit() or int(cmd.args[0]) > 60000:
+            self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} TRIG takes a period in ms (0: off)"))
+            return
+        self._exposures_before = self.exposures
+        period_ms = int(cmd.args[0])
+        self._trigger = (time.monotonic(), period_ms / 1000.0) if period_ms else None
+        self._outcomes[cmd.seq] = "done"
+        self._reply(Reply("ok", cmd.seq))
 
     def _caps(self, cmd) -> None:
         if len(cmd.args) != 1 or cmd.args[0] not in self.labels:
@@ -730,6 +750,7 @@ class SimController:
             self.state, self.alarm = "idle", "-"
             self.boot = secrets.token_hex(4)
             self.restarts += 1
+            self._trigger, self._exposures_before = None, 0
             self.session = self.max_protocol < 3
             self.protocol = 1
             self.heartbeat_s = 0.0

@@ -50,8 +50,9 @@ class Feeder:
 @pytest.fixture
 def rig(tmp_path):
     log = tmp_path / "motions.jsonl"
-    sim = start_sim_station(seed=3, speed_mm_s=40.0, speed_deg_s=10.0, motion_log=str(log), name="restart-test")
-    controllers = Controllers([(ControllerLink(sim.url, reply_timeout_s=0.3), ())])
+    sim = start_sim_station(seed=3, speed_mm_s=200.0, speed_deg_s=50.0, motion_log=str(log), name="restart-test")
+    # A lost ok costs the link its reply timeout: short, on a pty in this process.
+    controllers = Controllers([(ControllerLink(sim.url, reply_timeout_s=0.1), ())])
     controllers.connect()
     audit = AuditLog(tmp_path / "audit.sqlite3")
     loop = ApprovalLoop(controllers, dict(DEFAULT_T_CAM_BASE), LoopSettings(stable_frames=3), audit)
@@ -71,14 +72,9 @@ def _shove(sim, rng):
 
 
 def _release(loop):
-    # A restart not yet shown is shown first (a Conflict); the second release is taken.
-    for _ in range(3):
-        try:
-            loop.release("op")
-            return
-        except Exception:
-            time.sleep(0.6)
-    raise AssertionError((loop.state, loop.reason))
+    # Taken once the move thread has wound down (until then a Conflict says so).
+    assert loop.wait_for(lambda l: l._worker is None or not l._worker.is_alive(), 10)
+    loop.release("op")
 
 
 def _approve_next(loop) -> str:

@@ -3,7 +3,8 @@
  * real time, with USART0 bridged to a pseudo-terminal (its path on the first line of
  * stdout), and at the pins: counts each axis' step edges by its direction pin, keeps the
  * mechanism's position from them, presses each reference switch at position <= 0, drives
- * the hardware stop input, and pulls the reset line, all through the shared pins file the
+ * the hardware stop input, follows the projector and camera trigger outputs, and pulls
+ * the reset line, all through the shared pins file the
  * host build also uses (hardware/firmware/board/pins.h). It can also lose received bytes
  * (--drop-rx P: a line loses one byte with probability P), between the pty and the
  * USART, as a noisy line does.
@@ -94,6 +95,23 @@ static void on_step(struct avr_irq_t *irq, uint32_t value, void *param) {
     step_state[i] = value != 0;
 }
 
+/* The projector outputs (D10, D9, D8, D7) and the camera trigger (D4). */
+static const char proj_port[4] = {'B', 'H', 'H', 'H'};
+static const int proj_bit[4] = {4, 6, 5, 4};
+
+static void on_projector(struct avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    uint32_t bit = 1u << (int)(intptr_t)param;
+    pins->projectors = value ? pins->projectors | bit : pins->projectors & ~bit;
+}
+
+static int trigger_state;
+static void on_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq; (void)param;
+    if (value && !trigger_state) pins->triggers++;
+    trigger_state = value != 0;
+}
+
 static void on_dir(struct avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     dir_state[(int)(intptr_t)param] = value != 0;
@@ -181,6 +199,10 @@ int main(int argc, char **argv) {
                                 (void *)(intptr_t)i);
         switch_irq[i] = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(sw_port[i]), sw_bit[i]);
     }
+    for (int i = 0; i < 4; i++)
+        avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(proj_port[i]), proj_bit[i]), on_projector,
+                                (void *)(intptr_t)i);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('G'), 5), on_trigger, NULL);
     hardstop_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);
     avr_raise_irq(hardstop_irq, 0); /* the stop loop closed */
     set_switches();

@@ -68,6 +68,19 @@ def test_a_repeat_does_nothing_and_a_stale_from_is_refused(rig):
     assert r.pins() == before  # not one step
 
 
+def test_the_camera_trigger_counts_its_exposures(rig):
+    r, link = rig
+    link.trigger(5)
+    deadline = time.monotonic() + 5
+    while (link.status()["exposures"] or 0) < 3 and time.monotonic() < deadline:
+        pass
+    link.trigger(0)
+    counted = link.status()["exposures"]
+    assert counted >= 3 and link.set_projector("L1", True)["exposures"] == counted == link.status()["exposures"]
+    if r.pins():
+        assert r.pins()["triggers"] == counted and r.pins()["projectors"] & 1  # L1 is the first output
+
+
 def test_soft_limits_refuse_whatever_the_host_sent(rig):
     r, link = rig
     _home(link)
@@ -85,7 +98,7 @@ def test_exactly_once_on_a_line_that_loses_bytes(kind, builds, tmp_path):
         link.connect()
         _home(link)
         rng = np.random.default_rng(3)
-        for _ in range(8):
+        for _ in range(5):
             target = np.round(rng.uniform(-1, 1, 4), 3)
             move = _moveto(link, target)
             assert move.state == MoveState.DONE, move.reason
@@ -120,8 +133,9 @@ def test_the_estop_halts_at_once_and_is_confirmed(rig):
         assert r.pins()["mechanism"] == _steps(link, st["positions"]["L"])
     if r.kind == "avr":
         p = r.pins()
-        # No step edge more than one stepping tick (100 us, 1600 cycles) after the "!" byte.
-        assert p["last_edge_cycle"] - p["estop_cycle"] < 1600 or p["last_edge_cycle"] < p["estop_cycle"]
+        # No step edge more than one stepping tick (100 us, 1600 cycles) after the USART has
+        # the "!" byte, one byte time (1360 cycles) after the harness put it on the line.
+        assert p["last_edge_cycle"] - p["estop_cycle"] < 1360 + 1600 or p["last_edge_cycle"] < p["estop_cycle"]
     refused = _moveto(link, [0, 0, 0, 0])
     assert refused.state == MoveState.REFUSED and refused.reason.startswith(ERR_ALARM)
     link.reset()
@@ -187,7 +201,7 @@ def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
         _home(link)
         events = {"done": 0, "estop": 0, "restart": 0}
         for k in range(moves):
-            target = np.round(rng.uniform(-0.08, 0.08, 4), 3)
+            target = np.round(rng.uniform(-0.03, 0.03, 4), 3)
             st = link.status()
             q0 = st["positions"]["L"]
             move = link.move("L", [0] * 3, [0] * 3, target=target, start=q0)

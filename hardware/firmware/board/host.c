@@ -139,7 +139,7 @@ int main(int argc, char **argv) {
             if (w > 0) off += (size_t)w;
             else if (errno != EAGAIN) break;
         }
-        if (!n) {
+        if (n <= 0) { /* nothing received: a tenth of a millisecond's nap, a tick */
             struct timespec nap = {0, 100000};
             nanosleep(&nap, NULL);
         }
