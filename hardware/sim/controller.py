@@ -1,7 +1,6 @@
 """The simulated controller: arms behind the protocol of PROTOCOL.md (versions 1 to 3).
 
-It is reached through a pseudo-terminal (the host opens the pty's path with pyserial,
-exactly as it opens ``/dev/ttyUSB0``) and, optionally, a TCP port for ``socket://``.
+It is reached through a pseudo-terminal and, optionally, a TCP port (``port.py``).
 Motions take time and carry an actuation error; faults can be injected from tests and
 from the command line, among them what real controllers do: a restart mid-move (a new
 boot id, the outcome table, the queue and open-loop positions lost, the port gone and
@@ -20,13 +19,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import secrets
-import select
-import socket
 import threading
 import time
-import tty
 from collections import deque
 from dataclasses import dataclass
 
@@ -37,6 +32,7 @@ from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_ALARM, ERR_ARGS, ERR_FO
                                HEARTBEAT_BYTE, PROTOCOL_VERSION, FrameError, Reply, format_numbers, parse_command,
                                parse_numbers, unframe)
 from hardware.sim.arms import SimArms
+from hardware.sim.port import SimPort
 from vision.geometry import Transform, angle_between_deg, rotation_from_rotvec_deg
 from vision.positioner import ArmModel
 
@@ -177,13 +173,7 @@ class SimController:
         self._rx = b""
         self._lock = threading.RLock()
         self._out: list[tuple[float, bytes]] = []
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._pty_master: int | None = None
-        self._pty_slave: int | None = None
-        self.pty_path: str | None = None
-        self._server: socket.socket | None = None
-        self._client: socket.socket | None = None
+        self.port = SimPort(self.feed, self._idle)
         self.labels = list(serves) if serves is not None else list(arms.labels)
         self.name = name
         self.arm_kind = arm_kind
@@ -226,100 +216,25 @@ class SimController:
         T = self.arms.pose(arm)
         return np.concatenate([T.rotvec_deg, T.t])
 
-    # ----- transports -------------------------------------------------------------
+    # ----- the line ----------------------------------------------------------------
     def start_pty(self) -> str:
         """Open a pseudo-terminal pair and return the path the host should open."""
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        tty.setraw(master)
-        self._pty_master, self._pty_slave = master, slave
-        self.pty_path = os.ttyname(slave)
-        self._ensure_thread()
-        return self.pty_path
+        return self.port.start_pty()
 
     def start_tcp(self, port: int = 0, host: str = "127.0.0.1") -> int:
         """Listen on a TCP port (``socket://host:port``); returns the port."""
-        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        srv.bind((host, port))
-        srv.listen(1)
-        srv.setblocking(False)
-        self._server = srv
-        self._ensure_thread()
-        return srv.getsockname()[1]
+        return self.port.start_tcp(port, host)
+
+    @property
+    def pty_path(self) -> str | None:
+        return self.port.pty_path
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2)
-        for fd in (self._pty_master, self._pty_slave):
-            if fd is not None:
-                os.close(fd)
-        for s in (self._client, self._server):
-            if s is not None:
-                s.close()
+        self.port.close()
 
-    def _ensure_thread(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="sim-controller", daemon=True)
-            self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            fds = []
-            if self._pty_master is not None:
-                fds.append(self._pty_master)
-            if self._server is not None:
-                fds.append(self._server)
-            if self._client is not None:
-                fds.append(self._client)
-            try:
-                readable, _, _ = select.select(fds, [], [], 0.005)
-            except (OSError, ValueError):  # a pty replaced by a restart meanwhile
-                continue
-            for fd in readable:
-                if fd is self._server:
-                    self._accept()
-                elif fd is self._client:
-                    try:
-                        data = self._client.recv(4096)
-                    except OSError:
-                        data = b""
-                    if not data:
-                        self._drop_client()
-                    else:
-                        self.feed(data)
-                else:
-                    try:
-                        self.feed(os.read(fd, 4096))
-                    except OSError:
-                        pass
-            self.tick(time.monotonic())
-            self._flush()
-
-    def _accept(self) -> None:
-        conn, _ = self._server.accept()
-        if self._client is not None:
-            self._client.close()
-        conn.setblocking(True)
-        self._client = conn
-
-    def _drop_client(self) -> None:
-        if self._client is not None:
-            self._client.close()
-            self._client = None
-
-    def _write(self, data: bytes) -> None:
-        if self._pty_master is not None:
-            try:
-                os.write(self._pty_master, data)
-            except OSError:
-                pass
-        if self._client is not None:
-            try:
-                self._client.sendall(data)
-            except OSError:
-                self._drop_client()
+    def _idle(self) -> None:
+        self.tick(time.monotonic())
+        self._flush()
 
     def _flush(self) -> None:
         now = time.monotonic()
@@ -327,7 +242,7 @@ class SimController:
             due = [d for t, d in self._out if t <= now]
             self._out = [(t, d) for t, d in self._out if t > now]
         for data in due:
-            self._write(data)
+            self.port.write(data)
 
     def _send(self, reply: Reply, version: int | None = None) -> None:
         data = reply.encode(self.protocol if version is None else version)
@@ -695,9 +610,9 @@ class SimController:
             s = 1.0 if m.duration_s <= 0 else min(1.0, (now - m.started_s) / m.duration_s)
             m.fraction = s
             self._place(m, s)
-            if self.faults.disconnect_mid_move and s >= 0.5 and self._client is not None:
+            if self.faults.disconnect_mid_move and s >= 0.5 and self.port.has_client:
                 self.faults.disconnect_mid_move = False
-                self._drop_client()
+                self.port.drop_client()
             if self.faults.restart_mid_move and s >= 0.5:
                 self.faults.restart_mid_move = False
                 self.restart()
@@ -760,12 +675,9 @@ class SimController:
                     self.homed[arm] = False
                     self._counts[arm] = np.zeros(4)
             if not self.faults.restart_keeps_port:
-                self._drop_client()
-            if self._pty_master is not None and not self.faults.restart_keeps_port:
-                old = (self._pty_master, self._pty_slave)
-                self.start_pty()
-                for fd in old:
-                    os.close(fd)
+                self.port.drop_client()
+                if self.port.has_pty:
+                    self.port.start_pty()
             if self.max_protocol >= 3:
                 self._send(Reply("boot", None, f"{self.boot} build={BUILD_ID}"), version=1)
 

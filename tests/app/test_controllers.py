@@ -1,13 +1,24 @@
 """A controller per arm, a joint positioner, homing and soft limits on the running
 simulated station (real ptys, real frames, real SQLite)."""
 
-import numpy as np
+import time
+
 import pytest
 
 from app.config import StationConfig
 from app.homing import home_arm
-from app.loop import Conflict, State
+from app.loop import RELEASE_HOLDOFF_S, Conflict, State
 from app.station import Station
+
+
+def _until(predicate, timeout_s: float) -> bool:
+    """Whether ``predicate()`` came true within the timeout (a state of the link, not the loop's)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def _config(**extra):
@@ -31,15 +42,11 @@ def test_a_controller_per_arm_each_e_stopped_and_confirmed(tmp_path):
         st.loop.approve(p.id, "op")
         st.loop.estop("op")
         assert all(c.state == "alarm" and c.alarm == "estop" for c in st.sim.controllers.values())
-        assert st.loop.wait_for(lambda l: st.controllers.estop_confirmed is True, 5)
+        assert _until(lambda: st.controllers.estop_confirmed is True, 5)  # each controller answered
         assert st.controllers.unconfirmed() == []
         assert st.loop.wait_for(lambda l: l._worker is None or not l._worker.is_alive(), 10)
-        for _ in range(20):
-            try:
-                st.loop.release("op")
-                break
-            except Conflict:
-                st.loop.wait_for(lambda l: False, 0.2)
+        time.sleep(RELEASE_HOLDOFF_S)  # the loop's own hold-off after an e-stop
+        st.loop.release("op")
         assert st.loop.state == State.MEASURING
         assert all(c.state == "idle" for c in st.sim.controllers.values())
     finally:

@@ -35,7 +35,7 @@ def _moveto(link, target):
 
 def test_handshake_and_capabilities(rig):
     r, link = rig
-    assert link.protocol == 3 and len(link.boot) == 8 and int(link.boot, 16) >= 0
+    assert link.protocol == 3 and len(link.boot) == 8 and set(link.boot) <= set("0123456789abcdef")
     m = link.models["L"]
     assert (m.kind, m.mechanism, m.axes, m.homing) == ("joint", "gonio4", ("a", "b", "y", "z"), True)
     assert link.status()["homed"]["L"] is False
