@@ -192,8 +192,10 @@ class ControllerLink:
             try:
                 with self._write_lock:
                     port.write(HEARTBEAT_BYTE)
-            except (OSError, serial.SerialException) as exc:
-                self.last_error = f"heartbeat: {exc}"
+            except (OSError, serial.SerialException, TypeError, ValueError) as exc:
+                # A port closed under the write (pyserial then fails with a TypeError): the
+                # next beat goes to the port reopened; the thread never ends on it.
+                self.last_error = f"heartbeat: {exc!r}"
 
     def _keep(self) -> None:
         """After the port came back, shake hands at once: a controller that restarted

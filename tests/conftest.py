@@ -18,6 +18,7 @@ from vision.rigs import (camera_calibration_views, charuco_texture, misaligned_b
 CHARUCO = Charuco("DICT_4X4_50", 18.0)  # on the 9x6 board of 30 mm squares
 
 
+
 @pytest.fixture(scope="session")
 def station():
     return station_rig()

@@ -6,7 +6,6 @@ browser download is not used)."""
 import json
 import os
 from contextlib import contextmanager
-import shutil
 import socket
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from app.serve import free_port
+from tests.apt import apt_install
 
 CHROMIUM = "/usr/bin/chromium"
 
@@ -24,13 +24,8 @@ pytestmark = pytest.mark.slow  # a real browser
 
 
 def _ensure_chromium() -> None:
-    if Path(CHROMIUM).exists():
-        return
-    if shutil.which("apt-get") is None or os.geteuid() != 0:
-        pytest.fail(f"{CHROMIUM} is missing and cannot be installed here (needs apt-get as root)")
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    subprocess.run(["apt-get", "update", "-qq"], check=True, env=env)
-    subprocess.run(["apt-get", "install", "-y", "-qq", "chromium"], check=True, env=env)
+    if not Path(CHROMIUM).exists():
+        apt_install(("chromium",), f"the browser tests ({CHROMIUM})")
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,7 @@ does for Chromium)."""
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -18,6 +16,7 @@ from hardware.boards import Board, Builds, build
 from hardware.link import ControllerLink
 from hardware.sim.arms import SimArms
 from hardware.sim.controller import SimController
+from tests.apt import apt_install
 from vision.geometry import Transform
 
 PACKAGES = ("gcc-avr", "avr-libc", "libsimavr-dev", "libelf-dev")
@@ -25,13 +24,8 @@ PACKAGES = ("gcc-avr", "avr-libc", "libsimavr-dev", "libelf-dev")
 
 def _ensure_packages() -> None:
     files = ("/usr/lib/avr/include/avr/io.h", "/usr/include/simavr/sim_avr.h", "/usr/include/libelf.h")
-    if shutil.which("avr-gcc") and all(Path(f).exists() for f in files):
-        return
-    if shutil.which("apt-get") is None or os.geteuid() != 0:
-        pytest.fail(f"the firmware's toolchain is missing and cannot be installed here (apt-get as root): {PACKAGES}")
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    subprocess.run(["apt-get", "update", "-qq"], check=True, env=env)
-    subprocess.run(["apt-get", "install", "-y", "-qq", *PACKAGES], check=True, env=env)
+    if not (shutil.which("avr-gcc") and all(Path(f).exists() for f in files)):
+        apt_install(PACKAGES, "the firmware tests (its AVR toolchain and simavr)")
 
 
 @pytest.fixture(scope="session")
