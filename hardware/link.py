@@ -416,7 +416,9 @@ class ControllerLink:
             self.boot = boot
             self.restarts += 1
             self._needs_hello = True
-            affected = [m for m in self._moves.values() if not m.state.final]
+            # In flight, or unknown and not yet resolved: a restart leaves them unknown for good.
+            affected = [m for m in self._moves.values()
+                        if not m.state.final or m.state == MoveState.UNKNOWN and not m.settled]
             for m in affected:
                 m._set(MoveState.UNKNOWN, f"{why} during this move: not sent again; check the arm", settle=True)
             moves = ", ".join(f"N{m.seq} {m.kind} of arm {m.arm}" for m in affected) or "none in progress"
@@ -520,7 +522,21 @@ class ControllerLink:
                 if motion and self.restart is not None and self._moves.get(seq) is not None \
                         and self._moves[seq].settled:
                     raise ControllerRestarted(self.restart)
-                state = self._query_state(seq)
+                try:
+                    state = self._query_state(seq)
+                except ControllerRestarted:
+                    raise
+                except LinkError:
+                    # The port failed under the QUERY (a USB device gone as its controller
+                    # restarted): once it is back, the handshake tells a restart (never a
+                    # resend), and the QUERY is asked again.
+                    if not self._connected.wait(self.reconnect_s):
+                        raise
+                    self._hello()
+                    if motion and self.restart is not None and self._moves.get(seq) is not None \
+                            and self._moves[seq].settled:
+                        raise ControllerRestarted(self.restart) from None
+                    state = self._query_state(seq)
                 if state is None:
                     raise LinkError(f"N{seq} {command}: no answer, and no answer to QUERY")
                 if state == "unknown":
