@@ -179,7 +179,7 @@ class ControllerLink:
                 except CapsError as exc:
                     raise LinkError(f"{self.url}: {exc}") from None
             else:
-                self.models[arm] = replace_speeds(free_model(arm), self.speed_deg_s, self.speed_mm_s)
+                self.models[arm] = free_model(arm, speed_deg_s=self.speed_deg_s, speed_mm_s=self.speed_mm_s)
         self.status()
 
     def _beat(self) -> None:
@@ -776,10 +776,3 @@ class ControllerLink:
                         self._estop_changed.acquire()
                 elif self._estop_generation != generation:
                     deadline = time.monotonic() + give_up_s
-
-
-def replace_speeds(model: ArmModel, speed_deg_s: float, speed_mm_s: float) -> ArmModel:
-    """A free model with the host's own speed settings (a version 2 controller says none)."""
-    from dataclasses import replace
-
-    return replace(model, speed=(speed_deg_s,) * 3 + (speed_mm_s,) * 3)

@@ -216,10 +216,11 @@ class ArmModel:
         return q, angle, offset
 
 
-def free_model(arm: str) -> ArmModel:
+def free_model(arm: str, *, speed_deg_s: float = 5.0, speed_mm_s: float = 20.0) -> ArmModel:
     """An arm nothing is known of but that it moves as ``MOVE`` says (a version 2 controller):
-    cartesian, every degree of freedom, no soft limits but the controller's own."""
-    return ArmModel(arm)
+    cartesian, every degree of freedom, no soft limits but the controller's own, the host's
+    own speeds."""
+    return ArmModel(arm, speed=(speed_deg_s,) * 3 + (speed_mm_s,) * 3)
 
 
 @dataclass(frozen=True)
