@@ -293,7 +293,8 @@ class ControllerLink:
                 data = self._port.read(max(1, self._port.in_waiting))
                 if not data and self.url.startswith("socket://") and not self._socket_alive():
                     raise serial.SerialException("connection closed by the controller")
-            except (OSError, serial.SerialException, TypeError, AttributeError) as exc:
+            # ValueError and TypeError: a port closed under the read (pyserial's select on -1).
+            except (OSError, serial.SerialException, TypeError, ValueError, AttributeError) as exc:
                 if self._closing.is_set():
                     return
                 self.last_error = f"disconnected: {exc}"
