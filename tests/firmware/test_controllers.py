@@ -205,7 +205,8 @@ def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
             st = link.status()
             q0 = st["positions"]["L"]
             move = link.move("L", [0] * 3, [0] * 3, target=target, start=q0)
-            assert move.state == MoveState.ACCEPTED, move.reason
+            # Done at once when the arm is there already (within TOL on every axis): no step.
+            assert move.state in (MoveState.ACCEPTED, MoveState.DONE), move.reason
             if k % 10 == 7:
                 link.estop()
                 link.wait(move)
