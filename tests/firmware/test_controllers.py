@@ -215,6 +215,10 @@ def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
             elif k % 25 == 13:
                 r.restart()
                 link.wait(move)
+                deadline = time.monotonic() + 5
+                while link.restart is None and time.monotonic() < deadline:
+                    link.status()  # a restart after the move was done is seen at the next command
+                assert link.restart
                 link.acknowledge_restart()
                 _home(link)
                 events["restart"] += 1
