@@ -28,6 +28,7 @@
 #include <simavr/sim_elf.h>
 #include <simavr/sim_irq.h>
 
+#include "../../hardware/firmware/board/drop.h"
 #include "../../hardware/firmware/board/pins.h"
 
 static avr_t *avr;
@@ -130,18 +131,6 @@ static void on_xoff(struct avr_irq_t *irq, uint32_t value, void *param) {
     xon = 0;
 }
 
-/* --drop-rx P: each line loses one of its bytes with probability P (the simulator's
- * drop_rx), its newline never. */
-static int lose_at = -1, line_pos;
-static int lose_byte(uint8_t b) {
-    if (b == '\n') {
-        line_pos = 0;
-        lose_at = (double)rand() / RAND_MAX < drop_rx ? rand() % 40 : -1;
-        return 0;
-    }
-    return line_pos++ == lose_at;
-}
-
 static void on_signal(int sig) { (void)sig; stop_asked = 1; }
 
 static double wall(void) {
@@ -224,7 +213,7 @@ int main(int argc, char **argv) {
             uint8_t b;
             if (read(master, &b, 1) == 1) {
                 next_byte = avr->cycle + 1389;
-                if (drop_rx > 0 && b != '!' && b != '&' && lose_byte(b)) continue;
+                if (drop_rx > 0 && b != '!' && b != '&' && drop_byte(b, drop_rx)) continue;
                 if (b == '!') {
                     pins->estop_cycle_lo = (uint32_t)avr->cycle;
                     pins->estop_cycle_hi = (uint32_t)(avr->cycle >> 32);

@@ -22,6 +22,7 @@
 #include "../src/config.h"
 #include "../src/core.h"
 #include "../src/motion.h"
+#include "drop.h"
 #include "pins.h"
 
 static volatile pins_t *pins;
@@ -55,18 +56,6 @@ uint32_t board_entropy(void) {
     uint32_t v = 0;
     if (getrandom(&v, sizeof v, 0) != sizeof v) v = (uint32_t)time(NULL) ^ (uint32_t)getpid();
     return v;
-}
-
-/* --drop-rx P: each line loses one of its bytes with probability P (the simulator's
- * drop_rx), its newline never. */
-static int lose_at = -1, line_pos;
-static int lose_byte(uint8_t b) {
-    if (b == '\n') {
-        line_pos = 0;
-        lose_at = (double)rand() / RAND_MAX < drop_rx ? rand() % 40 : -1;
-        return 0;
-    }
-    return line_pos++ == lose_at;
 }
 
 static void on_signal(int sig) {
@@ -122,7 +111,7 @@ int main(int argc, char **argv) {
         uint8_t buf[256];
         ssize_t n = read(master, buf, sizeof buf);
         for (ssize_t i = 0; i < n; i++) {
-            if (drop_rx > 0 && buf[i] != '!' && buf[i] != '&' && lose_byte(buf[i])) continue;
+            if (drop_rx > 0 && buf[i] != '!' && buf[i] != '&' && drop_byte(buf[i], drop_rx)) continue;
             core_rx_isr(buf[i]);
         }
         if (pins->hardstop) core_hardstop_isr(); /* while the loop is open, as the AVR reads it each tick */

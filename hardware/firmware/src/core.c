@@ -20,11 +20,6 @@ typedef struct {
 static outcome_t outcomes[OUTCOMES];
 static uint8_t out_next;
 
-static const int32_t res_u[AXES] = AXIS_RES_U;
-static const int32_t min_u[AXES] = AXIS_MIN_U;
-static const int32_t max_u[AXES] = AXIS_MAX_U;
-static const int32_t speed_u[AXES] = AXIS_SPEED_U;
-static const int32_t accel_u[AXES] = AXIS_ACCEL_U;
 static const char *const proj_names = PROJECTORS;
 
 /* Received bytes: the UART interrupt writes, the main loop reads. */

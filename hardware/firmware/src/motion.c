@@ -6,11 +6,11 @@ volatile uint8_t motion_halted;
 volatile uint32_t motion_ticks;
 volatile uint8_t motion_home_failed;
 
-static const int32_t res_u[AXES] = AXIS_RES_U;
-static const int32_t speed_u[AXES] = AXIS_SPEED_U;
-static const int32_t accel_u[AXES] = AXIS_ACCEL_U;
-static const int32_t min_u[AXES] = AXIS_MIN_U;
-static const int32_t max_u[AXES] = AXIS_MAX_U;
+const int32_t res_u[AXES] = AXIS_RES_U;
+const int32_t speed_u[AXES] = AXIS_SPEED_U;
+const int32_t accel_u[AXES] = AXIS_ACCEL_U;
+const int32_t min_u[AXES] = AXIS_MIN_U;
+const int32_t max_u[AXES] = AXIS_MAX_U;
 
 static segment_t queue[QUEUE_MAX];
 static volatile uint8_t q_head, q_len;   /* q_head: the segment in progress (when active) */

@@ -18,6 +18,9 @@ typedef struct {
     uint32_t m_total, v_max, a; /* master steps; its speed (Q16 per tick) and acceleration */
 } segment_t;
 
+/* The mechanism, per axis, in micro-units (config.h): per step, speed, acceleration, limits. */
+extern const int32_t res_u[AXES], speed_u[AXES], accel_u[AXES], min_u[AXES], max_u[AXES];
+
 extern volatile int32_t motion_pos[AXES];    /* where the counts say each axis is */
 extern volatile uint8_t motion_halted;       /* set by motion_halt, cleared by motion_clear */
 extern volatile uint32_t motion_ticks;       /* ticks since boot (the clock) */
