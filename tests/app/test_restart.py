@@ -121,7 +121,9 @@ def test_thirty_approved_moves_across_restarts_none_run_twice(rig):
     # Every sequence number the host sent started at most once, across every boot.
     assert starts and max(starts.values()) == 1, starts.most_common(3)
     halted = [e for e in events if e["event"] == "halt"]
-    assert len(halted) == 20 and all(e["why"] == "restart" and 0.45 <= e["fraction"] < 1 for e in halted)
+    # Each restart comes at half the motion or, on a busy machine whose controller thread was
+    # late, at its end before its done was said (fraction 1): either way only by the restart.
+    assert len(halted) == 20 and all(e["why"] == "restart" and 0.45 <= e["fraction"] <= 1 for e in halted)
     assert len({e["boot"] for e in events}) == 21  # the first boot and one per restart
     # The audit log's commands and the motions the controller started agree one to one.
     commands = audit.events(kind="command", limit=1000)
