@@ -27,6 +27,7 @@ from app.loop import ApprovalLoop, LoopSettings, State
 from hardware.camera import BackgroundSubtraction, CameraSource, OpenCVCamera, Recorder, ReplaySource
 from hardware.controllers import Controller, Controllers
 from hardware.link import ControllerLink, LinkError
+from hardware.sim.station import sim_name
 from vision.calibration import Calibration
 from vision.geometry import Transform
 from vision.measure import Pipeline
@@ -95,11 +96,6 @@ def reconcile(controllers: Controllers, audit: AuditLog, loop: ApprovalLoop) -> 
     if interrupted and loop.state != State.ESTOPPED:
         loop.start_stopped(State.FAULT, "interrupted by the last stop: " + "; ".join(interrupted)
                            + "; check the beams, then release")
-
-
-def sim_name(url: str) -> str:
-    """The name in a ``sim://NAME`` URL ("" for a bare ``sim://``)."""
-    return url.split("://", 1)[1].strip("/")
 
 
 def sim_controllers(config: StationConfig) -> dict[str, tuple[str, ...] | None]:

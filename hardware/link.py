@@ -212,8 +212,8 @@ class ControllerLink:
                 self.last_error = f"handshake after reconnecting: {exc}"
 
     def position(self, arm: str) -> np.ndarray:
-        """The arm's position as its controller last reported it (``STATUS``; a ``MOVETO``'s
-        target once done), in the arm's own terms (``models[arm]``)."""
+        """The arm's position as its controller last reported it (its last ``STATUS``), in
+        the arm's own terms (``models[arm]``)."""
         return self._positions[arm].copy()
 
     def describe(self) -> dict:
