@@ -21,7 +21,7 @@ import numpy as np
 from app.audit import AuditLog
 from app.frames import FramePipeline, NoFrame
 from app.loop import ApprovalLoop, Conflict
-from hardware.controllers import Controllers
+from hardware.lighting import Lighting
 from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration import Calibration
 from vision.quality import coverage_advice, coverage_map, coverage_of
@@ -77,7 +77,7 @@ class CalibrationSession:
     Args:
         frames: The frame pipeline (captures are its next fresh frames).
         loop: The approval loop, suspended during each capture.
-        controllers: The controllers (one of them switches the projectors).
+        lighting: The projectors (held during each capture, frames labelled by what was lit).
         audit: The audit log.
         calibration: The calibration in force (its light planes are calibrated anew).
         projectors_enabled: The projectors lit in normal operation (restored after a capture).
@@ -89,10 +89,10 @@ class CalibrationSession:
     cols, rows, square_mm = 9, 6, 30.0
     target = Target("checkerboard", cols, rows, square_mm)
 
-    def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, controllers: Controllers, audit: AuditLog,
+    def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, lighting: Lighting, audit: AuditLog,
                  calibration: Calibration, projectors_enabled: list[str], data_dir: Path,
                  board_holder: BoardHolder | None = None):
-        self.frames, self.loop, self.controllers, self.audit = frames, loop, controllers, audit
+        self.frames, self.loop, self.lighting, self.audit = frames, loop, lighting, audit
         self.planes = calibration.planes
         self.in_force = calibration
         self.projectors_enabled = list(projectors_enabled)
@@ -111,9 +111,11 @@ class CalibrationSession:
     def stop(self) -> None:
         self.clear()
 
-    def _frame(self) -> np.ndarray:
+    def _frame(self, lit: frozenset[str]) -> np.ndarray:
+        """The next frame exposed after now with exactly ``lit`` lit (switched first)."""
+        self.lighting.set(lit)
         try:
-            return self.frames.fresh(time.time()).frame.image
+            return self.frames.fresh(time.time(), lit=lit).frame.image
         except NoFrame as exc:
             raise Conflict(str(exc)) from None
 
@@ -125,31 +127,25 @@ class CalibrationSession:
         """
         if len(self.captures) >= MAX_CAPTURES:
             raise Conflict(f"{MAX_CAPTURES} captures are kept already: compute and save, or clear, first")
-        link = self.controllers
         names = [p.name for p in self.planes]
         if kind == "plane" and plane not in names:
             raise CalibrationRefused(f"plane: expected one of {', '.join(names)}, got {plane!r}")
         if kind not in ("camera", "plane", "bar"):
             raise CalibrationRefused(f"kind: expected camera, plane or bar, got {kind!r}")
         enabled = set(self.projectors_enabled)
-        with self._lock, self.loop.suspended("calibration capture", who):
+        with self._lock, self.loop.suspended("calibration capture", who), self.lighting.hold("calibration"):
             try:
                 if self.board_holder is not None and kind == "bar":
                     self.board_holder.hold_bar(self._rng)
                 elif self.board_holder is not None:
                     self.board_holder.hold_board(plane if kind == "plane" else None, self._rng, cols=self.cols,
                                                  rows=self.rows, square_mm=self.square_mm)
-                for name in names:
-                    # A bar is seen by every plane at once; a plane's view by its own alone.
-                    link.set_projector(name, kind == "bar" or (kind == "plane" and name == plane))
-                image = self._frame()
-                dark = None
-                if kind == "plane":
-                    link.set_projector(plane, False)
-                    dark = self._frame()
+                # A bar is seen by every plane at once; a plane's view by its own alone.
+                image = self._frame(frozenset(names) if kind == "bar" else
+                                    frozenset([plane]) if kind == "plane" else frozenset())
+                dark = self._frame(frozenset()) if kind == "plane" else None
             finally:
-                for name in names:
-                    link.set_projector(name, name in enabled)
+                self.lighting.set(frozenset(enabled))
                 if self.board_holder is not None:
                     self.board_holder.set_board(None)
         seen = None if kind == "bar" else self.target.find(dark if dark is not None else image)

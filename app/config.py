@@ -6,14 +6,27 @@ beam_radius_mm = 25.0     # the beams' radius, held fixed by the fit
 
 [camera]
 source = "sim"            # "sim"; a device index ("0"); "/dev/video0"; a stream URL; a video
-                          # file; or "replay:<folder or glob>"
+                          # file; "replay:<folder or glob>"; "pylon://SERIAL" (a Basler
+                          # camera, pip install -e '.[pylon]'; "pylon://": the first); or
+                          # "genicam://SERIAL" (any GenTL producer's, pip install -e
+                          # '.[genicam]', with producer = "<path of its .cti>")
 channel = "grey"          # or "red", "green", "blue": a colour camera's channel of the lasers
 rate_hz = 15.0
 background_subtraction = false   # alternate lit and dark frames, measure with the dark one:
                           # in room light, and on dirty or textured beams (whose albedo the
                           # dark frame shows, and the measurement divides out)
 record = ""               # folder to record every frame and its measurement to
-# width, height, exposure, gain: passed to OpenCV where the backend allows
+# trigger = "software"    # "free": the camera exposes on its own (OpenCV's way);
+                          #   "software": when the station asks (GenICam's and the simulated
+                          #   camera's default); "hardware": on the controller's trigger
+                          #   output (TRIG, every 1/rate_hz), frames paired by its pulses
+queue = 4                 # frames the camera's driver buffers (V4L2: 4)
+# exposure_us, gain_db, width, height: set on the camera (OpenCV: where the backend allows)
+# pixel_format = "Mono8"  # or "Mono12" (GenICam; scaled to 8 bits, see docs/cameras.md)
+# offset_x, offset_y      # the region of interest's corner (GenICam), with width, height
+# producer = ""           # genicam://: the GenTL producer (.cti) to load
+# features = {}           # GenICam: further features by name, set last, e.g. pylon's
+                          #   emulation {ImageFilename = "<folder>", ImageFileMode = "On"}
 
 [serial]
 url = "sim://"            # the controller of both arms: any pyserial URL ("/dev/ttyACM0",
@@ -58,6 +71,8 @@ verify_timeout_s = 10.0   # no verifying frames this long after a move: fault
 
 [projectors]
 enabled = ["L1", "L2", "K1", "K2"]
+latency_ms = 30.0         # the longest a projector takes to light or go dark after its
+                          #   controller confirmed: frames exposed meanwhile are dropped
 
 [auth]                    # bearer tokens, 16 printable ASCII characters or more;
 viewer_token = ""         #   TRUSSALIGN_{VIEWER,OPERATOR,ADMIN}_TOKEN override these; without
@@ -79,6 +94,11 @@ arm_kind = "cartesian"    # or "joint": each arm the reference 4-axis positioner
                           #   two cross shifts, soft limits, homed after each start)
 motion_log = ""           # file: one JSON line per motion the simulated controllers start,
                           #   finish or halt (the truth of what the arms did)
+camera = "on-demand"      # or "free-running": a camera as real ones are, exposing on its own
+camera_queue = 4          #   into a queue of this many buffers (read oldest first), each
+camera_exposure_ms = 10.0 #   exposure this long, with a timestamp (camera_timestamps)
+camera_timestamps = true
+projector_latency_ms = 20.0   # the simulated projectors switch this long after a command
 
 [sim.faults]              # faults for demos and tests: line faults (probabilities per line),
 drop_rx = 0.0             #   delay_s, lose_next_done, lose_next_ok, stick_next_move,
@@ -121,10 +141,32 @@ class CameraConfig(_Section):
     rate_hz: Positive = 15.0
     background_subtraction: bool = False
     record: str = ""
+    trigger: Literal["free", "software", "hardware"] | None = None  # None: the source's own way
+    queue: int = Field(default=4, ge=1, le=64)
+    exposure_us: float | None = Field(default=None, gt=0, le=10_000_000)
+    gain_db: float | None = Field(default=None, ge=-20, le=60)
+    pixel_format: Literal["Mono8", "Mono12"] | None = None
     width: int | None = Field(default=None, gt=0)
     height: int | None = Field(default=None, gt=0)
-    exposure: float | None = None
-    gain: float | None = None
+    offset_x: int | None = Field(default=None, ge=0)
+    offset_y: int | None = Field(default=None, ge=0)
+    producer: str = ""
+    features: dict[Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_]*$")], str] = {}
+
+    @model_validator(mode="after")
+    def _source_can(self) -> "CameraConfig":
+        genicam = self.source.lower().startswith(("pylon://", "genicam://"))
+        if not genicam:
+            for key in ("pixel_format", "offset_x", "offset_y", "features"):
+                if getattr(self, key):
+                    raise ValueError(f"{key}: only a GenICam camera (pylon://, genicam://) takes it; "
+                                     f"source is {self.source!r}")
+            if self.trigger in ("software", "hardware") and self.source != "sim":
+                raise ValueError(f"trigger = {self.trigger!r}: only a GenICam camera (pylon://, genicam://) or "
+                                 f"the simulated one takes a trigger; source is {self.source!r} (free)")
+        if self.source.lower().startswith("genicam://") and not self.producer:
+            raise ValueError("producer: genicam:// needs the path of its GenTL producer (.cti)")
+        return self
 
 
 CONTROLLER_SCHEMES = ("sim://", "ur://")  # besides pyserial's own URLs and device paths
@@ -191,6 +233,7 @@ class LoopConfig(_Section):
 
 class ProjectorsConfig(_Section):
     enabled: list[str] = ["L1", "L2", "K1", "K2"]
+    latency_ms: float = Field(default=30.0, ge=0, le=1000)
 
 
 Probability = Annotated[float, Field(ge=0, le=1)]
@@ -224,6 +267,11 @@ class SimConfig(_Section):
     actuation_error: float = Field(default=0.02, ge=0, le=0.5)
     arm_kind: Literal["cartesian", "joint"] = "cartesian"
     motion_log: str = ""
+    camera: Literal["on-demand", "free-running"] = "on-demand"
+    camera_queue: int = Field(default=4, ge=1, le=64)
+    camera_exposure_ms: float = Field(default=10.0, gt=0, le=1000)
+    camera_timestamps: bool = True
+    projector_latency_ms: float = Field(default=20.0, ge=0, le=1000)
     faults: SimFaultsConfig = SimFaultsConfig()
 
 
@@ -267,7 +315,22 @@ class StationConfig(_Section):
             keys = ", ".join("serial.url" if not arm else f"arms.{arm}.controller" for arm in urls)
             raise ValueError(f"{keys}: all controllers simulated (sim://) or none, got "
                              f"{', '.join(repr(u) for u in urls.values())}")
+        if self.camera.source == "sim":
+            can = {"on-demand": ("software",), "free-running": ("free", "hardware")}[self.sim.camera]
+            if self.camera.trigger not in (None, *can):
+                raise ValueError(f"camera.trigger = {self.camera.trigger!r}: the simulated {self.sim.camera} camera "
+                                 f"takes {' or '.join(can)} (sim.camera chooses the camera)")
         return self
+
+    @property
+    def trigger(self) -> str:
+        """The camera's trigger: the config's, else the source's own way."""
+        c = self.camera
+        if c.trigger:
+            return c.trigger
+        if c.source == "sim":
+            return "software" if self.sim.camera == "on-demand" else "free"
+        return "software" if c.source.lower().startswith(("pylon://", "genicam://")) else "free"
 
     def controller_urls(self) -> dict[str, str]:
         """Each arm named in ``[arms]`` with its controller's URL (``[serial] url`` unless

@@ -19,6 +19,7 @@ from hardware.link import LinkError
 from vision.geometry import Axis
 from vision.measure import Measurement, Pipeline
 from vision.planner import misalignment
+from vision.stripes import exposure_of
 
 log = logging.getLogger("trussalign")
 
@@ -61,6 +62,13 @@ class MeasuredFrame:
             a, b = axes.values()
             mis = misalignment(a, b)
         return MeasuredFrame(frame.id, frame.timestamp, axes, missing, mis, frame, measurement, time.time())
+
+    @cached_property
+    def exposure(self) -> dict | None:
+        """How well its stripes are exposed (``vision.stripes.exposure_of``), or None."""
+        if self.frame is None or self.measurement is None:
+            return None
+        return exposure_of(self.frame.image, self.measurement.stripes)
 
     @cached_property
     def json(self) -> dict[str, Any]:
@@ -130,15 +138,21 @@ class FramePipeline:
             if self._thread.is_alive():
                 raise RuntimeError("the frame thread did not end within 5 s")
 
-    def fresh(self, after_s: float, timeout_s: float = 15.0) -> MeasuredFrame:
-        """The next measured frame captured after ``after_s`` (seconds since the epoch).
+    def fresh(self, after_s: float, timeout_s: float = 15.0, *, lit: frozenset[str] | None = None) -> MeasuredFrame:
+        """The next measured frame captured after ``after_s`` (seconds since the epoch),
+        with exactly ``lit`` lit when given.
 
         Raises:
             NoFrame: none within ``timeout_s``.
         """
         deadline = time.monotonic() + timeout_s
+
+        def waiting() -> bool:
+            m = self.latest
+            return m is None or m.timestamp <= after_s or (lit is not None and m.frame is not None and m.frame.lit != lit)
+
         with self.new_frame:
-            while self.latest is None or self.latest.timestamp <= after_s:
+            while waiting():
                 if self._stop.is_set() or not self.new_frame.wait(max(0.0, deadline - time.monotonic())):
                     raise NoFrame(f"no frame from the camera for {timeout_s:.0f} s ({self.error or 'no error'})")
             return self.latest

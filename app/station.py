@@ -24,8 +24,9 @@ from app.calibration import CalibrationSession
 from app.config import StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
 from app.loop import ApprovalLoop, LoopSettings, State
-from hardware.camera import BackgroundSubtraction, CameraSource, OpenCVCamera, Recorder, ReplaySource
+from hardware.camera import CameraSource, OpenCVCamera, Recorder, ReplaySource
 from hardware.controllers import Controller, Controllers
+from hardware.lighting import Lighting, LitFrames
 from hardware.link import ControllerLink, LinkError
 from hardware.sim.station import sim_name
 from vision.calibration import Calibration
@@ -206,7 +207,8 @@ class Station:
 
             # sim://NAME names a controller; a bare sim:// takes the first free name (tests run several).
             self.sim = start_sim_station(**c.sim.model_dump(), rate_hz=c.camera.rate_hz,
-                                         name=sim_name(c.serial.url) or None, controllers=sim_controllers(c))
+                                         name=sim_name(c.serial.url) or None, controllers=sim_controllers(c),
+                                         hardware_trigger=c.trigger == "hardware")
             self._add(Device("simulation", _nothing, self.sim.close))
         elif not c.calibration.file:
             raise ValueError("calibration.file: a real station needs its calibration file "
@@ -214,10 +216,14 @@ class Station:
         self.calibration = Calibration.load(c.calibration.file) if c.calibration.file else self.sim.rig.calibration
         self.controllers = Controllers(self._controllers())
         self._add(Device("controllers", self.controllers.connect, self.controllers.close))
-        for name in self.controllers.projectors or c.projectors.enabled:
-            self.controllers.set_projector(name, name in c.projectors.enabled)
+        self.lighting = Lighting(self.controllers.set_projector,
+                                 frozenset(self.controllers.projectors or c.projectors.enabled),
+                                 latency_s=c.projectors.latency_ms / 1000.0, trigger_period_s=self._trigger_period_s)
+        self.lighting.set(frozenset(c.projectors.enabled))
         self.camera = self._camera()
         self._add(Device("camera", _nothing, self.camera.close))
+        if c.trigger == "hardware":
+            self._start_trigger()
         self.frames = FramePipeline(self.camera, self._pipeline(self.method), on_error=self._record_error)
         self.loop = ApprovalLoop(self.controllers, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
@@ -233,7 +239,7 @@ class Station:
         self.scene = LiveScene(host=self.viser[0], port=self.viser[1], **scene_args) if self.viser \
             else StationScene(**scene_args)
         self.calibration_session = CalibrationSession(
-            frames=self.frames, loop=self.loop, controllers=self.controllers, audit=self.audit, calibration=self.calibration,
+            frames=self.frames, loop=self.loop, lighting=self.lighting, audit=self.audit, calibration=self.calibration,
             projectors_enabled=c.projectors.enabled, data_dir=self.data_dir, board_holder=self.sim)
         self.watchdog = Watchdog(self)
         # The consumers first, so that none misses a frame; the pipeline, then its watchdog, last.
@@ -268,28 +274,52 @@ class Station:
     def _pipeline(self, method: str) -> Pipeline:
         return Pipeline(self.calibration, method=method, radius_mm=self.config.beam_radius_mm)
 
+    @property
+    def _trigger_period_s(self) -> float | None:
+        """The controller's trigger period (whole milliseconds), with a hardware trigger."""
+        c = self.config
+        return round(1000.0 / c.camera.rate_hz) / 1000.0 if c.trigger == "hardware" else None
+
+    def _start_trigger(self) -> None:
+        """Start the controller's trigger output, the camera armed: its first frame is the
+        first pulse after the count the controller answered last."""
+        switch = self.lighting.set(self.lighting.state or frozenset())
+        if switch.pulses is None:
+            raise ValueError('camera.trigger = "hardware": the controller answered no exposure counter '
+                             '(protocol 3 has it); use trigger = "software" or "free"')
+        raw = getattr(self.camera, "source", self.camera)
+        if hasattr(raw, "pulse_base"):
+            raw.pulse_base = switch.pulses[1]
+        self.controllers.trigger(round(self._trigger_period_s * 1000))
+        self._add(Device("trigger", _nothing, lambda: self.controllers.trigger(0)))
+
     def _camera(self) -> CameraSource:
-        c = self.config.camera
-        lit = lambda: frozenset(self.config.projectors.enabled)  # noqa: E731
+        """The camera source; any but a replay with its frames labelled by what was lit
+        (``LitFrames``), uncertain ones dropped."""
+        config = self.config
+        c = config.camera
+        source: CameraSource
         if c.source == "sim":
             if self.sim is None:
                 raise ValueError('camera.source = "sim" needs the simulated controller (serial.url = "sim://")')
-            source: CameraSource = self.sim.camera
+            source = self.sim.camera
         elif c.source.startswith("replay:"):
-            source = ReplaySource(c.source[len("replay:"):], rate_hz=c.rate_hz, channel=c.channel)
+            return ReplaySource(c.source[len("replay:"):], rate_hz=c.rate_hz, channel=c.channel)
+        elif c.source.lower().startswith(("pylon://", "genicam://")):
+            from hardware.genicam import GenTLCamera, PylonCamera, Settings
+
+            settings = Settings(trigger=config.trigger, exposure_us=c.exposure_us, gain_db=c.gain_db,
+                                pixel_format=c.pixel_format, width=c.width, height=c.height, offset_x=c.offset_x,
+                                offset_y=c.offset_y, queue=c.queue, features=dict(c.features))
+            scheme, serial = c.source.split("://", 1)
+            source = PylonCamera(serial, settings) if scheme.lower() == "pylon" \
+                else GenTLCamera(serial, c.producer, settings)
         else:
             dev = int(c.source) if c.source.isdigit() else c.source
-            source = OpenCVCamera(dev, lit, width=c.width, height=c.height, fps=c.rate_hz,
-                                  exposure=c.exposure, gain=c.gain, channel=c.channel)
-        if c.background_subtraction:
-            names = frozenset(self.config.projectors.enabled)
-
-            def set_projectors(on: frozenset[str]) -> None:
-                for name in sorted(names):
-                    self.controllers.set_projector(name, name in on)
-
-            source = BackgroundSubtraction(source, set_projectors, names)
-        return source
+            source = OpenCVCamera(dev, width=c.width, height=c.height, fps=c.rate_hz, exposure_us=c.exposure_us,
+                                  gain_db=c.gain_db, queue=c.queue, channel=c.channel)
+        return LitFrames(source, self.lighting, background=c.background_subtraction,
+                         lit_state=frozenset(config.projectors.enabled))
 
     def _record_error(self, what: str) -> None:
         self.audit.record("pipeline_error", error=what)

@@ -1,28 +1,30 @@
 """Camera sources behind one interface, and recording.
 
 Every source's ``read()`` blocks until the next ``Frame``: a monotonically increasing
-id, the capture time, which projectors were lit, the image, and in background-subtraction
-mode the paired projectors-off image. Sources:
+id, the capture time, the image, and the evidence of when it was exposed (the bounds of
+its exposure on the monotonic clock, the trigger pulse, the camera's frame counter), from
+which ``hardware.lighting`` labels what was lit and pairs lit and dark frames. Sources:
 
 - ``OpenCVCamera``: ``cv2.VideoCapture`` on a device index, ``/dev/video*``, a stream URL
   or a video file; reconnects with back-off when the device vanishes.
 - ``ReplaySource``: a folder or glob of images (``name.png`` with ``name.dark.png``), or a
   recording (a folder with ``index.jsonl``), looping or once, at a given rate.
+- ``hardware.genicam``: industrial GenICam cameras through pypylon and harvesters.
 
-``BackgroundSubtraction`` wraps any source: it switches the projectors on and off between
-frames and pairs each lit frame with the dark one after it. ``Recorder`` writes any
-source's frames (PNG) and an index with their measurements (JSON Lines).
+``Recorder`` writes any source's frames (PNG) and an index with their measurements (JSON Lines).
 """
 
 from __future__ import annotations
 
 import glob
 import json
+import math
 import threading
 import time
-from dataclasses import dataclass, replace
+from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -41,6 +43,11 @@ class Frame:
         lit: Names of the projectors that were on.
         image: (H, W) uint8 grey image.
         dark: (H, W) uint8 image with the projectors off, when paired.
+        exposed: ``(from, until)``, monotonic seconds: the whole exposure lay within
+            these (the source's evidence: a camera timestamp, a software trigger, or the
+            read time less what the camera's queue can hold); None: unknown.
+        trigger: The controller's trigger pulse it was exposed on (hardware trigger).
+        counter: The camera's own frame counter, where it has one (gaps: frames lost).
     """
 
     id: int
@@ -48,6 +55,9 @@ class Frame:
     lit: frozenset[str]
     image: np.ndarray
     dark: np.ndarray | None = None
+    exposed: tuple[float, float] | None = None
+    trigger: int | None = None
+    counter: int | None = None
 
 
 class CameraError(RuntimeError):
@@ -56,6 +66,7 @@ class CameraError(RuntimeError):
 
 class CameraSource(Protocol):
     name: str
+    trigger: str  # "free" (exposes on its own), "software" (when read) or "hardware"
 
     def read(self, timeout_s: float = 5.0) -> Frame: ...
 
@@ -78,27 +89,56 @@ class Pacer:
         self.next = max(self.next + self.period, time.monotonic() - self.period)
 
 
+class ReadBound:
+    """Bounds a frame's exposure from the read times alone, for a camera without timestamps.
+
+    A driver holds at most ``queue`` frames and exposes one more: when a read returns, at
+    most ``queue`` frames exist that are not read yet, so the frame read ``queue + 1`` reads
+    later began its exposure after that return, however long the reader paused.
+    """
+
+    def __init__(self, queue: int):
+        self._returns: deque[float] = deque([-math.inf] * (queue + 1), maxlen=queue + 1)
+
+    def exposed(self) -> tuple[float, float]:
+        """The bounds of the frame just read (call once per frame, when its read returns)."""
+        now = time.monotonic()
+        bound = (self._returns[0], now)
+        self._returns.append(now)
+        return bound
+
+
 class OpenCVCamera:
     """``cv2.VideoCapture`` with reconnection.
 
+    A free-running camera: a frame's exposure is bounded by its buffer timestamp where it
+    is on the monotonic clock (V4L2's, ``CAP_PROP_POS_MSEC``), else by the read times and
+    the driver's queue (``ReadBound``; V4L2 keeps four buffers).
+
     Args:
         source: Device index, ``/dev/video*`` path, stream URL or video file.
-        lit_fn: Returns the names of the projectors now on (from the controller).
-        width, height, fps, exposure, gain: Passed to the backend where it allows.
+        width, height, fps: Passed to the backend where it allows.
+        exposure_us: Exposure time; to V4L2 in its unit (100 us), where the backend allows.
+        gain_db: Passed as the backend's gain where it allows.
+        queue: Frames the camera's driver buffers (V4L2: 4).
         reconnect_max_s: Longest back-off between reconnection attempts.
         channel: ``grey``, or the lasers' colour channel of a colour camera (``to_grey``).
     """
 
-    def __init__(self, source: int | str, lit_fn: Callable[[], frozenset[str]] = frozenset, *,
-                 width: int | None = None, height: int | None = None, fps: float | None = None,
-                 exposure: float | None = None, gain: float | None = None, reconnect_max_s: float = 5.0,
-                 channel: str = "grey"):
+    trigger = "free"
+
+    def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
+                 fps: float | None = None, exposure_us: float | None = None, gain_db: float | None = None,
+                 queue: int = 4, reconnect_max_s: float = 5.0, channel: str = "grey"):
         self.name = f"opencv:{source}"
         self.channel = channel
         self._source = source
-        self._lit_fn = lit_fn
-        self._props = {cv2.CAP_PROP_FRAME_WIDTH: width, cv2.CAP_PROP_FRAME_HEIGHT: height,
-                       cv2.CAP_PROP_FPS: fps, cv2.CAP_PROP_EXPOSURE: exposure, cv2.CAP_PROP_GAIN: gain}
+        self._period_s = 1.0 / fps if fps else 0.2
+        self._exposure_s = (exposure_us or 0.0) * 1e-6 or self._period_s
+        self._queue = queue
+        self._props = {cv2.CAP_PROP_FRAME_WIDTH: width, cv2.CAP_PROP_FRAME_HEIGHT: height, cv2.CAP_PROP_FPS: fps,
+                       cv2.CAP_PROP_EXPOSURE: None if exposure_us is None else exposure_us / 100.0,
+                       cv2.CAP_PROP_GAIN: gain_db}
         self._reconnect_max_s = reconnect_max_s
         self._cap: cv2.VideoCapture | None = None
         self._next_id = 1
@@ -116,6 +156,7 @@ class OpenCVCamera:
             if value is not None:
                 cap.set(prop, value)  # backends ignore what they do not support
         self._cap, self.connected, self.error = cap, True, ""
+        self._bound = ReadBound(self._queue)
         return True
 
     def read(self, timeout_s: float = 5.0) -> Frame:
@@ -129,7 +170,7 @@ class OpenCVCamera:
                         img = to_grey(img, self.channel, name=str(self._source))
                     except ImageError as exc:
                         raise CameraError(str(exc)) from None
-                    frame = Frame(self._next_id, time.time(), frozenset(self._lit_fn()), img)
+                    frame = Frame(self._next_id, time.time(), frozenset(), img, exposed=self._exposed())
                     self._next_id += 1
                     return frame
                 self._cap.release()
@@ -141,6 +182,14 @@ class OpenCVCamera:
             backoff = min(2 * backoff, self._reconnect_max_s)
             if self._open():
                 self.reconnects += 1
+
+    def _exposed(self) -> tuple[float, float]:
+        now = time.monotonic()
+        stamp = self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if self._cap is not None else 0.0
+        by_reads = self._bound.exposed()
+        if now - 2.0 < stamp <= now:  # a buffer timestamp on the monotonic clock (V4L2)
+            return stamp - self._exposure_s - self._period_s, stamp + self._period_s
+        return by_reads
 
     def status(self) -> dict:
         return {"source": self.name, "connected": self.connected, "reconnects": self.reconnects, "error": self.error}
@@ -161,6 +210,8 @@ class ReplaySource:
         rate_hz: Frames per second (0: as fast as read).
         channel: ``grey``, or the lasers' colour channel of colour images (``to_grey``).
     """
+
+    trigger = "software"  # a recorded frame is delivered when read, its lighting as recorded
 
     def __init__(self, pattern: str | Path, *, loop: bool = True, rate_hz: float = 0.0, channel: str = "grey"):
         self.channel = channel
@@ -218,37 +269,6 @@ class ReplaySource:
         pass
 
 
-class BackgroundSubtraction:
-    """Alternate lit and dark frames and pair them, for the pipeline's dark-frame path.
-
-    Args:
-        source: Any camera source.
-        set_projectors: Switches the named projectors on (and the others off), e.g.
-            through the controller link; called before each capture.
-        projectors: The projectors to light in the lit frames.
-    """
-
-    def __init__(self, source: CameraSource, set_projectors: Callable[[frozenset[str]], None],
-                 projectors: frozenset[str]):
-        self.source = source
-        self.name = f"{source.name}+dark"
-        self._set = set_projectors
-        self._projectors = frozenset(projectors)
-
-    def read(self, timeout_s: float = 5.0) -> Frame:
-        self._set(self._projectors)
-        lit = self.source.read(timeout_s)
-        self._set(frozenset())
-        dark = self.source.read(timeout_s)
-        return replace(lit, dark=dark.image)
-
-    def status(self) -> dict:
-        return {**self.source.status(), "background_subtraction": True}
-
-    def close(self) -> None:
-        self.source.close()
-
-
 class Recorder:
     """Writes frames as PNG and an ``index.jsonl`` line per frame, with its measurement."""
 
@@ -262,7 +282,8 @@ class Recorder:
         name = f"frames/{frame.id:07d}.png"
         cv2.imwrite(str(self.folder / name), frame.image)
         entry = {"id": frame.id, "timestamp": frame.timestamp, "lit": sorted(frame.lit), "image": name,
-                 "dark": None, "measurement": measurement}
+                 "dark": None, "exposed": frame.exposed, "trigger": frame.trigger, "counter": frame.counter,
+                 "measurement": measurement}
         if frame.dark is not None:
             entry["dark"] = f"frames/{frame.id:07d}.dark.png"
             cv2.imwrite(str(self.folder / entry["dark"]), frame.dark)

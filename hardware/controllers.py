@@ -216,6 +216,14 @@ class Controllers:
         owner = next((c for c in self.controllers if name in c.projectors), self.controllers[0])
         return owner.set_projector(name, on)
 
+    def trigger(self, period_ms: int) -> None:
+        """Pulse the camera trigger output of the controller of the projectors (the first
+        that has any) every ``period_ms`` (0: off)."""
+        owner = next((c for c in self.controllers if c.projectors), self.controllers[0])
+        if not hasattr(owner, "trigger"):
+            raise LinkError(f"camera.trigger = \"hardware\": controller {owner.url} has no trigger output")
+        owner.trigger(period_ms)
+
     @property
     def restart(self) -> str | None:
         """Why the station must fault: the controllers that restarted, or None."""

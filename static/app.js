@@ -183,6 +183,15 @@ function render(meta) {
     return tr;
   }));
   $("camera-health").textContent = `camera ${st.camera.connected ? "ok" : "down"}${st.camera.error ? ": " + st.camera.error : ""}`;
+  // The effective rate: frames measured of the camera's, and those dropped because what
+  // was lit while they were exposed was not certain (never measured).
+  const cam = st.camera;
+  const why = Object.entries(cam.dropped || {}).filter(([, n]) => n).map(([k, n]) => `${k} ${n}`).join(", ");
+  $("camera-rate").textContent = `${fmt(st.frame_rate_hz, 1)} of ${fmt(cam.rate_hz, 1)} frames/s measured` +
+    (cam.dropped_total ? ` · ${cam.dropped_total} dropped (${why})` : "");
+  const warning = cam.exposure ? cam.exposure.warning : "";
+  $("exposure-warning").hidden = !warning;
+  $("exposure-warning").textContent = warning;
   $("serial-health").textContent = `serial ${st.serial.connected ? "ok" : "down"}${st.serial.alarm ? " · alarm " + st.serial.alarm : ""}`;
   showControllers(st);
   noteChanges(meta, st);

@@ -560,3 +560,35 @@ class Centred(NamedTuple):
     peaks: np.ndarray
     skews_px: np.ndarray
     albedo_shift_px: np.ndarray
+
+
+SATURATED = 250  # grey level from which a stripe's centre counts as saturated
+SATURATED_SHARE = 0.1  # the exposure warns when more of the stripes' centre points saturate
+FAINT_PEAK = 25.0  # ... or when their median peak is below this (grey levels above background)
+
+
+def exposure_of(image: np.ndarray, stripes: tuple[Stripe, ...] | list[Stripe]) -> dict:
+    """How well the stripes are exposed, read where they are.
+
+    Returns:
+        ``saturated_share`` (of the traced stripes' centre points at or above
+        ``SATURATED``), ``peak_median`` (grey levels above background) and ``warning``
+        ("" when neither is out of bounds; else what is wrong and what to change).
+    """
+    traced = [s for s in stripes if s.traced and len(s.centre_px)]
+    if not traced:
+        return {"saturated_share": None, "peak_median": None, "warning": ""}
+    centres = np.concatenate([s.centre_px for s in traced])
+    h, w = image.shape[:2]
+    u = np.clip(np.rint(centres[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(centres[:, 1]).astype(int), 0, h - 1)
+    share = float(np.mean(image[v, u] >= SATURATED))
+    peak = float(np.median(np.concatenate([s.peak for s in traced])))
+    warning = ""
+    if share > SATURATED_SHARE:
+        warning = (f"stripes saturated at {share:.0%} of their centre points: lower camera.exposure_us or "
+                   f"camera.gain_db (a flat-topped stripe's centre is less certain)")
+    elif peak < FAINT_PEAK:
+        warning = (f"stripes faint ({peak:.0f} grey levels above background at their centre): raise "
+                   f"camera.exposure_us or camera.gain_db, or the projectors' power")
+    return {"saturated_share": round(share, 3), "peak_median": round(peak, 1), "warning": warning}

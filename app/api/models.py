@@ -46,10 +46,20 @@ class Averaged(BaseModel):
     tolerance: Misalignment
 
 
+class CameraExposure(BaseModel):
+    saturated_share: float | None  # of the stripes' centre points
+    peak_median: float | None  # grey levels above background
+    warning: str
+
+
 class CameraStatus(BaseModel):
     source: str
     connected: bool
     error: str
+    rate_hz: float  # the camera's configured rate (frame_rate_hz: what is measured)
+    dropped: dict[str, int] = {}  # frames dropped, by why (their lighting was not certain, ...)
+    dropped_total: int = 0
+    exposure: CameraExposure | None = None
     model_config = ConfigDict(extra="allow")
 
 

@@ -32,6 +32,7 @@ from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_ALARM, ERR_ARGS, ERR_FO
                                HEARTBEAT_BYTE, PROTOCOL_VERSION, FrameError, Reply, format_numbers, parse_command,
                                parse_numbers, unframe)
 from hardware.sim.arms import SimArms
+from hardware.sim.camera import Light
 from hardware.sim.port import SimPort
 from vision.geometry import Transform, angle_between_deg, rotation_from_rotvec_deg
 from vision.positioner import ArmModel
@@ -158,6 +159,7 @@ class SimController:
         self.noise_deg = noise_deg
         self.faults = Faults()
         self.projectors = {name: True for name in projectors}
+        self.light: Light | None = None  # the projectors' physical light, when a camera sees it
         self.executed: list[ExecutedMotion] = []
         self.state = "idle"
         self.alarm = "-"
@@ -396,6 +398,12 @@ class SimController:
         since, period = self._trigger
         return self._exposures_before + int((time.monotonic() - since) / period)
 
+    def pulses(self) -> tuple[float, float, int] | None:
+        """The trigger output as a camera wired to it sees it: ``(since, period_s,
+        count_before)`` (monotonic time it started, its period, the pulses before), or None."""
+        with self._lock:
+            return None if self._trigger is None else (*self._trigger, self._exposures_before)
+
     def _trig(self, cmd) -> None:
         if len(cmd.args) != 1 or not cmd.args[0].isdigit() or int(cmd.args[0]) > 60000:
             self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} TRIG takes a period in ms (0: off)"))
@@ -544,7 +552,8 @@ class SimController:
             self._reply(Reply("err", cmd.seq, f"{ERR_ARGS} PROJ takes a projector ({','.join(self.projectors)}) and 0 or 1"))
             return
         self.projectors[cmd.args[0]] = cmd.args[1] == "1"
-        self.arms.version += 1
+        if self.light is not None:
+            self.light.switch(cmd.args[0], cmd.args[1] == "1")
         self._outcomes[cmd.seq] = "done"
         at = f"exposures={self.exposures} t_us={int((time.monotonic() - self._boot_t) * 1e6)}" \
             if self.protocol >= 3 else ""

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from hardware.sim.arms import SimArms
-from hardware.sim.camera import SimCamera
+from hardware.sim.camera import FreeRunningCamera, Light, SimCamera
 from hardware.sim.controller import FirmwareLimits, SimController
 from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
 from vision.render import Beam, Board, Scene
@@ -57,7 +57,7 @@ class SimStation:
     rig: Rig
     arms: SimArms
     controllers: dict[str, SimController]
-    camera: SimCamera
+    camera: SimCamera | FreeRunningCamera
     wall: bool
     name: str = "station"
     board: Board | None = None
@@ -157,7 +157,10 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
                       faults: dict | None = None, arm_kind: str = "cartesian", motion_log: str = "",
                       limits: FirmwareLimits = FirmwareLimits(), tcp_port: int | None = None,
                       name: str | None = None,
-                      controllers: dict[str, tuple[str, ...] | None] | None = None) -> SimStation:
+                      controllers: dict[str, tuple[str, ...] | None] | None = None,
+                      camera: str = "on-demand", camera_queue: int = 4, camera_exposure_ms: float = 10.0,
+                      camera_timestamps: bool = True, projector_latency_ms: float = 20.0,
+                      hardware_trigger: bool = False) -> SimStation:
     """Start the simulated station, visibly misaligned (seeded), and its pty.
 
     The keyword arguments up to ``faults`` are the station config's ``[sim]`` section,
@@ -179,6 +182,12 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
         controllers: Controller name -> the arms it drives (a controller per arm; None:
             the arms no other names; the name "" is ``name``); None: one controller, named
             ``name``, of both arms.
+        camera: ``on-demand`` (exposes when read, fast) or ``free-running`` (as a real
+            camera: continuous exposures into a queue of ``camera_queue`` buffers, each
+            ``camera_exposure_ms`` long, with or without ``camera_timestamps``).
+        projector_latency_ms: The projectors' light changes this long after a command.
+        hardware_trigger: The free-running camera exposes on the first controller's
+            trigger pulses (``TRIG``) instead of on its own.
 
     Raises:
         ValueError: a simulation or a controller of that name runs already, or an arm
@@ -229,13 +238,20 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
     if tcp_port is not None:
         first.start_tcp(tcp_port)
     station = SimStation(rig, arms, made, None, wall, name)
-    station.camera = SimCamera(
-        scene_fn=station.scene,
-        version_fn=lambda: arms.version,
-        lit_fn=lambda: frozenset(k for k, on in first.projectors.items() if on),
-        rate_hz=rate_hz, seed=seed + 1,
-        loss=None if loss_at is None else (time.time() + loss_at, time.time() + loss_at + loss_for),
-    )
+    first.light = Light(tuple(first.projectors), projector_latency_ms / 1000.0)
+    common = dict(scene_fn=station.scene, version_fn=lambda: arms.version, light=first.light, rate_hz=rate_hz,
+                  seed=seed + 1, loss=None if loss_at is None else (time.time() + loss_at, time.time() + loss_at + loss_for))
+    if camera == "free-running":
+        station.camera = FreeRunningCamera(**common, queue=camera_queue, exposure_s=camera_exposure_ms / 1000.0,
+                                           timestamps=camera_timestamps,
+                                           pulses=first.pulses if hardware_trigger else None)
+    elif camera == "on-demand":
+        if hardware_trigger:
+            raise ValueError('camera.trigger = "hardware": the on-demand simulated camera has no trigger input '
+                             '(sim.camera = "free-running" has)')
+        station.camera = SimCamera(**common)
+    else:
+        raise ValueError(f"sim.camera: expected on-demand or free-running, got {camera!r}")
     _RUNNING[name] = station
     _CONTROLLERS.update(made)
     return station

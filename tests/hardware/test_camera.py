@@ -1,5 +1,6 @@
 """Camera sources: the simulated station's camera, OpenCV's real VideoCapture on a video
-file the test writes, replay, recording, and lit/dark pairing through the controller."""
+file the test writes, replay, recording, and lit/dark pairing through the controller
+(the free-running camera's pairing: tests/hardware/test_lighting.py)."""
 
 import json
 import time
@@ -8,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hardware.camera import (BackgroundSubtraction, CameraError, OpenCVCamera, Recorder, ReplaySource)
+from hardware.camera import CameraError, OpenCVCamera, Recorder, ReplaySource
+from hardware.lighting import Lighting, LitFrames
 from hardware.link import ControllerLink, MoveState
 from hardware.sim import start_sim_station
 from vision.geometry import angle_between_deg, distance_to_line
@@ -60,18 +62,14 @@ def test_a_move_shows_in_the_next_frames(sim):
 def test_background_subtraction_switches_projectors_through_the_controller(sim):
     station, link = sim
     names = frozenset(station.controller.projectors)
-
-    def set_projectors(on):
-        for name in sorted(names):
-            link.set_projector(name, name in on)
-
-    source = BackgroundSubtraction(station.camera, set_projectors, names)
+    lighting = Lighting(link.set_projector, names, latency_s=0.03)
+    source = LitFrames(station.camera, lighting, background=True, lit_state=names)
     frame = source.read()
     assert frame.lit == names and frame.dark is not None
     assert frame.image.astype(int).sum() > frame.dark.astype(int).sum()
     m = Pipeline(station.rig.calibration).measure(frame.image, frame.dark)
     assert all(c.found for c in m.beams)
-    set_projectors(names)
+    lighting.set(names)
 
 
 def test_opencv_capture_of_a_video_file(tmp_path, station_frame):
@@ -85,10 +83,17 @@ def test_opencv_capture_of_a_video_file(tmp_path, station_frame):
         cv2.putText(frame, str(k), (10, 40), cv2.FONT_HERSHEY_SIMPLEX, 1.2, 255, 3)
         writer.write(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
     writer.release()
-    cam = OpenCVCamera(str(path), lambda: frozenset({"L1"}), width=320, height=256)
-    frames = [cam.read() for _ in range(6)]
+    cam = OpenCVCamera(str(path), width=320, height=256, queue=4)
+    frames = []
+    for _ in range(6):
+        before = time.monotonic()
+        frames.append(cam.read())
+        # No timestamp on the monotonic clock from a file: the exposure is bounded by the
+        # read times, the queue's worth of reads back.
+        assert frames[-1].exposed[1] >= before
     assert [f.id for f in frames] == [1, 2, 3, 4, 5, 6]
-    assert frames[0].image.shape == (256, 320) and frames[0].lit == frozenset({"L1"})
+    assert frames[0].image.shape == (256, 320) and frames[0].lit == frozenset()
+    assert frames[4].exposed[0] == -np.inf and frames[5].exposed[0] > frames[0].exposed[1] - 1e-9
     # MJPG is lossy, but each frame is the one written.
     assert np.abs(frames[2].image.astype(int) - small.astype(int)).mean() < 6
     # At the end of the file the source reconnects (the file opens again) and says so.

@@ -1,0 +1,266 @@
+"""Which projectors were lit while a frame was exposed, by evidence, not by order.
+
+A camera does not expose the frame it is asked for when it is asked: a free-running
+camera keeps a queue of frames exposed earlier (V4L2 four), and a projector takes some
+milliseconds to switch after its controller confirmed. ``Lighting`` keeps the timeline of
+the projectors' switches, each with the window in which its light was uncertain: from
+the command until the controller confirmed it plus the projectors' longest switching time
+(``[projectors] latency_ms``). A frame is labelled with what was lit during its whole
+exposure from the best evidence it carries:
+
+1. the controller's trigger pulse it was exposed on (``Frame.trigger``, a hardware
+   trigger from the controller), against the exposure counter the controller answered at
+   each switch (protocol 3's ``PROJ ... exposures=<n>``);
+2. else the bounds of its exposure on the host's monotonic clock (``Frame.exposed``: a
+   camera's timestamp, a software trigger's time, or the read time less the camera's
+   queue), against the switch's window.
+
+A frame whose exposure may have overlapped a switch is uncertain: ``LitFrames`` drops it,
+never measures it, and counts it. With background subtraction it alternates lit and dark
+frames, pairs each lit frame with the next certainly dark one, and checks the pair from
+its pixels too: a pair whose stripe light (lit minus dark) is far below the recent pairs'
+(a dark frame that carries stripe light, a lit one exposed across a switch) is dropped.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+
+from hardware.camera import CameraError, CameraSource, Frame
+
+HISTORY = 32  # switches kept: a frame exposed before the oldest is uncertain
+BRIGHTNESS_WINDOW = 15  # pairs whose stripe light the brightness check compares with
+BRIGHTNESS_FLOOR = 0.6  # a pair with less stripe light than this of the recent median is dropped
+STRIPE_LEVEL = 12  # grey levels of lit minus dark that count as stripe light
+
+
+@dataclass(frozen=True)
+class Switch:
+    """One confirmed change of the projectors.
+
+    Attributes:
+        state: The projectors lit after it.
+        start: Monotonic time the first command was sent.
+        settled: Monotonic time from which ``state`` certainly holds (confirmed plus latency).
+        pulses: ``(first, last)`` trigger counts the controller answered at its commands,
+            or None when it did not (protocol 1 and 2).
+    """
+
+    state: frozenset[str]
+    start: float
+    settled: float
+    pulses: tuple[int, int] | None = None
+
+
+class Lighting:
+    """The projectors' switches, and what was lit when.
+
+    Args:
+        switch: Switches one projector (``name, on``) and returns what the controller
+            answered of it (``exposures``, the trigger's counter), e.g.
+            ``Controllers.set_projector``.
+        names: The projectors this station switches.
+        latency_s: The longest a projector takes to switch after the controller confirmed.
+        trigger_period_s: The controller's trigger period, when it triggers the camera.
+    """
+
+    def __init__(self, switch: Callable[[str, bool], dict], names: frozenset[str], *, latency_s: float,
+                 trigger_period_s: float | None = None):
+        if not math.isfinite(latency_s) or latency_s < 0:
+            raise ValueError(f"latency_s: expected a finite number >= 0, got {latency_s!r}")
+        self._switch = switch
+        self.names = frozenset(names)
+        self.latency_s = latency_s
+        self.trigger_period_s = trigger_period_s
+        self._history: deque[Switch] = deque(maxlen=HISTORY)
+        self._lock = threading.Lock()
+        self._holder = ""
+
+    @property
+    def state(self) -> frozenset[str] | None:
+        """The projectors lit now (None before the first switch)."""
+        with self._lock:
+            return self._history[-1].state if self._history else None
+
+    @property
+    def settled(self) -> float:
+        """Monotonic time from which the present state certainly holds."""
+        with self._lock:
+            return self._history[-1].settled if self._history else math.inf
+
+    @property
+    def held(self) -> str:
+        """Who holds the projectors (a calibration capture), or ""."""
+        return self._holder
+
+    def set(self, on: frozenset[str]) -> Switch:
+        """Switch the projectors to ``on`` (the others off); returns the switch once confirmed.
+
+        A switch that fails half-way leaves the state unknown until the next one: every
+        frame after its start is uncertain.
+        """
+        on = frozenset(on) & self.names
+        start = time.monotonic()
+        with self._lock:
+            # Until confirmed, everything from now on is uncertain.
+            self._history.append(Switch(frozenset(), start, math.inf))
+        counts = []
+        for name in sorted(self.names):
+            answer = self._switch(name, name in on) or {}
+            if "exposures" in answer:
+                counts.append(int(answer["exposures"]))
+        settled = time.monotonic() + self.latency_s
+        pulses = (min(counts), max(counts)) if len(counts) == len(self.names) else None
+        switch = Switch(on, start, settled, pulses)
+        with self._lock:
+            self._history[-1] = switch
+        return switch
+
+    @contextmanager
+    def hold(self, who: str) -> Iterator["Lighting"]:
+        """The projectors belong to ``who`` (a calibration capture) until the block ends:
+        background subtraction leaves them alone meanwhile."""
+        self._holder = who
+        try:
+            yield self
+        finally:
+            self._holder = ""
+
+    def lit(self, frame: Frame) -> frozenset[str] | None:
+        """What was lit during the whole exposure of ``frame``; None when not certain."""
+        with self._lock:
+            history = list(self._history)
+        if not history:
+            return None
+        if frame.trigger is not None and self.trigger_period_s and all(s.pulses for s in history):
+            return self._by_trigger(frame, history)
+        if frame.exposed is not None:
+            return self._by_time(frame.exposed, history)
+        return None
+
+    def _by_time(self, exposed: tuple[float, float], history: list[Switch]) -> frozenset[str] | None:
+        a, b = exposed
+        if not (math.isfinite(a) and math.isfinite(b)) or b < a:
+            return None
+        before: frozenset[str] | None = None  # unknown before the oldest switch kept
+        for s in history:
+            if b < s.start:
+                return before
+            if a < s.settled:
+                return None
+            before = s.state
+        return before
+
+    def _by_trigger(self, frame: Frame, history: list[Switch]) -> frozenset[str] | None:
+        period = self.trigger_period_s
+        k = frame.trigger
+        exposure = frame.exposed[1] - frame.exposed[0] if frame.exposed else period
+        # Pulse k is certainly before a switch answered at count n when its exposure ended
+        # before the switch began: k <= first - ceil(exposure / period); certainly after
+        # it once a whole latency has passed since: k >= last + 1 + ceil(latency / period).
+        ahead = math.ceil(max(exposure, 0.0) / period - 1e-9)
+        after = 1 + math.ceil(self.latency_s / period - 1e-9)
+        before: frozenset[str] | None = None
+        for s in history:
+            first, last = s.pulses
+            if k <= first - ahead:
+                return before
+            if k < last + after:
+                return None
+            before = s.state
+        return before
+
+
+def stripe_light(lit: np.ndarray, dark: np.ndarray) -> float:
+    """The stripe light of a lit/dark pair: the sum of lit minus dark over the pixels where
+    it exceeds ``STRIPE_LEVEL`` grey levels (what the projectors added)."""
+    diff = cv2.subtract(lit, dark)
+    _, mask = cv2.threshold(diff, STRIPE_LEVEL, 255, cv2.THRESH_BINARY)
+    return float(cv2.mean(diff, mask)[0] * cv2.countNonZero(mask))
+
+
+class LitFrames:
+    """A camera source whose frames carry what was lit, by evidence; uncertain ones dropped.
+
+    Args:
+        source: The camera.
+        lighting: The projectors' timeline (the station switches the projectors through it).
+        background: Alternate lit and dark frames and pair them (background subtraction).
+        lit_state: The projectors lit in the lit frames (the enabled ones).
+        max_drops: Frames dropped in a row before ``read`` gives up (``CameraError``).
+    """
+
+    def __init__(self, source: CameraSource, lighting: Lighting, *, background: bool = False,
+                 lit_state: frozenset[str] = frozenset(), max_drops: int = 200):
+        self.source = source
+        self.lighting = lighting
+        self.background = background
+        self.lit_state = frozenset(lit_state)
+        self.name = f"{source.name}+dark" if background else source.name
+        self._max_drops = max_drops
+        self.dropped = {"lighting uncertain": 0, "not the lighting asked for": 0, "brightness check": 0}
+        self._signal: deque[float] = deque(maxlen=BRIGHTNESS_WINDOW)
+
+    @property
+    def trigger(self) -> str:
+        return getattr(self.source, "trigger", "free")
+
+    def read(self, timeout_s: float = 5.0) -> Frame:
+        if not self.background or self.lighting.held:
+            return self._next(None, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            lit = self._next(self.lit_state, max(0.0, deadline - time.monotonic()))
+            dark = self._next(frozenset(), max(0.0, deadline - time.monotonic()))
+            if self._bright_enough(lit, dark):
+                return replace(lit, dark=dark.image)
+            if time.monotonic() > deadline:
+                raise CameraError(f"{self.name}: no lit/dark pair passed the brightness check in {timeout_s:.1f} s")
+
+    def _bright_enough(self, lit: Frame, dark: Frame) -> bool:
+        signal = stripe_light(lit.image, dark.image)
+        recent = sorted(self._signal)
+        self._signal.append(signal)  # kept even when refused: a scene that changed is learnt
+        if len(recent) >= 3 and signal < BRIGHTNESS_FLOOR * recent[len(recent) // 2]:
+            self.dropped["brightness check"] += 2
+            return False
+        return True
+
+    def _next(self, want: frozenset[str] | None, timeout_s: float) -> Frame:
+        """The next frame whose lighting is certain (and is ``want``, when given; the
+        projectors are switched to it first)."""
+        if want is not None and self.lighting.state != want:
+            self.lighting.set(want)
+        if self.trigger == "software":
+            # A software trigger exposes when asked: wait for the light instead of dropping.
+            wait = self.lighting.settled - time.monotonic()
+            if 0 < wait < timeout_s:
+                time.sleep(wait)
+        deadline = time.monotonic() + timeout_s
+        drops = 0
+        while True:
+            frame = self.source.read(max(0.0, deadline - time.monotonic()))
+            lit = self.lighting.lit(frame)
+            if lit is not None and (want is None or lit == want):
+                return replace(frame, lit=lit)
+            self.dropped["lighting uncertain" if lit is None else "not the lighting asked for"] += 1
+            drops += 1
+            if drops >= self._max_drops or time.monotonic() > deadline:
+                raise CameraError(f"{self.name}: {drops} frames in a row whose lighting was not certain "
+                                  f"(is [projectors] latency_ms long enough, and the camera's queue?)")
+
+    def status(self) -> dict:
+        return {**self.source.status(), "background_subtraction": self.background,
+                "dropped": dict(self.dropped), "dropped_total": sum(self.dropped.values())}
+
+    def close(self) -> None:
+        self.source.close()
