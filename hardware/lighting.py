@@ -41,6 +41,8 @@ HISTORY = 32  # switches kept: a frame exposed before the oldest is uncertain
 BRIGHTNESS_WINDOW = 15  # pairs whose stripe light the brightness check compares with
 BRIGHTNESS_FLOOR = 0.6  # a pair with less stripe light than this of the recent median is dropped
 STRIPE_LEVEL = 12  # grey levels of lit minus dark that count as stripe light
+REFERENCE_MARGIN_S = 0.5  # the brightness check's first pairs: this much clear of each switch
+REFERENCE_RETAKE = 8  # pairs refused in a row after which the reference is taken anew
 
 
 @dataclass(frozen=True)
@@ -135,19 +137,22 @@ class Lighting:
         finally:
             self._holder = ""
 
-    def lit(self, frame: Frame) -> frozenset[str] | None:
-        """What was lit during the whole exposure of ``frame``; None when not certain."""
+    def lit(self, frame: Frame, margin_s: float = 0.0) -> frozenset[str] | None:
+        """What was lit during the whole exposure of ``frame``; None when not certain.
+
+        ``margin_s`` widens each switch's uncertain window (a first reference pair, taken
+        well clear of the switches)."""
         with self._lock:
             history = list(self._history)
         if not history:
             return None
         if frame.trigger is not None and self.trigger_period_s and all(s.pulses for s in history):
-            return self._by_trigger(frame, history)
+            return self._by_trigger(frame, history, margin_s)
         if frame.exposed is not None:
-            return self._by_time(frame.exposed, history)
+            return self._by_time(frame.exposed, history, margin_s)
         return None
 
-    def _by_time(self, exposed: tuple[float, float], history: list[Switch]) -> frozenset[str] | None:
+    def _by_time(self, exposed: tuple[float, float], history: list[Switch], margin_s: float) -> frozenset[str] | None:
         a, b = exposed
         if not (math.isfinite(a) and math.isfinite(b)) or b < a:
             return None
@@ -155,12 +160,12 @@ class Lighting:
         for s in history:
             if b < s.start:
                 return before
-            if a < s.settled:
+            if a < s.settled + margin_s:
                 return None
             before = s.state
         return before
 
-    def _by_trigger(self, frame: Frame, history: list[Switch]) -> frozenset[str] | None:
+    def _by_trigger(self, frame: Frame, history: list[Switch], margin_s: float) -> frozenset[str] | None:
         period = self.trigger_period_s
         k = frame.trigger
         exposure = frame.exposed[1] - frame.exposed[0] if frame.exposed else period
@@ -168,7 +173,7 @@ class Lighting:
         # before the switch began: k <= first - ceil(exposure / period); certainly after
         # it once a whole latency has passed since: k >= last + 1 + ceil(latency / period).
         ahead = math.ceil(max(exposure, 0.0) / period - 1e-9)
-        after = 1 + math.ceil(self.latency_s / period - 1e-9)
+        after = 1 + math.ceil((self.latency_s + margin_s) / period - 1e-9)
         before: frozenset[str] | None = None
         for s in history:
             first, last = s.pulses
@@ -207,8 +212,9 @@ class LitFrames:
         self.lit_state = frozenset(lit_state)
         self.name = f"{source.name}+dark" if background else source.name
         self._max_drops = max_drops
-        self.dropped = {"lighting uncertain": 0, "not the lighting asked for": 0, "brightness check": 0}
-        self._signal: deque[float] = deque(maxlen=BRIGHTNESS_WINDOW)
+        self.dropped = {"lighting uncertain": 0, "stale (lit before the switch)": 0, "brightness check": 0}
+        self._signal: deque[float] = deque(maxlen=BRIGHTNESS_WINDOW)  # the stripe light of pairs kept
+        self._refused = 0
 
     @property
     def trigger(self) -> str:
@@ -226,13 +232,26 @@ class LitFrames:
             if time.monotonic() > deadline:
                 raise CameraError(f"{self.name}: no lit/dark pair passed the brightness check in {timeout_s:.1f} s")
 
+    @property
+    def _warm(self) -> bool:
+        """Whether the brightness check has its reference: until then each pair is taken
+        ``REFERENCE_MARGIN_S`` clear of the switches (a latency set too short shows then)."""
+        return len(self._signal) >= 3
+
     def _bright_enough(self, lit: Frame, dark: Frame) -> bool:
+        """Whether the pair carries as much stripe light as the recent pairs kept. After
+        ``REFERENCE_RETAKE`` refusals in a row (the scene changed) the reference is taken anew."""
         signal = stripe_light(lit.image, dark.image)
         recent = sorted(self._signal)
-        self._signal.append(signal)  # kept even when refused: a scene that changed is learnt
-        if len(recent) >= 3 and signal < BRIGHTNESS_FLOOR * recent[len(recent) // 2]:
+        if self._warm and signal < BRIGHTNESS_FLOOR * recent[len(recent) // 2]:
             self.dropped["brightness check"] += 2
+            self._refused += 1
+            if self._refused >= REFERENCE_RETAKE:
+                self._signal.clear()
+                self._refused = 0
             return False
+        self._signal.append(signal)
+        self._refused = 0
         return True
 
     def _next(self, want: frozenset[str] | None, timeout_s: float) -> Frame:
@@ -240,19 +259,20 @@ class LitFrames:
         projectors are switched to it first)."""
         if want is not None and self.lighting.state != want:
             self.lighting.set(want)
+        margin = 0.0 if want is None or self._warm else REFERENCE_MARGIN_S
         if self.trigger == "software":
             # A software trigger exposes when asked: wait for the light instead of dropping.
-            wait = self.lighting.settled - time.monotonic()
+            wait = self.lighting.settled + margin - time.monotonic()
             if 0 < wait < timeout_s:
                 time.sleep(wait)
         deadline = time.monotonic() + timeout_s
         drops = 0
         while True:
             frame = self.source.read(max(0.0, deadline - time.monotonic()))
-            lit = self.lighting.lit(frame)
+            lit = self.lighting.lit(frame, margin)
             if lit is not None and (want is None or lit == want):
                 return replace(frame, lit=lit)
-            self.dropped["lighting uncertain" if lit is None else "not the lighting asked for"] += 1
+            self.dropped["lighting uncertain" if lit is None else "stale (lit before the switch)"] += 1
             drops += 1
             if drops >= self._max_drops or time.monotonic() > deadline:
                 raise CameraError(f"{self.name}: {drops} frames in a row whose lighting was not certain "

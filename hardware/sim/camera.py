@@ -263,3 +263,16 @@ class FreeRunningCamera:
         with self._ready:
             self._ready.notify_all()
         self._thread.join(timeout=5)
+
+
+def stripe_share(image: np.ndarray, scene: Scene, lit: frozenset[str]) -> float:
+    """The truth of a frame's lighting, from its pixels alone: how much of the stripe light
+    of ``lit`` it carries (1: all of it; 0: none), against noise-free renders of the scene
+    with ``lit`` lit and with nothing lit. For tests and benches of the pairing."""
+    on = render_radiance(scene, lit)
+    off = render_radiance(scene, frozenset())
+    mask = (on - off) * 255.0 > 20.0
+    full = float(((on - off) * 255.0)[mask].sum())
+    if full <= 0:
+        raise ValueError(f"the scene shows no stripe light of {sorted(lit)}")
+    return float((image.astype(np.float32) - off * 255.0)[mask].sum()) / full

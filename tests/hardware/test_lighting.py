@@ -1,0 +1,206 @@
+"""Frames paired with the projectors by evidence: the lighting's rules on hand-made
+timelines, and the free-running simulated camera (a queue of buffers, projectors that
+switch late, partly lit exposures) judged from the pixels against noise-free renders
+(``stripe_share``), never from the station's own labels."""
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+from hardware.camera import Frame
+from hardware.lighting import BRIGHTNESS_FLOOR, Lighting, LitFrames
+from hardware.link import ControllerLink
+from hardware.sim import start_sim_station
+from hardware.sim.camera import stripe_share
+
+NAMES = frozenset({"L1", "L2", "K1", "K2"})
+# A frame exposed across a switch for even 3 % of its exposure (0.3 ms of 10) is caught:
+# the share over thousands of stripe pixels has a noise far below that.
+CLEAN = 0.03
+
+
+def frame(exposed=None, trigger=None) -> Frame:
+    return Frame(1, 0.0, frozenset(), np.zeros((2, 2), np.uint8), exposed=exposed, trigger=trigger)
+
+
+class Counter:
+    """A controller's PROJ answers: the trigger's count, advanced by hand."""
+
+    def __init__(self):
+        self.count = 0
+        self.calls = []
+
+    def __call__(self, name, on):
+        self.calls.append((name, on))
+        return {"exposures": self.count}
+
+
+def test_a_frame_is_labelled_by_time_only_outside_the_switches_uncertain_windows():
+    lighting = Lighting(lambda n, on: {}, NAMES, latency_s=0.02)
+    assert lighting.lit(frame((0.0, 1.0))) is None  # nothing switched yet: unknown
+    first = lighting.set(NAMES)
+    time.sleep(0.03)  # past the first's latency
+    second = lighting.set(frozenset({"L1"}))
+    assert second.settled >= second.start + 0.02 and first.pulses is None
+    between = (first.settled + 1e-6, second.start - 1e-6)
+    assert lighting.lit(frame(between)) == NAMES
+    assert lighting.lit(frame((second.settled, second.settled + 1.0))) == {"L1"}
+    assert lighting.lit(frame((second.start - 1e-6, second.start + 1e-6))) is None  # across the command
+    assert lighting.lit(frame((second.settled - 1e-3, second.settled + 1.0))) is None  # within the latency
+    assert lighting.lit(frame((first.start - 1.0, first.start - 0.5))) is None  # before the first switch
+    assert lighting.lit(frame((second.settled, second.settled + 1.0)), margin_s=0.5) is None
+    assert lighting.lit(frame((second.settled + 0.5, second.settled + 1.0)), margin_s=0.5) == {"L1"}
+    assert lighting.lit(frame(None)) is None and lighting.lit(frame((np.nan, 1.0))) is None
+
+
+def test_a_frame_is_labelled_by_its_trigger_pulse_against_the_counts_answered():
+    # Period 10 ms, latency 25 ms, exposure 5 ms; the switch answered at counts 100 and 101.
+    # Pulse k exposes at k*10 ms: certainly before the switch if its exposure ended before
+    # the first answer (k <= 99: the exposure of pulse 100 may straddle it); certainly
+    # after once 25 ms have passed after the last (pulse 101's time <= the answer < pulse
+    # 102's, so pulse 102 + 3 periods = 105 is the first certainly lit).
+    counter = Counter()
+    lighting = Lighting(counter, frozenset({"L1", "K1"}), latency_s=0.025, trigger_period_s=0.010)
+    counter.count = 50
+    lighting.set(frozenset({"L1", "K1"}))
+    counter.count = 100
+    original = lighting._switch
+    answers = iter([100, 101])
+    lighting._switch = lambda n, on: {"exposures": next(answers)}
+    switch = lighting.set(frozenset())
+    lighting._switch = original
+    assert switch.pulses == (100, 101)
+    labels = {k: lighting.lit(frame((0.0, 0.005), trigger=k)) for k in range(95, 110)}
+    assert all(labels[k] == {"L1", "K1"} for k in range(95, 100))
+    assert all(labels[k] is None for k in range(100, 105))
+    assert all(labels[k] == frozenset() for k in range(105, 110))
+    # A longer exposure (25 ms) reaches back: pulse 98's exposure may overlap the switch.
+    assert lighting.lit(frame((0.0, 0.025), trigger=98)) is None
+    assert lighting.lit(frame((0.0, 0.025), trigger=97)) == {"L1", "K1"}
+
+
+def test_a_switch_that_fails_leaves_every_later_frame_uncertain():
+    def fails(name, on):
+        raise OSError("the controller is gone")
+
+    lighting = Lighting(lambda n, on: {}, NAMES, latency_s=0.0)
+    done = lighting.set(NAMES)
+    lighting._switch = fails
+    with pytest.raises(OSError):
+        lighting.set(frozenset())
+    assert lighting.lit(frame((done.settled, time.monotonic()))) is None
+    assert lighting.state == frozenset() and lighting.settled == np.inf
+
+
+@pytest.fixture
+def free_running(request):
+    """A simulated station with the free-running camera (``request.param``: its keyword
+    arguments) and a link to its controller."""
+    stations = []
+
+    def start(**kw):
+        station = start_sim_station(seed=kw.pop("seed", 3), rate_hz=kw.pop("rate_hz", 15.0), camera="free-running",
+                                    **kw)
+        link = ControllerLink(station.port, reply_timeout_s=0.3)
+        link.connect()
+        stations.append((station, link))
+        return station, link
+
+    yield start
+    for station, link in stations:
+        link.close()
+        station.close()
+
+
+def shares(station, f):
+    """The lit frame's and the dark frame's share of the stripe light, from the pixels."""
+    scene = station.scene()
+    return stripe_share(f.image, scene, NAMES), stripe_share(f.dark, scene, NAMES)
+
+
+def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
+    """Today's pairing before this change (switch, then the camera's next frame) on a
+    camera with a queue and projectors that switch 20 ms late: the test can see it fail."""
+    station, link = free_running(camera_queue=4, projector_latency_ms=20.0)
+    scene = station.scene()
+    wrong = 0
+    for _ in range(6):
+        for n in sorted(NAMES):
+            link.set_projector(n, True)
+        lit = station.camera.read()
+        for n in sorted(NAMES):
+            link.set_projector(n, False)
+        dark = station.camera.read()
+        wrong += stripe_share(lit.image, scene, NAMES) < 1 - CLEAN or stripe_share(dark.image, scene, NAMES) > CLEAN
+    assert wrong >= 3
+
+
+@pytest.mark.parametrize("kw, believed_ms", [
+    (dict(camera_queue=4, projector_latency_ms=20.0), 30.0),
+    (dict(camera_queue=1, projector_latency_ms=5.0, camera_exposure_ms=30.0, seed=5), 10.0),
+    (dict(camera_queue=8, projector_latency_ms=60.0, rate_hz=30.0, seed=7), 70.0),
+    (dict(camera_queue=4, projector_latency_ms=20.0, camera_timestamps=False, seed=11), 30.0),
+], ids=["queue4-20ms", "queue1-long-exposure", "queue8-60ms-30Hz", "no-timestamps"])
+def test_pairing_by_evidence_gives_clean_pairs(free_running, kw, believed_ms):
+    station, link = free_running(**kw)
+    source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=believed_ms / 1000.0),
+                       background=True, lit_state=NAMES)
+    for _ in range(8):
+        f = source.read(timeout_s=10.0)
+        lit, dark = shares(station, f)
+        assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)
+        assert f.lit == NAMES
+    assert source.status()["dropped_total"] > 0  # frames exposed across the switches were dropped, not used
+
+
+def test_pairing_by_the_controllers_trigger_pulses(free_running):
+    station, link = free_running(hardware_trigger=True, projector_latency_ms=20.0, rate_hz=20.0)
+    assert station.camera.trigger == "hardware"
+    lighting = Lighting(link.set_projector, NAMES, latency_s=0.03, trigger_period_s=0.05)
+    lighting.set(NAMES)
+    link.trigger(50)
+    source = LitFrames(station.camera, lighting, background=True, lit_state=NAMES)
+    for _ in range(6):
+        f = source.read(timeout_s=10.0)
+        lit, dark = shares(station, f)
+        assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)
+        assert f.trigger is not None
+    link.trigger(0)
+
+
+def test_a_latency_believed_too_short_is_caught_by_the_brightness_check(free_running):
+    """The station believes the projectors switch at once; they take 40 ms. Frames the
+    timeline calls certain can carry the wrong light: pairs whose stripe light falls below
+    the floor of the recent ones are dropped, and those kept carry most of it."""
+    station, link = free_running(projector_latency_ms=40.0, seed=13)
+    source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=0.0),
+                       background=True, lit_state=NAMES)
+    kept = []
+    for _ in range(12):
+        lit, dark = shares(station, source.read(timeout_s=20.0))
+        kept.append(lit - dark)
+    assert source.dropped["brightness check"] > 0
+    # The first pairs are the check's reference, taken well clear of the switches: clean.
+    assert min(kept[:3]) > 1 - 2 * CLEAN
+    assert min(kept) > BRIGHTNESS_FLOOR - CLEAN
+
+
+def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free_running):
+    station, link = free_running()
+    lighting = Lighting(link.set_projector, NAMES, latency_s=0.03)
+    source = LitFrames(station.camera, lighting)
+    scene = station.scene()
+    seen = set()
+    for state in itertools.islice(itertools.cycle([NAMES, frozenset({"L1", "K1"}), frozenset()]), 6):
+        lighting.set(state)
+        for _ in range(3):  # the queue's frames from before the switch, then the new light's
+            f = source.read(timeout_s=5.0)
+            assert f.dark is None
+            seen.add(f.lit)
+            if f.lit:
+                assert stripe_share(f.image, scene, f.lit) > 1 - CLEAN
+            if NAMES - f.lit:
+                assert abs(stripe_share(f.image, scene, NAMES - f.lit)) < CLEAN
+    assert len(seen) >= 2 and source.dropped["lighting uncertain"] > 0
