@@ -64,8 +64,9 @@ def to_8bit(image: np.ndarray, bits: int) -> np.ndarray:
 class _Nodes:
     """A GenApi node map, as both libraries expose it: by name, with ranges."""
 
-    def __init__(self, lookup, name: str):
+    def __init__(self, lookup, available, name: str):
         self._lookup = lookup
+        self._available = available  # the library's own IsAvailable: the two do not mix
         self.name = name
 
     def node(self, feature: str):
@@ -74,11 +75,7 @@ class _Nodes:
         except Exception:  # the libraries raise their own "not found" types
             return None
         try:
-            from genicam.genapi import IsAvailable
-        except ImportError:
-            from pypylon.genicam import IsAvailable
-        try:
-            return node if node is not None and IsAvailable(node) else None
+            return node if node is not None and self._available(node) else None
         except Exception:
             return None
 
@@ -96,7 +93,7 @@ class _Nodes:
             raise CameraError(f"{key}: {self.name} has no {feature} feature (the camera cannot do what the config asks)")
         try:
             if isinstance(value, str):
-                node.FromString(value)
+                (getattr(node, "FromString", None) or node.from_string)(value)
             else:
                 _set_value(node, value)
         except Exception as exc:
@@ -122,6 +119,11 @@ def _set_value(node, value) -> None:
         node.value = value
 
 
+def _named(nodes: _Nodes, standard: str, older: str) -> str:
+    """The SFNC feature's name, or its older one where a camera has only that (GigE Vision 1)."""
+    return older if nodes.has(older) and not nodes.has(standard) else standard
+
+
 def configure(nodes: _Nodes, s: Settings) -> int:
     """Apply the settings in the order the features depend on each other; returns the
     pixel format's bits."""
@@ -136,10 +138,9 @@ def configure(nodes: _Nodes, s: Settings) -> int:
         if value is not None:
             nodes.set(feature, int(value), key)
     if s.exposure_us is not None:
-        nodes.set("ExposureTime" if nodes.has("ExposureTime") else "ExposureTimeAbs", float(s.exposure_us),
-                  "camera.exposure_us")
+        nodes.set(_named(nodes, "ExposureTime", "ExposureTimeAbs"), float(s.exposure_us), "camera.exposure_us")
     if s.gain_db is not None:
-        nodes.set("Gain" if nodes.has("Gain") else "GainDb", float(s.gain_db), "camera.gain_db")
+        nodes.set(_named(nodes, "Gain", "GainDb"), float(s.gain_db), "camera.gain_db")
     if s.trigger in ("software", "hardware"):
         if nodes.has("TriggerSelector"):
             nodes.set("TriggerSelector", "FrameStart", "camera.trigger")
@@ -222,7 +223,8 @@ class PylonCamera(_GenICamSource):
         self._cam = pylon.InstantCamera(factory.CreateDevice(devices[0]))
         try:
             self._cam.Open()
-            nodes = _Nodes(self._cam.GetNodeMap().GetNode, self.name)
+            from pypylon.genicam import IsAvailable
+            nodes = _Nodes(self._cam.GetNodeMap().GetNode, IsAvailable, self.name)
             self._bits = configure(nodes, settings)
             self._cam.MaxNumBuffer.Value = settings.queue
             self._cam.StartGrabbing(pylon.GrabStrategy_OneByOne)
@@ -285,7 +287,8 @@ class GenTLCamera(_GenICamSource):
         self._ia = self._h.create(found[0])
         try:
             self._ia.num_buffers = settings.queue
-            nodes = _Nodes(self._ia.remote_device.node_map.get_node, self.name)
+            from genicam.genapi import is_available
+            nodes = _Nodes(self._ia.remote_device.node_map.get_node, is_available, self.name)
             self._bits = configure(nodes, settings)
             self._ia.start()
         except Exception as exc:
