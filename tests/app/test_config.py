@@ -39,6 +39,16 @@ def test_a_file_overrides_what_it_names(tmp_path):
     ('[serial]\nurl = "sim://"\n[arms.L]\ncontroller = "/dev/ttyACM0"\n',
      "arms.L.controller, serial.url: all controllers simulated"),
     ('[sim]\narm_kind = "scara"\n', "sim.arm_kind"),
+    ("[camera]\nexposure_us = 0\n", "camera.exposure_us"),
+    ("[camera]\nexposure_us = nan\n", "camera.exposure_us"),
+    ('[camera]\nsource = "pylon://"\npixel_format = "RGB8"\n', "camera.pixel_format"),
+    ('[camera]\nsource = "pylon://"\nfeatures = { "Exposure Time" = "1" }\n', "camera.features"),
+    ('[camera]\nsource = "0"\npixel_format = "Mono12"\n', "camera: pixel_format: only a GenICam camera"),
+    ('[camera]\nsource = "0"\ntrigger = "hardware"\n', "camera: trigger = 'hardware': only a GenICam camera"),
+    ('[camera]\nsource = "genicam://1"\n', "camera: producer: genicam:// needs"),
+    ("[camera]\nqueue = 0\n", "camera.queue"),
+    ("[sim]\ncamera_queue = 0\n", "sim.camera_queue"),
+    ("[projectors]\nlatency_ms = -1\n", "projectors.latency_ms"),
 ])
 def test_bad_values_name_the_key(tmp_path, text, key):
     path = tmp_path / "bad.toml"

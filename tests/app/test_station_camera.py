@@ -1,0 +1,76 @@
+"""The station on a camera that behaves like a real one (free-running, a queue of four
+buffers, projectors that switch 20 ms late): every lit/dark pair it measured and recorded
+is judged from its pixels against noise-free renders, and its measurements against the
+truth and against a clean pair rendered independently."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from app.config import StationConfig
+from app.station import Station
+from hardware.sim.camera import stripe_share
+from tests.app.conftest import wait_until
+from vision.geometry import angle_between_deg, distance_to_line
+from vision.render import render
+
+pytestmark = pytest.mark.slow
+PAIRS = 8
+CLEAN = 0.03  # as tests/hardware/test_lighting.py: 3 % of the stripe light is far above the noise
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A station measuring with background subtraction on the free-running camera, and the
+    pairs it recorded."""
+    root = tmp_path_factory.mktemp("station")
+    config = StationConfig.model_validate({
+        "sim": {"seed": 5, "camera": "free-running", "camera_queue": 4, "projector_latency_ms": 20.0},
+        "projectors": {"latency_ms": 30.0},
+        "camera": {"background_subtraction": True, "record": str(root / "rec")}})
+    station = Station(config, root / "data").start()
+    index = root / "rec" / "index.jsonl"
+    try:
+        wait_until(lambda: index.exists() and len(index.read_text().splitlines()) >= PAIRS, 60.0,
+                   f"{PAIRS} recorded pairs")
+        scene, truth = station.sim.scene(), station.sim.arms.beams_cam()
+        status = station.camera.status()
+        pipeline = station.frames.pipeline
+    finally:
+        station.stop()
+    entries = [json.loads(line) for line in index.read_text().splitlines()]
+    return root / "rec", entries, scene, truth, status, pipeline
+
+
+def test_every_recorded_pair_is_lit_and_dark_by_its_pixels(recorded):
+    folder, entries, scene, _, status, _ = recorded
+    lit = frozenset(entries[0]["lit"])
+    assert lit == {"L1", "L2", "K1", "K2"}
+    for e in entries:
+        assert e["dark"] is not None and sorted(e["lit"]) == sorted(lit)
+        image = cv2.imread(str(folder / e["image"]), cv2.IMREAD_UNCHANGED)
+        dark = cv2.imread(str(folder / e["dark"]), cv2.IMREAD_UNCHANGED)
+        assert stripe_share(image, scene, lit) > 1 - CLEAN, e["id"]
+        assert abs(stripe_share(dark, scene, lit)) < CLEAN, e["id"]
+    # The camera's queue and the projectors' latency made the station drop frames, and it says so.
+    assert status["dropped_total"] > 0 and status["dropped"]["lighting uncertain"] > 0
+
+
+def test_the_pairs_measure_as_a_clean_pair_does_and_as_the_truth_is(recorded):
+    _, entries, scene, truth, _, pipeline = recorded
+    rng = np.random.default_rng(55)
+    clean = pipeline.measure(render(scene, rng), render(scene, rng, frozenset()))
+    for e in entries:
+        m = {c["label"]: c for c in e["measurement"]["cylinders"]}
+        for beam in truth:
+            got, ref = m[beam.label], clean.beam(beam.label)
+            assert got["found"] and ref.found, (got, ref.reason)
+            d = np.asarray(got["direction"])
+            # Accuracy's target: 0.1 deg and 0.5 mm from the truth.
+            assert angle_between_deg(d, beam.direction) < 0.1
+            assert distance_to_line(np.asarray(got["axis_points"]), beam.centre_mm, beam.direction).max() < 0.5
+            # Against an independent clean pair: only the noise differs, within 4 sigma of both.
+            sigma = np.hypot(got["direction_sigma_deg"], ref.direction_sigma_deg)
+            assert angle_between_deg(d, ref.direction) < 4 * sigma, (beam.label, e["id"])
