@@ -265,14 +265,24 @@ class FreeRunningCamera:
         self._thread.join(timeout=5)
 
 
-def stripe_share(image: np.ndarray, scene: Scene, lit: frozenset[str]) -> float:
-    """The truth of a frame's lighting, from its pixels alone: how much of the stripe light
-    of ``lit`` it carries (1: all of it; 0: none), against noise-free renders of the scene
-    with ``lit`` lit and with nothing lit. For tests and benches of the pairing."""
-    on = render_radiance(scene, lit)
-    off = render_radiance(scene, frozenset())
-    mask = (on - off) * 255.0 > 20.0
-    full = float(((on - off) * 255.0)[mask].sum())
-    if full <= 0:
-        raise ValueError(f"the scene shows no stripe light of {sorted(lit)}")
-    return float((image.astype(np.float32) - off * 255.0)[mask].sum()) / full
+class StripeTruth:
+    """The truth of a frame's lighting, from its pixels alone, for tests and benches of the
+    pairing: ``share(image, lit)`` is how much of the stripe light of ``lit`` the frame
+    carries (1: all of it; 0: none), against noise-free renders of the still ``scene`` with
+    ``lit`` lit and with nothing lit (each rendered once)."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self._off = render_radiance(scene, frozenset()) * 255.0
+        self._on: dict[frozenset[str], tuple[np.ndarray, np.ndarray, float]] = {}
+
+    def share(self, image: np.ndarray, lit: frozenset[str]) -> float:
+        lit = frozenset(lit)
+        if lit not in self._on:
+            added = render_radiance(self.scene, lit) * 255.0 - self._off
+            mask = added > 20.0
+            if not mask.any():
+                raise ValueError(f"the scene shows no stripe light of {sorted(lit)}")
+            self._on[lit] = (mask, self._off[mask], float(added[mask].sum()))
+        mask, off, full = self._on[lit]
+        return float((image[mask].astype(np.float32) - off).sum()) / full

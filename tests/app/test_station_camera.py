@@ -11,7 +11,7 @@ import pytest
 
 from app.config import StationConfig
 from app.station import Station
-from hardware.sim.camera import stripe_share
+from hardware.sim.camera import StripeTruth
 from tests.app.conftest import wait_until
 from vision.geometry import angle_between_deg, distance_to_line
 from vision.render import render
@@ -47,13 +47,14 @@ def recorded(tmp_path_factory):
 def test_every_recorded_pair_is_lit_and_dark_by_its_pixels(recorded):
     folder, entries, scene, _, status, _ = recorded
     lit = frozenset(entries[0]["lit"])
+    truth = StripeTruth(scene)
     assert lit == {"L1", "L2", "K1", "K2"}
     for e in entries:
         assert e["dark"] is not None and sorted(e["lit"]) == sorted(lit)
         image = cv2.imread(str(folder / e["image"]), cv2.IMREAD_UNCHANGED)
         dark = cv2.imread(str(folder / e["dark"]), cv2.IMREAD_UNCHANGED)
-        assert stripe_share(image, scene, lit) > 1 - CLEAN, e["id"]
-        assert abs(stripe_share(dark, scene, lit)) < CLEAN, e["id"]
+        assert truth.share(image, lit) > 1 - CLEAN, e["id"]
+        assert abs(truth.share(dark, lit)) < CLEAN, e["id"]
     # The camera's queue and the projectors' latency made the station drop frames, and it says so.
     assert status["dropped_total"] > 0 and status["dropped"]["lighting uncertain"] > 0
 

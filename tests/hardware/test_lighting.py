@@ -1,7 +1,7 @@
 """Frames paired with the projectors by evidence: the lighting's rules on hand-made
 timelines, and the free-running simulated camera (a queue of buffers, projectors that
 switch late, partly lit exposures) judged from the pixels against noise-free renders
-(``stripe_share``), never from the station's own labels."""
+(``StripeTruth``), never from the station's own labels."""
 
 import itertools
 import time
@@ -13,7 +13,7 @@ from hardware.camera import Frame
 from hardware.lighting import BRIGHTNESS_FLOOR, Lighting, LitFrames
 from hardware.link import ControllerLink
 from hardware.sim import start_sim_station
-from hardware.sim.camera import stripe_share
+from hardware.sim.camera import StripeTruth
 
 NAMES = frozenset({"L1", "L2", "K1", "K2"})
 # A frame exposed across a switch for even 3 % of its exposure (0.3 ms of 10) is caught:
@@ -114,17 +114,16 @@ def free_running(request):
         station.close()
 
 
-def shares(station, f):
+def shares(truth, f):
     """The lit frame's and the dark frame's share of the stripe light, from the pixels."""
-    scene = station.scene()
-    return stripe_share(f.image, scene, NAMES), stripe_share(f.dark, scene, NAMES)
+    return truth.share(f.image, NAMES), truth.share(f.dark, NAMES)
 
 
 def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
     """Today's pairing before this change (switch, then the camera's next frame) on a
     camera with a queue and projectors that switch 20 ms late: the test can see it fail."""
     station, link = free_running(camera_queue=4, projector_latency_ms=20.0)
-    scene = station.scene()
+    truth = StripeTruth(station.scene())
     wrong = 0
     for _ in range(6):
         for n in sorted(NAMES):
@@ -133,7 +132,7 @@ def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
         for n in sorted(NAMES):
             link.set_projector(n, False)
         dark = station.camera.read()
-        wrong += stripe_share(lit.image, scene, NAMES) < 1 - CLEAN or stripe_share(dark.image, scene, NAMES) > CLEAN
+        wrong += truth.share(lit.image, NAMES) < 1 - CLEAN or truth.share(dark.image, NAMES) > CLEAN
     assert wrong >= 3
 
 
@@ -147,9 +146,10 @@ def test_pairing_by_evidence_gives_clean_pairs(free_running, kw, believed_ms):
     station, link = free_running(**kw)
     source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=believed_ms / 1000.0),
                        background=True, lit_state=NAMES)
+    truth = StripeTruth(station.scene())
     for _ in range(8):
         f = source.read(timeout_s=10.0)
-        lit, dark = shares(station, f)
+        lit, dark = shares(truth, f)
         assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)
         assert f.lit == NAMES
     assert source.status()["dropped_total"] > 0  # frames exposed across the switches were dropped, not used
@@ -162,9 +162,10 @@ def test_pairing_by_the_controllers_trigger_pulses(free_running):
     lighting.set(NAMES)
     link.trigger(50)
     source = LitFrames(station.camera, lighting, background=True, lit_state=NAMES)
+    truth = StripeTruth(station.scene())
     for _ in range(6):
         f = source.read(timeout_s=10.0)
-        lit, dark = shares(station, f)
+        lit, dark = shares(truth, f)
         assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)
         assert f.trigger is not None
     link.trigger(0)
@@ -177,9 +178,10 @@ def test_a_latency_believed_too_short_is_caught_by_the_brightness_check(free_run
     station, link = free_running(projector_latency_ms=40.0, seed=13)
     source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=0.0),
                        background=True, lit_state=NAMES)
+    truth = StripeTruth(station.scene())
     kept = []
     for _ in range(12):
-        lit, dark = shares(station, source.read(timeout_s=20.0))
+        lit, dark = shares(truth, source.read(timeout_s=20.0))
         kept.append(lit - dark)
     assert source.dropped["brightness check"] > 0
     # The first pairs are the check's reference, taken well clear of the switches: clean.
@@ -191,7 +193,7 @@ def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free
     station, link = free_running()
     lighting = Lighting(link.set_projector, NAMES, latency_s=0.03)
     source = LitFrames(station.camera, lighting)
-    scene = station.scene()
+    truth = StripeTruth(station.scene())
     seen = set()
     for state in itertools.islice(itertools.cycle([NAMES, frozenset({"L1", "K1"}), frozenset()]), 6):
         lighting.set(state)
@@ -200,7 +202,7 @@ def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free
             assert f.dark is None
             seen.add(f.lit)
             if f.lit:
-                assert stripe_share(f.image, scene, f.lit) > 1 - CLEAN
+                assert truth.share(f.image, f.lit) > 1 - CLEAN
             if NAMES - f.lit:
-                assert abs(stripe_share(f.image, scene, NAMES - f.lit)) < CLEAN
+                assert abs(truth.share(f.image, NAMES - f.lit)) < CLEAN
     assert len(seen) >= 2 and source.dropped["lighting uncertain"] > 0
