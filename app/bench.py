@@ -188,38 +188,6 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join(out)
 
 
-def camera_bench(frames: int = 45) -> str:
-    """Frame rate of the simulated camera while still, and the delay to the first frame
-    after a move (its render included), with and without the wall."""
-    from vision.geometry import Transform
-    from hardware.sim import start_sim_station
-
-    lines = ["scene   frames/s still (median of 3)   first frame after a move, ms (median of 5)",
-             "-----   ---------------------------   -----------------------------------------"]
-    for wall in (False, True):
-        station = start_sim_station(seed=1, wall=wall, rate_hz=1000.0)
-        try:
-            cam = station.camera
-            cam.read()
-            rates = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                for _ in range(frames // 3):
-                    cam.read()
-                rates.append((frames // 3) / (time.perf_counter() - t0))
-            delays = []
-            for k in range(5):
-                pose = station.arms.pose("L")
-                station.arms.set_pose("L", Transform(pose.R, pose.t + [0.5 * (-1) ** k, 0, 0]))
-                t0 = time.perf_counter()
-                cam.read()
-                delays.append((time.perf_counter() - t0) * 1000)
-            lines.append(f"{'wall' if wall else 'plain':<7} {np.median(rates):>27.1f}   {np.median(delays):>41.0f}")
-        finally:
-            station.close()
-    return "\n".join(lines)
-
-
 def loop_bench(starts: int = 20, *, speed_mm_s: float = 200.0, speed_deg_s: float = 50.0) -> tuple[str, bool]:
     """The approval loop in auto mode on the simulated station, from seeded misalignments,
     for each alignment mode and each arm kind: cartesian arms (6 degrees of freedom) and
@@ -441,8 +409,16 @@ def _run_bench(args: argparse.Namespace) -> int:
         print(table)
         return 0 if ok else 1
     if args.camera:
-        print(camera_bench())
-        return 0
+        from app.bench_camera import camera_bench
+        from hardware.camera import CameraError
+
+        try:
+            table, ok = camera_bench(args.config)
+        except (ValueError, OSError, CameraError) as exc:
+            print(f"trussalign bench: {exc}", file=sys.stderr)
+            return 2
+        print(table)
+        return 0 if ok else 1
     if args.firmware:
         from app.bench_firmware import firmware_bench
 

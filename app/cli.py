@@ -551,7 +551,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=2026, help="seed of the random poses and noise")
     b.add_argument("--repeat", type=int, default=5, help="timed runs per frame; the median is kept (default 5)")
     b.add_argument("--camera", action="store_true",
-                   help="bench the simulated camera instead: frame rate while still, first frame after a move")
+                   help="bench the cameras instead: the station's camera paths on the simulated cameras (rate, drops, "
+                        "every measured frame's lighting judged from its pixels), GenICam cameras through their "
+                        "libraries' emulations (rate, trigger to frame, lost frames, jitter)")
+    b.add_argument("--config", metavar="STATION.toml",
+                   help="--camera: also bench this station config's camera ([camera] source)")
     b.add_argument("--loop", action="store_true",
                    help="bench the approval loop in auto mode: steps to coaxial from seeded starts, hold and reference modes")
     b.add_argument("--serve", action="store_true",

@@ -21,7 +21,7 @@ import numpy as np
 
 from app.audit import AuditLog
 from app.calibration import CalibrationSession
-from app.config import StationConfig, arm_transforms
+from app.config import CameraConfig, StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
 from app.loop import ApprovalLoop, LoopSettings, State
 from hardware.camera import CameraSource, OpenCVCamera, Recorder, ReplaySource
@@ -158,6 +158,22 @@ class Watchdog:
             except Exception as exc:  # the watchdog itself failing is a fault too
                 log.exception("the watchdog failed")
                 loop.fault(f"the watchdog failed: {exc!r}")
+
+
+def open_camera(c: CameraConfig, trigger: str) -> CameraSource:
+    """A real camera source from ``[camera]``: a GenICam camera (``pylon://``, ``genicam://``)
+    or OpenCV's capture of a device, path or URL; ``trigger`` as the station resolved it."""
+    if c.source.lower().startswith(("pylon://", "genicam://")):
+        from hardware.genicam import GenTLCamera, PylonCamera, Settings
+
+        settings = Settings(trigger=trigger, exposure_us=c.exposure_us, gain_db=c.gain_db,
+                            pixel_format=c.pixel_format, width=c.width, height=c.height, offset_x=c.offset_x,
+                            offset_y=c.offset_y, queue=c.queue, features=dict(c.features))
+        scheme, serial = c.source.split("://", 1)
+        return PylonCamera(serial, settings) if scheme.lower() == "pylon" else GenTLCamera(serial, c.producer, settings)
+    dev = int(c.source) if c.source.isdigit() else c.source
+    return OpenCVCamera(dev, width=c.width, height=c.height, fps=c.rate_hz, exposure_us=c.exposure_us,
+                        gain_db=c.gain_db, queue=c.queue, channel=c.channel)
 
 
 class Station:
@@ -305,19 +321,8 @@ class Station:
             source = self.sim.camera
         elif c.source.startswith("replay:"):
             return ReplaySource(c.source[len("replay:"):], rate_hz=c.rate_hz, channel=c.channel)
-        elif c.source.lower().startswith(("pylon://", "genicam://")):
-            from hardware.genicam import GenTLCamera, PylonCamera, Settings
-
-            settings = Settings(trigger=config.trigger, exposure_us=c.exposure_us, gain_db=c.gain_db,
-                                pixel_format=c.pixel_format, width=c.width, height=c.height, offset_x=c.offset_x,
-                                offset_y=c.offset_y, queue=c.queue, features=dict(c.features))
-            scheme, serial = c.source.split("://", 1)
-            source = PylonCamera(serial, settings) if scheme.lower() == "pylon" \
-                else GenTLCamera(serial, c.producer, settings)
         else:
-            dev = int(c.source) if c.source.isdigit() else c.source
-            source = OpenCVCamera(dev, width=c.width, height=c.height, fps=c.rate_hz, exposure_us=c.exposure_us,
-                                  gain_db=c.gain_db, queue=c.queue, channel=c.channel)
+            source = open_camera(c, config.trigger)
         return LitFrames(source, self.lighting, background=c.background_subtraction,
                          lit_state=frozenset(config.projectors.enabled))
 

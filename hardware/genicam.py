@@ -17,7 +17,7 @@ buffers, ``ReadBound``), the camera's frame counter, and with a hardware trigger
 controller's pulse it was exposed on.
 
 Mono12 (and Mono10, Mono16) are scaled to 8 bits, rounding (``to_8bit``): the pipeline
-takes 8-bit images; see docs/cameras.md for why that costs it nothing measurable.
+takes 8-bit images; docs/cameras.md says what that costs and when 12 bits would pay.
 """
 
 from __future__ import annotations

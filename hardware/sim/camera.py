@@ -190,6 +190,7 @@ class FreeRunningCamera:
         self._ready = threading.Condition()
         self._stop = threading.Event()
         self._counter = 0
+        self._slot: tuple[float, int] = (math.nan, 0)  # the last exposure's (since, slot)
         self._bound = ReadBound(queue)
         self._thread = threading.Thread(target=self._run, name="sim-camera", daemon=True)
         self._thread.start()
@@ -199,16 +200,21 @@ class FreeRunningCamera:
         return self._render.renders
 
     def _next_exposure(self, after: float) -> tuple[float, int | None] | None:
-        """The start of the next exposure after ``after`` and its trigger pulse, if any."""
+        """The start of the next exposure after ``after`` and its trigger pulse, if any:
+        never the slot of the last one again (``since + k * period - since`` may floor to
+        k - 1)."""
         if self._pulses is None:
-            k = math.floor(after / self.period_s) + 1
-            return k * self.period_s, None
-        trig = self._pulses()
-        if trig is None:
-            return None
-        since, period, before = trig
+            since, period, before = 0.0, self.period_s, None
+        else:
+            trig = self._pulses()
+            if trig is None:
+                return None
+            since, period, before = trig
         k = max(1, math.floor((after - since) / period) + 1)
-        return since + k * period, before + k
+        if self._slot[0] == since:
+            k = max(k, self._slot[1] + 1)
+        self._slot = (since, k)
+        return since + k * period, None if before is None else before + k
 
     def _run(self) -> None:
         cv2.setRNGSeed(self._seed)
