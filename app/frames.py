@@ -68,7 +68,8 @@ class MeasuredFrame:
         """How well its stripes are exposed (``vision.stripes.exposure_of``), or None."""
         if self.frame is None or self.measurement is None:
             return None
-        return exposure_of(self.frame.image, self.measurement.stripes)
+        refused = any(not beam.found for beam in self.measurement.beams)
+        return exposure_of(self.frame.image, self.measurement.stripes, refused=refused)
 
     @cached_property
     def json(self) -> dict[str, Any]:

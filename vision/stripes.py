@@ -562,13 +562,17 @@ class Centred(NamedTuple):
     albedo_shift_px: np.ndarray
 
 
-SATURATED = 250  # grey level from which a stripe's centre counts as saturated
 SATURATED_SHARE = 0.1  # the exposure warns when more of the stripes' centre points saturate
 FAINT_PEAK = 25.0  # ... or when their median peak is below this (grey levels above background)
+DIM_PEAK = 64.0  # ... or below this (a quarter of the range) while a beam is refused
 
 
-def exposure_of(image: np.ndarray, stripes: tuple[Stripe, ...] | list[Stripe]) -> dict:
+def exposure_of(image: np.ndarray, stripes: tuple[Stripe, ...] | list[Stripe], *, refused: bool = False) -> dict:
     """How well the stripes are exposed, read where they are.
+
+    A stripe centre's uncertainty falls as its peak rises against the sensor's noise, up to
+    saturation; so stripes under a quarter of the range are called dim when a beam was
+    refused (``refused``: not found, or too uncertain), since brighter ones would help it.
 
     Returns:
         ``saturated_share`` (of the traced stripes' centre points at or above
@@ -591,4 +595,7 @@ def exposure_of(image: np.ndarray, stripes: tuple[Stripe, ...] | list[Stripe]) -
     elif peak < FAINT_PEAK:
         warning = (f"stripes faint ({peak:.0f} grey levels above background at their centre): raise "
                    f"camera.exposure_us or camera.gain_db, or the projectors' power")
+    elif peak < DIM_PEAK and refused:
+        warning = (f"stripes dim ({peak:.0f} of 255 grey levels above background at their centre) and a beam "
+                   f"refused: brighter stripes give smaller sigmas; raise camera.exposure_us or camera.gain_db")
     return {"saturated_share": round(share, 3), "peak_median": round(peak, 1), "warning": warning}

@@ -196,3 +196,41 @@ def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     ratio = np.median(moved[middle] / foreseen[middle])
     assert 0.5 < ratio < 2.0, ratio
     assert np.median(np.abs(moved[middle])) > 0.05  # a shift worth foreseeing (px)
+
+
+@pytest.fixture(scope="module")
+def exposures(small_rig):
+    """One scene's noise-free radiance with the projectors on and off: the stripes' light
+    scaled by a gain gives them brighter or fainter, as exposure or gain would."""
+    from vision.render import render_radiance
+    from vision.rigs import misaligned_beam
+
+    rng = np.random.default_rng(9)
+    scene = small_rig.scene(tuple(misaligned_beam(small_rig, lab, rng, max_tilt_deg=4, max_shift_mm=10)
+                                  for lab in ("L", "K")))
+    return small_rig, scene, render_radiance(scene), render_radiance(scene, frozenset())
+
+
+@pytest.mark.parametrize("gain, want", [(3.0, "saturated"), (1.0, ""), (0.3, "dim"), (0.08, "faint")])
+def test_the_exposure_warning_reads_the_stripes_where_they_are(exposures, gain, want):
+    from vision.measure import Pipeline
+    from vision.render import expose
+    from vision.stripes import SATURATED, exposure_of
+
+    rig, scene, on, off = exposures
+    radiance = off + (on - off) * gain
+    image = expose(radiance, scene.sensor, np.random.default_rng(1))
+    m = Pipeline(rig.calibration).measure(image)
+    refused = any(not b.found for b in m.beams)
+    e = exposure_of(image, m.stripes, refused=refused)
+    assert e["warning"].startswith(f"stripes {want}") if want else e["warning"] == "", e
+    if want:
+        assert "camera.exposure_us" in e["warning"]
+    # The saturated share against the noise-free radiance at the same centre points.
+    traced = [s for s in m.stripes if s.traced and len(s.centre_px)]
+    c = np.rint(np.concatenate([s.centre_px for s in traced])).astype(int)
+    truth = float(np.mean(radiance[c[:, 1], c[:, 0]] * 255 >= SATURATED))
+    assert abs(e["saturated_share"] - truth) < 0.05
+    if want == "dim":
+        assert refused  # dim is said only where a beam was refused
+        assert exposure_of(image, m.stripes, refused=False)["warning"] == ""
