@@ -5,6 +5,7 @@ browser download is not used)."""
 
 import json
 import os
+import re
 from contextlib import contextmanager
 import socket
 import subprocess
@@ -391,3 +392,24 @@ def test_the_api_page_renders_with_nothing_from_outside(server, page):
     page.goto(f"{url}/docs")
     page.wait_for_selector(".swagger-ui .opblock", timeout=15000)  # the operations are listed
     assert outside == []
+
+
+def test_the_page_shows_the_effective_rate_and_the_frames_dropped_on_a_real_like_camera(tmp_path, page):
+    # The free-running simulated camera with background subtraction: frames exposed across
+    # a switch are dropped; the page says how many measured of the camera's, and why.
+    port = free_port()
+    env = dict(os.environ, TRUSSALIGN_VIEWER_TOKEN="viewer-token-00003")
+    config = tmp_path / "station.toml"
+    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[sim]\ncamera = "free-running"\n'
+                      f'[camera]\nbackground_subtraction = true\n')
+    with _served(config, port, env):
+        page.goto(f"http://127.0.0.1:{port}/?token=viewer-token-00003")
+        page.wait_for_function("document.querySelector('[data-testid=camera-rate]').textContent.includes('dropped')",
+                               timeout=30000)
+        text = page.text_content("[data-testid=camera-rate]")
+        m = re.fullmatch(r"([\d.]+) of 15(?:\.0)? frames/s measured · (\d+) dropped \((.*)\)", text)
+        assert m, text
+        reasons = dict(re.fullmatch(r"(.+) (\d+)", part).groups() for part in m.group(3).split(", "))
+        assert sum(int(n) for n in reasons.values()) == int(m.group(2))
+        assert "lighting uncertain" in reasons
+        assert float(m.group(1)) < 15.0  # a pair is two frames and a drop: fewer measured than the camera's

@@ -121,8 +121,10 @@ def shares(truth, f):
 
 def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
     """Today's pairing before this change (switch, then the camera's next frame) on a
-    camera with a queue and projectors that switch 20 ms late: the test can see it fail."""
-    station, link = free_running(camera_queue=4, projector_latency_ms=20.0)
+    camera with a queue, and projectors that take 100 ms to switch (a projector's frame
+    buffers): the next frame was exposed before the switch (queued) or began within one
+    period (67 ms) after it and ended before the light changed. The test can see it fail."""
+    station, link = free_running(camera_queue=4, projector_latency_ms=100.0)
     truth = StripeTruth(station.scene())
     wrong = 0
     for _ in range(6):
@@ -133,9 +135,10 @@ def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
             link.set_projector(n, False)
         dark = station.camera.read()
         wrong += truth.share(lit.image, NAMES) < 1 - CLEAN or truth.share(dark.image, NAMES) > CLEAN
-    assert wrong >= 3
+    assert wrong >= 5  # every pair, unless the machine stalled 100 ms between a switch and its read
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kw, believed_ms", [
     (dict(camera_queue=4, projector_latency_ms=20.0), 30.0),
     (dict(camera_queue=1, projector_latency_ms=5.0, camera_exposure_ms=30.0, seed=5), 10.0),
@@ -155,6 +158,7 @@ def test_pairing_by_evidence_gives_clean_pairs(free_running, kw, believed_ms):
     assert source.status()["dropped_total"] > 0  # frames exposed across the switches were dropped, not used
 
 
+@pytest.mark.slow
 def test_pairing_by_the_controllers_trigger_pulses(free_running):
     station, link = free_running(hardware_trigger=True, projector_latency_ms=20.0, rate_hz=20.0)
     assert station.camera.trigger == "hardware"
@@ -171,6 +175,7 @@ def test_pairing_by_the_controllers_trigger_pulses(free_running):
     link.trigger(0)
 
 
+@pytest.mark.slow
 def test_a_latency_believed_too_short_is_caught_by_the_brightness_check(free_running):
     """The station believes the projectors switch at once; they take 40 ms. Frames the
     timeline calls certain can carry the wrong light: pairs whose stripe light falls below
