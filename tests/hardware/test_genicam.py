@@ -156,3 +156,23 @@ def test_harvesters_names_an_absent_camera_and_a_missing_producer(producer, tmp_
         GenTLCamera("nope", producer, Settings(trigger="free"))
     with pytest.raises(CameraError, match=r"camera.producer: .*missing.cti.* is not a file"):
         GenTLCamera("", str(tmp_path / "missing.cti"), Settings(trigger="free"))
+
+
+def test_pylon_hardware_trigger_is_armed_on_line1_and_gates_the_frames(pylon, scenes):
+    folder, images, _ = scenes
+    cam = PylonCamera("", settings(folder, trigger="hardware"))
+    try:
+        nodes = cam._cam.GetNodeMap()
+        armed = {f: nodes.GetNode(f).ToString() for f in ("TriggerSelector", "TriggerMode", "TriggerSource",
+                                                         "TriggerActivation")}
+        assert armed == {"TriggerSelector": "FrameStart", "TriggerMode": "On", "TriggerSource": "Line1",
+                         "TriggerActivation": "RisingEdge"}
+        with pytest.raises(CameraError, match="no frame"):  # no pulse on the line: no frame
+            cam.read(timeout_s=0.3)
+        # Each frame's pulse: the controller's count when the camera was armed, plus the
+        # frames since its first by the camera's own counter (a lost frame skips a pulse).
+        cam.pulse_base = 100
+        pulses = [cam._frame(images[0], counter, None).trigger for counter in (7, 8, 10)]
+        assert pulses == [101, 102, 104] and cam.counter_gaps == 1
+    finally:
+        cam.close()
