@@ -24,8 +24,19 @@ CREATE INDEX IF NOT EXISTS events_proposal ON events (proposal_id);
 """
 
 
+class AuditError(RuntimeError):
+    """An event that must be recorded before its action (a command's write-ahead, an
+    approval) could not be: the action is not taken."""
+
+
 class AuditLog:
-    """Append-only event log in ``path`` (created with its folder if missing)."""
+    """Append-only event log in ``path`` (created with its folder if missing).
+
+    A write that fails (a full disk, an I/O error) never stops the station: the event is
+    counted as lost and the failure named (``status()``: on ``/status`` and the page), except
+    for the events an action must not run without (``required``), which raise
+    ``AuditError`` so that the action is not taken.
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -38,15 +49,34 @@ class AuditLog:
         # up a write (the e-stop's record); WAL lets both run at once.
         self._reader = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         self._read_lock = threading.Lock()
+        self.lost = 0  # events that could not be written
+        self.error = ""  # the last write's failure, until a write succeeds again
 
     def record(self, kind: str, *, proposal_id: str | None = None, move_id: str | None = None,
-               who: str | None = None, **detail: Any) -> int:
-        """Append one event; returns its id."""
+               who: str | None = None, required: bool = False, **detail: Any) -> int:
+        """Append one event; returns its id (0 when it could not be written).
+
+        Raises:
+            AuditError: ``required`` and the write failed (the event is counted as lost too).
+        """
+        row = (time.time(), kind, proposal_id, move_id, who, json.dumps(detail, default=_jsonable))
         with self._lock:
-            cur = self._db.execute(
-                "INSERT INTO events (ts, kind, proposal_id, move_id, who, detail) VALUES (?, ?, ?, ?, ?, ?)",
-                (time.time(), kind, proposal_id, move_id, who, json.dumps(detail, default=_jsonable)))
+            try:
+                cur = self._db.execute(
+                    "INSERT INTO events (ts, kind, proposal_id, move_id, who, detail) VALUES (?, ?, ?, ?, ?, ?)", row)
+            except sqlite3.Error as exc:
+                self.lost += 1
+                self.error = (f"audit log {self.path}: {exc} ({self.lost} event{'s' if self.lost != 1 else ''} "
+                              f"not recorded; the last: {kind})")
+                if required:
+                    raise AuditError(f"{self.error}: {kind} not taken") from None
+                return 0
+            self.error = ""
             return int(cur.lastrowid)
+
+    def status(self) -> dict:
+        """``writing`` (the last write succeeded), ``lost`` events and the last ``error``."""
+        return {"path": str(self.path), "writing": not self.error, "lost": self.lost, "error": self.error}
 
     def events(self, *, limit: int = 200, kind: str | None = None, proposal_id: str | None = None) -> list[dict]:
         """The newest events first."""

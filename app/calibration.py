@@ -115,7 +115,7 @@ class CalibrationSession:
         """The next frame exposed after now with exactly ``lit`` lit (switched first)."""
         self.lighting.set(lit)
         try:
-            return self.frames.fresh(time.time(), lit=lit).frame.image
+            return self.frames.fresh(time.monotonic(), lit=lit).frame.image
         except NoFrame as exc:
             raise Conflict(str(exc)) from None
 

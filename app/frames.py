@@ -8,6 +8,7 @@ loop, the recorder, the stream, the 3-D scene).
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -42,6 +43,9 @@ class MeasuredFrame:
         frame: The captured frame (None in tests of the loop alone).
         measurement: The pipeline's full result (stripes, fits), when measured from a frame.
         measured_at: When the measurement finished, seconds since the epoch.
+        captured: Capture time on the host's monotonic clock (its exposure's end; where the
+            source bounds none, when it was read); NaN: unknown (the loop takes its arrival).
+            Every age and hold-off is reckoned on it, never on the wall clock.
     """
 
     frame_id: int
@@ -52,6 +56,7 @@ class MeasuredFrame:
     frame: Frame | None = None
     measurement: Measurement | None = None
     measured_at: float = 0.0
+    captured: float = math.nan
 
     @staticmethod
     def of(frame: Frame, measurement: Measurement) -> "MeasuredFrame":
@@ -61,7 +66,9 @@ class MeasuredFrame:
         if len(axes) == 2 and not missing:
             a, b = axes.values()
             mis = misalignment(a, b)
-        return MeasuredFrame(frame.id, frame.timestamp, axes, missing, mis, frame, measurement, time.time())
+        end = frame.exposed[1] if frame.exposed is not None else math.nan
+        captured = end if math.isfinite(end) else time.monotonic()
+        return MeasuredFrame(frame.id, frame.timestamp, axes, missing, mis, frame, measurement, time.time(), captured)
 
     @cached_property
     def exposure(self) -> dict | None:
@@ -140,7 +147,7 @@ class FramePipeline:
                 raise RuntimeError("the frame thread did not end within 5 s")
 
     def fresh(self, after_s: float, timeout_s: float = 15.0, *, lit: frozenset[str] | None = None) -> MeasuredFrame:
-        """The next measured frame captured after ``after_s`` (seconds since the epoch),
+        """The next measured frame captured after ``after_s`` (``time.monotonic()``),
         with exactly ``lit`` lit when given.
 
         Raises:
@@ -150,7 +157,7 @@ class FramePipeline:
 
         def waiting() -> bool:
             m = self.latest
-            return m is None or m.timestamp <= after_s or (lit is not None and m.frame is not None and m.frame.lit != lit)
+            return m is None or not m.captured > after_s or (lit is not None and m.frame is not None and m.frame.lit != lit)
 
         with self.new_frame:
             while waiting():

@@ -51,7 +51,7 @@ def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, cont
                 measured = frames.fresh(after_s)
             except NoFrame as exc:
                 raise Conflict(str(exc)) from None
-            after_s = measured.timestamp
+            after_s = measured.captured
             axis = measured.axes.get(label)
             if axis is None:
                 raise Conflict(f"beam {label} not measured after the move: {measured.missing.get(label, 'not found')}")
@@ -68,7 +68,7 @@ def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, cont
         m = link.move(label, rotvec, trans)
         if m.state == MoveState.ACCEPTED:
             link.wait(m)
-        audit.record("command", who=who, arm=label, rotvec_deg=list(rotvec), translation_mm=list(trans),
+        audit.record("command", who=who, arm=label, rotvec_deg=list(rotvec), translation_mm=list(trans), required=True,
                      state=m.state.value, reason=m.reason, phase="calibration")
         if m.state != MoveState.DONE:
             raise Conflict(f"calibration move of arm {label}: {m.state.value} {m.reason}")
@@ -80,13 +80,13 @@ def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, cont
     with loop.suspended(f"calibrating arm {label}", who):
         start = pose_now()
         try:
-            before = axis_now(time.time())
+            before = axis_now(time.monotonic())
             for rotvec, trans in plan:
                 T0 = pose_now()
                 move(rotvec, trans)
                 done.append((rotvec, trans))
                 T1 = pose_now()
-                after = axis_now(time.time())
+                after = axis_now(time.monotonic())
                 D = T1 @ T0.inverse()  # the move made: T1 = D T0
                 observations.append(ArmObservation(D.R, D.t, before, after))
                 before = after

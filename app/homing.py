@@ -22,7 +22,7 @@ def home_arm(arm: str, *, loop: ApprovalLoop, controllers: Controllers, audit: A
     """
     if arm not in controllers.arms:
         raise NotFound(f"no arm {arm!r} (the controllers drive {', '.join(controllers.arms) or 'none'})")
-    audit.record("command", who=who, arm=arm, phase="home")
+    audit.record("command", who=who, arm=arm, phase="home", required=True)
     with loop.suspended(f"homing arm {arm}", who):
         move = controllers.home(arm)
         if move.state == MoveState.ACCEPTED:

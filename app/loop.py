@@ -173,13 +173,15 @@ class ApprovalLoop:
             arm without one is shown but cannot be approved.
         settings: Alignment, tolerance and loop settings.
         audit: The audit log.
-        clock: Wall clock (frame timestamps are compared with it).
+        clock: Monotonic clock of every age, timeout and hold-off (frames' capture times,
+            ``MeasuredFrame.captured``, are on it); a wall clock set back or forward
+            changes none of them.
     """
 
     name = "loop"
 
     def __init__(self, controllers: Controllers, T_cam_base: dict[str, Transform],
-                 settings: LoopSettings, audit: AuditLog, *, clock: Callable[[], float] = time.time):
+                 settings: LoopSettings, audit: AuditLog, *, clock: Callable[[], float] = time.monotonic):
         self.controllers = controllers
         self.T_cam_base = T_cam_base
         self.settings = settings
@@ -223,10 +225,12 @@ class ApprovalLoop:
     def on_frame(self, measured: MeasuredFrame) -> None:
         """Feed one measured frame."""
         with self._lock:
-            self._last_frame_at = max(self._last_frame_at or 0.0, measured.timestamp)
+            now = self.clock()
+            captured = min(measured.captured, now) if math.isfinite(measured.captured) else now
+            self._last_frame_at = max(self._last_frame_at or -math.inf, captured)
             axes = measured.axes
             lost = bool(measured.missing) or len(axes) != 2
-            if self.state == State.APPROVED and self._present is None and measured.timestamp > self._approved_at:
+            if self.state == State.APPROVED and self._present is None and captured > self._approved_at:
                 # The approval holds only if the present still agrees with the proposal.
                 self._present = "a beam is no longer seen" if lost else \
                     ("the beams moved since the proposal" if self._moved(axes) else "")
@@ -238,7 +242,7 @@ class ApprovalLoop:
                 return
             if self.state in (State.APPROVED, State.EXECUTING, State.ESTOPPED, State.FAULT):
                 return
-            if self.state == State.VERIFYING and measured.timestamp <= self._verify_after:
+            if self.state == State.VERIFYING and captured <= self._verify_after:
                 return  # captured before the last motion ended
             if self._window and self._moved(axes):
                 self._window.clear()
@@ -358,7 +362,7 @@ class ApprovalLoop:
             moves, notes = made.moves, made.notes
         lim = s.limits
         proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, moves, before, uncertainty, frame_sigma,
-                            self.clock(), sum(m.duration_s for m in moves),
+                            time.time(), sum(m.duration_s for m in moves),
                             f"every step within {lim.max_step_deg:g} deg and {lim.max_step_mm:g} mm; each beam's "
                             f"middle inside the workspace {list(lim.workspace_min_mm)} to {list(lim.workspace_max_mm)} mm"
                             + "; each arm within its soft limits" + "".join(f"; {n}" for n in notes))
@@ -416,12 +420,13 @@ class ApprovalLoop:
         not_homed = sorted({m.arm for m in p.moves if not self.controllers.homed(m.arm)})
         if not_homed:
             raise Conflict(f"arm {', '.join(not_homed)} not homed: home it first")
+        record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps), duration_s=p.duration_s)
+        # Recorded first: an approval the audit log cannot hold is not taken (AuditError).
+        self.audit.record("approval", proposal_id=p.id, move_id=record.id, who=who, required=True)
         p.approved_by = who
         self.fraction = 1.0  # a smaller step holds until one is approved
-        record = MoveRecord(uuid.uuid4().hex[:12], p.id, steps_total=len(p.plan.steps), duration_s=p.duration_s)
         self.moves[record.id] = record
         self._executing = record
-        self.audit.record("approval", proposal_id=p.id, move_id=record.id, who=who)
         if who == "auto":
             self.auto_steps += 1
         self._approved_at, self._present = self.clock(), None
@@ -499,8 +504,11 @@ class ApprovalLoop:
             self.invalidate("the alignment mode changed")
 
     def estop(self, who: str) -> None:
-        """Emergency stop from any state: the realtime byte first, then the bookkeeping.
-        The link goes on resending until the controller confirms (``link.estop_confirmed``)."""
+        """Emergency stop from any state: the controllers' e-stop threads take the byte at
+        once (this never waits on a port), the state changes, and the record follows, outside
+        the lock and never failing the stop (a record the disk cannot hold is counted and
+        named: ``audit.status()``). The links resend until each controller confirms
+        (``controllers.estop_confirmed``)."""
         try:
             self.controllers.estop()
             sent = ""
@@ -513,7 +521,7 @@ class ApprovalLoop:
             self._set_state(State.ESTOPPED, f"emergency stop by {who}{sent}")
             if self.proposal is not None:
                 self.proposal.stale = True
-            self.audit.record("estop", who=who, sent=not sent)
+        self.audit.record("estop", who=who, sent=not sent)
 
     def release(self, who: str) -> None:
         """Leave the e-stop or fault state (operator): the controller's alarm is reset, and
@@ -666,7 +674,7 @@ class ApprovalLoop:
                     self._set_state(State.MEASURING, f"not executed: {why}")
                 self.changed.notify_all()
                 return
-            record.state, record.started_at = "executing", self.clock()
+            record.state, record.started_at = "executing", time.time()
             self._set_state(State.EXECUTING, f"executing proposal {proposal.id}")
         moved: set[str] = set()
         for i, (step, base_move) in enumerate(zip(proposal.plan.steps, proposal.moves)):
@@ -674,9 +682,10 @@ class ApprovalLoop:
                 if self.state != State.EXECUTING:
                     record.state, record.reason = "cancelled", self.reason
                     return
+            # The write-ahead of the command (a restart reconciles from it): none, no move.
             self.audit.record("command", proposal_id=proposal.id, move_id=record.id, step=i, arm=base_move.arm,
                               rotvec_deg=base_move.rotvec_deg, translation_mm=base_move.translation_mm,
-                              position_to=base_move.q_to,
+                              position_to=base_move.q_to, required=True,
                               boot=getattr(self.controllers.controller_of(base_move.arm), "boot", None))
             # The first step of an arm starts where the proposal found it (a MOVETO refuses
             # if it is not there); each later one where the arm is after the step before:

@@ -19,6 +19,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Callable
 
 import numpy as np
 import serial
@@ -137,6 +138,7 @@ class ControllerLink:
         self._estop_generation = 0
         self._estop_changed = threading.Condition()
         self._estop_watch: threading.Thread | None = None
+        self._estop_watching = False  # the e-stop thread runs (set and cleared under _estop_changed)
         self._reply_cond = threading.Condition()
         self._pending: int | None = None
         self._reply: Reply | None = None
@@ -722,25 +724,29 @@ class ControllerLink:
             self.alarm = None
 
     def estop(self, *, confirm_within_s: float = 0.2, give_up_s: float = 10.0) -> None:
-        """Emergency stop: the realtime byte, written at once, past any command in flight.
+        """Emergency stop: the realtime byte, past any command in flight.
 
-        Returns at once. Until the controller answers ``alarm estop``, a watcher sends the
-        byte again and a ``STOP`` line every ``confirm_within_s`` (a byte lost on the line
-        must not leave an arm moving), for up to ``give_up_s``; ``estop_confirmed`` says
-        which (False meanwhile and after giving up).
+        Returns at once, whatever the port does: the link's e-stop thread writes the byte
+        (a write the controller does not read blocks that thread, never the caller) and,
+        until the controller answers ``alarm estop``, sends it again and a ``STOP`` line
+        every ``confirm_within_s`` (a byte lost on the line must not leave an arm moving),
+        for up to ``give_up_s``; ``estop_confirmed`` says which (False meanwhile and after
+        giving up).
 
         Raises:
-            LinkError: the byte could not be written (the watcher goes on trying).
+            LinkError: the port is not open (the thread goes on trying when it comes back).
         """
         with self._estop_changed:
             self._estop_generation += 1
             self.estop_confirmed = False
-            if self._estop_watch is None or not self._estop_watch.is_alive():
+            if not self._estop_watching:
+                self._estop_watching = True
                 self._estop_watch = threading.Thread(target=self._confirm_estop, args=(confirm_within_s, give_up_s),
-                                                     name="estop-confirm", daemon=True)
+                                                     name="estop", daemon=True)
                 self._estop_watch.start()
             self._estop_changed.notify_all()
-        self._send_estop_byte()
+        if self._port is None or not self._connected.is_set():
+            raise LinkError(f"{self.url}: not connected")
 
     def _send_estop_byte(self) -> None:
         port = self._port
@@ -754,26 +760,39 @@ class ControllerLink:
             raise LinkError(f"{self.url}: e-stop write failed: {exc}") from exc
 
     def _confirm_estop(self, period_s: float, give_up_s: float) -> None:
+        """The e-stop thread: each new press's byte at once, then resent with a STOP line
+        until confirmed or ``give_up_s`` has passed since the last press."""
+        sent = 0  # the press whose byte went out
         deadline = time.monotonic() + give_up_s
         with self._estop_changed:
-            while not self._closing.is_set():
-                if self.estop_confirmed:
-                    return
-                generation = self._estop_generation
-                if not self._estop_changed.wait_for(
-                        lambda: self.estop_confirmed or self._estop_generation != generation, period_s):
-                    if time.monotonic() > deadline:
-                        self.last_error = f"e-stop not confirmed by the controller within {give_up_s:.0f} s"
-                        return
-                    self._estop_changed.release()
-                    try:  # outside the condition: the reader must be free to confirm meanwhile
-                        self._send_estop_byte()
-                        # A STOP line too, framed and numbered, without waiting for its answer
-                        # behind a command in flight.
-                        self._write(Command(next(self._seq), "STOP", ()).encode(self.protocol))
-                    except LinkError as exc:
-                        self.last_error = f"e-stop resend: {exc}"
-                    finally:
-                        self._estop_changed.acquire()
-                elif self._estop_generation != generation:
-                    deadline = time.monotonic() + give_up_s
+            try:
+                while not self._closing.is_set() and not self.estop_confirmed:
+                    generation = self._estop_generation
+                    if generation != sent:
+                        sent, deadline = generation, time.monotonic() + give_up_s
+                        self._unlocked(self._send_estop_byte, "e-stop")
+                    elif not self._estop_changed.wait_for(
+                            lambda: self.estop_confirmed or self._estop_generation != generation, period_s):
+                        if time.monotonic() > deadline:
+                            self.last_error = f"e-stop not confirmed by the controller within {give_up_s:.0f} s"
+                            return
+                        self._unlocked(self._resend_estop, "e-stop resend")
+            finally:
+                self._estop_watching = False
+
+    def _resend_estop(self) -> None:
+        """The byte again, and a STOP line, framed and numbered, without waiting for its
+        answer behind a command in flight."""
+        self._send_estop_byte()
+        self._write(Command(next(self._seq), "STOP", ()).encode(self.protocol))
+
+    def _unlocked(self, write: Callable[[], None], what: str) -> None:
+        """Run ``write`` outside the e-stop condition (the reader must be free to confirm
+        meanwhile); a failure is the link's last error, and the thread goes on."""
+        self._estop_changed.release()
+        try:
+            write()
+        except LinkError as exc:
+            self.last_error = f"{what}: {exc}"
+        finally:
+            self._estop_changed.acquire()

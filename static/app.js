@@ -192,6 +192,10 @@ function render(meta) {
   const warning = cam.exposure ? cam.exposure.warning : "";
   $("exposure-warning").hidden = !warning;
   $("exposure-warning").textContent = warning;
+  // The audit log's writes failing (a full disk): the station runs on, and says so.
+  const audit = st.audit.error || (st.audit.lost ? `audit log: ${st.audit.lost} events could not be recorded` : "");
+  $("audit-warning").hidden = !audit;
+  $("audit-warning").textContent = audit;
   $("serial-health").textContent = `serial ${st.serial.connected ? "ok" : "down"}${st.serial.alarm ? " · alarm " + st.serial.alarm : ""}`;
   showControllers(st);
   noteChanges(meta, st);

@@ -18,6 +18,7 @@ from app.api.guard import HeavyWork, RequestGuard, rate_limits
 from app.api.models import refusals
 from app.api.routes import (arms, calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
+from app.audit import AuditError
 from app.loop import Conflict, Locked, NotFound
 from app.station import Station
 from vision.calibrate import CalibrationRefused
@@ -29,7 +30,7 @@ STATIC = Path(__file__).resolve().parents[2] / "static"
 DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"
 
 # How each typed refusal of the station reads over HTTP: one place, not a try block per route.
-ERROR_STATUS = {NotFound: 404, Conflict: 409, Locked: 423, CalibrationRefused: 422}
+ERROR_STATUS = {NotFound: 404, Conflict: 409, Locked: 423, CalibrationRefused: 422, AuditError: 503}
 
 # Every route may answer these (the token's check, the values' validation).
 COMMON_ERRORS = refusals(401, 403, 422)

@@ -24,7 +24,7 @@ REFUSALS = {401: "no token, or an unknown one", 403: "the token's role is too lo
             409: "not now: stale, busy, in fault, or not yet possible (the detail says why)",
             413: "a body or file too large", 415: "not an image (or its size unreadable from its header)",
             422: "a bad value, named", 423: "the emergency stop is engaged",
-            429: "too many requests from this token", 503: "busy, or nothing measured yet; try again"}
+            429: "too many requests from this token", 503: "busy, nothing measured yet, or the audit log cannot be written (a full disk); try again"}
 
 
 def refusals(*codes: int) -> dict:
@@ -105,6 +105,15 @@ class ControllerStatus(BaseModel):
     arms: list[ArmStatus]
 
 
+class AuditStatus(BaseModel):
+    """The audit log: whether its last write succeeded, the events the disk could not hold."""
+
+    path: str
+    writing: bool
+    lost: int
+    error: str
+
+
 class StatusOut(BaseModel):
     revision: int  # the loop's change counter: a status older than a command's answer is older news
     state: str
@@ -128,6 +137,7 @@ class StatusOut(BaseModel):
     controllers: list[ControllerStatus]  # each controller
     estop_unconfirmed: list[str]  # the controllers that have not confirmed the last e-stop
     proposal_id: str | None
+    audit: AuditStatus
     errors: list[str]
 
 

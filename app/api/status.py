@@ -16,7 +16,8 @@ def status_of(station: "Station") -> StatusOut:
     each = link.describe()
     latest = frames.latest
     proposal = loop.current_proposal()
-    errors = [e for e in (frames.error, station.hub.error, getattr(station.scene, "error", "")) if e]
+    audit = station.audit.status()
+    errors = [e for e in (frames.error, station.hub.error, getattr(station.scene, "error", ""), audit["error"]) if e]
     return StatusOut(
         revision=loop.revision, state=loop.state.value, reason=loop.reason, estop=loop.state.value == "estopped",
         estop_confirmed=link.estop_confirmed, auto=loop.auto,
@@ -34,4 +35,4 @@ def status_of(station: "Station") -> StatusOut:
                 "last_error": "; ".join(c["last_error"] for c in each if c["last_error"]),
                 "corrupt_lines": sum(c["corrupt_lines"] for c in each)},
         controllers=each, estop_unconfirmed=link.unconfirmed(),
-        proposal_id=proposal.id if proposal else None, errors=errors)
+        proposal_id=proposal.id if proposal else None, audit=audit, errors=errors)

@@ -175,7 +175,7 @@ def test_projectors_follow_the_config(tmp_path):
     st = Station(cfg, tmp_path / "data").start()
     try:
         assert st.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": False}
-        measured = st.frames.fresh(time.time()).measurement  # a frame captured with the projectors set
+        measured = st.frames.fresh(time.monotonic()).measurement  # a frame captured with the projectors set
         k = measured.beam("K")
         assert not k.found and "K2" in k.reason  # no stripe without its projector
         assert measured.beam("L").found

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -184,8 +185,9 @@ def test_frames_captured_before_the_motion_ended_are_not_verification(rig):
     before = {k: v for k, v in link.world.items()}
     approve(p.id)
     _wait_state(loop, State.VERIFYING)
-    loop.on_frame(MeasuredFrame(99, loop.clock() - 1.0, before, {}, misalignment(before["L"], before["K"])))
-    loop.on_frame(MeasuredFrame(100, loop.clock(), before, {}, misalignment(before["L"], before["K"])))
+    mis = misalignment(before["L"], before["K"])
+    loop.on_frame(MeasuredFrame(99, time.time(), before, {}, mis, captured=loop.clock() - 1.0))
+    loop.on_frame(MeasuredFrame(100, time.time(), before, {}, mis, captured=loop.clock()))
     assert loop.state == State.VERIFYING and not loop.history
 
 
@@ -204,7 +206,7 @@ def test_a_lost_beam_makes_the_proposal_stale(rig):
     loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
-    loop.on_frame(MeasuredFrame(50, loop.clock() + 1, {"K": link.world["K"]}, {"L": "stripe of plane L2 not found"}))
+    loop.on_frame(MeasuredFrame(50, time.time(), {"K": link.world["K"]}, {"L": "stripe of plane L2 not found"}))
     with pytest.raises(Conflict):
         loop.approve(p.id, "op")
 
@@ -439,3 +441,22 @@ def test_the_calibrations_own_sigma_counts_in_every_uncertainty(rig):
     assert loop.state == State.PROPOSED and p is not None
     # One frame's sigma now at least the calibration's (the fake world's fits report theirs).
     assert p.frame_sigma["angle_deg"] >= 0.004 and p.frame_sigma["offset_mm"] >= 0.03
+
+
+@pytest.mark.parametrize("wall_offset_s", [-3600.0, 3600.0])
+def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset_s):
+    # Frames stamped an hour off the wall clock (the clock set back or forward since):
+    # ages are reckoned on the monotonic clock, so the camera's silence still faults.
+    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
+             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    now = [500.0]
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(mode="hold", hold="K"),
+                        AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
+    loop.on_frame(MeasuredFrame(1, time.time() + wall_offset_s, world, {}, misalignment(world["L"], world["K"]),
+                                captured=now[0]))
+    now[0] += loop.settings.max_frame_age_s - 0.1
+    loop.check()
+    assert loop.state != State.FAULT
+    now[0] += 0.2
+    loop.check()
+    assert loop.state == State.FAULT and loop.reason.startswith(f"no frame for {loop.settings.max_frame_age_s + 0.1:.1f} s")

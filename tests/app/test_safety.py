@@ -287,3 +287,37 @@ def test_a_dead_frame_thread_is_a_fault_not_a_healthy_status(tmp_path):
         assert status.state == "fault" and any("camera driver crashed" in e for e in status.errors)
     finally:
         st.stop()
+
+
+def test_a_full_disk_under_the_audit_log_stops_nothing_but_the_moves_it_cannot_record(released):
+    # SQLite's own "database or disk is full" (SQLITE_FULL), as a full filesystem gives it:
+    # the audit log may grow no further than it is.
+    st = released.station
+    p = _proposal(st)
+    db = st.audit._db
+    db.execute(f"PRAGMA max_page_count = {db.execute('PRAGMA page_count').fetchone()[0]}")
+    try:
+        for size in (2000, 200, 20, 0):  # what fits is filled, down to the smallest event
+            while st.audit.record("filler", text="x" * size):
+                pass
+        moves_before = len(st.sim.controller.executed)
+        r = released.post(f"/api/v1/proposal/{p.id}/approve", headers=O)
+        assert r.status_code == 503 and "database or disk is full" in r.json()["detail"], r.text
+        assert len(st.sim.controller.executed) == moves_before  # an approval not recorded is not taken
+        r = released.post("/api/v1/estop", headers=V)
+        assert r.status_code == 200 and r.json()["state"] == "estopped"
+        status = released.get("/api/v1/status", headers=V).json()
+        assert status["estop"] and status["audit"]["writing"] is False and status["audit"]["lost"] >= 2
+        assert any("database or disk is full" in e for e in status["errors"])
+        time.sleep(0.6)  # past the release hold-off after an e-stop
+        r = released.post("/api/v1/estop/release", headers=O)
+        assert r.status_code == 200 and r.json()["state"] == "measuring", r.text
+        frame = st.frames.latest.frame_id
+        assert st.loop.wait_for(lambda l: st.frames.latest.frame_id > frame + 3, 10)  # the frame thread lives
+        assert st.frames.alive and st.loop.state != State.FAULT
+    finally:
+        db.execute("PRAGMA max_page_count = 1073741823")
+    lost = st.audit.lost
+    assert st.audit.record("space", note="back") > 0
+    status = released.get("/api/v1/status", headers=V).json()
+    assert status["audit"]["writing"] is True and status["audit"]["lost"] == lost  # what was lost stays said

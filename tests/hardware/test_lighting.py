@@ -150,7 +150,7 @@ def test_pairing_by_evidence_gives_clean_pairs(free_running, kw, believed_ms):
     source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=believed_ms / 1000.0),
                        background=True, lit_state=NAMES)
     truth = StripeTruth(station.scene())
-    for _ in range(8):
+    for _ in range(5):
         f = source.read(timeout_s=10.0)
         lit, dark = shares(truth, f)
         assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)

@@ -18,9 +18,10 @@ def get_proposal(station: StationDep, _: Viewer):
     return p.to_json()
 
 
-@router.post("/proposal/{proposal_id}/approve", status_code=202, responses=refusals(404, 409, 423))
+@router.post("/proposal/{proposal_id}/approve", status_code=202, responses=refusals(404, 409, 423, 503))
 def approve(proposal_id: str, station: StationDep, who: Operator) -> ApproveOut:
-    """Execute the proposal's moves (once)."""
+    """Execute the proposal's moves (once). 503: the audit log cannot record the approval
+    (a full disk): it is not taken."""
     return ApproveOut(move_id=station.loop.approve(proposal_id, who.name))
 
 
