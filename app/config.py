@@ -253,6 +253,8 @@ class SimFaultsConfig(_Section):
     restart_mid_move: bool = False
     restart_keeps_port: bool = False
     ignore_estop_bytes: int = Field(default=0, ge=0)
+    hang_at_s: float | None = Field(default=None, ge=0)  # the controller reads nothing from this long after start
+    hang_for_s: float = Field(default=1e9, gt=0)  # for this long (default: for good)
     camera_loss_at_s: float | None = Field(default=None, ge=0)  # the camera stops this long after start
     camera_loss_for_s: float = Field(default=1e9, gt=0)  # for this long (default: for good)
 

@@ -128,7 +128,7 @@ def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettin
 class Watchdog:
     """Looks at the frames and the controllers a few times a second: a frame too old
     (camera lost, pipeline stuck), a dead frame thread, an overdue verification or a
-    controller's restart makes the loop ``fault``."""
+    controller's restart or silence (``unresponsive``) makes the loop ``fault``."""
 
     name = "watchdog"
 
@@ -151,9 +151,9 @@ class Watchdog:
             try:
                 if not frames.alive and not self._stop.is_set():
                     loop.fault(frames.error or "the frame thread ended")
-                restart = controllers.restart
-                if restart:
-                    loop.fault(restart)
+                why = controllers.restart or controllers.unresponsive
+                if why:
+                    loop.fault(why)
                 loop.check(frames.error)
             except Exception as exc:  # the watchdog itself failing is a fault too
                 log.exception("the watchdog failed")

@@ -25,6 +25,7 @@ class Controller(Protocol):
     alarm: str | None
     estop_confirmed: bool | None
     restart: str | None
+    unresponsive: str  # why it is taken as not answering (its liveness), or ""
     models: dict[str, ArmModel]
     homed: dict[str, bool]
     last_error: str
@@ -229,6 +230,11 @@ class Controllers:
         """Why the station must fault: the controllers that restarted, or None."""
         why = [c.restart for c in self.controllers if c.restart]
         return "; ".join(why) if why else None
+
+    @property
+    def unresponsive(self) -> str:
+        """The controllers that do not answer, each said, or ""."""
+        return "; ".join(c.unresponsive for c in self.controllers if c.unresponsive)
 
     def acknowledge_restart(self) -> None:
         for c in self.controllers:

@@ -29,6 +29,8 @@ from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_HALTED, ERR_NO_SESSION,
                                parse_pose, parse_reply, unframe)
 from vision.positioner import ArmModel, CapsError, free_model
 
+LIVENESS_S = 1.0  # silence after which the link asks the controller whether it is there
+
 
 class MoveState(str, Enum):
     QUEUED = "queued"  # created on the host, not yet sent
@@ -139,6 +141,8 @@ class ControllerLink:
         self._estop_changed = threading.Condition()
         self._estop_watch: threading.Thread | None = None
         self._estop_watching = False  # the e-stop thread runs (set and cleared under _estop_changed)
+        self.last_heard = time.monotonic()  # the last byte from the controller
+        self.unresponsive = ""  # why the controller is taken as not answering, or ""
         self._reply_cond = threading.Condition()
         self._pending: int | None = None
         self._reply: Reply | None = None
@@ -201,9 +205,17 @@ class ControllerLink:
 
     def _keep(self) -> None:
         """After the port came back, shake hands at once: a controller that restarted
-        meanwhile (a USB device re-enumerating) is known now, not at the next command."""
+        meanwhile (a USB device re-enumerating) is known now, not at the next command.
+        And the controller's liveness: after ``LIVENESS_S`` of silence with no command in
+        flight, a ``STATUS`` (``_exchange`` tells the silence)."""
         while not self._closing.is_set():
-            if not self._reopened.wait(0.5):
+            if not self._reopened.wait(LIVENESS_S / 2):
+                if time.monotonic() - self.last_heard > LIVENESS_S and self._cmd_lock.acquire(blocking=False):
+                    self._cmd_lock.release()
+                    try:
+                        self.status()  # unanswered, it makes ``unresponsive`` say so
+                    except LinkError:
+                        pass
                 continue
             self._reopened.clear()
             try:
@@ -230,7 +242,7 @@ class ControllerLink:
                 "build": self.info.get("build"), "connected": self.connected, "alarm": self.alarm,
                 "estop_confirmed": self.estop_confirmed, "heartbeat_ms": int(self.heartbeat * 1000),
                 "reconnects": self.reconnects, "corrupt_lines": self.corrupt_lines, "last_error": self.last_error,
-                "restart": self.restart, "arms": arms}
+                "restart": self.restart, "unresponsive": self.unresponsive, "arms": arms}
 
     def acknowledge_restart(self) -> None:
         """The operator has seen the restart (a release): the link forgets it."""
@@ -306,6 +318,9 @@ class ControllerLink:
                 except (OSError, serial.SerialException):
                     pass
                 continue
+            if data:
+                self.last_heard = time.monotonic()
+                self.unresponsive = ""
             buf += data
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
@@ -393,14 +408,19 @@ class ControllerLink:
             raise LinkError(f"{self.url}: write failed: {exc}") from exc
 
     def _exchange(self, seq: int, line: bytes, timeout_s: float | None = None) -> Reply | None:
-        """Write a line and wait for its ok/err/rs; None on timeout."""
+        """Write a line and wait for its ok/err/rs; None on timeout (and, with nothing heard
+        from the controller for ``LIVENESS_S``, ``unresponsive`` says so)."""
         with self._reply_cond:
             self._pending, self._reply = seq, None
         try:
             self._write(line)
             with self._reply_cond:
                 self._reply_cond.wait_for(lambda: self._reply is not None, timeout_s or self.reply_timeout_s)
-                return self._reply
+                reply = self._reply
+            silent = time.monotonic() - self.last_heard
+            if reply is None and silent > LIVENESS_S:
+                self.unresponsive = f"controller {self.url} does not answer (nothing heard for {silent:.1f} s)"
+            return reply
         finally:
             with self._reply_cond:
                 self._pending = None

@@ -70,6 +70,7 @@ class URController:
         self.alarm: str | None = None
         self.estop_confirmed: bool | None = None
         self.restart: str | None = None  # a connection lost mid-move: why the station must fault
+        self.unresponsive = ""  # RTDE's own connection checks say when the arm is gone (restart)
         self.last_error = ""
         self.reconnects = 0
         self.corrupt_lines = 0
@@ -150,7 +151,7 @@ class URController:
         return {"url": self.url, "kind": "ur", "protocol": None, "boot": None, "build": None,
                 "connected": self.connected, "alarm": self.alarm, "estop_confirmed": self.estop_confirmed,
                 "heartbeat_ms": 0, "reconnects": self.reconnects, "corrupt_lines": 0, "last_error": self.last_error,
-                "restart": self.restart,
+                "restart": self.restart, "unresponsive": self.unresponsive,
                 "arms": [{"arm": self.arm, "kind": "cartesian", "mechanism": "pose",
                           "axes": list(self.models[self.arm].axes), "homed": True,
                           "position": [round(float(v), 6) for v in self._position]}]}

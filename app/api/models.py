@@ -102,6 +102,7 @@ class ControllerStatus(BaseModel):
     corrupt_lines: int
     last_error: str
     restart: str | None  # a restart seen and not yet released
+    unresponsive: str  # why the controller is taken as not answering (its liveness), or ""
     arms: list[ArmStatus]
 
 

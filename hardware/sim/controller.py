@@ -62,6 +62,10 @@ class Faults:
             ``restart_keeps_port`` it stays, as behind a USB-serial chip, and only the
             controller's unasked ``boot`` line and its ``E10`` refusals tell).
         lose_next_ok: The ``ok`` of the next ``MOVE`` or ``MOVETO`` is lost (the motion runs).
+        hang_at_s, hang_for_s: From ``hang_at_s`` seconds after the controller started, for
+            ``hang_for_s``, it reads nothing (a hung board, a full USB buffer): the port stays
+            open, nothing is answered, no heartbeat is heard (its dead-man halts a motion),
+            and the host's writes block once the line's buffer is full.
     """
 
     drop_rx: float = 0.0
@@ -76,6 +80,8 @@ class Faults:
     restart_mid_move: bool = False
     restart_keeps_port: bool = False
     lose_next_ok: bool = False
+    hang_at_s: float | None = None
+    hang_for_s: float = 1e9
 
 
 @dataclass(frozen=True)
@@ -175,7 +181,8 @@ class SimController:
         self._rx = b""
         self._lock = threading.RLock()
         self._out: list[tuple[float, bytes]] = []
-        self.port = SimPort(self.feed, self._idle)
+        self.started = time.monotonic()
+        self.port = SimPort(self.feed, self._idle, reading=self.reading)
         self.labels = list(serves) if serves is not None else list(arms.labels)
         self.name = name
         self.arm_kind = arm_kind
@@ -233,6 +240,11 @@ class SimController:
 
     def close(self) -> None:
         self.port.close()
+
+    def reading(self) -> bool:
+        """Whether the controller reads its line now (not hung: ``Faults.hang_at_s``)."""
+        at = self.faults.hang_at_s
+        return at is None or not (at <= time.monotonic() - self.started < at + self.faults.hang_for_s)
 
     def _idle(self) -> None:
         self.tick(time.monotonic())

@@ -19,10 +19,13 @@ class SimPort:
         on_bytes: Called with each chunk received, from the port's thread.
         on_idle: Called after each pass (about every 5 ms): the controller's motion and
             its replies due.
+        reading: Whether to read now; while False nothing is read (the bytes wait in the
+            line's buffer, and the writer blocks once it is full).
     """
 
-    def __init__(self, on_bytes: Callable[[bytes], None], on_idle: Callable[[], None]):
-        self._on_bytes, self._on_idle = on_bytes, on_idle
+    def __init__(self, on_bytes: Callable[[bytes], None], on_idle: Callable[[], None], *,
+                 reading: Callable[[], bool] = lambda: True):
+        self._on_bytes, self._on_idle, self._reading = on_bytes, on_idle, reading
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._master: int | None = None
@@ -101,7 +104,8 @@ class SimPort:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            fds = [fd for fd in (self._master, self._server, self._client) if fd is not None]
+            lines = (self._master, self._client) if self._reading() else ()
+            fds = [fd for fd in (*lines, self._server) if fd is not None]
             try:
                 readable, _, _ = select.select(fds, [], [], 0.005)
             except (OSError, ValueError, TypeError):  # a pty or a client replaced meanwhile

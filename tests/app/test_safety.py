@@ -16,7 +16,8 @@ from app.api.guard import JSON_BYTES, RequestGuard
 from app.config import AuthConfig, StationConfig
 from app.loop import Conflict, State
 from app.station import Station
-from tests.app.conftest import A, O, V, served_station
+from hardware.protocol import HEARTBEAT_BYTE
+from tests.app.conftest import A, O, V, served_station, wait_until
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
@@ -321,3 +322,34 @@ def test_a_full_disk_under_the_audit_log_stops_nothing_but_the_moves_it_cannot_r
     assert st.audit.record("space", note="back") > 0
     status = released.get("/api/v1/status", headers=V).json()
     assert status["audit"]["writing"] is True and status["audit"]["lost"] == lost  # what was lost stays said
+
+
+def test_a_controller_that_stops_reading_is_a_fault_and_stalls_not_the_estop(released):
+    # A hung board whose port stays open, mid-move: it reads nothing, so the host's writes
+    # block once the line's buffer is full (its own dead-man halts a motion: firmware tests).
+    st = released.station
+    link, c = st.controllers.controllers[0], st.sim.controller
+    p = _proposal(st)
+    assert released.post(f"/api/v1/proposal/{p.id}/approve", headers=O).status_code == 202
+    assert st.loop.wait_for(lambda l: l.state == State.EXECUTING, 10), st.loop.reason
+    c.faults.hang_at_s = time.monotonic() - c.started
+    try:
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, 15), st.loop.reason
+        assert "does not answer" in st.loop.reason, st.loop.reason
+        status = released.get("/api/v1/status", headers=V).json()
+        assert "does not answer" in status["controllers"][0]["unresponsive"]
+        # A write that blocks on the full line (heartbeat bytes, which a controller ignores),
+        # holding the link's write lock for as long as it blocks:
+        link._port.write_timeout = 30.0
+        writer = threading.Thread(target=lambda: link._write(HEARTBEAT_BYTE * 65536), daemon=True)
+        writer.start()
+        wait_until(lambda: link._write_lock.locked(), 5.0, "the blocked write")
+        r = released.post("/api/v1/estop", headers=V)
+        assert r.status_code == 200 and r.json()["state"] == "estopped"
+        assert writer.is_alive() and link._write_lock.locked()  # answered while the write still blocked
+    finally:
+        c.faults.hang_at_s = None
+    writer.join(timeout=30)
+    assert not writer.is_alive()
+    link._port.write_timeout = link.write_timeout_s
+    wait_until(lambda: not link.unresponsive and link.estop_confirmed, 10.0, "the controller heard again")
