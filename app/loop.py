@@ -47,6 +47,10 @@ from vision.positioner import ArmMove, LimitsError, realise
 log = logging.getLogger("trussalign")
 
 RELEASE_HOLDOFF_S = 0.5  # no release this soon after an e-stop
+# While suspended (a calibration capture: nothing moves, and the camera may render or expose
+# a new view for a while), frames may be this late before the station faults; the capture
+# itself gives up sooner (its frame's timeout).
+SUSPENDED_FRAME_S = 20.0
 FIRST_FRAME_S = 10.0  # the first frame may take this long (a camera opening, a first render)
 
 
@@ -202,6 +206,7 @@ class ApprovalLoop:
         self._started_at = clock()
         self._last_frame_at: float | None = None  # capture time of the newest frame
         self._approved_at = 0.0
+        self._suspended = False  # a calibration capture has the station (``suspended``)
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
         self._estops = 0
         self._last_estop_at = -math.inf
@@ -603,6 +608,8 @@ class ApprovalLoop:
             first = self._last_frame_at is None  # a camera's first frame may take a while
             age = now - (self._started_at if first else self._last_frame_at)
             limit = max(self.settings.max_frame_age_s, FIRST_FRAME_S) if first else self.settings.max_frame_age_s
+            if self._suspended:
+                limit = max(limit, SUSPENDED_FRAME_S)
             overdue = self.state == State.VERIFYING and now - self._verify_after > self.settings.verify_timeout_s
         if age > limit:
             self.fault(f"no frame for {age:.1f} s" + (f": {camera_error}" if camera_error else ""))
@@ -630,10 +637,12 @@ class ApprovalLoop:
             if self.proposal is not None:
                 self.proposal.stale = True
             self._set_state(State.EXECUTING, f"{reason} (by {who})")
+            self._suspended = True
         try:
             yield
         finally:
             with self._lock:
+                self._suspended = False
                 self._window.clear()
                 if self.state == State.EXECUTING:  # not e-stopped meanwhile
                     self._set_state(State.MEASURING, f"done: {reason}")

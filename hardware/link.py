@@ -30,6 +30,7 @@ from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_HALTED, ERR_NO_SESSION,
 from vision.positioner import ArmModel, CapsError, free_model
 
 LIVENESS_S = 1.0  # silence after which the link asks the controller whether it is there
+UNRESPONSIVE_S = 3.0  # silence, with a request unanswered, that makes the controller unresponsive
 
 
 class MoveState(str, Enum):
@@ -409,7 +410,8 @@ class ControllerLink:
 
     def _exchange(self, seq: int, line: bytes, timeout_s: float | None = None) -> Reply | None:
         """Write a line and wait for its ok/err/rs; None on timeout (and, with nothing heard
-        from the controller for ``LIVENESS_S``, ``unresponsive`` says so)."""
+        from the controller for ``UNRESPONSIVE_S``, ``unresponsive`` says so: a late answer
+        on a busy machine is not silence)."""
         with self._reply_cond:
             self._pending, self._reply = seq, None
         try:
@@ -418,7 +420,7 @@ class ControllerLink:
                 self._reply_cond.wait_for(lambda: self._reply is not None, timeout_s or self.reply_timeout_s)
                 reply = self._reply
             silent = time.monotonic() - self.last_heard
-            if reply is None and silent > LIVENESS_S:
+            if reply is None and silent > UNRESPONSIVE_S:
                 self.unresponsive = f"controller {self.url} does not answer (nothing heard for {silent:.1f} s)"
             return reply
         finally:

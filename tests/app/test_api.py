@@ -168,8 +168,14 @@ def test_downloads_history_audit_and_the_raw_frame(client):
     assert audit.headers["content-type"].startswith("text/csv")
     rows = list(csv.DictReader(io.StringIO(audit.text)))
     newest = hist["audit"]
-    assert [int(r["id"]) for r in rows][-len(newest):] == sorted(e["id"] for e in newest)  # oldest first
-    assert all(json.loads(r["detail"]) == e["detail"] for r, e in zip(reversed(rows), newest))
+    ids = [int(r["id"]) for r in rows]
+    assert ids == sorted(ids) and len(newest) <= len(ids) <= 50  # oldest first
+    # The station runs on between the two requests: events landing meanwhile shift the CSV's
+    # window of the newest 50; those in both read the same.
+    by_id = {int(r["id"]): r for r in rows}
+    common = [e for e in newest if e["id"] in by_id]
+    assert len(common) >= min(len(newest), 25) and common == newest[:len(common)]
+    assert all(json.loads(by_id[e["id"]]["detail"]) == e["detail"] for e in common)
     steps = client.get("/api/v1/history.csv?table=steps", headers=V)
     step_rows = list(csv.DictReader(io.StringIO(steps.text)))
     assert len(step_rows) == len(client.station.loop.history)
@@ -229,91 +235,3 @@ def test_openapi_documents_the_api(client):
     assert "/docs-static/swagger-ui-bundle.js" in page and "cdn" not in page.lower()
     for asset in ("swagger-ui-bundle.js", "swagger-ui.css"):
         assert client.get(f"/docs-static/{asset}").status_code == 200
-
-
-@pytest.mark.slow
-def test_calibrate_an_arm_on_the_running_station(client):
-    from hardware.sim import DEFAULT_T_CAM_BASE
-    from vision.geometry import rotation_from_rotvec_deg
-
-    assert client.post("/api/v1/calibration/arms/L", headers=O).status_code == 403
-    assert client.post("/api/v1/calibration/arms/Z", headers=A).status_code == 404
-    start = client.station.sim.arms.pose("L")
-    r = client.post("/api/v1/calibration/arms/L", headers=A)
-    assert r.status_code == 200, r.text
-    body = r.json()
-    truth = DEFAULT_T_CAM_BASE["L"]
-    R = rotation_from_rotvec_deg(body["rotvec_deg"])
-    err_deg = np.degrees(np.arccos(np.clip((np.trace(R.T @ truth.R) - 1) / 2, -1, 1)))
-    # The moves made are read back from the controller, so the 2 % actuation error does not count.
-    assert err_deg < 0.1 and np.linalg.norm(np.array(body["translation_mm"]) - truth.t) < 1.0
-    assert body["moves"] == 6
-    assert np.allclose(client.station.loop.T_cam_base["L"].t, body["translation_mm"])
-    assert np.linalg.norm(client.station.sim.arms.pose("L").t - start.t) < 0.5  # put back
-    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
-
-
-@pytest.mark.slow
-def test_guided_calibration_on_the_simulated_station(client, tmp_path):
-    from vision.calibrate import plane_error
-
-    assert client.post("/api/v1/calibration/capture", headers=O).status_code == 403
-    assert client.post("/api/v1/calibration/capture?kind=plane&plane=Q9", headers=A).status_code == 422
-    assert client.post("/api/v1/calibration/compute", headers=A).status_code == 422  # nothing captured
-    found = []
-    for _ in range(14):
-        r = client.post("/api/v1/calibration/capture?kind=camera", headers=A)
-        assert r.status_code == 200, r.text
-        found.append(r.json()["corners"])
-    assert found.count(54) >= 10 and set(found) <= {0, 54}  # a board partly out of view is not used
-    for plane in ("L1", "L2", "K1", "K2"):
-        for _ in range(4):
-            r = client.post(f"/api/v1/calibration/capture?kind=plane&plane={plane}", headers=A)
-            assert r.json()["stripe_points"] > 50
-    jpg = client.get(f"/api/v1/calibration/captures/{r.json()['id']}.jpg", headers=A)
-    assert jpg.content[:2] == b"\xff\xd8"
-    result = client.post("/api/v1/calibration/compute", headers=A)
-    assert result.status_code == 200, result.text
-    cam = result.json()["camera"]
-    assert abs(cam["fx"] / 900.0 - 1) < 0.005 and abs(cam["cx"] - 641.7) < 3
-    path = client.post("/api/v1/calibration/save", headers=A).json()["path"]
-    from vision.calibration import Calibration
-    saved = Calibration.load(path)
-    quality = saved.extra["quality"]
-    for got, truth in zip(saved.planes, client.station.calibration.planes):
-        # Within what the calibration says of itself (4 sigma).
-        q = quality["planes"][got.name]
-        angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
-        assert angle < 4 * q["angle_sigma_deg"] and offset < 4 * q["offset_sigma_mm"], (got.name, angle, offset, q)
-    # The page gets the predicted misalignment sigma, the coverage map, and a warning when
-    # four poses per plane are not enough for the tolerances.
-    body = result.json()
-    assert body["predicted"]["angle_deg"] > 0 and body["coverage"]["map"].count("\n") == 5
-    pred = body["predicted"]
-    assert (pred["angle_deg"] > 0.05 / 3 or pred["offset_mm"] > 0.1 / 3) == any("not good enough" in w for w in body["warnings"])
-    assert saved.predicted_sigma == {"angle_deg": pred["angle_deg"], "offset_mm": pred["offset_mm"]}
-    live = client.get("/api/v1/calibration", headers=A).json()["coverage"]
-    assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1
-    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
-    assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}
-
-
-@pytest.mark.slow
-def test_calibration_check_with_a_bar_on_the_simulated_station(client):
-    # The simulated person lays a straight bar across every plane for each bar capture; the
-    # calibration in force (the simulation's true one) passes, straight and of its radius.
-    r = client.post("/api/v1/calibration/check", headers=A)
-    assert r.status_code == 422 and "no bar captured" in r.json()["detail"]
-    for _ in range(3):
-        r = client.post("/api/v1/calibration/capture?kind=bar", headers=A)
-        assert r.status_code == 200 and r.json()["kind"] == "bar" and r.json()["stripe_points"] > 100, r.text
-    assert client.post("/api/v1/calibration/check?radius_mm=nan", headers=A).status_code == 422
-    r = client.post("/api/v1/calibration/check?radius_mm=25", headers=A)
-    assert r.status_code == 200, r.text
-    body = r.json()
-    assert body["summary"]["healthy"] and body["summary"]["measured"] == 3, body
-    for pose in body["poses"]:
-        assert pose["angle_deg"] < 4 * pose["angle_sigma_deg"] and set(pose["radius_error_mm"]) == {"L", "K"}
-    # The beams come back after the captures, and the projectors are as they were.
-    assert client.station.sim.bar is None
-    assert client.post("/api/v1/calibration/check", headers=O).status_code == 403

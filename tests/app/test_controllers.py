@@ -41,7 +41,7 @@ def test_a_controller_per_arm_each_e_stopped_and_confirmed(tmp_path):
         assert {m.arm for m in p.moves} == {"L", "K"}  # both arms move, each through its own controller
         st.loop.approve(p.id, "op")
         st.loop.estop("op")
-        assert all(c.state == "alarm" and c.alarm == "estop" for c in st.sim.controllers.values())
+        assert _until(lambda: all(c.state == "alarm" and c.alarm == "estop" for c in st.sim.controllers.values()), 5)
         assert _until(lambda: st.controllers.estop_confirmed is True, 5)  # each controller answered
         assert st.controllers.unconfirmed() == []
         assert st.loop.wait_for(lambda l: l._worker is None or not l._worker.is_alive(), 10)

@@ -460,3 +460,24 @@ def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset
     now[0] += 0.2
     loop.check()
     assert loop.state == State.FAULT and loop.reason.startswith(f"no frame for {loop.settings.max_frame_age_s + 0.1:.1f} s")
+
+
+def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path):
+    # A capture (the station suspended: nothing moves) may keep the camera rendering or
+    # exposing a new view past the frame watchdog's limit; a camera lost meanwhile still faults.
+    from app.loop import SUSPENDED_FRAME_S
+
+    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
+             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    now = [500.0]
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(mode="hold", hold="K"),
+                        AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
+    loop.on_frame(MeasuredFrame(1, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+    with loop.suspended("calibration capture", "admin"):
+        now[0] += 3 * loop.settings.max_frame_age_s
+        loop.check()
+        assert loop.state == State.EXECUTING
+        now[0] += SUSPENDED_FRAME_S
+        loop.check()
+        assert loop.state == State.FAULT and loop.reason.startswith("no frame for")
+    assert loop.state == State.FAULT  # the suspension's end does not clear a fault
