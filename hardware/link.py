@@ -30,6 +30,7 @@ from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_HALTED, ERR_NO_SESSION,
 from vision.positioner import ArmModel, CapsError, free_model
 
 LIVENESS_S = 1.0  # silence after which the link asks the controller whether it is there
+LATE_KEPT = 16  # late answers kept for the requests still in progress
 UNRESPONSIVE_S = 3.0  # silence, with a request unanswered, that makes the controller unresponsive
 
 
@@ -146,6 +147,7 @@ class ControllerLink:
         self.unresponsive = ""  # why the controller is taken as not answering, or ""
         self._reply_cond = threading.Condition()
         self._pending: int | None = None
+        self._late: dict[int, Reply] = {}  # answers that came after their wait ended, newest last
         self._reply: Reply | None = None
         self._moves: dict[int, Move] = {}
         self._seq = itertools.count(1)
@@ -386,6 +388,12 @@ class ControllerLink:
                 self._reply = reply
                 self._reply_cond.notify_all()
                 return
+            if reply.kind in ("ok", "err") and reply.seq and reply.code != ERR_NO_SESSION:
+                # An answer that came after its wait ended (a slow controller): kept, so that
+                # the request still in progress takes it instead of sending again.
+                self._late[reply.seq] = reply
+                while len(self._late) > LATE_KEPT:
+                    self._late.pop(next(iter(self._late)))
         move = self._moves.get(reply.seq)
         if move is None:
             return
@@ -426,6 +434,11 @@ class ControllerLink:
         finally:
             with self._reply_cond:
                 self._pending = None
+
+    def _late_answer(self, seq: int) -> Reply | None:
+        """The ok/err of ``seq`` if it came after its wait had ended."""
+        with self._reply_cond:
+            return self._late.pop(seq, None)
 
     def _restarted(self, boot: str | None, evidence: str = "") -> None:
         """A controller that started anew: every move not final is unknown, for good.
@@ -541,7 +554,11 @@ class ControllerLink:
                     if sends > self.retries:
                         raise LinkError(f"N{seq} {command}: corrupted {sends} times")
                     continue
-                # Timeout: never resend blindly; ask what became of it first.
+                # Timeout: never resend blindly; ask what became of it first (unless its
+                # answer came late meanwhile).
+                late = self._late_answer(seq)
+                if late is not None:
+                    return late
                 if self._needs_hello:
                     self._hello()
                 if motion and self.restart is not None and self._moves.get(seq) is not None \
@@ -562,6 +579,9 @@ class ControllerLink:
                             and self._moves[seq].settled:
                         raise ControllerRestarted(self.restart) from None
                     state = self._query_state(seq)
+                late = self._late_answer(seq)
+                if late is not None:
+                    return late
                 if state is None:
                     raise LinkError(f"N{seq} {command}: no answer, and no answer to QUERY")
                 if state == "unknown":
