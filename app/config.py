@@ -138,7 +138,7 @@ Positive = Annotated[float, Field(gt=0)]
 class CameraConfig(_Section):
     source: str = "sim"
     channel: Literal["grey", "red", "green", "blue"] = "grey"  # a colour camera's laser channel
-    rate_hz: Positive = 15.0
+    rate_hz: float = Field(default=15.0, ge=0.5, le=1000)
     background_subtraction: bool = False
     record: str = ""
     trigger: Literal["free", "software", "hardware"] | None = None  # None: the source's own way
@@ -174,7 +174,7 @@ CONTROLLER_SCHEMES = ("sim://", "ur://")  # besides pyserial's own URLs and devi
 
 class SerialConfig(_Section):
     url: str = "sim://"
-    reply_timeout_s: Positive = 0.5
+    reply_timeout_s: float = Field(default=0.5, ge=0.02, le=10)
     retries: int = Field(default=3, ge=0, le=20)
     heartbeat_ms: int = Field(default=250, ge=0, le=10000)
 
@@ -202,10 +202,18 @@ class ArmConfig(_Section):
 
 
 class LimitsConfig(_Section):
-    max_step_deg: Positive = 5.0
-    max_step_mm: Positive = 20.0
+    max_step_deg: float = Field(default=5.0, gt=0, le=45)
+    max_step_mm: float = Field(default=20.0, gt=0, le=1000)
     workspace_min_mm: Vec3 = [-900.0, -500.0, 150.0]
     workspace_max_mm: Vec3 = [900.0, 500.0, 1500.0]
+
+    @model_validator(mode="after")
+    def _a_box(self) -> "LimitsConfig":
+        for axis, lo, hi in zip("xyz", self.workspace_min_mm, self.workspace_max_mm):
+            if not lo < hi:
+                raise ValueError(f"workspace_min_mm, workspace_max_mm: the minimum must be below the maximum on "
+                                 f"every axis, got {axis} from {lo:g} to {hi:g}")
+        return self
 
     @property
     def planner(self) -> Limits:
@@ -217,8 +225,14 @@ class AlignmentConfig(_Section):
     hold: str = "K"
     reference: Vec3 | None = None  # None: the light planes' common normal
     target_mm: Vec3 | None = None  # None: halfway between the beams
-    angle_tol_deg: Positive = 0.05
-    offset_tol_mm: Positive = 0.1
+    angle_tol_deg: float = Field(default=0.05, gt=0, le=5)
+    offset_tol_mm: float = Field(default=0.1, gt=0, le=50)
+
+    @model_validator(mode="after")
+    def _a_direction(self) -> "AlignmentConfig":
+        if self.reference is not None and sum(v * v for v in self.reference) < 1e-12:
+            raise ValueError(f"reference: a direction (any length but zero), got {self.reference}")
+        return self
 
 
 class LoopConfig(_Section):
@@ -227,8 +241,8 @@ class LoopConfig(_Section):
     # A result counts as expected when within this fraction of the move (the arms'
     # actuation error, 3 sigma) plus the measurement's uncertainty.
     actuation_tolerance: float = Field(default=0.08, ge=0, le=1)
-    max_frame_age_s: float = Field(default=1.5, gt=0, le=60)  # older: camera lost, the station faults
-    verify_timeout_s: float = Field(default=10.0, gt=0, le=600)  # no verification after a move: fault
+    max_frame_age_s: float = Field(default=1.5, ge=0.2, le=60)  # older: camera lost, the station faults
+    verify_timeout_s: float = Field(default=10.0, ge=1, le=600)  # no verification after a move: fault
 
 
 class ProjectorsConfig(_Section):
@@ -317,6 +331,9 @@ class StationConfig(_Section):
             keys = ", ".join("serial.url" if not arm else f"arms.{arm}.controller" for arm in urls)
             raise ValueError(f"{keys}: all controllers simulated (sim://) or none, got "
                              f"{', '.join(repr(u) for u in urls.values())}")
+        if self.loop.max_frame_age_s < 3.0 / self.camera.rate_hz:
+            raise ValueError(f"loop.max_frame_age_s = {self.loop.max_frame_age_s:g}: at least three frame periods "
+                             f"of camera.rate_hz = {self.camera.rate_hz:g} ({3.0 / self.camera.rate_hz:.2f} s)")
         if self.camera.source == "sim":
             can = {"on-demand": ("software",), "free-running": ("free", "hardware")}[self.sim.camera]
             if self.camera.trigger not in (None, *can):

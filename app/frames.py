@@ -23,6 +23,7 @@ from vision.planner import misalignment
 from vision.stripes import exposure_of
 
 log = logging.getLogger("trussalign")
+FAILING_FRAMES = 10  # a step that fails on this many frames in a row faults the station
 
 
 class NoFrame(RuntimeError):
@@ -106,6 +107,8 @@ class FramePipeline:
         self.pipeline = pipeline
         self.latest: MeasuredFrame | None = None
         self.error = ""
+        self.failing = ""  # a step failing on every frame (the watchdog faults on it), or ""
+        self._failures: dict[str, int] = {}  # failures in a row, by step (the pipeline, each subscriber)
         self._times: list[float] = []  # monotonic times of the frames of the last 2 s
         self._on_error = on_error
         self._subscribers: list[Subscriber] = []
@@ -173,6 +176,22 @@ class FramePipeline:
             log.exception("the frame thread ended")
             self._on_error(self.error)
 
+    def _failed(self, who: str, error: str) -> None:
+        """A step of a frame's path failed: said at once; recorded (and logged) once per run
+        of failures, not per frame; after ``FAILING_FRAMES`` in a row, ``failing`` (a fault)."""
+        self.error = error
+        n = self._failures.get(who, 0) + 1
+        self._failures[who] = n
+        if n == 1:
+            log.error("%s", error)
+            self._on_error(error)
+        if n >= FAILING_FRAMES:
+            self.failing = f"{error} ({n} frames in a row)"
+
+    def _passed(self, who: str) -> None:
+        if self._failures.pop(who, 0) and not self._failures:
+            self.failing = ""
+
     def _frames(self) -> None:
         while not self._stop.is_set():
             try:
@@ -184,17 +203,17 @@ class FramePipeline:
                 continue
             try:
                 measured = MeasuredFrame.of(frame, self.pipeline.measure(frame.image, frame.dark))
+                self._passed("pipeline")
             except Exception as exc:  # one bad frame must not stop the station; say so, keep the frame thread
-                self.error = f"pipeline failed on frame {frame.id}: {exc!r}"
-                self._on_error(self.error)
+                self._failed("pipeline", f"pipeline failed on frame {frame.id}: {exc!r}")
                 continue
             for callback in self._subscribers:
+                name = getattr(callback, "__qualname__", repr(callback))
                 try:
                     callback(measured)
+                    self._passed(name)
                 except Exception as exc:  # a consumer's failure is shown, and the others still get the frame
-                    self.error = f"{getattr(callback, '__qualname__', callback)} failed on frame {frame.id}: {exc!r}"
-                    log.exception("frame subscriber failed")
-                    self._on_error(self.error)
+                    self._failed(name, f"{name} failed on frame {frame.id}: {exc!r}")
             now = time.monotonic()
             self._times = [t for t in self._times if now - t < 2.0] + [now]
             with self.new_frame:

@@ -128,7 +128,8 @@ def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettin
 class Watchdog:
     """Looks at the frames and the controllers a few times a second: a frame too old
     (camera lost, pipeline stuck), a dead frame thread, an overdue verification or a
-    controller's restart or silence (``unresponsive``) makes the loop ``fault``."""
+    controller's restart or silence (``unresponsive``), or a step of the frames' path failing
+    on every frame (``failing``) makes the loop ``fault``."""
 
     name = "watchdog"
 
@@ -151,7 +152,7 @@ class Watchdog:
             try:
                 if not frames.alive and not self._stop.is_set():
                     loop.fault(frames.error or "the frame thread ended")
-                why = controllers.restart or controllers.unresponsive
+                why = controllers.restart or controllers.unresponsive or frames.failing
                 if why:
                     loop.fault(why)
                 loop.check(frames.error)

@@ -49,6 +49,13 @@ def test_a_file_overrides_what_it_names(tmp_path):
     ("[camera]\nqueue = 0\n", "camera.queue"),
     ("[sim]\ncamera_queue = 0\n", "sim.camera_queue"),
     ("[projectors]\nlatency_ms = -1\n", "projectors.latency_ms"),
+    ("[alignment]\nreference = [0, 0, 0]\n", "alignment: reference: a direction"),
+    ("[limits]\nworkspace_min_mm = [0, 0, 0]\nworkspace_max_mm = [100, -5, 100]\n",
+     "limits: workspace_min_mm, workspace_max_mm: the minimum must be below the maximum on every axis, got y"),
+    ("[loop]\nmax_frame_age_s = 1e-9\n", "loop.max_frame_age_s"),
+    ("[camera]\nrate_hz = 2\n[loop]\nmax_frame_age_s = 1.0\n", "loop.max_frame_age_s = 1: at least three"),
+    ("[serial]\nreply_timeout_s = 1e-6\n", "serial.reply_timeout_s"),
+    ("[alignment]\nangle_tol_deg = 90\n", "alignment.angle_tol_deg"),
 ])
 def test_bad_values_name_the_key(tmp_path, text, key):
     path = tmp_path / "bad.toml"

@@ -353,3 +353,28 @@ def test_a_controller_that_stops_reading_is_a_fault_and_stalls_not_the_estop(rel
     assert not writer.is_alive()
     link._port.write_timeout = link.write_timeout_s
     wait_until(lambda: not link.unresponsive and link.estop_confirmed, 10.0, "the controller heard again")
+
+
+def test_a_consumer_failing_on_every_frame_is_one_fault_not_an_audit_flood(tmp_path):
+    from app.frames import FAILING_FRAMES
+
+    # (Frames may come late on a busy machine: this test is not about their age.)
+    st = Station(StationConfig.model_validate({"loop": {"stable_frames": 4, "max_frame_age_s": 20.0}}), tmp_path).start()
+    try:
+        st.frames.fresh(0.0)
+
+        def broken(measured):
+            raise ValueError("a consumer that cannot take this frame")
+
+        st.frames.subscribe(broken)
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, 30), st.loop.reason
+        assert "a consumer that cannot take this frame" in st.loop.reason
+        import re
+        assert int(re.search(r"\((\d+) frames in a row\)", st.loop.reason).group(1)) >= FAILING_FRAMES
+        first = st.frames.latest.frame_id
+        wait_until(lambda: st.frames.latest.frame_id > first + FAILING_FRAMES, 30, "more frames")
+        errors = st.audit.events(kind="pipeline_error", limit=100)
+        assert len(errors) == 1 and "broken" in errors[0]["detail"]["error"]  # recorded once, not per frame
+        assert st.frames.alive  # the other consumers still get every frame
+    finally:
+        st.stop()
