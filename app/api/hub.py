@@ -31,7 +31,9 @@ class Published:
 
 class FrameHub:
     """The stream's component: takes each measured frame, draws and encodes it on its own
-    thread, and wakes the WebSocket clients (on the event loop ``bind`` gave it)."""
+    thread, and wakes the WebSocket clients (on the event loop ``bind`` gave it). With no
+    stream client watching, nothing is drawn until someone asks (``current``): an unwatched
+    station does not spend a third of a core on JPEGs nobody sees."""
 
     name = "hub"
 
@@ -44,6 +46,9 @@ class FrameHub:
         self._message: tuple[tuple[int, int], str] | None = None
         self._stop = threading.Event()
         self._pending: MeasuredFrame | None = None
+        self._unpublished: MeasuredFrame | None = None  # the newest frame, not drawn (nobody watched)
+        self._publishing = threading.Lock()
+        self.watchers = 0  # stream clients connected (the stream route counts them)
         self._cond = threading.Condition()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
@@ -77,22 +82,41 @@ class FrameHub:
                 measured, self._pending = self._pending, None
             if self._stop.is_set() or measured is None:
                 continue
-            try:
-                self.publish(measured)
-                self.error = ""
-            except Exception as exc:  # one frame that cannot be drawn must not stop the stream; say so
-                self.error = f"annotating frame {measured.frame_id} failed: {exc!r}"
+            if not self.watchers:
+                self._unpublished = measured
+                continue
+            self._publish(measured)
+
+    def current(self) -> Published | None:
+        """The newest frame drawn, drawing it now if no stream client made it."""
+        waiting = self._unpublished
+        if waiting is not None:
+            self._publish(waiting)
+        return self.latest
+
+    def _publish(self, measured: MeasuredFrame) -> None:
+        try:
+            self.publish(measured)
+            self.error = ""
+        except Exception as exc:  # one frame that cannot be drawn must not stop the stream; say so
+            self.error = f"annotating frame {measured.frame_id} failed: {exc!r}"
 
     def publish(self, measured: MeasuredFrame) -> Published:
-        image = annotate(measured.frame.image, measured.measurement, self.station.calibration.camera,
-                         misalignment=measured.misalignment, frame_id=measured.frame_id,
-                         plan=self.station.loop.preview())
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-        self._version += 1
-        pub = Published(self._version, buf.tobytes(), {
-            "frame_id": measured.frame_id, "timestamp": measured.timestamp, "published_at": time.time(),
-            "measurement": measured.json})
-        self.latest = pub
+        with self._publishing:
+            latest = self.latest
+            if latest is not None and latest.meta["frame_id"] >= measured.frame_id:
+                return latest  # drawn already (by a client's request meanwhile)
+            image = annotate(measured.frame.image, measured.measurement, self.station.calibration.camera,
+                             misalignment=measured.misalignment, frame_id=measured.frame_id,
+                             plan=self.station.loop.preview())
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+            self._version += 1
+            pub = Published(self._version, buf.tobytes(), {
+                "frame_id": measured.frame_id, "timestamp": measured.timestamp, "published_at": time.time(),
+                "measurement": measured.json})
+            self.latest = pub
+            if self._unpublished is measured:
+                self._unpublished = None
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._wake)
         return pub

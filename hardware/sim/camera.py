@@ -231,18 +231,19 @@ class FreeRunningCamera:
             t = max(start, time.monotonic() - self.period_s)  # a render that fell behind skips slots
             if self.loss is not None and self.loss[0] <= time.time() < self.loss[1]:
                 continue
-            parts = self._light.exposure(start, end)
-            image = self._render.image(parts)
             self._counter += 1
+            with self._ready:
+                full = len(self._frames) >= self.queue
+            if full:  # every buffer holds an unread frame: this one is lost (and never rendered)
+                self.lost += 1
+                continue
+            image = self._render.image(self._light.exposure(start, end))
             captured = time.time() - (time.monotonic() - start)
             frame = Frame(self._counter, captured, frozenset(), image,
                           exposed=(start, end) if self.timestamps else None, trigger=pulse, counter=self._counter)
             with self._ready:
-                if len(self._frames) >= self.queue:
-                    self.lost += 1
-                else:
-                    self._frames.append(frame)
-                    self._ready.notify_all()
+                self._frames.append(frame)
+                self._ready.notify_all()
 
     def read(self, timeout_s: float = 5.0) -> Frame:
         deadline = time.monotonic() + timeout_s

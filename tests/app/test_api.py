@@ -139,8 +139,14 @@ def test_mode_and_config(client):
 
 
 def test_frame_jpeg_and_scene_glb(client):
-    wait_until(lambda: client.station.hub.latest)
+    hub, frames = client.station.hub, client.station.frames
+    wait_until(lambda: frames.latest)
+    assert hub.watchers == 0
+    first, drawn = frames.latest.frame_id, hub._version
+    wait_until(lambda: frames.latest.frame_id > first + 2, what="three more frames")
+    assert hub._version == drawn  # nobody streams: nothing drawn...
     r = client.get("/api/v1/frame.jpg", headers=V)
+    assert hub._version == drawn + 1 and int(r.headers["x-frame-id"]) > first + 2  # ...until asked, the newest
     assert r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (1024, 1280, 3)

@@ -46,7 +46,7 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     found = []
     for _ in range(14):
         r = client.post("/api/v1/calibration/capture?kind=camera", headers=A)
-        assert r.status_code == 200, r.text
+        assert r.status_code == 200, (r.text, client.station.loop.reason)
         found.append(r.json()["corners"])
     assert found.count(54) >= 10 and set(found) <= {0, 54}  # a board partly out of view is not used
     for plane in ("L1", "L2", "K1", "K2"):

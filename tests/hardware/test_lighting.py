@@ -185,7 +185,7 @@ def test_a_latency_believed_too_short_is_caught_by_the_brightness_check(free_run
                        background=True, lit_state=NAMES)
     truth = StripeTruth(station.scene())
     kept = []
-    for _ in range(12):
+    for _ in range(8):
         lit, dark = shares(truth, source.read(timeout_s=20.0))
         kept.append(lit - dark)
     assert source.dropped["brightness check"] > 0

@@ -13,7 +13,7 @@ router = APIRouter(tags=["frames"])
 @router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, **refusals(503)})
 def frame_jpg(station: StationDep, _: Viewer) -> Response:
     """The latest annotated frame."""
-    pub = station.hub.latest
+    pub = station.hub.current()
     if pub is None:
         raise HTTPException(503, "no frame yet")
     return Response(pub.jpeg, media_type="image/jpeg",
@@ -47,6 +47,7 @@ async def stream(ws: WebSocket) -> None:
     await ws.accept()
     hub = ws.app.state.station.hub
     version = 0
+    hub.watchers += 1  # on the event loop only
     try:
         while True:
             pub = await hub.next(version)
@@ -62,3 +63,5 @@ async def stream(ws: WebSocket) -> None:
                 pass
     except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
         return
+    finally:
+        hub.watchers -= 1
