@@ -290,6 +290,7 @@ def test_a_dead_frame_thread_is_a_fault_not_a_healthy_status(tmp_path):
         st.stop()
 
 
+@pytest.mark.slow
 def test_a_full_disk_under_the_audit_log_stops_nothing_but_the_moves_it_cannot_record(released):
     # SQLite's own "database or disk is full" (SQLITE_FULL), as a full filesystem gives it:
     # the audit log may grow no further than it is.
@@ -324,6 +325,7 @@ def test_a_full_disk_under_the_audit_log_stops_nothing_but_the_moves_it_cannot_r
     assert status["audit"]["writing"] is True and status["audit"]["lost"] == lost  # what was lost stays said
 
 
+@pytest.mark.slow
 def test_a_controller_that_stops_reading_is_a_fault_and_stalls_not_the_estop(released):
     # A hung board whose port stays open, mid-move: it reads nothing, so the host's writes
     # block once the line's buffer is full (its own dead-man halts a motion: firmware tests).
@@ -355,6 +357,7 @@ def test_a_controller_that_stops_reading_is_a_fault_and_stalls_not_the_estop(rel
     wait_until(lambda: not link.unresponsive and link.estop_confirmed, 10.0, "the controller heard again")
 
 
+@pytest.mark.slow
 def test_a_consumer_failing_on_every_frame_is_one_fault_not_an_audit_flood(tmp_path):
     from app.frames import FAILING_FRAMES
 

@@ -187,7 +187,8 @@ def test_the_hardware_stop_input(kind, builds, tmp_path):
         r.close()
 
 
-@pytest.mark.parametrize("kind, moves", [("host", 100), pytest.param("avr", 15, marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("kind, moves", [("host", 100), ("avr", 15)])
 def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
     """Every step commanded made once, none lost or added: after each move, e-stop, stop or
     restart, the mechanism (counted from the step edges) is where the counts say, and the

@@ -20,6 +20,7 @@ from vision.measure import Pipeline
 from vision.render import render
 from vision.rigs import misaligned_beam
 
+pytestmark = pytest.mark.slow  # the vendors' native stacks: out of the quick loop
 EMULATED = {"ImageFileMode": "On", "TestImageSelector": "Off"}
 
 
