@@ -151,3 +151,27 @@ def limited(name: str, role: Role = Role.VIEWER):
         return who
 
     return dependency
+
+
+# Every answer: never shown inside another site's frame, its URL (with a page's token) never
+# sent on as a referrer, its type never guessed.
+SECURITY_HEADERS = [(b"referrer-policy", b"no-referrer"), (b"x-frame-options", b"SAMEORIGIN"),
+                    (b"content-security-policy", b"frame-ancestors 'self'"), (b"x-content-type-options", b"nosniff")]
+
+
+class SecurityHeaders:
+    """Adds ``SECURITY_HEADERS`` to every HTTP answer."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def sending(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), *SECURITY_HEADERS]}
+            await send(message)
+
+        await self.app(scope, receive, sending)

@@ -48,6 +48,7 @@ class FrameHub:
         self._pending: MeasuredFrame | None = None
         self._unpublished: MeasuredFrame | None = None  # the newest frame, not drawn (nobody watched)
         self._publishing = threading.Lock()
+        self._png: tuple[int, bytes] | None = None  # the newest frame's PNG, by frame id
         self.watchers = 0  # stream clients connected (the stream route counts them)
         self._cond = threading.Condition()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -93,6 +94,19 @@ class FrameHub:
         if waiting is not None:
             self._publish(waiting)
         return self.latest
+
+    def png(self, measured: MeasuredFrame) -> bytes:
+        """The frame as the camera gave it, lossless: encoded once per frame, however many
+        clients ask (a PNG of 1280x1024 takes tens of milliseconds)."""
+        with self._publishing:
+            cached = self._png
+            if cached is not None and cached[0] == measured.frame_id:
+                return cached[1]
+        ok, data = cv2.imencode(".png", measured.frame.image)
+        png = data.tobytes()
+        with self._publishing:
+            self._png = (measured.frame_id, png)
+        return png
 
     def _publish(self, measured: MeasuredFrame) -> None:
         try:

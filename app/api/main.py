@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
-from app.api.guard import HeavyWork, RequestGuard, rate_limits
+from app.api.guard import HeavyWork, RequestGuard, SecurityHeaders, rate_limits
 from app.api.models import refusals
 from app.api.routes import (arms, calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
@@ -54,6 +54,7 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
     app.state.station, app.state.tokens, app.state.heavy = station, tokens, heavy
     app.state.limits = rate_limits()
     app.add_middleware(RequestGuard, tokens=lambda: app.state.tokens)
+    app.add_middleware(SecurityHeaders)
     for module in ROUTES:
         app.include_router(module.router, prefix="/api/v1", responses=COMMON_ERRORS)
 

@@ -381,3 +381,19 @@ def test_a_consumer_failing_on_every_frame_is_one_fault_not_an_audit_flood(tmp_p
         assert st.frames.alive  # the other consumers still get every frame
     finally:
         st.stop()
+
+
+def test_every_answer_carries_the_security_headers_and_the_png_is_made_once_per_frame(client):
+    for path, headers in (("/", {}), ("/api/v1/status", V), ("/api/v1/status", {})):
+        r = client.get(path, headers=headers)
+        assert r.headers["referrer-policy"] == "no-referrer" and r.headers["x-frame-options"] == "SAMEORIGIN"
+        assert r.headers["content-security-policy"] == "frame-ancestors 'self'"
+        assert r.headers["x-content-type-options"] == "nosniff"
+    st = client.station
+    wait_until(lambda: st.frames.latest)
+    first = client.get("/api/v1/frame.png", headers=V)
+    cached = st.hub._png
+    again = client.get("/api/v1/frame.png", headers=V)
+    assert cached[0] == int(first.headers["x-frame-id"]) and st.hub._png[0] == int(again.headers["x-frame-id"])
+    if first.headers["x-frame-id"] == again.headers["x-frame-id"]:
+        assert st.hub._png is cached and again.content == cached[1]  # the same frame: not encoded again

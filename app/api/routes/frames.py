@@ -1,7 +1,5 @@
 import asyncio
 
-import cv2
-
 from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
 from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
@@ -27,8 +25,7 @@ def frame_png(station: StationDep, _: Viewer) -> Response:
     measured = station.frames.latest
     if measured is None or measured.frame is None:
         raise HTTPException(503, "no frame yet")
-    ok, data = cv2.imencode(".png", measured.frame.image)
-    return Response(data.tobytes(), media_type="image/png",
+    return Response(station.hub.png(measured), media_type="image/png",
                     headers={"X-Frame-Id": str(measured.frame_id), "Cache-Control": "no-store",
                              "Content-Disposition": f'attachment; filename="frame-{measured.frame_id}.png"'})
 
