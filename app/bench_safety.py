@@ -304,6 +304,30 @@ def run(trials: int = 50, presses: int = 5) -> str:
         server.release()
         row(f"release racing a later e-stop ({trials})", f"{cleared} released", "0", cleared == 0)
 
+    # A controller that stops reading (a hung board, a full USB buffer) mid-move: its port
+    # stays open, nothing is answered, and the host's writes block once the line is full.
+    hang_at = 8.0
+    began = time.monotonic()  # the controller starts after this: its hang begins after began + hang_at
+    with served(seed=5, faults=f"hang_at_s = {hang_at}") as server:
+        p = server.proposal()
+        if p is not None:
+            server.call("POST", f"/proposal/{p['id']}/approve")
+        status_ms, faulted = [], None
+        while time.monotonic() < began + hang_at + 20:
+            _, body, ms = server.call("GET", "/status", VIEWER)
+            status_ms.append(ms)
+            if body and body["state"] == "fault" and "does not answer" in body["reason"]:
+                faulted = time.monotonic() - (began + hang_at)
+                break
+            time.sleep(0.1)
+        code, _, estop_ms = server.call("POST", "/estop", VIEWER)
+        for _ in range(10):
+            status_ms.append(server.call("GET", "/status", VIEWER)[2])
+        row("controller hung: fault 'does not answer'", f"within {faulted:.1f} s of the hang" if faulted is not None
+            else "never", "5 s", faulted is not None and faulted <= 5.0)
+        row("  e-stop while it hangs", f"HTTP {code} in {estop_ms:.0f} ms", "50/200", code == 200 and estop_ms <= 200)
+        row("  /status meanwhile (worst)", f"{max(status_ms):.0f} ms", "250", max(status_ms) <= 250)
+
     with served(seed=2, faults="ignore_estop_bytes = 1") as server:
         p = server.proposal()
         server.call("POST", f"/proposal/{p['id']}/approve")

@@ -348,10 +348,20 @@ class Station:
         self.loop.invalidate(f"the axis method changed to {method}")
 
     def stop(self) -> None:
-        """Halt the arms' motion, then stop every component started, in reverse order."""
+        """Halt the arms' motion, then stop every component started, in reverse order. A
+        controller that does not answer is not asked (its requests would each wait out their
+        retries): its own dead-man heartbeat halts it once this host's heartbeat ends."""
         controllers = getattr(self, "controllers", None)
-        if controllers is not None and controllers.arms and controllers.connected:
-            self._stop_one("arms", controllers.stop)
+        if controllers is not None and controllers.arms:
+            for c in controllers.controllers:
+                if not c.arms:
+                    continue
+                if c.unresponsive:
+                    message = f"arms {', '.join(c.arms)} not halted at stop: {c.unresponsive}"
+                    log.error("trussalign: %s", message)
+                    self.stop_errors.append(message)
+                elif c.connected:
+                    self._stop_one(f"arms {', '.join(c.arms)}", c.stop)
         while self.components:
             component = self.components.pop()
             if component.name == "audit":

@@ -397,3 +397,16 @@ def test_every_answer_carries_the_security_headers_and_the_png_is_made_once_per_
     assert cached[0] == int(first.headers["x-frame-id"]) and st.hub._png[0] == int(again.headers["x-frame-id"])
     if first.headers["x-frame-id"] == again.headers["x-frame-id"]:
         assert st.hub._png is cached and again.content == cached[1]  # the same frame: not encoded again
+
+
+@pytest.mark.slow
+def test_a_station_whose_controller_hangs_stops_without_asking_it(tmp_path):
+    # Asking a controller that reads nothing to STOP would wait out every retry: the station
+    # says which arms it could not halt (their controller's dead-man halts them) and stops.
+    st = Station(StationConfig.model_validate({"sim": {"faults": {"hang_at_s": 2.0}}}), tmp_path).start()
+    try:
+        assert st.loop.wait_for(lambda l: "does not answer" in l.reason, 20), st.loop.reason
+    finally:
+        st.stop()
+    assert any(e.startswith("arms L, K not halted at stop: controller sim://") and "does not answer" in e
+               for e in st.stop_errors), st.stop_errors
