@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hardware.camera import Frame
-from hardware.lighting import BRIGHTNESS_FLOOR, Lighting, LitFrames
+from hardware.lighting import REFERENCE_RETAKE, Lighting, LitFrames
 from hardware.link import ControllerLink
 from hardware.sim import start_sim_station
 from hardware.sim.camera import StripeTruth
@@ -177,21 +177,21 @@ def test_pairing_by_the_controllers_trigger_pulses(free_running):
 
 @pytest.mark.slow
 def test_a_latency_believed_too_short_is_caught_by_the_brightness_check(free_running):
-    """The station believes the projectors switch at once; they take 40 ms. Frames the
-    timeline calls certain can carry the wrong light: pairs whose stripe light falls below
-    the floor of the recent ones are dropped, and those kept carry most of it."""
-    station, link = free_running(projector_latency_ms=40.0, seed=13)
+    """The station believes the projectors switch at once; they take 100 ms, longer than a
+    frame period and an exposure: every frame the timeline calls certain after a switch
+    carries the light from before it. The brightness check refuses those pairs; after
+    REFERENCE_RETAKE refusals it takes its reference anew, clear of the switches. No pair
+    kept carries the wrong light."""
+    station, link = free_running(projector_latency_ms=100.0, seed=13)
     source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=0.0),
                        background=True, lit_state=NAMES)
     truth = StripeTruth(station.scene())
     kept = []
-    for _ in range(8):
-        lit, dark = shares(truth, source.read(timeout_s=20.0))
+    for _ in range(6):
+        lit, dark = shares(truth, source.read(timeout_s=30.0))
         kept.append(lit - dark)
-    assert source.dropped["brightness check"] > 0
-    # The first pairs are the check's reference, taken well clear of the switches: clean.
-    assert min(kept[:3]) > 1 - 2 * CLEAN
-    assert min(kept) > BRIGHTNESS_FLOOR - CLEAN
+    assert source.dropped["brightness check"] >= 2 * REFERENCE_RETAKE  # a whole run of refusals, at least
+    assert min(kept) > 1 - 2 * CLEAN, kept
 
 
 def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free_running):
