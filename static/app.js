@@ -5,6 +5,12 @@ import { approveLabel, describeSteps, directionAngles, drawPlot } from "/static/
 const params = new URLSearchParams(location.search);
 const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
 if (token) sessionStorage.setItem("trussalign-token", token);
+// The token leaves the address bar once read (kept in this tab's session storage): not in
+// the history, a screenshot or a link copied from the bar.
+if (params.has("token")) {
+  params.delete("token");
+  history.replaceState(null, "", location.pathname + (params.toString() ? `?${params}` : "") + location.hash);
+}
 const $ = (id) => document.getElementById(id);
 let proposal = null;
 let lastStatus = null;

@@ -1,6 +1,13 @@
 // The guided calibration page (admin token in ?token=).
 const params = new URLSearchParams(location.search);
 const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
+if (token) sessionStorage.setItem("trussalign-token", token);
+// The token leaves the address bar once read (kept in this tab's session storage): not in
+// the history, a screenshot or a link copied from the bar.
+if (params.has("token")) {
+  params.delete("token");
+  history.replaceState(null, "", location.pathname + (params.toString() ? `?${params}` : "") + location.hash);
+}
 const $ = (id) => document.getElementById(id);
 $("back").href = `/?token=${encodeURIComponent(token)}`;
 

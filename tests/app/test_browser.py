@@ -228,6 +228,9 @@ def test_the_console_fits_each_screen(server, page):
     url, _ = server
     page.goto(f"{url}/?token=operator-token-0001")
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+    assert "token" not in page.url  # read, then out of the address bar (and the history)
+    page.reload()  # the tab keeps it
+    page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
     shots = os.environ.get("TRUSSALIGN_SCREENSHOTS")
     for name, (w, h) in SIZES.items():
         page.set_viewport_size({"width": w, "height": h})
