@@ -34,7 +34,10 @@ def server(tmp_path_factory):
     _ensure_chromium()
     d = tmp_path_factory.mktemp("serve")
     (d / "station.toml").write_text(
-        f'data_dir = "{d / "data"}"\n[sim]\nseed = 2\nspeed_mm_s = 60.0\nspeed_deg_s = 15.0\n[loop]\nstable_frames = 4\n')
+        f'data_dir = "{d / "data"}"\n[sim]\nseed = 2\nspeed_mm_s = 60.0\nspeed_deg_s = 15.0\n[loop]\nstable_frames = 4\n'
+        # A busy machine may hold the simulated camera's frames up past 1.5 s: these tests
+        # are about the page, not the frame watchdog (tests/app/test_safety.py has that).
+        'max_frame_age_s = 10.0\n')
     port = free_port()
     while port + 1 == free_port():
         port = free_port()
@@ -367,7 +370,7 @@ def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(t
     port = free_port()
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0002")
     config = tmp_path / "station.toml"
-    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\n')
+    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\nmax_frame_age_s = 10.0\n')
     with _served(config, port, env) as proc:
         page.goto(f"http://127.0.0.1:{port}/?token=operator-token-0002")
         page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
