@@ -141,7 +141,6 @@ class ControllerLink:
         self.estop_confirmed: bool | None = None  # None: no e-stop sent yet
         self._estop_generation = 0
         self._estop_changed = threading.Condition()
-        self._estop_watch: threading.Thread | None = None
         self._estop_watching = False  # the e-stop thread runs (set and cleared under _estop_changed)
         self.last_heard = time.monotonic()  # the last byte from the controller
         self.unresponsive = ""  # why the controller is taken as not answering, or ""
@@ -783,9 +782,8 @@ class ControllerLink:
             self.estop_confirmed = False
             if not self._estop_watching:
                 self._estop_watching = True
-                self._estop_watch = threading.Thread(target=self._confirm_estop, args=(confirm_within_s, give_up_s),
-                                                     name="estop", daemon=True)
-                self._estop_watch.start()
+                threading.Thread(target=self._confirm_estop, args=(confirm_within_s, give_up_s), name="estop",
+                                 daemon=True).start()
             self._estop_changed.notify_all()
         if self._port is None or not self._connected.is_set():
             raise LinkError(f"{self.url}: not connected")
