@@ -15,7 +15,7 @@ import numpy as np
 
 from vision.calibration import Camera
 from vision.geometry import unit
-from vision.measure import Measurement, short_reason
+from vision.results import Measurement, short_reason
 from vision.planner import Plan, step_paths
 
 _SHIFT = 4  # sub-pixel drawing: coordinates times 16

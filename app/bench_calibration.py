@@ -23,7 +23,8 @@ import numpy as np
 
 from vision.calibrate import calibrate_camera, calibrate_planes, frame_turn, plane_error, stripe_pixels
 from vision.geometry import Axis
-from vision.measure import Pipeline, decode_image
+from vision.images import decode_image
+from vision.measure import Pipeline
 from vision.planner import misalignment
 from vision.rigs import camera_calibration_views, plane_calibration_views, station_rig, wide_rig
 from vision.targets import Target

@@ -19,7 +19,8 @@ import numpy as np
 
 from app.bench import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import Pipeline, short_reason
+from vision.measure import Pipeline
+from vision.results import short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
 

@@ -179,7 +179,8 @@ class CalibrationSession:
         cam = calibrate_camera(cams, target=self.target)
         plane_views = [(p.name, p.beam, [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
                                          if c.kind == "plane" and c.plane == p.name]) for p in self.planes]
-        pc = calibrate_planes(cam.camera, plane_views, target=self.target, camera_views=cam.refinement.views)
+        pc = calibrate_planes(cam.camera, plane_views, target=self.target, camera_views=cam.refinement.views,
+                              tolerance=self.loop.settings.alignment.tolerance)
         self.calibration = pc.calibration
         K = pc.calibration.camera.matrix
         ref = pc.refinement

@@ -9,7 +9,9 @@ import sys
 from pathlib import Path
 
 from vision.calibration import Calibration, CalibrationError
-from vision.measure import CHANNELS, METHODS, ImageError, Pipeline, load_image
+from vision.images import CHANNELS, ImageError, load_image
+from vision.measure import METHODS, Pipeline
+from vision.planner import Tolerance
 
 
 def _measure(args: argparse.Namespace) -> int:
@@ -276,7 +278,8 @@ def _calibrate(args: argparse.Namespace) -> int:
             plane_views.append((name, beam, views))
         result = calibrate_planes(camera, plane_views, target=target, prior=prior,
                                   circle_radius_mm=float((data.get("quality") or {}).get("circle_radius_mm", 0.0)),
-                                  beam_radius_mm=args.beam_radius)
+                                  beam_radius_mm=args.beam_radius,
+                                  tolerance=load_config(args.config).alignment.tolerance if args.config else Tolerance())
         for fit in result.planes:
             q = result.quality["planes"][fit.plane.name]
             print(f"plane {fit.plane.name} ({fit.plane.beam}): {fit.poses} poses, {fit.inliers}/{fit.points} points; "
@@ -479,7 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "camera file's covariance as the camera's prior), and the calibration's uncertainty is "
                      "carried to the misalignment the station acts on: printed, stored in the file's "
                      "'quality', and a warning with the views to add when it exceeds a third of the "
-                     "tolerances (0.05 deg, 0.1 mm). Repeat --plane for each projector:\n"
+                     f"tolerances ({Tolerance.angle_deg:g} deg, {Tolerance.offset_mm:g} mm; --config: the "
+                     "station's). Repeat --plane for each projector:\n"
                      "  --plane L1:L l1_a.png l1_b.png l1_c.png --plane L2:L l2_a.png ..."))
     cp.add_argument("--camera", required=True, metavar="camera.json", help="from trussalign calibrate camera")
     _add_board(cp)
@@ -490,6 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "are both read on it)")
     cp.add_argument("--beam-radius", type=_positive_mm, default=25.0, metavar="MM",
                     help="the beams' radius, for the predicted misalignment sigma (default 25)")
+    cp.add_argument("--config", metavar="STATION.toml", help="station config: its [alignment] tolerances judge "
+                    "the calibration (default: the defaults')")
     cp.add_argument("-o", "--output", required=True, metavar="calibration.json")
     cp.set_defaults(func=_calibrate)
 

@@ -114,13 +114,15 @@ A bad value is refused at start with a message naming the file and the key.
 from __future__ import annotations
 
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from vision.geometry import Transform
-from vision.planner import Limits
+from vision.planner import Limits, Tolerance
 
 
 class ConfigError(ValueError):
@@ -202,10 +204,10 @@ class ArmConfig(_Section):
 
 
 class LimitsConfig(_Section):
-    max_step_deg: float = Field(default=5.0, gt=0, le=45)
-    max_step_mm: float = Field(default=20.0, gt=0, le=1000)
-    workspace_min_mm: Vec3 = [-900.0, -500.0, 150.0]
-    workspace_max_mm: Vec3 = [900.0, 500.0, 1500.0]
+    max_step_deg: float = Field(default=Limits.max_step_deg, gt=0, le=45)
+    max_step_mm: float = Field(default=Limits.max_step_mm, gt=0, le=1000)
+    workspace_min_mm: Vec3 = list(Limits.workspace_min_mm)
+    workspace_max_mm: Vec3 = list(Limits.workspace_max_mm)
 
     @model_validator(mode="after")
     def _a_box(self) -> "LimitsConfig":
@@ -225,14 +227,18 @@ class AlignmentConfig(_Section):
     hold: str = "K"
     reference: Vec3 | None = None  # None: the light planes' common normal
     target_mm: Vec3 | None = None  # None: halfway between the beams
-    angle_tol_deg: float = Field(default=0.05, gt=0, le=5)
-    offset_tol_mm: float = Field(default=0.1, gt=0, le=50)
+    angle_tol_deg: float = Field(default=Tolerance.angle_deg, gt=0, le=5)
+    offset_tol_mm: float = Field(default=Tolerance.offset_mm, gt=0, le=50)
 
     @model_validator(mode="after")
     def _a_direction(self) -> "AlignmentConfig":
         if self.reference is not None and sum(v * v for v in self.reference) < 1e-12:
             raise ValueError(f"reference: a direction (any length but zero), got {self.reference}")
         return self
+
+    @property
+    def tolerance(self) -> Tolerance:
+        return Tolerance(self.angle_tol_deg, self.offset_tol_mm)
 
 
 class LoopConfig(_Section):
@@ -401,3 +407,22 @@ def arm_transforms(config: StationConfig) -> dict[str, Transform]:
     """Each arm's base pose in the camera frame, of those the config gives."""
     return {label: arm.T_cam_base for label, arm in config.arms.items() if arm.T_cam_base is not None}
 
+
+@dataclass
+class LoopSettings:
+    """The loop's settings: the config's ``[alignment]``, ``[limits]`` and ``[loop]``
+    sections, each taken whole (``ApprovalLoop.apply_settings``)."""
+
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    # The reference direction when ``[alignment] reference`` gives none: the light planes' common normal.
+    reference_default: np.ndarray | None = None
+    # The misalignment's sigmas the calibration alone leaves (its file's quality): a bias
+    # that no averaging of frames takes off, added to every uncertainty the loop judges by.
+    calibration_sigma: dict[str, float] | None = None
+
+    @property
+    def reference(self) -> np.ndarray | None:
+        r = self.alignment.reference
+        return np.array(r, dtype=float) if r else self.reference_default

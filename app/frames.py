@@ -18,7 +18,8 @@ from typing import Any, Callable
 from hardware.camera import CameraError, CameraSource, Frame
 from hardware.link import LinkError
 from vision.geometry import Axis
-from vision.measure import Measurement, Pipeline
+from vision.measure import Pipeline
+from vision.results import Measurement
 from vision.planner import misalignment
 from vision.stripes import exposure_of
 

@@ -20,6 +20,9 @@ A state machine, independent of HTTP::
 - Auto mode approves by itself while results match predictions; it stops when coaxial,
   on a surprise, on the e-stop, on a fault, or after ``max_auto_steps``.
 - Everything goes to the audit log.
+
+Here: the state machine, its lock and the execution thread. What it decides is
+``app/assess.py``'s, what it proposes ``app/proposals.py``'s, a step's way to the arms ``app/moves.py``'s.
 """
 
 from __future__ import annotations
@@ -30,19 +33,23 @@ import threading
 import time
 import uuid
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Callable
 
 import numpy as np
 
+from app import assess
+from app.assess import Assessment
 from app.audit import AuditLog
+from app.config import LoopSettings
 from app.frames import MeasuredFrame
+from app.moves import MoveRecord, send_step
+from app.proposals import Proposal, drift, propose
 from hardware.controllers import Controllers
 from hardware.link import LinkError, MoveState
-from vision.geometry import Axis, Transform, angle_between_deg, unit
-from vision.planner import Limits, Plan, PlanError, coaxial, misalignment, misalignment_sigma, move_json, plan
-from vision.positioner import ArmMove, LimitsError, realise
+from vision.geometry import Axis, Transform
+from vision.planner import Plan, PlanError, coaxial, plan
+from vision.positioner import LimitsError
 
 log = logging.getLogger("trussalign")
 
@@ -65,10 +72,6 @@ class State(str, Enum):
     FAULT = "fault"
 
 
-UNCERTAIN = "measurement too uncertain for the tolerances"
-UNCERTAIN_TOLERANCES = 2.0  # one frame's sigma beyond this many tolerances: no proposal
-
-
 class LoopError(RuntimeError):
     """A request the loop refuses, with the reason."""
 
@@ -83,89 +86,6 @@ class Conflict(LoopError):
 
 class Locked(LoopError):
     """The emergency stop is engaged."""
-
-
-@dataclass
-class Proposal:
-    id: str
-    frame_id: int
-    plan: Plan
-    moves: tuple[ArmMove, ...]  # one per plan step as its arm makes it, computed once when proposed
-    before: dict[str, float]
-    uncertainty: dict[str, float]
-    frame_sigma: dict[str, float]
-    created: float
-    duration_s: float = 0.0  # at the arms' speeds
-    checked: str = ""  # what the plan was checked against
-    stale: bool = False
-    approved_by: str | None = None
-
-    def to_json(self) -> dict:
-        out = {"id": self.id, "frame_id": self.frame_id, **self.plan.to_json(), "measured": self.before,
-               "uncertainty": self.uncertainty, "created": self.created, "duration_s": round(self.duration_s, 2),
-               "checked": self.checked}
-        for step, move in zip(out["steps"], self.moves):
-            step["move"] = {**move_json(move.arm, move.rotvec_deg, move.translation_mm),
-                            "position_from": [round(float(v), 6) for v in move.q_from],
-                            "position_to": [round(float(v), 6) for v in move.q_to]}
-        return out
-
-
-@dataclass
-class MoveRecord:
-    """The execution of one approved proposal (``GET /moves/{id}``)."""
-
-    id: str
-    proposal_id: str
-    state: str = "queued"  # queued | executing | done | failed | cancelled
-    steps_total: int = 0
-    steps_done: int = 0
-    reason: str = ""
-    result: dict | None = None
-    duration_s: float = 0.0  # the moves' time at the arms' speeds
-    started_at: float | None = None  # when the first step was sent (seconds since the epoch)
-
-    def to_json(self) -> dict:
-        return {"id": self.id, "proposal_id": self.proposal_id, "state": self.state,
-                "steps_total": self.steps_total, "steps_done": self.steps_done, "reason": self.reason,
-                "result": self.result, "duration_s": round(self.duration_s, 2), "started_at": self.started_at}
-
-
-@dataclass
-class LoopSettings:
-    mode: str = "hold"
-    hold: str = "K"
-    reference: np.ndarray | None = None
-    target_mm: np.ndarray | None = None
-    limits: Limits = field(default_factory=Limits)
-    angle_tol_deg: float = 0.05
-    offset_tol_mm: float = 0.1
-    stable_frames: int = 10
-    max_auto_steps: int = 10
-    actuation_tolerance: float = 0.08
-    max_frame_age_s: float = 1.5  # older: camera lost or pipeline stuck, the station faults
-    verify_timeout_s: float = 10.0  # no verification within this after a move: fault
-    # The misalignment's sigmas the calibration alone leaves (its file's quality): a bias
-    # that no averaging of frames takes off, added to every uncertainty the loop judges by.
-    calibration_sigma: dict[str, float] | None = None
-
-
-def _average(window: list[dict[str, Axis]]):
-    """Mean axes over the window, and the standard deviation of those means."""
-    labels = list(window[0])
-    axes, unc = {}, {}
-    n = len(window)
-    for lab in labels:
-        pts = np.array([w[lab].points_mm for w in window])
-        dirs = np.array([w[lab].direction * np.sign(w[lab].direction @ window[0][lab].direction) for w in window])
-        axes[lab] = Axis(lab, pts.mean(axis=0), unit(dirs.mean(axis=0)))
-        # Scatter between frames and the fits' own sigmas, whichever is larger.
-        spread_dir = math.degrees(float(np.sqrt(np.sum(dirs.var(axis=0))))) if n > 1 else 0.0
-        spread_pos = float(np.sqrt(np.sum(pts.var(axis=0), axis=-1)).max()) if n > 1 else 0.0
-        fit_dir = float(np.mean([w[lab].direction_sigma_deg for w in window]))
-        fit_pos = float(np.mean([w[lab].position_sigma_mm for w in window]))
-        unc[lab] = (max(spread_dir, fit_dir) / math.sqrt(n), max(spread_pos, fit_pos) / math.sqrt(n))
-    return axes, unc
 
 
 class ApprovalLoop:
@@ -238,7 +158,7 @@ class ApprovalLoop:
             if self.state == State.APPROVED and self._present is None and captured > self._approved_at:
                 # The approval holds only if the present still agrees with the proposal.
                 self._present = "a beam is no longer seen" if lost else \
-                    ("the beams moved since the proposal" if self._moved(axes) else "")
+                    ("the beams moved since the proposal" if assess.moved(self._window, axes) else "")
                 self.changed.notify_all()
                 return
             if lost:
@@ -249,34 +169,19 @@ class ApprovalLoop:
                 return
             if self.state == State.VERIFYING and captured <= self._verify_after:
                 return  # captured before the last motion ended
-            if self._window and self._moved(axes):
+            if self._window and assess.moved(self._window, axes):
                 self._window.clear()
                 self._stale_if_proposed("the beams moved")
             self._window.append(axes)
-            del self._window[:-self.settings.stable_frames]
-            if len(self._window) < self.settings.stable_frames:
+            del self._window[:-self.settings.loop.stable_frames]
+            if len(self._window) < self.settings.loop.stable_frames:
                 return
-            frame_id = measured.frame_id
-            mean, unc = _average(self._window)
+            m = assess.assess(self._window, self.settings.calibration_sigma)
             if self.state == State.VERIFYING:
-                self._verify(frame_id, mean, unc)
+                self._verify(measured.frame_id, m)
             elif self.state in (State.MEASURING, State.ALIGNED) or (
                     self.state == State.PROPOSED and self.proposal is not None and self.proposal.stale):
-                self._propose(frame_id, mean, unc)
-
-    def _moved(self, axes: dict[str, Axis]) -> bool:
-        """Whether a frame differs from the window beyond its noise (4 sigma, with floors)."""
-        mean, unc = _average(self._window)
-        for lab, axis in axes.items():
-            if lab not in mean:
-                return True
-            s_dir = math.hypot(axis.direction_sigma_deg, unc[lab][0])
-            s_pos = math.hypot(axis.position_sigma_mm, unc[lab][1])
-            if angle_between_deg(axis.direction, mean[lab].direction) > 4 * s_dir + 0.02:
-                return True
-            if float(np.linalg.norm(axis.points_mm - mean[lab].points_mm, axis=1).max()) > 4 * s_pos + 0.05:
-                return True
-        return False
+                self._propose(measured.frame_id, m)
 
     def _stale_if_proposed(self, why: str) -> None:
         if self.proposal is not None and not self.proposal.stale and self.state == State.PROPOSED:
@@ -285,53 +190,23 @@ class ApprovalLoop:
             self.audit.record("stale", proposal_id=self.proposal.id, reason=why)
             self.changed.notify_all()
 
-    def _propose(self, frame_id: int, mean: dict[str, Axis], unc: dict[str, tuple[float, float]]) -> None:
+    def _propose(self, frame_id: int, m: Assessment) -> None:
         s = self.settings
-        labels = list(mean)
-        before = misalignment(mean[labels[0]], mean[labels[1]])
-
-        def spread(per_beam: dict[str, tuple[float, float]]) -> dict[str, float]:
-            return misalignment_sigma(mean[labels[0]], mean[labels[1]], per_beam[labels[0]], per_beam[labels[1]])
-
-        uncertainty = spread(unc)
-        frame_sigma = spread({l: (float(np.mean([w[l].direction_sigma_deg for w in self._window])),
-                                  float(np.mean([w[l].position_sigma_mm for w in self._window]))) for l in labels})
-        if s.calibration_sigma:
-            for sig in (uncertainty, frame_sigma):
-                for key in sig:
-                    sig[key] = math.hypot(sig[key], s.calibration_sigma[key])
-        self.averaged = {"misalignment": before, "uncertainty": uncertainty,
-                         "tolerance": {"angle_deg": s.angle_tol_deg, "offset_mm": s.offset_tol_mm}}
-        # One frame's uncertainty includes what averaging frames of a still scene cannot take
-        # off (texture, dirt, a pose's own bias). Averaging the window takes the sensor's
-        # noise down about three times; at twice the tolerances the rest could still be as
-        # large as the tolerance twice over, and the station cannot tell coaxial from not:
-        # it proposes nothing (and no longer says ALIGNED) and says why.
-        if (frame_sigma["angle_deg"] > UNCERTAIN_TOLERANCES * s.angle_tol_deg
-                or frame_sigma["offset_mm"] > UNCERTAIN_TOLERANCES * s.offset_tol_mm):
-            why = (f"{UNCERTAIN}: one frame's angle sigma {frame_sigma['angle_deg']:.3f} deg, offset sigma "
-                   f"{frame_sigma['offset_mm']:.3f} mm (at most {UNCERTAIN_TOLERANCES:g} x the tolerances "
-                   f"{s.angle_tol_deg:g} deg, {s.offset_tol_mm:g} mm"
-                   + (f"; the calibration alone {s.calibration_sigma['angle_deg']:.3f} deg, "
-                      f"{s.calibration_sigma['offset_mm']:.3f} mm" if s.calibration_sigma else "")
-                   + "); clean the beams, take a dark frame, calibrate again or widen the tolerances")
-            if self.state == State.MEASURING and self.reason.startswith(UNCERTAIN):
+        tolerance = s.alignment.tolerance
+        before, uncertainty = m.misalignment, m.uncertainty
+        self.averaged = m.averaged(tolerance)
+        why = assess.too_uncertain(m, tolerance, s.calibration_sigma)
+        if why:
+            if self.state == State.MEASURING and self.reason.startswith(assess.UNCERTAIN):
                 self.reason = why  # the same refusal, this frame's figures
             else:
                 self._stale_if_proposed("measurement too uncertain")
                 self.proposal = None
                 self._set_state(State.MEASURING, why)
             return
-        if self.state == State.ALIGNED:
-            # ALIGNED holds until the averaged misalignment leaves the tolerance by a clear
-            # margin, never on noise: half the tolerance, or three of its standard deviations
-            # (noise and each pose's own bias) when they are larger.
-            sigma_angle = math.hypot(uncertainty["angle_deg"], frame_sigma["angle_deg"])
-            sigma_offset = math.hypot(uncertainty["offset_mm"], frame_sigma["offset_mm"])
-            if (before["angle_deg"] <= s.angle_tol_deg + max(0.5 * s.angle_tol_deg, 3 * sigma_angle) and
-                    before["offset_mm"] <= s.offset_tol_mm + max(0.5 * s.offset_tol_mm, 3 * sigma_offset)):
-                return
-        if coaxial(before, angle_tol_deg=s.angle_tol_deg, offset_tol_mm=s.offset_tol_mm):
+        if self.state == State.ALIGNED and assess.still_aligned(m, tolerance):
+            return
+        if coaxial(before, tolerance):
             if self.state != State.ALIGNED:
                 self.audit.record("aligned", misalignment=before, uncertainty=uncertainty)
             self.proposal = None
@@ -340,8 +215,10 @@ class ApprovalLoop:
                 self._auto_off("auto mode stopped: coaxial")
             return
         try:
-            result = plan(mean, mode=s.mode, hold=s.hold, reference=s.reference, target_mm=s.target_mm,
-                          limits=s.limits, fraction=self.fraction)
+            a = s.alignment
+            result = plan(m.axes, mode=a.mode, hold=a.hold, reference=s.reference,
+                          target_mm=np.array(a.target_mm, dtype=float) if a.target_mm else None,
+                          limits=s.limits.planner, fraction=self.fraction)
         except PlanError as exc:
             self.proposal = None
             self._set_state(State.FAULT, f"no plan: {exc}")
@@ -350,27 +227,14 @@ class ApprovalLoop:
         if self.proposal is not None and not self.proposal.stale:
             self.proposal.stale = True
         moving = sorted({step.beam for step in result.steps})
+        try:
+            proposal = propose(frame_id, m, result, self.T_cam_base, self.controllers.models,
+                               {arm: self.controllers.position(arm) for arm in moving}, s.limits)
+        except LimitsError as exc:
+            self.proposal = None
+            self._set_state(State.MEASURING, f"no proposal: {exc}")
+            return
         unknown = [arm for arm in moving if arm not in self.T_cam_base]
-        moves: tuple[ArmMove, ...] = ()
-        notes: tuple[str, ...] = ()
-        if not unknown:
-            # Each step as its arm can make it: within its degrees of freedom and soft
-            # limits, the prediction from what the arms will really do.
-            try:
-                made = realise(result, self.T_cam_base, self.controllers.models,
-                               {arm: self.controllers.position(arm) for arm in moving})
-            except LimitsError as exc:
-                self.proposal = None
-                self._set_state(State.MEASURING, f"no proposal: {exc}")
-                return
-            result = replace(result, predicted=made.predicted, axes_after=made.axes_after)
-            moves, notes = made.moves, made.notes
-        lim = s.limits
-        proposal = Proposal(uuid.uuid4().hex[:12], frame_id, result, moves, before, uncertainty, frame_sigma,
-                            time.time(), sum(m.duration_s for m in moves),
-                            f"every step within {lim.max_step_deg:g} deg and {lim.max_step_mm:g} mm; each beam's "
-                            f"middle inside the workspace {list(lim.workspace_min_mm)} to {list(lim.workspace_max_mm)} mm"
-                            + "; each arm within its soft limits" + "".join(f"; {n}" for n in notes))
         self.proposal = proposal
         not_homed = [arm for arm in moving if not self.controllers.homed(arm)]
         self._set_state(State.PROPOSED, f"base pose of arm {', '.join(unknown)} unknown: calibrate arms to approve"
@@ -379,7 +243,7 @@ class ApprovalLoop:
         self.audit.record("proposal", proposal_id=proposal.id, frame_id=frame_id, plan=proposal.to_json()["steps"],
                           measured=before, uncertainty=uncertainty)
         if self.auto:
-            if self.auto_steps >= s.max_auto_steps:
+            if self.auto_steps >= s.loop.max_auto_steps:
                 self._auto_off(f"auto mode stopped after {self.auto_steps} steps")
             else:
                 self._approve_locked(proposal.id, "auto")
@@ -400,7 +264,7 @@ class ApprovalLoop:
         with self._lock:
             move_id = self._approve_locked(proposal_id, who)
             record = self.moves[move_id]
-            self.changed.wait_for(lambda: record.state != "queued", self.settings.max_frame_age_s + 1.0)
+            self.changed.wait_for(lambda: record.state != "queued", self.settings.loop.max_frame_age_s + 1.0)
             if record.state == "cancelled":
                 raise Conflict(f"proposal {proposal_id} not executed: {record.reason}")
             return move_id
@@ -462,17 +326,13 @@ class ApprovalLoop:
             self._set_state(State.MEASURING, f"proposal rejected by {who}" + (f": {reason}" if reason else "") + step)
 
     def apply_settings(self, settings: LoopSettings, sections: list[str]) -> None:
-        """Take the new settings of the config ``sections`` given (``alignment``, ``limits``,
-        ``loop``); the open proposal, made under the old ones, goes stale."""
-        fields = {"alignment": ("mode", "hold", "reference", "target_mm", "angle_tol_deg", "offset_tol_mm"),
-                  "limits": ("limits",),
-                  "loop": ("stable_frames", "max_auto_steps", "actuation_tolerance", "max_frame_age_s",
-                           "verify_timeout_s")}
+        """Take the config ``sections`` given of ``settings`` (``alignment``, ``limits``,
+        ``loop``; others are not the loop's); the open proposal, made under the old ones, goes stale."""
+        mine = [section for section in sections if section in ("alignment", "limits", "loop")]
         with self._lock:
-            for section in sections:
-                for name in fields.get(section, ()):
-                    setattr(self.settings, name, getattr(settings, name))
-            if any(section in fields for section in sections):
+            for section in mine:
+                setattr(self.settings, section, getattr(settings, section))
+            if mine:
                 self.invalidate("the settings changed")
 
     def set_base_pose(self, arm: str, T_cam_base: Transform) -> None:
@@ -502,10 +362,9 @@ class ApprovalLoop:
 
     def set_alignment(self, *, mode: str, hold: str | None, who: str) -> None:
         with self._lock:
-            self.settings.mode = mode
-            if hold:
-                self.settings.hold = hold
-            self.audit.record("alignment", who=who, mode=mode, hold=self.settings.hold)
+            a = self.settings.alignment = self.settings.alignment.model_copy(
+                update={"mode": mode, "hold": hold or self.settings.alignment.hold})
+            self.audit.record("alignment", who=who, mode=a.mode, hold=a.hold)
             self.invalidate("the alignment mode changed")
 
     def estop(self, who: str) -> None:
@@ -603,18 +462,18 @@ class ApprovalLoop:
     def check(self, camera_error: str = "") -> None:
         """The watchdog's look (the station calls it a few times a second): a frame older
         than ``max_frame_age_s``, or a verification overdue, is a fault with its reason."""
-        now = self.clock()
+        now, lp = self.clock(), self.settings.loop
         with self._lock:
             first = self._last_frame_at is None  # a camera's first frame may take a while
             age = now - (self._started_at if first else self._last_frame_at)
-            limit = max(self.settings.max_frame_age_s, FIRST_FRAME_S) if first else self.settings.max_frame_age_s
+            limit = max(lp.max_frame_age_s, FIRST_FRAME_S) if first else lp.max_frame_age_s
             if self._suspended:
                 limit = max(limit, SUSPENDED_FRAME_S)
-            overdue = self.state == State.VERIFYING and now - self._verify_after > self.settings.verify_timeout_s
+            overdue = self.state == State.VERIFYING and now - self._verify_after > lp.verify_timeout_s
         if age > limit:
             self.fault(f"no frame for {age:.1f} s" + (f": {camera_error}" if camera_error else ""))
         elif overdue:
-            self.fault(f"no verification within {self.settings.verify_timeout_s:.0f} s after the move")
+            self.fault(f"no verification within {lp.verify_timeout_s:.0f} s after the move")
 
     @property
     def frame_age_s(self) -> float | None:
@@ -667,7 +526,7 @@ class ApprovalLoop:
     def _execute_steps(self, proposal: Proposal, record: MoveRecord) -> None:
         with self._lock:
             self.changed.wait_for(lambda: self._present is not None or self.state != State.APPROVED,
-                                  self.settings.max_frame_age_s)
+                                  self.settings.loop.max_frame_age_s)
             present = self._present
         # Each arm must be where the proposal found it (read now, outside the lock).
         drift = self._drift(proposal) if present == "" and self.state == State.APPROVED else ""
@@ -691,30 +550,12 @@ class ApprovalLoop:
                 if self.state != State.EXECUTING:
                     record.state, record.reason = "cancelled", self.reason
                     return
-            # The write-ahead of the command (a restart reconciles from it): none, no move.
-            self.audit.record("command", proposal_id=proposal.id, move_id=record.id, step=i, arm=base_move.arm,
-                              rotvec_deg=base_move.rotvec_deg, translation_mm=base_move.translation_mm,
-                              position_to=base_move.q_to, required=True,
-                              boot=getattr(self.controllers.controller_of(base_move.arm), "boot", None))
             # The first step of an arm starts where the proposal found it (a MOVETO refuses
             # if it is not there); each later one where the arm is after the step before:
             # its target is absolute, so an actuation error does not carry on.
             start = base_move.q_from if base_move.arm not in moved else self._readback(base_move.arm)
             moved.add(base_move.arm)
-            move = self.controllers.move(base_move.arm, base_move.rotvec_deg, base_move.translation_mm,
-                                         target=base_move.q_to, start=start, tol=base_move.tol)
-            self.audit.record("ack", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
-                              state=move.state.value, reason=move.reason)
-            if move.state == MoveState.ACCEPTED:
-                self.controllers.wait(move)
-            if move.state == MoveState.UNKNOWN:  # it may still be moving: halt it before anything else
-                try:
-                    self.controllers.stop()
-                    move.reason += " (STOP sent)"
-                except LinkError as exc:
-                    move.reason += f" (STOP not sent: {exc})"
-            self.audit.record("outcome", proposal_id=proposal.id, move_id=record.id, step=i, seq=move.seq,
-                              state=move.state.value, reason=move.reason)
+            move = send_step(self.controllers, self.audit, proposal.id, record.id, i, base_move, start)
             if move.state != MoveState.DONE:
                 self._refresh_positions()
             with self._lock:
@@ -743,25 +584,11 @@ class ApprovalLoop:
             self._set_state(State.VERIFYING, f"waiting for frames after proposal {proposal.id}")
 
     def _drift(self, proposal: Proposal) -> str:
-        """Why the proposal no longer fits where the arms are (moved by hand, by another
-        client, or the controller lost its position), or "" when each is where it was."""
         try:
             positions = self.controllers.status()["positions"]
         except LinkError:
             return ""  # the MOVETO's own FROM check stands guard
-        seen = set()
-        for m in proposal.moves:
-            if m.arm in seen or m.arm not in positions:
-                continue
-            seen.add(m.arm)
-            model = self.controllers.models[m.arm]
-            tol = np.array([m.tol[0] if u == "deg" else m.tol[1] for u in model.units])
-            off = np.abs(positions[m.arm] - m.q_from)
-            if np.any(off > tol):
-                k = int(np.argmax(off / tol))
-                return (f"arm {m.arm} is not where the proposal found it ({model.axes[k]} off by "
-                        f"{off[k]:.3f} {model.units[k]}); measuring afresh")
-        return ""
+        return drift(proposal, positions, self.controllers.models)
 
     def _readback(self, arm: str) -> np.ndarray:
         """The arm's position as its controller reads it now (its last known, if it does
@@ -771,39 +598,22 @@ class ApprovalLoop:
         except (LinkError, KeyError):
             return self.controllers.position(arm)
 
-    def _verify(self, frame_id: int, mean: dict[str, Axis], unc: dict[str, tuple[float, float]]) -> None:
+    def _verify(self, frame_id: int, m: Assessment) -> None:
         p, record = self.proposal, self._executing
-        labels = list(mean)
-        measured = misalignment(mean[labels[0]], mean[labels[1]])
-        before, predicted = p.before, p.plan.predicted
-        # What the arms' actuation error may leave: a fraction of the misalignment removed.
-        s = self.settings
-        # The measurement's part: averaging removes noise, not each pose's own bias, so the
-        # fits' single-frame sigmas bound it from below.
-        sys_angle = math.hypot(p.uncertainty["angle_deg"], p.frame_sigma["angle_deg"])
-        sys_offset = math.hypot(p.uncertainty["offset_mm"], p.frame_sigma["offset_mm"])
-        tol_angle = s.actuation_tolerance * before["angle_deg"] + 3 * sys_angle + 0.01
-        tol_offset = s.actuation_tolerance * (before["offset_mm"] + self._lever_mm(p) * math.radians(before["angle_deg"])) \
-            + 3 * sys_offset + 0.05
-        surprise = (measured["angle_deg"] - predicted["angle_deg"] > tol_angle or
-                    measured["offset_mm"] - predicted["offset_mm"] > tol_offset)
-        result = {"before": before, "predicted": predicted, "measured": measured,
-                  "tolerance": {"angle_deg": tol_angle, "offset_mm": tol_offset}, "surprise": surprise,
-                  "frame_id": frame_id}
+        result = {**assess.verdict(before=p.before, predicted=p.plan.predicted, measured=m.misalignment,
+                                   uncertainty=p.uncertainty, frame_sigma=p.frame_sigma,
+                                   lever_mm=assess.lever_mm(p.plan.axes_after),
+                                   actuation_tolerance=self.settings.loop.actuation_tolerance), "frame_id": frame_id}
         if record is not None:
             record.result = result
         self.history.append({"step": len(self.history) + 1, "proposal_id": p.id, "mode": p.plan.mode, **result})
         self.audit.record("result", proposal_id=p.id, move_id=record.id if record else None, **result)
         self._executing = None
-        if surprise:
+        if result["surprise"]:
             self.reason = "result far from the prediction"
             if self.auto:
                 self._auto_off("auto mode stopped: the result was far from the prediction")
-        self._propose(frame_id, mean, unc)
-
-    def _lever_mm(self, p: Proposal) -> float:
-        """How far a rotation's error carries: half a beam's axis-point span."""
-        return max(float(np.linalg.norm(a.points_mm[-1] - a.points_mm[0])) / 2 for a in p.plan.axes_after.values())
+        self._propose(frame_id, m)
 
     def _auto_off(self, why: str) -> None:
         self.auto = False
@@ -817,7 +627,6 @@ class ApprovalLoop:
         self.changed.notify_all()
 
     # ----- views ------------------------------------------------------------------------
-
     def preview(self) -> Plan | None:
         """The plan to draw in the image: the open proposal's, or the one being made."""
         with self._lock:

@@ -23,7 +23,7 @@ from app.frames import FramePipeline, MeasuredFrame
 from app.loop import ApprovalLoop
 from vision.calibration import Calibration
 from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
-from vision.measure import Measurement
+from vision.results import Measurement
 from vision.planner import Plan, step_paths
 
 MM = 1e-3

@@ -17,13 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
 
-import numpy as np
 
 from app.audit import AuditLog
 from app.calibration import CalibrationSession
-from app.config import CameraConfig, StationConfig, arm_transforms
+from app.config import CameraConfig, LoopSettings, StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
-from app.loop import ApprovalLoop, LoopSettings, State
+from app.loop import ApprovalLoop, State
 from hardware.camera import CameraSource, OpenCVCamera, Recorder, ReplaySource
 from hardware.controllers import Controller, Controllers
 from hardware.lighting import Lighting, LitFrames
@@ -114,15 +113,8 @@ def sim_controllers(config: StationConfig) -> dict[str, tuple[str, ...] | None]:
 
 def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettings:
     """The approval loop's settings from the config's ``alignment``, ``limits`` and ``loop``."""
-    a, lp = config.alignment, config.loop
-    return LoopSettings(
-        mode=a.mode, hold=a.hold,
-        reference=np.array(a.reference) if a.reference else reference_direction(calibration),
-        target_mm=np.array(a.target_mm) if a.target_mm else None, limits=config.limits.planner,
-        angle_tol_deg=a.angle_tol_deg, offset_tol_mm=a.offset_tol_mm, stable_frames=lp.stable_frames,
-        max_auto_steps=lp.max_auto_steps, actuation_tolerance=lp.actuation_tolerance,
-        max_frame_age_s=lp.max_frame_age_s, verify_timeout_s=lp.verify_timeout_s,
-        calibration_sigma=calibration.predicted_sigma)
+    return LoopSettings(config.alignment, config.limits, config.loop, reference_direction(calibration),
+                        calibration.predicted_sigma)
 
 
 class Watchdog:

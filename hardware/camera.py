@@ -29,7 +29,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from vision.measure import ImageError, load_image, to_grey
+from vision.images import ImageError, load_image, to_grey
 
 
 

@@ -11,10 +11,10 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from vision.calibration import Camera, LightPlane
+from vision.calibration import Calibration, Camera, LightPlane
 from vision.geometry import angle_between_deg, perpendicular_basis, unit
+from vision.planner import Tolerance
 from vision.stripes import detect_stripes
-from vision.calibration import Calibration
 from vision.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
 from vision.refine import MODELS, Refinement, View, on_target, reach_fraction, refine
 from vision.targets import CalibrationRefused, Target, read_circle_radius_mm
@@ -362,7 +362,7 @@ def camera_quality(cc: CameraCalibration) -> dict:
 def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tuple[str, np.ndarray, np.ndarray | None]]]],
                      *, target: Target, prior: tuple[np.ndarray, np.ndarray, str] | None = None,
                      camera_views: list[View] = (), circle_radius_mm: float = 0.0, beam_radius_mm: float = 25.0,
-                     angle_tol_deg: float = 0.05, offset_tol_mm: float = 0.1) -> PlanesCalibration:
+                     tolerance: Tolerance = Tolerance()) -> PlanesCalibration:
     """Light planes (any number, one included) and the camera refined together.
 
     Each plane is first fitted with the camera held (``calibrate_plane``); then the camera,
@@ -377,6 +377,8 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
         camera_views: Views of the target alone, with their poses (a ``CameraCalibration``'s).
         circle_radius_mm: A circle grid's circles' radius (0: read from the plane views).
         beam_radius_mm: The beams' radius at which the misalignment's sigma is predicted.
+        tolerance: The station's alignment tolerances: the calibration alone must leave the
+            misalignment uncertain by at most a third of them, or a warning says what to add.
 
     Raises:
         CalibrationRefused: a plane's views cannot give it (see ``calibrate_plane``), or
@@ -436,10 +438,11 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
             warnings.append(f"plane {name}'s stripes reach {100 * beyond:.0f} % of the way to the image corners, the "
                             f"target's points only {100 * reach:.0f} %: the lens' distortion is extrapolated there; "
                             "add views with the target nearer the corners")
-    if predicted is not None and (predicted["angle_deg"] > angle_tol_deg / 3 or predicted["offset_mm"] > offset_tol_mm / 3):
+    if predicted is not None and (predicted["angle_deg"] > tolerance.angle_deg / 3
+                                  or predicted["offset_mm"] > tolerance.offset_mm / 3):
         empty = coverage_advice(cov)
         warnings.append(
-            f"not good enough for the tolerances ({angle_tol_deg:g} deg, {offset_tol_mm:g} mm): the calibration alone "
+            f"not good enough for the tolerances ({tolerance.angle_deg:g} deg, {tolerance.offset_mm:g} mm): the calibration alone "
             f"leaves the misalignment uncertain by {predicted['angle_deg']:.3f} deg and {predicted['offset_mm']:.3f} mm "
             f"(one standard deviation; at most a third of the tolerances is needed). Add views"
             + (f" with the target in the image's {', '.join(empty)}" if empty else "")

@@ -1,8 +1,10 @@
 """One frame to beam axes: stripes, their light planes, triangulation, axis estimation.
 
 ``Pipeline(calibration).measure(image, dark)`` is the one way the station, the CLI, the
-bench and the tests measure a frame. The result's ``to_json()`` is the schema printed by
-``trussalign measure``.
+bench and the tests measure a frame. The orchestrator: images come in through
+``vision.images``, stripes from ``vision.stripes`` (joined by ``vision.joining``), bounds of
+their centres' bias from ``vision.bias``, the fit from ``vision.axis``; the result's types
+are ``vision.results``' (``to_json()`` is the schema printed by ``trussalign measure``).
 """
 
 from __future__ import annotations
@@ -11,267 +13,20 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 
-from vision.axis import Corners, CylinderFit, find_corners, fit_cylinder, stripe_contour, variogram_model
-from vision.calibration import Calibration, LightPlane
-from vision.geometry import Axis, line_plane_intersection, median, perpendicular_basis, unit
+from vision.axis import CylinderFit, find_corners, fit_cylinder, stripe_contour
+from vision.bias import away_from_ends, bias_patterns, blur_bias_mm, blur_slope_px, texture_shift_px
+from vision.calibration import Calibration
+from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
+from vision.images import ImageError
+from vision.joining import SHORT_PIECE_POINTS, Candidate, join
+from vision.results import BeamMeasurement, Measurement, PlaneStripe
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
 
 METHODS = ("fit", "corners")
-# Broken stripes (``Pipeline._join``): at most this many pieces make one stripe, joined
-# among the longest candidates of a plane, and the joined circle's RMS at most this
-# fraction of its radius.
-MAX_PIECES = 3
-MAX_JOIN_CANDIDATES = 8
-SHORT_PIECE_POINTS = 48  # a straight stripe shorter than this may be a piece of a shallow arc
-JOIN_RMS_FRACTION = 0.03
-
-
-class ImageError(ValueError):
-    """An image file that cannot be measured, with the reason."""
-
-
-class UnreadableImage(ImageError):
-    """Not an image at all (empty, or no format OpenCV reads)."""
-
-
-CHANNELS = ("grey", "red", "green", "blue")
-
-
-def to_grey(img: np.ndarray, channel: str = "grey", *, name: str = "image") -> np.ndarray:
-    """The one colour conversion: an 8-bit frame of the stripe's channel.
-
-    Args:
-        img: (H, W) grey, or (H, W, 3|4) BGR(A) as OpenCV reads it.
-        channel: ``grey`` (luminance), or the colour of a line laser seen by a colour camera
-            (``red``, ``green``, ``blue``): the stripe measured on its own channel.
-        name: Names the image in messages.
-
-    Raises:
-        ImageError: an unknown channel, or a colour channel asked of a grey image.
-    """
-    if channel not in CHANNELS:
-        raise ImageError(f"{name}: channel: expected one of {', '.join(CHANNELS)}, got {channel!r}")
-    if img.ndim == 2:
-        if channel != "grey":
-            raise ImageError(f"{name}: the image is grey; channel {channel!r} needs a colour image")
-        return img
-    if channel == "grey":
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    return np.ascontiguousarray(img[:, :, {"blue": 0, "green": 1, "red": 2}[channel]])
-
-
-def load_image(path: str | Path, *, shape: tuple[int, int] | None = None, channel: str = "grey") -> np.ndarray:
-    """Read an image file as an 8-bit frame of ``channel`` (see ``decode_image``).
-
-    Raises:
-        ImageError: unreadable, or of another size than ``shape``.
-    """
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise ImageError(f"{path}: cannot read image: {exc.strerror}") from None
-    return decode_image(data, str(path), shape=shape, channel=channel)
-
-
-def image_size(data: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` from an image file's header, without decoding it: PNG, JPEG,
-    BMP, TIFF and PNM; None for another format or a header that cannot be read.
-
-    A file of a few kilobytes can decode to gigabytes; its header says so first.
-    """
-    try:
-        if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
-            return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-        if data[:2] == b"BM" and len(data) >= 26:
-            w = int.from_bytes(data[18:22], "little", signed=True)
-            h = int.from_bytes(data[22:26], "little", signed=True)
-            return abs(w), abs(h)
-        if data[:2] == b"\xff\xd8":  # JPEG: the first start-of-frame marker has the size
-            i = 2
-            while i + 9 < len(data):
-                if data[i] != 0xFF:
-                    return None
-                marker = data[i + 1]
-                if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                    i += 2
-                    continue
-                length = int.from_bytes(data[i + 2:i + 4], "big")
-                if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                    return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
-                i += 2 + length
-            return None
-        if data[:4] in (b"II*\x00", b"MM\x00*"):  # TIFF: tags 256 and 257 of the first directory
-            order = "little" if data[:2] == b"II" else "big"
-            ifd = int.from_bytes(data[4:8], order)
-            count = int.from_bytes(data[ifd:ifd + 2], order)
-            size = {}
-            for k in range(count):
-                e = data[ifd + 2 + 12 * k: ifd + 14 + 12 * k]
-                tag, kind = int.from_bytes(e[0:2], order), int.from_bytes(e[2:4], order)
-                if tag in (256, 257):
-                    size[tag] = int.from_bytes(e[8:10] if kind == 3 else e[8:12], order)
-            return (size[256], size[257]) if len(size) == 2 else None
-        if data[:1] == b"P" and data[1:2] in b"123456":  # PNM: "P5 <w> <h> ..." with comments
-            words, i = [], 2
-            while len(words) < 2 and i < min(len(data), 4096):
-                while i < len(data) and data[i:i + 1].isspace():
-                    i += 1
-                if data[i:i + 1] == b"#":
-                    while i < len(data) and data[i:i + 1] not in b"\r\n":
-                        i += 1
-                    continue
-                j = i
-                while j < len(data) and not data[j:j + 1].isspace():
-                    j += 1
-                words.append(int(data[i:j]))
-                i = j
-            return (words[0], words[1]) if len(words) == 2 else None
-    except (ValueError, IndexError):
-        return None
-    return None
-
-
-def decode_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None,
-                 max_pixels: int | None = None, channel: str = "grey") -> np.ndarray:
-    """Decode an image file's bytes as an 8-bit grey frame: the one image loader of the
-    CLI, the API and the replay camera.
-
-    Colour images give the ``channel`` asked for (``to_grey``); 16-bit images are scaled to
-    8 bits.
-
-    Args:
-        data: The file's bytes (any format OpenCV reads).
-        name: Names the image in messages (its path or upload name).
-        shape: Expected ``(height, width)``, e.g. the calibration's.
-        max_pixels: When given (images from untrusted clients), the header must say the
-            size, and it must be at most this many pixels (and ``shape``), before anything
-            is decoded.
-
-    Raises:
-        ImageError: not an image OpenCV reads, of another size than ``shape``, or (with
-            ``max_pixels``) larger or of a size its header does not say.
-    """
-    if max_pixels is not None:
-        size = image_size(data)
-        if size is None:
-            raise UnreadableImage(f"{name}: cannot tell the image's size from its header "
-                                  "(send PNG, JPEG, BMP, TIFF or PNM)")
-        if size[0] * size[1] > max_pixels or (shape is not None and (size[1], size[0]) != tuple(shape)):
-            raise ImageError(f"{name}: image is {size[0]}x{size[1]} pixels, "
-                             + (f"the calibration's camera is {shape[1]}x{shape[0]}" if shape is not None
-                                else f"at most {max_pixels} pixels are taken"))
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if img is None:
-        raise UnreadableImage(f"{name}: cannot read image (empty, or not an image format OpenCV reads)")
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ImageError(f"{name}: unsupported pixel type {img.dtype}; expected 8- or 16-bit")
-    img = to_grey(img, channel, name=name)
-    if shape is not None and img.shape != tuple(shape):
-        raise ImageError(
-            f"{name}: image is {img.shape[1]}x{img.shape[0]} pixels, the calibration's camera is "
-            f"{shape[1]}x{shape[0]}")
-    return img
-
-
-def short_reason(reason: str) -> str:
-    """The first words of a beam's reason for not being found, before its figures (for labels
-    and tallies): e.g. ``"implausible radius"``, ``"too uncertain to act on"``."""
-    return reason.split(":")[0].split(" (")[0]
-
-
-@dataclass(frozen=True)
-class PlaneStripe:
-    """A stripe assigned to a light plane, with what was derived from it."""
-
-    plane: LightPlane
-    stripe: Stripe
-    points_mm: np.ndarray  # (N, 3) triangulated centre points, camera frame
-    centre_px: np.ndarray  # (N, 2) the centre points those came from, distorted pixels
-    corners: Corners | None
-    corner_point_mm: np.ndarray | None  # the 1988 method's point of this plane
-    weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
-    # (2, N) what blur may do to the points' radial residuals with the radius free, mm, a
-    # pattern per row: the curved line's pull toward its centre of curvature
-    # (``Pipeline._blur_bias_mm``) and its shift where the stripe's light changes along it
-    # (``_blur_slope_px``); None with the radius given.
-    blur_mm: np.ndarray | None = None
-    # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
-    # its profiles' mean skew, what dividing by the albedo moved them and what texture may
-    # move it by (``_recentre``, ``_texture_shift_px``): a shift no residual shows.
-    skew_mm: np.ndarray | None = None
-
-
-@dataclass(frozen=True)
-class BeamMeasurement:
-    """The measured axis of one beam, or why it could not be measured."""
-
-    label: str
-    found: bool
-    method: str
-    reason: str | None = None
-    direction: np.ndarray | None = None
-    axis_points_mm: np.ndarray | None = None  # (k, 3), one per light plane, calibration order
-    radius_mm: float | None = None
-    rms_mm: float | None = None
-    direction_sigma_deg: float | None = None
-    position_sigma_mm: float | None = None
-    axis_points_sigma_mm: np.ndarray | None = None  # (k,) the axis' sigma where it crosses each plane
-    stripes: tuple[PlaneStripe, ...] = ()
-    fit: CylinderFit | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        if not self.found:
-            return {"label": self.label, "found": False, "reason": self.reason}
-        return {
-            "label": self.label,
-            "found": True,
-            "method": self.method,
-            "direction": _round(self.direction, 7),
-            "axis_points": [_round(p, 4) for p in self.axis_points_mm],
-            "radius_mm": _round(self.radius_mm, 4),
-            "rms_mm": _round(self.rms_mm, 4),
-            "direction_sigma_deg": _round(self.direction_sigma_deg, 5),
-            "position_sigma_mm": _round(self.position_sigma_mm, 5),
-            "axis_points_sigma_mm": None if self.axis_points_sigma_mm is None else _round(self.axis_points_sigma_mm, 5),
-        }
-
-    def axis(self) -> Axis:
-        """The measured axis with its standard deviations (0 where the method has none).
-
-        Raises:
-            ValueError: the beam was not found.
-        """
-        if not self.found:
-            raise ValueError(f"beam {self.label} not found: {self.reason}")
-        return Axis(self.label, np.asarray(self.axis_points_mm, dtype=float), np.asarray(self.direction, dtype=float),
-                    self.direction_sigma_deg or 0.0, self.position_sigma_mm or 0.0)
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """Every beam of the calibration, measured from one frame."""
-
-    beams: tuple[BeamMeasurement, ...]
-    stripes: tuple[Stripe, ...]
-    elapsed_ms: float
-
-    def beam(self, label: str) -> BeamMeasurement:
-        return next(c for c in self.beams if c.label == label)
-
-    def axes(self) -> dict[str, Axis]:
-        """The axes of the beams found, by label, in calibration order."""
-        return {c.label: c.axis() for c in self.beams if c.found}
-
-    def to_json(self) -> dict[str, Any]:
-        return {"elapsed_ms": round(self.elapsed_ms, 3), "cylinders": [b.to_json() for b in self.beams]}  # the published key
 
 
 def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
@@ -280,14 +35,6 @@ def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
         return []
     counts = np.cumsum([len(p) for p in point_sets])[:-1]
     return np.split(camera.undistort(np.concatenate(point_sets)), counts)
-
-
-def _round(value, digits: int):
-    if value is None:
-        return None
-    if isinstance(value, np.ndarray):
-        return [round(float(v), digits) for v in value]
-    return round(float(value), digits)
 
 
 def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | None, *, max_tilt_deg: float,
@@ -341,162 +88,6 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
             return (f"implausible crossing: the axis meets plane {p.plane.name} "
                     f"{float(np.linalg.norm(centre - axis_pt)):.1f} mm from its stripe (radius {radius:.1f} mm)")
     return None
-
-
-@dataclass(frozen=True)
-class _Candidate:
-    """One stripe (or the pieces of one broken stripe, joined) triangulated on one light
-    plane, with a circle fitted in that plane."""
-
-    pieces: tuple[int, ...]  # indices of the detected stripes it is made of, in order along it
-    stripe: Stripe  # those stripes as one
-    points_mm: np.ndarray
-    centre_mm: np.ndarray
-    radius_mm: float
-    rms_mm: float  # of the points about the circle, in the plane
-
-
-def _arc_length(points: np.ndarray) -> np.ndarray:
-    """The length along a polyline (N, D) from its first point to each of its points, (N,)."""
-    arc = np.zeros(len(points))
-    np.cumsum(np.sqrt((np.diff(points, axis=0) ** 2).sum(axis=1)), out=arc[1:])
-    return arc
-
-
-def _away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
-    """Which points of a stripe (in order along it) lie at least ``reach_px`` along it from
-    its ends and from any gap (consecutive points more than ``gap_px`` apart)."""
-    step = np.sqrt((np.diff(centre_px, axis=0) ** 2).sum(axis=1))
-    gap = step > gap_px
-    arc = np.zeros(len(centre_px))
-    if not gap.any():  # one piece: the common case
-        np.cumsum(step, out=arc[1:])
-        return (arc >= reach_px) & (arc[-1] - arc >= reach_px)
-    piece = np.concatenate([[0], np.cumsum(gap)])
-    np.cumsum(np.where(gap, 0.0, step), out=arc[1:])
-    first = np.searchsorted(piece, piece, side="left")
-    last = np.searchsorted(piece, piece, side="right") - 1
-    return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)
-
-
-def _blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur_var_px: float,
-                   span: int = 3) -> np.ndarray:
-    """How far blur may move each centre of a stripe along the generator where the stripe's
-    light changes along it, px (signed, along ``gen``).
-
-    A Gaussian point-spread function of variance ``sigma^2`` mixes into each point the
-    light of its neighbours across the generator. Where the stripe runs obliquely to the
-    generator, those neighbours' centres lie ahead and behind along it, and where the
-    stripe's light changes along the stripe (toward the limbs, where it fades, and at the
-    edges of dirt) the brighter side weighs more: the centre moves along the generator by
-    about ``sigma^2 (g . t) d ln(peak) / du``, ``t`` the stripe's tangent and ``u`` the
-    length along it (a straight stripe's exact shift is that over ``1 - (g . t)^2``; on
-    noise-free renders of beams, blur of 3 px against none, the stripes' ends moved 0.2-0.6
-    px, 0.9 to 1.3 times the product without that factor, and in its sense). The ends so
-    moved turn the axis or push it back, which the residuals never show. ``sigma^2`` is not
-    known (the stripe's width is the light sheet's and the blur's together):
-    ``blur_var_px``, the whole width taken as blur, bounds it, loosely where the blur is
-    slight.
-
-    Args:
-        centre_px: (N, 2) the stripe's centres, in order along it.
-        gen: (N, 2) the generator's unit image direction at each.
-        peak: (N,) their profiles' peaks.
-        blur_var_px: The blur's variance, px^2, or a bound of it.
-        span: The slopes are taken over this many points either side.
-    """
-    n = len(peak)
-    if n < 2 * span + 1 or not np.isfinite(blur_var_px):
-        return np.zeros(n)
-    arc = _arc_length(centre_px)
-    log_peak = np.log(np.maximum(peak.astype(np.float64), 1e-3))
-    idx = np.arange(n)
-    ahead, behind = np.minimum(idx + span, n - 1), np.maximum(idx - span, 0)
-    du = arc[ahead] - arc[behind]
-    slope = np.where(du > 0, (log_peak[ahead] - log_peak[behind]) / np.where(du > 0, du, 1.0), 0.0)
-    tangent = centre_px[ahead] - centre_px[behind]
-    tangent /= np.maximum(np.sqrt((tangent ** 2).sum(axis=1, keepdims=True)), 1e-9)
-    return blur_var_px * np.einsum("ij,ij->i", gen, tangent) * slope
-
-
-def _texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarray, px_per_mm: np.ndarray
-                      ) -> float:
-    """How far texture on the surface may move a stripe's centre as a whole, px along the
-    generator (one standard deviation).
-
-    The stripe's light is scaled by the surface's albedo: a slope ``b`` of its logarithm
-    (per mm) across the stripe moves each profile's centroid by ``b`` times the profile's
-    variance, and the fit never sees the part common to the whole stripe (it moves the axis
-    instead; with a slow texture that part is most of it). Texture is as rough along the
-    stripe as across it, so the stripe's own peaks tell: their logarithm along the stripe,
-    less a smooth trend (the light's fall-off toward the limbs), is the sensor's white noise
-    plus texture of variance ``c`` correlated over ``l`` mm (``variogram_model``). Its
-    slopes are about ``sqrt(c) / l``, weighted by ``l^2 / (l^2 + w^2)`` (texture finer than
-    the profile's width ``w`` averages out within it, and the correlation that neighbouring
-    profiles' shared pixels give their noise is that fine), and their mean over the stripe's
-    ``n (1 - rho) / (1 + rho)`` independent stretches is what moves it as a whole. Where the
-    albedo was divided out (``centroid_along``) this bounds what is left.
-
-    Args:
-        points_mm: (N, 3) the stripe's points, in order along it.
-        peak: (N,) its profiles' peaks above their baselines.
-        width_px: (N,) their widths at half the peak, px along the generator.
-        px_per_mm: (N,) the image's scale along the generator at each point.
-    """
-    ok = peak > 0
-    if not ok.all():
-        points_mm, peak, width_px, px_per_mm = points_mm[ok], peak[ok], width_px[ok], px_per_mm[ok]
-    n = len(peak)
-    if n < 12:
-        return 0.0
-    arc = _arc_length(points_mm)
-    log_peak = np.log(peak.astype(np.float64))
-    # Less its quadratic trend, by the normal equations (t in [0, 1]: well conditioned).
-    t = arc / max(arc[-1], 1e-9)
-    t2 = t * t
-    s0, s1, s2, s3, s4 = float(n), float(t.sum()), float(t2.sum()), float(t2 @ t), float(t2 @ t2)
-    ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
-                         np.array([[t2 @ log_peak], [t @ log_peak], [log_peak.sum()]]), flags=cv2.DECOMP_CHOLESKY)
-    if not ok:
-        return 0.0
-    a, b, c0 = coef.ravel()
-    _, c, rho = variogram_model(log_peak - (a * t2 + b * t + c0))
-    if not (c > 0 and 0 < rho < 1):
-        return 0.0
-    corr_mm = -(arc[-1] / (n - 1)) / math.log(rho)
-    variance_px = (median(width_px) / 2.355) ** 2
-    scale = float(px_per_mm.mean())
-    slope_per_mm = (math.sqrt(c) / corr_mm * corr_mm ** 2 / (corr_mm ** 2 + variance_px / scale ** 2)
-                    / math.sqrt(max(1.0, n * (1 - rho) / (1 + rho))))
-    return variance_px * slope_per_mm / scale
-
-
-def _reversed(stripe: Stripe) -> Stripe:
-    """A stripe with its points in the opposite order."""
-    return replace(stripe, centre_px=stripe.centre_px[::-1], normal_px=stripe.normal_px[::-1], peak=stripe.peak[::-1])
-
-
-def _circle(points_mm: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Kasa circle through points in a plane of normal ``normal``: ``(centre_mm, radius_mm,
-    rms_mm)``, the RMS of the points' distances from the circle."""
-    e1, e2 = perpendicular_basis(normal)
-    mean = points_mm.mean(axis=0)
-    ab = (points_mm - mean) @ np.stack([e1, e2], axis=1)
-    m = np.column_stack([2 * ab, np.ones(len(ab))])
-    ok, sol = cv2.solve(m.T @ m, (m.T @ (ab * ab).sum(axis=1))[:, None], flags=cv2.DECOMP_CHOLESKY)
-    sol = sol.ravel()
-    r = math.sqrt(max(float(sol[2] + sol[0] ** 2 + sol[1] ** 2), 0.0)) if ok else 0.0
-    dist = np.linalg.norm(ab - sol[:2], axis=1) - r
-    return mean + sol[0] * e1 + sol[1] * e2, r, float(np.sqrt(np.mean(dist * dist)))
-
-
-def _joined(stripes: list[Stripe]) -> Stripe:
-    """Pieces of one stripe (in order along it) as one stripe."""
-    boxes = np.array([s.bbox for s in stripes])
-    return Stripe(np.concatenate([s.centre_px for s in stripes]), np.concatenate([s.normal_px for s in stripes]),
-                  np.concatenate([s.peak for s in stripes]),
-                  (int(boxes[:, 0].min()), int(boxes[:, 1].min()), int(boxes[:, 2].max()), int(boxes[:, 3].max())),
-                  median(np.array([s.width_px for s in stripes])))
 
 
 @dataclass
@@ -612,7 +203,7 @@ class Pipeline:
         return spread < tolerance and abs(bow) < tolerance
 
     def _candidates(self, curved: list[int], pieces: list[int], xy: list[np.ndarray], stripes: list[Stripe]
-                    ) -> dict[str, list[_Candidate]]:
+                    ) -> dict[str, list[Candidate]]:
         """Triangulate stripes on every light plane and fit a circle to each in the plane (Kasa).
 
         All stripes on all planes at once: one triangulation per plane, and per stripe and
@@ -623,12 +214,12 @@ class Pipeline:
             Per plane name, the stripes that can lie on that plane: their points meet it in
             front of the camera, their circle's centre lies beyond the arc (the camera sees
             the convex side of a beam) and, when the radius is given, the circle's radius is
-            within a factor of two of it. Broken stripes joined (``_join``) are among them;
+            within a factor of two of it. Broken stripes joined (``vision.joining.join``) are among them;
             ``pieces`` (and curved stripes that fail those tests alone, too short for them)
             may be parts of a joined one, not candidates alone.
         """
         planes = self.calibration.planes
-        out: dict[str, list[_Candidate]] = {plane.name: [] for plane in planes}
+        out: dict[str, list[Candidate]] = {plane.name: [] for plane in planes}
         indices = curved + pieces
         if not indices:
             return out
@@ -664,18 +255,18 @@ class Pipeline:
                     continue
                 radius = math.sqrt(r2[k, s])
                 dist = np.linalg.norm(points - centre[k, s], axis=1) - radius
-                cand = _Candidate((i,), stripes[i], points, centre[k, s], radius, float(np.sqrt(np.mean(dist * dist))))
+                cand = Candidate((i,), stripes[i], points, centre[k, s], radius, float(np.sqrt(np.mean(dist * dist))))
                 pool.append(cand)
                 if i in alone_ok and self._circle_fits(cand):
                     out[plane.name].append(cand)
-            joined = [c for c in self._join(plane, pool) if self._circle_fits(c)]
+            joined = [c for c in join(plane, pool, radius_mm=self.radius_mm, radius_tolerance=self.radius_tolerance) if self._circle_fits(c)]
             # A stripe whose pieces join is taken whole: its parts are not candidates apart.
             parts = [set(c.pieces) for c in joined]
             out[plane.name] = [c for c in out[plane.name] + joined
                                if not any(set(c.pieces) < other for other in parts)]
         return out
 
-    def _circle_fits(self, cand: _Candidate) -> bool:
+    def _circle_fits(self, cand: Candidate) -> bool:
         """Whether a stripe's circle in its plane can be a beam's: its centre beyond the arc
         (the camera sees the convex side of a beam) and, when the radius is given, its radius
         within a factor of two of it."""
@@ -684,73 +275,9 @@ class Pipeline:
             return False
         return self.radius_mm is None or 0.5 * self.radius_mm < cand.radius_mm < 2.0 * self.radius_mm
 
-    def _join(self, plane: LightPlane, cands: list[_Candidate]) -> list[_Candidate]:
-        """Broken stripes joined: pieces (dirt, a scratch, a narrow occluder) whose points lie
-        on one circle in this light plane, in turn along it without overlapping, become one
-        more candidate (up to ``MAX_PIECES`` pieces; the pieces stay candidates too).
 
-        Two pieces join when the circle through both fits them about as well as each alone
-        (RMS at most ``JOIN_RMS_FRACTION`` of the radius and at most twice the worse piece's
-        plus a tenth of a millimetre), with a radius within the radius tolerance of the
-        given one; free, the joined stripe is judged with the others (``_assign``,
-        ``plausibility``).
-        """
-        if len(cands) < 2:
-            return []
-        singles = sorted(cands, key=lambda c: -len(c.points_mm))[:MAX_JOIN_CANDIDATES]
-        seen: set[frozenset[int]] = set()
-        joined: list[_Candidate] = []
-        frontier = singles
-        for _ in range(MAX_PIECES - 1):
-            grown = []
-            for a in frontier:
-                for b in singles:
-                    key = frozenset(a.pieces + b.pieces)
-                    if b.pieces[0] in a.pieces or key in seen:
-                        continue
-                    seen.add(key)
-                    c = self._try_join(plane, a, b)
-                    if c is not None:
-                        grown.append(c)
-            joined += grown
-            frontier = grown
-        return joined
-
-    def _try_join(self, plane: LightPlane, a: _Candidate, b: _Candidate) -> _Candidate | None:
-        """``a`` and ``b`` as one stripe, or None when they are not on one circle in turn."""
-        # Pieces of one stripe lie within a beam's width of each other (a stripe of another
-        # beam, triangulated on this plane, lies hundreds of millimetres away).
-        reach = 2.5 * (self.radius_mm or max(a.radius_mm, b.radius_mm))
-        ends_a, ends_b = a.points_mm[[0, -1]], b.points_mm[[0, -1]]
-        if np.min(np.linalg.norm(ends_a[:, None] - ends_b[None], axis=2)) > reach:
-            return None
-        pts = np.concatenate([a.points_mm, b.points_mm])
-        centre, radius, rms = _circle(pts, plane.normal)
-        if self.radius_mm is not None and abs(radius - self.radius_mm) > self.radius_tolerance * self.radius_mm:
-            return None
-        if rms > JOIN_RMS_FRACTION * radius or rms > 2 * max(a.rms_mm, b.rms_mm) + 0.1:
-            return None
-        # In turn along the circle: the pieces' angular ranges (about the circle's centre,
-        # from the direction of their joint middle) do not overlap.
-        ref = unit(a.points_mm.mean(axis=0) + b.points_mm.mean(axis=0) - 2 * centre)
-        side = np.cross(plane.normal, ref)
-
-        def angles(c: _Candidate) -> np.ndarray:
-            v = c.points_mm - centre
-            return np.arctan2(v @ side, v @ ref)
-
-        ang_a, ang_b = angles(a), angles(b)
-        if min(ang_a.max(), ang_b.max()) > max(ang_a.min(), ang_b.min()):
-            return None
-        order = [(a, ang_a), (b, ang_b)] if ang_a.min() < ang_b.min() else [(b, ang_b), (a, ang_a)]
-        # Each piece's points in the order of the angle.
-        stripes_in_turn = [c.stripe if ang[-1] >= ang[0] else _reversed(c.stripe) for c, ang in order]
-        points_in_turn = [c.points_mm if ang[-1] >= ang[0] else c.points_mm[::-1] for c, ang in order]
-        return _Candidate(order[0][0].pieces + order[1][0].pieces, _joined(stripes_in_turn),
-                          np.concatenate(points_in_turn), centre, radius, rms)
-
-    def _assign(self, label: str, candidates: dict[str, list[_Candidate]], used: set[int],
-                ) -> tuple[float, tuple[_Candidate, ...] | None, str | None]:
+    def _assign(self, label: str, candidates: dict[str, list[Candidate]], used: set[int],
+                ) -> tuple[float, tuple[Candidate, ...] | None, str | None]:
         """Choose one stripe per light plane of a beam: the set that best fits one cylinder.
 
         Returns:
@@ -782,7 +309,7 @@ class Pipeline:
             return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {best_score:.2f} mm)"
         return best_score, best, None
 
-    def _quick_rms(self, combo: tuple[_Candidate, ...]) -> float:
+    def _quick_rms(self, combo: tuple[Candidate, ...]) -> float:
         """RMS of a few-step cylinder fit to a subsample of the candidates' points."""
         pts = np.concatenate([c.points_mm[:: max(1, len(c.points_mm) // 24)] for c in combo])
         centres = np.array([c.centre_mm for c in combo])
@@ -835,7 +362,7 @@ class Pipeline:
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
-            keep = _away_from_ends(stripe.centre_px, reach, gap_px=max(3.0, reach))
+            keep = away_from_ends(stripe.centre_px, reach, gap_px=max(3.0, reach))
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
@@ -843,7 +370,7 @@ class Pipeline:
             # albedo moved its points (the ends it was read at need not be what lies under the
             # stripe, so it may be off by as much: its RMS) and by texture's common slope.
             skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2)),
-                                    _texture_shift_px(part.points_mm[keep], peak[keep], widths[keep], scale[keep]))
+                                    texture_shift_px(part.points_mm[keep], peak[keep], widths[keep], scale[keep]))
                          if keep.any() else 0.0)
         step_px = 0.5
         centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
@@ -863,56 +390,14 @@ class Pipeline:
         for part, p, c, w, k, sp, g, pk, cos, skew in zip(
                 parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews):
             blur = None if self.radius_mm is not None else np.array([
-                self._blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos),
-                _blur_slope_px(c[k], g[k], pk[k], (part.stripe.width_px / 2.355) ** 2) * sp[k]])
+                blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos),
+                blur_slope_px(c[k], g[k], pk[k], (part.stripe.width_px / 2.355) ** 2) * sp[k]])
             out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=blur,
                                skew_mm=skew * sp[k]))
         return out
 
-    @staticmethod
-    def _bias_patterns(parts: list[PlaneStripe]) -> np.ndarray:
-        """The systematic errors the fit's covariance takes in, one row each (K, N): each
-        stripe shifted alone (``PlaneStripe.skew_mm``), and with the radius free blur's
-        patterns over all of them (``PlaneStripe.blur_mm``)."""
-        sizes = [len(p.points_mm) for p in parts]
-        rows = []
-        for k, part in enumerate(parts):
-            row = np.zeros(sum(sizes))
-            row[sum(sizes[:k]):sum(sizes[:k + 1])] = part.skew_mm
-            rows.append(row)
-        if parts[0].blur_mm is not None:
-            rows.extend(np.concatenate([p.blur_mm for p in parts], axis=1))
-        return np.array(rows)
 
-    @staticmethod
-    def _blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> np.ndarray:
-        """What blur may do to each point of a curved stripe, as a radial offset, mm.
-
-        Blurred by a point-spread function of variance ``sigma^2``, a curved line's centre
-        moves toward its centre of curvature by about ``kappa sigma^2 / 2`` (``kappa`` its
-        local curvature in the image: largest toward a beam's limbs), always to the same
-        side: a pattern the cylinder fit takes for a deeper axis or a larger radius, and
-        its residuals never show. The stripe's width across, taken all as blur
-        (``sigma = FWHM / 2.355``), bounds it; along the generator the shift is that over
-        ``cos``, and ``mm_per_px`` (the radial residual's change per pixel there) carries
-        it into millimetres.
-        """
-        n = len(centre_px)
-        if n < 8 or not np.isfinite(stripe.width_px):
-            return np.zeros(n)
-        # The local curvature: the stripe as a cubic across its principal direction.
-        mean = centre_px.mean(axis=0)
-        vx, vy = cv2.fitLine(centre_px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()[:2]
-        along = (centre_px - mean) @ (vx, vy)
-        across = (centre_px - mean) @ (-vy, vx)
-        c = np.polyfit(along, across, 3)
-        d1 = np.polyval(np.polyder(c, 1), along)
-        d2 = np.polyval(np.polyder(c, 2), along)
-        kappa = np.abs(d2) / (1 + d1 * d1) ** 1.5
-        sigma2 = (stripe.width_px / 2.355) ** 2
-        return 0.5 * sigma2 * kappa / cos * mm_per_px
-
-    def _measure_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
+    def _measure_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
         if self.method == "corners":
@@ -936,7 +421,7 @@ class Pipeline:
                            # Free, the radius takes up a stripe's common offset (the radius and
                            # the depth trade off on an arc seen from the front) and blur's bias
                            # grows many times; given, it stays a bias of its own size.
-                           bias_mm=self._bias_patterns(parts))
+                           bias_mm=bias_patterns(parts))
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
@@ -963,7 +448,7 @@ class Pipeline:
             radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
             position_sigma_mm=fit.position_sigma_mm, axis_points_sigma_mm=at_planes, stripes=tuple(parts), fit=fit)
 
-    def _corners_beam(self, label: str, combo: tuple[_Candidate, ...], stripes: list[Stripe],
+    def _corners_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         """The 1988 method: each stripe's corner point, triangulated; the line through them."""
         planes = self.calibration.planes_of(label)

@@ -171,8 +171,20 @@ def misalignment_sigma(a: Axis, b: Axis, sigma_a: tuple[float, float], sigma_b: 
             "offset_mm": math.sqrt(sum(s[1] ** 2 + (math.radians(s[0]) * lever) ** 2 for s in (sigma_a, sigma_b)))}
 
 
-def coaxial(mis: dict[str, float], *, angle_tol_deg: float = 0.05, offset_tol_mm: float = 0.1) -> bool:
-    return mis["angle_deg"] < angle_tol_deg and mis["offset_mm"] < offset_tol_mm
+@dataclass(frozen=True)
+class Tolerance:
+    """How near coaxial is coaxial: the station's ``[alignment]`` tolerances (their one
+    default), which the loop decides by and a calibration is judged against."""
+
+    angle_deg: float = 0.05
+    offset_mm: float = 0.1
+
+    def to_json(self) -> dict[str, float]:
+        return {"angle_deg": self.angle_deg, "offset_mm": self.offset_mm}
+
+
+def coaxial(mis: dict[str, float], tolerance: Tolerance = Tolerance()) -> bool:
+    return mis["angle_deg"] < tolerance.angle_deg and mis["offset_mm"] < tolerance.offset_mm
 
 
 def apply_step(axis: Axis, step: Step) -> Axis:

@@ -55,6 +55,12 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
             assert r.json()["stripe_points"] > 50
     jpg = client.get(f"/api/v1/calibration/captures/{r.json()['id']}.jpg", headers=A)
     assert jpg.content[:2] == b"\xff\xd8"
+    # The calibration is judged against the station's own tolerances, not the defaults.
+    alignment = client.get("/api/v1/config", headers=V).json()["alignment"]
+    tol = {"angle_deg": 0.1, "offset_mm": 0.25}
+    r = client.put("/api/v1/config", headers=A, json={"alignment": {**alignment, "angle_tol_deg": tol["angle_deg"],
+                                                                    "offset_tol_mm": tol["offset_mm"]}})
+    assert r.status_code == 200, r.text
     result = client.post("/api/v1/calibration/compute", headers=A)
     assert result.status_code == 200, result.text
     cam = result.json()["camera"]
@@ -73,7 +79,9 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     body = result.json()
     assert body["predicted"]["angle_deg"] > 0 and body["coverage"]["map"].count("\n") == 5
     pred = body["predicted"]
-    assert (pred["angle_deg"] > 0.05 / 3 or pred["offset_mm"] > 0.1 / 3) == any("not good enough" in w for w in body["warnings"])
+    judged = [w for w in body["warnings"] if "not good enough" in w]
+    assert (pred["angle_deg"] > tol["angle_deg"] / 3 or pred["offset_mm"] > tol["offset_mm"] / 3) == bool(judged)
+    assert all("tolerances (0.1 deg, 0.25 mm)" in w for w in judged)
     assert saved.predicted_sigma == {"angle_deg": pred["angle_deg"], "offset_mm": pred["offset_mm"]}
     live = client.get("/api/v1/calibration", headers=A).json()["coverage"]
     assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1

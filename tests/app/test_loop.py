@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from app.config import StationConfig
+from app.config import LoopSettings, StationConfig
 from app.loop import RELEASE_HOLDOFF_S, Conflict, Locked, LoopError, NotFound, State
 from app.station import Station
 from hardware.protocol import ERR_STEP
@@ -188,7 +188,7 @@ def test_a_restart_latches_the_controllers_estop_and_flags_an_interrupted_move(t
     # the controller (which outlives the host) halted the motion when the heartbeat stopped,
     # then someone e-stopped it.
     from app.audit import AuditLog
-    from app.loop import ApprovalLoop, LoopSettings
+    from app.loop import ApprovalLoop
     from app.station import reconcile
     from hardware.controllers import Controllers
     from hardware.link import ControllerLink

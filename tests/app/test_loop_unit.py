@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from app.audit import AuditLog
+from app.config import AlignmentConfig, LoopConfig, LoopSettings
 from app.frames import MeasuredFrame
-from app.loop import ApprovalLoop, Conflict, Locked, LoopSettings, NotFound, State
+from app.loop import ApprovalLoop, Conflict, Locked, NotFound, State
 from hardware.link import Move, MoveState
 from hardware.protocol import ERR_STEP
 from vision.geometry import Axis, Transform, rotation_about, unit
@@ -110,7 +111,7 @@ def rig(tmp_path):
     link = FakeLink(world)
     now = [1000.0]
     audit = AuditLog(tmp_path / "audit.sqlite3")
-    loop = ApprovalLoop(link, dict(T_CAM_BASE), LoopSettings(mode="hold", hold="K", stable_frames=3), audit,
+    loop = ApprovalLoop(link, dict(T_CAM_BASE), LoopSettings(loop=LoopConfig(stable_frames=3)), audit,
                         clock=lambda: now[0])
     frame_id = [0]
 
@@ -258,8 +259,8 @@ def test_a_settings_change_makes_the_proposal_stale(rig):
     loop, link, feed, approve = rig
     feed(3)
     p = loop.current_proposal()
-    loop.apply_settings(LoopSettings(mode="hold", hold="K", stable_frames=3, angle_tol_deg=0.01), ["alignment"])
-    assert loop.settings.angle_tol_deg == 0.01
+    loop.apply_settings(LoopSettings(AlignmentConfig(angle_tol_deg=0.01), loop=LoopConfig(stable_frames=3)), ["alignment"])
+    assert loop.settings.alignment.angle_tol_deg == 0.01
     with pytest.raises(Conflict):
         loop.approve(p.id, "op")
 
@@ -291,7 +292,7 @@ def test_an_approval_runs_only_if_the_present_agrees(rig):
 
 def test_an_approval_without_a_fresh_frame_does_not_move(rig):
     loop, link, feed, approve = rig
-    loop.settings.max_frame_age_s = 0.2
+    loop.settings.loop.max_frame_age_s = 0.2
     feed(3)
     with pytest.raises(Conflict, match="no frame after the approval"):
         loop.approve(loop.current_proposal().id, "op")
@@ -303,7 +304,7 @@ def test_the_watchdog_faults_on_old_frames_and_refuses_approval(rig):
     feed(3)
     p = loop.current_proposal()
     now = loop.clock()
-    loop.clock = lambda: now + loop.settings.max_frame_age_s + 0.5  # the camera went quiet
+    loop.clock = lambda: now + loop.settings.loop.max_frame_age_s + 0.5  # the camera went quiet
     loop.check("camera unplugged")
     assert loop.state == State.FAULT and "no frame" in loop.reason and "camera unplugged" in loop.reason
     with pytest.raises(Conflict, match="fault"):
@@ -317,7 +318,7 @@ def test_an_overdue_verification_is_a_fault(rig):
     approve(loop.current_proposal().id)
     _wait_state(loop, State.VERIFYING)
     t = loop.clock()
-    loop.clock = lambda: t + loop.settings.verify_timeout_s + 1
+    loop.clock = lambda: t + loop.settings.loop.verify_timeout_s + 1
     loop._last_frame_at = loop.clock()  # frames come, but none verifies
     loop.check()
     assert loop.state == State.FAULT and "verification" in loop.reason
@@ -373,10 +374,10 @@ def test_aligned_holds_on_noise_and_leaves_on_a_real_change(rig):
     _wait_state(loop, State.VERIFYING)
     feed(3)
     _wait_state(loop, State.ALIGNED)
-    assert loop.averaged["tolerance"]["offset_mm"] == loop.settings.offset_tol_mm
+    assert loop.averaged["tolerance"]["offset_mm"] == loop.settings.alignment.offset_tol_mm
     assert loop.averaged["misalignment"]["offset_mm"] < 1e-6
 
-    offset_tol = loop.settings.offset_tol_mm
+    offset_tol = loop.settings.alignment.offset_tol_mm
 
     def shifted(mm):  # beam L moved across its axis (the angle unchanged)
         return _bumped(link.world, mm)
@@ -414,7 +415,7 @@ def test_no_proposal_when_one_frame_is_more_uncertain_than_the_tolerances(rig):
     frames of a still scene would shrink the scatter, not that bias; the loop says why and
     proposes nothing, until the measurement is good again."""
     loop, link, feed, approve = rig
-    tol = loop.settings.angle_tol_deg
+    tol = loop.settings.alignment.angle_tol_deg
     uncertain = {lab: Axis(a.label, a.points_mm, a.direction, 2.5 * tol, a.position_sigma_mm)
                  for lab, a in link.world.items()}
     feed(5, uncertain)
@@ -431,7 +432,7 @@ def test_the_calibrations_own_sigma_counts_in_every_uncertainty(rig):
     a good one adds to the uncertainty of the proposal in quadrature."""
     loop, link, feed, approve = rig
     s = loop.settings
-    s.calibration_sigma = {"angle_deg": 2.5 * s.angle_tol_deg, "offset_mm": 0.0}
+    s.calibration_sigma = {"angle_deg": 2.5 * s.alignment.angle_tol_deg, "offset_mm": 0.0}
     feed(5)
     assert loop.state == State.MEASURING and loop.current_proposal() is None
     assert "the calibration alone" in loop.reason and "calibrate again" in loop.reason
@@ -450,16 +451,16 @@ def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset
     world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
              "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
     now = [500.0]
-    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(mode="hold", hold="K"),
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
                         AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
     loop.on_frame(MeasuredFrame(1, time.time() + wall_offset_s, world, {}, misalignment(world["L"], world["K"]),
                                 captured=now[0]))
-    now[0] += loop.settings.max_frame_age_s - 0.1
+    now[0] += loop.settings.loop.max_frame_age_s - 0.1
     loop.check()
     assert loop.state != State.FAULT
     now[0] += 0.2
     loop.check()
-    assert loop.state == State.FAULT and loop.reason.startswith(f"no frame for {loop.settings.max_frame_age_s + 0.1:.1f} s")
+    assert loop.state == State.FAULT and loop.reason.startswith(f"no frame for {loop.settings.loop.max_frame_age_s + 0.1:.1f} s")
 
 
 def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path):
@@ -470,11 +471,11 @@ def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path)
     world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
              "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
     now = [500.0]
-    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(mode="hold", hold="K"),
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
                         AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
     loop.on_frame(MeasuredFrame(1, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
     with loop.suspended("calibration capture", "admin"):
-        now[0] += 3 * loop.settings.max_frame_age_s
+        now[0] += 3 * loop.settings.loop.max_frame_age_s
         loop.check()
         assert loop.state == State.EXECUTING
         now[0] += SUSPENDED_FRAME_S

@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from app.audit import AuditLog
+from app.config import LoopConfig, LoopSettings
 from app.frames import MeasuredFrame
-from app.loop import ApprovalLoop, Conflict, LoopSettings, State
+from app.loop import ApprovalLoop, Conflict, State
 from hardware.controllers import Controllers
 from hardware.link import ControllerLink
 from hardware.sim import DEFAULT_T_CAM_BASE, start_sim_station
@@ -55,7 +56,7 @@ def rig(tmp_path):
     controllers = Controllers([(ControllerLink(sim.url, reply_timeout_s=0.1), ())])
     controllers.connect()
     audit = AuditLog(tmp_path / "audit.sqlite3")
-    loop = ApprovalLoop(controllers, dict(DEFAULT_T_CAM_BASE), LoopSettings(stable_frames=3), audit)
+    loop = ApprovalLoop(controllers, dict(DEFAULT_T_CAM_BASE), LoopSettings(loop=LoopConfig(stable_frames=3)), audit)
     feeder = Feeder(loop, sim)
     yield sim, controllers, loop, audit, log
     feeder.close()

@@ -194,12 +194,12 @@ def test_camera_loss_faults_the_station_and_refuses_approval(released):
     p = _proposal(st)
     st.sim.camera.loss = (time.time(), time.time() + 1e9)  # unplugged
     try:
-        assert st.loop.wait_for(lambda l: l.state == State.FAULT, st.loop.settings.max_frame_age_s + 2)
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, st.loop.settings.loop.max_frame_age_s + 2)
         assert "no frame" in st.loop.reason
         r = released.post(f"/api/v1/proposal/{p.id}/approve", headers=O)
         assert r.status_code == 409 and "fault" in r.json()["detail"]
         status = released.get("/api/v1/status", headers=V).json()
-        assert status["state"] == "fault" and status["frame_age_ms"] > 1000 * st.loop.settings.max_frame_age_s
+        assert status["state"] == "fault" and status["frame_age_ms"] > 1000 * st.loop.settings.loop.max_frame_age_s
         assert status["camera"]["connected"] is False
     finally:
         st.sim.camera.loss = None
@@ -277,7 +277,7 @@ def test_a_dead_frame_thread_is_a_fault_not_a_healthy_status(tmp_path):
             raise RuntimeError("camera driver crashed")
 
         st.camera.read = crash
-        assert st.loop.wait_for(lambda l: l.state == State.FAULT, st.loop.settings.max_frame_age_s + 3), st.loop.reason
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, st.loop.settings.loop.max_frame_age_s + 3), st.loop.reason
         deadline = time.monotonic() + 3
         while st.frames.alive and time.monotonic() < deadline:
             time.sleep(0.02)

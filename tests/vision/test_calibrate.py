@@ -201,7 +201,7 @@ def test_charuco_refusals():
 ])
 def test_a_light_plane_from_other_targets_and_views(small_rig, kind, with_dark, colour):
     from vision.calibrate import plane_view
-    from vision.measure import decode_image
+    from vision.images import decode_image
 
     rng = np.random.default_rng(11)
     truth = small_rig.calibration.planes[1]

@@ -172,7 +172,8 @@ def _stripe_on(axis_point, direction, radius_mm, plane, *, facing=True, n=60):
 
 def _judge(planes, axis_point, direction, radius_fit, stripes, radius_given):
     from vision.axis import CylinderFit
-    from vision.measure import PlaneStripe, plausibility
+    from vision.measure import plausibility
+    from vision.results import PlaneStripe
 
     fit = CylinderFit(np.asarray(axis_point, float), np.asarray(direction, float) / np.linalg.norm(direction),
                       radius_fit, 0.01, 0.01, 0.01, np.zeros(1))
@@ -209,7 +210,7 @@ def test_plausibility_rejects_a_good_fit_to_the_wrong_stripes(station, radius_gi
 def test_a_red_laser_on_a_colour_camera_is_measured_on_its_channel(station, station_frame, write_png):
     # A colour frame: the stripes (and the scene) in red only; green and blue a bright,
     # uneven room light that the grey conversion would mix into the stripes.
-    from vision.measure import ImageError, load_image
+    from vision.images import ImageError, load_image
 
     image, beams = station_frame
     rng = np.random.default_rng(4)

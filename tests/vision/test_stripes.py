@@ -138,10 +138,10 @@ def test_a_textured_stripes_whole_shift_is_foreseen_from_its_peaks(corr_px):
     """Texture scales a stripe's light: its slope across each profile moves the centroid, and
     the part common to the whole stripe moves the axis unseen. Simulated profiles (a Gaussian
     stripe on an isotropic log-normal texture, 25 % at several grains, and sensor noise): the
-    whole-stripe shift the peaks foretell (``_texture_shift_px``) is within a factor of two of
+    whole-stripe shift the peaks foretell (``vision.bias.texture_shift_px``) is within a factor of two of
     the centroids' real mean shift over 80 stripes (an estimate half the truth would turn the
     target's 4 sigma into 2), and a plain stripe's is a fraction of it."""
-    from vision.measure import _texture_shift_px
+    from vision.bias import texture_shift_px
 
     rng = np.random.default_rng(int(corr_px))
     sigma_px, px_per_mm = 4.0, 4.0
@@ -154,7 +154,7 @@ def test_a_textured_stripes_whole_shift_is_foreseen_from_its_peaks(corr_px):
         w = np.clip(prof - 0.25 * prof.max(axis=1, keepdims=True), 0, None)
         shift = float(((w * x).sum(axis=1) / w.sum(axis=1)).mean())
         points_mm = np.column_stack([np.arange(80.0), np.zeros(80), np.zeros(80)])  # a profile each mm
-        return shift, _texture_shift_px(points_mm, prof.max(axis=1), np.full(80, 2.355 * sigma_px),
+        return shift, texture_shift_px(points_mm, prof.max(axis=1), np.full(80, 2.355 * sigma_px),
                                         np.full(80, px_per_mm))
 
     shifts, foreseen = np.array([one(0.25) for _ in range(80)]).T
@@ -169,11 +169,11 @@ def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     stripe oblique to the generator whose light fades along it (as toward a beam's limbs)
     the brighter side weighs more and the centre moves along the generator. A straight
     stripe, oblique (g . t = 0.4), its light changing across the generator as a shaded
-    cylinder's does, blurred by 2.5 px: the shift ``_blur_slope_px`` foresees from the
+    cylinder's does, blurred by 2.5 px: the shift ``vision.bias.blur_slope_px`` foresees from the
     blurred stripe's peaks and the blur's variance is within a factor of two of the real
     one (blurred centres less sharp ones) and in its sense (the exact one here is 1.19 times
     it, ``1 / (1 - (g . t)^2)``)."""
-    from vision.measure import _blur_slope_px
+    from vision.bias import blur_slope_px
     from vision.stripes import centroid_along
 
     h, w, sigma = 240, 320, 2.5
@@ -191,7 +191,7 @@ def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     before = centroid_along(sharp, pts, dirs, 12.0)
     after = centroid_along(blurred, pts, dirs, 12.0)
     moved = (after.points_px - before.points_px) @ g
-    foreseen = _blur_slope_px(after.points_px, dirs, after.peaks, sigma ** 2)
+    foreseen = blur_slope_px(after.points_px, dirs, after.peaks, sigma ** 2)
     middle = slice(10, -10)
     ratio = np.median(moved[middle] / foreseen[middle])
     assert 0.5 < ratio < 2.0, ratio

@@ -9,7 +9,8 @@ from app.api.deps import Principal, StationDep
 from app.api.guard import limited
 from app.api.models import MeasureOut, refusals
 from vision.calibration import Calibration, CalibrationError
-from vision.measure import ImageError, Pipeline, UnreadableImage, decode_image
+from vision.images import ImageError, UnreadableImage, decode_image
+from vision.measure import Pipeline
 
 router = APIRouter(tags=["measure"])
 

@@ -13,7 +13,7 @@ LIVE = ("alignment", "limits", "loop")
 
 def _mode(station) -> ModeOut:
     loop = station.loop
-    return ModeOut(auto=loop.auto, alignment_mode=loop.settings.mode, hold=loop.settings.hold, method=station.method)
+    return ModeOut(auto=loop.auto, alignment_mode=loop.settings.alignment.mode, hold=loop.settings.alignment.hold, method=station.method)
 
 
 @router.get("/mode")
@@ -35,7 +35,7 @@ def put_mode(body: ModeIn, station: StationDep, who: Operator) -> ModeOut:
     if body.method is not None:
         station.set_method(body.method)
     if body.alignment_mode is not None or body.hold is not None:
-        loop.set_alignment(mode=body.alignment_mode or loop.settings.mode, hold=body.hold, who=who.name)
+        loop.set_alignment(mode=body.alignment_mode or loop.settings.alignment.mode, hold=body.hold, who=who.name)
     if body.auto is not None:
         loop.set_auto(body.auto, who.name)
     return _mode(station)

@@ -1,0 +1,175 @@
+"""What may bias a stripe's centre without its residuals showing it, as bounds the cylinder
+fit's covariance takes in (``fit_cylinder``'s ``bias_mm``): blur on a curved stripe
+(``blur_bias_mm``) and where its light changes along it (``blur_slope_px``), texture under it
+(``texture_shift_px``), and the stripe's ends and gaps where its profiles are cut
+(``away_from_ends``); ``bias_patterns`` gathers them per beam."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from vision.geometry import median
+from vision.results import PlaneStripe
+from vision.stripes import Stripe
+from vision.axis import variogram_model
+
+
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """The length along a polyline (N, D) from its first point to each of its points, (N,)."""
+    arc = np.zeros(len(points))
+    np.cumsum(np.sqrt((np.diff(points, axis=0) ** 2).sum(axis=1)), out=arc[1:])
+    return arc
+
+
+def away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
+    """Which points of a stripe (in order along it) lie at least ``reach_px`` along it from
+    its ends and from any gap (consecutive points more than ``gap_px`` apart)."""
+    step = np.sqrt((np.diff(centre_px, axis=0) ** 2).sum(axis=1))
+    gap = step > gap_px
+    arc = np.zeros(len(centre_px))
+    if not gap.any():  # one piece: the common case
+        np.cumsum(step, out=arc[1:])
+        return (arc >= reach_px) & (arc[-1] - arc >= reach_px)
+    piece = np.concatenate([[0], np.cumsum(gap)])
+    np.cumsum(np.where(gap, 0.0, step), out=arc[1:])
+    first = np.searchsorted(piece, piece, side="left")
+    last = np.searchsorted(piece, piece, side="right") - 1
+    return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)
+
+
+def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur_var_px: float,
+                   span: int = 3) -> np.ndarray:
+    """How far blur may move each centre of a stripe along the generator where the stripe's
+    light changes along it, px (signed, along ``gen``).
+
+    A Gaussian point-spread function of variance ``sigma^2`` mixes into each point the
+    light of its neighbours across the generator. Where the stripe runs obliquely to the
+    generator, those neighbours' centres lie ahead and behind along it, and where the
+    stripe's light changes along the stripe (toward the limbs, where it fades, and at the
+    edges of dirt) the brighter side weighs more: the centre moves along the generator by
+    about ``sigma^2 (g . t) d ln(peak) / du``, ``t`` the stripe's tangent and ``u`` the
+    length along it (a straight stripe's exact shift is that over ``1 - (g . t)^2``; on
+    noise-free renders of beams, blur of 3 px against none, the stripes' ends moved 0.2-0.6
+    px, 0.9 to 1.3 times the product without that factor, and in its sense). The ends so
+    moved turn the axis or push it back, which the residuals never show. ``sigma^2`` is not
+    known (the stripe's width is the light sheet's and the blur's together):
+    ``blur_var_px``, the whole width taken as blur, bounds it, loosely where the blur is
+    slight.
+
+    Args:
+        centre_px: (N, 2) the stripe's centres, in order along it.
+        gen: (N, 2) the generator's unit image direction at each.
+        peak: (N,) their profiles' peaks.
+        blur_var_px: The blur's variance, px^2, or a bound of it.
+        span: The slopes are taken over this many points either side.
+    """
+    n = len(peak)
+    if n < 2 * span + 1 or not np.isfinite(blur_var_px):
+        return np.zeros(n)
+    arc = arc_length(centre_px)
+    log_peak = np.log(np.maximum(peak.astype(np.float64), 1e-3))
+    idx = np.arange(n)
+    ahead, behind = np.minimum(idx + span, n - 1), np.maximum(idx - span, 0)
+    du = arc[ahead] - arc[behind]
+    slope = np.where(du > 0, (log_peak[ahead] - log_peak[behind]) / np.where(du > 0, du, 1.0), 0.0)
+    tangent = centre_px[ahead] - centre_px[behind]
+    tangent /= np.maximum(np.sqrt((tangent ** 2).sum(axis=1, keepdims=True)), 1e-9)
+    return blur_var_px * np.einsum("ij,ij->i", gen, tangent) * slope
+
+
+def texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarray, px_per_mm: np.ndarray
+                      ) -> float:
+    """How far texture on the surface may move a stripe's centre as a whole, px along the
+    generator (one standard deviation).
+
+    The stripe's light is scaled by the surface's albedo: a slope ``b`` of its logarithm
+    (per mm) across the stripe moves each profile's centroid by ``b`` times the profile's
+    variance, and the fit never sees the part common to the whole stripe (it moves the axis
+    instead; with a slow texture that part is most of it). Texture is as rough along the
+    stripe as across it, so the stripe's own peaks tell: their logarithm along the stripe,
+    less a smooth trend (the light's fall-off toward the limbs), is the sensor's white noise
+    plus texture of variance ``c`` correlated over ``l`` mm (``variogram_model``). Its
+    slopes are about ``sqrt(c) / l``, weighted by ``l^2 / (l^2 + w^2)`` (texture finer than
+    the profile's width ``w`` averages out within it, and the correlation that neighbouring
+    profiles' shared pixels give their noise is that fine), and their mean over the stripe's
+    ``n (1 - rho) / (1 + rho)`` independent stretches is what moves it as a whole. Where the
+    albedo was divided out (``centroid_along``) this bounds what is left.
+
+    Args:
+        points_mm: (N, 3) the stripe's points, in order along it.
+        peak: (N,) its profiles' peaks above their baselines.
+        width_px: (N,) their widths at half the peak, px along the generator.
+        px_per_mm: (N,) the image's scale along the generator at each point.
+    """
+    ok = peak > 0
+    if not ok.all():
+        points_mm, peak, width_px, px_per_mm = points_mm[ok], peak[ok], width_px[ok], px_per_mm[ok]
+    n = len(peak)
+    if n < 12:
+        return 0.0
+    arc = arc_length(points_mm)
+    log_peak = np.log(peak.astype(np.float64))
+    # Less its quadratic trend, by the normal equations (t in [0, 1]: well conditioned).
+    t = arc / max(arc[-1], 1e-9)
+    t2 = t * t
+    s0, s1, s2, s3, s4 = float(n), float(t.sum()), float(t2.sum()), float(t2 @ t), float(t2 @ t2)
+    ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
+                         np.array([[t2 @ log_peak], [t @ log_peak], [log_peak.sum()]]), flags=cv2.DECOMP_CHOLESKY)
+    if not ok:
+        return 0.0
+    a, b, c0 = coef.ravel()
+    _, c, rho = variogram_model(log_peak - (a * t2 + b * t + c0))
+    if not (c > 0 and 0 < rho < 1):
+        return 0.0
+    corr_mm = -(arc[-1] / (n - 1)) / math.log(rho)
+    variance_px = (median(width_px) / 2.355) ** 2
+    scale = float(px_per_mm.mean())
+    slope_per_mm = (math.sqrt(c) / corr_mm * corr_mm ** 2 / (corr_mm ** 2 + variance_px / scale ** 2)
+                    / math.sqrt(max(1.0, n * (1 - rho) / (1 + rho))))
+    return variance_px * slope_per_mm / scale
+
+
+def blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> np.ndarray:
+    """What blur may do to each point of a curved stripe, as a radial offset, mm.
+
+    Blurred by a point-spread function of variance ``sigma^2``, a curved line's centre
+    moves toward its centre of curvature by about ``kappa sigma^2 / 2`` (``kappa`` its
+    local curvature in the image: largest toward a beam's limbs), always to the same
+    side: a pattern the cylinder fit takes for a deeper axis or a larger radius, and
+    its residuals never show. The stripe's width across, taken all as blur
+    (``sigma = FWHM / 2.355``), bounds it; along the generator the shift is that over
+    ``cos``, and ``mm_per_px`` (the radial residual's change per pixel there) carries
+    it into millimetres.
+    """
+    n = len(centre_px)
+    if n < 8 or not np.isfinite(stripe.width_px):
+        return np.zeros(n)
+    # The local curvature: the stripe as a cubic across its principal direction.
+    mean = centre_px.mean(axis=0)
+    vx, vy = cv2.fitLine(centre_px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()[:2]
+    along = (centre_px - mean) @ (vx, vy)
+    across = (centre_px - mean) @ (-vy, vx)
+    c = np.polyfit(along, across, 3)
+    d1 = np.polyval(np.polyder(c, 1), along)
+    d2 = np.polyval(np.polyder(c, 2), along)
+    kappa = np.abs(d2) / (1 + d1 * d1) ** 1.5
+    sigma2 = (stripe.width_px / 2.355) ** 2
+    return 0.5 * sigma2 * kappa / cos * mm_per_px
+
+
+def bias_patterns(parts: list[PlaneStripe]) -> np.ndarray:
+    """The systematic errors the fit's covariance takes in, one row each (K, N): each
+    stripe shifted alone (``PlaneStripe.skew_mm``), and with the radius free blur's
+    patterns over all of them (``PlaneStripe.blur_mm``)."""
+    sizes = [len(p.points_mm) for p in parts]
+    rows = []
+    for k, part in enumerate(parts):
+        row = np.zeros(sum(sizes))
+        row[sum(sizes[:k]):sum(sizes[:k + 1])] = part.skew_mm
+        rows.append(row)
+    if parts[0].blur_mm is not None:
+        rows.extend(np.concatenate([p.blur_mm for p in parts], axis=1))
+    return np.array(rows)
