@@ -45,7 +45,7 @@ def _estops(board: Board, presses: int) -> list[float]:
         link.wait(home)
         out = []
         for k in range(presses):
-            q0 = link.status()["positions"]["L"]
+            q0 = link.read_status()["positions"]["L"]
             target = [6.0 * (-1) ** k, 0, 0, 0]
             move = link.move("L", [0] * 3, [0] * 3, target=target, start=q0)
             if move.state != MoveState.ACCEPTED:

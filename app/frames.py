@@ -131,7 +131,18 @@ class FramePipeline:
 
     def subscribe(self, callback: Subscriber) -> None:
         """Call ``callback`` with every measured frame, on the frame thread (keep it short)."""
-        self._subscribers.append(callback)
+        self._subscribers = [*self._subscribers, callback]  # the frame thread reads the old list or the new
+
+    def unsubscribe(self, callback: Subscriber) -> None:
+        self._subscribers = [s for s in self._subscribers if s is not callback]
+
+    def status(self) -> dict:
+        """Its part of ``/status``: the rate, the newest frame (id, misalignment, exposure) and
+        the last error."""
+        latest = self.latest
+        return {"frame_rate_hz": round(self.frame_rate_hz, 2), "frame_id": latest.frame_id if latest else None,
+                "misalignment": latest.misalignment if latest else None,
+                "exposure": latest.exposure if latest else None, "error": self.error}
 
     def set_pipeline(self, pipeline: Pipeline) -> None:
         """Measure with ``pipeline`` from the next frame on (the method switch)."""

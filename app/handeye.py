@@ -61,7 +61,7 @@ def calibrate_arm(label: str, *, frames: FramePipeline, loop: ApprovalLoop, cont
                 unit(np.mean([g[1] * np.sign(g[1] @ d0) for g in got], axis=0)))
 
     def pose_now() -> Transform:
-        rotvec, trans = link.status()["poses"][label]
+        rotvec, trans = link.read_status()["poses"][label]
         return Transform.from_rotvec_deg(rotvec, trans)
 
     def move(rotvec, trans) -> None:

@@ -29,7 +29,7 @@ def home_arm(arm: str, *, loop: ApprovalLoop, controllers: Controllers, audit: A
             controllers.wait(move)
         audit.record("outcome", who=who, arm=arm, phase="home", seq=move.seq, state=move.state.value,
                      reason=move.reason)
-    controllers.status()
+    controllers.read_status()
     if move.state != MoveState.DONE:
         why = f"homing arm {arm}: {move.state.value}" + (f": {move.reason}" if move.reason else "")
         loop.fault(why)

@@ -409,7 +409,7 @@ class ApprovalLoop:
             estops = self._estops
         try:
             self.controllers.reset()
-            controller = self.controllers.status()
+            controller = self.controllers.read_status()
         except LinkError as exc:
             raise Conflict(f"not released: the controller did not answer ({exc})") from None
         with self._lock:
@@ -519,7 +519,7 @@ class ApprovalLoop:
     def _refresh_positions(self) -> None:
         """Where the arms are after a move: the next proposal starts from there."""
         try:
-            self.controllers.status()
+            self.controllers.read_status()
         except LinkError as exc:
             log.warning("trussalign: positions not read after the move: %s", exc)
 
@@ -585,7 +585,7 @@ class ApprovalLoop:
 
     def _drift(self, proposal: Proposal) -> str:
         try:
-            positions = self.controllers.status()["positions"]
+            positions = self.controllers.read_status()["positions"]
         except LinkError:
             return ""  # the MOVETO's own FROM check stands guard
         return drift(proposal, positions, self.controllers.models)
@@ -594,7 +594,7 @@ class ApprovalLoop:
         """The arm's position as its controller reads it now (its last known, if it does
         not answer: the MOVETO then refuses or the move fails with the reason)."""
         try:
-            return self.controllers.status()["positions"][arm]
+            return self.controllers.read_status()["positions"][arm]
         except (LinkError, KeyError):
             return self.controllers.position(arm)
 
@@ -627,6 +627,18 @@ class ApprovalLoop:
         self.changed.notify_all()
 
     # ----- views ------------------------------------------------------------------------
+    def status(self) -> dict:
+        """Its part of ``/status``: state and reason, modes, the frames' age, what it decides on."""
+        with self._lock:
+            a, p = self.settings.alignment, self.current_proposal()
+            age = self.frame_age_s
+            return {"revision": self.revision, "state": self.state.value, "reason": self.reason,
+                    "estop": self.state == State.ESTOPPED, "auto": self.auto, "auto_steps": self.auto_steps,
+                    "alignment_mode": a.mode, "hold": a.hold,
+                    "frame_age_ms": None if age is None else round(age * 1000, 1), "averaged": self.averaged,
+                    "tolerance": a.tolerance.to_json(), "calibration_sigma": self.settings.calibration_sigma,
+                    "proposal_id": p.id if p else None}
+
     def preview(self) -> Plan | None:
         """The plan to draw in the image: the open proposal's, or the one being made."""
         with self._lock:

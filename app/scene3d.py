@@ -175,6 +175,9 @@ class StationScene:
     def glb(self) -> bytes:
         return to_glb(self.geometry())
 
+    def status(self) -> dict:
+        return {"error": self.error}
+
     def start(self) -> None:
         pass
 

@@ -4,9 +4,12 @@ Moonraker's components are), each measured frame handed once, typed, to its subs
     camera -> pipeline -> (loop, recorder, stream, 3-D scene) ; loop -> controllers -> arms
 
 Components, in start order: audit log, simulation (when the controllers are ``sim://``),
-controllers (one for both arms, or one per arm), camera, frame pipeline, approval loop,
-recorder, stream hub, 3-D scene, guided calibration, watchdog. Each has a ``name``, ``start()`` and ``stop()``; a failure while
-stopping one is logged, recorded and kept in ``stop_errors``, and the others still stop.
+controllers (one for both arms, or one per arm), camera (and its trigger, with a hardware
+trigger), recorder, approval loop, 3-D scene, guided calibration, frame pipeline, watchdog;
+then what the server attaches (``attach``: the stream hub). Each has a ``name``, ``start()``
+and ``stop()``; they stop in reverse order, the arms halted first. A failure while stopping
+one is logged, recorded and kept in ``stop_errors``, and the others still stop. The core
+never imports the web edge (``app/api``).
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ def reconcile(controllers: Controllers, audit: AuditLog, loop: ApprovalLoop) -> 
     command of the audit log without an outcome (a kill mid-move) is asked of its
     controller (unless that controller has restarted since: then its fate is unknown),
     recorded as ``interrupted``, and makes the station start in fault."""
-    controller = controllers.status()
+    controller = controllers.read_status()
     if controller["state"] == "alarm":
         if controller["alarm"] == "estop":
             loop.start_stopped(State.ESTOPPED, "the controller is e-stopped (pressed before this start)")
@@ -125,8 +128,8 @@ class Watchdog:
 
     name = "watchdog"
 
-    def __init__(self, station: "Station", period_s: float = 0.1):
-        self.station = station
+    def __init__(self, frames: FramePipeline, loop: ApprovalLoop, controllers: Controllers, period_s: float = 0.1):
+        self.frames, self.loop, self.controllers = frames, loop, controllers
         self.period_s = period_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="watchdog", daemon=True)
@@ -139,7 +142,7 @@ class Watchdog:
         self._thread.join(timeout=2)
 
     def _run(self) -> None:
-        frames, loop, controllers = self.station.frames, self.station.loop, self.station.controllers
+        frames, loop, controllers = self.frames, self.loop, self.controllers
         while not self._stop.wait(self.period_s):
             try:
                 if not frames.alive and not self._stop.is_set():
@@ -204,7 +207,6 @@ class Station:
         return self
 
     def _start(self) -> None:
-        from app.api.hub import FrameHub
         from app.scene3d import LiveScene, StationScene
 
         c = self.config
@@ -241,8 +243,6 @@ class Station:
             self.recorder = Recorder(c.camera.record)
             self.frames.subscribe(lambda m: self.recorder.write(m.frame, m.json))
             self._add(Device("recorder", _nothing, self.recorder.close))
-        self.hub = FrameHub(self)
-        self.frames.subscribe(self.hub.on_frame)
         scene_args = dict(calibration=self.calibration, frames=self.frames, loop=self.loop,
                           radius_mm=c.beam_radius_mm or 25.0)
         self.scene = LiveScene(host=self.viser[0], port=self.viser[1], **scene_args) if self.viser \
@@ -250,10 +250,15 @@ class Station:
         self.calibration_session = CalibrationSession(
             frames=self.frames, loop=self.loop, lighting=self.lighting, audit=self.audit, calibration=self.calibration,
             projectors_enabled=c.projectors.enabled, data_dir=self.data_dir, board_holder=self.sim)
-        self.watchdog = Watchdog(self)
+        self.watchdog = Watchdog(self.frames, self.loop, self.controllers)
         # The consumers first, so that none misses a frame; the pipeline, then its watchdog, last.
-        for component in (self.loop, self.hub, self.scene, self.calibration_session, self.frames, self.watchdog):
+        for component in (self.loop, self.scene, self.calibration_session, self.frames, self.watchdog):
             self._add(component)
+
+    def attach(self, component: Component) -> Component:
+        """Start a component from outside the core (the server's stream hub) with the station
+        started; it is stopped with the others, first (the last started)."""
+        return self._add(component)
 
     def _controllers(self) -> list[tuple[Controller, tuple[str, ...]]]:
         """A controller per distinct URL, with the arms the config names for it."""

@@ -52,7 +52,7 @@ class Controller(Protocol):
 
     def position(self, arm: str) -> np.ndarray: ...
 
-    def status(self) -> dict: ...
+    def read_status(self) -> dict: ...
 
     def query(self, seq: int) -> str | None: ...
 
@@ -197,13 +197,13 @@ class Controllers:
         return [c.url for c in self.controllers if c.estop_confirmed is False]
 
     # ----- status --------------------------------------------------------------------------
-    def status(self) -> dict:
+    def read_status(self) -> dict:
         """Every controller's STATUS merged: the worst state, the first alarm, every arm's
         position, pose and homed state, every projector."""
         merged = {"state": "idle", "alarm": None, "poses": {}, "positions": {}, "homed": {}, "projectors": {},
                   "queue": 0}
         for c in self.controllers:
-            s = c.status()
+            s = c.read_status()
             if _STATE_ORDER.get(s["state"], 0) < _STATE_ORDER[merged["state"]]:
                 merged["state"] = s["state"]
             merged["alarm"] = merged["alarm"] or s["alarm"]
@@ -248,6 +248,12 @@ class Controllers:
     def alarm(self) -> str | None:
         return next((c.alarm for c in self.controllers if c.alarm), None)
 
-    def describe(self) -> list[dict]:
-        """Each controller as ``/status`` shows it."""
-        return [c.describe() for c in self.controllers]
+    def status(self) -> dict:
+        """Their part of ``/status``: every controller together (``serial``), each
+        (``controllers``), and the e-stop's confirmation."""
+        each = [c.describe() for c in self.controllers]
+        return {"serial": {"url": ", ".join(c["url"] for c in each), "connected": self.connected, "alarm": self.alarm,
+                           "reconnects": sum(c["reconnects"] for c in each),
+                           "last_error": "; ".join(c["last_error"] for c in each if c["last_error"]),
+                           "corrupt_lines": sum(c["corrupt_lines"] for c in each)},
+                "controllers": each, "estop_confirmed": self.estop_confirmed, "estop_unconfirmed": self.unconfirmed()}

@@ -188,7 +188,7 @@ class ControllerLink:
                     raise LinkError(f"{self.url}: {exc}") from None
             else:
                 self.models[arm] = free_model(arm, speed_deg_s=self.speed_deg_s, speed_mm_s=self.speed_mm_s)
-        self.status()
+        self.read_status()
 
     def _beat(self) -> None:
         """The dead-man heartbeat, every third of its period, past any command in flight."""
@@ -215,7 +215,7 @@ class ControllerLink:
                 if time.monotonic() - self.last_heard > LIVENESS_S and self._cmd_lock.acquire(blocking=False):
                     self._cmd_lock.release()
                     try:
-                        self.status()  # unanswered, it makes ``unresponsive`` say so
+                        self.read_status()  # unanswered, it makes ``unresponsive`` say so
                     except LinkError:
                         pass
                 continue
@@ -696,7 +696,7 @@ class ControllerLink:
             next_check = now + max(0.3, move.expected_s / 4)
         return move.state
 
-    def status(self) -> dict:
+    def read_status(self) -> dict:
         """The controller's STATUS, parsed: state, done, queue, alarm, each arm's position
         (and a cartesian arm's pose), homed, projectors; it refreshes ``position``.
 

@@ -93,7 +93,7 @@ class URController:
             raise LinkError(f"{self.url}: ur_rtde is not installed: pip install -e '.[ur]'") from None
         except RuntimeError as exc:
             raise LinkError(f"{self.url}: the robot does not answer over RTDE: {exc}") from None
-        self.status()
+        self.read_status()
         return {"arms": self.arm}
 
     def close(self) -> None:
@@ -126,7 +126,7 @@ class URController:
         mode = r.getSafetyMode()
         return None if mode in (SAFETY_NORMAL, SAFETY_REDUCED) else SAFETY_ALARMS.get(mode, f"safety mode {mode}")
 
-    def status(self) -> dict:
+    def read_status(self) -> dict:
         """The robot's state in the station's terms (as a controller's ``STATUS``)."""
         if not self.connected:
             raise LinkError(f"{self.url}: not connected to the robot")
@@ -171,7 +171,7 @@ class URController:
         model = self.models[arm]
         with self._lock:
             try:
-                self.status()
+                self.read_status()
                 if self.alarm:
                     move._set(MoveState.REFUSED, f"the robot is in {self.alarm}: clear it on the pendant, then release")
                     return move

@@ -17,6 +17,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, WebSocket
 from fastapi.security import APIKeyQuery, HTTPBearer
 
+from app.api.hub import FrameHub
 from app.config import MIN_TOKEN_CHARS, AuthConfig
 from app.station import Station
 
@@ -154,3 +155,10 @@ async def get_station(request: Request) -> Station:
 
 
 StationDep = Annotated[Station, Depends(get_station)]
+
+
+async def get_hub(request: Request) -> FrameHub:
+    return request.app.state.hub
+
+
+HubDep = Annotated[FrameHub, Depends(get_hub)]

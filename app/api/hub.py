@@ -9,17 +9,15 @@ import json
 import threading
 import time
 from dataclasses import dataclass
-
-from typing import TYPE_CHECKING
+from typing import Callable
 
 import cv2
 
 from app.annotate import annotate
-from app.api.status import status_of
-from app.frames import MeasuredFrame
-
-if TYPE_CHECKING:
-    from app.station import Station
+from app.api.models import StatusOut
+from app.frames import FramePipeline, MeasuredFrame
+from app.loop import ApprovalLoop
+from vision.calibration import Camera
 
 
 @dataclass(frozen=True)
@@ -33,12 +31,20 @@ class FrameHub:
     """The stream's component: takes each measured frame, draws and encodes it on its own
     thread, and wakes the WebSocket clients (on the event loop ``bind`` gave it). With no
     stream client watching, nothing is drawn until someone asks (``current``): an unwatched
-    station does not spend a third of a core on JPEGs nobody sees."""
+    station does not spend a third of a core on JPEGs nobody sees.
+
+    Args:
+        frames: The frames it draws (it subscribes while started).
+        loop: The plan drawn into them, and the stream's proposal, history and moves.
+        camera: The calibrated camera (what the drawing projects through).
+        status: The station's status, sent with every frame.
+    """
 
     name = "hub"
 
-    def __init__(self, station: "Station", *, quality: int = 80):
-        self.station = station
+    def __init__(self, *, frames: FramePipeline, loop: ApprovalLoop, camera: Camera, status: Callable[[], StatusOut],
+                 quality: int = 80):
+        self.frames, self.loop, self.camera, self.status = frames, loop, camera, status
         self.quality = quality
         self.latest: Published | None = None
         self.error = ""
@@ -67,8 +73,10 @@ class FrameHub:
 
     def start(self) -> None:
         self._thread.start()
+        self.frames.subscribe(self.on_frame)
 
     def stop(self) -> None:
+        self.frames.unsubscribe(self.on_frame)
         self._stop.set()
         with self._cond:
             self._cond.notify()
@@ -120,9 +128,8 @@ class FrameHub:
             latest = self.latest
             if latest is not None and latest.meta["frame_id"] >= measured.frame_id:
                 return latest  # drawn already (by a client's request meanwhile)
-            image = annotate(measured.frame.image, measured.measurement, self.station.calibration.camera,
-                             misalignment=measured.misalignment, frame_id=measured.frame_id,
-                             plan=self.station.loop.preview())
+            image = annotate(measured.frame.image, measured.measurement, self.camera,
+                             misalignment=measured.misalignment, frame_id=measured.frame_id, plan=self.loop.preview())
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
             self._version += 1
             pub = Published(self._version, buf.tobytes(), {
@@ -138,14 +145,13 @@ class FrameHub:
     def message(self, pub: Published) -> str:
         """The JSON text that goes with a published frame, with the station's status as it is
         when sent: made once per frame and per change of the loop, sent to every client."""
-        key = (pub.version, self.station.loop.revision)
+        loop = self.loop
+        key = (pub.version, loop.revision)
         cached = self._message
         if cached is not None and cached[0] == key:
             return cached[1]
-        loop = self.station.loop
         proposal = loop.current_proposal()
-        meta = {"type": "frame", **pub.meta, "sent_at": time.time(),
-                "status": status_of(self.station).model_dump(),
+        meta = {"type": "frame", **pub.meta, "sent_at": time.time(), "status": self.status().model_dump(),
                 "proposal": proposal.to_json() if proposal else None,
                 "history": loop.history[-50:],
                 "moves": [m.to_json() for m in list(loop.moves.values())[-5:]]}

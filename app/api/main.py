@@ -15,7 +15,9 @@ from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
 from app.api.guard import HeavyWork, RequestGuard, SecurityHeaders, rate_limits
+from app.api.hub import FrameHub
 from app.api.models import refusals
+from app.api.status import status_of
 from app.api.routes import (arms, calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
 from app.audit import AuditError
@@ -37,13 +39,16 @@ COMMON_ERRORS = refusals(401, 403, 422)
 
 
 def create_app(station: Station, tokens: Tokens) -> FastAPI:
-    """The app for a started station."""
+    """The app for a started station; it attaches the stream's hub to it (stopped with it)."""
 
     heavy = HeavyWork()
+    hub = FrameHub(frames=station.frames, loop=station.loop, camera=station.calibration.camera,
+                   status=lambda: status_of(station, hub))
+    station.attach(hub)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        station.hub.bind(asyncio.get_running_loop())
+        hub.bind(asyncio.get_running_loop())
         yield
         heavy.close()
 
@@ -51,7 +56,7 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
                   description="Structured-light station that brings two beams onto one axis. "
                               "Bearer tokens: viewer (read), operator (approve, reject, mode, e-stop release), "
                               "admin (config). The e-stop accepts any valid token.")
-    app.state.station, app.state.tokens, app.state.heavy = station, tokens, heavy
+    app.state.station, app.state.tokens, app.state.heavy, app.state.hub = station, tokens, heavy, hub
     app.state.limits = rate_limits()
     app.add_middleware(RequestGuard, tokens=lambda: app.state.tokens)
     app.add_middleware(SecurityHeaders)

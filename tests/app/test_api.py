@@ -139,7 +139,7 @@ def test_mode_and_config(client):
 
 
 def test_frame_jpeg_and_scene_glb(client):
-    hub, frames = client.station.hub, client.station.frames
+    hub, frames = client.app.state.hub, client.station.frames
     wait_until(lambda: frames.latest)
     assert hub.watchers == 0
     first, drawn = frames.latest.frame_id, hub._version

@@ -35,7 +35,7 @@ def test_a_controller_per_arm_each_e_stopped_and_confirmed(tmp_path):
     try:
         assert [c.labels for c in st.sim.controllers.values()] == [["L"], ["K"]]
         assert sorted(st.controllers.arms) == ["K", "L"]
-        assert [c["url"] for c in st.controllers.describe()] == ["sim://per-arm-L", "sim://per-arm-K"]
+        assert [c["url"] for c in st.controllers.status()["controllers"]] == ["sim://per-arm-L", "sim://per-arm-K"]
         assert st.loop.wait_for(lambda l: l.current_proposal() is not None, 30), (st.loop.state, st.loop.reason)
         p = st.loop.current_proposal()
         assert {m.arm for m in p.moves} == {"L", "K"}  # both arms move, each through its own controller

@@ -19,7 +19,7 @@ SLOW = ("/api/v1/calibration/arms/{label}", "/api/v1/calibration/capture", "/api
 def client(tmp_path_factory):
     with served_station(tmp_path_factory.mktemp("data"), seed=11) as c:
         c.station.frames.fresh(0.0)  # a frame measured: no 503 "no frame yet"
-        c.station.hub.publish(c.station.frames.latest)
+        c.app.state.hub.publish(c.station.frames.latest)
         yield c
 
 

@@ -87,7 +87,7 @@ class FakeLink:
     def stop(self) -> None:
         self.stops += 1
 
-    def status(self) -> dict:
+    def read_status(self) -> dict:
         return {"state": self.status_state, "alarm": None, "positions": {arm: np.zeros(6) for arm in self.world}}
 
 

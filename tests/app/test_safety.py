@@ -283,8 +283,9 @@ def test_a_dead_frame_thread_is_a_fault_not_a_healthy_status(tmp_path):
             time.sleep(0.02)
         assert not st.frames.alive and "camera driver crashed" in st.frames.error
         # Shown as it is: fault (its reason the dead thread, or the frames it stopped), the error listed.
+        from app.api.hub import FrameHub
         from app.api.status import status_of
-        status = status_of(st)
+        status = status_of(st, FrameHub(frames=st.frames, loop=st.loop, camera=st.calibration.camera, status=None))
         assert status.state == "fault" and any("camera driver crashed" in e for e in status.errors)
     finally:
         st.stop()
@@ -392,11 +393,11 @@ def test_every_answer_carries_the_security_headers_and_the_png_is_made_once_per_
     st = client.station
     wait_until(lambda: st.frames.latest)
     first = client.get("/api/v1/frame.png", headers=V)
-    cached = st.hub._png
+    cached = client.app.state.hub._png
     again = client.get("/api/v1/frame.png", headers=V)
-    assert cached[0] == int(first.headers["x-frame-id"]) and st.hub._png[0] == int(again.headers["x-frame-id"])
+    assert cached[0] == int(first.headers["x-frame-id"]) and client.app.state.hub._png[0] == int(again.headers["x-frame-id"])
     if first.headers["x-frame-id"] == again.headers["x-frame-id"]:
-        assert st.hub._png is cached and again.content == cached[1]  # the same frame: not encoded again
+        assert client.app.state.hub._png is cached and again.content == cached[1]  # the same frame: not encoded again
 
 
 @pytest.mark.slow

@@ -22,11 +22,11 @@ def _steps(link, q):
 def _home(link):
     home = link.home("L")
     assert link.wait(home) == MoveState.DONE, home.reason
-    assert link.status()["homed"]["L"]
+    assert link.read_status()["homed"]["L"]
 
 
 def _moveto(link, target):
-    start = link.status()["positions"]["L"]
+    start = link.read_status()["positions"]["L"]
     move = link.move("L", [0] * 3, [0] * 3, target=target, start=start)
     if move.state == MoveState.ACCEPTED:
         link.wait(move)
@@ -38,7 +38,7 @@ def test_handshake_and_capabilities(rig):
     assert link.protocol == 3 and len(link.boot) == 8 and set(link.boot) <= set("0123456789abcdef")
     m = link.models["L"]
     assert (m.kind, m.mechanism, m.axes, m.homing) == ("joint", "gonio4", ("a", "b", "y", "z"), True)
-    assert link.status()["homed"]["L"] is False
+    assert link.read_status()["homed"]["L"] is False
 
 
 def test_homing_then_moves_land_exactly_at_the_pins(rig):
@@ -50,7 +50,7 @@ def test_homing_then_moves_land_exactly_at_the_pins(rig):
         assert r.pins()["mechanism"] == (0, 0, 0, 0)  # at each reference switch, to the step
     target = [1.5, -0.75, 3.0, -2.0]
     assert _moveto(link, target).state == MoveState.DONE
-    assert np.allclose(link.status()["positions"]["L"], target, atol=max(link.models["L"].resolution))
+    assert np.allclose(link.read_status()["positions"]["L"], target, atol=max(link.models["L"].resolution))
     if r.pins():
         assert r.pins()["mechanism"] == _steps(link, target)
 
@@ -72,11 +72,11 @@ def test_the_camera_trigger_counts_its_exposures(rig):
     r, link = rig
     link.trigger(5)
     deadline = time.monotonic() + 5
-    while (link.status()["exposures"] or 0) < 3 and time.monotonic() < deadline:
+    while (link.read_status()["exposures"] or 0) < 3 and time.monotonic() < deadline:
         pass
     link.trigger(0)
-    counted = link.status()["exposures"]
-    assert counted >= 3 and link.set_projector("L1", True)["exposures"] == counted == link.status()["exposures"]
+    counted = link.read_status()["exposures"]
+    assert counted >= 3 and link.set_projector("L1", True)["exposures"] == counted == link.read_status()["exposures"]
     if r.pins():
         assert r.pins()["triggers"] == counted and r.pins()["projectors"] & 1  # L1 is the first output
 
@@ -110,11 +110,11 @@ def test_exactly_once_on_a_line_that_loses_bytes(kind, builds, tmp_path):
 
 
 def _long_move(link):
-    start = link.status()["positions"]["L"]
+    start = link.read_status()["positions"]["L"]
     move = link.move("L", [0] * 3, [0] * 3, target=[8.0, 0, 0, 0], start=start)  # about 2 s
     assert move.state == MoveState.ACCEPTED
     deadline = time.monotonic() + 5
-    while link.status()["positions"]["L"][0] < 0.5 and time.monotonic() < deadline:
+    while link.read_status()["positions"]["L"][0] < 0.5 and time.monotonic() < deadline:
         pass  # under way: half a degree made of eight
     return move
 
@@ -125,7 +125,7 @@ def test_the_estop_halts_at_once_and_is_confirmed(rig):
     move = _long_move(link)
     link.estop()
     assert link.wait(move) == MoveState.CANCELLED
-    st = link.status()
+    st = link.read_status()
     assert st["state"] == "alarm" and st["alarm"] == "estop" and link.estop_confirmed
     assert 0 < st["positions"]["L"][0] < 8.0  # halted part-way
     if r.pins():
@@ -171,17 +171,17 @@ def test_the_hardware_stop_input(kind, builds, tmp_path):
         move = _long_move(link)
         r.set_pin("hardstop", 1)  # the stop loop opens
         assert link.wait(move) == MoveState.CANCELLED
-        assert link.status()["alarm"] == "hardstop"
+        assert link.read_status()["alarm"] == "hardstop"
         link.reset()
-        assert link.status()["alarm"] == "hardstop"  # still open: still stopped
+        assert link.read_status()["alarm"] == "hardstop"  # still open: still stopped
         r.set_pin("hardstop", 0)
         deadline = time.monotonic() + 2
         while time.monotonic() < deadline:  # the input is read every tick; the alarm then stays until RESET
             link.reset()
-            if link.status()["alarm"] is None:
+            if link.read_status()["alarm"] is None:
                 break
-        assert link.status()["alarm"] is None
-        assert r.pins()["mechanism"] == _steps(link, link.status()["positions"]["L"])
+        assert link.read_status()["alarm"] is None
+        assert r.pins()["mechanism"] == _steps(link, link.read_status()["positions"]["L"])
     finally:
         link.close()
         r.close()
@@ -203,7 +203,7 @@ def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
         events = {"done": 0, "estop": 0, "restart": 0}
         for k in range(moves):
             target = np.round(rng.uniform(-0.03, 0.03, 4), 3)
-            st = link.status()
+            st = link.read_status()
             q0 = st["positions"]["L"]
             move = link.move("L", [0] * 3, [0] * 3, target=target, start=q0)
             # Done at once when the arm is there already (within TOL on every axis): no step.
@@ -218,7 +218,7 @@ def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
                 link.wait(move)
                 deadline = time.monotonic() + 5
                 while link.restart is None and time.monotonic() < deadline:
-                    link.status()  # a restart after the move was done is seen at the next command
+                    link.read_status()  # a restart after the move was done is seen at the next command
                 assert link.restart
                 link.acknowledge_restart()
                 _home(link)
@@ -227,8 +227,8 @@ def test_truth_at_the_pins_over_a_mixed_run(kind, moves, builds, tmp_path):
                 assert link.wait(move) == MoveState.DONE
                 events["done"] += 1
             p = r.pins()
-            counts = _steps(link, link.status()["positions"]["L"])
-            if not link.status()["homed"]["L"]:
+            counts = _steps(link, link.read_status()["positions"]["L"])
+            if not link.read_status()["homed"]["L"]:
                 continue
             assert p["mechanism"] == counts, (k, p, counts)
             net = np.array(p["edges_up"]) - np.array(p["edges_down"])

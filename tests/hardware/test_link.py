@@ -97,7 +97,7 @@ def test_handshake_and_move(station):
     # The actuation error is a few per cent of the move.
     assert np.allclose(pose.t, [10, -5, 0], atol=1.0)
     assert abs(np.linalg.norm(pose.rotvec_deg) - 2.0) < 0.2
-    status = link.status()
+    status = link.read_status()
     assert status["state"] == "idle" and status["done"] == move.seq
     assert np.allclose(status["poses"]["L"][1], pose.t, atol=1e-5)
 

@@ -61,10 +61,10 @@ def test_a_joint_arm_refuses_to_move_until_homed_and_lands_on_its_counts(joint):
     refused = link.move("L", [0] * 3, [0] * 3, target=target, start=np.zeros(4))
     assert refused.state == MoveState.REFUSED and refused.reason.startswith(ERR_NOT_HOMED)
     home = link.home("L")
-    assert link.wait(home) == MoveState.DONE and link.status()["homed"]["L"]
+    assert link.wait(home) == MoveState.DONE and link.read_status()["homed"]["L"]
     move = link.move("L", [0] * 3, [0] * 3, target=target, start=np.zeros(4))
     assert link.wait(move) == MoveState.DONE
-    assert np.allclose(link.status()["positions"]["L"], target, atol=1e-3)
+    assert np.allclose(link.read_status()["positions"]["L"], target, atol=1e-3)
     # The beam is where the mechanism put it (the 2 % actuation error is the mechanism's).
     pose = ctl.arms.pose("L")
     expected = ctl.models["L"].hand(target) @ Transform.identity()
@@ -84,7 +84,7 @@ def test_moveto_refuses_a_stale_from_and_a_repeat_does_nothing(joint):
     # One planned from where the arm no longer is: refused, nothing moves.
     stale = link.move("L", [0] * 3, [0] * 3, target=target + 2.0, start=np.zeros(4))
     assert stale.state == MoveState.REFUSED and stale.reason.startswith(ERR_NOT_AT)
-    assert len(_moved(ctl)) == n and np.allclose(link.status()["positions"]["L"], target, atol=1e-3)
+    assert len(_moved(ctl)) == n and np.allclose(link.read_status()["positions"]["L"], target, atol=1e-3)
 
 
 def test_moveto_beyond_the_soft_limits_is_refused(joint):
@@ -111,7 +111,7 @@ def test_a_restart_makes_the_joint_arm_lose_its_position(joint, tmp_path):
     move = link.move("L", [0] * 3, [0] * 3, target=[5.0, 0, 0, 0], start=np.zeros(4))
     assert link.wait(move) == MoveState.UNKNOWN and "restarted" in move.reason
     assert link.restart and f"N{move.seq} MOVETO of arm L" in link.restart
-    assert link.status()["homed"]["L"] is False  # open-loop steppers: home again
+    assert link.read_status()["homed"]["L"] is False  # open-loop steppers: home again
     # Nothing is ever sent again under the restart until it is acknowledged (a release).
     later = link.move("L", [0] * 3, [0] * 3, target=[1.0, 0, 0, 0], start=np.zeros(4))
     assert later.state == MoveState.REFUSED and "not sent" in later.reason

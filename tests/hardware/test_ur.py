@@ -211,9 +211,9 @@ def test_a_protective_stop_mid_move_cancels_it_and_is_the_alarm(ur):
     robot.protective = True
     robot.halt()
     assert c.wait(move) == MoveState.CANCELLED and "protective stop" in move.reason
-    assert c.status()["state"] == "alarm"
+    assert c.read_status()["state"] == "alarm"
     c.reset()
-    assert c.status()["state"] == "idle"
+    assert c.read_status()["state"] == "idle"
 
 
 def test_a_disconnect_mid_move_is_unknown_and_never_resent(ur):

@@ -10,7 +10,7 @@ router = APIRouter(tags=["arms"])
 @router.get("/arms")
 def get_arms(station: StationDep, _: Viewer) -> list[ArmStatus]:
     """Each arm as its controller describes it: kind, mechanism, axes, homed, position."""
-    return [ArmStatus(**a) for c in station.controllers.describe() for a in c["arms"]]
+    return [ArmStatus(**a) for c in station.controllers.status()["controllers"] for a in c["arms"]]
 
 
 @router.post("/arms/{arm}/home", responses=refusals(404, 409, 423))

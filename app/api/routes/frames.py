@@ -2,16 +2,16 @@ import asyncio
 
 from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
+from app.api.deps import HubDep, Role, StationDep, Viewer, ws_principal, ws_refuse
 from app.api.models import refusals
 
 router = APIRouter(tags=["frames"])
 
 
 @router.get("/frame.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, **refusals(503)})
-def frame_jpg(station: StationDep, _: Viewer) -> Response:
+def frame_jpg(hub: HubDep, _: Viewer) -> Response:
     """The latest annotated frame."""
-    pub = station.hub.current()
+    pub = hub.current()
     if pub is None:
         raise HTTPException(503, "no frame yet")
     return Response(pub.jpeg, media_type="image/jpeg",
@@ -19,13 +19,13 @@ def frame_jpg(station: StationDep, _: Viewer) -> Response:
 
 
 @router.get("/frame.png", response_class=Response, responses={200: {"content": {"image/png": {}}}, **refusals(503)})
-def frame_png(station: StationDep, _: Viewer) -> Response:
+def frame_png(station: StationDep, hub: HubDep, _: Viewer) -> Response:
     """The latest captured frame as the camera gave it (not annotated), lossless: for
     ``trussalign measure`` or a bug report."""
     measured = station.frames.latest
     if measured is None or measured.frame is None:
         raise HTTPException(503, "no frame yet")
-    return Response(station.hub.png(measured), media_type="image/png",
+    return Response(hub.png(measured), media_type="image/png",
                     headers={"X-Frame-Id": str(measured.frame_id), "Cache-Control": "no-store",
                              "Content-Disposition": f'attachment; filename="frame-{measured.frame_id}.png"'})
 
@@ -42,7 +42,7 @@ async def stream(ws: WebSocket) -> None:
         await ws_refuse(ws, 4401 if exc.status_code == 401 else 4403, str(exc.detail))
         return
     await ws.accept()
-    hub = ws.app.state.station.hub
+    hub = ws.app.state.hub
     version = 0
     hub.watchers += 1  # on the event loop only
     try:

@@ -1,6 +1,6 @@
 from fastapi import APIRouter
 
-from app.api.deps import StationDep, Viewer
+from app.api.deps import HubDep, StationDep, Viewer
 from app.api.models import StatusOut
 from app.api.status import status_of
 
@@ -8,6 +8,6 @@ router = APIRouter(tags=["status"])
 
 
 @router.get("/status")
-def get_status(station: StationDep, _: Viewer) -> StatusOut:
+def get_status(station: StationDep, hub: HubDep, _: Viewer) -> StatusOut:
     """Station state, camera, serial link, e-stop, mode, frame rate and the frame's age."""
-    return status_of(station)
+    return status_of(station, hub)
