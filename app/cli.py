@@ -93,7 +93,7 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from app.bench import run_bench
+    from app.bench.main import run_bench
 
     return run_bench(args)
 

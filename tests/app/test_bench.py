@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.bench import rig_from_calibration, station_frames
+from app.bench.scenes import rig_from_calibration, station_frames
 from vision.geometry import angle_between_deg
 from vision.measure import Pipeline
 
@@ -28,7 +28,7 @@ def test_the_speed_bench_loads_a_revisions_pipeline_beside_this_one(station, sta
     """``--speed-against`` times two pipelines in one process: the revision's package loads as
     ``vision_base`` and measures what this one does (HEAD against HEAD: the same numbers), and
     a revision git does not know is refused by name."""
-    from app.bench_speed import ROOT, _base_package
+    from app.bench.speed import ROOT, _base_package
 
     if not (ROOT / ".git").exists():
         pytest.skip("not a git checkout")

@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from app.bench_stress import CONDITIONS, GROSS_DEG, GROSS_MM, RADII_MM, TARGET_DEG, TARGET_MM, outcomes
-from app.bench import Frame
+from app.bench.stress import CONDITIONS, GROSS_DEG, GROSS_MM, RADII_MM, TARGET_DEG, TARGET_MM, outcomes
+from app.bench.scenes import Frame
 from vision.render import render
 from vision.rigs import station_rig
 

@@ -69,7 +69,7 @@ def _draw(rig_name: str, seed: int) -> list[dict]:
     if circles:
         camera_views = [(n, _colour_jpeg(img, img)[0]) for n, img in camera_views]
         plane_views = [[(n, *_colour_jpeg(lit, dark)) for n, lit, dark in views] for views in plane_views]
-    from app.bench import station_frames
+    from app.bench.scenes import station_frames
 
     frames = station_frames(rig, rng, FRAMES // 2, variants=(("plain", False, None, False),
                                                               ("ambient+dark", False, 0.45, True)))

@@ -192,7 +192,7 @@ def abuse(server: Server, viewers: int = 20):
 
     url = f"ws://127.0.0.1:{server.port}/api/v1/stream?token={VIEWER}"
     crowd = subprocess.Popen([sys.executable, "-c", (
-        "import asyncio, time; from app.bench import viewer_clients; "
+        "import asyncio, time; from app.bench.serve import viewer_clients; "
         f"asyncio.run(viewer_clients({url!r}, {viewers}, time.time() + 3600))")])
     threads = [threading.Thread(target=f, daemon=True) for f in (bombs, glbs)]
     for t in threads:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from app.bench import Frame
+from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
 from vision.measure import Pipeline
 from vision.results import short_reason

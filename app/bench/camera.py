@@ -28,6 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from app.bench import table
+
 FRAMES = 24  # measured frames per station case, after the first 3
 CLEAN = 0.03  # a frame is clean when it carries its lighting's stripe light to within 3 %
 
@@ -85,7 +87,7 @@ def _station_table() -> tuple[str, bool]:
             r = _station_case(sim, camera, Path(tmp) / str(k))
             ok &= r["clean"] == r["n"]
             lines.append([name, f"{r['rate']:.1f}", f"{r['dropped']:.1f}", f"{r['clean']}/{r['n']}"])
-    return _table(lines), ok
+    return table(lines), ok
 
 
 def source_figures(source, frames: int = 40) -> dict:
@@ -183,13 +185,5 @@ def camera_bench(config_path: str | None = None) -> tuple[str, bool]:
             cam.close()
     text = ("The station's camera paths (simulated cameras, 1280x1024; the free-running one with a queue of 4 and "
             "projectors 20 ms late):\n\n" + station + "\n\nCamera sources (raw frames, as the libraries deliver them):"
-            "\n\n" + _table(rows))
+            "\n\n" + table(rows))
     return text, ok
-
-
-def _table(lines: list[list[str]]) -> str:
-    widths = [max(len(line[i]) for line in lines) for i in range(len(lines[0]))]
-    out = ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))).rstrip()
-           for line in lines]
-    out.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(out)

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.bench import station_frames
+from app.bench.scenes import station_frames
 from vision.measure import Pipeline
 from vision.rigs import station_rig
 
 TARGET_RATIO = 1.2
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _base_package(rev: str, into: Path):

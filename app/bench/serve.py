@@ -1,0 +1,109 @@
+"""The served station's bench: capture-to-client latency and frame rate with viewers on
+the stream (``viewer_clients`` is also the safety bench's crowd)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+async def viewer_clients(url: str, n: int, stop: float) -> None:
+    """``n`` stream clients that show (receive and acknowledge) every frame they get."""
+    import asyncio
+
+    import websockets
+
+    async def one():
+        async with websockets.connect(url, max_size=None) as ws:
+            while time.time() < stop:
+                await ws.recv()
+                await ws.recv()
+                await ws.send("ack")
+
+    await asyncio.gather(*(one() for _ in range(n)))
+
+
+def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
+    """The served station: capture-to-client latency, and the operator's frame rate with
+    ``viewers`` more clients on the stream (each showing every frame it gets)."""
+    import asyncio
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import websockets
+
+    from app.serve import free_port
+
+    port = free_port()
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench-operator-token")
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if "API documentation" in line:
+            break
+    url = f"ws://127.0.0.1:{port}/api/v1/stream?token=bench-operator-token"
+
+    async def client(stop: float, out: list | None):
+        async with websockets.connect(url, max_size=None) as ws:
+            while time.time() < stop:
+                meta = json.loads(await ws.recv())
+                await ws.recv()
+                if out is not None:
+                    out.append((time.time(), (time.time() - meta["timestamp"]) * 1000))
+                await ws.send("ack")
+
+    async def run(n_viewers: int):
+        # The viewers run in a process of their own, as other people's browsers would.
+        crowd = None
+        if n_viewers:
+            crowd = subprocess.Popen([sys.executable, "-c", (
+                "import asyncio, sys, time; from app.bench.serve import viewer_clients; "
+                f"asyncio.run(viewer_clients({url!r}, {n_viewers}, time.time() + {seconds + 4.0}))")])
+        await asyncio.sleep(2.0)
+        stop = time.time() + seconds
+        operator: list = []
+        await client(stop, operator)
+        if crowd is not None:
+            crowd.wait(timeout=30)
+        fps = (len(operator) - 1) / (operator[-1][0] - operator[0][0])
+        return fps, float(np.median([l for _, l in operator])), float(np.percentile([l for _, l in operator], 95))
+
+    def browser(scene: bool) -> str:
+        """The page's own latency readout in Debian's Chromium, sampled for ``seconds``."""
+        chromium = "/usr/bin/chromium"
+        if not os.path.exists(chromium):
+            return "n/a (no /usr/bin/chromium)"
+        from playwright.sync_api import sync_playwright
+
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=chromium, args=[
+                "--no-sandbox", "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+            page = b.new_page(viewport={"width": 1500, "height": 1000})
+            page.goto(f"http://127.0.0.1:{port}/?token=bench-operator-token" + ("&scene=1" if scene else ""))
+            page.wait_for_timeout(3000)
+            values = []
+            stop = time.time() + seconds
+            while time.time() < stop:
+                page.wait_for_timeout(200)
+                values.append(float(page.text_content("[data-testid=latency]")))
+            b.close()
+        return f"{np.median(values):.0f} ms median, {max(values):.0f} ms max"
+
+    try:
+        alone = asyncio.run(run(0))
+        crowd = asyncio.run(run(viewers))
+        page_plain = browser(False)
+        page_scene = browser(True)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
+    lines = ["clients            operator frames/s   capture-to-client ms (median, p95)",
+             "-----------------  -----------------  ------------------------------------",
+             f"operator alone     {alone[0]:>17.1f}  {alone[1]:>18.1f} {alone[2]:>8.1f}",
+             f"+ {viewers} viewers       {crowd[0]:>17.1f}  {crowd[1]:>18.1f} {crowd[2]:>8.1f}",
+             "",
+             f"capture to image shown, the page's own readout in Chromium: {page_plain} (the page as it opens), "
+             f"{page_scene} with the 3-D scene shown (software WebGL here)"]
+    return "\n".join(lines)
