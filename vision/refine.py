@@ -3,10 +3,11 @@
 Every observation enters once, in its own units: the target's points (checkerboard corners
 or circle centres, pixels) observe the camera and the view's target pose; the stripe's
 points on a plane view's target (their ray meets the target's plane there) observe that
-light plane, through the same camera and pose. Levenberg-Marquardt (scipy's
-``least_squares``, sparse finite-difference Jacobian, soft-L1 loss so that a stray point
-cannot pull the fit) minimises them all, each residual divided by its own scatter (re-read
-from the residuals, per kind and per plane). Its result is the calibration and its
+light plane, through the same camera and pose. scipy's ``least_squares`` (trust region
+reflective, Huber's loss beyond ``HUBER`` sigmas so that a stray point cannot pull the fit;
+the Jacobian by finite differences grouped by its structure: one evaluation gives a pose's
+column for every view, a plane's for every plane) minimises them all, each residual divided
+by its own scatter (re-read from the residuals, per kind and per plane). Its result is the calibration and its
 covariance: ``s^2 (J^T J)^-1`` at the solution, widened where the covariance clustered by
 view (errors a view's points share) is larger, in the parameters ``fx fy cx cy`` (px),
 the distortion's free terms, and per plane its normal's two small turns (rad) and its
@@ -30,6 +31,7 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from vision.calibration import Camera, LightPlane
 from vision.geometry import perpendicular_basis
@@ -339,43 +341,41 @@ def _solve(camera: Camera, target: Target, views: list[View], planes: tuple[Ligh
                     J[rows, o_plane + 3 * plane_of_view[k] + j] = col[rows]
         return J
 
-    def huber_cost(r):
-        a = np.abs(r)
-        return float(np.sum(np.where(a <= HUBER, 0.5 * r * r, HUBER * a - 0.5 * HUBER ** 2)))
+    last: dict[bytes, np.ndarray] = {}  # the residuals at the point least_squares asks the Jacobian of
 
-    def levenberg_marquardt(x, iterations=30):
+    def cached_residuals(x):
         r = residuals(x)
-        cost, lam = huber_cost(r), 1e-3
-        for _ in range(iterations):
-            J = jacobian(x, r)
-            w = np.where(np.abs(r) <= HUBER, 1.0, HUBER / np.maximum(np.abs(r), 1e-12))
-            A = J.T @ (w[:, None] * J)
-            g = J.T @ (w * r)
-            while True:
-                dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-                r2 = residuals(x + dx)
-                cost2 = huber_cost(r2)
-                if cost2 <= cost:
-                    x, r, lam = x + dx, r2, max(lam / 4, 1e-9)
-                    break
-                lam *= 8
-                if lam > 1e8:
-                    return x, r, J, w
-            if cost - cost2 < 1e-7 * max(cost, 1.0):
-                break
-            cost = cost2
-        return x, r, jacobian(x, r), np.where(np.abs(r) <= HUBER, 1.0, HUBER / np.maximum(np.abs(r), 1e-12))
+        last.clear()
+        last[x.tobytes()] = r
+        return r
 
-    # A first solve with guessed scatters; each kind's scatter re-read from its residuals;
-    # the final solve weighs them with it.
-    x, r, J, w = levenberg_marquardt(x)
+    def solve(x, loss="huber"):
+        """``loss`` (Huber's at ``HUBER`` sigmas), the trust-region reflective method on the dense
+        Jacobian (exact solves: a few hundred parameters), each parameter on the scale of its
+        finite-difference step (scaled by the Jacobian's columns instead, a poor start can
+        shrink the trust region until the steps stop, far from the optimum)."""
+        def jac(x):
+            r = last.get(x.tobytes())
+            return jacobian(x, residuals(x) if r is None else r)
+
+        return least_squares(cached_residuals, x, jac=jac, loss=loss, f_scale=HUBER, method="trf", tr_solver="exact",
+                             x_scale=step, ftol=1e-7, xtol=1e-10, gtol=1e-10, max_nfev=50).x
+
+    # A first solve with guessed scatters, by plain least squares: against a guessed scale
+    # most residuals can lie beyond Huber's corner, where least_squares' robust loss gives
+    # them no curvature and the steps crawl; each kind's scatter re-read from its residuals;
+    # the final solve, robust, weighs them with it.
+    x = solve(x, "linear")
     p = parts(x)
     sigma["px"] = max(1e-3, float(np.sqrt(np.mean(np.concatenate([tr for tr, _ in p]) ** 2))))
     for name in plane_names:
         d = [sd for v, (_, sd) in zip(views, p) if v.plane == name]
         if d:
             sigma[name] = max(1e-4, float(np.sqrt(np.mean(np.concatenate(d) ** 2)))) * math.sqrt(_design_effect(d))
-    x, r, J, w = levenberg_marquardt(x)
+    x = solve(x)
+    r = residuals(x)
+    J = jacobian(x, r)
+    w = np.where(np.abs(r) <= HUBER, 1.0, HUBER / np.maximum(np.abs(r), 1e-12))  # Huber's weights
     A = J.T @ (w[:, None] * J)
     s2 = float(np.sum(w * r * r)) / max(1, len(r) - len(x))
     try:
