@@ -8,6 +8,7 @@ No lock, no thread, no clock: the loop (``app/loop.py``) holds the state and cal
 - ``too_uncertain``: why the station cannot tell coaxial from not ("" when it can).
 - ``still_aligned``: ALIGNED's hysteresis (held until a clear margin beyond the tolerance).
 - ``verdict``: whether a move's measured result is what it predicted.
+- ``frame_limit_s``: how old the newest frame may be before the camera counts as lost.
 
 A beam's sigmas are ``(direction deg, position mm)``, as ``vision.geometry.Axis`` carries them.
 """
@@ -28,6 +29,11 @@ UNCERTAIN = "measurement too uncertain for the tolerances"
 UNCERTAIN_TOLERANCES = 2.0  # one frame's sigma beyond this many tolerances: no proposal
 # A frame has moved when it is this many of its sigmas from the window (with these floors).
 MOVED_SIGMAS, MOVED_FLOOR_DEG, MOVED_FLOOR_MM = 4.0, 0.02, 0.05
+FIRST_FRAME_S = 10.0  # the first frame may take this long (a camera opening, a first render)
+SLOW_CAMERA_S = 20.0  # a camera's own time to make a frame (a render) is allowed for up to this
+# While suspended (a calibration capture: nothing moves, and the camera may render or expose
+# a new view for a while), frames may be this late; the capture itself gives up sooner.
+SUSPENDED_FRAME_S = 20.0
 
 
 @dataclass(frozen=True)
@@ -169,3 +175,16 @@ def verdict(*, before: dict[str, float], predicted: dict[str, float], measured: 
                 measured["offset_mm"] - predicted["offset_mm"] > tol_offset)
     return {"before": before, "predicted": predicted, "measured": measured,
             "tolerance": {"angle_deg": tol_angle, "offset_mm": tol_offset}, "surprise": surprise}
+
+
+def frame_limit_s(max_frame_age_s: float, making_s: float, *, first: bool, suspended: bool) -> float:
+    """How old the newest frame may be before the camera counts as lost: ``max_frame_age_s``
+    beyond the camera's own time to make frames (``making_s``: the newest frame's and the
+    next one's so far, ``Frame.made_s``, ``CameraSource.making_s``: a simulated camera's
+    renders, slow on a loaded machine; 0 for a real camera), that time at most
+    ``SLOW_CAMERA_S``; longer for the first frame and while a calibration capture has the
+    station (``suspended``)."""
+    limit = max_frame_age_s + min(max(making_s, 0.0), SLOW_CAMERA_S)
+    if first:
+        limit = max(limit, FIRST_FRAME_S)
+    return max(limit, SUSPENDED_FRAME_S) if suspended else limit

@@ -20,7 +20,8 @@ import numpy as np
 
 from app.audit import AuditLog
 from app.frames import FramePipeline, NoFrame
-from app.loop import ApprovalLoop, Conflict
+from app.loop import ApprovalLoop
+from app.refusals import Conflict
 from hardware.lighting import Lighting
 from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration import Calibration

@@ -9,7 +9,8 @@ import numpy as np
 
 from app.audit import AuditLog
 from app.frames import FramePipeline, NoFrame
-from app.loop import ApprovalLoop, Conflict, NotFound
+from app.loop import ApprovalLoop
+from app.refusals import Conflict, NotFound
 from hardware.controllers import Controllers
 from hardware.link import MoveState
 from vision.calibrate import ArmObservation, solve_hand_eye

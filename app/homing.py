@@ -4,7 +4,8 @@ like any other, with the loop suspended while it runs and the e-stop as ever."""
 from __future__ import annotations
 
 from app.audit import AuditLog
-from app.loop import ApprovalLoop, Conflict, NotFound
+from app.loop import ApprovalLoop
+from app.refusals import Conflict, NotFound
 from hardware.controllers import Controllers
 from hardware.link import MoveState
 

@@ -45,6 +45,7 @@ from app.config import LoopSettings
 from app.frames import MeasuredFrame
 from app.moves import MoveRecord, send_step
 from app.proposals import Proposal, drift, propose
+from app.refusals import Conflict, Locked, NotFound
 from hardware.controllers import Controllers
 from hardware.link import LinkError, MoveState
 from vision.geometry import Axis, Transform
@@ -54,11 +55,6 @@ from vision.positioner import LimitsError
 log = logging.getLogger("trussalign")
 
 RELEASE_HOLDOFF_S = 0.5  # no release this soon after an e-stop
-# While suspended (a calibration capture: nothing moves, and the camera may render or expose
-# a new view for a while), frames may be this late before the station faults; the capture
-# itself gives up sooner (its frame's timeout).
-SUSPENDED_FRAME_S = 20.0
-FIRST_FRAME_S = 10.0  # the first frame may take this long (a camera opening, a first render)
 
 
 class State(str, Enum):
@@ -70,22 +66,6 @@ class State(str, Enum):
     ALIGNED = "aligned"
     ESTOPPED = "estopped"
     FAULT = "fault"
-
-
-class LoopError(RuntimeError):
-    """A request the loop refuses, with the reason."""
-
-
-class NotFound(LoopError):
-    """No such proposal, move or arm."""
-
-
-class Conflict(LoopError):
-    """Not now: stale, already approved, busy, or no frame."""
-
-
-class Locked(LoopError):
-    """The emergency stop is engaged."""
 
 
 class ApprovalLoop:
@@ -125,6 +105,7 @@ class ApprovalLoop:
         self._verify_after = 0.0
         self._started_at = clock()
         self._last_frame_at: float | None = None  # capture time of the newest frame
+        self._last_made_s = 0.0  # how long the camera took to make it (``Frame.made_s``)
         self._approved_at = 0.0
         self._suspended = False  # a calibration capture has the station (``suspended``)
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
@@ -152,7 +133,9 @@ class ApprovalLoop:
         with self._lock:
             now = self.clock()
             captured = min(measured.captured, now) if math.isfinite(measured.captured) else now
-            self._last_frame_at = max(self._last_frame_at or -math.inf, captured)
+            if self._last_frame_at is None or captured > self._last_frame_at:
+                self._last_frame_at = captured
+                self._last_made_s = measured.frame.made_s if measured.frame is not None else 0.0
             axes = measured.axes
             lost = bool(measured.missing) or len(axes) != 2
             if self.state == State.APPROVED and self._present is None and captured > self._approved_at:
@@ -459,16 +442,17 @@ class ApprovalLoop:
                 with self._lock:
                     self._set_state(State.FAULT, f"{reason}; STOP not sent: {exc}")
 
-    def check(self, camera_error: str = "") -> None:
-        """The watchdog's look (the station calls it a few times a second): a frame older
-        than ``max_frame_age_s``, or a verification overdue, is a fault with its reason."""
+    def check(self, camera_error: str = "", camera_making_s: float = 0.0) -> None:
+        """The watchdog's look, a few times a second: a frame older than its limit
+        (``assess.frame_limit_s``; ``camera_making_s``: ``CameraSource.making_s``), or a
+        verification overdue, is a fault with its reason."""
         now, lp = self.clock(), self.settings.loop
         with self._lock:
             first = self._last_frame_at is None  # a camera's first frame may take a while
             age = now - (self._started_at if first else self._last_frame_at)
-            limit = max(lp.max_frame_age_s, FIRST_FRAME_S) if first else lp.max_frame_age_s
-            if self._suspended:
-                limit = max(limit, SUSPENDED_FRAME_S)
+            # The newest frame was that much older on arrival; the next is in the making.
+            limit = assess.frame_limit_s(lp.max_frame_age_s, self._last_made_s + camera_making_s, first=first,
+                                         suspended=self._suspended)
             overdue = self.state == State.VERIFYING and now - self._verify_after > lp.verify_timeout_s
         if age > limit:
             self.fault(f"no frame for {age:.1f} s" + (f": {camera_error}" if camera_error else ""))

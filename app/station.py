@@ -121,15 +121,16 @@ def loop_settings(config: StationConfig, calibration: Calibration) -> LoopSettin
 
 
 class Watchdog:
-    """Looks at the frames and the controllers a few times a second: a frame too old
-    (camera lost, pipeline stuck), a dead frame thread, an overdue verification or a
+    """Looks at the frames and the controllers a few times a second: a frame too old for
+    the camera's own pace (camera lost, pipeline stuck), a dead frame thread, an overdue verification or a
     controller's restart or silence (``unresponsive``), or a step of the frames' path failing
     on every frame (``failing``) makes the loop ``fault``."""
 
     name = "watchdog"
 
-    def __init__(self, frames: FramePipeline, loop: ApprovalLoop, controllers: Controllers, period_s: float = 0.1):
-        self.frames, self.loop, self.controllers = frames, loop, controllers
+    def __init__(self, frames: FramePipeline, loop: ApprovalLoop, controllers: Controllers, camera: CameraSource,
+                 period_s: float = 0.1):
+        self.frames, self.loop, self.controllers, self.camera = frames, loop, controllers, camera
         self.period_s = period_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="watchdog", daemon=True)
@@ -150,7 +151,7 @@ class Watchdog:
                 why = controllers.restart or controllers.unresponsive or frames.failing
                 if why:
                     loop.fault(why)
-                loop.check(frames.error)
+                loop.check(frames.error, camera_making_s=self.camera.making_s())
             except Exception as exc:  # the watchdog itself failing is a fault too
                 log.exception("the watchdog failed")
                 loop.fault(f"the watchdog failed: {exc!r}")
@@ -250,7 +251,7 @@ class Station:
         self.calibration_session = CalibrationSession(
             frames=self.frames, loop=self.loop, lighting=self.lighting, audit=self.audit, calibration=self.calibration,
             projectors_enabled=c.projectors.enabled, data_dir=self.data_dir, board_holder=self.sim)
-        self.watchdog = Watchdog(self.frames, self.loop, self.controllers)
+        self.watchdog = Watchdog(self.frames, self.loop, self.controllers, self.camera)
         # The consumers first, so that none misses a frame; the pipeline, then its watchdog, last.
         for component in (self.loop, self.scene, self.calibration_session, self.frames, self.watchdog):
             self._add(component)

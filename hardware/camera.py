@@ -48,6 +48,8 @@ class Frame:
             read time less what the camera's queue can hold); None: unknown.
         trigger: The controller's trigger pulse it was exposed on (hardware trigger).
         counter: The camera's own frame counter, where it has one (gaps: frames lost).
+        made_s: How long the camera itself took to make it after its exposure (a simulated
+            camera's render; 0 for a real camera): the frame is that much older on arrival.
     """
 
     id: int
@@ -58,6 +60,7 @@ class Frame:
     exposed: tuple[float, float] | None = None
     trigger: int | None = None
     counter: int | None = None
+    made_s: float = 0.0
 
 
 class CameraError(RuntimeError):
@@ -69,6 +72,12 @@ class CameraSource(Protocol):
     trigger: str  # "free" (exposes on its own), "software" (when read) or "hardware"
 
     def read(self, timeout_s: float = 5.0) -> Frame: ...
+
+    def making_s(self) -> float:
+        """How long the camera itself takes to make a frame: a simulated camera's render (the
+        one in progress, or else the last), which a loaded machine makes slow; 0 for a real
+        camera, whose frames arrive or do not. The frame watchdog allows for it."""
+        ...
 
     def status(self) -> dict: ...
 
@@ -191,6 +200,9 @@ class OpenCVCamera:
             return stamp - self._exposure_s - self._period_s, stamp + self._period_s
         return by_reads
 
+    def making_s(self) -> float:
+        return 0.0  # a device: its frames arrive or do not
+
     def status(self) -> dict:
         return {"source": self.name, "connected": self.connected, "reconnects": self.reconnects, "error": self.error}
 
@@ -261,6 +273,9 @@ class ReplaySource:
                       e["timestamp"] if e["timestamp"] is not None else time.time(), e["lit"], image, dark)
         self._next_id += 1
         return frame
+
+    def making_s(self) -> float:
+        return 0.0  # a device: its frames arrive or do not
 
     def status(self) -> dict:
         return {"source": self.name, "connected": True, "position": self._i, "frames": len(self.entries)}

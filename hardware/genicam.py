@@ -200,6 +200,9 @@ class _GenICamSource:
         self._next_id += 1
         return frame
 
+    def making_s(self) -> float:
+        return 0.0  # a device: its frames arrive or do not
+
     def status(self) -> dict:
         return {"source": self.name, "connected": self.connected, "error": self.error, "trigger": self.trigger,
                 "bits": self._bits, "counter_gaps": self.counter_gaps}

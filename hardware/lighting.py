@@ -228,7 +228,7 @@ class LitFrames:
             lit = self._next(self.lit_state, max(0.0, deadline - time.monotonic()))
             dark = self._next(frozenset(), max(0.0, deadline - time.monotonic()))
             if self._bright_enough(lit, dark):
-                return replace(lit, dark=dark.image)
+                return replace(lit, dark=dark.image, made_s=lit.made_s + dark.made_s)
             if time.monotonic() > deadline:
                 raise CameraError(f"{self.name}: no lit/dark pair passed the brightness check in {timeout_s:.1f} s")
 
@@ -277,6 +277,9 @@ class LitFrames:
             if drops >= self._max_drops or time.monotonic() > deadline:
                 raise CameraError(f"{self.name}: {drops} frames in a row whose lighting was not certain "
                                   f"(is [projectors] latency_ms long enough, and the camera's queue?)")
+
+    def making_s(self) -> float:
+        return self.source.making_s()
 
     def status(self) -> dict:
         return {**self.source.status(), "background_subtraction": self.background,

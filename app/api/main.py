@@ -21,7 +21,7 @@ from app.api.status import status_of
 from app.api.routes import (arms, calibration, estop, frames, history, measure, measurement, moves, proposal, scene,
                             settings, status)
 from app.audit import AuditError
-from app.loop import Conflict, Locked, NotFound
+from app.refusals import Conflict, Locked, NotFound
 from app.station import Station
 from vision.calibrate import CalibrationRefused
 

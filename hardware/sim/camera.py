@@ -18,6 +18,7 @@ import math
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 from typing import Callable
 
 import cv2
@@ -86,8 +87,21 @@ class _Renderer:
         self._cache: dict[frozenset[str], np.ndarray] = {}
         self._scene: Scene | None = None
         self.renders = 0
+        self._since: float | None = None  # monotonic start of the image in the making
+        self._last_s = 0.0  # how long the last image took
+
+    def making_s(self) -> float:
+        since = self._since
+        return max(self._last_s, time.monotonic() - since) if since is not None else self._last_s
 
     def image(self, parts: list[tuple[frozenset[str], float]]) -> np.ndarray:
+        self._since = time.monotonic()
+        try:
+            return self._image(parts)
+        finally:
+            self._last_s, self._since = time.monotonic() - self._since, None
+
+    def _image(self, parts: list[tuple[frozenset[str], float]]) -> np.ndarray:
         version = self._version_fn()
         if version != self._version:
             self._version, self._cache, self._scene = version, {}, self._scene_fn()
@@ -130,6 +144,9 @@ class SimCamera:
     def renders(self) -> int:
         return self._render.renders
 
+    def making_s(self) -> float:
+        return self._render.making_s()
+
     def read(self, timeout_s: float = 5.0) -> Frame:
         if self._seed is not None:
             cv2.setRNGSeed(self._seed)
@@ -143,7 +160,8 @@ class SimCamera:
         captured, t = time.time(), time.monotonic()
         lit = self._light.at(t)
         image = self._render.image([(lit, 1.0)])
-        frame = Frame(self._next_id, captured, lit, image, exposed=(t, t), counter=self._next_id)
+        frame = Frame(self._next_id, captured, lit, image, exposed=(t, t), counter=self._next_id,
+                      made_s=self._render.making_s())
         self._next_id += 1
         return frame
 
@@ -199,6 +217,9 @@ class FreeRunningCamera:
     def renders(self) -> int:
         return self._render.renders
 
+    def making_s(self) -> float:
+        return self._render.making_s()
+
     def _next_exposure(self, after: float) -> tuple[float, int | None] | None:
         """The start of the next exposure after ``after`` and its trigger pulse, if any:
         never the slot of the last one again (``since + k * period - since`` may floor to
@@ -240,7 +261,8 @@ class FreeRunningCamera:
             image = self._render.image(self._light.exposure(start, end))
             captured = time.time() - (time.monotonic() - start)
             frame = Frame(self._counter, captured, frozenset(), image,
-                          exposed=(start, end) if self.timestamps else None, trigger=pulse, counter=self._counter)
+                          exposed=(start, end) if self.timestamps else None, trigger=pulse, counter=self._counter,
+                          made_s=self._render.making_s())
             with self._ready:
                 self._frames.append(frame)
                 self._ready.notify_all()
@@ -256,8 +278,7 @@ class FreeRunningCamera:
             frame = self._frames.popleft()
         by_reads = self._bound.exposed()
         if frame.exposed is None:  # no timestamp: the read times and the queue bound it
-            frame = Frame(frame.id, frame.timestamp, frame.lit, frame.image, exposed=by_reads,
-                          trigger=frame.trigger, counter=frame.counter)
+            frame = replace(frame, exposed=by_reads)
         return frame
 
     def status(self) -> dict:

@@ -147,3 +147,14 @@ def test_a_turned_beam_is_measured_as_turned():
     mean, sigma = assess.average([a, b])
     assert angle_between_deg(mean["L"].direction, [1, 0, 0]) == pytest.approx(0.0, abs=1e-9)
     assert sigma["L"][0] == pytest.approx(math.degrees(math.sin(t)) / math.sqrt(2), rel=1e-3)
+
+
+def test_the_frame_limit_allows_for_the_cameras_own_making_time_within_bounds():
+    # A real camera (making nothing): the configured age; a render of 2 s: 2 s more.
+    assert assess.frame_limit_s(1.5, 0.0, first=False, suspended=False) == 1.5
+    assert assess.frame_limit_s(1.5, 2.0, first=False, suspended=False) == pytest.approx(3.5)
+    # A render that never ends is a lost camera too: its allowance is capped.
+    assert assess.frame_limit_s(1.5, 1e6, first=False, suspended=False) == pytest.approx(1.5 + assess.SLOW_CAMERA_S)
+    assert assess.frame_limit_s(1.5, 0.0, first=True, suspended=False) == assess.FIRST_FRAME_S
+    assert assess.frame_limit_s(1.5, 0.0, first=False, suspended=True) == assess.SUSPENDED_FRAME_S
+    assert assess.frame_limit_s(1.5, -3.0, first=False, suspended=False) == 1.5  # a clock's hiccup gives nothing

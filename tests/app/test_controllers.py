@@ -7,7 +7,8 @@ import pytest
 
 from app.config import StationConfig
 from app.homing import home_arm
-from app.loop import RELEASE_HOLDOFF_S, Conflict, State
+from app.loop import RELEASE_HOLDOFF_S, State
+from app.refusals import Conflict
 from app.station import Station
 
 

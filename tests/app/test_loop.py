@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from app.config import LoopSettings, StationConfig
-from app.loop import RELEASE_HOLDOFF_S, Conflict, Locked, LoopError, NotFound, State
+from app.loop import RELEASE_HOLDOFF_S, State
+from app.refusals import Conflict, Locked, NotFound, Refused
 from app.station import Station
 from hardware.protocol import ERR_STEP
 from hardware.sim.controller import FirmwareLimits
@@ -45,7 +46,7 @@ def test_concurrent_approvals_execute_once(station):
         barrier.wait()
         try:
             results.append(station.loop.approve(p.id, "op"))
-        except LoopError as exc:
+        except Refused as exc:
             errors.append(type(exc).__name__)
 
     threads = [threading.Thread(target=approve) for _ in range(8)]
@@ -57,7 +58,7 @@ def test_concurrent_approvals_execute_once(station):
     move_id = results[0]
     assert station.loop.wait_for(lambda l: l.moves[move_id].state == "done", 30)
     assert len(_completed(station)) == len(p.plan.steps)
-    with pytest.raises(LoopError) as err:
+    with pytest.raises(Refused) as err:
         station.loop.approve(p.id, "op")
     assert isinstance(err.value, Conflict)
     approvals = station.audit.events(kind="approval", proposal_id=p.id)
@@ -84,7 +85,7 @@ def test_a_proposal_goes_stale_when_the_beams_move(station):
     pose = arms.pose("L")
     arms.set_pose("L", Transform(pose.R, pose.t + np.array([0.0, 3.0, 0.0])))  # someone bumps the beam
     assert station.loop.wait_for(lambda l: l.proposal is None or l.proposal.id != p.id or l.proposal.stale, 10)
-    with pytest.raises(LoopError) as err:
+    with pytest.raises(Refused) as err:
         station.loop.approve(p.id, "op")
     assert isinstance(err.value, Conflict)
     assert _completed(station) == []
@@ -108,7 +109,7 @@ def test_estop_during_a_move(station):
     assert all(np.allclose(station.sim.arms.pose(lab).t, still[lab]) for lab in still)
     assert station.sim.controller.state == "alarm"
     assert _completed(station) == []
-    with pytest.raises(LoopError) as err:
+    with pytest.raises(Refused) as err:
         station.loop.approve(p.id, "op")
     assert isinstance(err.value, Locked)
     time.sleep(RELEASE_HOLDOFF_S)
@@ -160,10 +161,10 @@ def test_audit_log_survives_a_restart(tmp_path):
     try:
         events = second.audit.events(limit=1000)
         assert any(e["kind"] == "rejection" and e["proposal_id"] == p.id and e["who"] == "op" for e in events)
-        with pytest.raises(LoopError) as err:
+        with pytest.raises(Refused) as err:
             second.loop.approve(p.id, "op")  # known, but not current
         assert isinstance(err.value, Conflict)
-        with pytest.raises(LoopError) as err:
+        with pytest.raises(Refused) as err:
             second.loop.approve("nosuchid", "op")
         assert isinstance(err.value, NotFound)
     finally:

@@ -13,7 +13,8 @@ import pytest
 from app.audit import AuditLog
 from app.config import AlignmentConfig, LoopConfig, LoopSettings
 from app.frames import MeasuredFrame
-from app.loop import ApprovalLoop, Conflict, Locked, NotFound, State
+from app.loop import ApprovalLoop, State
+from app.refusals import Conflict, Locked, NotFound
 from hardware.link import Move, MoveState
 from hardware.protocol import ERR_STEP
 from vision.geometry import Axis, Transform, rotation_about, unit
@@ -466,7 +467,7 @@ def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset
 def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path):
     # A capture (the station suspended: nothing moves) may keep the camera rendering or
     # exposing a new view past the frame watchdog's limit; a camera lost meanwhile still faults.
-    from app.loop import SUSPENDED_FRAME_S
+    from app.assess import SUSPENDED_FRAME_S
 
     world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
              "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}

@@ -18,7 +18,8 @@ import pytest
 from app.audit import AuditLog
 from app.config import LoopConfig, LoopSettings
 from app.frames import MeasuredFrame
-from app.loop import ApprovalLoop, Conflict, State
+from app.loop import ApprovalLoop, State
+from app.refusals import Conflict
 from hardware.controllers import Controllers
 from hardware.link import ControllerLink
 from hardware.sim import DEFAULT_T_CAM_BASE, start_sim_station

@@ -14,7 +14,8 @@ import pytest
 from app.api.deps import Role, TokenError, Tokens
 from app.api.guard import JSON_BYTES, RequestGuard
 from app.config import AuthConfig, StationConfig
-from app.loop import Conflict, State
+from app.loop import State
+from app.refusals import Conflict
 from app.station import Station
 from hardware.protocol import HEARTBEAT_BYTE
 from tests.app.conftest import A, O, V, served_station, wait_until
@@ -205,6 +206,36 @@ def test_camera_loss_faults_the_station_and_refuses_approval(released):
         st.sim.camera.loss = None
     assert st.loop.wait_for(lambda l: l.frame_age_s < 1.0, 5)
     assert all(m.completed is False for m in st.sim.controller.executed) or not st.sim.controller.executed
+
+
+def test_a_slow_render_is_a_slow_camera_not_a_lost_one(tmp_path, monkeypatch):
+    """A simulated camera whose render takes longer than the frame watchdog's limit (a loaded
+    machine) makes the station slow, not faulted: the frame arrives and is measured. A
+    camera that stops delivering still faults within the limit (the camera-loss tests)."""
+    import hardware.sim.camera as sim_camera
+
+    st = Station(StationConfig(), tmp_path).start()
+    try:
+        st.frames.fresh(0.0)
+        limit = st.loop.settings.loop.max_frame_age_s
+        render = sim_camera.render_radiance
+
+        def slow(scene, lit):
+            time.sleep(limit + 1.5)
+            return render(scene, lit)
+
+        monkeypatch.setattr(sim_camera, "render_radiance", slow)
+        after = time.monotonic()
+        st.lighting.set(frozenset({"L1", "L2"}))  # a light not rendered yet: the camera renders it, slowly
+        m = st.frames.fresh(after, timeout_s=20 * limit, lit=frozenset({"L1", "L2"}))
+        assert m.frame.made_s > limit  # it was slow, and said so
+        assert st.loop.state != State.FAULT, st.loop.reason
+        monkeypatch.setattr(sim_camera, "render_radiance", render)
+        st.sim.camera.loss = (time.time(), time.time() + 1e9)  # then unplugged: lost within the limit
+        assert st.loop.wait_for(lambda l: l.state == State.FAULT, limit + 2 * (limit + 1.5) + 3), st.loop.reason
+        assert "no frame" in st.loop.reason
+    finally:
+        st.stop()
 
 
 def test_a_method_change_makes_the_proposal_stale(released):

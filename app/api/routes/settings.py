@@ -4,7 +4,8 @@ from pydantic import ValidationError
 from app.api.deps import Admin, Operator, StationDep, Viewer
 from app.api.models import ConfigIn, ConfigOut, ModeIn, ModeOut, refusals
 from app.config import StationConfig, describe
-from app.loop import Locked, State
+from app.loop import State
+from app.refusals import Locked
 
 router = APIRouter(tags=["settings"])
 
