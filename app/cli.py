@@ -169,7 +169,7 @@ def _board(text: str) -> tuple[int, int]:
 
 
 def _charuco(text: str):
-    from vision.targets import Charuco
+    from vision.calibration.targets import Charuco
 
     name, _, marker = text.partition(":")
     try:
@@ -182,7 +182,7 @@ def _charuco(text: str):
 
 def _target(args: argparse.Namespace):
     """The target the options describe (CalibrationRefused for two at once)."""
-    from vision.targets import CalibrationRefused, Target
+    from vision.calibration.targets import CalibrationRefused, Target
 
     cols, rows = args.board
     if args.circles:
@@ -195,7 +195,7 @@ def _target(args: argparse.Namespace):
 
 
 def _print_quality(quality: dict, warnings: list[str]) -> None:
-    from vision.quality import coverage_map
+    from vision.calibration.quality import coverage_map
 
     cov = quality["coverage"]
     depth = cov["depth_mm"]
@@ -213,10 +213,10 @@ def _print_quality(quality: dict, warnings: list[str]) -> None:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes, camera_prior, camera_quality
+    from vision.calibration.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes, camera_prior, camera_quality
     from vision.calibration import camera_from_dict
-    from vision.quality import coverage
-    from vision.targets import MIN_CHARUCO_CORNERS
+    from vision.calibration.quality import coverage
+    from vision.calibration.targets import MIN_CHARUCO_CORNERS
 
     def fail(msg: str) -> int:
         print(f"trussalign calibrate {args.what}: {msg}", file=sys.stderr)
@@ -304,7 +304,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _calibrate_verify(args: argparse.Namespace, fail) -> int:
     """Measure a straight bar across every plane in several poses; print the health figures."""
-    from vision.verify import verify
+    from vision.calibration.verify import verify
 
     try:
         calibration = Calibration.load(args.calibration)

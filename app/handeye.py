@@ -13,7 +13,7 @@ from app.loop import ApprovalLoop
 from app.refusals import Conflict, NotFound
 from hardware.controllers import Controllers
 from hardware.link import MoveState
-from vision.calibrate import ArmObservation, solve_hand_eye
+from vision.calibration.calibrate import ArmObservation, solve_hand_eye
 from vision.geometry import Transform, rotation_from_rotvec_deg, rotvec_deg_from_rotation, unit
 
 

@@ -22,7 +22,7 @@ from typing import Callable, Protocol
 
 
 from app.audit import AuditLog
-from app.calibration import CalibrationSession
+from app.guided_calibration import CalibrationSession
 from app.config import CameraConfig, LoopSettings, StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
 from app.loop import ApprovalLoop, State

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.targets import Charuco
+from vision.calibration.targets import Charuco
 from vision.calibration import Camera
 from vision.render import render
 from vision.rigs import (camera_calibration_views, charuco_texture, misaligned_beam, station_rig, thesis_direction,

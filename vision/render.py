@@ -28,7 +28,7 @@ import numpy as np
 
 from vision.calibration import Camera
 from vision.geometry import perpendicular_basis, unit
-from vision.targets import Target
+from vision.calibration.targets import Target
 
 
 @dataclass(frozen=True)
@@ -157,7 +157,7 @@ class Board:
             0 at board y = 0, in place of the plain checker: a ChArUco board's printout.
         circles: ``symmetric`` or ``asymmetric``: a grid of black circles of
             ``circle_radius_mm`` in place of the checker (``cols x rows`` circles, the
-            layout of ``vision.targets.Target``, ``square_mm`` its spacing).
+            layout of ``vision.calibration.targets.Target``, ``square_mm`` its spacing).
     """
 
     R: np.ndarray

@@ -15,7 +15,7 @@ import numpy as np
 from vision.calibration import Calibration, Camera, LightPlane
 from vision.geometry import perpendicular_basis, rotation_about, unit
 from vision.render import Beam, Board, Projector, Scene, Sensor, Wall, render
-from vision.targets import Target
+from vision.calibration.targets import Target
 
 
 @dataclass(frozen=True)

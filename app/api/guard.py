@@ -1,14 +1,17 @@
 """What keeps one client from slowing the station for the others (and the e-stop for anyone):
-bodies capped and tokens checked before a body is read, heavy work in one bounded worker,
+bodies capped and tokens checked before a body is read, heavy work in one bounded worker
+(a process of its own for the CPU-bound work: it never holds the station's interpreter),
 and per-token rate limits on the expensive routes."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import multiprocessing
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable
 from urllib.parse import parse_qs
 
@@ -82,20 +85,40 @@ async def _refuse(send: Send, status: int, detail: str, headers: dict[str, str] 
 
 
 class HeavyWork:
-    """One worker thread for the CPU-heavy requests (decoding and measuring uploads, GLB
-    export, calibration), with ``queue`` more waiting at most: beyond that, 503 at once.
-    The event loop and the e-stop never wait for it."""
+    """One worker for the heavy requests, with ``queue`` more waiting at most: beyond that,
+    503 at once. The event loop and the e-stop never wait for it.
+
+    CPU-bound work (parsing and measuring uploads, calibrating, checking with a bar) runs in
+    a worker process (``process=True``: a module-level function, its arguments and result
+    pickled), started at the first such request: in the station's process it would hold the
+    interpreter's lock from the frame thread and the e-stop's answer; a worker that dies
+    (killed, out of memory) is replaced and its request answered 503. Work that needs the
+    station's live state (the GLB of its scene) runs in a thread."""
 
     def __init__(self, *, workers: int = 1, queue: int = 2):
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="heavy")
+        self._threads = ThreadPoolExecutor(workers, thread_name_prefix="heavy")
+        self._processes: ProcessPoolExecutor | None = None
         self._slots = threading.BoundedSemaphore(workers + queue)
 
-    async def run(self, fn: Callable, *args):
+    def _process_pool(self) -> ProcessPoolExecutor:
+        if self._processes is None:
+            # Spawned, never forked: a fork of this many-threaded process could inherit a lock held.
+            self._processes = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        return self._processes
+
+    async def run(self, fn: Callable, *args, process: bool = False):
         if not self._slots.acquire(blocking=False):
             raise HTTPException(503, "the station is busy with other heavy requests; try again",
                                 headers={"Retry-After": "1"})
         try:
-            return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+            pool = self._process_pool() if process else self._threads
+            try:
+                return await asyncio.get_running_loop().run_in_executor(pool, fn, *args)
+            except BrokenProcessPool:
+                if self._processes is pool:
+                    self._processes = None
+                raise HTTPException(503, "the worker for heavy requests ended (out of memory?); try again",
+                                    headers={"Retry-After": "1"}) from None
         finally:
             self._slots.release()
 
@@ -104,7 +127,12 @@ class HeavyWork:
         return self._slots._value
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._threads.shutdown(wait=False, cancel_futures=True)
+        if self._processes is not None:
+            workers = list((getattr(self._processes, "_processes", None) or {}).values())  # not public: its processes
+            self._processes.shutdown(wait=False, cancel_futures=True)
+            for worker in workers:  # a calibration half done is not waited for at a stop
+                worker.terminate()
 
 
 class RateLimit:

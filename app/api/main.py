@@ -23,7 +23,7 @@ from app.api.routes import (arms, calibration, estop, frames, history, measure, 
 from app.audit import AuditError
 from app.refusals import Conflict, Locked, NotFound
 from app.station import Station
-from vision.calibrate import CalibrationRefused
+from vision.calibration.calibrate import CalibrationRefused
 
 ROUTES = (status, measurement, proposal, moves, arms, estop, history, settings, frames, measure, scene, calibration)
 

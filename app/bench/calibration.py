@@ -21,13 +21,13 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from vision.calibrate import calibrate_camera, calibrate_planes, frame_turn, plane_error, stripe_pixels
+from vision.calibration.calibrate import calibrate_camera, calibrate_planes, frame_turn, plane_error, stripe_pixels
 from vision.geometry import Axis
 from vision.images import decode_image
 from vision.measure import Pipeline
 from vision.planner import misalignment
 from vision.rigs import camera_calibration_views, plane_calibration_views, station_rig, wide_rig
-from vision.targets import Target
+from vision.calibration.targets import Target
 
 CAMERA_VIEWS = 20
 POSES = (8, 12)

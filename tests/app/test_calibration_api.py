@@ -33,12 +33,13 @@ def test_calibrate_an_arm_on_the_running_station(client):
     assert body["moves"] == 6
     assert np.allclose(client.station.loop.T_cam_base["L"].t, body["translation_mm"])
     assert np.linalg.norm(client.station.sim.arms.pose("L").t - start.t) < 0.5  # put back
-    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
+    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned"), \
+        client.station.loop.reason
 
 
 @pytest.mark.slow
 def test_guided_calibration_on_the_simulated_station(client, tmp_path):
-    from vision.calibrate import plane_error
+    from vision.calibration.calibrate import plane_error
 
     assert client.post("/api/v1/calibration/capture", headers=O).status_code == 403
     assert client.post("/api/v1/calibration/capture?kind=plane&plane=Q9", headers=A).status_code == 422
@@ -85,7 +86,8 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     assert saved.predicted_sigma == {"angle_deg": pred["angle_deg"], "offset_mm": pred["offset_mm"]}
     live = client.get("/api/v1/calibration", headers=A).json()["coverage"]
     assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1
-    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned")
+    assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned"), \
+        client.station.loop.reason
     assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}
 
 

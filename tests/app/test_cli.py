@@ -145,7 +145,7 @@ def test_plan_refuses_a_measurement_with_a_beam_not_found(files, tmp_path):
 @pytest.mark.slow
 def test_calibrate_camera_then_planes(tmp_path, small_rig, checkerboard_views):
     from vision.calibration import Calibration
-    from vision.calibrate import plane_error
+    from vision.calibration.calibrate import plane_error
     from vision.rigs import plane_calibration_views
 
     rig = small_rig
@@ -230,7 +230,7 @@ def test_calibrate_on_a_circle_grid_then_verify_with_a_bar(tmp_path, small_rig):
     # plane's views lit-only; then the gauge check with the true calibration and with a
     # plane moved by a millimetre.
     from vision.calibration import Calibration
-    from vision.calibrate import plane_error
+    from vision.calibration.calibrate import plane_error
     from vision.rigs import bar_frames, camera_calibration_views, plane_calibration_views
 
     rig = small_rig

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, frame_turn, plane_error
-from vision.targets import Target
+from vision.calibration.calibrate import CalibrationRefused, calibrate_camera, calibrate_plane, frame_turn, plane_error
+from vision.calibration.targets import Target
 
 BOARD = Target("checkerboard", 9, 6, 30.0)
 from vision.calibration import Camera
@@ -119,7 +119,7 @@ def test_saddle_points_put_corners_at_the_drawn_junctions():
     # A sheared, turned board drawn with exact area sampling: its inner corners are at
     # origin + A @ (i, j); the refinement must find them far below a pixel, from a start
     # a third of a pixel off.
-    from vision.targets import saddle_points
+    from vision.calibration.targets import saddle_points
 
     turn = math.radians(17.0)
     A = 19.0 * np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]]) @ np.array([[1.0, 0.25], [0, 0.8]])
@@ -136,7 +136,7 @@ def test_saddle_points_put_corners_at_the_drawn_junctions():
 
 def test_plane_points_are_kept_only_clear_of_black_squares():
     # Board frame, 30 mm squares, the square at the origin black (parity 0) or white (1).
-    from vision.targets import _on_white
+    from vision.calibration.targets import _on_white
 
     xy = np.array([[45.0, 15.0],    # middle of the white square (1, 0)
                    [31.0, 15.0],    # on white, 1 mm from the black square (0, 0)
@@ -155,7 +155,7 @@ def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig, c
     # give the ChArUco detector their visible corners, and the calibration meets the
     # issue's targets.
     from tests.conftest import CHARUCO
-    from vision.targets import board_points, find_board, find_charuco
+    from vision.calibration.targets import board_points, find_board, find_charuco
     from vision.rigs import board_at, charuco_texture
 
     charuco = CHARUCO
@@ -182,7 +182,7 @@ def test_charuco_views_partly_out_of_the_image_calibrate_the_camera(small_rig, c
 
 
 def test_charuco_refusals():
-    from vision.targets import Charuco
+    from vision.calibration.targets import Charuco
 
     with pytest.raises(CalibrationRefused, match="DICT_9X9"):
         Charuco("DICT_9X9", 20.0).board(9, 6, 30.0)
@@ -200,7 +200,7 @@ def test_charuco_refusals():
     ("checkerboard", True, True),     # a red laser on a colour camera, stored as JPEG, read on its red channel
 ])
 def test_a_light_plane_from_other_targets_and_views(small_rig, kind, with_dark, colour):
-    from vision.calibrate import plane_view
+    from vision.calibration.calibrate import plane_view
     from vision.images import decode_image
 
     rng = np.random.default_rng(11)
@@ -223,7 +223,7 @@ def test_a_light_plane_from_other_targets_and_views(small_rig, kind, with_dark, 
     if not with_dark:
         # The target points under the stripe's line are left out of the pose: none of those
         # used lies within the clearance of the line through the stripe's points.
-        from vision.calibrate import LIT_ONLY_CLEAR_PX
+        from vision.calibration.calibrate import LIT_ONLY_CLEAR_PX
 
         dark_views = plane_calibration_views(small_rig, 1, np.random.default_rng(11), 4)
         for (n, lit, _), (_, _, dark) in zip(views, dark_views):
@@ -235,7 +235,7 @@ def test_a_light_plane_from_other_targets_and_views(small_rig, kind, with_dark, 
 
 
 def test_planes_and_camera_file_refusals(small_rig):
-    from vision.calibrate import calibrate_planes, camera_prior
+    from vision.calibration.calibrate import calibrate_planes, camera_prior
 
     cam = small_rig.camera
     with pytest.raises(CalibrationRefused, match="no light plane given"):

@@ -13,10 +13,10 @@ import pytest
 
 from vision.geometry import Axis, rotation_about
 from vision.planner import misalignment
-from vision.quality import _arc_pixels, _axes, predicted_misalignment
-from vision.refine import View, refine
+from vision.calibration.quality import _arc_pixels, _axes, predicted_misalignment
+from vision.calibration.refine import View, refine
 from vision.rigs import camera_board, plane_board
-from vision.targets import Target
+from vision.calibration.targets import Target
 
 TARGET = Target("checkerboard", 9, 6, 30.0)
 NOISE_PX = 0.05  # target points

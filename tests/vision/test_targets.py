@@ -12,7 +12,7 @@ import pytest
 from vision.calibration import Camera
 from vision.render import render
 from vision.rigs import board_at
-from vision.targets import CalibrationRefused, Charuco, Target, ellipse_centres, read_circle_radius_mm
+from vision.calibration.targets import CalibrationRefused, Charuco, Target, ellipse_centres, read_circle_radius_mm
 
 GRIDS = (("symmetric", 7, 5, 35.0, 10.0), ("asymmetric", 4, 9, 20.0, 5.0))
 

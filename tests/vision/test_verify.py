@@ -8,7 +8,7 @@ import pytest
 
 from vision.calibration import Calibration
 from vision.rigs import bar_frames
-from vision.verify import verify
+from vision.calibration.verify import verify
 
 
 def _bar_frames(rig, n=3, seed=5):

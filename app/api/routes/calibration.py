@@ -4,6 +4,7 @@ from fastapi import APIRouter, HTTPException, Request, Response
 
 from app.api.deps import Admin, StationDep
 from app.api.models import ArmCalibrationOut, CalibrationSessionOut, CaptureOut, ClearedOut, SavedOut, refusals
+from app.guided_calibration import calibrate_captures, check_with_bar
 from app.handeye import calibrate_arm as hand_eye
 
 router = APIRouter(tags=["calibration"])
@@ -48,8 +49,11 @@ def capture_jpeg(capture_id: int, station: StationDep, _: Admin) -> Response:
 @router.post("/calibration/compute", responses=refusals(409, 503))
 async def compute(station: StationDep, request: Request, _: Admin) -> dict:
     """Calibrate the camera and every light plane from the captures; the figures (in the
-    station's worker for heavy requests)."""
-    return await request.app.state.heavy.run(station.calibration_session.compute)
+    station's worker process for heavy requests)."""
+    session = station.calibration_session
+    calibration, result = await request.app.state.heavy.run(calibrate_captures, *session.compute_inputs(),
+                                                            process=True)
+    return session.computed(calibration, result)
 
 
 @router.post("/calibration/check", responses=refusals(422, 503))
@@ -60,7 +64,8 @@ async def check(station: StationDep, request: Request, _: Admin, radius_mm: floa
     what failed, and the summary (``healthy``)."""
     if radius_mm is not None and not (math.isfinite(radius_mm) and radius_mm > 0):
         raise HTTPException(422, f"radius_mm: expected a positive number, got {radius_mm}")
-    return await request.app.state.heavy.run(lambda: station.calibration_session.check(radius_mm))
+    return await request.app.state.heavy.run(check_with_bar, *station.calibration_session.check_inputs(), radius_mm,
+                                             process=True)
 
 
 @router.post("/calibration/save", responses=refusals(409))

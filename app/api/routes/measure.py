@@ -1,16 +1,14 @@
-import json
-from typing import Literal
-
-from typing import Annotated
+from functools import partial
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 
 from app.api.deps import Principal, StationDep
 from app.api.guard import limited
 from app.api.models import MeasureOut, refusals
-from vision.calibration import Calibration, CalibrationError
-from vision.images import ImageError, UnreadableImage, decode_image
-from vision.measure import Pipeline
+from app.api.work import measure_upload
+from vision.calibration import CalibrationError
+from vision.images import ImageError, UnreadableImage
 
 router = APIRouter(tags=["measure"])
 
@@ -33,32 +31,20 @@ async def measure(station: StationDep, request: Request, _: Annotated[Principal,
     """Measure an uploaded image (and optional dark frame), with the station's calibration
     or an uploaded one, as ``trussalign measure`` would. Nothing reaches the arms. An image
     of another size than the calibration's camera is refused from its header, before it is
-    decoded; the work runs in the station's one worker for heavy requests (503 when busy),
-    at most two a second per token (429)."""
-    cal = station.calibration
-    if calibration is not None:
-        raw = await _read(calibration, "calibration")
-        try:
-            cal = Calibration.from_dict(json.loads(raw), source=calibration.filename or "calibration")
-        except json.JSONDecodeError as exc:
-            raise HTTPException(422, f"calibration {calibration.filename!r}: not valid JSON: {exc}") from None
-        except CalibrationError as exc:
-            raise HTTPException(422, str(exc)) from None
-    shape = (cal.camera.height, cal.camera.width)
+    decoded; the uploads are parsed and measured in the station's one worker process for
+    heavy requests (503 when busy), at most two a second per token (429)."""
+    raw = await _read(calibration, "calibration") if calibration is not None else None
     image_bytes = await _read(image, "image")
     dark_bytes = await _read(dark, "dark frame") if dark is not None else None
-
-    def work():
-        pixels = shape[0] * shape[1]
-        img = decode_image(image_bytes, f"image {image.filename!r}", shape=shape, max_pixels=pixels, channel=channel)
-        dk = decode_image(dark_bytes, f"dark frame {dark.filename!r}", shape=shape, max_pixels=pixels,
-                          channel=channel) if dark_bytes is not None else None
-        return Pipeline(cal, method=method, radius_mm=radius_mm).measure(img, dk)
-
+    work = partial(measure_upload, calibration=None if raw is not None else station.calibration,
+                   calibration_bytes=raw, calibration_name=(calibration.filename or "calibration") if calibration else "",
+                   image=(image.filename, image_bytes), dark=(dark.filename, dark_bytes) if dark_bytes is not None else None,
+                   method=method, radius_mm=radius_mm, channel=channel)
     try:
-        result = await request.app.state.heavy.run(work)
+        return MeasureOut(**await request.app.state.heavy.run(work, process=True))
+    except CalibrationError as exc:
+        raise HTTPException(422, str(exc)) from None
     except UnreadableImage as exc:
         raise HTTPException(415, str(exc)) from None
     except ImageError as exc:
         raise HTTPException(422, str(exc)) from None
-    return MeasureOut(image=image.filename, **result.to_json())

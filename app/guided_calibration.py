@@ -23,12 +23,13 @@ from app.frames import FramePipeline, NoFrame
 from app.loop import ApprovalLoop
 from app.refusals import Conflict
 from hardware.lighting import Lighting
-from vision.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration import Calibration
-from vision.quality import coverage_advice, coverage_map, coverage_of
+from vision.calibration.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
+from vision.calibration.quality import coverage_advice, coverage_map, coverage_of
+from vision.calibration.targets import Target
+from vision.calibration.verify import verify
+from vision.planner import Tolerance
 from vision.stripes import detect_stripes
-from vision.targets import Target
-from vision.verify import verify
 
 
 @dataclass
@@ -173,47 +174,30 @@ class CalibrationSession:
         cov = coverage_of(w, h, [c.corners for c in caps])
         return {**cov, "empty_zones": coverage_advice(cov), "map": coverage_map(cov)}
 
-    def compute(self) -> dict:
-        """Calibrate from the captures (the camera from its views, then camera, poses and
-        planes together); the figures, the calibration's quality, and a calibration ready to save."""
+    def compute_inputs(self) -> tuple:
+        """What ``calibrate_captures`` needs, as plain data (for the worker process): the
+        camera views, each plane's views, the target and the tolerances in force."""
         cams = [(f"capture {c.id}", c.image) for c in self.captures.values() if c.kind == "camera"]
-        cam = calibrate_camera(cams, target=self.target)
         plane_views = [(p.name, p.beam, [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
                                          if c.kind == "plane" and c.plane == p.name]) for p in self.planes]
-        pc = calibrate_planes(cam.camera, plane_views, target=self.target, camera_views=cam.refinement.views,
-                              tolerance=self.loop.settings.alignment.tolerance)
-        self.calibration = pc.calibration
-        K = pc.calibration.camera.matrix
-        ref = pc.refinement
-        sd = dict(zip(ref.parameter_names, np.sqrt(np.diag(ref.covariance)).tolist()))
-        self.result = {"camera": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
-                                  "distortion": pc.calibration.camera.distortion.tolist(), "rms_px": ref.target_rms_px,
-                                  "sigma": {k: sd[k] for k in ("fx", "fy", "cx", "cy")},
-                                  "per_view_px": ref.view_rms, "dropped": ref.dropped,
-                                  "without_board": cam.views_without_target, "distortion_model": ref.model_note},
-                       "planes": [{"plane": f.plane.name, "poses": f.poses,
-                                   "rms_mm": pc.quality["planes"][f.plane.name]["rms_mm"], "inliers": f.inliers,
-                                   "points": f.points} for f in pc.planes],
-                       "predicted": pc.quality["predicted"], "warnings": pc.warnings,
-                       "coverage": {**pc.quality["coverage"], "map": coverage_map(pc.quality["coverage"])}}
-        return self.result
+        return cams, plane_views, self.target, self.loop.settings.alignment.tolerance
 
-    def check(self, radius_mm: float | None) -> dict:
-        """The calibration in force checked with a straight bar across every plane
-        (``vision.verify``), on the bar captures; its figures per pose and the summary."""
+    def computed(self, calibration: Calibration, result: dict) -> dict:
+        """Keep a computed calibration (ready to save) and its figures."""
+        self.calibration, self.result = calibration, result
+        return result
+
+    def check_inputs(self) -> tuple:
+        """What ``check_with_bar`` needs: the calibration in force and the bar captures.
+
+        Raises:
+            CalibrationRefused: no bar captured.
+        """
         bars = [(f"capture {c.id}", c.image, None) for c in self.captures.values() if c.kind == "bar"]
         if not bars:
             raise CalibrationRefused("no bar captured: lay a straight bar across every light plane and capture "
                                      "three poses or more")
-        try:
-            report = verify(self.in_force, bars, radius_mm=radius_mm)
-        except ValueError as exc:
-            raise CalibrationRefused(str(exc)) from None
-        poses = [{"capture": p.name, "found": p.found, "reason": p.reason, "angle_deg": p.angle_deg,
-                  "offset_mm": p.offset_mm, "angle_sigma_deg": p.angle_sigma_deg,
-                  "offset_sigma_mm": p.offset_sigma_mm, "radius_error_mm": p.radius_error_mm, "failed": list(p.failed)}
-                 for p in report.poses]
-        return {"summary": report.summary(), "poses": poses}
+        return self.in_force, bars
 
     def save(self, who: str) -> str:
         if self.calibration is None:
@@ -226,3 +210,44 @@ class CalibrationSession:
     def clear(self) -> None:
         self.captures.clear()
         self.result, self.calibration = None, None
+
+
+def calibrate_captures(cams: list[tuple[str, np.ndarray]], plane_views: list, target: Target,
+                       tolerance: Tolerance) -> tuple[Calibration, dict]:
+    """Calibrate from captures (the camera from its views, then camera, poses and planes
+    together), judged against ``tolerance``; the calibration and the figures the page shows.
+    Plain data in and out: it runs in the worker process for heavy requests."""
+    cam = calibrate_camera(cams, target=target)
+    pc = calibrate_planes(cam.camera, plane_views, target=target, camera_views=cam.refinement.views,
+                          tolerance=tolerance)
+    K = pc.calibration.camera.matrix
+    ref = pc.refinement
+    sd = dict(zip(ref.parameter_names, np.sqrt(np.diag(ref.covariance)).tolist()))
+    return pc.calibration, {
+        "camera": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                   "distortion": pc.calibration.camera.distortion.tolist(), "rms_px": ref.target_rms_px,
+                   "sigma": {k: sd[k] for k in ("fx", "fy", "cx", "cy")},
+                   "per_view_px": ref.view_rms, "dropped": ref.dropped,
+                   "without_board": cam.views_without_target, "distortion_model": ref.model_note},
+        "planes": [{"plane": f.plane.name, "poses": f.poses, "rms_mm": pc.quality["planes"][f.plane.name]["rms_mm"],
+                    "inliers": f.inliers, "points": f.points} for f in pc.planes],
+        "predicted": pc.quality["predicted"], "warnings": pc.warnings,
+        "coverage": {**pc.quality["coverage"], "map": coverage_map(pc.quality["coverage"])}}
+
+
+def check_with_bar(calibration: Calibration, bars: list, radius_mm: float | None) -> dict:
+    """The calibration checked with a straight bar across every plane (``vision.calibration.verify``),
+    on the bar captures; its figures per pose and the summary. Runs in the worker process.
+
+    Raises:
+        CalibrationRefused: the captures cannot be checked (the reason).
+    """
+    try:
+        report = verify(calibration, bars, radius_mm=radius_mm)
+    except ValueError as exc:
+        raise CalibrationRefused(str(exc)) from None
+    poses = [{"capture": p.name, "found": p.found, "reason": p.reason, "angle_deg": p.angle_deg,
+              "offset_mm": p.offset_mm, "angle_sigma_deg": p.angle_sigma_deg,
+              "offset_sigma_mm": p.offset_sigma_mm, "radius_error_mm": p.radius_error_mm, "failed": list(p.failed)}
+             for p in report.poses]
+    return {"summary": report.summary(), "poses": poses}

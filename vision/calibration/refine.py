@@ -11,7 +11,7 @@ by its own scatter (re-read from the residuals, per kind and per plane). Its res
 covariance: ``s^2 (J^T J)^-1`` at the solution, widened where the covariance clustered by
 view (errors a view's points share) is larger, in the parameters ``fx fy cx cy`` (px),
 the distortion's free terms, and per plane its normal's two small turns (rad) and its
-offset (mm). ``vision.quality`` carries that to what the station acts on.
+offset (mm). ``vision.calibration.quality`` carries that to what the station acts on.
 
 The distortion model is chosen from the views: ``k1 k2 p1 p2``, and ``k3`` only where
 Schwarz's criterion (BIC) says the views support it. The tangential terms are always
@@ -35,7 +35,7 @@ from scipy.optimize import least_squares
 
 from vision.calibration import Camera, LightPlane
 from vision.geometry import perpendicular_basis
-from vision.targets import CalibrationRefused, Target, ellipse_centres
+from vision.calibration.targets import CalibrationRefused, Target, ellipse_centres
 
 MODELS = {"k1 k2 p1 p2": (0, 1, 2, 3), "k1 k2 p1 p2 k3": (0, 1, 2, 3, 4)}
 OUTLIER_VIEW = 3.0  # a view this many times the median view's RMS (and above 2 sigma) is left out

@@ -15,9 +15,9 @@ from vision.calibration import Calibration, Camera, LightPlane
 from vision.geometry import angle_between_deg, perpendicular_basis, unit
 from vision.planner import Tolerance
 from vision.stripes import detect_stripes
-from vision.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
-from vision.refine import MODELS, Refinement, View, on_target, reach_fraction, refine
-from vision.targets import CalibrationRefused, Target, read_circle_radius_mm
+from vision.calibration.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
+from vision.calibration.refine import MODELS, Refinement, View, on_target, reach_fraction, refine
+from vision.calibration.targets import CalibrationRefused, Target, read_circle_radius_mm
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class CameraCalibration:
     """A camera calibrated from views of a target.
 
     Attributes:
-        camera: The camera (the joint refinement's, see ``vision.refine``).
+        camera: The camera (the joint refinement's, see ``vision.calibration.refine``).
         rms_px: The target points' reprojection RMS over the views used.
         per_view_px: Per view used, its reprojection RMS.
         views_used: The views used, in order.
@@ -50,7 +50,7 @@ class CameraCalibration:
 def calibrate_camera(images: list[tuple[str, np.ndarray]], *, target: Target, drop: tuple[str, ...] = (),
                      min_views: int = 4) -> CameraCalibration:
     """The camera from views of a target: OpenCV's (Zhang's) calibration to start, then the
-    joint refinement (``vision.refine``), which chooses the distortion model the views
+    joint refinement (``vision.calibration.refine``), which chooses the distortion model the views
     support, fits circle centres where their images really centre, and leaves out views
     that disagree.
 
@@ -366,10 +366,10 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
     """Light planes (any number, one included) and the camera refined together.
 
     Each plane is first fitted with the camera held (``calibrate_plane``); then the camera,
-    every view's target pose and the planes are refined together (``vision.refine``), the
+    every view's target pose and the planes are refined together (``vision.calibration.refine``), the
     camera either with its prior from ``calibrate camera`` or with its own views
     (``camera_views``, e.g. the guided page's). The covariance is carried to the
-    misalignment the station acts on (``vision.quality``).
+    misalignment the station acts on (``vision.calibration.quality``).
 
     Args:
         plane_views: ``(plane name, beam label, [(view name, lit, dark or None), ...])`` per plane.

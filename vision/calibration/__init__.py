@@ -1,5 +1,10 @@
 """The calibration model: one camera and its light planes, all in the camera frame.
 
+The package is the calibration family: this model (the one loader and saver), and how a
+calibration is made and judged: ``targets`` (boards and their views), ``calibrate`` (camera,
+then planes), ``refine`` (the joint refinement), ``quality`` (what its uncertainty leaves
+on the misalignment) and ``verify`` (the check with a reference bar).
+
 The file format (JSON, millimetres, OpenCV camera frame: X right, Y down, Z forward,
 pixel centres at integer coordinates)::
 

@@ -7,7 +7,7 @@ asymmetric circle grids (the usual target of light-stripe sensors: dark circles 
 their centres found by OpenCV's ``findCirclesGrid`` and refined as the centroid of each
 circle's darkness). A circle's image is an ellipse whose centre is not quite the projection
 of the circle's centre (Heikkila 2000); ``ellipse_centres`` gives where it really is, and
-the joint refinement (``vision.refine``) fits that.
+the joint refinement (``vision.calibration.refine``) fits that.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """What a calibration's own uncertainty does to what the station acts on, and where its
 views were.
 
-``predicted_misalignment`` carries the joint refinement's covariance (``vision.refine``) to
+``predicted_misalignment`` carries the joint refinement's covariance (``vision.calibration.refine``) to
 the misalignment between two beams (their angle, and the offset of one's axis points from
 the other's axis): beams of a given radius are put where the light planes' stripes were
 calibrated (each beam's axis along its planes' mean normal, through the mean of its
@@ -23,7 +23,7 @@ import numpy as np
 from vision.axis import fit_cylinder
 from vision.calibration import Camera, LightPlane
 from vision.geometry import perpendicular_basis, unit
-from vision.refine import Refinement, on_target
+from vision.calibration.refine import Refinement, on_target
 
 ARC_POINTS = 120
 
