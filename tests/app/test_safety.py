@@ -1,8 +1,10 @@
 """What a hostile or careless client, or a failing device, must not do to the station: each
 finding of the safety review, against the running simulated station."""
 
+import asyncio
 import json
 import math
+import os
 import struct
 import threading
 import time
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 
 from app.api.deps import Role, TokenError, Tokens
-from app.api.guard import JSON_BYTES, RequestGuard
+from app.api.guard import JSON_BYTES, HeavyWork, RequestGuard
 from app.config import AuthConfig, StationConfig
 from app.loop import State
 from app.refusals import Conflict
@@ -59,6 +61,48 @@ def test_a_decompression_bomb_is_refused_from_its_header(client):
     unknown = b"GIF89a" + bytes(100)
     r = client.post("/api/v1/measure", headers=V, files={"image": ("x.gif", unknown)})
     assert r.status_code == 415 and "header" in r.json()["detail"]
+
+
+def test_an_uploaded_calibration_cannot_claim_a_giant_camera(client):
+    # The image-size limit is the calibration's camera: one claiming 32767 x 32767 px would
+    # let a bomb through to the decoder; it is refused, naming the field and the limit.
+    cal = client.station.calibration.to_dict()
+    cal["camera"] = {**cal["camera"], "width": 32767, "height": 32767}
+    bomb = _png_header_only(32767, 32767)
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("bomb.png", bomb, "image/png"),
+                                                          "calibration": ("big.json", json.dumps(cal).encode())})
+    assert r.status_code == 422, r.text
+    assert "camera.width, camera.height" in r.json()["detail"] and "megapixels" in r.json()["detail"]
+
+
+def _pid() -> int:
+    return os.getpid()
+
+
+def _die() -> None:
+    os._exit(3)  # the worker killed (out of memory, a signal)
+
+
+def test_heavy_work_runs_in_a_worker_process_that_is_replaced_when_it_dies():
+    from fastapi import HTTPException
+
+    heavy = HeavyWork()
+
+    async def scenario():
+        first = await heavy.run(_pid, process=True)
+        again = await heavy.run(_pid, process=True)
+        with pytest.raises(HTTPException) as died:
+            await heavy.run(_die, process=True)
+        replaced = await heavy.run(_pid, process=True)
+        return first, again, died.value, replaced
+
+    try:
+        first, again, died, replaced = asyncio.run(scenario())
+    finally:
+        heavy.close()
+    assert first != os.getpid() and again == first  # one worker process, not this one, kept
+    assert died.status_code == 503 and "worker" in died.detail
+    assert replaced not in (first, os.getpid())  # a new worker took its place
 
 
 def test_the_estop_needs_neither_the_thread_pool_nor_the_heavy_worker(released, monkeypatch):
