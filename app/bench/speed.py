@@ -45,7 +45,9 @@ def _base_package(rev: str, into: Path):
             if member.isfile() and member.name.endswith(".py"):
                 text = tar.extractfile(member).read().decode()
                 text = re.sub(r"\b(from|import) vision\.", r"\1 vision_base.", text)
-                (target / Path(member.name).name).write_text(text)
+                path = target / Path(member.name).relative_to("vision")  # sub-packages kept
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(text)
     for name in [m for m in sys.modules if m == "vision_base" or m.startswith("vision_base.")]:
         del sys.modules[name]  # another revision's, loaded before
     sys.path.insert(0, str(into))
