@@ -32,6 +32,9 @@ from vision.positioner import ArmModel, CapsError, free_model
 LIVENESS_S = 1.0  # silence after which the link asks the controller whether it is there
 LATE_KEPT = 16  # late answers kept for the requests still in progress
 UNRESPONSIVE_S = 3.0  # silence, with a request unanswered, that makes the controller unresponsive
+# A motion past its budget still counts while its arm's position keeps changing between
+# looks this far apart, up to this many budgets in all.
+PROGRESS_LOOK_S, PROGRESS_CAP = 1.0, 5.0
 
 
 class MoveState(str, Enum):
@@ -661,10 +664,15 @@ class ControllerLink:
 
         When its ``done`` is due and has not come, the host asks ``QUERY`` (the line may
         have been lost); a motion still running past ``expected * margin + slack`` (or
-        ``timeout_s``) becomes ``unknown``, with the reason.
+        ``timeout_s``) becomes ``unknown``, with the reason, unless the arm is still getting
+        somewhere: its position, read each ``PROGRESS_LOOK_S``, still changing (a slow motion:
+        a loaded simulator, an acceleration slower than assumed, not a stuck one), up to
+        ``PROGRESS_CAP`` times the budget.
         """
         budget = timeout_s if timeout_s is not None else move.expected_s * self.done_margin + self.done_slack_s
         deadline = time.monotonic() + budget
+        last_chance = time.monotonic() + PROGRESS_CAP * budget
+        seen: np.ndarray | None = None  # the arm's position at the last look past the deadline
         next_check = time.monotonic() + move.expected_s + 0.3
         while not move.state.final:
             now = time.monotonic()
@@ -691,10 +699,21 @@ class ControllerLink:
             elif state == "cancelled":
                 move._set(MoveState.CANCELLED, "halted (learned by QUERY)")
             elif now >= deadline:
-                why = f"the controller says {state}" if state else f"no answer ({self.last_error})"
-                move._set(MoveState.UNKNOWN, f"motion not finished after {budget:.1f} s: {why}")
+                position = self._position_of(move.arm) if state == "moving" and now < last_chance else None
+                if position is not None and (seen is None or not np.array_equal(position, seen)):
+                    seen, deadline = position, now + PROGRESS_LOOK_S
+                else:
+                    why = f"the controller says {state}" if state else f"no answer ({self.last_error})"
+                    move._set(MoveState.UNKNOWN, f"motion not finished after {budget:.1f} s"
+                              + (" and no longer getting anywhere" if seen is not None else "") + f": {why}")
             next_check = now + max(0.3, move.expected_s / 4)
         return move.state
+
+    def _position_of(self, arm: str) -> np.ndarray | None:
+        try:
+            return self.read_status()["positions"].get(arm)
+        except LinkError:
+            return None
 
     def read_status(self) -> dict:
         """The controller's STATUS, parsed: state, done, queue, alarm, each arm's position

@@ -159,6 +159,16 @@ def test_stuck_motion_becomes_unknown_with_reason(station):
     assert _completed(ctl) == []
 
 
+def test_a_slow_motion_still_getting_somewhere_is_waited_for(station):
+    # The arm moves ten times slower than the link assumes (a loaded simulator, a slower
+    # acceleration): past its budget, its position still changes at each look: done, not unknown.
+    ctl, link, _ = station
+    ctl.speed_mm_s = 2.0
+    move = link.move("L", [0, 0, 0], [3.0, 0, 0])
+    assert link.wait(move, timeout_s=0.5) == MoveState.DONE, move.reason
+    assert _completed(ctl) == [move.seq]
+
+
 def test_estop_halts_at_once_and_alarm_needs_reset(station):
     ctl, link, arms = station
     ctl.speed_mm_s = 10.0
