@@ -127,6 +127,11 @@ def test_mode_and_config(client):
     client.put("/api/v1/mode", headers=O, json={"alignment_mode": "hold", "method": "fit"})
     cfg = client.get("/api/v1/config", headers=V).json()
     assert cfg["limits"]["max_step_deg"] == 5.0 and "auth" not in cfg
+    # The camera's source (a stream URL may carry credentials) is the admin's to read.
+    assert client.station.config.camera.source not in (cfg["camera"]["source"], "")
+    for headers in (V, O):
+        assert "admin" in client.get("/api/v1/config", headers=headers).json()["camera"]["source"]
+    assert client.get("/api/v1/config", headers=A).json()["camera"]["source"] == client.station.config.camera.source
     r = client.put("/api/v1/config", headers=A, json={"limits": {**cfg["limits"], "max_step_deg": 3.0}})
     assert r.status_code == 200 and r.json()["applied"] == ["limits"]
     assert client.station.loop.settings.limits.max_step_deg == 3.0

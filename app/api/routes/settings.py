@@ -1,7 +1,7 @@
 from fastapi import APIRouter, HTTPException
 from pydantic import ValidationError
 
-from app.api.deps import Admin, Operator, StationDep, Viewer
+from app.api.deps import Admin, Operator, Role, StationDep, Viewer
 from app.api.models import ConfigIn, ConfigOut, ModeIn, ModeOut, refusals
 from app.config import StationConfig, describe
 from app.loop import State
@@ -10,6 +10,7 @@ from app.refusals import Locked
 router = APIRouter(tags=["settings"])
 
 LIVE = ("alignment", "limits", "loop")
+HIDDEN = "(hidden: admin only)"
 
 
 def _mode(station) -> ModeOut:
@@ -43,9 +44,13 @@ def put_mode(body: ModeIn, station: StationDep, who: Operator) -> ModeOut:
 
 
 @router.get("/config")
-def get_config(station: StationDep, _: Viewer) -> dict:
-    """The station config in force (tokens left out), as in the config file."""
-    return station.config.model_dump(exclude={"auth"})
+def get_config(station: StationDep, who: Viewer) -> dict:
+    """The station config in force (tokens left out), as in the config file; below the admin
+    role the camera's source is hidden too (a stream URL can carry its credentials)."""
+    config = station.config.model_dump(exclude={"auth"})
+    if who.role < Role.ADMIN:
+        config["camera"]["source"] = HIDDEN
+    return config
 
 
 @router.put("/config")
