@@ -11,10 +11,10 @@ import math
 import cv2
 import numpy as np
 
+from vision.axis import variogram_model
 from vision.geometry import median
 from vision.results import PlaneStripe
 from vision.stripes import Stripe
-from vision.axis import variogram_model
 
 
 def arc_length(points: np.ndarray) -> np.ndarray:
