@@ -72,7 +72,9 @@ verify_timeout_s = 10.0   # no verifying frames this long after a move: fault
 [projectors]
 enabled = ["L1", "L2", "K1", "K2"]
 latency_ms = 30.0         # the longest a projector takes to light or go dark after its
-                          #   controller confirmed: frames exposed meanwhile are dropped
+                          #   controller confirmed: frames exposed meanwhile are dropped;
+                          #   with background subtraction the first pairs measure it, and
+                          #   the longer of the two is used (/status camera.projector_latency)
 
 [auth]                    # bearer tokens, 16 printable ASCII characters or more;
 viewer_token = ""         #   TRUSSALIGN_{VIEWER,OPERATOR,ADMIN}_TOKEN override these; without

@@ -20,6 +20,13 @@ never measures it, and counts it. With background subtraction it alternates lit 
 frames, pairs each lit frame with the next certainly dark one, and checks the pair from
 its pixels too: a pair whose stripe light (lit minus dark) is far below the recent pairs'
 (a dark frame that carries stripe light, a lit one exposed across a switch) is dropped.
+
+The configured latency is a belief; the first pairs measure it. They are taken well clear
+of the switches (``REFERENCE_MARGIN_S``), and every frame seen in between is judged from
+its pixels against the two: the latest one still carrying the old light, or part of it,
+shows how long the projectors really took, in the timeline's own terms (exposure start
+against the confirmation, or trigger pulses). The timeline then uses the longer of the
+configured and the measured latency, and says so (``status``).
 """
 
 from __future__ import annotations
@@ -43,6 +50,8 @@ BRIGHTNESS_FLOOR = 0.6  # a pair with less stripe light than this of the recent 
 STRIPE_LEVEL = 12  # grey levels of lit minus dark that count as stripe light
 REFERENCE_MARGIN_S = 0.5  # the brightness check's first pairs: this much clear of each switch
 REFERENCE_RETAKE = 8  # pairs refused in a row after which the reference is taken anew
+SWITCHED_SHARE = 0.02  # a frame within this share of the stripe light of its new state has switched
+SEEN_KEPT = 32  # frames kept between a switch and its reference (the latest are the ones that tell)
 
 
 @dataclass(frozen=True)
@@ -53,6 +62,7 @@ class Switch:
         state: The projectors lit after it.
         start: Monotonic time the first command was sent.
         settled: Monotonic time from which ``state`` certainly holds (confirmed plus latency).
+        confirmed: Monotonic time the controller had confirmed the last command.
         pulses: ``(first, last)`` trigger counts the controller answered at its commands,
             or None when it did not (protocol 1 and 2).
     """
@@ -60,6 +70,7 @@ class Switch:
     state: frozenset[str]
     start: float
     settled: float
+    confirmed: float = math.inf
     pulses: tuple[int, int] | None = None
 
 
@@ -71,7 +82,8 @@ class Lighting:
             answered of it (``exposures``, the trigger's counter), e.g.
             ``Controllers.set_projector``.
         names: The projectors this station switches.
-        latency_s: The longest a projector takes to switch after the controller confirmed.
+        latency_s: The longest a projector takes to switch after the controller confirmed,
+            as configured; a longer one measured (``measured``) takes its place.
         trigger_period_s: The controller's trigger period, when it triggers the camera.
     """
 
@@ -82,6 +94,8 @@ class Lighting:
         self._switch = switch
         self.names = frozenset(names)
         self.latency_s = latency_s
+        self.configured_s = latency_s
+        self.measured_s: float | None = None
         self.trigger_period_s = trigger_period_s
         self._history: deque[Switch] = deque(maxlen=HISTORY)
         self._lock = threading.Lock()
@@ -120,9 +134,9 @@ class Lighting:
             answer = self._switch(name, name in on) or {}
             if "exposures" in answer:
                 counts.append(int(answer["exposures"]))
-        settled = time.monotonic() + self.latency_s
+        confirmed = time.monotonic()
         pulses = (min(counts), max(counts)) if len(counts) == len(self.names) else None
-        switch = Switch(on, start, settled, pulses)
+        switch = Switch(on, start, confirmed + self.latency_s, confirmed, pulses)
         with self._lock:
             self._history[-1] = switch
         return switch
@@ -151,6 +165,30 @@ class Lighting:
         if frame.exposed is not None:
             return self._by_time(frame.exposed, history, margin_s)
         return None
+
+    def shown(self, switch: Switch, frame: Frame) -> float | None:
+        """The latency ``frame`` shows as the first one lit as ``switch`` left it, with every
+        frame before it seen otherwise: the shortest under which the timeline would not have
+        called those certain. None when the frame carries no evidence to tell."""
+        period = self.trigger_period_s
+        if frame.trigger is not None and period and switch.pulses:
+            return max(0.0, (frame.trigger - switch.pulses[1] - 1) * period)
+        if frame.exposed is not None and math.isfinite(frame.exposed[0]) and math.isfinite(switch.confirmed):
+            return max(0.0, frame.exposed[0] - switch.confirmed)
+        return None
+
+    def measured(self, latency_s: float) -> None:
+        """A latency measured from the frames: the timeline uses the longest measured, or the
+        configured one when longer."""
+        with self._lock:
+            self.measured_s = max(self.measured_s or 0.0, latency_s)
+            self.latency_s = max(self.configured_s, self.measured_s)
+
+    def status(self) -> dict:
+        """The projectors' latency: configured, measured (None until the first pairs), used."""
+        ms = lambda s: None if s is None else round(s * 1000.0, 1)  # noqa: E731
+        return {"configured_ms": ms(self.configured_s), "measured_ms": ms(self.measured_s),
+                "used_ms": ms(self.latency_s)}
 
     def _by_time(self, exposed: tuple[float, float], history: list[Switch], margin_s: float) -> frozenset[str] | None:
         a, b = exposed
@@ -215,6 +253,7 @@ class LitFrames:
         self.dropped = {"lighting uncertain": 0, "stale (lit before the switch)": 0, "brightness check": 0}
         self._signal: deque[float] = deque(maxlen=BRIGHTNESS_WINDOW)  # the stripe light of pairs kept
         self._refused = 0
+        self._last: Frame | None = None  # the last frame returned for a lit state asked for
 
     @property
     def trigger(self) -> str:
@@ -256,34 +295,68 @@ class LitFrames:
 
     def _next(self, want: frozenset[str] | None, timeout_s: float) -> Frame:
         """The next frame whose lighting is certain (and is ``want``, when given; the
-        projectors are switched to it first)."""
+        projectors are switched to it first). Until the brightness check has its reference,
+        the frames seen between a switch and the one returned measure the latency."""
+        switch = None
         if want is not None and self.lighting.state != want:
-            self.lighting.set(want)
+            switch = self.lighting.set(want)
         margin = 0.0 if want is None or self._warm else REFERENCE_MARGIN_S
-        if self.trigger == "software":
+        measuring = switch is not None and margin > 0 and self._last is not None and self._last.lit != want
+        if self.trigger == "software" and not measuring:
             # A software trigger exposes when asked: wait for the light instead of dropping.
             wait = self.lighting.settled + margin - time.monotonic()
             if 0 < wait < timeout_s:
                 time.sleep(wait)
+        seen: list[tuple[Frame, float]] = []  # frames since the switch, and their light (``_light``)
         deadline = time.monotonic() + timeout_s
         drops = 0
         while True:
             frame = self.source.read(max(0.0, deadline - time.monotonic()))
             lit = self.lighting.lit(frame, margin)
             if lit is not None and (want is None or lit == want):
-                return replace(frame, lit=lit)
+                frame = replace(frame, lit=lit)
+                if measuring:
+                    self._measure(switch, seen, self._light(frame, want))
+                if want is not None:
+                    self._last = frame
+                return frame
+            if measuring:
+                seen.append((replace(frame, image=None, dark=None), self._light(frame, want)))
             self.dropped["lighting uncertain" if lit is None else "stale (lit before the switch)"] += 1
             drops += 1
             if drops >= self._max_drops or time.monotonic() > deadline:
                 raise CameraError(f"{self.name}: {drops} frames in a row whose lighting was not certain "
                                   f"(is [projectors] latency_ms long enough, and the camera's queue?)")
 
+    def _light(self, frame: Frame, want: frozenset[str]) -> float:
+        """How much of the switch to ``want`` ``frame`` shows against the last frame returned
+        (in the other state): the stripe light it gained, or lost."""
+        before = self._last.image
+        return stripe_light(frame.image, before) if want else stripe_light(before, frame.image)
+
+    def _measure(self, switch: Switch, seen: list[tuple[Frame, float]], full: float) -> None:
+        """Measure the latency ``switch`` showed from the frames ``seen`` since it, against
+        the ``full`` change of the frame returned well clear after it: the first frame after
+        the last one that did not yet show the whole change."""
+        if full <= 0 or not seen:
+            return  # no stripe light in view, or no frame but the reference: nothing to tell
+        first = seen[0][0]
+        for frame, light in seen:
+            if light < (1 - SWITCHED_SHARE) * full:
+                first = None
+            elif first is None:
+                first = frame
+        shown = self.lighting.shown(switch, first) if first is not None else None
+        if shown is not None:
+            self.lighting.measured(shown)
+
     def making_s(self) -> float:
         return self.source.making_s()
 
     def status(self) -> dict:
         return {**self.source.status(), "background_subtraction": self.background,
-                "dropped": dict(self.dropped), "dropped_total": sum(self.dropped.values())}
+                "dropped": dict(self.dropped), "dropped_total": sum(self.dropped.values()),
+                "projector_latency": self.lighting.status()}
 
     def close(self) -> None:
         self.source.close()

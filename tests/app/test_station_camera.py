@@ -57,6 +57,11 @@ def test_every_recorded_pair_is_lit_and_dark_by_its_pixels(recorded):
         assert abs(truth.share(dark, lit)) < CLEAN, e["id"]
     # The camera's queue and the projectors' latency made the station drop frames, and it says so.
     assert status["dropped_total"] > 0 and status["dropped"]["lighting uncertain"] > 0
+    # The first pairs measured the projectors (20 ms late, at 15 Hz: at most a period more);
+    # the configured 30 ms is the floor.
+    latency = status["projector_latency"]
+    assert latency["configured_ms"] == 30.0 and 15.0 <= latency["measured_ms"] <= 20.0 + 1000 / 15
+    assert latency["used_ms"] == max(30.0, latency["measured_ms"])
 
 
 def test_the_pairs_measure_as_a_clean_pair_does_and_as_the_truth_is(recorded):

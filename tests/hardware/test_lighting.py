@@ -5,12 +5,13 @@ switch late, partly lit exposures) judged from the pixels against noise-free ren
 
 import itertools
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from hardware.camera import Frame
-from hardware.lighting import Lighting, LitFrames
+from hardware.lighting import REFERENCE_RETAKE, Lighting, LitFrames
 from hardware.link import ControllerLink
 from hardware.sim import start_sim_station
 from hardware.sim.camera import StripeTruth
@@ -176,25 +177,78 @@ def test_pairing_by_the_controllers_trigger_pulses(free_running):
 
 
 @pytest.mark.slow
-def test_a_latency_believed_too_short_is_caught_by_the_brightness_check(free_running):
+def test_a_latency_believed_too_short_is_measured_from_the_first_pairs(free_running):
     """The station believes the projectors switch at once; they take 100 ms, longer than a
-    frame period and an exposure: every frame the timeline calls certain after a switch
-    carries the light from before it. The brightness check refuses those pairs; after
-    hardware.lighting.REFERENCE_RETAKE refusals it takes its reference anew, clear of the switches. No pair
-    kept carries the wrong light."""
+    frame period and an exposure: every frame the timeline would call certain after a
+    switch carries the light from before it. The first pairs, taken well clear of the
+    switches, measure the latency from the frames seen in between; every pair is clean,
+    however loaded the machine."""
     station, link = free_running(projector_latency_ms=100.0, seed=13)
-    source = LitFrames(station.camera, Lighting(link.set_projector, NAMES, latency_s=0.0),
-                       background=True, lit_state=NAMES)
+    lighting = Lighting(link.set_projector, NAMES, latency_s=0.0)
+    source = LitFrames(station.camera, lighting, background=True, lit_state=NAMES)
     truth = StripeTruth(station.scene())
-    kept = []
     for _ in range(6):
         lit, dark = shares(truth, source.read(timeout_s=30.0))
-        kept.append(lit - dark)
-    # Wrong pairs came and were refused (on an idle machine whole runs of them, and the
-    # reference retaken: 16 and more; on a loaded one the slow renders skip exposures and
-    # fewer land within the latency), and none was kept.
-    assert source.dropped["brightness check"] > 0
-    assert min(kept) > 1 - 2 * CLEAN, kept
+        assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)
+    # Measured from the confirmations on this host: at least the 100 ms less the answer's
+    # way back, and taken in place of the configured 0.
+    assert lighting.measured_s > 0.05 and lighting.latency_s == lighting.measured_s
+    assert source.status()["projector_latency"]["configured_ms"] == 0.0
+
+
+class LaggingProjectors:
+    """Projectors whose light follows each command ``lag_s`` later, and a camera exposing
+    them when read (a binary stripe image), every 5 ms on a clock of its own: slow
+    projectors made by hand, and a timeline the machine's load cannot shift."""
+
+    name = "lagging"
+
+    def __init__(self, lag_s: float):
+        self.lag_s = lag_s
+        self.now = 0.0
+        self.events = [(-np.inf, False)]
+        self.count = 0
+        self.image = np.zeros((40, 40), np.uint8)
+        self.image[:, 18:22] = 100
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def switch(self, name, on):
+        self.events.append((self.now + self.lag_s, on))
+        return {}
+
+    def read(self, timeout_s=5.0):
+        self.now += 0.005
+        on = [on for at, on in self.events if at <= self.now][-1]
+        self.count += 1
+        image = self.image if on else np.zeros_like(self.image)
+        return Frame(self.count, self.now, frozenset(), image, exposed=(self.now, self.now))
+
+    def making_s(self):
+        return 0.0
+
+
+def test_projectors_slower_than_measured_are_caught_by_the_brightness_check(monkeypatch):
+    """After the first pairs measured the projectors at 10 ms, they slow to 300 ms (a lamp
+    warming, a projector's frame buffer), longer than the 8 pairs below (each about 30 ms):
+    the timeline calls frames certain that carry the old light. Such pairs have no stripe
+    light and are refused; after
+    hardware.lighting.REFERENCE_RETAKE refusals in a row the reference is taken anew, clear of the
+    switches, and measures the new latency. No pair kept is wrong."""
+    projectors = LaggingProjectors(lag_s=0.01)
+    monkeypatch.setattr("hardware.lighting.time", SimpleNamespace(monotonic=projectors.monotonic))
+    lighting = Lighting(projectors.switch, frozenset({"L1"}), latency_s=0.0)
+    source = LitFrames(projectors, lighting, background=True, lit_state=frozenset({"L1"}))
+    for _ in range(3):
+        source.read()
+    assert 0.01 <= lighting.measured_s < 0.015  # the first frame after the switch, at most 5 ms late
+    projectors.lag_s = 0.3
+    for _ in range(6):
+        f = source.read(timeout_s=30.0)
+        assert f.image.max() == 100 and f.dark.max() == 0
+    assert source.dropped["brightness check"] >= 2 * REFERENCE_RETAKE
+    assert 0.3 <= lighting.measured_s < 0.305
 
 
 def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free_running):
