@@ -16,7 +16,7 @@ from functools import cached_property
 from typing import Any, Callable
 
 from hardware.camera import CameraError, CameraSource, Frame
-from hardware.link import LinkError
+from hardware.line import LinkError
 from vision.geometry import Axis
 from vision.measure import Pipeline
 from vision.results import Measurement

@@ -12,7 +12,7 @@ from app.frames import FramePipeline, NoFrame
 from app.loop import ApprovalLoop
 from app.refusals import Conflict, NotFound
 from hardware.controllers import Controllers
-from hardware.link import MoveState
+from hardware.motion import MoveState
 from vision.calibration.calibrate import ArmObservation, solve_hand_eye
 from vision.geometry import Transform, rotation_from_rotvec_deg, rotvec_deg_from_rotation, unit
 

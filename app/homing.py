@@ -7,7 +7,7 @@ from app.audit import AuditLog
 from app.loop import ApprovalLoop
 from app.refusals import Conflict, NotFound
 from hardware.controllers import Controllers
-from hardware.link import MoveState
+from hardware.motion import MoveState
 
 
 def home_arm(arm: str, *, loop: ApprovalLoop, controllers: Controllers, audit: AuditLog, who: str) -> str:

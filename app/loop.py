@@ -47,7 +47,8 @@ from app.moves import MoveRecord, send_step
 from app.proposals import Proposal, drift, propose
 from app.refusals import Conflict, Locked, NotFound
 from hardware.controllers import Controllers
-from hardware.link import LinkError, MoveState
+from hardware.line import LinkError
+from hardware.motion import MoveState
 from vision.geometry import Axis, Transform
 from vision.planner import Plan, PlanError, coaxial, plan
 from vision.positioner import LimitsError

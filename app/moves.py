@@ -10,7 +10,8 @@ import numpy as np
 
 from app.audit import AuditLog
 from hardware.controllers import Controllers
-from hardware.link import LinkError, Move, MoveState
+from hardware.line import LinkError
+from hardware.motion import Move, MoveState
 from vision.positioner import ArmMove
 
 

@@ -30,7 +30,7 @@ def serve(args: argparse.Namespace) -> int:
     from app.api.main import create_app
     from app.station import Station
     from hardware.camera import CameraError
-    from hardware.link import LinkError
+    from hardware.line import LinkError
     from vision.calibration import CalibrationError
 
     try:

@@ -29,7 +29,8 @@ from app.loop import ApprovalLoop, State
 from hardware.camera import CameraSource, OpenCVCamera, Recorder, ReplaySource
 from hardware.controllers import Controller, Controllers
 from hardware.lighting import Lighting, LitFrames
-from hardware.link import ControllerLink, LinkError
+from hardware.line import LinkError
+from hardware.link import ControllerLink
 from hardware.sim.station import sim_name
 from vision.calibration import Calibration
 from vision.geometry import Transform

@@ -14,7 +14,8 @@ from typing import Protocol
 
 import numpy as np
 
-from hardware.link import LinkError, Move, MoveState
+from hardware.line import LinkError
+from hardware.motion import Move, MoveState
 from vision.positioner import ArmModel
 
 

@@ -1,8 +1,7 @@
 """The host side of the controller protocol: exactly-once moves over any pyserial URL.
 
-``ControllerLink(url)`` opens ``/dev/tty*``, ``socket://host:port`` or ``loop://`` alike
-(``serial.serial_for_url``). Every outcome becomes a clear state: a move is queued,
-sent, accepted, done, refused, cancelled or unknown, with the reason.
+``ControllerLink(url)`` speaks it over any pyserial URL (``hardware.line``). Every outcome
+becomes a clear state of the move (``hardware.motion``), with the reason.
 
 With a version 3 controller (PROTOCOL.md) the link also knows what it drives (``CAPS``:
 ``models``), sends absolute guarded moves (``MOVETO``), homes (``home``), writes the
@@ -16,17 +15,15 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-import uuid
-from dataclasses import dataclass, field
-from enum import Enum
-from typing import Callable
 
 import numpy as np
-import serial
 
+from hardware.estop import EStopSender
+from hardware.line import LinkError, SerialLine
+from hardware.motion import Move, MoveState
 from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_HALTED, ERR_NO_SESSION, ESTOP_BYTE, HEARTBEAT_BYTE,
-                               PROTOCOL_VERSION, Command, FrameError, Reply, format_numbers, parse_numbers,
-                               parse_pose, parse_reply, unframe)
+                               PROTOCOL_VERSION, Command, FrameError, Reply, format_numbers, parse_reply,
+                               parse_status, unframe)
 from vision.positioner import ArmModel, CapsError, free_model
 
 LIVENESS_S = 1.0  # silence after which the link asks the controller whether it is there
@@ -35,53 +32,6 @@ UNRESPONSIVE_S = 3.0  # silence, with a request unanswered, that makes the contr
 # A motion past its budget still counts while its arm's position keeps changing between
 # looks this far apart, up to this many budgets in all.
 PROGRESS_LOOK_S, PROGRESS_CAP = 1.0, 5.0
-
-
-class MoveState(str, Enum):
-    QUEUED = "queued"  # created on the host, not yet sent
-    SENT = "sent"  # written, no answer yet
-    ACCEPTED = "accepted"  # the controller said ok: it will execute it once
-    DONE = "done"
-    REFUSED = "refused"  # the controller said err: nothing of it was executed
-    CANCELLED = "cancelled"  # halted by STOP or the e-stop (possibly part-way)
-    UNKNOWN = "unknown"  # the host could not learn the outcome; see reason
-
-    @property
-    def final(self) -> bool:
-        return self in (MoveState.DONE, MoveState.REFUSED, MoveState.CANCELLED, MoveState.UNKNOWN)
-
-
-@dataclass
-class Move:
-    """One arm move and what became of it."""
-
-    arm: str
-    rotvec_deg: tuple[float, float, float]
-    translation_mm: tuple[float, float, float]
-    id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
-    seq: int | None = None
-    state: MoveState = MoveState.QUEUED
-    reason: str = ""
-    expected_s: float = 0.0
-    kind: str = "MOVE"  # or MOVETO, HOME
-    target: tuple[float, ...] | None = None  # MOVETO's position
-    changed: threading.Event = field(default_factory=threading.Event, repr=False)
-    settled: bool = False  # its outcome was decided by a controller's restart: nothing changes it
-
-    def _set(self, state: MoveState, reason: str = "", *, settle: bool = False) -> None:
-        if self.settled:
-            return
-        self.settled = settle
-        if self.state.final and state != MoveState.UNKNOWN:
-            # A late, definite answer may resolve an unknown outcome, nothing else changes.
-            if self.state != MoveState.UNKNOWN:
-                return
-        self.state, self.reason = state, reason
-        self.changed.set()
-
-
-class LinkError(RuntimeError):
-    """The controller did not answer within the retries."""
 
 
 class ControllerRestarted(LinkError):
@@ -112,6 +62,8 @@ class ControllerLink:
         self.url = url
         self.heartbeat_ms = heartbeat_ms
         self.write_timeout_s = write_timeout_s
+        self._line = SerialLine(url, on_line=self._dispatch, on_open=self._opened, on_error=self._error,
+                                baudrate=baudrate, reconnect_s=reconnect_s, write_timeout_s=write_timeout_s)
         self.boot: str | None = None  # the controller's boot id (version 3), from HELLO
         self.restart: str | None = None  # why the station must fault: a restart seen, until acknowledged
         self.restarts = 0
@@ -130,22 +82,14 @@ class ControllerLink:
         self.done_margin = done_margin
         self.done_slack_s = done_slack_s
         self.reconnect_s = reconnect_s
-        self.baudrate = baudrate
         self.alarm: str | None = None
         self.info: dict[str, str] = {}
-        self.reconnects = 0
         self.corrupt_lines = 0
         self.last_error = ""
-        self._port: serial.SerialBase | None = None
-        self._connected = threading.Event()
         self._closing = threading.Event()
         self._cmd_lock = threading.Lock()
-        self._write_lock = threading.Lock()  # one line or byte at a time on the wire, held only to write
-        self.estop_confirmed: bool | None = None  # None: no e-stop sent yet
-        self._estop_generation = 0
-        self._estop_changed = threading.Condition()
-        self._estop_watching = False  # the e-stop thread runs (set and cleared under _estop_changed)
-        self.last_heard = time.monotonic()  # the last byte from the controller
+        self._estop = EStopSender(lambda: self._line.write_now(ESTOP_BYTE), self._resend_estop, self._error,
+                                  self._closing)
         self.unresponsive = ""  # why the controller is taken as not answering, or ""
         self._reply_cond = threading.Condition()
         self._pending: int | None = None
@@ -155,14 +99,11 @@ class ControllerLink:
         self._seq = itertools.count(1)
         self._needs_hello = True
         self.protocol = 1  # the framing in use: 2 (CRC-16) once the controller's HELLO says so
-        self._reader: threading.Thread | None = None
 
     # ----- connection ---------------------------------------------------------------
     def connect(self) -> dict[str, str]:
         """Open the port, start reading, and shake hands. Returns the controller's HELLO fields."""
-        self._open()
-        self._reader = threading.Thread(target=self._read_loop, name="controller-link", daemon=True)
-        self._reader.start()
+        self._line.open()
         with self._cmd_lock:
             self._hello()
         self._learn()
@@ -197,16 +138,13 @@ class ControllerLink:
         """The dead-man heartbeat, every third of its period, past any command in flight."""
         period = self.heartbeat / 3
         while not self._closing.wait(period):
-            port = self._port
-            if port is None or not self._connected.is_set() or self.protocol < 3:
+            if not self._line.connected or self.protocol < 3:
                 continue
             try:
-                with self._write_lock:
-                    port.write(HEARTBEAT_BYTE)
-            except (OSError, serial.SerialException, TypeError, ValueError) as exc:
-                # A port closed under the write (pyserial then fails with a TypeError): the
-                # next beat goes to the port reopened; the thread never ends on it.
-                self.last_error = f"heartbeat: {exc!r}"
+                self._line.write_now(HEARTBEAT_BYTE)
+            except LinkError as exc:
+                # The next beat goes to the port reopened; the thread never ends on it.
+                self.last_error = f"heartbeat: {exc}"
 
     def _keep(self) -> None:
         """After the port came back, shake hands at once: a controller that restarted
@@ -215,7 +153,7 @@ class ControllerLink:
         flight, a ``STATUS`` (``_exchange`` tells the silence)."""
         while not self._closing.is_set():
             if not self._reopened.wait(LIVENESS_S / 2):
-                if time.monotonic() - self.last_heard > LIVENESS_S and self._cmd_lock.acquire(blocking=False):
+                if time.monotonic() - self._line.last_heard > LIVENESS_S and self._cmd_lock.acquire(blocking=False):
                     self._cmd_lock.release()
                     try:
                         self.read_status()  # unanswered, it makes ``unresponsive`` say so
@@ -255,7 +193,12 @@ class ControllerLink:
 
     @property
     def connected(self) -> bool:
-        return self._connected.is_set()
+        return self._line.connected
+
+    @property
+    def reconnects(self) -> int:
+        """How often the port was lost and opened again."""
+        return self._line.reconnects
 
     @property
     def arms(self) -> list[str]:
@@ -269,88 +212,22 @@ class ControllerLink:
 
     def close(self) -> None:
         self._closing.set()
-        self._connected.clear()
-        if self._port is not None:
-            try:
-                self._port.close()
-            except (OSError, serial.SerialException):
-                pass
-        if self._reader is not None:
-            self._reader.join(timeout=2)
+        self._line.close()
         for thread in (self._heartbeat, self._keeper):
             if thread is not None:
                 thread.join(timeout=2)
 
-    def _open(self) -> None:
-        port = serial.serial_for_url(self.url, do_not_open=True, baudrate=self.baudrate, timeout=0.05,
-                                     write_timeout=self.write_timeout_s)
-        # No reset on open: boards that reset on DTR (Arduino style) keep running.
-        port.dtr = False
-        port.rts = False
-        port.open()
-        self._port = port
+    def _opened(self) -> None:
+        """The port (re)opened: the controller may have restarted meanwhile (a USB device
+        re-enumerating), so the handshake comes before anything else, at once (``_keep``)."""
         self._needs_hello = True
-        self._connected.set()
+        self._reopened.set()
 
-    def _read_loop(self) -> None:
-        buf = b""
-        backoff = 0.1
-        while not self._closing.is_set():
-            if not self._connected.is_set():
-                try:
-                    self._open()
-                    self.reconnects += 1
-                    backoff = 0.1
-                    buf = b""
-                    self._reopened.set()
-                except (OSError, serial.SerialException) as exc:
-                    self.last_error = f"reconnecting: {exc}"
-                    time.sleep(backoff)
-                    backoff = min(2 * backoff, 2.0)
-                    continue
-            try:
-                data = self._port.read(max(1, self._port.in_waiting))
-                if not data and self.url.startswith("socket://") and not self._socket_alive():
-                    raise serial.SerialException("connection closed by the controller")
-            # ValueError and TypeError: a port closed under the read (pyserial's select on -1).
-            except (OSError, serial.SerialException, TypeError, ValueError, AttributeError) as exc:
-                if self._closing.is_set():
-                    return
-                self.last_error = f"disconnected: {exc}"
-                self._connected.clear()
-                try:
-                    self._port.close()
-                except (OSError, serial.SerialException):
-                    pass
-                continue
-            if data:
-                self.last_heard = time.monotonic()
-                self.unresponsive = ""
-            buf += data
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                self._dispatch(line)
-
-    def _socket_alive(self) -> bool:
-        """pyserial's socket:// read returns b'' both on timeout and on a closed peer."""
-        sock = getattr(self._port, "_socket", None)
-        if sock is None:
-            return False
-        try:
-            import socket as _s
-            sock.setblocking(False)
-            try:
-                peek = sock.recv(1, _s.MSG_PEEK)
-            finally:
-                sock.setblocking(True)
-                sock.settimeout(0.05)
-            return peek != b""
-        except BlockingIOError:
-            return True
-        except OSError:
-            return False
+    def _error(self, what: str) -> None:
+        self.last_error = what
 
     def _dispatch(self, line: bytes) -> None:
+        self.unresponsive = ""
         if not line.strip():
             return
         try:
@@ -380,9 +257,7 @@ class ControllerLink:
         if reply.kind == "alarm":
             self.alarm = reply.text
             if reply.text == "estop":
-                with self._estop_changed:
-                    self.estop_confirmed = True
-                    self._estop_changed.notify_all()
+                self._estop.confirm()
             return
         with self._reply_cond:
             if self._pending is not None and (reply.seq == self._pending or reply.kind == "rs") \
@@ -408,15 +283,9 @@ class ControllerLink:
 
     # ----- requests -----------------------------------------------------------------
     def _write(self, data: bytes) -> None:
-        if not self._connected.wait(self.reconnect_s):
+        if not self._line.wait_connected(self.reconnect_s):
             raise LinkError(f"{self.url}: not connected ({self.last_error})")
-        try:
-            with self._write_lock:
-                self._port.write(data)
-                self._port.flush()
-        except (OSError, serial.SerialException) as exc:
-            self._connected.clear()
-            raise LinkError(f"{self.url}: write failed: {exc}") from exc
+        self._line.write(data)
 
     def _exchange(self, seq: int, line: bytes, timeout_s: float | None = None) -> Reply | None:
         """Write a line and wait for its ok/err/rs; None on timeout (and, with nothing heard
@@ -429,7 +298,7 @@ class ControllerLink:
             with self._reply_cond:
                 self._reply_cond.wait_for(lambda: self._reply is not None, timeout_s or self.reply_timeout_s)
                 reply = self._reply
-            silent = time.monotonic() - self.last_heard
+            silent = time.monotonic() - self._line.last_heard
             if reply is None and silent > UNRESPONSIVE_S:
                 self.unresponsive = f"controller {self.url} does not answer (nothing heard for {silent:.1f} s)"
             return reply
@@ -574,7 +443,7 @@ class ControllerLink:
                     # The port failed under the QUERY (a USB device gone as its controller
                     # restarted): once it is back, the handshake tells a restart (never a
                     # resend), and the QUERY is asked again.
-                    if not self._connected.wait(self.reconnect_s):
+                    if not self._line.wait_connected(self.reconnect_s):
                         raise
                     self._hello()
                     if motion and self.restart is not None and self._moves.get(seq) is not None \
@@ -723,33 +592,16 @@ class ControllerLink:
             LinkError: no answer, or an answer that is not a STATUS (named).
         """
         reply = self._request("STATUS")
-        f = reply.fields
-        boot = f.get("boot")
+        boot = reply.fields.get("boot")
         if boot is not None and self.boot is not None and boot != self.boot:
             self._restarted(boot)
-        out = {"state": f.get("state"), "done": int(f.get("done", 0)), "queue": int(f.get("queue", 0)),
-               "exposures": int(f["exposures"]) if f.get("exposures", "").isdigit() else None,
-               "alarm": None if f.get("alarm", "-") == "-" else f.get("alarm"), "poses": {}, "positions": {},
-               "homed": {}, "projectors": {}}
-        for arm in self.arms:
-            if arm not in f:
-                continue
-            try:
-                q = np.array(parse_numbers(f[arm]))
-            except ValueError as exc:
-                raise LinkError(f"{self.url}: STATUS position of arm {arm}: {exc}") from None
-            out["positions"][arm] = q
-            self._positions[arm] = q
-            if len(q) == 6 and (arm not in self.models or self.models[arm].kind == "cartesian"):
-                out["poses"][arm] = parse_pose(f[arm])
-        for item in f.get("homed", "").split(","):
-            if ":" in item:
-                arm, h = item.split(":")
-                out["homed"][arm] = self.homed[arm] = h == "1"
-        for item in f.get("proj", "").split(","):
-            if ":" in item:
-                name, on = item.split(":")
-                out["projectors"][name] = on == "1"
+        try:
+            out = parse_status(reply.fields, self.arms, {arm: m.kind for arm, m in self.models.items()})
+        except ValueError as exc:
+            raise LinkError(f"{self.url}: {exc}") from None
+        out["positions"] = {arm: np.array(q) for arm, q in out["positions"].items()}
+        self._positions.update(out["positions"])
+        self.homed.update(out["homed"])
         return out
 
     def query(self, seq: int) -> str | None:
@@ -784,74 +636,26 @@ class ControllerLink:
             self.alarm = None
 
     def estop(self, *, confirm_within_s: float = 0.2, give_up_s: float = 10.0) -> None:
-        """Emergency stop: the realtime byte, past any command in flight.
-
-        Returns at once, whatever the port does: the link's e-stop thread writes the byte
-        (a write the controller does not read blocks that thread, never the caller) and,
-        until the controller answers ``alarm estop``, sends it again and a ``STOP`` line
-        every ``confirm_within_s`` (a byte lost on the line must not leave an arm moving),
-        for up to ``give_up_s``; ``estop_confirmed`` says which (False meanwhile and after
-        giving up).
+        """Emergency stop: the realtime byte, past any command in flight, from the e-stop's
+        own thread (``hardware.estop``): returns at once, whatever the port does. Until the
+        controller answers ``alarm estop`` the byte and a ``STOP`` line go again every
+        ``confirm_within_s``, for up to ``give_up_s``; ``estop_confirmed`` says which (False
+        meanwhile and after giving up).
 
         Raises:
             LinkError: the port is not open (the thread goes on trying when it comes back).
         """
-        with self._estop_changed:
-            self._estop_generation += 1
-            self.estop_confirmed = False
-            if not self._estop_watching:
-                self._estop_watching = True
-                threading.Thread(target=self._confirm_estop, args=(confirm_within_s, give_up_s), name="estop",
-                                 daemon=True).start()
-            self._estop_changed.notify_all()
-        if self._port is None or not self._connected.is_set():
+        self._estop.press(confirm_within_s, give_up_s)
+        if not self._line.connected:
             raise LinkError(f"{self.url}: not connected")
 
-    def _send_estop_byte(self) -> None:
-        port = self._port
-        if port is None:
-            raise LinkError(f"{self.url}: not connected")
-        try:
-            with self._write_lock:
-                port.write(ESTOP_BYTE)
-                port.flush()
-        except (OSError, serial.SerialException) as exc:
-            raise LinkError(f"{self.url}: e-stop write failed: {exc}") from exc
-
-    def _confirm_estop(self, period_s: float, give_up_s: float) -> None:
-        """The e-stop thread: each new press's byte at once, then resent with a STOP line
-        until confirmed or ``give_up_s`` has passed since the last press."""
-        sent = 0  # the press whose byte went out
-        deadline = time.monotonic() + give_up_s
-        with self._estop_changed:
-            try:
-                while not self._closing.is_set() and not self.estop_confirmed:
-                    generation = self._estop_generation
-                    if generation != sent:
-                        sent, deadline = generation, time.monotonic() + give_up_s
-                        self._unlocked(self._send_estop_byte, "e-stop")
-                    elif not self._estop_changed.wait_for(
-                            lambda: self.estop_confirmed or self._estop_generation != generation, period_s):
-                        if time.monotonic() > deadline:
-                            self.last_error = f"e-stop not confirmed by the controller within {give_up_s:.0f} s"
-                            return
-                        self._unlocked(self._resend_estop, "e-stop resend")
-            finally:
-                self._estop_watching = False
+    @property
+    def estop_confirmed(self) -> bool | None:
+        """Whether the controller confirmed the last e-stop (None: none sent)."""
+        return self._estop.confirmed
 
     def _resend_estop(self) -> None:
         """The byte again, and a STOP line, framed and numbered, without waiting for its
         answer behind a command in flight."""
-        self._send_estop_byte()
+        self._line.write_now(ESTOP_BYTE)
         self._write(Command(next(self._seq), "STOP", ()).encode(self.protocol))
-
-    def _unlocked(self, write: Callable[[], None], what: str) -> None:
-        """Run ``write`` outside the e-stop condition (the reader must be free to confirm
-        meanwhile); a failure is the link's last error, and the thread goes on."""
-        self._estop_changed.release()
-        try:
-            write()
-        except LinkError as exc:
-            self.last_error = f"{what}: {exc}"
-        finally:
-            self._estop_changed.acquire()

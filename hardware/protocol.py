@@ -163,3 +163,32 @@ def parse_numbers(text: str, count: int | None = None) -> tuple[float, ...]:
     if not all(math.isfinite(x) for x in v):
         raise ValueError(f"expected finite numbers, got {text!r}")
     return v
+
+
+def parse_status(fields: dict[str, str], arms: list[str], kinds: dict[str, str]) -> dict:
+    """A ``STATUS`` answer's fields: state, done, queue, exposures, alarm, each arm's position
+    (and a cartesian arm's pose: ``kinds``, the arms' kinds where known), homed, projectors.
+
+    Raises:
+        ValueError: an arm's position that is not numbers (named).
+    """
+    f = fields
+    out = {"state": f.get("state"), "done": int(f.get("done", 0)), "queue": int(f.get("queue", 0)),
+           "exposures": int(f["exposures"]) if f.get("exposures", "").isdigit() else None,
+           "alarm": None if f.get("alarm", "-") == "-" else f.get("alarm"), "poses": {}, "positions": {},
+           "homed": {}, "projectors": {}}
+    for arm in arms:
+        if arm not in f:
+            continue
+        try:
+            out["positions"][arm] = q = parse_numbers(f[arm])
+        except ValueError as exc:
+            raise ValueError(f"STATUS position of arm {arm}: {exc}") from None
+        if len(q) == 6 and kinds.get(arm, "cartesian") == "cartesian":
+            out["poses"][arm] = parse_pose(f[arm])
+    for key, into in (("homed", "homed"), ("proj", "projectors")):
+        for item in f.get(key, "").split(","):
+            if ":" in item:
+                name, on = item.split(":")
+                out[into][name] = on == "1"
+    return out

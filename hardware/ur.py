@@ -23,7 +23,8 @@ import time
 
 import numpy as np
 
-from hardware.link import LinkError, Move, MoveState
+from hardware.line import LinkError
+from hardware.motion import Move, MoveState
 from vision.positioner import ArmModel
 
 # getSafetyMode(): what the robot's safety system says, and what the station makes of it.

@@ -21,7 +21,8 @@ import numpy as np
 import serial
 
 from hardware.boards import CYCLES_PER_US, Board, build
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink
+from hardware.motion import MoveState
 from hardware.protocol import ESTOP_BYTE, HEARTBEAT_BYTE, Command, parse_reply, unframe
 
 TICK_US = 100.0

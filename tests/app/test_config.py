@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from app.config import ConfigError, arm_transforms, load_config
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink
+from hardware.motion import MoveState
 from hardware.sim import DEFAULT_T_CAM_BASE
 
 

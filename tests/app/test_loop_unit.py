@@ -15,7 +15,7 @@ from app.config import AlignmentConfig, LoopConfig, LoopSettings
 from app.frames import MeasuredFrame
 from app.loop import ApprovalLoop, State
 from app.refusals import Conflict, Locked, NotFound
-from hardware.link import Move, MoveState
+from hardware.motion import Move, MoveState
 from hardware.protocol import ERR_STEP
 from vision.geometry import Axis, Transform, rotation_about, unit
 from vision.planner import misalignment

@@ -418,18 +418,18 @@ def test_a_controller_that_stops_reading_is_a_fault_and_stalls_not_the_estop(rel
         assert "does not answer" in status["controllers"][0]["unresponsive"]
         # A write that blocks on the full line (heartbeat bytes, which a controller ignores),
         # holding the link's write lock for as long as it blocks:
-        link._port.write_timeout = 30.0
+        link._line._port.write_timeout = 30.0
         writer = threading.Thread(target=lambda: link._write(HEARTBEAT_BYTE * 65536), daemon=True)
         writer.start()
-        wait_until(lambda: link._write_lock.locked(), 5.0, "the blocked write")
+        wait_until(lambda: link._line._write_lock.locked(), 5.0, "the blocked write")
         r = released.post("/api/v1/estop", headers=V)
         assert r.status_code == 200 and r.json()["state"] == "estopped"
-        assert writer.is_alive() and link._write_lock.locked()  # answered while the write still blocked
+        assert writer.is_alive() and link._line._write_lock.locked()  # answered while the write still blocked
     finally:
         c.faults.hang_at_s = None
     writer.join(timeout=30)
     assert not writer.is_alive()
-    link._port.write_timeout = link.write_timeout_s
+    link._line._port.write_timeout = link.write_timeout_s
     wait_until(lambda: not link.unresponsive and link.estop_confirmed, 10.0, "the controller heard again")
 
 

@@ -9,7 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink
+from hardware.motion import MoveState
 from hardware.protocol import ERR_ALARM, ERR_NOT_AT, ERR_NOT_HOMED, ERR_WORKSPACE
 
 from tests.firmware.conftest import KINDS, Rig

@@ -11,7 +11,8 @@ import pytest
 
 from hardware.camera import CameraError, OpenCVCamera, Recorder, ReplaySource
 from hardware.lighting import Lighting, LitFrames
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink
+from hardware.motion import MoveState
 from hardware.sim import start_sim_station
 from vision.geometry import angle_between_deg, distance_to_line
 from vision.measure import Pipeline

@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink
+from hardware.motion import MoveState
 from hardware.protocol import (ERR_ALARM, ERR_ARGS, ERR_STEP, ERR_WORKSPACE, FrameError, checksum, crc16, frame,
                                unframe)
 from hardware.sim.arms import SimArms

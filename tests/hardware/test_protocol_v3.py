@@ -12,7 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from hardware.link import ControllerLink, MoveState
+from hardware.link import ControllerLink
+from hardware.motion import MoveState
 from hardware.protocol import ERR_NOT_AT, ERR_NOT_HOMED
 from hardware.sim.arms import SimArms
 from hardware.sim.controller import SimController

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from hardware.link import MoveState
+from hardware.motion import MoveState
 from hardware.ur import URController, position_of, tcp_pose_of
 
 
