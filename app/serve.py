@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import socket
 import sys
@@ -26,6 +27,7 @@ def serve(args: argparse.Namespace) -> int:
 
     from serial import SerialException
 
+    from app.api.connections import QuietRepeats, guarded_h11
     from app.api.deps import TokenError, Tokens
     from app.api.main import create_app
     from app.station import Station
@@ -79,8 +81,12 @@ def serve(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _interrupt)
         try:
             # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
+            # Connections capped and their headers timed (slowloris), repeated errors said once.
+            quiet = QuietRepeats()
+            for name in ("asyncio", "uvicorn.error"):
+                logging.getLogger(name).addFilter(quiet)
             uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False,
-                        ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
+                        ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key, http=guarded_h11())
         except KeyboardInterrupt:
             pass
     finally:

@@ -6,7 +6,8 @@ Targets (the safety issue): e-stop answered in 50 ms median and 200 ms at most, 
 while a viewer uploads decompression bombs, loops on ``/scene.glb`` and 20 more viewers
 watch the stream, the move stopped before its next step; with the controller missing the
 e-stop byte, the motion still halted within 1 s; camera loss with a proposal open: the
-approval refused and ``fault`` within 2 s; a NaN in the config refused (422); a release
+approval refused and ``fault`` within 2 s; 1,100 connections held with their headers never
+finished (slowloris): the e-stop as fast, ``/status`` under 250 ms; a NaN in the config refused (422); a release
 never clears an e-stop pressed after it began (50 trials). The controllers issue: with a
 controller per arm, each confirms the e-stop (the slowest within 200 ms); a controller
 that restarts mid-move (its ``ok`` lost too) puts the station in fault, the restart
@@ -18,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import socket
 import struct
 import subprocess
 import sys
@@ -32,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.api.connections import MAX_CONNECTIONS
 from app.serve import free_port
 
 OPERATOR, VIEWER, ADMIN = "bench-operator-token", "bench-viewer-token-1", "bench-admin-token-01"
@@ -208,6 +211,54 @@ def abuse(server: Server, viewers: int = 20):
             t.join(timeout=30)
 
 
+@contextmanager
+def slowloris(server: Server, held: int = 1100):
+    """A client holding up to ``held`` connections, each with its request's headers never
+    finished, opening a new one for each the server closes; yields its counts."""
+    stop = threading.Event()
+    counts = {"opened": 0, "refused": 0, "open": 0}
+    partial = b"GET /api/v1/status HTTP/1.1\r\nHost: station\r\nX-Slow: "
+
+    def flood() -> None:
+        socks: list[socket.socket] = []
+        while not stop.is_set():
+            socks = [s for s in socks if not _closed(s)]
+            counts["open"] = len(socks)
+            while len(socks) < held and not stop.is_set():
+                try:
+                    s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+                    s.sendall(partial)
+                    socks.append(s)
+                    counts["opened"] += 1
+                except OSError:
+                    counts["refused"] += 1
+                    break
+            stop.wait(0.05)
+        for s in socks:
+            s.close()
+
+    thread = threading.Thread(target=flood, daemon=True)
+    thread.start()
+    while counts["opened"] < held and thread.is_alive():
+        time.sleep(0.05)
+    try:
+        yield counts
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+
+def _closed(s: socket.socket) -> bool:
+    """Whether the server closed ``s`` (without waiting)."""
+    s.setblocking(False)
+    try:
+        return s.recv(1) == b""
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True
+
+
 def estop_mid_move(server: Server) -> tuple[float, bool, str]:
     """Approve a proposal of several steps, press the e-stop a second into its motion; the
     e-stop's latency (ms), whether the move stopped then (no step finished after the
@@ -249,6 +300,18 @@ def run(trials: int = 50, presses: int = 5) -> str:
             server.release()
         row("e-stop, idle (20 presses)", f"median {np.median(idle):.1f} ms, max {max(idle):.1f} ms", "50/200",
             np.median(idle) <= 50 and max(idle) <= 200)
+        with slowloris(server) as flood:
+            presses_ms, status_ms = [], []
+            for _ in range(20):
+                presses_ms.append(server.call("POST", "/estop", VIEWER)[2])
+                status_ms.append(server.call("GET", "/status", VIEWER)[2])
+                server.release()
+            opened, still = flood["opened"], flood["open"]
+        row("e-stop, 1,100 half-open connections", f"median {np.median(presses_ms):.1f} ms, "
+            f"max {max(presses_ms):.1f} ms", "50/200", np.median(presses_ms) <= 50 and max(presses_ms) <= 200)
+        row("  /status meanwhile (worst)", f"{max(status_ms):.0f} ms", "250", max(status_ms) <= 250)
+        row("  connections the server held open", f"{still} of {opened} opened", f"<={MAX_CONNECTIONS}",
+            still <= MAX_CONNECTIONS)
         alone = [estop_mid_move(server) for _ in range(presses)]
         lat = [a[0] for a in alone]
         row(f"e-stop mid-move, alone ({presses})", f"median {np.nanmedian(lat):.1f} ms, max {np.nanmax(lat):.1f} ms",

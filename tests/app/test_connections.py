@@ -1,0 +1,116 @@
+"""The server's connections: a flood of half-open ones makes room for the next real request,
+and none waits for its headers longer than the timeout (app/api/connections.py), on a real
+uvicorn server on loopback."""
+
+import asyncio
+import logging
+import socket
+import threading
+
+import pytest
+import uvicorn
+
+from app.api.connections import QuietRepeats, guarded_h11
+from app.serve import free_port
+
+PARTIAL = b"GET /ok HTTP/1.1\r\nHost: station\r\nX-Slow: "  # headers never finished
+
+
+async def app(scope, receive, send):
+    if scope["type"] != "http":
+        return
+    if scope["path"] == "/slow":
+        await asyncio.sleep(1.0)  # longer than the header timeout: a request in progress is not cut
+    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"2")]})
+    await send({"type": "http.response.body", "body": b"ok"})
+
+
+@pytest.fixture
+def server():
+    """A server with the guarded protocol; ``start(max_connections, header_timeout_s)``."""
+    running = []
+
+    def start(max_connections, header_timeout_s):
+        protocol = guarded_h11(max_connections, header_timeout_s)
+        port = free_port()
+        srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, http=protocol, log_level="critical",
+                                            lifespan="off"))
+        thread = threading.Thread(target=srv.run, daemon=True)
+        thread.start()
+        running.append((srv, thread))
+        while not srv.started:
+            if not thread.is_alive():
+                raise RuntimeError("the server did not start")
+            threading.Event().wait(0.01)
+        return port, protocol.admission
+
+    yield start
+    for srv, thread in running:
+        srv.should_exit = True
+        thread.join(timeout=10)
+
+
+def half_open(port: int) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port))
+    s.sendall(PARTIAL)
+    return s
+
+
+def closed_by_server(s: socket.socket, within_s: float = 10.0) -> bool:
+    s.settimeout(within_s)
+    try:
+        return s.recv(1024) == b""
+    except ConnectionResetError:
+        return True
+    except socket.timeout:
+        return False
+
+
+def get(port: int, path: str = "/ok") -> bytes:
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(f"GET {path} HTTP/1.1\r\nHost: station\r\nConnection: close\r\n\r\n".encode())
+        answer = b""
+        while chunk := s.recv(4096):
+            answer += chunk
+        return answer
+
+
+def test_a_flood_of_half_open_connections_makes_room_for_a_real_request(server):
+    port, admission = server(max_connections=20, header_timeout_s=60.0)
+    flood = [half_open(port) for _ in range(60)]
+    # The 40 that waited longest were closed to make room; the 20 newest still wait.
+    assert all(closed_by_server(s) for s in flood[:40])
+    assert len(admission.open) == 20
+    answer = get(port)
+    assert answer.startswith(b"HTTP/1.1 200") and answer.endswith(b"ok")
+    assert closed_by_server(flood[40])  # the longest waiting, closed for the request
+    for s in flood:
+        s.close()
+
+
+def test_no_connection_waits_for_its_headers_past_the_timeout(server):
+    port, admission = server(max_connections=20, header_timeout_s=0.5)
+    assert closed_by_server(half_open(port))
+    # After an answer, a second request's headers trickled in: closed as well.
+    s = socket.create_connection(("127.0.0.1", port), timeout=10)
+    s.sendall(b"GET /ok HTTP/1.1\r\nHost: station\r\n\r\n")
+    assert s.recv(4096).startswith(b"HTTP/1.1 200")
+    s.sendall(PARTIAL)
+    assert closed_by_server(s)
+    # A request in progress longer than the timeout is answered, not cut.
+    assert get(port, "/slow").endswith(b"ok")
+
+
+def test_a_repeated_error_is_logged_once_per_period():
+    records = []
+    log = logging.getLogger("trussalign-test-quiet")
+    log.addFilter(QuietRepeats(period_s=3600.0))
+    log.addHandler(type("H", (logging.Handler,), {"emit": lambda self, r: records.append(r.getMessage())})())
+    log.propagate = False
+    for _ in range(1000):
+        try:
+            raise OSError(24, "Too many open files")
+        except OSError:
+            log.error("socket.accept() out of system resource", exc_info=True)
+    log.error("another error")
+    assert records == ["socket.accept() out of system resource", "another error"]
