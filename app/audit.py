@@ -8,7 +8,7 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS events (
@@ -27,6 +27,14 @@ CREATE INDEX IF NOT EXISTS events_proposal ON events (proposal_id);
 class AuditError(RuntimeError):
     """An event that must be recorded before its action (a command's write-ahead, an
     approval) could not be: the action is not taken."""
+
+
+COLUMNS = "id, ts, kind, proposal_id, move_id, who, detail"  # an event's, as ``_event`` reads them
+
+
+def _event(row: tuple) -> dict:
+    return {"id": row[0], "ts": row[1], "kind": row[2], "proposal_id": row[3], "move_id": row[4], "who": row[5],
+            "detail": json.loads(row[6])}
 
 
 class AuditLog:
@@ -80,7 +88,7 @@ class AuditLog:
 
     def events(self, *, limit: int = 200, kind: str | None = None, proposal_id: str | None = None) -> list[dict]:
         """The newest events first."""
-        query = "SELECT id, ts, kind, proposal_id, move_id, who, detail FROM events"
+        query = f"SELECT {COLUMNS} FROM events"
         where, args = [], []
         if kind is not None:
             where.append("kind = ?")
@@ -94,8 +102,24 @@ class AuditLog:
         args.append(limit)
         with self._read_lock:
             rows = self._reader.execute(query, args).fetchall()
-        return [{"id": r[0], "ts": r[1], "kind": r[2], "proposal_id": r[3], "move_id": r[4], "who": r[5],
-                 "detail": json.loads(r[6])} for r in rows]
+        return [_event(r) for r in rows]
+
+    def pages(self, newest: int, size: int = 500) -> Iterator[list[dict]]:
+        """The newest ``newest`` events as they are now, oldest first, ``size`` at a time:
+        each page is a read of its own, so a long export never holds the log (nor the
+        memory) for long."""
+        with self._read_lock:
+            first, last = self._reader.execute(
+                "SELECT MIN(id), MAX(id) FROM (SELECT id FROM events ORDER BY id DESC LIMIT ?)", (newest,)).fetchone()
+        after = (first or 1) - 1
+        while last is not None and after < last:
+            with self._read_lock:
+                rows = self._reader.execute(f"SELECT {COLUMNS} FROM events WHERE id > ? AND id <= ? ORDER BY id LIMIT ?",
+                                            (after, last, size)).fetchall()
+            if not rows:
+                return
+            yield [_event(r) for r in rows]
+            after = rows[-1][0]
 
     def unfinished_commands(self) -> list[dict]:
         """The move commands with no outcome recorded and not yet reconciled (a stop, or a

@@ -158,10 +158,14 @@ class RateLimit:
         self._buckets[key] = (level - 1.0, now)
 
 
-# The expensive routes' limits: requests a second and burst, per token. A GLB export is
-# an engineer's download (each costs a tenth of a second of the machine), a measurement an
-# integrator's script.
-RATE_LIMITS = {"measure": (2.0, 4), "scene": (0.5, 2)}
+# Limits per token: requests a second and burst. Every route of the API counts against
+# "api" (a script's loop, not a flood); the downloads made anew at each request (a PNG of
+# the frame, the history and its CSV over the audit log) against "downloads" as well; a GLB
+# export is an engineer's download (each costs a tenth of a second of the machine), a
+# measurement an integrator's script. The e-stop and the status are never limited.
+RATE_LIMITS = {"api": (50.0, 100), "downloads": (2.0, 6), "measure": (2.0, 4), "scene": (0.5, 2)}
+DOWNLOADS = ("/api/v1/frame.png", "/api/v1/history", "/api/v1/history.csv")
+UNLIMITED = ("/api/v1/estop", "/api/v1/status")
 TARPIT_S = 1.0  # the longest a refused request is held before its 429
 
 
@@ -179,6 +183,37 @@ def limited(name: str, role: Role = Role.VIEWER):
         return who
 
     return dependency
+
+
+class RateGuard:
+    """ASGI middleware for ``/api/``: each request of a valid token takes one from its
+    "api" bucket (and "downloads", for those), before the route runs; beyond, 429. The
+    e-stop and the status pass first, never counted. A request without a valid token is the
+    route's to refuse (401)."""
+
+    def __init__(self, app: ASGIApp, *, tokens: Callable[[], object], limits: Callable[[], dict[str, RateLimit]]):
+        self.app = app
+        self.tokens = tokens
+        self.limits = limits
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or not path.startswith("/api/") or path in UNLIMITED:
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        query = {k: v[0] for k, v in parse_qs(scope.get("query_string", b"").decode("latin-1")).items()}
+        try:
+            who = self.tokens().principal(token_of(headers, query))
+        except HTTPException:
+            return await self.app(scope, receive, send)
+        limits = self.limits()
+        try:
+            await limits["api"].take(who)
+            if path in DOWNLOADS:
+                await limits["downloads"].take(who)
+        except HTTPException as exc:
+            return await _refuse(send, exc.status_code, exc.detail, exc.headers)
+        await self.app(scope, receive, send)
 
 
 # Every answer: never shown inside another site's frame, its URL (with a page's token) never

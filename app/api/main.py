@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
-from app.api.guard import HeavyWork, RequestGuard, SecurityHeaders, rate_limits
+from app.api.guard import HeavyWork, RateGuard, RequestGuard, SecurityHeaders, rate_limits
 from app.api.hub import FrameHub
 from app.api.models import refusals
 from app.api.status import status_of
@@ -34,8 +34,10 @@ DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"
 # How each typed refusal of the station reads over HTTP: one place, not a try block per route.
 ERROR_STATUS = {NotFound: 404, Conflict: 409, Locked: 423, CalibrationRefused: 422, AuditError: 503}
 
-# Every route may answer these (the token's check, the values' validation).
-COMMON_ERRORS = refusals(401, 403, 422)
+# Every route may answer these (the token's check, the values' validation, the rate limit;
+# the e-stop and the status are never limited).
+COMMON_ERRORS = refusals(401, 403, 422, 429)
+UNLIMITED_ERRORS = refusals(401, 403, 422)
 
 
 def create_app(station: Station, tokens: Tokens) -> FastAPI:
@@ -58,10 +60,12 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
                               "admin (config). The e-stop accepts any valid token.")
     app.state.station, app.state.tokens, app.state.heavy, app.state.hub = station, tokens, heavy, hub
     app.state.limits = rate_limits()
+    app.add_middleware(RateGuard, tokens=lambda: app.state.tokens, limits=lambda: app.state.limits)
     app.add_middleware(RequestGuard, tokens=lambda: app.state.tokens)
     app.add_middleware(SecurityHeaders)
     for module in ROUTES:
-        app.include_router(module.router, prefix="/api/v1", responses=COMMON_ERRORS)
+        app.include_router(module.router, prefix="/api/v1",
+                           responses=UNLIMITED_ERRORS if module in (estop, status) else COMMON_ERRORS)
 
     for error, code in ERROR_STATUS.items():
         async def refuse(request: Request, exc: Exception, code: int = code) -> JSONResponse:

@@ -7,6 +7,7 @@ import schemathesis
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 from hypothesis import HealthCheck, given, settings
 
+from app.api.guard import RateLimit
 from tests.app.conftest import A, O, V, served_station
 
 pytestmark = pytest.mark.slow
@@ -20,6 +21,9 @@ def client(tmp_path_factory):
     with served_station(tmp_path_factory.mktemp("data"), seed=11) as c:
         c.station.frames.fresh(0.0)  # a frame measured: no 503 "no frame yet"
         c.app.state.hub.publish(c.station.frames.latest)
+        # The rate limits have their own tests (test_safety); here they would only make the
+        # fuzzer wait out each refusal.
+        c.app.state.limits = {name: RateLimit(1000.0, 1000) for name in c.app.state.limits}
         yield c
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from app.api.deps import Role, TokenError, Tokens
-from app.api.guard import JSON_BYTES, HeavyWork, RequestGuard
+from app.api.guard import JSON_BYTES, HeavyWork, RateLimit, RequestGuard
 from app.config import AuthConfig, StationConfig
 from app.loop import State
 from app.refusals import Conflict
@@ -113,7 +113,9 @@ def test_the_estop_needs_neither_the_thread_pool_nor_the_heavy_worker(released, 
     # 3 of the second (its worker and its queue).
     monkeypatch.setattr(client.station.audit, "events", lambda **kw: (gate.wait(20), [])[1])
     monkeypatch.setattr(client.station.scene, "glb", lambda: (gate.wait(20), b"")[1])
-    client.app.state.limits["scene"].burst = 100
+    # As many tokens would (one token's downloads are limited: test_every_route_is_limited_per_token_...).
+    for name in ("api", "downloads", "scene"):
+        monkeypatch.setitem(client.app.state.limits, name, RateLimit(1000.0, 1000))
     results = []
     threads = [threading.Thread(target=lambda: results.append(client.get("/api/v1/history", headers=V).status_code))
                for _ in range(45)]
@@ -219,13 +221,53 @@ def test_short_and_named_tokens(monkeypatch):
 
 
 def test_rate_limit_per_token(client, monkeypatch):
-    from app.api.guard import RateLimit
 
     monkeypatch.setitem(client.app.state.limits, "measure", RateLimit(0.001, 2))
     codes = [client.post("/api/v1/measure", headers=V, files={"image": ("x.png", b"junk")}).status_code
              for _ in range(3)]
     assert codes[:2] == [415, 415] and codes[2] == 429
     assert client.post("/api/v1/measure", headers=O, files={"image": ("x.png", b"junk")}).status_code == 415
+
+
+def test_every_route_is_limited_per_token_but_the_estop_and_the_status(released, monkeypatch):
+    """A viewer looping on the downloads (the CSV over the audit log, the history) is
+    refused beyond its bucket, on every route of the API; its e-stop and status still pass
+    at once, and another token is not affected."""
+
+    client = released
+    monkeypatch.setitem(client.app.state.limits, "downloads", RateLimit(0.001, 3))
+    monkeypatch.setitem(client.app.state.limits, "api", RateLimit(0.001, 6))
+    codes = [client.get(path, headers=V).status_code
+             for path in ("/api/v1/history.csv?table=steps", "/api/v1/history.csv?table=audit", "/api/v1/history",
+                          "/api/v1/history")]
+    assert codes[:3] == [200, 200, 200] and codes[3] == 429, codes
+    r = client.get("/api/v1/history", headers=V)
+    assert r.status_code == 429 and float(r.headers["retry-after"]) > 0 and "at most" in r.json()["detail"]
+    # Five taken from the api bucket so far (the refused download too): one more, then 429.
+    codes = [client.get("/api/v1/measurement", headers=V).status_code for _ in range(3)]
+    assert codes == [200, 429, 429], codes
+    assert client.get("/api/v1/status", headers=V).status_code == 200
+    assert client.post("/api/v1/estop", headers=V).status_code == 200
+    assert client.get("/api/v1/history", headers=O).status_code == 200  # another token, its own buckets
+
+
+def test_the_audit_csv_is_streamed_a_page_at_a_time(released):
+    """The CSV over the audit log reads it in pages (each a read of its own) and gives, oldest
+    first, exactly the newest events as they were when it began."""
+    import csv
+    import io
+
+    audit = released.station.audit
+    for i in range(1234):
+        audit.record("bench", n=i)
+    newest = audit.events(limit=1100)
+    pages = list(audit.pages(1100, size=500))
+    assert [len(p) for p in pages] == [500, 500, 100]
+    assert [e for p in pages for e in p] == newest[::-1]
+    r = released.get("/api/v1/history.csv?table=audit&limit=1100", headers=O)
+    rows = list(csv.DictReader(io.StringIO(r.text)))
+    ids = [int(row["id"]) for row in rows]
+    assert ids == sorted(ids) and ids[-1] >= newest[0]["id"] and len(rows) == 1100
 
 
 def _proposal(station, timeout=20.0):

@@ -17,7 +17,7 @@ async def estop(station: StationDep, who: Viewer) -> EstopOut:
     return EstopOut(state=loop.state.value, reason=loop.reason, revision=loop.revision)
 
 
-@router.post("/estop/release", responses=refusals(409))
+@router.post("/estop/release", responses=refusals(409, 429))
 def release(station: StationDep, who: Operator) -> ReleaseOut:
     """Leave the e-stop (or fault) state; resets the controller's alarm. Operator role."""
     station.loop.release(who.name)

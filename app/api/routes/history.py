@@ -1,12 +1,14 @@
 import csv
 import io
 import json
-from typing import Any, Literal
+from typing import Any, Iterator, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query
+from fastapi.responses import StreamingResponse
 
 from app.api.deps import StationDep, Viewer
 from app.api.models import HistoryOut
+from app.audit import COLUMNS
 
 router = APIRouter(tags=["history"])
 
@@ -31,20 +33,31 @@ def _flat(row: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-@router.get("/history.csv", response_class=Response, responses={200: {"content": {"text/csv": {}}}})
+@router.get("/history.csv", response_class=StreamingResponse, responses={200: {"content": {"text/csv": {}}}})
 def history_csv(station: StationDep, _: Viewer, table: Literal["steps", "audit"] = "steps",
-                limit: int = Query(5000, ge=1, le=100000)) -> Response:
+                limit: int = Query(5000, ge=1, le=100000)) -> StreamingResponse:
     """The session's steps, or the newest audit-log events (oldest first), as a CSV file for a
     spreadsheet: nested fields as dotted columns (``before.angle_deg``), an event's detail as
-    JSON."""
+    JSON. Streamed a page at a time; a client that goes stops it."""
     if table == "steps":
         rows = [_flat(r) for r in station.loop.history]
+        pages: Iterator[list[dict]] = iter([rows])
+        columns = list(dict.fromkeys(k for r in rows for k in r))
     else:
-        rows = [{**e, "detail": json.dumps(e["detail"])} for e in reversed(station.audit.events(limit=limit))]
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    text = io.StringIO()
-    writer = csv.DictWriter(text, columns, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    return Response(text.getvalue(), media_type="text/csv",
-                    headers={"Content-Disposition": f'attachment; filename="trussalign-{table}.csv"'})
+        pages = ([{**e, "detail": json.dumps(e["detail"])} for e in page] for page in station.audit.pages(limit))
+        columns = [c.strip() for c in COLUMNS.split(",")]
+
+    def lines() -> Iterator[str]:
+        text = io.StringIO()
+        writer = csv.DictWriter(text, columns, lineterminator="\n")
+        writer.writeheader()
+        for page in pages:
+            writer.writerows(page)
+            yield text.getvalue()
+            text.seek(0)
+            text.truncate()
+        if text.tell():
+            yield text.getvalue()
+
+    return StreamingResponse(lines(), media_type="text/csv",
+                             headers={"Content-Disposition": f'attachment; filename="trussalign-{table}.csv"'})
