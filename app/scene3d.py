@@ -12,9 +12,14 @@ proposal's items change only with the proposal.
 
 from __future__ import annotations
 
+import hmac
+import http
 import math
+import secrets
 import threading
 import time
+from contextlib import contextmanager
+from typing import Iterator
 
 import numpy as np
 import trimesh
@@ -217,6 +222,7 @@ class LiveScene(StationScene):
     def __init__(self, *, host: str, port: int, rate_hz: float = 4.0, **kwargs):
         super().__init__(**kwargs)
         self.host, self.port = host, port
+        self.secret = secrets.token_urlsafe(24)  # the relay's, sent as RELAY_HEADER
         self.server = None
         self._period = 1.0 / rate_hz
         self._stop = threading.Event()
@@ -234,8 +240,17 @@ class LiveScene(StationScene):
     def start(self) -> None:
         import viser
 
-        # Loopback only: the page reaches it through the authenticated relay (/api/v1/viser/ws).
-        self.server = viser.ViserServer(host="127.0.0.1", port=self.port, verbose=False)
+        # Loopback only, and only for the station's relay (/api/v1/viser/ws: a token, the
+        # Origin) with the secret it alone holds: a browser cannot set a header on a
+        # WebSocket's handshake, so no page of any site reaches viser past the relay.
+        with _relay_only(self.secret) as applied:
+            self.server = viser.ViserServer(host="127.0.0.1", port=self.port, verbose=False)
+        if not applied or self.server.get_port() != self.port:
+            taken = self.server.get_port()
+            self.server.stop()
+            raise OSError(f"the 3-D view (viser) could not take port {self.port}: "
+                          + (f"it is in use (viser moved to {taken}); choose another --port"
+                             if applied else "viser no longer serves through websockets' serve(): relay check missing"))
         self.server.gui.configure_theme(show_share_button=False)
         # Its share button's request would open a public tunnel: refused, whoever sends it.
         self.server.request_share_url = lambda verbose=True: None
@@ -390,6 +405,39 @@ class LiveScene(StationScene):
             self._thread.join(timeout=2)
         if self.server is not None:
             self.server.stop()
+
+
+RELAY_HEADER = "X-Trussalign-Relay"
+
+
+@contextmanager
+def _relay_only(secret: str) -> Iterator[list[bool]]:
+    """While a viser server starts: every request to it (handshake or file) without
+    ``RELAY_HEADER: secret`` is refused (403) before viser sees it. viser starts its server
+    with ``websockets.asyncio.server.serve`` within its constructor; the list yielded says
+    whether that happened (else nothing was guarded, and the caller must not go on)."""
+    import websockets.asyncio.server as server
+
+    original, applied = server.serve, []
+
+    def serve(handler, *args, process_request=None, **kwargs):
+        def check(connection, request):
+            if not hmac.compare_digest(request.headers.get(RELAY_HEADER, ""), secret):
+                return connection.respond(http.HTTPStatus.FORBIDDEN, "the 3-D view is reached through the station\n")
+            return process_request(connection, request) if process_request is not None else None
+
+        applied.append(True)
+        return original(handler, *args, process_request=check, **kwargs)
+
+    with _SERVE_PATCH:
+        server.serve = serve
+        try:
+            yield applied
+        finally:
+            server.serve = original
+
+
+_SERVE_PATCH = threading.Lock()  # one viser server starting at a time
 
 
 def _wxyz_of(R: np.ndarray) -> np.ndarray:

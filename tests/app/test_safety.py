@@ -381,8 +381,43 @@ def test_the_3d_view_has_one_door(tmp_path):
             with c.websocket_connect("/api/v1/viser/ws?token=v", subprotocols=proto,
                                      headers={"origin": "http://testserver"}) as ws:
                 assert len(ws.receive_bytes()) > 0  # viser's own messages, relayed
+        # Straight to viser's port, as a page of any site could (a browser sets no header of
+        # its own on a handshake): refused, its files and its WebSocket alike.
+        import urllib.error
+        import urllib.request
+
+        import websockets.sync.client
+        from websockets.exceptions import InvalidStatus
+
+        from app.scene3d import RELAY_HEADER
+
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10)
+        assert refused.value.code == 403
+        with pytest.raises(InvalidStatus) as refused:
+            websockets.sync.client.connect(f"ws://127.0.0.1:{port}", subprotocols=proto,
+                                           origin="http://evil.example", open_timeout=10)
+        assert refused.value.response.status_code == 403
+        with websockets.sync.client.connect(f"ws://127.0.0.1:{port}", subprotocols=proto, open_timeout=10,
+                                            additional_headers={RELAY_HEADER: st.scene.secret}) as ws:
+            assert len(ws.recv(timeout=10)) > 0  # the relay's own way in
     finally:
         st.stop()
+
+
+def test_serve_does_not_start_when_the_3d_views_port_is_taken(tmp_path):
+    """viser would move to the next free port, and the relay would connect to whatever holds
+    the one asked for: the station refuses to start instead, naming the port."""
+    import socket
+
+    from app.serve import free_port
+
+    port = free_port()
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", port))
+        squatter.listen()
+        with pytest.raises(OSError, match=f"could not take port {port}"):
+            Station(StationConfig(), tmp_path, viser=("127.0.0.1", port)).start()
 
 
 def test_a_dead_frame_thread_is_a_fault_not_a_healthy_status(tmp_path):

@@ -7,6 +7,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request, Response, WebSoc
 from app.api.deps import Principal, Role, StationDep, Viewer, ws_principal, ws_refuse
 from app.api.guard import limited
 from app.api.models import ViserOut, refusals
+from app.scene3d import RELAY_HEADER
 
 router = APIRouter(tags=["scene"])
 
@@ -54,7 +55,8 @@ async def viser_ws(ws: WebSocket) -> None:
         return
     try:
         upstream = await websockets.connect(f"ws://127.0.0.1:{station.viser[1]}", subprotocols=protocols or None,
-                                            max_size=None, compression=None)
+                                            max_size=None, compression=None,
+                                            additional_headers={RELAY_HEADER: station.scene.secret})
     except OSError as exc:
         await ws_refuse(ws, 1011, f"3-D view unreachable: {exc}", asked)
         return
