@@ -417,6 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--config", metavar="STATION.toml", help="station config (default: the simulated station)")
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     v.add_argument("--port", type=int, default=8000, help="port of the page and API (default 8000; viser: port + 1)")
+    v.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                   help="a name the station is reached by, besides the address it binds (repeatable); requests "
+                        "for any other Host are refused (DNS rebinding); default with --host 0.0.0.0: any")
     v.add_argument("--tls-cert", metavar="CERT.pem", help="serve HTTPS with this certificate (with --tls-key)")
     v.add_argument("--tls-key", metavar="KEY.pem", help="the certificate's private key")
     v.set_defaults(func=_serve)

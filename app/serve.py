@@ -29,6 +29,7 @@ def serve(args: argparse.Namespace) -> int:
 
     from app.api.connections import QuietRepeats, guarded_h11
     from app.api.deps import TokenError, Tokens
+    from app.api.guard import LOOPBACK_NAMES
     from app.api.main import create_app
     from app.station import Station
     from hardware.camera import CameraError
@@ -65,7 +66,11 @@ def serve(args: argparse.Namespace) -> int:
         print(f"trussalign serve: cannot start the station: {exc}", file=sys.stderr)
         return 2
     try:
-        app = create_app(station, tokens)
+        # The names this station answers to: the address it binds and loopback's (with
+        # --host 0.0.0.0 any, unless named), and those named.
+        hosts = None if args.host in ("0.0.0.0", "::") and not args.allowed_host else \
+            frozenset({args.host, *LOOPBACK_NAMES, *args.allowed_host} - {"0.0.0.0", "::"})
+        app = create_app(station, tokens, hosts=hosts)
         where = f"{'https' if args.tls_cert else 'http'}://{args.host}:{args.port}/"
         if tokens.generated_operator:
             print(f"trussalign: operator page at {where}?token={tokens.generated_operator}", flush=True)

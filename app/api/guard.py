@@ -13,7 +13,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable
-from urllib.parse import parse_qs
+from urllib.parse import parse_qs, urlsplit
 
 from fastapi import Depends, HTTPException, Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -214,6 +214,33 @@ class RateGuard:
         except HTTPException as exc:
             return await _refuse(send, exc.status_code, exc.detail, exc.headers)
         await self.app(scope, receive, send)
+
+
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+
+
+class HostCheck:
+    """ASGI middleware: a request (or WebSocket) whose ``Host`` is not one of ``allowed``
+    is refused (400) before anything else. A web page that had its own name pointed at this
+    machine (DNS rebinding) sends its own name as the Host, and is refused so."""
+
+    def __init__(self, app: ASGIApp, *, allowed: frozenset[str]):
+        self.app = app
+        self.allowed = frozenset(h.lower() for h in allowed)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        host = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"host"), "")
+        try:
+            name = (urlsplit(f"//{host}").hostname or "").lower()
+        except ValueError:
+            name = ""
+        if name in self.allowed:
+            return await self.app(scope, receive, send)
+        if scope["type"] == "websocket":
+            return await send({"type": "websocket.close", "code": 4400})
+        await _refuse(send, 400, f"host {host!r} is not this station's (serve --allowed-host names more)")
 
 
 # Every answer: never shown inside another site's frame, its URL (with a page's token) never

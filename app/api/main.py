@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import Tokens
-from app.api.guard import HeavyWork, RateGuard, RequestGuard, SecurityHeaders, rate_limits
+from app.api.guard import HeavyWork, HostCheck, RateGuard, RequestGuard, SecurityHeaders, rate_limits
 from app.api.hub import FrameHub
 from app.api.models import refusals
 from app.api.status import status_of
@@ -40,8 +40,9 @@ COMMON_ERRORS = refusals(401, 403, 422, 429)
 UNLIMITED_ERRORS = refusals(401, 403, 422)
 
 
-def create_app(station: Station, tokens: Tokens) -> FastAPI:
-    """The app for a started station; it attaches the stream's hub to it (stopped with it)."""
+def create_app(station: Station, tokens: Tokens, *, hosts: frozenset[str] | None = None) -> FastAPI:
+    """The app for a started station; it attaches the stream's hub to it (stopped with it).
+    ``hosts``: the names it may be reached by (``Host``), or None for any."""
 
     heavy = HeavyWork()
     hub = FrameHub(frames=station.frames, loop=station.loop, camera=station.calibration.camera,
@@ -63,6 +64,8 @@ def create_app(station: Station, tokens: Tokens) -> FastAPI:
     app.add_middleware(RateGuard, tokens=lambda: app.state.tokens, limits=lambda: app.state.limits)
     app.add_middleware(RequestGuard, tokens=lambda: app.state.tokens)
     app.add_middleware(SecurityHeaders)
+    if hosts is not None:
+        app.add_middleware(HostCheck, allowed=hosts)  # added last: the outermost, run first
     for module in ROUTES:
         app.include_router(module.router, prefix="/api/v1",
                            responses=UNLIMITED_ERRORS if module in (estop, status) else COMMON_ERRORS)

@@ -419,3 +419,20 @@ def test_the_page_shows_the_effective_rate_and_the_frames_dropped_on_a_real_like
         assert sum(int(n) for n in reasons.values()) == int(m.group(2))
         assert "lighting uncertain" in reasons
         assert float(m.group(1)) < 15.0  # a pair is two frames and a drop: fewer measured than the camera's
+
+
+def test_a_request_for_another_host_is_refused(server):
+    """DNS rebinding: a page whose own name was pointed at this machine sends its name as the
+    Host; serve answers only its own (the address it binds and loopback's names)."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    url, _ = server
+    port = urlsplit(url).port
+    answers = {}
+    for host in ("evil.example", f"127.0.0.1:{port}", f"localhost:{port}"):
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        conn.request("GET", "/api/v1/status", headers={"Host": host, "Authorization": "Bearer viewer-token-00001"})
+        answers[host.split(":")[0]] = conn.getresponse().status
+        conn.close()
+    assert answers == {"evil.example": 400, "127.0.0.1": 200, "localhost": 200}
