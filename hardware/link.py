@@ -22,8 +22,8 @@ from hardware.estop import EStopSender
 from hardware.line import LinkError, SerialLine
 from hardware.motion import Move, MoveState
 from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_HALTED, ERR_NO_SESSION, ESTOP_BYTE, HEARTBEAT_BYTE,
-                               PROTOCOL_VERSION, Command, FrameError, Reply, format_numbers, parse_reply,
-                               parse_status, unframe)
+                               PROTOCOL_VERSION, Command, FrameError, Reply, format_numbers, frame, parse_reply,
+                               parse_status, sign, signed, unframe)
 from vision.positioner import ArmModel, CapsError, free_model
 
 LIVENESS_S = 1.0  # silence after which the link asks the controller whether it is there
@@ -242,8 +242,14 @@ class ControllerLink:
                 self.corrupt_lines += 1  # an answer we cannot trust is one we did not get
                 return
         if reply.kind == "ok" and reply.seq == 0:
+            body, valid = signed(f"ok N0 {reply.text}")
+            reply = parse_reply(body)
+            claimed = reply.fields.get("protocol", "1")
+            if not claimed.isdigit() or int(claimed) >= 3 and not valid:
+                self.corrupt_lines += 1  # version 3 signs HELLO's answer: unsigned or wrong, not taken
+                return
             # Switch here, in the reader, before the next line the controller sends.
-            self.protocol = int(reply.fields.get("protocol", "1"))
+            self.protocol = int(claimed)
         if reply.kind == "boot" or reply.kind == "err" and reply.code == ERR_NO_SESSION:
             # Before this host's first HELLO, a boot line is only the controller's start.
             if self.boot is not None:
@@ -335,29 +341,38 @@ class ControllerLink:
             self.last_error = why
 
     def _hello(self) -> None:
+        """The handshake. Version 3 signs HELLO and its answer (``protocol.sign``); an older
+        controller's answer, checked by the XOR alone, is taken when the same comes twice."""
         asked = str(PROTOCOL_VERSION)
-        for _ in range(self.retries + 1):
+        unsigned = None  # an older controller's answer, until it comes again
+        for _ in range(2 * (self.retries + 1)):
             args = (asked, f"heartbeat_ms={self.heartbeat_ms}") if asked == "3" else (asked,) if asked != "1" else ()
-            reply = self._exchange(0, Command(0, "HELLO", args).encode(1))
+            body = Command(0, "HELLO", args).body
+            reply = self._exchange(0, frame(sign(body) if asked == "3" else body, 1))
             if reply is not None and reply.kind == "err":
                 asked = "1"  # an old controller that takes no version: plain HELLO, version 1
                 continue
-            if reply is not None and reply.kind == "ok":
-                self.info = reply.fields
-                nxt = int(self.info.get("next", "1"))
-                boot = self.info.get("boot")
-                if boot is not None and self.boot is not None and boot != self.boot:
-                    self._restarted(boot)
-                elif boot is None and nxt <= self._acked:
-                    # A version 2 controller has no boot id, but one that forgot the numbers it
-                    # answered has restarted all the same.
-                    self._restarted(None, f"it says next={nxt} after answering N{self._acked}; "
-                                          "a version 2 controller has no boot id")
-                self.boot = boot
-                self._acked = min(self._acked, nxt - 1)
-                self._seq = itertools.count(max(nxt, next(self._seq)))
-                self._needs_hello = False
-                return
+            if reply is None or reply.kind != "ok":
+                continue
+            if int(reply.fields.get("protocol", "1")) < 3 and reply.text != unsigned:
+                unsigned = reply.text
+                continue
+            self.protocol = int(reply.fields.get("protocol", "1"))
+            self.info = reply.fields
+            nxt = int(self.info.get("next", "1"))
+            boot = self.info.get("boot")
+            if boot is not None and self.boot is not None and boot != self.boot:
+                self._restarted(boot)
+            elif boot is None and nxt <= self._acked:
+                # A version 2 controller has no boot id, but one that forgot the numbers it
+                # answered has restarted all the same.
+                self._restarted(None, f"it says next={nxt} after answering N{self._acked}; "
+                                      "a version 2 controller has no boot id")
+            self.boot = boot
+            self._acked = min(self._acked, nxt - 1)
+            self._seq = itertools.count(max(nxt, next(self._seq)))
+            self._needs_hello = False
+            return
         raise LinkError(f"{self.url}: no answer to HELLO")
 
     def _query_state(self, seq: int) -> str | None:

@@ -55,6 +55,24 @@ def frame(body: str, version: int = 1) -> bytes:
     return raw + b"*" + check.encode("ascii") + b"\n"
 
 
+SIGNATURE = " crc="  # HELLO's and its answer's last word in version 3: the CRC-16 of the rest
+
+
+def sign(body: str) -> str:
+    """``body`` with its own CRC-16 as a last word (``crc=XXXX``). HELLO and its answer
+    travel in version 1's framing, whose XOR misses two flipped bits in one position: in
+    version 3 they carry the CRC inside, as every other line does outside."""
+    return f"{body}{SIGNATURE}{crc16(body.encode('ascii')):04X}"
+
+
+def signed(body: str) -> tuple[str, bool | None]:
+    """``body`` without its signature, and whether the signature matches (None: unsigned)."""
+    head, sep, tail = body.rpartition(SIGNATURE)
+    if not sep or " " in tail:
+        return body, None
+    return head, tail == f"{crc16(head.encode('ascii')):04X}"
+
+
 def unframe(line: bytes, version: int = 1) -> str:
     """The body of a line framed in ``version`` (without the newline).
 
@@ -89,8 +107,12 @@ class Command:
     name: str
     args: tuple[str, ...]
 
+    @property
+    def body(self) -> str:
+        return " ".join([f"N{self.seq}", self.name, *self.args])
+
     def encode(self, version: int = 1) -> bytes:
-        return frame(" ".join([f"N{self.seq}", self.name, *self.args]), version)
+        return frame(self.body, version)
 
 
 def parse_command(body: str) -> Command:

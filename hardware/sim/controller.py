@@ -30,7 +30,7 @@ import numpy as np
 from hardware.protocol import (DEFAULT_HEARTBEAT_MS, ERR_ALARM, ERR_ARGS, ERR_FORMAT, ERR_HALTED, ERR_NO_SESSION,
                                ERR_NOT_AT, ERR_NOT_HOMED, ERR_STEP, ERR_UNKNOWN, ERR_WORKSPACE, ESTOP_BYTE,
                                HEARTBEAT_BYTE, PROTOCOL_VERSION, FrameError, Reply, format_numbers, parse_command,
-                               parse_numbers, unframe)
+                               parse_numbers, parse_reply, sign, signed, unframe)
 from hardware.sim.arms import SimArms
 from hardware.sim.camera import Light
 from hardware.sim.port import SimPort
@@ -320,6 +320,11 @@ class SimController:
                 return
         self._last_heard = time.monotonic()
         if cmd.name == "HELLO":
+            body, valid = signed(cmd.body)
+            if valid is False:  # a signed HELLO that does not match its signature: resend
+                self._send(Reply("rs", 0))
+                return
+            cmd = parse_command(body)
             asked = int(cmd.args[0]) if cmd.args and cmd.args[0].isdigit() else 1
             chosen = max(1, min(asked, self.max_protocol))
             extra = ""
@@ -330,9 +335,11 @@ class SimController:
                 extra = f" boot={self.boot} build={BUILD_ID} heartbeat_ms={hb}"
             else:
                 self.heartbeat_s = 0.0
-            self._send(Reply("ok", cmd.seq, (
-                f"{self.name} protocol={chosen} next={self._last_seq + 1} "
-                f"arms={','.join(self.labels)} projectors={','.join(self.projectors)}{extra}")), version=1)
+            answer = Reply("ok", cmd.seq, (f"{self.name} protocol={chosen} next={self._last_seq + 1} "
+                                           f"arms={','.join(self.labels)} projectors={','.join(self.projectors)}{extra}"))
+            if chosen >= 3:
+                answer = parse_reply(sign(f"ok N{cmd.seq} {answer.text}"))
+            self._send(answer, version=1)
             self.protocol = chosen  # from the next line on, both ways
             self.session = True
             return

@@ -11,7 +11,7 @@ import pytest
 
 from hardware.link import ControllerLink
 from hardware.motion import MoveState
-from hardware.protocol import ERR_ALARM, ERR_NOT_AT, ERR_NOT_HOMED, ERR_WORKSPACE
+from hardware.protocol import ERR_ALARM, ERR_NOT_AT, ERR_NOT_HOMED, ERR_WORKSPACE, frame, sign
 
 from tests.firmware.conftest import KINDS, Rig
 
@@ -40,6 +40,21 @@ def test_handshake_and_capabilities(rig):
     m = link.models["L"]
     assert (m.kind, m.mechanism, m.axes, m.homing) == ("joint", "gonio4", ("a", "b", "y", "z"), True)
     assert link.read_status()["homed"]["L"] is False
+
+
+def test_hello_and_its_answer_are_signed(rig):
+    """Version 3 signs HELLO and its answer inside their version 1 framing: a HELLO whose
+    signature does not match is not acted on (rs); the controller signs its answer (the link
+    takes no unsigned version 3 answer: the handshake above is the proof)."""
+    r, link = rig
+    good = sign(f"N0 HELLO 3 heartbeat_ms={link.heartbeat_ms}")
+    bad = good[:-4] + ("0000" if not good.endswith("0000") else "FFFF")
+    with link._cmd_lock:
+        refused = link._exchange(0, frame(bad, 1))
+        answer = link._exchange(0, frame(good, 1))
+    assert refused is not None and refused.kind == "rs"
+    assert answer.kind == "ok" and answer.fields["protocol"] == "3" and answer.fields["boot"] == link.boot
+    assert "crc" not in answer.fields  # checked, and taken off, by the link's reader
 
 
 def test_homing_then_moves_land_exactly_at_the_pins(rig):

@@ -253,7 +253,9 @@ def test_projectors_slower_than_measured_are_caught_by_the_brightness_check(monk
 
 def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free_running):
     station, link = free_running()
-    lighting = Lighting(link.set_projector, NAMES, latency_s=0.03)
+    # Believed 100 ms (the projectors take 20): longer than a frame period, so that after
+    # each switch some frame is certainly exposed within its uncertain window.
+    lighting = Lighting(link.set_projector, NAMES, latency_s=0.1)
     source = LitFrames(station.camera, lighting)
     truth = StripeTruth(station.scene())
     seen = set()

@@ -2,6 +2,7 @@
 capabilities, absolute guarded moves, homing, the dead-man heartbeat, a restart; the
 controller's record of the motions it made is the truth."""
 
+import binascii
 import json
 import os
 import signal
@@ -14,7 +15,7 @@ import pytest
 
 from hardware.link import ControllerLink
 from hardware.motion import MoveState
-from hardware.protocol import ERR_NOT_AT, ERR_NOT_HOMED
+from hardware.protocol import ERR_NOT_AT, ERR_NOT_HOMED, checksum, frame, parse_reply, sign, signed
 from hardware.sim.arms import SimArms
 from hardware.sim.controller import SimController
 from vision.geometry import Transform
@@ -153,3 +154,56 @@ def test_a_frozen_host_stops_the_arm_within_its_heartbeat(tmp_path):
         host.kill()
         host.wait()
         ctl.close()
+
+
+ANSWER = "ok N0 sim protocol=3 next=7 arms=L,K projectors=L1 boot=0123abcd build=b1 heartbeat_ms=250"
+
+
+def _xor_blind(body: str, a: str, b: str, c: str, d: str) -> str:
+    """``body`` with ``a`` read as ``b`` and ``c`` as ``d``, each one bit off in the same
+    position: an error the XOR of version 1 cannot see."""
+    out = body.replace(a, b, 1).replace(c, d, 1)
+    assert checksum(out.encode()) == checksum(body.encode()) and out != body
+    return out
+
+
+def test_the_signature_is_the_crc16_of_the_rest():
+    # CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) as the standard library computes it.
+    body = "N0 HELLO 3 heartbeat_ms=250"
+    assert sign(body) == f"{body} crc={binascii.crc_hqx(body.encode(), 0xFFFF):04X}"
+    assert signed(sign(body)) == (body, True) and signed(body) == (body, None)
+    assert signed(_xor_blind(sign(body), "HELLO 3", "HELLO 1", "_ms", "_os"))[1] is False
+
+
+def test_a_two_bit_error_in_hellos_answer_is_not_taken():
+    """HELLO's answer travels in version 1's framing: a two-bit error its XOR misses (the
+    next sequence number 7 read as 5, the boot id changed) fails the signature, and the line
+    is dropped as corrupt; the handshake asks again."""
+    link = ControllerLink("loop://")
+    corrupt = _xor_blind(sign(ANSWER), "next=7", "next=5", "boot=0123abcd", "boot=0123abcf")
+    with link._reply_cond:
+        link._pending = 0
+    link._dispatch(frame(corrupt, 1)[:-1])
+    assert link._reply is None and link.corrupt_lines == 1 and link.protocol == 1
+    link._dispatch(frame(sign(ANSWER), 1)[:-1])
+    assert link._reply.fields["next"] == "7" and "crc" not in link._reply.fields and link.protocol == 3
+
+
+def test_an_older_controllers_answer_is_taken_when_the_same_comes_twice(monkeypatch):
+    """Versions 1 and 2 do not sign: an answer is taken once it came twice alike. A version 3
+    answer downgraded on the line (protocol=3 read as 1, its signature's word spoiled) is
+    thus not taken alone: the next, true answer differs from it."""
+    def handshake(*answers):
+        link = ControllerLink("loop://")
+        replies = iter(answers)
+        monkeypatch.setattr(link, "_exchange", lambda seq, line, timeout_s=None: next(replies))
+        link._hello()
+        return link
+
+    v2 = parse_reply("ok N0 old protocol=2 next=4 arms=L projectors=")
+    assert handshake(v2, v2).protocol == 2
+    other = parse_reply("ok N0 old protocol=2 next=6 arms=L projectors=")
+    assert handshake(v2, other, other).info["next"] == "6"
+    downgraded = parse_reply(_xor_blind(sign(ANSWER), "protocol=3", "protocol=1", " crc=", " arc="))
+    link = handshake(downgraded, parse_reply(ANSWER))  # the second as the reader passes it on: checked
+    assert link.protocol == 3 and link.boot == "0123abcd"

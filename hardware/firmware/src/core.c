@@ -246,6 +246,7 @@ static void cmd_hello(uint32_t seq) {
         put(boot_id);
         put(" build=" FW_BUILD " heartbeat_ms=");
         put_u32(heartbeat_ms);
+        if (reply_len + 9 <= REPLY_MAX) reply_len = sign(reply, reply_len); /* far within it */
     }
     send_reply(1);
     protocol = chosen;
@@ -479,6 +480,11 @@ static void cmd_reset(uint32_t seq) {
 static void handle(char *body) {
     /* "N<seq> CMD args..." */
     if (body[0] != 'N') return;
+    if (strncmp(body, "N0 HELLO", 8) == 0 && unsign(body) < 0) { /* signed, and wrong: resend */
+        begin_reply("rs", 0);
+        send_reply(protocol);
+        return;
+    }
     char *p = body + 1;
     char *sp = strchr(p, ' ');
     if (!sp) return;

@@ -1,5 +1,7 @@
 #include "proto.h"
 
+#include <string.h>
+
 uint16_t crc16(const char *s, uint16_t n) {
     uint16_t crc = 0xFFFF;
     for (uint16_t i = 0; i < n; i++) {
@@ -16,6 +18,37 @@ static int8_t hexval(char c) {
     return -1;
 }
 
+static uint8_t hex4(const char *s, uint16_t *out) {
+    uint16_t v = 0;
+    for (uint8_t i = 0; i < 4; i++) {
+        int8_t h = hexval(s[i]);
+        if (h < 0) return 0;
+        v = (uint16_t)((v << 4) | (uint16_t)h);
+    }
+    *out = v;
+    return 1;
+}
+
+int8_t unsign(char *body) {
+    char *sig = 0;
+    for (char *p = strstr(body, SIGNATURE); p; p = strstr(p + 1, SIGNATURE)) sig = p;
+    if (!sig) return 0;
+    const char *hex = sig + sizeof SIGNATURE - 1;
+    uint16_t want;
+    if (strlen(hex) != 4 || !hex4(hex, &want)) return 0;
+    if (crc16(body, (uint16_t)(sig - body)) != want) return -1;
+    *sig = 0;
+    return 1;
+}
+
+uint16_t sign(char *buf, uint16_t len) {
+    static const char hex[] = "0123456789ABCDEF";
+    uint16_t c = crc16(buf, len);
+    for (const char *p = SIGNATURE; *p; p++) buf[len++] = *p;
+    for (int8_t s = 12; s >= 0; s -= 4) buf[len++] = hex[(c >> s) & 0xF];
+    return len;
+}
+
 int16_t unframe(char *line, uint8_t len, uint8_t version) {
     if (len && line[len - 1] == '\r') len--;
     int16_t star = -1;
@@ -25,13 +58,8 @@ int16_t unframe(char *line, uint8_t len, uint8_t version) {
     const char *cs = line + star + 1;
     uint8_t ncs = (uint8_t)(len - star - 1);
     if (version >= 2) {
-        if (ncs != 4) return -1;
-        uint16_t want = 0;
-        for (uint8_t i = 0; i < 4; i++) {
-            int8_t h = hexval(cs[i]);
-            if (h < 0) return -1;
-            want = (uint16_t)((want << 4) | (uint16_t)h);
-        }
+        uint16_t want;
+        if (ncs != 4 || !hex4(cs, &want)) return -1;
         if (crc16(line, (uint16_t)star) != want) return -1;
     } else {
         if (ncs == 0 || ncs > 3) return -1;

@@ -6,6 +6,15 @@
 
 uint16_t crc16(const char *s, uint16_t n);
 
+/* Version 3 signs HELLO and its answer inside (they travel in version 1's framing): the
+ * body's last word is " crc=XXXX", the CRC-16 of what precedes it. */
+#define SIGNATURE " crc="
+/* Checks a body's signature and strips it in place: 1 it matched, 0 there is none, -1 it
+ * is wrong. */
+int8_t unsign(char *body);
+/* Appends the signature of buf's len bytes (room for 9 more). Returns the new length. */
+uint16_t sign(char *buf, uint16_t len);
+
 /* Checks and strips the frame of a line (no newline) in place. Returns the body's length,
  * or -1 when the check is absent or wrong for that version. */
 int16_t unframe(char *line, uint8_t len, uint8_t version);
