@@ -21,12 +21,16 @@ frames, pairs each lit frame with the next certainly dark one, and checks the pa
 its pixels too: a pair whose stripe light (lit minus dark) is far below the recent pairs'
 (a dark frame that carries stripe light, a lit one exposed across a switch) is dropped.
 
-The configured latency is a belief; the first pairs measure it. They are taken well clear
-of the switches (``REFERENCE_MARGIN_S``), and every frame seen in between is judged from
-its pixels against the two: the latest one still carrying the old light, or part of it,
-shows how long the projectors really took, in the timeline's own terms (exposure start
-against the confirmation, or trigger pulses). The timeline then uses the longer of the
-configured and the measured latency, and says so (``status``).
+The configured latency is a belief; the first pairs test it. They are taken well clear of
+the switches (``REFERENCE_MARGIN_S``), and every frame seen in between is judged from its
+pixels against the two. The last one still carrying the old light, or part of it, began
+``late`` after the controller's confirmation (in the timeline's own terms: exposure start,
+or trigger pulses); the first after it with the new light all through began ``switched``
+after it: the projectors took longer than the one and at most the other. Over the
+switches, the shortest ``switched`` bounds a steady latency from above (the latest
+``late`` from below; when they cross, the latency is not steady and the longest
+``switched`` bounds it). The timeline uses that bound, or the configured latency when it is
+longer; ``status`` says all of them.
 """
 
 from __future__ import annotations
@@ -95,7 +99,9 @@ class Lighting:
         self.names = frozenset(names)
         self.latency_s = latency_s
         self.configured_s = latency_s
-        self.measured_s: float | None = None
+        self.measured_s: float | None = None  # the longest the switches take, at most
+        self.late_s: float | None = None  # the latest after a confirmation a frame still carried the old light
+        self._switched: list[float] = []
         self.trigger_period_s = trigger_period_s
         self._history: deque[Switch] = deque(maxlen=HISTORY)
         self._lock = threading.Lock()
@@ -167,28 +173,37 @@ class Lighting:
         return None
 
     def shown(self, switch: Switch, frame: Frame) -> float | None:
-        """The latency ``frame`` shows as the first one lit as ``switch`` left it, with every
-        frame before it seen otherwise: the shortest under which the timeline would not have
-        called those certain. None when the frame carries no evidence to tell."""
+        """How long after ``switch`` was confirmed ``frame`` began, in the timeline's terms:
+        the latency under which the timeline would call it certain (trigger pulses, or its
+        exposure start); negative for a frame begun before. None when the frame carries no
+        evidence to tell."""
         period = self.trigger_period_s
         if frame.trigger is not None and period and switch.pulses:
-            return max(0.0, (frame.trigger - switch.pulses[1] - 1) * period)
+            return (frame.trigger - switch.pulses[1] - 1) * period
         if frame.exposed is not None and math.isfinite(frame.exposed[0]) and math.isfinite(switch.confirmed):
-            return max(0.0, frame.exposed[0] - switch.confirmed)
+            return frame.exposed[0] - switch.confirmed
         return None
 
-    def measured(self, latency_s: float) -> None:
-        """A latency measured from the frames: the timeline uses the longest measured, or the
-        configured one when longer."""
+    def measured(self, late_s: float | None, switched_s: float) -> None:
+        """What a switch showed: a frame that began ``late_s`` after the confirmation still
+        carried the old light (None: none did), one that began ``switched_s`` after it the
+        new light all through; the timeline takes the bound of them all (module docstring)."""
         with self._lock:
-            self.measured_s = max(self.measured_s or 0.0, latency_s)
-            self.latency_s = max(self.configured_s, self.measured_s)
+            self._switched.append(switched_s)
+            if late_s is not None:
+                self.late_s = max(self.late_s if self.late_s is not None else -math.inf, late_s)
+            bound = min(self._switched)
+            if self.late_s is not None and self.late_s >= bound:
+                bound = max(self._switched)  # not steady: the longest a switch took
+            self.measured_s = bound
+            self.latency_s = max(self.configured_s, bound)
 
     def status(self) -> dict:
-        """The projectors' latency: configured, measured (None until the first pairs), used."""
+        """The projectors' latency: configured, measured (its bound from above, and from below
+        the latest a frame still carried the old light: None until the first pairs), used."""
         ms = lambda s: None if s is None else round(s * 1000.0, 1)  # noqa: E731
         return {"configured_ms": ms(self.configured_s), "measured_ms": ms(self.measured_s),
-                "used_ms": ms(self.latency_s)}
+                "late_ms": ms(self.late_s), "used_ms": ms(self.latency_s)}
 
     def _by_time(self, exposed: tuple[float, float], history: list[Switch], margin_s: float) -> frozenset[str] | None:
         a, b = exposed
@@ -335,20 +350,21 @@ class LitFrames:
         return stripe_light(frame.image, before) if want else stripe_light(before, frame.image)
 
     def _measure(self, switch: Switch, seen: list[tuple[Frame, float]], full: float) -> None:
-        """Measure the latency ``switch`` showed from the frames ``seen`` since it, against
-        the ``full`` change of the frame returned well clear after it: the first frame after
-        the last one that did not yet show the whole change."""
+        """What ``switch`` showed of the latency, from the frames ``seen`` since it against
+        the ``full`` change of the frame returned well clear after it: the last frame that
+        did not yet show the whole change, and the first after it."""
         if full <= 0 or not seen:
             return  # no stripe light in view, or no frame but the reference: nothing to tell
-        first = seen[0][0]
+        first, last_old = seen[0][0], None
         for frame, light in seen:
             if light < (1 - SWITCHED_SHARE) * full:
-                first = None
+                first, last_old = None, frame
             elif first is None:
                 first = frame
-        shown = self.lighting.shown(switch, first) if first is not None else None
-        if shown is not None:
-            self.lighting.measured(shown)
+        switched = self.lighting.shown(switch, first) if first is not None else None
+        if switched is not None:
+            late = self.lighting.shown(switch, last_old) if last_old is not None else None
+            self.lighting.measured(late, max(0.0, switched))
 
     def making_s(self) -> float:
         return self.source.making_s()

@@ -8,9 +8,10 @@ slot for as long as it likes, and a thousand of them took the e-stop's request w
 - a connection waiting for a request's headers (just opened, or idle after an answer) is
   closed ``header_timeout_s`` after it began to wait, however it trickles;
 - at most ``max_connections`` are open: a new one beyond that closes the connection that
-  has been waiting longest (never one in the middle of a request), so that a flood of
-  half-open connections makes room for the next real request instead of refusing it. Only
-  when twice that many are all in requests is a new one closed at once.
+  has been trickling its headers longest, else the one waiting longest (never one in the
+  middle of a request), so that a flood of half-open connections makes room for the next
+  real request instead of refusing it. Only when twice that many are all in requests is a
+  new one closed at once.
 
 A WebSocket leaves the count once upgraded (the stream authenticates it at once and ends
 one without a token). A station exposed beyond the machine belongs behind a reverse proxy
@@ -31,35 +32,49 @@ HEADER_TIMEOUT_S = 5.0  # a request's headers must be complete this long after t
 
 
 class Admission:
-    """One server's open connections, and those of them waiting for headers (oldest first)."""
+    """One server's open connections, and those waiting for a request's headers: the ones
+    that sent part of them (trickling) and the others (new, or idle after an answer), each
+    oldest first."""
 
     def __init__(self, max_connections: int):
         self.max_connections = max_connections
         self.open: set[asyncio.Protocol] = set()
         self.waiting: dict[asyncio.Protocol, None] = {}  # insertion-ordered: the oldest first
+        self.trickling: dict[asyncio.Protocol, None] = {}
 
     def admit(self, conn: asyncio.Protocol) -> asyncio.Protocol | None:
-        """Count ``conn`` in; returns the connection to close for it (the longest waiting,
-        or ``conn`` itself when all are in requests and twice the cap are open), or None."""
+        """Count ``conn`` in; returns the connection to close for it, or None. The victim is
+        the one trickling longest, else the one waiting longest: never one in a request, and
+        a connection not yet read (a flood's connections are accepted in a batch before any
+        is read) only when no trickling one is left. When all are in requests and twice the
+        cap are open, ``conn`` itself."""
         self.open.add(conn)
         self.waiting[conn] = None
         if len(self.open) <= self.max_connections:
             return None
-        oldest = next((c for c in self.waiting if c is not conn), None)
-        if oldest is not None:
-            return oldest
+        for queue in (self.trickling, self.waiting):
+            oldest = next((c for c in queue if c is not conn), None)
+            if oldest is not None:
+                return oldest
         return conn if len(self.open) > 2 * self.max_connections else None
 
     def wait(self, conn: asyncio.Protocol) -> None:
+        self.trickling.pop(conn, None)
         self.waiting.pop(conn, None)
         self.waiting[conn] = None  # to the end: its wait begins now
 
+    def trickle(self, conn: asyncio.Protocol) -> None:
+        """Part of a request's headers came, not all."""
+        if self.waiting.pop(conn, 0) is None:
+            self.trickling[conn] = None
+
     def busy(self, conn: asyncio.Protocol) -> None:
         self.waiting.pop(conn, None)
+        self.trickling.pop(conn, None)
 
     def gone(self, conn: asyncio.Protocol) -> None:
         self.open.discard(conn)
-        self.waiting.pop(conn, None)
+        self.busy(conn)
 
 
 def guarded_h11(max_connections: int = MAX_CONNECTIONS, header_timeout_s: float = HEADER_TIMEOUT_S) -> type:
@@ -79,7 +94,8 @@ def guarded_h11(max_connections: int = MAX_CONNECTIONS, header_timeout_s: float 
 
         def data_received(self, data: bytes) -> None:
             super().data_received(data)
-            self._in_request()
+            if not self._in_request():
+                admission.trickle(self)  # part of a request's headers, not all
 
         def on_response_complete(self) -> None:
             self._waiting()
@@ -100,10 +116,14 @@ def guarded_h11(max_connections: int = MAX_CONNECTIONS, header_timeout_s: float 
             self._cancel()
             self._timer = self.loop.call_later(header_timeout_s, self._close)
 
-        def _in_request(self) -> None:
-            if self.cycle is not None and not self.cycle.response_complete and self in admission.waiting:
+        def _in_request(self) -> bool:
+            """Whether a request is in progress (its headers complete): it waits no more."""
+            if self.cycle is None or self.cycle.response_complete:
+                return False
+            if self in admission.waiting or self in admission.trickling:
                 admission.busy(self)
                 self._cancel()
+            return True
 
         def _close(self) -> None:
             self._gone()

@@ -15,10 +15,10 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Callable
 from urllib.parse import parse_qs, urlsplit
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.deps import Principal, Role, require, token_of
+from app.api.deps import Principal, Role, token_of
 
 # Body limits by path prefix (bytes); JSON bodies of the station are small.
 UPLOAD_BYTES = 3 * 32 * 2**20 + 2**20  # /measure: an image, a dark frame and a calibration
@@ -159,13 +159,17 @@ class RateLimit:
 
 
 # Limits per token: requests a second and burst. Every route of the API counts against
-# "api" (a script's loop, not a flood); the downloads made anew at each request (a PNG of
-# the frame, the history and its CSV over the audit log) against "downloads" as well; a GLB
-# export is an engineer's download (each costs a tenth of a second of the machine), a
-# measurement an integrator's script. The e-stop and the status are never limited.
+# "api" (a script's loop, not a flood); some against a bucket of their own as well: the
+# downloads made anew at each request (a PNG of the frame, the history and its CSV over
+# the audit log), a GLB export (an engineer's download: each costs a tenth of a second of
+# the machine), a measurement (an integrator's script). The e-stop and the status are never
+# limited. All are taken before a request's body is read.
 RATE_LIMITS = {"api": (50.0, 100), "downloads": (2.0, 6), "measure": (2.0, 4), "scene": (0.5, 2)}
-DOWNLOADS = ("/api/v1/frame.png", "/api/v1/history", "/api/v1/history.csv")
+BUCKETS = {"/api/v1/frame.png": "downloads", "/api/v1/history": "downloads", "/api/v1/history.csv": "downloads",
+           "/api/v1/measure": "measure", "/api/v1/scene.glb": "scene"}
 UNLIMITED = ("/api/v1/estop", "/api/v1/status")
+# The heavy work's routes: one at a time per token (the worker is shared by all).
+HEAVY = ("/api/v1/measure", "/api/v1/scene.glb", "/api/v1/calibration/compute", "/api/v1/calibration/check")
 TARPIT_S = 1.0  # the longest a refused request is held before its 429
 
 
@@ -174,27 +178,18 @@ def rate_limits() -> dict[str, RateLimit]:
     return {name: RateLimit(rate, burst) for name, (rate, burst) in RATE_LIMITS.items()}
 
 
-def limited(name: str, role: Role = Role.VIEWER):
-    """A dependency: the role's token check, then the app's rate limit ``name``."""
-    check = require(role)
-
-    async def dependency(request: Request, who: Principal = Depends(check)) -> Principal:
-        await request.app.state.limits[name].take(who)
-        return who
-
-    return dependency
-
-
 class RateGuard:
     """ASGI middleware for ``/api/``: each request of a valid token takes one from its
-    "api" bucket (and "downloads", for those), before the route runs; beyond, 429. The
-    e-stop and the status pass first, never counted. A request without a valid token is the
-    route's to refuse (401)."""
+    "api" bucket and from its route's own (``BUCKETS``), and a heavy one (``HEAVY``) waits
+    for none of the same token's: beyond, 429, before the route runs or its body is read.
+    The e-stop and the status pass first, never counted. A request without a valid token is
+    the route's to refuse (401)."""
 
     def __init__(self, app: ASGIApp, *, tokens: Callable[[], object], limits: Callable[[], dict[str, RateLimit]]):
         self.app = app
         self.tokens = tokens
         self.limits = limits
+        self._heavy: set[tuple[str, Role]] = set()  # tokens with a heavy request in progress (event loop only)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         path = scope.get("path", "")
@@ -207,13 +202,23 @@ class RateGuard:
         except HTTPException:
             return await self.app(scope, receive, send)
         limits = self.limits()
+        key = (who.name, who.role)
         try:
             await limits["api"].take(who)
-            if path in DOWNLOADS:
-                await limits["downloads"].take(who)
+            if path in BUCKETS:
+                await limits[BUCKETS[path]].take(who)
+            if path in HEAVY and key in self._heavy:
+                raise HTTPException(429, f"{who.name} has a heavy request in progress: one at a time",
+                                    headers={"Retry-After": "1"})
         except HTTPException as exc:
             return await _refuse(send, exc.status_code, exc.detail, exc.headers)
-        await self.app(scope, receive, send)
+        if path not in HEAVY:
+            return await self.app(scope, receive, send)
+        self._heavy.add(key)
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self._heavy.discard(key)
 
 
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")

@@ -77,8 +77,10 @@ class Server:
         self.port = port
 
     def call(self, method: str, path: str, token: str = OPERATOR, body: bytes | None = None,
-             content_type: str = "application/json", timeout_s: float = 30.0) -> tuple[int, dict | None, float]:
-        """``(status, JSON body or None, elapsed ms)``."""
+             content_type: str = "application/json", timeout_s: float = 30.0,
+             connection_lost_ok: bool = False) -> tuple[int, dict | None, float]:
+        """``(status, JSON body or None, elapsed ms)``; with ``connection_lost_ok`` a connection
+        refused or reset is status 0."""
         request = urllib.request.Request(self.base + path, data=body, method=method,
                                          headers={"Authorization": f"Bearer {token}", "Content-Type": content_type})
         t0 = time.perf_counter()
@@ -87,6 +89,10 @@ class Server:
                 raw, status = r.read(), r.status
         except urllib.error.HTTPError as exc:
             raw, status = exc.read(), exc.code
+        except (urllib.error.URLError, ConnectionError) as exc:
+            if not connection_lost_ok:
+                raise
+            raw, status = str(exc).encode(), 0  # refused or reset: no answer
         elapsed = (time.perf_counter() - t0) * 1000
         try:
             return status, json.loads(raw) if raw else None, elapsed
@@ -301,14 +307,19 @@ def run(trials: int = 50, presses: int = 5) -> str:
         row("e-stop, idle (20 presses)", f"median {np.median(idle):.1f} ms, max {max(idle):.1f} ms", "50/200",
             np.median(idle) <= 50 and max(idle) <= 200)
         with slowloris(server) as flood:
-            presses_ms, status_ms = [], []
+            presses_ms, status_ms, lost = [], [], 0
             for _ in range(20):
-                presses_ms.append(server.call("POST", "/estop", VIEWER)[2])
-                status_ms.append(server.call("GET", "/status", VIEWER)[2])
-                server.release()
+                code, _, ms = server.call("POST", "/estop", VIEWER, connection_lost_ok=True)
+                presses_ms.append(ms)
+                lost += code != 200
+                status_ms.append(server.call("GET", "/status", VIEWER, connection_lost_ok=True)[2])
+                time.sleep(0.6)  # past the release hold-off
+                server.call("POST", "/estop/release", connection_lost_ok=True)
             opened, still = flood["opened"], flood["open"]
+        server.release()
         row("e-stop, 1,100 half-open connections", f"median {np.median(presses_ms):.1f} ms, "
-            f"max {max(presses_ms):.1f} ms", "50/200", np.median(presses_ms) <= 50 and max(presses_ms) <= 200)
+            f"max {max(presses_ms):.1f} ms, {lost} unanswered", "50/200",
+            np.median(presses_ms) <= 50 and max(presses_ms) <= 200 and lost == 0)
         row("  /status meanwhile (worst)", f"{max(status_ms):.0f} ms", "250", max(status_ms) <= 250)
         row("  connections the server held open", f"{still} of {opened} opened", f"<={MAX_CONNECTIONS}",
             still <= MAX_CONNECTIONS)

@@ -10,7 +10,7 @@ import threading
 import pytest
 import uvicorn
 
-from app.api.connections import QuietRepeats, guarded_h11
+from app.api.connections import Admission, QuietRepeats, guarded_h11
 from app.serve import free_port
 
 PARTIAL = b"GET /ok HTTP/1.1\r\nHost: station\r\nX-Slow: "  # headers never finished
@@ -94,11 +94,36 @@ def test_no_connection_waits_for_its_headers_past_the_timeout(server):
     # After an answer, a second request's headers trickled in: closed as well.
     s = socket.create_connection(("127.0.0.1", port), timeout=10)
     s.sendall(b"GET /ok HTTP/1.1\r\nHost: station\r\n\r\n")
-    assert s.recv(4096).startswith(b"HTTP/1.1 200")
+    answer = b""
+    while not answer.endswith(b"ok"):  # the headers and the body may come apart
+        answer += s.recv(4096)
+    assert answer.startswith(b"HTTP/1.1 200")
     s.sendall(PARTIAL)
     assert closed_by_server(s)
     # A request in progress longer than the timeout is answered, not cut.
     assert get(port, "/slow").endswith(b"ok")
+
+
+def test_the_victim_is_a_trickler_before_a_connection_not_yet_read():
+    """A flood is accepted in a batch before any of its connections is read: the real
+    request's connection, accepted among them, has sent nothing the server has read yet. The
+    cap closes those trickling their headers first, oldest first; a connection not yet read
+    only when none trickles; never one in a request."""
+    admission = Admission(max_connections=3)
+    fresh, slow1, slow2, busy, new = (object() for _ in range(5))
+    for conn in (fresh, slow1, slow2):
+        assert admission.admit(conn) is None
+    admission.trickle(slow1)
+    admission.trickle(slow2)
+    assert admission.admit(busy) is slow1  # the longest trickling, not the older fresh one
+    admission.gone(slow1)
+    admission.busy(busy)
+    assert admission.admit(new) is slow2
+    admission.gone(slow2)
+    admission.trickle(new)
+    assert admission.admit(object()) is new
+    admission.gone(new)
+    assert admission.admit(object()) is fresh  # none trickles: the longest waiting
 
 
 def test_a_repeated_error_is_logged_once_per_period():

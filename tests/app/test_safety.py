@@ -13,7 +13,7 @@ import zlib
 import numpy as np
 import pytest
 
-from app.api.deps import Role, TokenError, Tokens
+from app.api.deps import Principal, Role, TokenError, Tokens
 from app.api.guard import JSON_BYTES, HeavyWork, RateLimit, RequestGuard
 from app.config import AuthConfig, StationConfig
 from app.loop import State
@@ -113,21 +113,26 @@ def test_the_estop_needs_neither_the_thread_pool_nor_the_heavy_worker(released, 
     # 3 of the second (its worker and its queue).
     monkeypatch.setattr(client.station.audit, "events", lambda **kw: (gate.wait(20), [])[1])
     monkeypatch.setattr(client.station.scene, "glb", lambda: (gate.wait(20), b"")[1])
-    # As many tokens would (one token's downloads are limited: test_every_route_is_limited_per_token_...).
+    # As many clients would: each with a token of its own (one token's downloads are limited,
+    # and its heavy requests one at a time: test_every_route_is_limited..., test_one_heavy...).
     for name in ("api", "downloads", "scene"):
         monkeypatch.setitem(client.app.state.limits, name, RateLimit(1000.0, 1000))
+    viewers = {f"viewer-{i}".encode(): Principal(Role.VIEWER, f"viewer-{i}") for i in range(4)}
+    tokens = client.app.state.tokens
+    client.app.state.tokens = Tokens({**tokens.by_token, **viewers})  # put back below
+    bearer = lambda i: {"Authorization": f"Bearer viewer-{i}"}  # noqa: E731
     results = []
     threads = [threading.Thread(target=lambda: results.append(client.get("/api/v1/history", headers=V).status_code))
                for _ in range(45)]
-    threads += [threading.Thread(target=lambda: results.append(client.get("/api/v1/scene.glb", headers=V).status_code))
-                for _ in range(3)]
+    threads += [threading.Thread(target=lambda i=i: results.append(
+        client.get("/api/v1/scene.glb", headers=bearer(i)).status_code)) for i in range(3)]
     for t in threads:
         t.start()
     try:
         deadline = time.monotonic() + 10
         while client.app.state.heavy.free() and time.monotonic() < deadline:  # the worker and its queue fill
             time.sleep(0.01)
-        busy = client.get("/api/v1/scene.glb", headers=V)
+        busy = client.get("/api/v1/scene.glb", headers=bearer(3))
         assert busy.status_code == 503 and "busy" in busy.json()["detail"]
         r = client.post("/api/v1/estop", headers=V)
         assert r.status_code == 200 and r.json()["state"] == "estopped"
@@ -137,6 +142,7 @@ def test_the_estop_needs_neither_the_thread_pool_nor_the_heavy_worker(released, 
         gate.set()
         for t in threads:
             t.join()
+        client.app.state.tokens = tokens
     assert results.count(200) == 48
 
 
@@ -249,6 +255,29 @@ def test_every_route_is_limited_per_token_but_the_estop_and_the_status(released,
     assert client.get("/api/v1/status", headers=V).status_code == 200
     assert client.post("/api/v1/estop", headers=V).status_code == 200
     assert client.get("/api/v1/history", headers=O).status_code == 200  # another token, its own buckets
+
+
+def test_one_heavy_request_per_token_at_a_time(released, monkeypatch):
+    """A viewer with a GLB export in progress has its next heavy request refused (429) before
+    its body is read, while another token's is taken."""
+    client = released
+    for name in ("scene", "measure"):
+        monkeypatch.setitem(client.app.state.limits, name, RateLimit(1000.0, 1000))
+    gate, started = threading.Event(), threading.Event()
+    monkeypatch.setattr(client.station.scene, "glb", lambda: (started.set(), gate.wait(20), b"glb")[2])
+    codes = []
+    first = threading.Thread(target=lambda: codes.append(client.get("/api/v1/scene.glb", headers=V).status_code))
+    first.start()
+    try:
+        assert started.wait(10)
+        r = client.post("/api/v1/measure", headers=V, files={"image": ("x.png", b"junk")})
+        assert r.status_code == 429 and "one at a time" in r.json()["detail"]
+        assert client.post("/api/v1/measure", headers=O, files={"image": ("x.png", b"junk")}).status_code == 415
+    finally:
+        gate.set()
+        first.join()
+    assert codes == [200]
+    assert client.post("/api/v1/measure", headers=V, files={"image": ("x.png", b"junk")}).status_code == 415
 
 
 def test_the_audit_csv_is_streamed_a_page_at_a_time(released):

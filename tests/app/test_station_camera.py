@@ -57,10 +57,11 @@ def test_every_recorded_pair_is_lit_and_dark_by_its_pixels(recorded):
         assert abs(truth.share(dark, lit)) < CLEAN, e["id"]
     # The camera's queue and the projectors' latency made the station drop frames, and it says so.
     assert status["dropped_total"] > 0 and status["dropped"]["lighting uncertain"] > 0
-    # The first pairs measured the projectors (20 ms late, at 15 Hz: at most a period more);
-    # the configured 30 ms is the floor.
+    # The first pairs measured the projectors, 20 ms late (less the answer's way back), up to
+    # a frame period (15 Hz) more: the configured 30 ms stands when longer.
     latency = status["projector_latency"]
     assert latency["configured_ms"] == 30.0 and 15.0 <= latency["measured_ms"] <= 20.0 + 1000 / 15
+    assert latency["late_ms"] is None or latency["late_ms"] < 20.0
     assert latency["used_ms"] == max(30.0, latency["measured_ms"])
 
 

@@ -190,9 +190,10 @@ def test_a_latency_believed_too_short_is_measured_from_the_first_pairs(free_runn
     for _ in range(6):
         lit, dark = shares(truth, source.read(timeout_s=30.0))
         assert lit > 1 - CLEAN and abs(dark) < CLEAN, (lit, dark)
-    # Measured from the confirmations on this host: at least the 100 ms less the answer's
-    # way back, and taken in place of the configured 0.
-    assert lighting.measured_s > 0.05 and lighting.latency_s == lighting.measured_s
+    # Frames begun well after the confirmation still carried the old light: the configured 0
+    # is proved too short, and the measured latency (at least the 100 ms less the answer's
+    # way back) is taken in its place.
+    assert lighting.late_s > 0.0 and lighting.measured_s > 0.05 and lighting.latency_s == lighting.measured_s
     assert source.status()["projector_latency"]["configured_ms"] == 0.0
 
 

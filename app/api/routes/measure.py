@@ -1,10 +1,9 @@
 from functools import partial
-from typing import Annotated, Literal
+from typing import Literal
 
-from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
+from fastapi import APIRouter, File, HTTPException, Query, Request, UploadFile
 
-from app.api.deps import Principal, StationDep
-from app.api.guard import limited
+from app.api.deps import StationDep, Viewer
 from app.api.models import MeasureOut, refusals
 from app.api.work import measure_upload
 from vision.calibration import CalibrationError
@@ -23,7 +22,7 @@ async def _read(upload: UploadFile, what: str) -> bytes:
 
 
 @router.post("/measure", responses=refusals(413, 415, 429, 503))
-async def measure(station: StationDep, request: Request, _: Annotated[Principal, Depends(limited("measure"))],
+async def measure(station: StationDep, request: Request, _: Viewer,
                   image: UploadFile = File(...), dark: UploadFile | None = File(None),
                   calibration: UploadFile | None = File(None), method: Literal["fit", "corners"] = Query("fit"),
                   radius_mm: float | None = Query(None, gt=0, allow_inf_nan=False),
@@ -32,7 +31,7 @@ async def measure(station: StationDep, request: Request, _: Annotated[Principal,
     or an uploaded one, as ``trussalign measure`` would. Nothing reaches the arms. An image
     of another size than the calibration's camera is refused from its header, before it is
     decoded; the uploads are parsed and measured in the station's one worker process for
-    heavy requests (503 when busy), at most two a second per token (429)."""
+    heavy requests (503 when busy), one at a time and at most two a second per token (429)."""
     raw = await _read(calibration, "calibration") if calibration is not None else None
     image_bytes = await _read(image, "image")
     dark_bytes = await _read(dark, "dark frame") if dark is not None else None

@@ -1,11 +1,9 @@
 import asyncio
-from typing import Annotated
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Principal, Role, StationDep, Viewer, ws_principal, ws_refuse
-from app.api.guard import limited
+from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
 from app.api.models import ViserOut, refusals
 from app.scene3d import RELAY_HEADER
 
@@ -14,11 +12,10 @@ router = APIRouter(tags=["scene"])
 
 @router.get("/scene.glb", response_class=Response,
             responses={200: {"content": {"model/gltf-binary": {}}}, **refusals(429, 503)})
-async def scene_glb(station: StationDep, request: Request,
-                    _: Annotated[Principal, Depends(limited("scene"))]) -> Response:
+async def scene_glb(station: StationDep, request: Request, _: Viewer) -> Response:
     """The 3-D scene (beams, axes, light planes, stripe points, proposal arrows, ghosts,
     arm base frames) as binary glTF, metres, camera frame. Made in the station's worker for
-    heavy requests (503 when busy), at most two a second per token (429)."""
+    heavy requests (503 when busy), one at a time and one every two seconds per token (429)."""
     glb = await request.app.state.heavy.run(station.scene.glb)
     return Response(glb, media_type="model/gltf-binary",
                     headers={"Content-Disposition": "attachment; filename=trussalign-scene.glb"})
