@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import resource
 import signal
 import socket
 import sys
@@ -86,6 +87,12 @@ def serve(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _interrupt)
         try:
             # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
+            # A flood is accepted in batches before the cap closes its excess: the descriptors
+            # of a batch must not run out (the e-stop's connection would wait for them).
+            soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+            want = hard if hard != resource.RLIM_INFINITY else 65536
+            if soft < want:
+                resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
             # Connections capped and their headers timed (slowloris), repeated errors said once.
             quiet = QuietRepeats()
             for name in ("asyncio", "uvicorn.error"):

@@ -7,11 +7,11 @@ slot for as long as it likes, and a thousand of them took the e-stop's request w
 
 - a connection waiting for a request's headers (just opened, or idle after an answer) is
   closed ``header_timeout_s`` after it began to wait, however it trickles;
-- at most ``max_connections`` are open: a new one beyond that closes the connection that
-  has been trickling its headers longest, else the one waiting longest (never one in the
-  middle of a request), so that a flood of half-open connections makes room for the next
-  real request instead of refusing it. Only when twice that many are all in requests is a
-  new one closed at once.
+- at most ``max_connections`` are open: a new one beyond that closes one of the client
+  address holding the most (a flood's, not the operator's), the one trickling its headers
+  longest, else the one waiting longest (never one in the middle of a request), so that a
+  flood of half-open connections makes room for the next real request instead of refusing
+  it. Only when twice that many are all in requests is a new one closed at once.
 
 A WebSocket leaves the count once upgraded (the stream authenticates it at once and ends
 one without a token). A station exposed beyond the machine belongs behind a reverse proxy
@@ -24,6 +24,7 @@ import asyncio
 import logging
 import math
 import time
+from collections import Counter
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
@@ -32,30 +33,35 @@ HEADER_TIMEOUT_S = 5.0  # a request's headers must be complete this long after t
 
 
 class Admission:
-    """One server's open connections, and those waiting for a request's headers: the ones
-    that sent part of them (trickling) and the others (new, or idle after an answer), each
-    oldest first."""
+    """One server's open connections, by client address, and those waiting for a request's
+    headers: the ones that sent part of them (trickling) and the others (new, or idle after
+    an answer), each oldest first."""
 
     def __init__(self, max_connections: int):
         self.max_connections = max_connections
-        self.open: set[asyncio.Protocol] = set()
+        self.open: dict[asyncio.Protocol, str] = {}  # each connection's client address
+        self.per_address: Counter[str] = Counter()
         self.waiting: dict[asyncio.Protocol, None] = {}  # insertion-ordered: the oldest first
         self.trickling: dict[asyncio.Protocol, None] = {}
 
-    def admit(self, conn: asyncio.Protocol) -> asyncio.Protocol | None:
-        """Count ``conn`` in; returns the connection to close for it, or None. The victim is
-        the one trickling longest, else the one waiting longest: never one in a request, and
-        a connection not yet read (a flood's connections are accepted in a batch before any
-        is read) only when no trickling one is left. When all are in requests and twice the
+    def admit(self, conn: asyncio.Protocol, address: str = "") -> asyncio.Protocol | None:
+        """Count ``conn`` (from ``address``) in; returns the connection to close for it, or
+        None. The victim comes from the address holding the most connections (a flood's, not
+        the operator's), and is its connection trickling longest, else waiting longest:
+        never one in a request, and one not yet read (a flood is accepted in a batch before
+        any of it is read) only when none trickles. When all are in requests and twice the
         cap are open, ``conn`` itself."""
-        self.open.add(conn)
+        self.open[conn] = address
+        self.per_address[address] += 1
         self.waiting[conn] = None
         if len(self.open) <= self.max_connections:
             return None
-        for queue in (self.trickling, self.waiting):
-            oldest = next((c for c in queue if c is not conn), None)
-            if oldest is not None:
-                return oldest
+        busiest = max(self.per_address, key=self.per_address.__getitem__)
+        for mine in (True, False):
+            for queue in (self.trickling, self.waiting):
+                victim = next((c for c in queue if c is not conn and (not mine or self.open[c] == busiest)), None)
+                if victim is not None:
+                    return victim
         return conn if len(self.open) > 2 * self.max_connections else None
 
     def wait(self, conn: asyncio.Protocol) -> None:
@@ -73,7 +79,11 @@ class Admission:
         self.trickling.pop(conn, None)
 
     def gone(self, conn: asyncio.Protocol) -> None:
-        self.open.discard(conn)
+        address = self.open.pop(conn, None)
+        if address is not None:
+            self.per_address[address] -= 1
+            if not self.per_address[address]:
+                del self.per_address[address]
         self.busy(conn)
 
 
@@ -88,7 +98,7 @@ def guarded_h11(max_connections: int = MAX_CONNECTIONS, header_timeout_s: float 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             self._waiting()
-            victim = admission.admit(self)
+            victim = admission.admit(self, self.client[0] if self.client else "")
             if victim is not None:
                 victim._close()
 

@@ -34,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-from app.api.connections import MAX_CONNECTIONS
 from app.serve import free_port
 
 OPERATOR, VIEWER, ADMIN = "bench-operator-token", "bench-viewer-token-1", "bench-admin-token-01"
@@ -149,7 +148,7 @@ def served(seed: int = 1, faults: str = "", extra: str = "", sim: str = ""):
                 raise RuntimeError("trussalign serve did not start")
             threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
             server = Server(port)
-            server.tmp = tmp
+            server.tmp, server.pid = tmp, proc.pid
             deadline = time.monotonic() + 30
             while True:  # the line comes just before uvicorn listens
                 try:
@@ -219,20 +218,23 @@ def abuse(server: Server, viewers: int = 20):
 
 @contextmanager
 def slowloris(server: Server, held: int = 1100):
-    """A client holding up to ``held`` connections, each with its request's headers never
-    finished, opening a new one for each the server closes; yields its counts."""
+    """A client elsewhere on the network (``FLOOD_ADDRESS``) holding up to ``held``
+    connections, each with its request's headers never finished, opening a new one for each
+    the server closes; yields its counts."""
     stop = threading.Event()
-    counts = {"opened": 0, "refused": 0, "open": 0}
+    counts = {"opened": 0, "refused": 0, "held": 0}  # held: the most sockets the server held at once
     partial = b"GET /api/v1/status HTTP/1.1\r\nHost: station\r\nX-Slow: "
 
     def flood() -> None:
         socks: list[socket.socket] = []
         while not stop.is_set():
             socks = [s for s in socks if not _closed(s)]
-            counts["open"] = len(socks)
+            counts["held"] = max(counts["held"], sockets_of(server.pid))
             while len(socks) < held and not stop.is_set():
                 try:
-                    s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+                    # From another address, as a client elsewhere on the network would.
+                    s = socket.create_connection(("127.0.0.1", server.port), timeout=5,
+                                                 source_address=(FLOOD_ADDRESS, 0))
                     s.sendall(partial)
                     socks.append(s)
                     counts["opened"] += 1
@@ -252,6 +254,32 @@ def slowloris(server: Server, held: int = 1100):
     finally:
         stop.set()
         thread.join(timeout=30)
+
+
+FLOOD_ADDRESS = "127.0.0.2"  # loopback too (all of 127/8), but not the operator's address
+
+
+def open_files_limit(pid: int) -> int:
+    """The descriptors process ``pid`` may hold (its soft limit)."""
+    for line in Path(f"/proc/{pid}/limits").read_text().splitlines():
+        if line.startswith("Max open files"):
+            return int(line.split()[3])
+    return 0
+
+
+def sockets_of(pid: int) -> int:
+    """The sockets process ``pid`` holds open now (its descriptors, as the kernel lists them)."""
+    try:
+        fds = list(Path(f"/proc/{pid}/fd").iterdir())
+    except OSError:
+        return 0
+    count = 0
+    for fd in fds:
+        try:
+            count += os.readlink(fd).startswith("socket:")
+        except OSError:
+            pass  # closed meanwhile
+    return count
 
 
 def _closed(s: socket.socket) -> bool:
@@ -306,6 +334,7 @@ def run(trials: int = 50, presses: int = 5) -> str:
             server.release()
         row("e-stop, idle (20 presses)", f"median {np.median(idle):.1f} ms, max {max(idle):.1f} ms", "50/200",
             np.median(idle) <= 50 and max(idle) <= 200)
+        baseline = sockets_of(server.pid)  # its own: listening, viser, the relay, the controller
         with slowloris(server) as flood:
             presses_ms, status_ms, lost = [], [], 0
             for _ in range(20):
@@ -315,14 +344,15 @@ def run(trials: int = 50, presses: int = 5) -> str:
                 status_ms.append(server.call("GET", "/status", VIEWER, connection_lost_ok=True)[2])
                 time.sleep(0.6)  # past the release hold-off
                 server.call("POST", "/estop/release", connection_lost_ok=True)
-            opened, still = flood["opened"], flood["open"]
+            opened, held = flood["opened"], flood["held"]
         server.release()
         row("e-stop, 1,100 half-open connections", f"median {np.median(presses_ms):.1f} ms, "
             f"max {max(presses_ms):.1f} ms, {lost} unanswered", "50/200",
             np.median(presses_ms) <= 50 and max(presses_ms) <= 200 and lost == 0)
         row("  /status meanwhile (worst)", f"{max(status_ms):.0f} ms", "250", max(status_ms) <= 250)
-        row("  connections the server held open", f"{still} of {opened} opened", f"<={MAX_CONNECTIONS}",
-            still <= MAX_CONNECTIONS)
+        limit = open_files_limit(server.pid)
+        row("  sockets the server held at once", f"at most {held} of {limit} ({opened} opened)",
+            "<limit", held < limit)
         alone = [estop_mid_move(server) for _ in range(presses)]
         lat = [a[0] for a in alone]
         row(f"e-stop mid-move, alone ({presses})", f"median {np.nanmedian(lat):.1f} ms, max {np.nanmax(lat):.1f} ms",

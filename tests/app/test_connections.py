@@ -104,26 +104,36 @@ def test_no_connection_waits_for_its_headers_past_the_timeout(server):
     assert get(port, "/slow").endswith(b"ok")
 
 
-def test_the_victim_is_a_trickler_before_a_connection_not_yet_read():
+def test_the_victim_is_the_floods_trickler_before_a_connection_not_yet_read():
     """A flood is accepted in a batch before any of its connections is read: the real
     request's connection, accepted among them, has sent nothing the server has read yet. The
-    cap closes those trickling their headers first, oldest first; a connection not yet read
-    only when none trickles; never one in a request."""
+    cap closes a connection of the address holding the most, those trickling their headers
+    first, oldest first; one not yet read only when none trickles; never one in a request;
+    another address's only when the flood's has none left to close."""
     admission = Admission(max_connections=3)
     fresh, slow1, slow2, busy, new = (object() for _ in range(5))
     for conn in (fresh, slow1, slow2):
-        assert admission.admit(conn) is None
+        assert admission.admit(conn, "flood") is None
     admission.trickle(slow1)
     admission.trickle(slow2)
-    assert admission.admit(busy) is slow1  # the longest trickling, not the older fresh one
+    assert admission.admit(busy, "flood") is slow1  # the longest trickling, not the older fresh one
     admission.gone(slow1)
     admission.busy(busy)
-    assert admission.admit(new) is slow2
+    assert admission.admit(new, "flood") is slow2
     admission.gone(slow2)
     admission.trickle(new)
-    assert admission.admit(object()) is new
+    assert admission.admit(object(), "flood") is new
     admission.gone(new)
-    assert admission.admit(object()) is fresh  # none trickles: the longest waiting
+    flood = object()
+    assert admission.admit(flood, "flood") is fresh  # none trickles: the longest waiting
+    admission.gone(fresh)
+    # The operator's connection, the oldest of all, waits for its headers: the flood's go first.
+    admission = Admission(max_connections=2)
+    operator, a, b = object(), object(), object()
+    assert admission.admit(operator, "operator") is None and admission.admit(a, "flood") is None
+    assert admission.admit(b, "flood") is a
+    admission.gone(a)
+    assert admission.admit(object(), "flood") is b
 
 
 def test_a_repeated_error_is_logged_once_per_period():
