@@ -136,10 +136,12 @@ class HeavyWork:
 
 
 class RateLimit:
-    """A token bucket per token: ``rate_hz`` requests a second, ``burst`` at once; 429 beyond."""
+    """A token bucket per token: ``rate_hz`` requests a second, ``burst`` at once; 429 beyond,
+    after holding the refused request up to ``tarpit_s``."""
 
-    def __init__(self, rate_hz: float, burst: int):
+    def __init__(self, rate_hz: float, burst: int, tarpit_s: float | None = None):
         self.rate_hz, self.burst = rate_hz, burst
+        self.tarpit_s = TARPIT_S if tarpit_s is None else tarpit_s
         self._buckets: dict[tuple[str, Role], tuple[float, float]] = {}
 
     async def take(self, who: Principal) -> None:
@@ -152,7 +154,7 @@ class RateLimit:
         if level < 1.0:
             wait_s = (1.0 - level) / self.rate_hz
             self._buckets[key] = (level, now)
-            await asyncio.sleep(min(wait_s, TARPIT_S))  # on the event loop, costing nothing meanwhile
+            await asyncio.sleep(min(wait_s, self.tarpit_s))  # on the event loop, costing nothing meanwhile
             raise HTTPException(429, f"too many requests from {who.name}: at most {self.rate_hz:g} a second",
                                 headers={"Retry-After": f"{wait_s:.1f}"})
         self._buckets[key] = (level - 1.0, now)

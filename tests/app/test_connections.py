@@ -20,7 +20,7 @@ async def app(scope, receive, send):
     if scope["type"] != "http":
         return
     if scope["path"] == "/slow":
-        await asyncio.sleep(1.0)  # longer than the header timeout: a request in progress is not cut
+        await asyncio.sleep(0.5)  # longer than the header timeout: a request in progress is not cut
     await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"2")]})
     await send({"type": "http.response.body", "body": b"ok"})
 
@@ -89,7 +89,7 @@ def test_a_flood_of_half_open_connections_makes_room_for_a_real_request(server):
 
 
 def test_no_connection_waits_for_its_headers_past_the_timeout(server):
-    port, admission = server(max_connections=20, header_timeout_s=0.5)
+    port, admission = server(max_connections=20, header_timeout_s=0.3)
     assert closed_by_server(half_open(port))
     # After an answer, a second request's headers trickled in: closed as well.
     s = socket.create_connection(("127.0.0.1", port), timeout=10)

@@ -227,7 +227,6 @@ def test_short_and_named_tokens(monkeypatch):
 
 
 def test_rate_limit_per_token(client, monkeypatch):
-
     monkeypatch.setitem(client.app.state.limits, "measure", RateLimit(0.001, 2))
     codes = [client.post("/api/v1/measure", headers=V, files={"image": ("x.png", b"junk")}).status_code
              for _ in range(3)]
@@ -241,8 +240,9 @@ def test_every_route_is_limited_per_token_but_the_estop_and_the_status(released,
     at once, and another token is not affected."""
 
     client = released
-    monkeypatch.setitem(client.app.state.limits, "downloads", RateLimit(0.001, 3))
-    monkeypatch.setitem(client.app.state.limits, "api", RateLimit(0.001, 6))
+    # No hold before each refusal here (the suite's time): test_rate_limit_per_token holds one.
+    monkeypatch.setitem(client.app.state.limits, "downloads", RateLimit(0.001, 3, tarpit_s=0.0))
+    monkeypatch.setitem(client.app.state.limits, "api", RateLimit(0.001, 6, tarpit_s=0.0))
     codes = [client.get(path, headers=V).status_code
              for path in ("/api/v1/history.csv?table=steps", "/api/v1/history.csv?table=audit", "/api/v1/history",
                           "/api/v1/history")]
