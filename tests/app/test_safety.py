@@ -323,6 +323,7 @@ def test_camera_loss_faults_the_station_and_refuses_approval(released):
     assert all(m.completed is False for m in st.sim.controller.executed) or not st.sim.controller.executed
 
 
+@pytest.mark.slow  # it waits out seconds of renders slower than the frame watchdog
 def test_a_slow_render_is_a_slow_camera_not_a_lost_one(tmp_path, monkeypatch):
     """A simulated camera whose render takes longer than the frame watchdog's limit (a loaded
     machine) makes the station slow, not faulted: the frame arrives and is measured. A
