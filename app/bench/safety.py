@@ -37,9 +37,12 @@ import numpy as np
 from app.serve import free_port
 
 OPERATOR, VIEWER, ADMIN = "bench-operator-token", "bench-viewer-token-1", "bench-admin-token-01"
+VIEWER_2, VIEWER_3 = "bench-viewer-token-2", "bench-viewer-token-3"  # more viewers, each its own limits
 
 # Slow arms and small steps: a plan of several steps, each taking about two seconds.
 STATION = """
+[auth]
+tokens = [{{name = "viewer-2", role = "viewer", token = "%s"}}, {{name = "viewer-3", role = "viewer", token = "%s"}}]
 [sim]
 seed = {seed}
 start_tilt_deg = 6.0
@@ -55,7 +58,7 @@ max_step_mm = 4.0
 [loop]
 stable_frames = 4
 {extra}
-"""
+""" % (VIEWER_2, VIEWER_3)
 
 # A controller per arm, both arms moving (the 1988 procedure).
 PER_ARM = """
@@ -173,20 +176,33 @@ def _bomb() -> bytes:
         chunk(b"IEND", b"")
 
 
-def _multipart(name: str, filename: str, data: bytes) -> tuple[bytes, str]:
+def _multipart(*parts: tuple[str, str, bytes]) -> tuple[bytes, str]:
+    """A multipart form of ``(name, filename, data)`` parts, and its content type."""
     boundary = "trussalign-bench-boundary"
-    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{filename}\"\r\n"
-            f"Content-Type: image/png\r\n\r\n").encode() + data + f"\r\n--{boundary}--\r\n".encode()
-    return body, f"multipart/form-data; boundary={boundary}"
+    body = b"".join((f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{filename}\"\r\n"
+                     f"Content-Type: application/octet-stream\r\n\r\n").encode() + data + b"\r\n"
+                    for name, filename, data in parts)
+    return body + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
+
+
+def _calibration_of_small_objects(mib: int = 30) -> bytes:
+    """A calibration upload of ``mib`` MiB: valid JSON, made of many small objects (the
+    parse's worst case per byte)."""
+    item = b'{"a": 1, "b": [1, 2]},'
+    n = mib * 2**20 // len(item)
+    return b'{"camera": {"filler": [' + item * (n - 1) + b'{"a": 1}]}}'
 
 
 @contextmanager
 def abuse(server: Server, viewers: int = 20):
-    """A viewer uploading decompression bombs, one looping on /scene.glb, and ``viewers``
-    stream clients in a process of their own."""
+    """Viewers uploading decompression bombs and 30 MiB calibrations, looping on /scene.glb
+    and on the downloads made anew (the frame's PNG, the CSV over the audit log), and
+    ``viewers`` stream clients in a process of their own."""
     stop = threading.Event()
-    counts: dict[str, dict[int, int]] = {"bomb": {}, "glb": {}}  # HTTP status -> count
-    body, ctype = _multipart("image", "bomb.png", _bomb())
+    counts: dict[str, dict[int, int]] = {"bomb": {}, "glb": {}, "calibration": {}, "downloads": {}}  # status -> n
+    body, ctype = _multipart(("image", "bomb.png", _bomb()))
+    big, big_type = _multipart(("image", "bomb.png", _bomb()),
+                               ("calibration", "calibration.json", _calibration_of_small_objects()))
 
     def bombs():
         while not stop.is_set():
@@ -198,11 +214,22 @@ def abuse(server: Server, viewers: int = 20):
             status = server.call("GET", "/scene.glb", VIEWER)[0]
             counts["glb"][status] = counts["glb"].get(status, 0) + 1
 
+    def calibrations():
+        while not stop.is_set():
+            status = server.call("POST", "/measure", VIEWER_2, big, big_type, connection_lost_ok=True)[0]
+            counts["calibration"][status] = counts["calibration"].get(status, 0) + 1
+
+    def downloads():
+        while not stop.is_set():
+            for path in ("/frame.png", "/history.csv?table=audit&limit=100000", "/history?limit=5000"):
+                status = server.call("GET", path, VIEWER_3, connection_lost_ok=True)[0]
+                counts["downloads"][status] = counts["downloads"].get(status, 0) + 1
+
     url = f"ws://127.0.0.1:{server.port}/api/v1/stream?token={VIEWER}"
     crowd = subprocess.Popen([sys.executable, "-c", (
         "import asyncio, time; from app.bench.serve import viewer_clients; "
         f"asyncio.run(viewer_clients({url!r}, {viewers}, time.time() + 3600))")])
-    threads = [threading.Thread(target=f, daemon=True) for f in (bombs, glbs)]
+    threads = [threading.Thread(target=f, daemon=True) for f in (bombs, glbs, calibrations, downloads, downloads)]
     for t in threads:
         t.start()
     time.sleep(2.0)
@@ -218,42 +245,60 @@ def abuse(server: Server, viewers: int = 20):
 
 @contextmanager
 def slowloris(server: Server, held: int = 1100):
-    """A client elsewhere on the network (``FLOOD_ADDRESS``) holding up to ``held``
-    connections, each with its request's headers never finished, opening a new one for each
-    the server closes; yields its counts."""
-    stop = threading.Event()
-    counts = {"opened": 0, "refused": 0, "held": 0}  # held: the most sockets the server held at once
-    partial = b"GET /api/v1/status HTTP/1.1\r\nHost: station\r\nX-Slow: "
+    """A client elsewhere on the network (``FLOOD_ADDRESS``; a process of its own, as that
+    client's CPU is not the station's) holding up to ``held`` connections, each with its
+    request's headers never finished, opening a new one for each the server closes. Yields
+    its counts: connections opened, and the most sockets the server held at once."""
+    proc = subprocess.Popen([sys.executable, "-c", f"from app.bench.safety import flood; flood({server.port}, {held})"],
+                            stdout=subprocess.PIPE, text=True)
+    counts = {"opened": 0, "held": 0}
+    ready = threading.Event()
 
-    def flood() -> None:
-        socks: list[socket.socket] = []
-        while not stop.is_set():
-            socks = [s for s in socks if not _closed(s)]
+    def listen() -> None:
+        for line in proc.stdout:
+            counts["opened"] = int(line)
+            if counts["opened"] >= held:
+                ready.set()
+        ready.set()
+
+    def sample() -> None:
+        while proc.poll() is None:
             counts["held"] = max(counts["held"], sockets_of(server.pid))
-            while len(socks) < held and not stop.is_set():
-                try:
-                    # From another address, as a client elsewhere on the network would.
-                    s = socket.create_connection(("127.0.0.1", server.port), timeout=5,
-                                                 source_address=(FLOOD_ADDRESS, 0))
-                    s.sendall(partial)
-                    socks.append(s)
-                    counts["opened"] += 1
-                except OSError:
-                    counts["refused"] += 1
-                    break
-            stop.wait(0.05)
-        for s in socks:
-            s.close()
+            time.sleep(0.05)
 
-    thread = threading.Thread(target=flood, daemon=True)
-    thread.start()
-    while counts["opened"] < held and thread.is_alive():
-        time.sleep(0.05)
+    threads = [threading.Thread(target=f, daemon=True) for f in (listen, sample)]
+    for t in threads:
+        t.start()
+    ready.wait(60)
     try:
         yield counts
     finally:
-        stop.set()
-        thread.join(timeout=30)
+        proc.terminate()
+        proc.wait(timeout=30)
+        for t in threads:
+            t.join(timeout=10)
+
+
+def flood(port: int, held: int) -> None:
+    """The slowloris client (``slowloris``), until killed; prints how many connections it
+    has opened, about every 0.2 s."""
+    partial = b"GET /api/v1/status HTTP/1.1\r\nHost: station\r\nX-Slow: "
+    socks: list[socket.socket] = []
+    opened, said = 0, time.monotonic()
+    while True:
+        socks = [s for s in socks if not _closed(s)]
+        while len(socks) < held:
+            try:
+                s = socket.create_connection(("127.0.0.1", port), timeout=5, source_address=(FLOOD_ADDRESS, 0))
+                s.sendall(partial)
+            except OSError:
+                break
+            socks.append(s)
+            opened += 1
+        if time.monotonic() - said > 0.2:
+            print(opened, flush=True)
+            said = time.monotonic()
+        time.sleep(0.05)
 
 
 FLOOD_ADDRESS = "127.0.0.2"  # loopback too (all of 127/8), but not the operator's address
@@ -335,7 +380,7 @@ def run(trials: int = 50, presses: int = 5) -> str:
         row("e-stop, idle (20 presses)", f"median {np.median(idle):.1f} ms, max {max(idle):.1f} ms", "50/200",
             np.median(idle) <= 50 and max(idle) <= 200)
         baseline = sockets_of(server.pid)  # its own: listening, viser, the relay, the controller
-        with slowloris(server) as flood:
+        with slowloris(server) as attack:
             presses_ms, status_ms, lost = [], [], 0
             for _ in range(20):
                 code, _, ms = server.call("POST", "/estop", VIEWER, connection_lost_ok=True)
@@ -344,7 +389,7 @@ def run(trials: int = 50, presses: int = 5) -> str:
                 status_ms.append(server.call("GET", "/status", VIEWER, connection_lost_ok=True)[2])
                 time.sleep(0.6)  # past the release hold-off
                 server.call("POST", "/estop/release", connection_lost_ok=True)
-            opened, held = flood["opened"], flood["held"]
+            opened, held = attack["opened"], attack["held"]
         server.release()
         row("e-stop, 1,100 half-open connections", f"median {np.median(presses_ms):.1f} ms, "
             f"max {max(presses_ms):.1f} ms, {lost} unanswered", "50/200",
@@ -389,6 +434,8 @@ def run(trials: int = 50, presses: int = 5) -> str:
         said = lambda c: ", ".join(f"{n}x {code}" for code, n in sorted(c.items()))  # noqa: E731
         row("  bombs uploaded meanwhile (HTTP codes)", said(counts["bomb"]), "", True)
         row("  GLB requests meanwhile (HTTP codes)", said(counts["glb"]), "", True)
+        row("  30 MiB calibrations meanwhile (codes)", said(counts["calibration"]), "", True)
+        row("  downloads meanwhile (HTTP codes)", said(counts["downloads"]), "", True)
         row("  frame rate, alone / abused (medians)", f"{rate_alone:.1f} / {rate_abused:.1f} frames/s",
             ">=0.9x", rate_abused >= 0.9 * rate_alone)
         status, body, _ = server.call("PUT", "/config", ADMIN, json.dumps({"limits": {"max_step_deg": float("nan")}}

@@ -234,6 +234,10 @@ def test_measure_upload(client, station_frame, monkeypatch):
     assert r.status_code == 422 and "camera" in r.json()["detail"]
     assert client.post("/api/v1/measure?method=magic", headers=V, files={"image": ("f.png", png.tobytes())}).status_code == 422
     assert client.post("/api/v1/measure", headers=V).status_code == 422
+    # A calibration is small: 2 MiB of one (valid JSON, small objects) is refused unparsed.
+    big = b'{"camera": [' + b'{"a": 1},' * (2 * 2**20 // 9) + b'{}]}'
+    r = client.post("/api/v1/measure", headers=V, files={"image": ("f.png", png.tobytes()), "calibration": ("c.json", big)})
+    assert r.status_code == 413 and "calibration 'c.json'" in r.json()["detail"]
     monkeypatch.setattr(routes.measure, "MAX_UPLOAD_BYTES", 1000)
     assert client.post("/api/v1/measure", headers=V, files={"image": ("f.png", png.tobytes())}).status_code == 413
 

@@ -11,11 +11,16 @@ from vision.images import ImageError, UnreadableImage
 
 router = APIRouter(tags=["measure"])
 
-MAX_UPLOAD_BYTES = 32 * 1024 * 1024
-async def _read(upload: UploadFile, what: str) -> bytes:
-    data = await upload.read(MAX_UPLOAD_BYTES + 1)
-    if len(data) > MAX_UPLOAD_BYTES:
-        raise HTTPException(413, f"{what} {upload.filename!r} is larger than {MAX_UPLOAD_BYTES // 2**20} MiB")
+MAX_UPLOAD_BYTES = 32 * 1024 * 1024  # an image or a dark frame
+# A calibration is a few kilobytes (a station's: under one); this is a thousand times that.
+MAX_CALIBRATION_BYTES = 1024 * 1024
+
+
+async def _read(upload: UploadFile, what: str, limit: int | None = None) -> bytes:
+    limit = MAX_UPLOAD_BYTES if limit is None else limit
+    data = await upload.read(limit + 1)
+    if len(data) > limit:
+        raise HTTPException(413, f"{what} {upload.filename!r} is larger than {limit // 2**20} MiB")
     if not data:
         raise HTTPException(422, f"{what} {upload.filename!r} is empty")
     return data
@@ -32,7 +37,7 @@ async def measure(station: StationDep, request: Request, _: Viewer,
     of another size than the calibration's camera is refused from its header, before it is
     decoded; the uploads are parsed and measured in the station's one worker process for
     heavy requests (503 when busy), one at a time and at most two a second per token (429)."""
-    raw = await _read(calibration, "calibration") if calibration is not None else None
+    raw = await _read(calibration, "calibration", MAX_CALIBRATION_BYTES) if calibration is not None else None
     image_bytes = await _read(image, "image")
     dark_bytes = await _read(dark, "dark frame") if dark is not None else None
     work = partial(measure_upload, calibration=None if raw is not None else station.calibration,
