@@ -134,7 +134,7 @@ class Server:
 
 @contextmanager
 def served(seed: int = 1, faults: str = "", extra: str = "", sim: str = ""):
-    port = free_port()
+    port = free_port(with_next=True)  # serve puts viser on the next
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "station.toml"
         config.write_text(f'data_dir = "{tmp}/data"\n' + STATION.format(seed=seed, faults=faults, extra=extra,
@@ -144,11 +144,13 @@ def served(seed: int = 1, faults: str = "", extra: str = "", sim: str = ""):
         proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(config), "--port",
                                  str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
+            said = []
             for line in proc.stdout:
+                said.append(line)
                 if "API documentation" in line:
                     break
             else:
-                raise RuntimeError("trussalign serve did not start")
+                raise RuntimeError("trussalign serve did not start:\n" + "".join(said[-10:]))
             threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
             server = Server(port)
             server.tmp, server.pid = tmp, proc.pid

@@ -36,7 +36,7 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
 
     from app.serve import free_port
 
-    port = free_port()
+    port = free_port(with_next=True)  # serve puts viser on the next
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench-operator-token")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -38,9 +38,7 @@ def server(tmp_path_factory):
         # A busy machine may hold the simulated camera's frames up past 1.5 s: these tests
         # are about the page, not the frame watchdog (tests/app/test_safety.py has that).
         'max_frame_age_s = 10.0\n')
-    port = free_port()
-    while port + 1 == free_port():
-        port = free_port()
+    port = free_port(with_next=True)  # serve puts viser on the next
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0001", TRUSSALIGN_VIEWER_TOKEN="viewer-token-00001",
                TRUSSALIGN_ADMIN_TOKEN="admin-token-000001")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--config", str(d / "station.toml"),
@@ -367,7 +365,7 @@ def _served(config, port, env):
 
 def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(tmp_path, page):
     # A station of its own, killed under the page: the page must not look live.
-    port = free_port()
+    port = free_port(with_next=True)
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0002")
     config = tmp_path / "station.toml"
     config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\nmax_frame_age_s = 10.0\n')
@@ -403,7 +401,7 @@ def test_the_api_page_renders_with_nothing_from_outside(server, page):
 def test_the_page_shows_the_effective_rate_and_the_frames_dropped_on_a_real_like_camera(tmp_path, page):
     # The free-running simulated camera with background subtraction: frames exposed across
     # a switch are dropped; the page says how many measured of the camera's, and why.
-    port = free_port()
+    port = free_port(with_next=True)
     env = dict(os.environ, TRUSSALIGN_VIEWER_TOKEN="viewer-token-00003")
     config = tmp_path / "station.toml"
     config.write_text(f'data_dir = "{tmp_path / "data"}"\n[sim]\ncamera = "free-running"\n'
