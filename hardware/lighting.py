@@ -101,7 +101,7 @@ class Lighting:
         self.configured_s = latency_s
         self.measured_s: float | None = None  # the longest the switches take, at most
         self.late_s: float | None = None  # the latest after a confirmation a frame still carried the old light
-        self._switched: list[float] = []
+        self._switched: deque[float] = deque(maxlen=HISTORY)  # each measured switch's ``switched``
         self.trigger_period_s = trigger_period_s
         self._history: deque[Switch] = deque(maxlen=HISTORY)
         self._lock = threading.Lock()

@@ -42,15 +42,14 @@ class RequestGuard:
         if scope["type"] != "http" or not scope["path"].startswith("/api/") or \
                 scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
             return await self.app(scope, receive, send)
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        headers = _headers(scope)
         limit = UPLOAD_BYTES if scope["path"].endswith("/measure") else JSON_BYTES
         length = headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > limit):
             return await _refuse(send, 413, f"the request body is larger than {limit} bytes")
         if "content-length" in headers or "transfer-encoding" in headers:
-            query = {k: v[0] for k, v in parse_qs(scope.get("query_string", b"").decode("latin-1")).items()}
             try:
-                self.tokens().principal(token_of(headers, query))
+                _principal(scope, self.tokens())
             except HTTPException as exc:
                 return await _refuse(send, exc.status_code, exc.detail, {"WWW-Authenticate": "Bearer"})
         received, started = 0, False
@@ -74,6 +73,20 @@ class RequestGuard:
         except BodyTooLarge:
             if not started:
                 await _refuse(send, 413, f"the request body is larger than {limit} bytes")
+
+
+def _headers(scope: Scope) -> dict[str, str]:
+    return {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+
+
+def _principal(scope: Scope, tokens) -> Principal:
+    """Who sends this request, from its token (header or ``?token=``), before any route.
+
+    Raises:
+        HTTPException: no token, or not a valid one (401).
+    """
+    query = {k: v[0] for k, v in parse_qs(scope.get("query_string", b"").decode("latin-1")).items()}
+    return tokens.principal(token_of(_headers(scope), query))
 
 
 async def _refuse(send: Send, status: int, detail: str, headers: dict[str, str] | None = None) -> None:
@@ -197,10 +210,8 @@ class RateGuard:
         path = scope.get("path", "")
         if scope["type"] != "http" or not path.startswith("/api/") or path in UNLIMITED:
             return await self.app(scope, receive, send)
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
-        query = {k: v[0] for k, v in parse_qs(scope.get("query_string", b"").decode("latin-1")).items()}
         try:
-            who = self.tokens().principal(token_of(headers, query))
+            who = _principal(scope, self.tokens())
         except HTTPException:
             return await self.app(scope, receive, send)
         limits = self.limits()
