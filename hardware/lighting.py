@@ -55,7 +55,6 @@ STRIPE_LEVEL = 12  # grey levels of lit minus dark that count as stripe light
 REFERENCE_MARGIN_S = 0.5  # the brightness check's first pairs: this much clear of each switch
 REFERENCE_RETAKE = 8  # pairs refused in a row after which the reference is taken anew
 SWITCHED_SHARE = 0.02  # a frame within this share of the stripe light of its new state has switched
-SEEN_KEPT = 32  # frames kept between a switch and its reference (the latest are the ones that tell)
 
 
 @dataclass(frozen=True)
