@@ -25,18 +25,31 @@ UPLOAD_BYTES = 3 * 32 * 2**20 + 2**20  # /measure: an image, a dark frame and a 
 JSON_BYTES = 64 * 2**10
 
 
+# A body that sends nothing for BODY_IDLE_S, or is not whole BODY_DEADLINE_S after it began,
+# is cut (408): an upload held open must not hold its worker, its slot or its memory.
+BODY_IDLE_S = 10.0
+BODY_DEADLINE_S = 120.0  # the largest upload (97 MB) at 10 Mbit/s takes 80 s
+
+
 class BodyTooLarge(Exception):
+    pass
+
+
+class BodyLate(Exception):
     pass
 
 
 class RequestGuard:
     """ASGI middleware for ``/api/``: a request with a body and no valid token is refused
     (401) before its body is read; a body larger than its route's limit is refused (413)
-    whether it says its length or streams it."""
+    whether it says its length or streams it; one that stalls or trickles past
+    ``body_idle_s`` / ``body_deadline_s`` is cut (408)."""
 
-    def __init__(self, app: ASGIApp, *, tokens: Callable[[], object]):
+    def __init__(self, app: ASGIApp, *, tokens: Callable[[], object], body_idle_s: float = BODY_IDLE_S,
+                 body_deadline_s: float = BODY_DEADLINE_S):
         self.app = app
         self.tokens = tokens
+        self.body_idle_s, self.body_deadline_s = body_idle_s, body_deadline_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or not scope["path"].startswith("/api/") or \
@@ -52,15 +65,23 @@ class RequestGuard:
                 _principal(scope, self.tokens())
             except HTTPException as exc:
                 return await _refuse(send, exc.status_code, exc.detail, {"WWW-Authenticate": "Bearer"})
-        received, started = 0, False
+        received, started, whole = 0, False, False
+        deadline = time.monotonic() + self.body_deadline_s
 
         async def counted() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, whole
+            if whole:  # after the body (a stream's wait for the client to go): no timeout
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, min(self.body_idle_s,
+                                                                         deadline - time.monotonic())))
+            except asyncio.TimeoutError:
+                raise BodyLate from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise BodyTooLarge
+            whole = message["type"] != "http.request" or not message.get("more_body", False)
             return message
 
         async def sending(message: Message) -> None:
@@ -73,6 +94,10 @@ class RequestGuard:
         except BodyTooLarge:
             if not started:
                 await _refuse(send, 413, f"the request body is larger than {limit} bytes")
+        except BodyLate:
+            if not started:
+                await _refuse(send, 408, f"the request body did not come in time (nothing for {self.body_idle_s:g} s, "
+                                         f"or not whole after {self.body_deadline_s:g} s)")
 
 
 def _headers(scope: Scope) -> dict[str, str]:

@@ -188,6 +188,40 @@ def test_request_bodies_capped_and_tokens_checked_before_reading():
     assert call({"content-length": "2", "authorization": "Bearer o"}, [b"{}"])[0] == 200
 
 
+def test_a_body_that_stalls_or_trickles_is_cut():
+    """An upload held open (nothing sent, or a byte now and then) is cut with 408, without
+    the route waiting on it for longer than the guard's limits."""
+    import asyncio
+
+    async def app(scope, receive, send):  # reads the whole body, as FastAPI does
+        while (await receive()).get("more_body"):
+            pass
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"ok"})
+
+    guard = RequestGuard(app, tokens=lambda: Tokens.of({"o": Role.OPERATOR}), body_idle_s=0.05, body_deadline_s=0.3)
+
+    def call(pause_s):
+        sent = []
+
+        async def receive():  # one byte every pause_s, never the last
+            await asyncio.sleep(pause_s)
+            return {"type": "http.request", "body": b"x", "more_body": True}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "method": "PUT", "path": "/api/v1/config", "query_string": b"",
+                 "headers": [(b"transfer-encoding", b"chunked"), (b"authorization", b"Bearer o")]}
+        asyncio.run(guard(scope, receive, send))
+        return sent[0]["status"], json.loads(sent[1]["body"])["detail"]
+
+    status, detail = call(pause_s=1.0)  # stalls: nothing within the idle limit
+    assert status == 408 and "did not come in time" in detail
+    status, detail = call(pause_s=0.01)  # trickles: each byte in time, the whole never
+    assert status == 408
+
+
 @pytest.mark.parametrize("body", [
     {"limits": {"max_step_deg": "NaN"}}, {"limits": {"max_step_mm": "Infinity"}},
     {"alignment": {"angle_tol_deg": "nan"}}, {"alignment": {"hold": "Z"}},
