@@ -16,19 +16,19 @@ def free_port(*, with_next: bool = False) -> int:
     """A TCP port free on loopback now (for a station the benches and tests start); with
     ``with_next``, one whose next port is free too (``serve`` puts viser there)."""
     while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if not with_next or port == 65535:
-            if not with_next:
-                return port
-            continue
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port + 1))
-            except OSError:
-                continue
-        return port
+        port = _bind_free(0)
+        if not with_next or port < 65535 and _bind_free(port + 1):
+            return port
+
+
+def _bind_free(port: int) -> int:
+    """``port`` (0: any) if it can be bound on loopback now, else 0."""
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return 0
+        return s.getsockname()[1]
 
 
 def _interrupt(signum, frame) -> None:
