@@ -40,7 +40,7 @@ def serve(args: argparse.Namespace) -> int:
 
     from serial import SerialException
 
-    from app.api.connections import QuietRepeats, guarded_h11
+    from app.api.connections import GuardedServer, QuietRepeats
     from app.api.deps import TokenError, Tokens
     from app.api.guard import LOOPBACK_NAMES
     from app.api.main import create_app
@@ -99,18 +99,19 @@ def serve(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, _interrupt)
         try:
             # JPEGs do not compress: per-message deflate would only burn a core with many viewers.
-            # A flood is accepted in batches before the cap closes its excess: the descriptors
-            # of a batch must not run out (the e-stop's connection would wait for them).
+            # The cap holds a few hundred connections; more descriptors all the same, so that
+            # a burst the door has yet to close never runs the process out of them.
             soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
             want = hard if hard != resource.RLIM_INFINITY else 65536
             if soft < want:
                 resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
             # Connections capped and their headers timed (slowloris), repeated errors said once.
             quiet = QuietRepeats()
-            for name in ("asyncio", "uvicorn.error"):
+            for name in ("asyncio", "uvicorn.error", "trussalign.connections"):
                 logging.getLogger(name).addFilter(quiet)
-            uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_per_message_deflate=False,
-                        ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key, http=guarded_h11())
+            GuardedServer(uvicorn.Config(app, host=args.host, port=args.port, log_level="warning",
+                                         ws_per_message_deflate=False, ssl_certfile=args.tls_cert,
+                                         ssl_keyfile=args.tls_key)).run()
         except KeyboardInterrupt:
             pass
     finally:

@@ -3,7 +3,14 @@
 uvicorn times out a connection idle between requests, but not one that never finishes its
 request's headers: a client trickling half a header (slowloris) holds a descriptor and a
 slot for as long as it likes, and a thousand of them took the e-stop's request with them.
-``guarded_h11`` is uvicorn's HTTP/1.1 protocol with two rules more:
+``GuardedServer`` is uvicorn's server with its listening socket accepted by a thread of its
+own (the door) and ``guarded_h11``, uvicorn's HTTP/1.1 protocol, with three rules more:
+
+- at the cap, a new connection from an address holding at least its share of the open ones
+  and more than a browser opens (a flood's) is closed by the door as it is accepted: the
+  event loop never sees it, and the kernel's queue of connections is drained at once, so a
+  real request waits behind no flood (accepted on the event loop, a flood of 1,100 held the
+  e-stop's connection 160-590 ms in that queue);
 
 - a connection waiting for a request's headers (just opened, or idle after an answer) is
   closed ``header_timeout_s`` after it began to wait, however it trickles;
@@ -23,13 +30,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import socket
+import threading
 import time
 from collections import Counter
 
+import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 MAX_CONNECTIONS = 256  # far below the descriptors a process has, far above a station's clients
 HEADER_TIMEOUT_S = 5.0  # a request's headers must be complete this long after the wait began
+BROWSER_CONNECTIONS = 6  # what a browser opens to one host at most (HTTP/1.1)
+
+log = logging.getLogger("trussalign.connections")
 
 
 class Admission:
@@ -43,6 +56,30 @@ class Admission:
         self.per_address: Counter[str] = Counter()
         self.waiting: dict[asyncio.Protocol, None] = {}  # insertion-ordered: the oldest first
         self.trickling: dict[asyncio.Protocol, None] = {}
+        self.arriving: Counter[str] = Counter()  # let in by the door, not yet on the event loop
+        self.refused = 0  # closed by the door
+        self._lock = threading.Lock()  # the counts, between the door's thread and the loop's
+
+    def knock(self, address: str) -> bool:
+        """From the door's thread: whether a new connection from ``address`` comes in. At the
+        cap, not if its address holds at least its share of the open connections and more
+        than a browser opens: a flood's, closed before it costs the event loop anything."""
+        with self._lock:
+            held = self.per_address[address] + self.arriving[address]
+            total = len(self.open) + sum(self.arriving.values())
+            share = total / max(1, len(self.per_address))
+            if total >= self.max_connections and held > BROWSER_CONNECTIONS and held >= share:
+                self.refused += 1
+                return False
+            self.arriving[address] += 1
+            return True
+
+    def arrived(self, address: str) -> None:
+        """A connection the door let in is on the event loop (counted by ``admit``), or failed."""
+        with self._lock:
+            self.arriving[address] -= 1
+            if self.arriving[address] <= 0:
+                del self.arriving[address]
 
     def admit(self, conn: asyncio.Protocol, address: str = "") -> asyncio.Protocol | None:
         """Count ``conn`` (from ``address``) in; returns the connection to close for it, or
@@ -51,8 +88,9 @@ class Admission:
         never one in a request, and one not yet read (a flood is accepted in a batch before
         any of it is read) only when none trickles. When all are in requests and twice the
         cap are open, ``conn`` itself."""
-        self.open[conn] = address
-        self.per_address[address] += 1
+        with self._lock:
+            self.open[conn] = address
+            self.per_address[address] += 1
         self.waiting[conn] = None
         if len(self.open) <= self.max_connections:
             return None
@@ -79,16 +117,17 @@ class Admission:
         self.trickling.pop(conn, None)
 
     def gone(self, conn: asyncio.Protocol) -> None:
-        address = self.open.pop(conn, None)
-        if address is not None:
-            self.per_address[address] -= 1
-            if not self.per_address[address]:
-                del self.per_address[address]
+        with self._lock:
+            address = self.open.pop(conn, None)
+            if address is not None:
+                self.per_address[address] -= 1
+                if not self.per_address[address]:
+                    del self.per_address[address]
         self.busy(conn)
 
 
 def guarded_h11(max_connections: int = MAX_CONNECTIONS, header_timeout_s: float = HEADER_TIMEOUT_S) -> type:
-    """uvicorn's HTTP/1.1 protocol with the cap and the header timeout (``uvicorn.run(http=...)``);
+    """uvicorn's HTTP/1.1 protocol with the cap and the header timeout (``GuardedServer``'s);
     each class made counts its own server's connections."""
     admission = Admission(max_connections)
 
@@ -151,6 +190,73 @@ def guarded_h11(max_connections: int = MAX_CONNECTIONS, header_timeout_s: float 
 
     GuardedH11.admission = admission
     return GuardedH11
+
+
+class GuardedServer(uvicorn.Server):
+    """uvicorn's server with the guarded protocol, its listening socket accepted by the door:
+    a thread of its own that closes a flood's connections as it accepts them (``Admission.knock``)
+    and hands the others to the event loop. ``admission`` counts its connections."""
+
+    def __init__(self, config: uvicorn.Config, max_connections: int = MAX_CONNECTIONS,
+                 header_timeout_s: float = HEADER_TIMEOUT_S):
+        config.http = guarded_h11(max_connections, header_timeout_s)
+        self.admission: Admission = config.http.admission
+        self._listener: socket.socket | None = None
+        self._arrivals: set[asyncio.Task] = set()
+        super().__init__(config)
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets=[])  # the lifespan, and no listener of uvicorn's own
+        loop = asyncio.get_running_loop()
+        self._listener = self.config.bind_socket()  # exits as uvicorn does if the port is taken
+        self._listener.listen(self.config.backlog)
+        self._listener.settimeout(0.25)  # how soon the door sees that it is closed
+        threading.Thread(target=self._door, args=(self._listener, loop), name="door", daemon=True).start()
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        if self._listener is not None:
+            self._listener.close()  # the door's next wait ends it
+        await super().shutdown(sockets)
+
+    def _door(self, listener: socket.socket, loop: asyncio.AbstractEventLoop) -> None:
+        while listener.fileno() != -1:
+            try:
+                conn, peer = listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                if listener.fileno() == -1:
+                    return
+                log.error("accepting a connection failed", exc_info=True)  # said once a period
+                time.sleep(0.01)  # e.g. out of descriptors: the queue waits meanwhile
+                continue
+            address = peer[0] if isinstance(peer, tuple) else ""
+            if not self.admission.knock(address):
+                conn.close()
+                continue
+            try:
+                loop.call_soon_threadsafe(self._arrive, conn, address)
+            except RuntimeError:  # the loop closed meanwhile
+                conn.close()
+                return
+
+    def _arrive(self, conn: socket.socket, address: str) -> None:
+        task = asyncio.get_running_loop().create_task(self._connect(conn, address))
+        self._arrivals.add(task)
+        task.add_done_callback(self._arrivals.discard)
+
+    async def _connect(self, conn: socket.socket, address: str) -> None:
+        config, loop = self.config, asyncio.get_running_loop()
+        try:
+            await loop.connect_accepted_socket(
+                lambda: config.http_protocol_class(config=config, server_state=self.server_state,
+                                                   app_state=self.lifespan.state, _loop=loop),
+                conn, ssl=config.ssl)
+        except Exception:  # a TLS handshake that failed, a client gone: its connection only
+            log.debug("a connection failed as it came in", exc_info=True)
+            conn.close()
+        finally:
+            self.admission.arrived(address)
 
 
 class QuietRepeats(logging.Filter):

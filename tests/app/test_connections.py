@@ -1,6 +1,6 @@
-"""The server's connections: a flood of half-open ones makes room for the next real request,
-and none waits for its headers longer than the timeout (app/api/connections.py), on a real
-uvicorn server on loopback."""
+"""The server's connections: a flood of half-open ones is closed at the door and makes room
+for the next real request, and none waits for its headers longer than the timeout
+(app/api/connections.py), on a real uvicorn server on loopback."""
 
 import asyncio
 import logging
@@ -10,10 +10,11 @@ import threading
 import pytest
 import uvicorn
 
-from app.api.connections import Admission, QuietRepeats, guarded_h11
+from app.api.connections import BROWSER_CONNECTIONS, Admission, GuardedServer, QuietRepeats
 from app.serve import free_port
 
 PARTIAL = b"GET /ok HTTP/1.1\r\nHost: station\r\nX-Slow: "  # headers never finished
+FLOOD = "127.0.0.2"  # loopback, not the address the real requests come from
 
 
 async def app(scope, receive, send):
@@ -31,10 +32,9 @@ def server():
     running = []
 
     def start(max_connections, header_timeout_s):
-        protocol = guarded_h11(max_connections, header_timeout_s)
         port = free_port()
-        srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, http=protocol, log_level="critical",
-                                            lifespan="off"))
+        srv = GuardedServer(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="critical", lifespan="off"),
+                            max_connections, header_timeout_s)
         thread = threading.Thread(target=srv.run, daemon=True)
         thread.start()
         running.append((srv, thread))
@@ -42,7 +42,7 @@ def server():
             if not thread.is_alive():
                 raise RuntimeError("the server did not start")
             threading.Event().wait(0.01)
-        return port, protocol.admission
+        return port, srv.admission
 
     yield start
     for srv, thread in running:
@@ -50,8 +50,8 @@ def server():
         thread.join(timeout=10)
 
 
-def half_open(port: int) -> socket.socket:
-    s = socket.create_connection(("127.0.0.1", port))
+def half_open(port: int, source: str = "127.0.0.1") -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port), source_address=(source, 0))
     s.sendall(PARTIAL)
     return s
 
@@ -75,15 +75,15 @@ def get(port: int, path: str = "/ok") -> bytes:
         return answer
 
 
-def test_a_flood_of_half_open_connections_makes_room_for_a_real_request(server):
+def test_a_flood_is_closed_at_the_door_and_makes_room_for_a_real_request(server):
     port, admission = server(max_connections=20, header_timeout_s=60.0)
-    flood = [half_open(port) for _ in range(60)]
-    # The 40 that waited longest were closed to make room; the 20 newest still wait.
-    assert all(closed_by_server(s) for s in flood[:40])
-    assert len(admission.open) == 20
-    answer = get(port)
+    flood = [half_open(port, FLOOD) for _ in range(60)]
+    # At the cap, the flood's address holding them all: its next 40 closed as accepted.
+    assert all(closed_by_server(s) for s in flood[20:])
+    assert admission.refused == 40 and len(admission.open) == 20
+    answer = get(port)  # another address's: let in, a flood's connection closed for it
     assert answer.startswith(b"HTTP/1.1 200") and answer.endswith(b"ok")
-    assert closed_by_server(flood[40])  # the longest waiting, closed for the request
+    assert closed_by_server(flood[0])  # the longest waiting
     for s in flood:
         s.close()
 
@@ -134,6 +134,23 @@ def test_the_victim_is_the_floods_trickler_before_a_connection_not_yet_read():
     assert admission.admit(b, "flood") is a
     admission.gone(a)
     assert admission.admit(object(), "flood") is b
+
+
+def test_the_door_refuses_at_the_cap_only_an_address_holding_its_share_and_more_than_a_browser():
+    admission = Admission(max_connections=12)
+    for address, n in (("flood", 8), ("operator", 4)):
+        for _ in range(n):
+            assert admission.knock(address)
+            admission.admit(object(), address)
+            admission.arrived(address)
+    assert not admission.knock("flood") and admission.refused == 1  # 8 of 12: more than its share of 6
+    assert admission.knock("operator")  # 4: what a browser may hold, let in (and a flood's closed for it)
+    assert admission.knock("new")
+    # Under the cap, everyone is let in; those let in but not yet arrived count.
+    admission = Admission(max_connections=12)
+    assert all(admission.knock("flood") for _ in range(12))
+    assert not admission.knock("flood")
+    assert BROWSER_CONNECTIONS < 12
 
 
 def test_a_repeated_error_is_logged_once_per_period():
