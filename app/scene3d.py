@@ -212,10 +212,31 @@ def _wxyz_z_to(d: np.ndarray) -> np.ndarray:
     return np.concatenate([[math.cos(half)], math.sin(half) * axis / n])
 
 
+class ClientView:
+    """One viewer's switches, the camera's frustum (with the live image) and the light
+    planes, and what they show, in that viewer's own scene: no viewer changes another's."""
+
+    def __init__(self, client, fov: float, aspect: float):
+        self.client = client
+        self.show_camera = client.gui.add_checkbox("camera frustum and image", initial_value=False)
+        self.show_planes = client.gui.add_checkbox("light planes", initial_value=True)
+        self.frustum = client.scene.add_camera_frustum("/camera", fov=fov, aspect=aspect, scale=0.08, visible=False)
+        self.planes: list = []
+        self.show_camera.on_update(lambda _: setattr(self.frustum, "visible", self.show_camera.value))
+        self.show_planes.on_update(lambda _: [setattr(h, "visible", self.show_planes.value) for h in self.planes])
+
+    def add_planes(self, quads: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
+        for name, vertices, faces in quads:
+            self.planes.append(self.client.scene.add_mesh_simple(
+                name, vertices, faces, color=(255, 60, 60), opacity=0.1, side="double",
+                visible=self.show_planes.value))
+
+
 class LiveScene(StationScene):
     """The same scene in viser, beside FastAPI on its own port, refreshed with the frames
     (at most ``rate_hz``), in a thread of its own. Framed on the beams when they are first
-    found; the camera's frustum (with the live image) and the planes behind switches."""
+    found; the camera's frustum (with the live image) and the planes behind each viewer's
+    own switches (``ClientView``)."""
 
     name = "viser"
 
@@ -231,6 +252,9 @@ class LiveScene(StationScene):
         self._plan: Plan | None = None
         self._plan_nodes: list = []
         self._framed = False
+        self._views: dict[int, ClientView] = {}  # viser's client id -> its view
+        self._planes: list[tuple[str, np.ndarray, np.ndarray]] = []  # added where the stripes fall
+        self._views_lock = threading.Lock()  # viser's thread adds views, the scene's adds planes
         self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
         self.frames.subscribe(self.on_frame)
 
@@ -257,7 +281,17 @@ class LiveScene(StationScene):
         self.server.scene.set_up_direction("-y")
         self._frame_on(np.array([0.0, 0.0, 500.0]), 400.0)  # until the beams are found
         self._add_static()
+        self.server.on_client_connect(self._connected)
+        self.server.on_client_disconnect(lambda client: self._views.pop(client.client_id, None))
         self._thread.start()
+
+    def _connected(self, client) -> None:
+        cam = self.calibration.camera
+        with self._views_lock:
+            view = ClientView(client, fov=2 * math.atan(cam.height / 2 / cam.matrix[1, 1]),
+                              aspect=cam.width / cam.height)
+            view.add_planes(self._planes)
+            self._views[client.client_id] = view
 
     def _frame_on(self, centre_mm: np.ndarray, span_mm: float) -> None:
         """Look at ``centre_mm`` from above and in front of the beams (between them and the
@@ -270,18 +304,8 @@ class LiveScene(StationScene):
             client.camera.up_direction, client.camera.look_at, client.camera.position = (0.0, -1.0, 0.0), look, eye
 
     def _add_static(self) -> None:
-        scene, gui = self.server.scene, self.server.gui
-        cam = self.calibration.camera
-        gui.add_markdown(LEGEND)
-        show_camera = gui.add_checkbox("camera frustum and image", initial_value=False)
-        show_planes = gui.add_checkbox("light planes", initial_value=True)
-        self._frustum = scene.add_camera_frustum(
-            "/camera", fov=2 * math.atan(cam.height / 2 / cam.matrix[1, 1]), aspect=cam.width / cam.height,
-            scale=0.08, visible=False)
-        show_camera.on_update(lambda _: setattr(self._frustum, "visible", show_camera.value))
-        self._planes = []  # added where the stripes fall, with the first beams found
-        self._show_planes = show_planes
-        show_planes.on_update(lambda _: [setattr(h, "visible", show_planes.value) for h in self._planes])
+        scene = self.server.scene
+        self.server.gui.add_markdown(LEGEND)
         for label, T_cb in self.loop.T_cam_base.items():
             scene.add_frame(f"/bases/{label}", wxyz=_wxyz_of(T_cb.R), position=T_cb.t * MM, axes_length=0.08,
                             axes_radius=0.002)
@@ -302,11 +326,12 @@ class LiveScene(StationScene):
             below = mids.mean(axis=0) + np.array([-50.0, 90.0, 0.0])
             self._scale.points = (np.array([[below, below + np.array([100.0, 0.0, 0.0])]]) * MM).astype(np.float32)
             self._scale_label.position = tuple(below * MM)
-            for name, quad in build(self.calibration, m, None, {}).items():
-                if name.startswith("planes/"):
-                    self._planes.append(scene.add_mesh_simple(
-                        "/" + name, np.asarray(quad.vertices), np.asarray(quad.faces)[:2], color=(255, 60, 60),
-                        opacity=0.1, side="double", visible=self._show_planes.value))
+            planes = [("/" + name, np.asarray(quad.vertices), np.asarray(quad.faces)[:2])
+                      for name, quad in build(self.calibration, m, None, {}).items() if name.startswith("planes/")]
+            with self._views_lock:
+                self._planes = planes
+                for view in self._views.values():
+                    view.add_planes(planes)
             self._framed = True
         for label, beam in found.items():
             pts = np.asarray(beam.axis_points_mm)
@@ -337,9 +362,11 @@ class LiveScene(StationScene):
         for label, h in self._beams.items():
             for handle in h.values():
                 handle.visible = label in found
-        if self._frustum.visible and latest is not None:
+        watching = [v for v in list(self._views.values()) if v.frustum.visible]
+        if watching and latest is not None:
             small = latest.frame.image[::4, ::4]
-            self._frustum.image = np.repeat(small[:, :, None], 3, axis=2)
+            for view in watching:
+                view.frustum.image = np.repeat(small[:, :, None], 3, axis=2)
         plan = self.loop.preview()
         if plan is not self._plan:
             self._show_plan(plan, found)

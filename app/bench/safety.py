@@ -133,11 +133,11 @@ class Server:
 
 
 @contextmanager
-def served(seed: int = 1, faults: str = "", extra: str = "", sim: str = ""):
+def served(seed: int = 1, faults: str = "", extra: str = "", sim: str = "", data_dir: str | None = None):
     port = free_port(with_next=True)  # serve puts viser on the next
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "station.toml"
-        config.write_text(f'data_dir = "{tmp}/data"\n' + STATION.format(seed=seed, faults=faults, extra=extra,
+        config.write_text(f'data_dir = "{data_dir or tmp + "/data"}"\n' + STATION.format(seed=seed, faults=faults, extra=extra,
                                                                          sim=sim.format(tmp=tmp)))
         env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN=OPERATOR, TRUSSALIGN_VIEWER_TOKEN=VIEWER,
                    TRUSSALIGN_ADMIN_TOKEN=ADMIN)
@@ -340,6 +340,80 @@ def _closed(s: socket.socket) -> bool:
         return True
 
 
+@contextmanager
+def small_filesystem(size_kb: int = 4096):
+    """A filesystem of ``size_kb`` (a tmpfs mounted on a temporary folder; mounting needs
+    root): its path, or None where it cannot be mounted."""
+    with tempfile.TemporaryDirectory() as where:
+        mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", where],
+                                 capture_output=True).returncode == 0
+        try:
+            yield Path(where) if mounted else None
+        finally:
+            if mounted:
+                subprocess.run(["umount", "-l", where], capture_output=True)
+
+
+def fill(folder: Path) -> Path:
+    """Fill ``folder``'s filesystem to the last byte; returns the file that fills it."""
+    filler = folder / "filler"
+    with open(filler, "wb", buffering=0) as f:
+        for size in (1 << 16, 512, 1):  # to the last block
+            try:
+                while True:
+                    f.write(b"\0" * size)
+            except OSError:
+                pass
+    return filler
+
+
+def full_disk(row) -> None:
+    """The audit log's filesystem fills mid-move: the e-stop answered as fast and the move
+    stopped, the failure and the lost events named in ``/status``, a release and an approval
+    answered with what the disk allows (never a 500), no fault from the frames; once space
+    returns, the log writes again and the station measures on, the loss still said."""
+    with small_filesystem() as disk:
+        if disk is None:
+            row("audit log on a full disk", "not run: mounting a small filesystem needs root", "", False)
+            return
+        with served(seed=6, data_dir=str(disk / "data")) as server:
+            p = server.proposal()
+            status, body, _ = server.call("POST", f"/proposal/{p['id']}/approve") if p else (0, None, 0)
+            move_id = body["move_id"] if status == 202 else None
+            deadline = time.monotonic() + 10
+            while move_id and server.call("GET", f"/moves/{move_id}")[1]["state"] != "executing" \
+                    and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.5)
+            filler = fill(disk)
+            code, _, estop_ms = server.call("POST", "/estop", VIEWER)
+            time.sleep(2.5)  # longer than a step
+            move = server.call("GET", f"/moves/{move_id}")[1] if move_id else {}
+            audit = server.status()["audit"]
+            row("audit log on a full disk: e-stop", f"HTTP {code} in {estop_ms:.0f} ms, move {move.get('state')}",
+                "50/200", code == 200 and estop_ms <= 200 and move.get("state") == "cancelled")
+            row("  the loss said in /status", f"writing {audit['writing']}, {audit['lost']} lost"
+                f"{', path named' if str(disk) in audit['error'] else ''}", "said",
+                not audit["writing"] and audit["lost"] >= 1 and str(disk) in audit["error"])
+            time.sleep(0.6)  # past the release hold-off
+            released = server.call("POST", "/estop/release")[0]
+            p = server.proposal(timeout_s=20)
+            approved = server.call("POST", f"/proposal/{p['id']}/approve")[0] if p else None
+            st = server.status()
+            row("  release / approval while full (HTTP)", f"{released} / {approved}, then {st['state']}", "no 500",
+                released in (200, 503) and approved == 503 and st["state"] != "fault")
+            lost = st["audit"]["lost"]
+            filler.unlink()
+            p = server.proposal(timeout_s=20)
+            approved = server.call("POST", f"/proposal/{p['id']}/approve")[0] if p else None
+            server.call("POST", "/estop", VIEWER)
+            st = server.status()
+            recorded = [e["kind"] for e in server.call("GET", "/history?limit=5")[1]["audit"]]
+            row("  space back: approval, then the log", f"HTTP {approved}, writing {st['audit']['writing']}, "
+                f"{st['audit']['lost']} lost", "said", approved == 202 and st["audit"]["writing"]
+                and st["audit"]["lost"] == lost and "estop" in recorded and "approval" in recorded)
+
+
 def estop_mid_move(server: Server) -> tuple[float, bool, str]:
     """Approve a proposal of several steps, press the e-stop a second into its motion; the
     e-stop's latency (ms), whether the move stopped then (no step finished after the
@@ -522,6 +596,8 @@ def run(trials: int = 50, presses: int = 5) -> str:
             f"{fault['state'] if fault else 'no fault'}: {fault['reason'] if fault else ''}"[:39], "fault", named)
         row("  motions started (motion log)", f"{len(starts)}, {len(starts) - len(set(starts))} run twice", "0 twice",
             bool(starts) and len(starts) == len(set(starts)))
+
+    full_disk(row)
 
     with served(seed=3, faults="camera_loss_at_s = 12.0") as server:
         p = server.proposal()

@@ -1,6 +1,7 @@
 """The live 3-D view, read from the viser server's own handles: framed on the beams, faint
-planes, no frustum until asked, one handle per beam updated in place, the proposal's arcs
-at their real angle and its translations chained and clear of the beam."""
+planes, no frustum until asked and each viewer's switches its own, one handle per beam
+updated in place, the proposal's arcs at their real angle and its translations chained and
+clear of the beam."""
 
 import math
 import time
@@ -33,8 +34,6 @@ def station(tmp_path):
 def test_the_live_scene_is_framed_labelled_and_updated_in_place(station):
     scene = station.scene
     wait_until(lambda: scene._plan is not None and "L" in scene._beams, 30, "a plan in the scene")
-    assert not scene._frustum.visible  # the frustum only on request
-    assert scene._planes and all(h.opacity <= 0.15 for h in scene._planes)  # faint
     mesh = scene._beams["L"]["mesh"]
     frame = station.frames.latest.frame_id
     wait_until(lambda: station.frames.latest.frame_id > frame + 2, 10, "three more frames")
@@ -77,6 +76,52 @@ def test_the_live_scene_is_framed_labelled_and_updated_in_place(station):
     for i, s in moves:
         start = np.asarray(nodes[f"/plan/steps/{i}_move"].points, float)[0, 0] / MM
         assert _line_distance(start, plan.axes_before[s.beam].midpoint_mm, plan.axes_before[s.beam].direction) > 1.5 * radius
+
+
+def viser_client(scene):
+    """A viewer as viser's page is one, straight to viser as the relay connects: its version
+    in the subprotocol, and its camera (viser counts a client in from its first camera)."""
+    import msgspec
+    import viser
+    import websockets.sync.client
+
+    from app.scene3d import RELAY_HEADER
+
+    ws = websockets.sync.client.connect(f"ws://127.0.0.1:{scene.port}", open_timeout=10,
+                                        subprotocols=[f"viser-v{viser.__version__}"],
+                                        additional_headers={RELAY_HEADER: scene.secret})
+    ws.send(msgspec.msgpack.encode({
+        "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 0.0], "fov": 1.0,
+        "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640, "look_at": [0.0, 0.0, 1.0],
+        "up_direction": [0.0, -1.0, 0.0]}))
+    return ws
+
+
+def test_each_viewer_switches_its_own_view(station):
+    """Two viewers: each gets the faint planes and no frustum until it asks; one viewer's
+    switches, clicked in its page, change its view only."""
+    import msgspec
+
+    scene = station.scene
+    wait_until(lambda: scene._planes, 30, "the light planes")
+    clients = [viser_client(scene) for _ in range(2)]
+    try:
+        wait_until(lambda: len(scene._views) == 2, 10, "two views")
+        a, b = scene._views.values()
+        for view in (a, b):
+            assert not view.frustum.visible  # the frustum only on request
+            assert len(view.planes) == len(scene._planes) and all(h.opacity <= 0.15 for h in view.planes)
+        for switch, value in ((a.show_camera, True), (a.show_planes, False)):  # clicked in a's page
+            clients[0].send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": switch._impl.uuid,
+                                                    "updates": {"value": value}}))
+        wait_until(lambda: a.show_camera.value and not a.show_planes.value, 10, "a's switches")
+        assert a.frustum.visible and not any(h.visible for h in a.planes)
+        assert not b.frustum.visible and all(h.visible for h in b.planes) and b.show_camera.value is False
+        wait_until(lambda: a.frustum.image is not None, 10, "the live image in a's frustum")
+    finally:
+        for c in clients:
+            c.close()
+    wait_until(lambda: not scene._views, 10, "the views gone with their viewers")
 
 
 def _ends(plan):
