@@ -165,7 +165,7 @@ def annotate(image: np.ndarray, measurement: Measurement, camera: Camera, *,
     if frame_id is not None:
         head.append((f"frame {frame_id}", (255, 255, 255)))
     if misalignment is not None:
-        head.append((f"{misalignment['angle_deg']:.3f} deg  {misalignment['offset_mm']:.2f} mm", (255, 255, 255)))
+        head.append((f"this frame: {misalignment['angle_deg']:.3f} deg  {misalignment['offset_mm']:.2f} mm", (255, 255, 255)))
     for i, (text, colour) in enumerate(head + lines):
         cv2.putText(out, text, (10, int(24 * scale * (i + 1))), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale,
                     colour, 1, cv2.LINE_AA)

@@ -250,6 +250,7 @@ class LoopConfig(_Section):
     # actuation error, 3 sigma) plus the measurement's uncertainty.
     actuation_tolerance: float = Field(default=0.08, ge=0, le=1)
     max_frame_age_s: float = Field(default=1.5, ge=0.2, le=60)  # older: camera lost, the station faults
+    max_view_age_s: float = Field(default=1.5, ge=0.2, le=60)  # an approval given on an older frame: 409
     verify_timeout_s: float = Field(default=10.0, ge=1, le=600)  # no verification after a move: fault
 
 

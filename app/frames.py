@@ -11,6 +11,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any, Callable
@@ -111,6 +112,7 @@ class FramePipeline:
         self.failing = ""  # a step failing on every frame (the watchdog faults on it), or ""
         self._failures: dict[str, int] = {}  # failures in a row, by step (the pipeline, each subscriber)
         self._times: list[float] = []  # monotonic times of the frames of the last 2 s
+        self._captured: deque[tuple[int, float]] = deque(maxlen=512)  # (frame id, captured): the last ~30 s
         self._on_error = on_error
         self._subscribers: list[Subscriber] = []
         self._stop = threading.Event()
@@ -128,6 +130,14 @@ class FramePipeline:
     def alive(self) -> bool:
         """Whether the frame thread runs (it ends only when stopped, or with ``error`` set)."""
         return self._thread is not None and self._thread.is_alive()
+
+    def age_of(self, frame_id: int) -> float | None:
+        """How long ago frame ``frame_id`` was captured (s, monotonic), or None when it is not
+        one of the last frames measured (never measured, or long gone)."""
+        for seen, captured in reversed(self._captured):
+            if seen == frame_id:
+                return time.monotonic() - captured
+        return None
 
     def subscribe(self, callback: Subscriber) -> None:
         """Call ``callback`` with every measured frame, on the frame thread (keep it short)."""
@@ -228,6 +238,7 @@ class FramePipeline:
                     self._failed(name, f"{name} failed on frame {frame.id}: {exc!r}")
             now = time.monotonic()
             self._times = [t for t in self._times if now - t < 2.0] + [now]
+            self._captured.append((measured.frame_id, measured.captured if math.isfinite(measured.captured) else now))
             with self.new_frame:
                 self.latest = measured
                 self.new_frame.notify_all()

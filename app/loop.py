@@ -107,6 +107,7 @@ class ApprovalLoop:
         self._started_at = clock()
         self._last_frame_at: float | None = None  # capture time of the newest frame
         self._last_made_s = 0.0  # how long the camera took to make it (``Frame.made_s``)
+        self._frames_seen = 0  # since the start: the first ones may come slowly (a warm-up)
         self._approved_at = 0.0
         self._suspended = False  # a calibration capture has the station (``suspended``)
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
@@ -134,6 +135,7 @@ class ApprovalLoop:
         with self._lock:
             now = self.clock()
             captured = min(measured.captured, now) if math.isfinite(measured.captured) else now
+            self._frames_seen += 1
             if self._last_frame_at is None or captured > self._last_frame_at:
                 self._last_frame_at = captured
                 self._last_made_s = measured.frame.made_s if measured.frame is not None else 0.0
@@ -446,13 +448,16 @@ class ApprovalLoop:
     def check(self, camera_error: str = "", camera_making_s: float = 0.0) -> None:
         """The watchdog's look, a few times a second: a frame older than its limit
         (``assess.frame_limit_s``; ``camera_making_s``: ``CameraSource.making_s``), or a
-        verification overdue, is a fault with its reason."""
+        verification overdue, is a fault with its reason. Until the loop has had its first
+        ``stable_frames`` frames (nothing can be proposed before), the first frame's limit
+        holds: a camera, a renderer and the pipeline warming up on a busy machine are no
+        lost camera."""
         now, lp = self.clock(), self.settings.loop
         with self._lock:
-            first = self._last_frame_at is None  # a camera's first frame may take a while
-            age = now - (self._started_at if first else self._last_frame_at)
+            warming = self._frames_seen < max(lp.stable_frames, 1)
+            age = now - (self._started_at if self._last_frame_at is None else self._last_frame_at)
             # The newest frame was that much older on arrival; the next is in the making.
-            limit = assess.frame_limit_s(lp.max_frame_age_s, self._last_made_s + camera_making_s, first=first,
+            limit = assess.frame_limit_s(lp.max_frame_age_s, self._last_made_s + camera_making_s, first=warming,
                                          suspended=self._suspended)
             overdue = self.state == State.VERIFYING and now - self._verify_after > lp.verify_timeout_s
         if age > limit:

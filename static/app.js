@@ -24,6 +24,11 @@ const STALE_MS = 1000;
 const LAG_MS = 500;  // an image older than this is said to be late
 const shownAt = [];  // when the last frames were shown (the page's display rate)
 const COMMANDS = ["approve", "reject", "release", "auto", "alignment", "hold", "method"];
+const DECIDING = new Set(["measuring", "proposed", "aligned"]);  // the states the loop's average is shown in
+const REQUEST_TIMEOUT_MS = 5000;  // a request not answered by then is a station that does not answer
+let role = null;  // this token's role, from /whoami: what the page lets it do
+let shownFrame = null;  // the id of the frame on screen: an approval is given on it
+let shownTimestamp = null;  // its capture time (s since the epoch): its age ticks from a timer
 let shownMethod = "fit";  // the station's method as last shown (a declined switch goes back to it)
 
 async function api(method, path, body) {
@@ -31,11 +36,12 @@ async function api(method, path, body) {
   try {
     res = await fetch(`/api/v1${path}`, {
       method, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json" },
-      body: body === undefined ? undefined : JSON.stringify(body),
+      body: body === undefined ? undefined : JSON.stringify(body), signal: AbortSignal.timeout(REQUEST_TIMEOUT_MS),
     });
   } catch (err) {
     lost("the station does not answer");
-    throw new Error(`the station did not answer ${method} ${path}: use the hardware stop if the arms must stop`);
+    const why = err.name === "TimeoutError" ? ` within ${REQUEST_TIMEOUT_MS / 1000} s` : "";
+    throw new Error(`the station did not answer ${method} ${path}${why}: use the hardware stop if the arms must stop`);
   }
   if (res.status === 401) refused("the station no longer accepts this page's token");
   const text = await res.text();
@@ -82,18 +88,58 @@ function live() {
   lostSince = null;
   $("connection").hidden = true;
   document.body.classList.remove("stale");
-  for (const id of ["alignment", "hold", "method", "auto", "release"]) $(id).disabled = false;
+  enableCommands();
 }
 
-// The page's own watchdog: a frame older than STALE_MS, or a station that does not answer,
-// is shown as lost within a second.
+// The commands not tied to a proposal: for an operator's token, while the page is live
+// (Approve and Reject follow the proposal, in render).
+function enableCommands() {
+  const off = !mayOperate() || lostSince !== null || tokenRefused;
+  for (const id of ["alignment", "hold", "method", "auto", "release"]) $(id).disabled = off;
+}
+
+// What this token may do, said once in the header; the commands it may not use stay
+// disabled, each saying why. Until the role is known, none is enabled.
+const mayOperate = () => role === "operator" || role === "admin";
+function showRole() {
+  const note = role === "viewer" ? "view only: this page's token is a viewer's (the e-stop works)"
+    : role === "operator" ? "operator" : role === "admin" ? "admin" : "";
+  $("role").textContent = note;
+  $("role").hidden = !note;
+  for (const id of COMMANDS) {
+    if (!mayOperate()) { $(id).disabled = true; $(id).title = "needs an operator's token"; }
+    else $(id).removeAttribute("title");
+  }
+  enableCommands();
+  const calib = $("calibrate-link");
+  calib.textContent = role === "admin" ? "calibration" : "calibration (needs an admin token)";
+}
+
+// The page's own watchdog, every 250 ms: no new frame for STALE_MS is a lost connection at
+// once, whatever else answers (a frozen server, a hung event loop, a half-open link); the
+// station's own word, when it answers within a second, is added. The age ticks here too.
+let probing = false;
+let lostReachable = false;  // whether the station answered the watchdog's last look
 setInterval(() => {
   if (tokenRefused) return;
-  if (Date.now() - lastFrameAt > STALE_MS) {
-    api("GET", "/status").then((st) => {
-      if (Date.now() - lastFrameAt > STALE_MS) lost(`no new frame for ${((Date.now() - lastFrameAt) / 1000).toFixed(1)} s; the station is ${st.state}${st.reason ? ": " + st.reason : ""}`, true);
-    }).catch(() => {});
+  if (shownTimestamp !== null) {
+    const age = Date.now() - shownTimestamp * 1000;
+    $("latency").textContent = fmt(age, 0);
   }
+  const silent = Date.now() - lastFrameAt;
+  if (silent <= STALE_MS) return;
+  const why = `no new frame for ${(silent / 1000).toFixed(1)} s`;
+  lost(why, lostReachable);
+  if (probing) return;
+  probing = true;
+  fetch("/api/v1/status", { headers: { Authorization: `Bearer ${token}` }, signal: AbortSignal.timeout(1000) })
+    .then((r) => (r.ok ? r.json() : null))
+    .then((st) => {
+      lostReachable = !!st;
+      if (st && Date.now() - lastFrameAt > STALE_MS) lost(`${why}; the station is ${st.state}${st.reason ? ": " + st.reason : ""}`, true);
+    })
+    .catch(() => { lostReachable = false; })
+    .finally(() => { probing = false; });
 }, 250);
 
 let answered = -1;  // the loop revision of the newest command answer shown
@@ -142,6 +188,7 @@ function setState(state, reason) {
   showBanner(state, reason);
   $("reason").textContent = reason || "";
   $("release").hidden = !(state === "estopped" || state === "fault");
+  $("release").textContent = state === "fault" ? "Clear fault" : "Release e-stop";
   // The e-stop shows when it is engaged; pressing it again stays possible.
   $("estop").classList.toggle("engaged", state === "estopped");
   $("estop").textContent = state === "estopped" ? "E-STOP ENGAGED" : "EMERGENCY STOP";
@@ -149,6 +196,9 @@ function setState(state, reason) {
 
 function render(meta) {
   lastFrameAt = Date.now();
+  shownFrame = meta.frame_id;
+  shownTimestamp = meta.timestamp;
+  lostReachable = false;
   live();
   const st = meta.status;
   lastStatus = st;
@@ -166,15 +216,22 @@ function render(meta) {
   $("latency").textContent = fmt(age, 0);
   $("lag").hidden = !(age > LAG_MS);
   if (age > LAG_MS) $("lag").textContent = `The image is ${(age / 1000).toFixed(1)} s old: this page shows ${fmt(rate, 1)} frames/s of the station's ${fmt(st.frame_rate_hz, 1)}${$("viser").hidden ? "" : " (the 3-D view takes the browser's time; close it to catch up)"}.`;
-  // The numbers the loop decides on (averaged over its stable frames, with their standard
-  // deviation and the tolerance); this frame's alone only until the loop has an average.
-  const avg = st.averaged;
-  const mis = avg ? avg.misalignment : meta.measurement.misalignment;
+  // While the loop decides (measuring, proposed, aligned): the numbers it decides on,
+  // averaged over its stable frames, with their standard deviation and the tolerance. While
+  // the arms move or stand stopped, and before the first average: this frame's, said so,
+  // so that they follow the beams instead of freezing on the proposal's.
+  const avg = DECIDING.has(st.state) ? st.averaged : null;
+  const single = meta.measurement.misalignment;
+  const mis = avg ? avg.misalignment : single;
   $("angle").textContent = mis ? fmt(mis.angle_deg, 3) : "-";
   $("offset").textContent = mis ? fmt(mis.offset_mm, 2) : "-";
+  const tol = st.tolerance ? ` · tolerance ${fmt(st.tolerance.angle_deg, 3)} deg, ${fmt(st.tolerance.offset_mm, 2)} mm` : "";
   $("decided").textContent = avg
-    ? `averaged: ± ${fmt(avg.uncertainty.angle_deg, 3)} deg, ± ${fmt(avg.uncertainty.offset_mm, 2)} mm · tolerance ${fmt(avg.tolerance.angle_deg, 3)} deg, ${fmt(avg.tolerance.offset_mm, 2)} mm`
-    : "this frame only (no average yet)";
+    ? `averaged over the last stable frames: ± ${fmt(avg.uncertainty.angle_deg, 3)} deg, ± ${fmt(avg.uncertainty.offset_mm, 2)} mm${tol}`
+    : single ? `live: frame ${meta.frame_id} alone, not averaged${tol}`
+    : `no live value: ${meta.measurement.cylinders.filter((c) => !c.found).map((c) => `${c.label} not found`).join(", ") || "no two beams"}`;
+  $("numbers").className = avg ? "mis" : "mis live";
+  $("banner-numbers").textContent = mis ? `${fmt(mis.angle_deg, 3)} deg · ${fmt(mis.offset_mm, 2)} mm ${avg ? "averaged" : "live"}` : "";
   const cs = st.calibration_sigma;
   $("decided").textContent += cs ? ` · the calibration alone ± ${fmt(cs.angle_deg, 3)} deg, ± ${fmt(cs.offset_mm, 2)} mm` : "";
   $("coaxial").textContent = st.state === "aligned" ? "coaxial within tolerance" : "";
@@ -212,8 +269,8 @@ function render(meta) {
       `\nchecked: ${proposal.checked}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
     : "none";
   $("approve").textContent = proposal ? approveLabel(proposal) : "Approve";
-  $("approve").disabled = !proposal || st.auto;
-  $("reject").disabled = !proposal || st.auto;
+  $("approve").disabled = !proposal || st.auto || !mayOperate();
+  $("reject").disabled = !proposal || st.auto || !mayOperate();
   $("auto").checked = st.auto;
   $("alignment").value = st.alignment_mode;
   $("method").value = shownMethod = st.method;
@@ -368,12 +425,16 @@ $("estop").onclick = () => act(async () => {
 }, $("estop"));
 $("release").onclick = () => act(async () => {
   // Released only on purpose: the arms may move again once a proposal is approved.
-  if (!confirm("Release the emergency stop? Check that the arms and the beams are clear first.")) return;
+  const what = shownState === "fault" ? "Clear the fault" : "Release the emergency stop";
+  if (!confirm(`${what}? Check that the arms and the beams are clear first.`)) return;
   const r = await api("POST", "/estop/release");
   answered = r.revision;
   setState(r.state, "");
 }, $("release"));
-$("approve").onclick = () => act(async () => { if (proposal) await api("POST", `/proposal/${proposal.id}/approve`); }, $("approve"));
+// Approved on the frame on screen: the station refuses it (409) if that view is stale.
+$("approve").onclick = () => act(async () => {
+  if (proposal) await api("POST", `/proposal/${proposal.id}/approve`, { frame_id: shownFrame });
+}, $("approve"));
 // Reject asks why (optional) and whether the next proposal should make a smaller step.
 $("reject").onclick = () => {
   $("reject-form").hidden = false;
@@ -439,6 +500,8 @@ function showScene() {
 $("show-scene").onclick = showScene;
 if (params.get("scene") === "1") showScene();
 $("calibrate-link").href = `/calibrate?token=${encodeURIComponent(token)}`;
+api("GET", "/whoami").then((me) => { role = me.role; showRole(); }).catch(showError);
+showRole();
 connect();
 loadAudit();
 setInterval(loadAudit, 3000);

@@ -115,6 +115,13 @@ class AuditStatus(BaseModel):
     error: str
 
 
+class WhoAmIOut(BaseModel):
+    """The token's holder as the audit log names it, and its role: what it may do."""
+
+    name: str
+    role: Literal["viewer", "operator", "admin"]
+
+
 class StatusOut(BaseModel):
     revision: int  # the loop's change counter: a status older than a command's answer is older news
     state: str
@@ -206,6 +213,13 @@ class ProposalOut(BaseModel):
 
 class ApproveOut(BaseModel):
     move_id: str
+
+
+class ApproveIn(_In):
+    """The frame the approval was given on (the page always sends the one it showed): an
+    approval given on a view older than ``[loop] max_view_age_s`` is refused (409)."""
+
+    frame_id: int | None = Field(None, ge=0)
 
 
 class RejectIn(_In):

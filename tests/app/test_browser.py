@@ -166,6 +166,11 @@ def test_operator_workflow(server, page, tmp_path):
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
     assert "rotate L" in page.text_content("[data-testid=proposal]")
     _directions_are_shown_as_angles(page, url)
+    # What the headline numbers say through the move, frame by frame.
+    page.evaluate("""() => { window.seen = []; const q = (id) => document.querySelector(`[data-testid=${id}]`);
+        new MutationObserver(() => window.seen.push([q("angle").textContent, q("decided").textContent,
+            q("state").textContent])).observe(q("decided"), {childList: true, characterData: true, subtree: true}); }""")
+    before_text = page.text_content("[data-testid=angle]")
     page.click("[data-testid=approve]")
     page.wait_for_selector("[data-testid=progress]", state="visible", timeout=15000)  # executing: progress, ETA
     assert "s left" in page.text_content("[data-testid=eta]")
@@ -174,6 +179,10 @@ def test_operator_workflow(server, page, tmp_path):
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes('measured')", timeout=60000)
     page.wait_for_selector("[data-testid=toast]:has-text('done')", timeout=5000)  # said where the eye is
     page.wait_for_function(f"Number(document.querySelector('[data-testid=angle]').textContent) < {before / 5}", timeout=30000)
+    # The numbers followed the beams while they moved, said to be one frame's, not averaged.
+    moving = [(a, d) for a, d, state in page.evaluate("window.seen") if state in ("executing", "verifying")]
+    assert moving and all("live" in d or "no live value" in d for _, d in moving), moving[:3]
+    assert any(a != before_text for a, _ in moving), (before_text, moving[:5])
     latency = float(page.text_content("[data-testid=latency]"))
     assert latency > 0  # capture precedes display: zero or less is a clock or stamping error
     page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
@@ -223,8 +232,10 @@ SIZES = {"1920x1080": (1920, 1080), "1366x768": (1366, 768), "1024x768": (1024, 
 
 
 def test_the_console_fits_each_screen(server, page):
-    """At each size the e-stop is on screen and nothing scrolls sideways; on the desktops the
-    image fits the viewport's height beside the sidebar, below 1100 px one column. With
+    """At each size the e-stop is on screen and nothing scrolls sideways; from 1024 px wide
+    the image fits the viewport's height beside the sidebar and Approve is on the first
+    screen, below 900 px one column; scrolled down, the banner still shows the state and the
+    two numbers. With
     TRUSSALIGN_SCREENSHOTS=DIR the page is saved at each size (docs/screenshots/)."""
     url, _ = server
     page.goto(f"{url}/?token=operator-token-0001")
@@ -240,10 +251,19 @@ def test_the_console_fits_each_screen(server, page):
         stop = page.locator("[data-testid=estop]").bounding_box()
         assert 0 <= stop["y"] and stop["y"] + stop["height"] <= h and stop["x"] + stop["width"] <= w, (name, stop)
         assert page.evaluate("document.documentElement.scrollWidth") <= w, name
-        if w >= 1366:
+        if w >= 1024:  # two columns, Approve on the first screen
             assert img["y"] + img["height"] <= h and aside["x"] >= img["x"] + img["width"], (name, img, aside)
+            approve = page.locator("[data-testid=approve]").bounding_box()
+            assert approve["y"] + approve["height"] <= h, (name, approve)
         else:
             assert aside["y"] >= img["y"] + img["height"] - 1, (name, img, aside)
+        # Scrolled to the bottom, the state and the two numbers are still on screen.
+        page.evaluate("window.scrollTo(0, document.body.scrollHeight)")
+        page.wait_for_timeout(100)
+        banner = page.locator("[data-testid=banner]").bounding_box()
+        assert 0 <= banner["y"] and banner["y"] + banner["height"] <= h, (name, banner)
+        assert re.search(r"\d+\.\d{3} deg · \d+\.\d{2} mm", page.text_content("[data-testid=banner-numbers]"))
+        page.evaluate("window.scrollTo(0, 0)")
         if shots:
             Path(shots).mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(Path(shots) / f"console-{name}.png"))
@@ -305,10 +325,16 @@ def test_calibration_page(server, page):
     assert page.text_content("[data-testid=estop]") == "E-STOP ENGAGED"
 
 
-def test_a_viewer_cannot_approve_or_release(server, page):
+def test_a_viewer_sees_its_role_and_no_command_but_the_e_stop(server, page):
     url, _ = server
     page.goto(f"{url}/?token=viewer-token-00001")
     page.wait_for_function("document.querySelector('[data-testid=frame-id]').textContent.startsWith('frame')")
+    page.wait_for_function("document.querySelector('[data-testid=role]').textContent.includes('view only')")
+    enabled = page.evaluate("[...document.querySelectorAll('button, input, select')]"
+                            ".filter((e) => e.offsetParent && !e.disabled).map((e) => e.id)")
+    assert set(enabled) == {"estop", "show-scene"}, enabled  # the e-stop, and looking
+    assert page.get_attribute("[data-testid=approve]", "title") == "needs an operator's token"
+    assert "needs an admin token" in page.text_content("#calibrate-link")
     page.click("[data-testid=estop]")  # any valid token may stop
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
     # The banner across the page says it in words, in the stop's colour.
@@ -316,17 +342,7 @@ def test_a_viewer_cannot_approve_or_release(server, page):
     assert box["width"] >= 0.95 * page.viewport_size["width"]
     assert "E-STOP ENGAGED" in page.text_content("[data-testid=banner]")
     assert "estopped" in page.get_attribute("[data-testid=banner]", "class")
-    page.once("dialog", lambda d: d.accept())
-    page.click("[data-testid=release]")
-    # The refusal is shown at the control that was refused, time-stamped, right under the
-    # header that holds it (not at the foot of the sidebar).
-    page.wait_for_function("(document.querySelector('[data-testid=msg-release]') || {}).textContent?.includes('operator')")
-    import re
-
-    msg = page.locator("[data-testid=msg-release]")
-    assert re.match(r"\d{1,2}:\d{2}:\d{2}", msg.text_content()) and msg.get_attribute("role") == "alert"
-    assert msg.bounding_box()["y"] - page.locator("[data-testid=release]").bounding_box()["y"] < 120
-    assert page.text_content("[data-testid=state]") == "estopped"
+    assert page.is_visible("[data-testid=release]") and page.is_disabled("[data-testid=release]")
 
 
 def test_calibrate_arms_through_the_running_station(server):
@@ -386,6 +402,43 @@ def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(t
         page.wait_for_function("document.querySelector('[data-testid=connection]').textContent.includes('new URL')",
                                timeout=10000)
         assert page.text_content("[data-testid=state]") == "no access"
+
+
+def test_a_frozen_station_is_shown_lost_and_an_approval_given_meanwhile_is_refused(tmp_path, page):
+    """The server stopped (SIGSTOP: alive, answering nothing) on an open proposal: the page
+    says the connection is lost within 3 s and disables Approve; an approval sent during the
+    freeze with the frame id the page showed is refused (409) when the server wakes 5 s
+    later, and the page comes back live."""
+    import signal
+
+    port = free_port(with_next=True)
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0003")
+    config = tmp_path / "station.toml"
+    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\nmax_frame_age_s = 20.0\n')
+    with _served(config, port, env) as proc:
+        page.goto(f"http://127.0.0.1:{port}/?token=operator-token-0003")
+        page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/v1/proposal",
+                                     headers={"Authorization": "Bearer operator-token-0003"})
+        proposal = json.loads(urllib.request.urlopen(req, timeout=10).read())["id"]
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            seen = _frame_number(page)
+            page.wait_for_selector("[data-testid=connection]", state="visible", timeout=3000)
+            assert "lost" in page.text_content("[data-testid=connection]")
+            assert page.get_attribute("[data-testid=connection]", "role") == "alert"
+            assert page.is_disabled("[data-testid=approve]") and page.is_enabled("[data-testid=estop]")
+            page.evaluate("""([id, frame]) => { window.approval = fetch(`/api/v1/proposal/${id}/approve`, {
+                method: "POST", headers: {Authorization: "Bearer operator-token-0003", "Content-Type": "application/json"},
+                body: JSON.stringify({frame_id: frame})}).then(async (r) => [r.status, await r.text()]); }""",
+                          [proposal, _frame_number(page)])
+            page.wait_for_timeout(5000)
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        status, detail = page.evaluate("window.approval")
+        assert status == 409 and "max_view_age_s" in detail and f"frame {seen}" in detail, (status, detail)
+        page.wait_for_selector("[data-testid=connection]", state="hidden", timeout=10000)
+        assert _frame_number(page) > seen
 
 
 def test_the_api_page_renders_with_nothing_from_outside(server, page):

@@ -445,6 +445,29 @@ def test_the_calibrations_own_sigma_counts_in_every_uncertainty(rig):
     assert p.frame_sigma["angle_deg"] >= 0.004 and p.frame_sigma["offset_mm"] >= 0.03
 
 
+def test_the_first_frames_have_the_first_frames_time_then_the_watchdog_holds(tmp_path):
+    """On a busy machine a camera, its renderer and the pipeline warm up: until the loop has
+    had its first ``stable_frames`` frames (nothing can be proposed before) a frame may be
+    as late as the first; after that, ``max_frame_age_s`` (and the camera's making time)."""
+    from app.assess import FIRST_FRAME_S
+
+    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
+             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    now = [100.0]
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(), AuditLog(tmp_path / "audit.sqlite3"),
+                        clock=lambda: now[0])
+    stable = loop.settings.loop.stable_frames
+    for i in range(stable - 1):
+        loop.on_frame(MeasuredFrame(i, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+        now[0] += FIRST_FRAME_S - 0.5  # each slow, none lost
+        loop.check()
+        assert loop.state != State.FAULT, loop.reason
+    loop.on_frame(MeasuredFrame(stable, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+    now[0] += loop.settings.loop.max_frame_age_s + 0.1
+    loop.check()
+    assert loop.state == State.FAULT and loop.reason.startswith("no frame for")
+
+
 @pytest.mark.parametrize("wall_offset_s", [-3600.0, 3600.0])
 def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset_s):
     # Frames stamped an hour off the wall clock (the clock set back or forward since):
@@ -454,8 +477,9 @@ def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset
     now = [500.0]
     loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
                         AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
-    loop.on_frame(MeasuredFrame(1, time.time() + wall_offset_s, world, {}, misalignment(world["L"], world["K"]),
-                                captured=now[0]))
+    for i in range(loop.settings.loop.stable_frames):  # past the warm-up
+        loop.on_frame(MeasuredFrame(i, time.time() + wall_offset_s, world, {}, misalignment(world["L"], world["K"]),
+                                    captured=now[0]))
     now[0] += loop.settings.loop.max_frame_age_s - 0.1
     loop.check()
     assert loop.state != State.FAULT

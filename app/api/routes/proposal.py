@@ -1,7 +1,8 @@
 from fastapi import APIRouter, Response
 
 from app.api.deps import Operator, StationDep, Viewer
-from app.api.models import ApproveOut, ProposalOut, RejectIn, RejectOut, refusals
+from app.refusals import Conflict
+from app.api.models import ApproveIn, ApproveOut, ProposalOut, RejectIn, RejectOut, refusals
 
 router = APIRouter(tags=["proposal"])
 
@@ -19,9 +20,18 @@ def get_proposal(station: StationDep, _: Viewer):
 
 
 @router.post("/proposal/{proposal_id}/approve", status_code=202, responses=refusals(404, 409, 423, 503))
-def approve(proposal_id: str, station: StationDep, who: Operator) -> ApproveOut:
-    """Execute the proposal's moves (once). 503: the audit log cannot record the approval
-    (a full disk): it is not taken."""
+def approve(proposal_id: str, station: StationDep, who: Operator, body: ApproveIn | None = None) -> ApproveOut:
+    """Execute the proposal's moves (once). With ``frame_id`` (the frame the operator saw),
+    409 when that frame is older than ``[loop] max_view_age_s`` as the approval is taken (a
+    page that froze, a link that held the request). 503: the audit log cannot record the
+    approval (a full disk): it is not taken."""
+    if body is not None and body.frame_id is not None:
+        limit = station.config.loop.max_view_age_s
+        age = station.frames.age_of(body.frame_id)
+        if age is None or age > limit:
+            seen = f"{age:.1f} s old" if age is not None else "not one of the last frames"
+            raise Conflict(f"the view this approval was given on (frame {body.frame_id}) is {seen}, beyond "
+                           f"max_view_age_s = {limit:g} s: look at the live image and approve again")
     return ApproveOut(move_id=station.loop.approve(proposal_id, who.name))
 
 
