@@ -379,47 +379,24 @@ def _served(config, port, env):
         proc.wait(timeout=10)
 
 
-def test_a_lost_connection_is_shown_at_once_and_a_refused_token_stops_retrying(tmp_path, page):
-    # A station of its own, killed under the page: the page must not look live.
+def test_a_frozen_or_killed_station_is_shown_lost_and_a_refused_token_stops_retrying(tmp_path, page):
+    """A station of its own under the page. Stopped (SIGSTOP: alive, answering nothing) on
+    an open proposal: the page says the connection is lost within 3 s and disables Approve;
+    an approval sent during the freeze with the frame id the page showed is refused (409)
+    when the server wakes 5 s later, and the page comes back live. Killed: lost within 2.5 s.
+    Restarted with a new token: the page says to open the new URL and stops retrying."""
+    import signal
+
     port = free_port(with_next=True)
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0002")
+    auth = {"Authorization": "Bearer operator-token-0002", "Content-Type": "application/json"}
     config = tmp_path / "station.toml"
-    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\nmax_frame_age_s = 10.0\n')
+    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\nmax_frame_age_s = 20.0\n')
     with _served(config, port, env) as proc:
         page.goto(f"http://127.0.0.1:{port}/?token=operator-token-0002")
         page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
         assert not page.is_visible("[data-testid=connection]")
-        proc.kill()
-        # The page's own watchdog looks every 250 ms for a frame older than 1 s.
-        page.wait_for_selector("[data-testid=connection]", state="visible", timeout=2500)
-        alert = page.text_content("[data-testid=connection]")
-        assert "lost" in alert and "hardware emergency stop" in alert
-        assert page.get_attribute("[data-testid=connection]", "role") == "alert"
-        assert page.is_disabled("[data-testid=approve]") and page.is_enabled("[data-testid=estop]")
-        assert page.text_content("[data-testid=state]") == "disconnected"
-    with _served(config, port, env):  # restarted: the page's old token is no longer valid
-        page.goto(f"http://127.0.0.1:{port}/?token=an-old-token-from-before")
-        page.wait_for_function("document.querySelector('[data-testid=connection]').textContent.includes('new URL')",
-                               timeout=10000)
-        assert page.text_content("[data-testid=state]") == "no access"
-
-
-def test_a_frozen_station_is_shown_lost_and_an_approval_given_meanwhile_is_refused(tmp_path, page):
-    """The server stopped (SIGSTOP: alive, answering nothing) on an open proposal: the page
-    says the connection is lost within 3 s and disables Approve; an approval sent during the
-    freeze with the frame id the page showed is refused (409) when the server wakes 5 s
-    later, and the page comes back live."""
-    import signal
-
-    port = free_port(with_next=True)
-    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0003")
-    config = tmp_path / "station.toml"
-    config.write_text(f'data_dir = "{tmp_path / "data"}"\n[loop]\nstable_frames = 4\nmax_frame_age_s = 20.0\n')
-    with _served(config, port, env) as proc:
-        page.goto(f"http://127.0.0.1:{port}/?token=operator-token-0003")
-        page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
-        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/v1/proposal",
-                                     headers={"Authorization": "Bearer operator-token-0003"})
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/v1/proposal", headers=auth)
         proposal = json.loads(urllib.request.urlopen(req, timeout=10).read())["id"]
         os.kill(proc.pid, signal.SIGSTOP)
         try:
@@ -428,10 +405,9 @@ def test_a_frozen_station_is_shown_lost_and_an_approval_given_meanwhile_is_refus
             assert "lost" in page.text_content("[data-testid=connection]")
             assert page.get_attribute("[data-testid=connection]", "role") == "alert"
             assert page.is_disabled("[data-testid=approve]") and page.is_enabled("[data-testid=estop]")
-            page.evaluate("""([id, frame]) => { window.approval = fetch(`/api/v1/proposal/${id}/approve`, {
-                method: "POST", headers: {Authorization: "Bearer operator-token-0003", "Content-Type": "application/json"},
-                body: JSON.stringify({frame_id: frame})}).then(async (r) => [r.status, await r.text()]); }""",
-                          [proposal, _frame_number(page)])
+            page.evaluate("""([id, frame, headers]) => { window.approval = fetch(`/api/v1/proposal/${id}/approve`,
+                {method: "POST", headers, body: JSON.stringify({frame_id: frame})})
+                .then(async (r) => [r.status, await r.text()]); }""", [proposal, seen, auth])
             page.wait_for_timeout(5000)
         finally:
             os.kill(proc.pid, signal.SIGCONT)
@@ -439,6 +415,18 @@ def test_a_frozen_station_is_shown_lost_and_an_approval_given_meanwhile_is_refus
         assert status == 409 and "max_view_age_s" in detail and f"frame {seen}" in detail, (status, detail)
         page.wait_for_selector("[data-testid=connection]", state="hidden", timeout=10000)
         assert _frame_number(page) > seen
+        proc.kill()
+        # The page's own watchdog looks every 250 ms for a frame older than 1 s.
+        page.wait_for_selector("[data-testid=connection]", state="visible", timeout=2500)
+        alert = page.text_content("[data-testid=connection]")
+        assert "lost" in alert and "hardware emergency stop" in alert
+        assert page.is_disabled("[data-testid=approve]") and page.is_enabled("[data-testid=estop]")
+        assert page.text_content("[data-testid=state]") == "disconnected"
+    with _served(config, port, env):  # restarted: the page's old token is no longer valid
+        page.goto(f"http://127.0.0.1:{port}/?token=an-old-token-from-before")
+        page.wait_for_function("document.querySelector('[data-testid=connection]').textContent.includes('new URL')",
+                               timeout=10000)
+        assert page.text_content("[data-testid=state]") == "no access"
 
 
 def test_the_api_page_renders_with_nothing_from_outside(server, page):
