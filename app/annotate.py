@@ -16,7 +16,7 @@ import numpy as np
 from vision.calibration import Camera
 from vision.geometry import unit
 from vision.results import Measurement, short_reason
-from vision.planner import Plan, step_paths
+from vision.planner import Plan, in_camera_words, step_paths
 
 _SHIFT = 4  # sub-pixel drawing: coordinates times 16
 _BEAM_COLOURS = [(0, 165, 255), (255, 200, 0), (120, 255, 120), (255, 120, 255)]  # BGR
@@ -81,8 +81,19 @@ def _arrow(out: np.ndarray, path_px: np.ndarray, colour, scale: float) -> None:
 
 def _draw_plan(out: np.ndarray, plan: Plan, camera: Camera, radii: dict[str, float], colours: dict[str, tuple],
                scale: float) -> None:
+    ends: dict[str, np.ndarray] = {}
     for step, path in step_paths(plan):
-        _arrow(out, camera.project(path), colours.get(step.beam, (255, 255, 255)), scale)
+        px = camera.project(path)
+        _arrow(out, px, colours.get(step.beam, (255, 255, 255)), scale)
+        if step.kind == "translate" and np.isfinite(px[-1]).all():
+            ends[step.beam] = px[-1]
+    # Each translation in words at its arrow's tip: one along the camera's view is a short
+    # arrow in the image, and its words say how far and which way.
+    for label, v in plan.translations_mm().items():
+        if label in ends:
+            x, y = ends[label]
+            cv2.putText(out, f"{label}: {in_camera_words(v)}", (int(x) + 8, int(y) - int(8 * scale)),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, colours.get(label, (255, 255, 255)), 1, cv2.LINE_AA)
     for label in sorted({s.beam for s in plan.steps}):
         before, after = plan.axes_before[label], plan.axes_after[label]
         half = before.half_span_mm + BEAM_MARGIN_MM

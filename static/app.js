@@ -1,6 +1,6 @@
 // The operator page: one WebSocket for frames and state, REST for actions.
 // The token comes from the page's URL (?token=...), as printed by `trussalign serve`.
-import { approveLabel, describeSteps, directionAngles, drawPlot } from "/static/view.js";
+import { approveLabel, describeSteps, directionAngles, drawPlot, limitsLine } from "/static/view.js";
 
 const params = new URLSearchParams(location.search);
 const token = params.get("token") || sessionStorage.getItem("trussalign-token") || "";
@@ -266,8 +266,10 @@ function render(meta) {
   proposal = meta.proposal;
   $("proposal").textContent = proposal
     ? `${describeSteps(proposal)}${proposal.fraction < 1 ? `\n${Math.round(proposal.fraction * 100)} % of the whole move (a smaller step was asked for)` : ""}` +
-      `\nchecked: ${proposal.checked}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
+      `\n${limitsLine(proposal)}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
     : "none";
+  $("limits").hidden = !proposal;
+  $("limits-figures").textContent = proposal ? proposal.checked : "";
   $("approve").textContent = proposal ? approveLabel(proposal) : "Approve";
   $("approve").disabled = !proposal || st.auto || !mayOperate();
   $("reject").disabled = !proposal || st.auto || !mayOperate();

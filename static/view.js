@@ -8,19 +8,32 @@ export function describeSteps(p) {
     if (last && last.cylinder === s.cylinder && last.kind === s.kind) { last.parts.push(s); continue; }
     groups.push({ cylinder: s.cylinder, kind: s.kind, parts: [s] });
   }
+  let pivotSaid = false;
   const lines = groups.map((g) => {
     const n = g.parts.length > 1 ? ` (${g.parts.length} moves)` : "";
     if (g.kind === "rotate") {
       const angle = g.parts.reduce((a, s) => a + s.angle_deg, 0);
-      return `rotate ${g.cylinder} by ${angle.toFixed(2)} deg about G${n}`;
+      const pivot = pivotSaid ? "" : " (G, the pivot: the middle of the beam's two axis points)";
+      pivotSaid = true;
+      return `rotate ${g.cylinder} by ${angle.toFixed(2)} deg about G${n}${pivot}`;
     }
     const v = g.parts.reduce((a, s) => a.map((x, i) => x + s.vector_mm[i]), [0, 0, 0]);
     const target = p.mode === "hold" ? "the held beam's axis" : "the alignment line";
-    return `move ${g.cylinder} ${Math.hypot(...v).toFixed(2)} mm toward ${target}${n}`;
+    const words = (p.translation_words || {})[g.cylinder];
+    return `move ${g.cylinder} ${Math.hypot(...v).toFixed(2)} mm toward ${target}${n}${words ? `: ${words}` : ""}`;
   });
+  // The prediction only where it says something: a smaller step's, or a mode's residual
+  // (a full move otherwise leaves the beams coaxial, as planned).
   const pr = p.predicted;
-  lines.push(`predicted after: ${pr.angle_deg.toFixed(3)} deg, ${pr.offset_mm.toFixed(2)} mm (${p.mode} mode)`);
+  if (p.fraction < 1 || pr.angle_deg >= 0.0005 || pr.offset_mm >= 0.005) {
+    lines.push(`predicted after${p.fraction < 1 ? " this smaller step" : ""}: ${pr.angle_deg.toFixed(3)} deg, ${pr.offset_mm.toFixed(2)} mm (${p.mode} mode)`);
+  }
   return lines.join("\n");
+}
+
+// The limits a proposal was checked against, in a word; the figures on demand.
+export function limitsLine(p) {
+  return p.checked ? "within the limits (steps, workspace, each arm's soft limits)" : "";
 }
 
 // The Approve button says what it starts: per arm, the whole rotation and translation, and

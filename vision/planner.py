@@ -108,10 +108,35 @@ class Plan:
     axes_before: dict[str, Axis] = field(default_factory=dict)
     fraction: float = 1.0  # of the whole move that the steps make
 
+    def translations_mm(self) -> dict[str, np.ndarray]:
+        """Each moving beam's whole translation (camera frame), its steps summed."""
+        out: dict[str, np.ndarray] = {}
+        for s in self.steps:
+            if s.kind == "translate":
+                out[s.beam] = out.get(s.beam, np.zeros(3)) + np.asarray(s.vector_mm, dtype=float)
+        return out
+
     def to_json(self, T_cam_base: dict[str, Transform] | None = None) -> dict[str, Any]:
         T = T_cam_base or {}
         return {"mode": self.mode, "steps": [s.to_json(T.get(s.beam)) for s in self.steps],
-                "predicted": {k: round(v, 6) for k, v in self.predicted.items()}, "fraction": self.fraction}
+                "predicted": {k: round(v, 6) for k, v in self.predicted.items()}, "fraction": self.fraction,
+                "translation_words": {b: in_camera_words(v) for b, v in self.translations_mm().items()}}
+
+
+CAMERA_WORDS = (("right", "left"), ("down", "up"), ("away from the camera", "toward the camera"))
+
+
+def in_camera_words(vector_mm) -> str:
+    """A translation as the camera sees it, "45.0 mm toward the camera, 12.0 mm left": each
+    part of at least a tenth of the whole, the largest first (the camera frame: x to the
+    image's right, y down, z along the view, away from the camera)."""
+    v = np.asarray(vector_mm, dtype=float)
+    n = float(np.linalg.norm(v))
+    if not n >= 0.05:
+        return "none"
+    parts = sorted(((abs(c), CAMERA_WORDS[i][0] if c > 0 else CAMERA_WORDS[i][1]) for i, c in enumerate(v)
+                    if abs(c) >= 0.1 * n), reverse=True)
+    return ", ".join(f"{size:.1f} mm {word}" for size, word in parts)
 
 
 def _r(v, digits):

@@ -74,12 +74,17 @@ class Admission:
             self.arriving[address] += 1
             return True
 
-    def arrived(self, address: str) -> None:
-        """A connection the door let in is on the event loop (counted by ``admit``), or failed."""
+    def failed(self, address: str) -> None:
+        """A connection the door let in failed before the event loop counted it in (a TLS
+        handshake that failed, a client gone)."""
         with self._lock:
+            self._arrived(address)
+
+    def _arrived(self, address: str) -> None:
+        if self.arriving[address] > 0:
             self.arriving[address] -= 1
-            if self.arriving[address] <= 0:
-                del self.arriving[address]
+        if self.arriving[address] <= 0:
+            del self.arriving[address]
 
     def admit(self, conn: asyncio.Protocol, address: str = "") -> asyncio.Protocol | None:
         """Count ``conn`` (from ``address``) in; returns the connection to close for it, or
@@ -89,6 +94,7 @@ class Admission:
         any of it is read) only when none trickles. When all are in requests and twice the
         cap are open, ``conn`` itself."""
         with self._lock:
+            self._arrived(address)  # from the door's count to the open ones, at once
             self.open[conn] = address
             self.per_address[address] += 1
         self.waiting[conn] = None
@@ -206,11 +212,11 @@ class GuardedServer(uvicorn.Server):
         super().__init__(config)
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
-        await super().startup(sockets=[])  # the lifespan, and no listener of uvicorn's own
-        loop = asyncio.get_running_loop()
         self._listener = self.config.bind_socket()  # exits as uvicorn does if the port is taken
         self._listener.listen(self.config.backlog)
         self._listener.settimeout(0.25)  # how soon the door sees that it is closed
+        await super().startup(sockets=[])  # the lifespan, and no listener of uvicorn's own
+        loop = asyncio.get_running_loop()
         threading.Thread(target=self._door, args=(self._listener, loop), name="door", daemon=True).start()
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
@@ -255,8 +261,7 @@ class GuardedServer(uvicorn.Server):
         except Exception:  # a TLS handshake that failed, a client gone: its connection only
             log.debug("a connection failed as it came in", exc_info=True)
             conn.close()
-        finally:
-            self.admission.arrived(address)
+            self.admission.failed(address)
 
 
 class QuietRepeats(logging.Filter):

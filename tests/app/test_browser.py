@@ -164,7 +164,10 @@ def test_operator_workflow(server, page, tmp_path):
     before = float(page.text_content("[data-testid=angle]"))
     decided = page.text_content("[data-testid=decided]")  # the loop's own numbers, not one frame's
     assert "averaged" in decided and "tolerance 0.050 deg, 0.10 mm" in decided
-    assert "rotate L" in page.text_content("[data-testid=proposal]")
+    text = page.text_content("[data-testid=proposal]")
+    assert "rotate L" in text and text.count("the pivot") == 1  # "about G" said once
+    assert re.search(r"mm toward the held beam's axis[^:\n]*: [0-9.]+ mm (left|right|up|down|toward the camera|away)", text)
+    assert "within the limits" in text and "workspace [" in page.text_content("[data-testid=limits]")
     _directions_are_shown_as_angles(page, url)
     # What the headline numbers say through the move, frame by frame.
     page.evaluate("""() => { window.seen = []; const q = (id) => document.querySelector(`[data-testid=${id}]`);

@@ -142,7 +142,6 @@ def test_the_door_refuses_at_the_cap_only_an_address_holding_its_share_and_more_
         for _ in range(n):
             assert admission.knock(address)
             admission.admit(object(), address)
-            admission.arrived(address)
     assert not admission.knock("flood") and admission.refused == 1  # 8 of 12: more than its share of 6
     assert admission.knock("operator")  # 4: what a browser may hold, let in (and a flood's closed for it)
     assert admission.knock("new")

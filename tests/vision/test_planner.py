@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vision.geometry import Axis, Transform, angle_between_deg, distance_to_line, unit
-from vision.planner import Limits, PlanError, axes_from_measurement, misalignment, plan
+from vision.planner import Limits, PlanError, axes_from_measurement, in_camera_words, misalignment, plan
 
 
 def _axis(label, centre, direction, half=85.0):
@@ -79,6 +79,22 @@ def test_hold_mode_moves_one_beam_onto_the_other(axes):
     state = _final(axes, [_exact(s) for s in result.steps])
     assert np.array_equal(state["K"][0], axes["K"].points_mm)  # held beam untouched
     _colinear(state, 1e-9)
+
+
+def test_a_translation_in_the_cameras_words():
+    """The camera frame: x to the image's right, y down, z along the view. Each part of at
+    least a tenth of the whole, the largest first; the rest left out."""
+    assert in_camera_words([-12.0, 3.0, -45.0]) == "45.0 mm toward the camera, 12.0 mm left"  # 3 < 4.7
+    assert in_camera_words([0.0, -10.0, 0.0]) == "10.0 mm up"
+    assert in_camera_words([5.0, 5.0, 5.0]) == "5.0 mm right, 5.0 mm down, 5.0 mm away from the camera"
+    assert in_camera_words([0.0, 0.0, 0.0]) == "none"
+    # A plan's whole translation per beam, its split steps summed: the words of the sum.
+    axes = {"L": _axis("L", [-250.0, 10.0, 560.0], [1.0, 0.0, 0.0]), "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    result = plan(axes, mode="hold", hold="K", limits=Limits(max_step_deg=10, max_step_mm=10))
+    total = sum(np.asarray(s.vector_mm) for s in result.steps if s.kind == "translate")
+    assert sum(s.kind == "translate" for s in result.steps) > 1  # split
+    words = result.to_json()["translation_words"]["L"]
+    assert words == in_camera_words(total) == "40.0 mm toward the camera, 10.0 mm up"
 
 
 def test_thesis_rotation_axis_for_reference_y():
