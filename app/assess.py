@@ -163,8 +163,9 @@ def verdict(*, before: dict[str, float], predicted: dict[str, float], measured: 
         lever_mm: How far a rotation's error carries (half a beam's axis-point span).
 
     Returns:
-        ``before``, ``predicted``, ``measured``, ``tolerance`` (the allowed excess) and
-        ``surprise`` (the measured misalignment beyond the prediction by more than that).
+        ``before``, ``predicted``, ``measured``, ``surprise_beyond`` (the excess over the
+        prediction a result may have: not the alignment's tolerance) and ``surprise`` (the
+        measured misalignment beyond the prediction by more than that).
     """
     sys_angle = math.hypot(uncertainty["angle_deg"], frame_sigma["angle_deg"])
     sys_offset = math.hypot(uncertainty["offset_mm"], frame_sigma["offset_mm"])
@@ -174,7 +175,7 @@ def verdict(*, before: dict[str, float], predicted: dict[str, float], measured: 
     surprise = (measured["angle_deg"] - predicted["angle_deg"] > tol_angle or
                 measured["offset_mm"] - predicted["offset_mm"] > tol_offset)
     return {"before": before, "predicted": predicted, "measured": measured,
-            "tolerance": {"angle_deg": tol_angle, "offset_mm": tol_offset}, "surprise": surprise}
+            "surprise_beyond": {"angle_deg": tol_angle, "offset_mm": tol_offset}, "surprise": surprise}
 
 
 def frame_limit_s(max_frame_age_s: float, making_s: float, *, first: bool, suspended: bool) -> float:

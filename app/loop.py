@@ -596,7 +596,8 @@ class ApprovalLoop:
                                    actuation_tolerance=self.settings.loop.actuation_tolerance), "frame_id": frame_id}
         if record is not None:
             record.result = result
-        self.history.append({"step": len(self.history) + 1, "proposal_id": p.id, "mode": p.plan.mode, **result})
+        self.history.append({"step": len(self.history) + 1, "ts": time.time(), "proposal_id": p.id,
+                             "mode": p.plan.mode, **result})
         self.audit.record("result", proposal_id=p.id, move_id=record.id if record else None, **result)
         self._executing = None
         if result["surprise"]:

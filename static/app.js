@@ -88,6 +88,9 @@ function live() {
   lostSince = null;
   $("connection").hidden = true;
   document.body.classList.remove("stale");
+  // What failed while the station was out of reach is over: the errors of then go.
+  showError(null);
+  for (const m of document.querySelectorAll(".msg")) m.remove();
   enableCommands();
 }
 
@@ -322,7 +325,7 @@ function angles(d) {
 }
 
 function describeMove(m) {
-  let s = `move ${m.id}: ${m.state}, step ${m.steps_done} of ${m.steps_total}`;
+  let s = `move ${m.id}: ${m.state}, ${m.steps_done} of ${m.steps_total} steps done`;
   if (m.reason) s += `\n${m.reason}`;
   if (m.result) {
     const r = m.result;

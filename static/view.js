@@ -82,6 +82,7 @@ export function drawPlot(canvas, history, tolerance) {
   const lo = Math.log10(Math.min(...vals, ...tols, 0.01)), hi = Math.log10(Math.max(...vals, 1));
   const x = (i) => 24 + (i * (w - 96)) / Math.max(1, history.length);
   const y = (v) => h - 14 - ((Math.log10(Math.max(v, 1e-4)) - lo) / (hi - lo || 1)) * (h - 24);
+  let lastTolY = -Infinity;  // the tolerance labels, kept apart where the two lines are close
   series.forEach((s, k) => {
     ctx.strokeStyle = s.colour; ctx.fillStyle = s.colour; ctx.beginPath();
     const pts = [history[0].before[s.key], ...history.map((st) => st.measured[s.key])];
@@ -94,7 +95,9 @@ export function drawPlot(canvas, history, tolerance) {
       ctx.setLineDash([4, 3]); ctx.beginPath();
       ctx.moveTo(24, y(tolerance[s.key])); ctx.lineTo(w - 72, y(tolerance[s.key])); ctx.stroke();
       ctx.setLineDash([]);
-      ctx.fillText(`tol ${tolerance[s.key]}`, w - 70, y(tolerance[s.key]) + 4);
+      const ty = Math.abs(y(tolerance[s.key]) + 4 - lastTolY) < 12 ? lastTolY + 12 : y(tolerance[s.key]) + 4;
+      ctx.fillText(`tol ${tolerance[s.key]}`, w - 70, ty);
+      lastTolY = ty;
     }
   });
   ctx.fillStyle = "#b8bfca";

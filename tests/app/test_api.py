@@ -187,11 +187,17 @@ def test_downloads_history_audit_and_the_raw_frame(client):
     common = [e for e in newest if e["id"] in by_id]
     assert len(common) >= min(len(newest), 25) and common == newest[:len(common)]
     assert all(json.loads(by_id[e["id"]]["detail"]) == e["detail"] for e in common)
+    from datetime import datetime  # each row's time is its ts, as a spreadsheet reads it
+
+    assert all(abs(datetime.fromisoformat(r["time"]).timestamp() - float(r["ts"])) < 1e-3 for r in rows)
+    assert list(rows[0])[:3] == ["time", "id", "ts"]
     steps = client.get("/api/v1/history.csv?table=steps", headers=V)
     step_rows = list(csv.DictReader(io.StringIO(steps.text)))
     assert len(step_rows) == len(client.station.loop.history)
     for row, step in zip(step_rows, client.station.loop.history):
         assert float(row["before.angle_deg"]) == pytest.approx(step["before"]["angle_deg"])
+        assert abs(datetime.fromisoformat(row["time"]).timestamp() - step["ts"]) < 1e-3
+        assert "surprise_beyond.angle_deg" in row and "tolerance.angle_deg" not in row
     assert client.get("/api/v1/history.csv?table=nonsense", headers=V).status_code == 422
     assert client.get("/api/v1/history.csv").status_code == 401
 

@@ -115,8 +115,8 @@ def test_the_verdict_allows_the_actuation_error_and_three_sigmas():
                               uncertainty=sig, frame_sigma=zero, lever_mm=lever, actuation_tolerance=act)
 
     ok = judge(0.99 * allowed_angle, 0.99 * allowed_offset)
-    assert not ok["surprise"] and ok["tolerance"]["angle_deg"] == pytest.approx(allowed_angle)
-    assert ok["tolerance"]["offset_mm"] == pytest.approx(allowed_offset)
+    assert not ok["surprise"] and ok["surprise_beyond"]["angle_deg"] == pytest.approx(allowed_angle)
+    assert ok["surprise_beyond"]["offset_mm"] == pytest.approx(allowed_offset)
     assert judge(1.01 * allowed_angle, 0.0)["surprise"] and judge(0.0, 1.01 * allowed_offset)["surprise"]
 
 

@@ -228,7 +228,8 @@ def test_operator_workflow(server, page, tmp_path):
     assert Path(got.value.path()).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with page.expect_download() as got:
         page.click("[data-testid=dl-audit]")
-    assert Path(got.value.path()).read_text().startswith("id,ts,kind,")
+    audit_csv = Path(got.value.path()).read_text()
+    assert audit_csv.startswith("time,id,ts,kind,") and re.match(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}\+00:00,", audit_csv.splitlines()[1])
 
 
 SIZES = {"1920x1080": (1920, 1080), "1366x768": (1366, 768), "1024x768": (1024, 768), "phone": (390, 844)}
