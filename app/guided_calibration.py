@@ -231,7 +231,9 @@ def calibrate_captures(cams: list[tuple[str, np.ndarray]], plane_views: list, ta
                    "without_board": cam.views_without_target, "distortion_model": ref.model_note},
         "planes": [{"plane": f.plane.name, "poses": f.poses, "rms_mm": pc.quality["planes"][f.plane.name]["rms_mm"],
                     "inliers": f.inliers, "points": f.points} for f in pc.planes],
-        "predicted": pc.quality["predicted"], "warnings": pc.warnings,
+        "predicted": pc.quality["predicted"], "warnings": pc.warnings, "good_enough": pc.good_enough,
+        "tolerance": {"angle_deg": tolerance.angle_deg, "offset_mm": tolerance.offset_mm},
+        "counts": {"camera_views": len(cams), "plane_poses": {f.plane.name: f.poses for f in pc.planes}},
         "coverage": {**pc.quality["coverage"], "map": coverage_map(pc.quality["coverage"])}}
 
 

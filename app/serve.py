@@ -90,6 +90,8 @@ def serve(args: argparse.Namespace) -> int:
             print("  (a generated operator token; set TRUSSALIGN_OPERATOR_TOKEN to choose one)", flush=True)
         else:
             print(f"trussalign: operator page at {where} (add ?token=<your token>)", flush=True)
+        print(f"trussalign: calibration page at {where}calibrate (it needs an admin token: "
+              f"{'the one set' if tokens.has_admin else 'set TRUSSALIGN_ADMIN_TOKEN or the config [auth]'})", flush=True)
         print(f"trussalign: 3-D scene in the page (viser on 127.0.0.1:{args.port + 1}, through {where}viser/)",
               flush=True)
         print(f"trussalign: API documentation at {where}docs; "

@@ -20,21 +20,48 @@ async function api(method, path) {
 }
 
 // The station's state and the e-stop, here too: an arm can move during a calibration (the
-// simulated board, hand-eye poses), and the stop must be at hand on every page.
-function showState(state) {
+// simulated board, hand-eye poses), and the stop must be at hand on every page; a fault
+// says why, with its way out.
+let role = null;
+function showState(state, reason = "") {
   $("state").textContent = state;
   $("state").className = `badge ${state}`;
   $("estop").classList.toggle("engaged", state === "estopped");
   $("estop").textContent = state === "estopped" ? "E-STOP ENGAGED" : "EMERGENCY STOP";
+  const stopped = state === "fault" || state === "estopped";
+  $("station-reason").hidden = !stopped;
+  $("station-reason").textContent = stopped ? `${state === "fault" ? "FAULT" : "E-STOP"}: ${reason || "see the operator page"}` : "";
+  $("clear-fault").hidden = !stopped;
+  $("clear-fault").textContent = state === "fault" ? "Clear fault" : "Release e-stop";
+  $("clear-fault").disabled = !(role === "operator" || role === "admin");
 }
 
 async function pollState() {
-  try { showState((await api("GET", "/status")).state); } catch (err) { $("state").textContent = "no connection"; }
+  try { const st = await api("GET", "/status"); showState(st.state, st.reason); } catch (err) { $("state").textContent = "no connection"; }
 }
 
 $("estop").onclick = async () => {
-  try { showState((await api("POST", "/estop")).state); } catch (err) { $("error").textContent = `e-stop: ${err.message}: use the hardware stop`; }
+  try { const r = await api("POST", "/estop"); showState(r.state, r.reason); } catch (err) { $("error").textContent = `e-stop: ${err.message}: use the hardware stop`; }
 };
+$("clear-fault").onclick = () => act(async () => {
+  if (!confirm(`${$("clear-fault").textContent}? Check that the arms and the beams are clear first.`)) return;
+  await api("POST", "/estop/release");
+  await pollState();
+});
+
+// This page's commands need an admin's token: with a lesser one it says so and offers none.
+const ADMIN_ONLY = ["cap-camera", "compute", "save", "clear", "cap-bar", "check"];
+function showRole() {
+  const admin = role === "admin";
+  $("role-note").hidden = admin || role === null;
+  $("role-note").textContent = admin ? "" : `This page needs an admin token; this page's token is ${role === "operator" ? "an operator's" : "a viewer's"}. ` +
+    "Open /calibrate?token=<the admin token> (serve takes it from TRUSSALIGN_ADMIN_TOKEN or the config's [auth]). The e-stop works.";
+  for (const id of ADMIN_ONLY) $(id).disabled = !admin || (id === "save" && !computed);
+  for (const b of $("plane-buttons").children) b.disabled = !admin;
+}
+let computed = null;  // the last computed result (Save is for it)
+showRole();
+api("GET", "/whoami").then((me) => { role = me.role; showRole(); pollState(); }).catch((err) => { $("error").textContent = err.message; });
 setInterval(pollState, 1000);
 pollState();
 
@@ -47,6 +74,9 @@ async function thumb(c) {
   cap.textContent = c.kind === "bar" ? `#${c.id} bar: ${c.stripe_points} stripe points` :
     `#${c.id} ${c.kind}${c.plane ? " " + c.plane : ""}: ${c.corners ? c.corners + " corners" : "no board"}` +
     (c.kind === "plane" ? `, ${c.stripe_points} stripe points` : "");
+  // A click enlarges it, the detected marks big enough to see; another shrinks it.
+  img.title = "click to enlarge";
+  img.onclick = () => fig.classList.toggle("large");
   fig.append(img, cap);
   return fig;
 }
@@ -77,9 +107,29 @@ async function refresh() {
       b.textContent = `Capture ${p} stripe`;
       b.dataset.testid = `cap-${p}`;
       b.onclick = () => act(() => api("POST", `/calibration/capture?kind=plane&plane=${p}`));
+      b.disabled = role !== "admin";
       $("plane-buttons").append(b);
     }
   }
+}
+
+// The verdict first: good enough for the tolerances or not, and if not, what to add.
+const ADVISED = { camera_views: 15, plane_poses: 3 };
+function showVerdict(r) {
+  const t = r.tolerance;
+  const checks = [`camera views: ${r.counts.camera_views} (${ADVISED.camera_views} or more advised)`,
+    ...Object.entries(r.counts.plane_poses).map(([p, n]) => `plane ${p}: ${n} poses (${ADVISED.plane_poses} or more)`)];
+  const empty = r.coverage.empty_zones || [];
+  if (empty.length) checks.push(`no target yet in the image's ${empty.join(", ")}`);
+  if (r.predicted) checks.push(`the calibration alone: ± ${r.predicted.angle_deg.toFixed(4)} deg, ± ${r.predicted.offset_mm.toFixed(4)} mm (at most ${(t.angle_deg / 3).toFixed(4)} deg, ${(t.offset_mm / 3).toFixed(4)} mm)`);
+  const v = $("verdict");
+  v.hidden = false;
+  v.className = `verdict ${r.good_enough ? "ok" : "bad"}`;
+  v.replaceChildren(Object.assign(document.createElement("strong"), {
+    textContent: r.good_enough ? `GOOD ENOUGH for the tolerances (${t.angle_deg} deg, ${t.offset_mm} mm)`
+      : `NOT GOOD ENOUGH for the tolerances (${t.angle_deg} deg, ${t.offset_mm} mm): add what the list says`,
+  }), Object.assign(document.createElement("ul"), {}));
+  v.querySelector("ul").replaceChildren(...checks.map((c) => Object.assign(document.createElement("li"), { textContent: c })));
 }
 
 function show(r) {
@@ -122,11 +172,34 @@ $("check").onclick = () => act(async () => {
   showCheck(await api("POST", `/calibration/check${r ? `?radius_mm=${encodeURIComponent(r)}` : ""}`));
 });
 $("cap-camera").onclick = () => act(() => api("POST", "/calibration/capture?kind=camera"));
-$("compute").onclick = () => act(async () => { show(await api("POST", "/calibration/compute")); $("save").disabled = false; });
-$("save").onclick = () => act(async () => { const r = await api("POST", "/calibration/save"); $("result").textContent += `\nsaved to ${r.path}`; });
+// Compute takes up to a minute: the button says so meanwhile, and nothing else is started.
+$("compute").onclick = () => act(async () => {
+  const b = $("compute");
+  b.disabled = true;
+  b.textContent = "Computing… (up to a minute)";
+  document.body.classList.add("busy");
+  try {
+    computed = await api("POST", "/calibration/compute");
+    showVerdict(computed);
+    show(computed);
+  } finally {
+    b.textContent = "Compute";
+    document.body.classList.remove("busy");
+    showRole();
+  }
+});
+$("save").onclick = () => act(async () => {
+  if (computed && !computed.good_enough && !confirm("This calibration is NOT GOOD ENOUGH for the tolerances: " +
+      "the station would measure with it, but could not hold the beams to them. Save it anyway?")) return;
+  const r = await api("POST", "/calibration/save");
+  $("result").textContent += `\nsaved to ${r.path}`;
+});
 $("clear").onclick = () => act(async () => {
   if (!confirm("Delete every capture and the computed result?")) return;
   await api("DELETE", "/calibration");
+  computed = null;
+  showRole();
+  $("verdict").hidden = true;
   $("result").textContent = "no result yet";
 });
 act(async () => {});

@@ -45,6 +45,11 @@ class Tokens:
     by_token: dict[bytes, Principal]
     generated_operator: str | None = None
 
+    @property
+    def has_admin(self) -> bool:
+        """Whether any token is an admin's (the calibration page needs one)."""
+        return any(p.role == Role.ADMIN for p in self.by_token.values())
+
     @classmethod
     def of(cls, tokens: dict[str, Role]) -> "Tokens":
         """Tokens named after their roles (tests, and the role tokens of the config)."""

@@ -319,7 +319,10 @@ def test_calibration_page(server, page):
                            timeout=30000)
     assert "radius L" in page.text_content("[data-testid=check-result]")
     page.goto(f"{url}/calibrate?token=viewer-token-00001")
-    page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('admin')")
+    # A lesser token: the page says what it needs, and offers no command but the e-stop.
+    page.wait_for_selector("[data-testid=role-note]", state="visible")
+    assert "needs an admin token" in page.text_content("[data-testid=role-note]")
+    assert page.is_disabled("[data-testid=cap-camera]") and page.is_disabled("[data-testid=compute]")
     # The e-stop is on this page too, for any token, and the page shows the station's state
     # from the stop's own answer (the next test, a viewer's, finds the station stopped).
     page.wait_for_function("!['…', 'no connection', 'estopped'].includes("
@@ -327,6 +330,9 @@ def test_calibration_page(server, page):
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'", timeout=2000)
     assert page.text_content("[data-testid=estop]") == "E-STOP ENGAGED"
+    # The stop's reason and its way out are on this page too (a viewer may not take it).
+    assert "emergency stop by" in page.text_content("[data-testid=station-reason]")
+    assert page.is_visible("[data-testid=clear-fault]") and page.is_disabled("[data-testid=clear-fault]")
 
 
 def test_a_viewer_sees_its_role_and_no_command_but_the_e_stop(server, page):

@@ -83,6 +83,11 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     judged = [w for w in body["warnings"] if "not good enough" in w]
     assert (pred["angle_deg"] > tol["angle_deg"] / 3 or pred["offset_mm"] > tol["offset_mm"] / 3) == bool(judged)
     assert all("tolerances (0.1 deg, 0.25 mm)" in w for w in judged)
+    # The verdict the page leads with: good enough exactly when the calibration alone leaves
+    # at most a third of each tolerance (both beams have two planes here); with the counts.
+    assert body["good_enough"] == (pred["angle_deg"] <= tol["angle_deg"] / 3 and pred["offset_mm"] <= tol["offset_mm"] / 3)
+    assert body["tolerance"] == tol and body["counts"]["camera_views"] >= 10
+    assert set(body["counts"]["plane_poses"]) == {p.name for p in client.station.calibration.planes}
     assert saved.predicted_sigma == {"angle_deg": pred["angle_deg"], "offset_mm": pred["offset_mm"]}
     live = client.get("/api/v1/calibration", headers=A).json()["coverage"]
     assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1

@@ -314,6 +314,9 @@ class PlanesCalibration:
             (the misalignment's standard deviations at beams of ``beam_radius_mm``).
         warnings: What the user must know (a beam with one plane, a calibration that is
             not good enough for the tolerances and what views to add).
+        good_enough: Whether the station can hold the beams to the tolerances with it:
+            every beam of two planes or more, and the calibration alone leaving at most a
+            third of each tolerance (one standard deviation).
     """
 
     calibration: Calibration
@@ -321,6 +324,7 @@ class PlanesCalibration:
     refinement: Refinement
     quality: dict
     warnings: list[str]
+    good_enough: bool = False
 
 
 def camera_prior(data: dict, camera: Camera) -> tuple[np.ndarray, np.ndarray, str] | None:
@@ -427,8 +431,10 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
         "distortion": ref.model, "coverage": cov, "predicted": predicted,
     }
     warnings = []
+    good_enough = predicted is not None
     for label in dict.fromkeys(p.beam for p in ref.planes):
         if sum(p.beam == label for p in ref.planes) < 2:
+            good_enough = False
             warnings.append(f"beam {label!r} has one light plane: the station cannot measure it (two or more needed)")
     reach = reach_fraction(ref.camera, ref.views)
     corner = math.hypot(ref.camera.width / 2, ref.camera.height / 2)
@@ -440,6 +446,7 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
                             "add views with the target nearer the corners")
     if predicted is not None and (predicted["angle_deg"] > tolerance.angle_deg / 3
                                   or predicted["offset_mm"] > tolerance.offset_mm / 3):
+        good_enough = False
         empty = coverage_advice(cov)
         warnings.append(
             f"not good enough for the tolerances ({tolerance.angle_deg:g} deg, {tolerance.offset_mm:g} mm): the calibration alone "
@@ -449,7 +456,7 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
             + " and more poses of each plane's target, tilted and at the depths where the beams are measured")
     extra = {"quality": quality}
     calibration = Calibration(ref.camera, ref.planes, extra)
-    return PlanesCalibration(calibration, fits, ref, quality, warnings)
+    return PlanesCalibration(calibration, fits, ref, quality, warnings, good_enough)
 
 
 def stripe_pixels(ref: Refinement) -> dict[str, np.ndarray]:
