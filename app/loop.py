@@ -108,6 +108,7 @@ class ApprovalLoop:
         self._last_frame_at: float | None = None  # capture time of the newest frame
         self._last_made_s = 0.0  # how long the camera took to make it (``Frame.made_s``)
         self._frames_seen = 0  # since the start: the first ones may come slowly (a warm-up)
+        self._resumed_at = -math.inf  # when a suspension (a calibration capture) last ended
         self._approved_at = 0.0
         self._suspended = False  # a calibration capture has the station (``suspended``)
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
@@ -455,7 +456,8 @@ class ApprovalLoop:
         now, lp = self.clock(), self.settings.loop
         with self._lock:
             warming = self._frames_seen < max(lp.stable_frames, 1)
-            age = now - (self._started_at if self._last_frame_at is None else self._last_frame_at)
+            last = self._started_at if self._last_frame_at is None else self._last_frame_at
+            age = now - max(last, self._resumed_at)
             # The newest frame was that much older on arrival; the next is in the making.
             limit = assess.frame_limit_s(lp.max_frame_age_s, self._last_made_s + camera_making_s, first=warming,
                                          suspended=self._suspended)
@@ -492,6 +494,9 @@ class ApprovalLoop:
         finally:
             with self._lock:
                 self._suspended = False
+                # The camera's frames went to the capture meanwhile: its silence is reckoned
+                # from now, not from the last frame before the capture.
+                self._resumed_at = self.clock()
                 self._window.clear()
                 if self.state == State.EXECUTING:  # not e-stopped meanwhile
                     self._set_state(State.MEASURING, f"done: {reason}")

@@ -507,3 +507,22 @@ def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path)
         loop.check()
         assert loop.state == State.FAULT and loop.reason.startswith("no frame for")
     assert loop.state == State.FAULT  # the suspension's end does not clear a fault
+
+
+def test_after_a_capture_the_cameras_silence_is_reckoned_from_its_end(tmp_path):
+    """A capture took the camera's frames for longer than the frame limit: its end is no
+    lost camera, but the camera silent ``max_frame_age_s`` after it still is."""
+    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
+             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    now = [500.0]
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
+                        AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
+    for i in range(loop.settings.loop.stable_frames):  # past the warm-up
+        loop.on_frame(MeasuredFrame(i, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+    with loop.suspended("calibration capture", "admin"):
+        now[0] += 4 * loop.settings.loop.max_frame_age_s
+    loop.check()
+    assert loop.state == State.MEASURING, loop.reason
+    now[0] += loop.settings.loop.max_frame_age_s + 0.1
+    loop.check()
+    assert loop.state == State.FAULT and loop.reason.startswith("no frame for")
