@@ -303,11 +303,31 @@ class Pipeline:
             return math.inf, None, f"no stripes on planes {names} that fit one cylinder"
         if len(combos) == 1:
             return 0.0, combos[0], None
-        best_score, best = min(((self._quick_rms(c), c) for c in combos), key=lambda sc: sc[0])
-        radius = self.radius_mm or float(np.mean([c.radius_mm for c in best]))
-        if not best_score <= self.max_rms_fraction * radius:
-            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {best_score:.2f} mm)"
+        scored = sorted(((self._quick_rms(c), c) for c in combos), key=lambda sc: sc[0])
+        fitting = [(score, c) for score, c in scored
+                   if score <= self.max_rms_fraction * (self.radius_mm or float(np.mean([x.radius_mm for x in c])))]
+        if not fitting:
+            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm)"
+        best_score, best = fitting[0]
+        # Another set of stripes, none of them the best's, that fits a cylinder as well is
+        # another cylinder across the same planes (a thinner tube beside the beam): which
+        # one is the beam is a choice the stripes cannot make, so none is made.
+        mine = {i for c in best for i in c.pieces}
+        rivals = [c for _, c in fitting[1:] if mine.isdisjoint(i for x in c for i in x.pieces)]
+        if rivals:
+            return math.inf, None, self._ambiguous(names, [best, *rivals])
         return best_score, best, None
+
+    def _ambiguous(self, names: str, combos: list[tuple[Candidate, ...]]) -> str:
+        """The refusal of a beam that more than one cylinder fits: each named, and what would decide."""
+        said = "; ".join(
+            f"radius {np.mean([c.radius_mm for c in combo]):.1f} mm at "
+            f"({', '.join(f'{v:.0f}' for v in np.mean([c.centre_mm for c in combo], axis=0))}) mm" for combo in combos)
+        remedy = ("keep the other tube out of the light planes, or give the beams' radius if it differs"
+                  if self.radius_mm is not None else
+                  "give the beams' radius (--radius, [station] beam_radius_mm), or keep the other tube out of the "
+                  "light planes")
+        return f"ambiguous: {len(combos)} cylinders fit the stripes of planes {names} ({said}): {remedy}"
 
     def _quick_rms(self, combo: tuple[Candidate, ...]) -> float:
         """RMS of a few-step cylinder fit to a subsample of the candidates' points."""

@@ -148,6 +148,29 @@ def _distractor(rig, rng, level):
     return rig.scene(beams + (tube,)), beams, False
 
 
+def _parallel_tube(rig, rng, level):
+    """A thinner tube parallel to one beam, ``level`` mm clear of it, beside it, in front of
+    it or behind it as the camera sees it (offset sideways, so that the beam stays in view),
+    across both of the beam's light planes or one: two cylinders the stripes may fit."""
+    beams = _poses(rig, rng)
+    beam = beams[int(rng.integers(len(beams)))]
+    r = rng.uniform(8, 15)
+    view = unit(beam.centre_mm)
+    side = unit(np.cross(beam.direction, view)) * rng.choice([-1, 1])
+    clear = beam.radius_mm + r + level
+    beside = 1.2 * (beam.radius_mm + r)
+    centre = beam.centre_mm + {"beside": side * clear, "in front": -view * clear + side * beside,
+                               "behind": view * clear + side * beside}[str(rng.choice(["beside", "in front", "behind"]))]
+    crossings = [_crossing(rig, beam, k) for k, label in enumerate(rig.labels) if label == beam.label]
+    length = rig.beam_length_mm * 1.2
+    if rng.random() < 0.5:  # across one of its planes only
+        k = int(rng.integers(len(crossings)))
+        centre = centre + (crossings[k] - beam.centre_mm) @ beam.direction * beam.direction
+        length = 0.5 * float(np.linalg.norm(crossings[-1] - crossings[0]))
+    tube = Beam("tube", centre, beam.direction, r, length, albedo=0.7)
+    return rig.scene(beams + (tube,)), beams, False
+
+
 def _bolts(rig, rng, level):
     """``level`` bolts (short rods about along the camera's depth) in the light planes near the beams."""
     beams = _poses(rig, rng)
@@ -195,6 +218,7 @@ CONDITIONS = (
     Condition("tilt", (10.0, 15.0, 23.0), "max tilt deg (shift 40 mm)", _tilted),
     Condition("mixed", (1.0, 2.0, 3.0), "dirt, blur, JPEG, vignetting; specular", _mixed),
     Condition("texture+dark", (0.15, 0.25, 0.40), "albedo noise, room light 0.3", _textured_in_room_light),
+    Condition("parallel tube", (40.0, 15.0, 2.0), "gap to the beam mm", _parallel_tube),
 )
 RADII_MM = (12.0, 50.0)  # other beam radii, rendered plain
 

@@ -87,6 +87,37 @@ def test_missing_stripe_is_reported_not_guessed(station):
     assert not k.found and "K2" in k.reason
 
 
+@pytest.mark.parametrize("seed", [21, 22])
+def test_a_second_tube_across_a_beams_planes_is_an_ambiguity_not_a_choice(station, seed):
+    """A thinner tube parallel to beam L, beside it and crossing both of its light planes:
+    both are cylinders the stripes fit. Radius free, L is refused, the reason naming both
+    and what would decide; radius given, the tube does not fit it and L is found, right."""
+    import re
+    from dataclasses import replace
+
+    from vision.geometry import unit
+    from vision.render import Beam
+
+    rng = np.random.default_rng(seed)
+    beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=3, max_shift_mm=10) for lab in ("L", "K"))
+    L = next(b for b in beams if b.label == "L")
+    side = unit(np.cross(L.direction, unit(L.centre_mm)))  # beside it as the camera sees it
+    side *= 1 if side[1] > 0 else -1  # below it in the image, away from K
+    tube = replace(L, label="tube", radius_mm=10.0, centre_mm=L.centre_mm + side * (L.radius_mm + 10.0 + 35.0),
+                   length_mm=L.length_mm * 1.3, albedo=0.7)
+    image = render(station.scene(beams + (tube,)), rng)
+    free = Pipeline(station.calibration).measure(image)
+    why = free.beam("L").reason or ""
+    assert not free.beam("L").found and why.startswith("ambiguous: 2 cylinders"), why
+    radii = sorted(float(r) for r in re.findall(r"radius ([0-9.]+) mm at", why))
+    assert abs(radii[0] - 10.0) < 3.0 and abs(radii[1] - 25.0) < 5.0, why
+    assert "give the beams' radius" in why
+    given = Pipeline(station.calibration, radius_mm=25.0).measure(image)
+    for label, (angle, dist) in _errors(given, beams).items():
+        assert angle < 0.1 and dist < 0.5, (label, angle, dist)
+    assert free.beam("K").found, free.beam("K").reason
+
+
 def test_strong_ambient_with_dark_frame(station):
     rng = np.random.default_rng(6)
     beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
