@@ -37,6 +37,12 @@ def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
     return np.split(camera.undistort(np.concatenate(point_sets)), counts)
 
 
+# What would make a beam measurable, said with each refusal.
+OTHER = "keep other objects (a wall, a bracket, a tube) out of the light planes, or give the beams' radius"
+MISFIT = ("dirt, texture or a glint under a stripe, or a stripe on something else; clean the beam, take a dark frame "
+          "in room light ([camera] background_subtraction, measure --dark), or give the beams' radius")
+
+
 def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | None, *, max_tilt_deg: float,
                  radius_tolerance: float) -> str | None:
     """Why a fitted beam cannot be the beam of these light planes, or None: the tests a good
@@ -62,7 +68,8 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
     normal = np.sum([p.plane.normal * np.sign(p.plane.normal @ parts[0].plane.normal) for p in parts], axis=0)
     tilt = math.degrees(math.acos(min(1.0, abs(float(d @ normal)) / float(np.linalg.norm(normal)))))
     if tilt > max_tilt_deg:
-        return f"implausible direction: {tilt:.1f} deg from its light planes' normal (at most {max_tilt_deg:.0f})"
+        return (f"implausible direction: {tilt:.1f} deg from its light planes' normal (at most {max_tilt_deg:.0f}): "
+                f"the stripes fitted are not all this beam's; {OTHER}")
     radius = radius_mm or fit.radius_mm
     acrosses = [(p.points_mm - fit.point_mm) - np.outer((p.points_mm - fit.point_mm) @ d, d) for p in parts]
     radii = [median(np.linalg.norm(a, axis=1)) for a in acrosses]
@@ -70,11 +77,14 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
         worst = max(range(len(parts)), key=lambda k: abs(radii[k] - radius_mm))
         if abs(radii[worst] - radius_mm) > radius_tolerance * radius_mm:
             return (f"implausible radius: the stripe of plane {parts[worst].plane.name} lies {radii[worst]:.1f} mm "
-                    f"from the axis, the beams' radius is {radius_mm:.1f} mm (within {100 * radius_tolerance:.0f} %)")
+                    f"from the axis, the beams' radius is {radius_mm:.1f} mm (within {100 * radius_tolerance:.0f} %): "
+                    "that stripe is on something else, or the radius given is not the beam's; keep other objects "
+                    "out of the light planes, or check the radius (--radius, [station] beam_radius_mm)")
     elif max(radii) > (1 + radius_tolerance) * min(radii):
         lo, hi = int(np.argmin(radii)), int(np.argmax(radii))
         return (f"implausible radius: the stripes of planes {parts[lo].plane.name} and {parts[hi].plane.name} lie "
-                f"{radii[lo]:.1f} and {radii[hi]:.1f} mm from the axis (one beam: within {100 * radius_tolerance:.0f} %)")
+                f"{radii[lo]:.1f} and {radii[hi]:.1f} mm from the axis (one beam: within {100 * radius_tolerance:.0f} %): "
+                f"one is on something else; {OTHER}")
     for p, across in zip(parts, acrosses):
         # The camera (the origin) sees the half of the surface whose normal faces it.
         axis_pt = line_plane_intersection(fit.point_mm, d, p.plane.normal, p.plane.offset_mm)
@@ -82,11 +92,13 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
         facing = float(np.mean(across @ to_camera > 0))
         if facing < 0.9:
             return (f"implausible side: {100 * (1 - facing):.0f} % of the stripe of plane {p.plane.name} is on the "
-                    "far side of the beam from the camera")
+                    "far side of the beam from the camera: a reflection or another object's stripe; a dark frame "
+                    "takes out glints ([camera] background_subtraction, measure --dark), or give the beams' radius")
         centre = p.points_mm.mean(axis=0)
         if float(np.linalg.norm(centre - axis_pt)) > 1.2 * radius:
             return (f"implausible crossing: the axis meets plane {p.plane.name} "
-                    f"{float(np.linalg.norm(centre - axis_pt)):.1f} mm from its stripe (radius {radius:.1f} mm)")
+                    f"{float(np.linalg.norm(centre - axis_pt)):.1f} mm from its stripe (radius {radius:.1f} mm): "
+                    f"the stripes fitted are not all this beam's; {OTHER}")
     return None
 
 
@@ -293,7 +305,8 @@ class Pipeline:
         for plane in planes:
             cands = [c for c in candidates[plane.name] if used.isdisjoint(c.pieces)]
             if not cands:
-                return math.inf, None, f"stripe of plane {plane.name} not found"
+                return math.inf, None, (f"stripe of plane {plane.name} not found: is projector {plane.name} on, "
+                                        "and the beam in its light and in the camera's view?")
             per_plane.append(cands)
         combos = [combo for combo in itertools.product(*per_plane)
                   if len({i for c in combo for i in c.pieces}) == sum(len(c.pieces) for c in combo)
@@ -307,7 +320,7 @@ class Pipeline:
         fitting = [(score, c) for score, c in scored
                    if score <= self.max_rms_fraction * (self.radius_mm or float(np.mean([x.radius_mm for x in c])))]
         if not fitting:
-            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm)"
+            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm): {MISFIT}"
         best_score, best = fitting[0]
         # Another set of stripes, none of them the best's, that fits a cylinder as well is
         # another cylinder across the same planes (a thinner tube beside the beam): which
@@ -435,7 +448,8 @@ class Pipeline:
         if short is not None:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
                 f"stripe of plane {short.plane.name} too short to measure ({len(short.points_mm)} points "
-                f"once its ends are dropped)"))
+                f"once its ends are dropped): something hides it, or the beam is at the edge of the image or of "
+                f"the light; clear the view of that stripe or bring the beam into the middle of the view"))
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
                            weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
                            # Free, the radius takes up a stripe's common offset (the radius and
@@ -445,7 +459,7 @@ class Pipeline:
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
-                f"stripes on planes {names} do not fit one cylinder (rms {fit.rms_mm:.2f} mm)"))
+                f"stripes on planes {names} do not fit one cylinder (rms {fit.rms_mm:.2f} mm): {MISFIT}"))
         why = plausibility(fit, parts, self.radius_mm, max_tilt_deg=self.max_tilt_deg,
                            radius_tolerance=self.radius_tolerance)
         if why is not None:
@@ -484,7 +498,9 @@ class Pipeline:
             parts.append(PlaneStripe(plane, stripe, cand.points_mm, stripe.centre_px, corners, corner_point))
         missing = next((p.plane.name for p in parts if p.corner_point_mm is None), None)
         if missing is not None:
-            return BeamMeasurement(label, False, self.method, reason=f"corners of the stripe of plane {missing} not found",
+            return BeamMeasurement(label, False, self.method, reason=(
+                f"corners of the stripe of plane {missing} not found: the 1988 method needs the whole stripe "
+                "and its ends; the fit method does not"),
                                    stripes=tuple(parts))
         pts = np.array([p.corner_point_mm for p in parts])
         # The thesis' radius: half the stripe's end-to-end chord, triangulated.
