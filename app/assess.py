@@ -80,20 +80,23 @@ def average(window: Window) -> tuple[dict[str, Axis], dict[str, tuple[float, flo
     return axes, sigma
 
 
-def moved(window: Window, axes: dict[str, Axis]) -> bool:
-    """Whether a frame's axes differ from the window's mean beyond both their noises
-    (``MOVED_SIGMAS`` of the combined sigma, with floors), or name another beam."""
+def moved(window: Window, axes: dict[str, Axis]) -> str:
+    """How a frame's axes differ from the window's mean beyond both their noises
+    (``MOVED_SIGMAS`` of the combined sigma, with floors), e.g. ``"beam L moved 3.2 mm
+    (40 sigma)"``, or "" when they do not (a beam the window does not have: "beam X appeared")."""
     mean, sigma = average(window)
     for lab, axis in axes.items():
         if lab not in mean:
-            return True
+            return f"beam {lab} appeared"
         s_dir = math.hypot(axis.direction_sigma_deg, sigma[lab][0])
         s_pos = math.hypot(axis.position_sigma_mm, sigma[lab][1])
-        if angle_between_deg(axis.direction, mean[lab].direction) > MOVED_SIGMAS * s_dir + MOVED_FLOOR_DEG:
-            return True
-        if float(np.linalg.norm(axis.points_mm - mean[lab].points_mm, axis=1).max()) > MOVED_SIGMAS * s_pos + MOVED_FLOOR_MM:
-            return True
-    return False
+        turn = angle_between_deg(axis.direction, mean[lab].direction)
+        if turn > MOVED_SIGMAS * s_dir + MOVED_FLOOR_DEG:
+            return f"beam {lab} turned {turn:.3f} deg ({turn / max(s_dir, 1e-12):.0f} sigma)"
+        shift = float(np.linalg.norm(axis.points_mm - mean[lab].points_mm, axis=1).max())
+        if shift > MOVED_SIGMAS * s_pos + MOVED_FLOOR_MM:
+            return f"beam {lab} moved {shift:.2f} mm ({shift / max(s_pos, 1e-12):.0f} sigma)"
+    return ""
 
 
 def assess(window: Window, calibration_sigma: dict[str, float] | None = None) -> Assessment:

@@ -109,6 +109,8 @@ class ApprovalLoop:
         self._last_made_s = 0.0  # how long the camera took to make it (``Frame.made_s``)
         self._frames_seen = 0  # since the start: the first ones may come slowly (a warm-up)
         self._resumed_at = -math.inf  # when a suspension (a calibration capture) last ended
+        self.unsteady = ""  # a beam that jumped between frames with no move commanded, until it holds still
+        self._last_id = -1  # the frame id of the last frame put in the window
         self._approved_at = 0.0
         self._suspended = False  # a calibration capture has the station (``suspended``)
         self._present: str | None = None  # after an approval: "" if a fresh frame agrees, else why not
@@ -156,13 +158,23 @@ class ApprovalLoop:
                 return
             if self.state == State.VERIFYING and captured <= self._verify_after:
                 return  # captured before the last motion ended
-            if self._window and assess.moved(self._window, axes):
+            jumped = assess.moved(self._window, axes) if self._window else ""
+            if jumped:
                 self._window.clear()
                 self._stale_if_proposed("the beams moved")
+                if self.state in (State.MEASURING, State.PROPOSED, State.ALIGNED):
+                    # No move commanded: a hand, a distractor, a stripe swapped between
+                    # frames, or a beam knocked. Nothing is acted on until it holds still.
+                    self.unsteady = (f"{jumped} between frames {self._last_id} and {measured.frame_id} with no move "
+                                     "commanded (a hand, another object, a beam knocked?): nothing is proposed "
+                                     "until the beams hold still")
+                    self.revision += 1
+            self._last_id = measured.frame_id
             self._window.append(axes)
             del self._window[:-self.settings.loop.stable_frames]
             if len(self._window) < self.settings.loop.stable_frames:
                 return
+            self.unsteady = ""  # a whole window holding still again
             m = assess.assess(self._window, self.settings.calibration_sigma)
             if self.state == State.VERIFYING:
                 self._verify(measured.frame_id, m)
@@ -633,7 +645,7 @@ class ApprovalLoop:
                     "alignment_mode": a.mode, "hold": a.hold,
                     "frame_age_ms": None if age is None else round(age * 1000, 1), "averaged": self.averaged,
                     "tolerance": a.tolerance.to_json(), "calibration_sigma": self.settings.calibration_sigma,
-                    "proposal_id": p.id if p else None}
+                    "proposal_id": p.id if p else None, "unsteady": self.unsteady}
 
     def preview(self) -> Plan | None:
         """The plan to draw in the image: the open proposal's, or the one being made."""

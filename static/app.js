@@ -258,6 +258,9 @@ function render(meta) {
   const warning = cam.exposure ? cam.exposure.warning : "";
   $("exposure-warning").hidden = !warning;
   $("exposure-warning").textContent = warning;
+  // A beam jumping between frames with no move commanded: nothing is proposed meanwhile.
+  $("unsteady").hidden = !st.unsteady;
+  $("unsteady").textContent = st.unsteady ? `Not acted on: ${st.unsteady}` : "";
   // The audit log's writes failing (a full disk): the station runs on, and says so.
   const audit = st.audit.error || (st.audit.lost ? `audit log: ${st.audit.lost} events could not be recorded` : "");
   $("audit-warning").hidden = !audit;

@@ -138,6 +138,7 @@ class StatusOut(BaseModel):
     frame_age_ms: float | None
     misalignment: Misalignment | None  # the newest frame's
     averaged: Averaged | None  # the loop's
+    unsteady: str = ""  # a beam that jumped between frames with no move commanded: nothing is proposed until it holds
     tolerance: Misalignment  # the coaxial tolerances the loop holds the beams to
     calibration_sigma: Misalignment | None  # what the calibration alone leaves uncertain (its file's quality)
     camera: CameraStatus

@@ -204,6 +204,26 @@ def test_a_bump_makes_the_proposal_stale(rig):
     assert link.commands == []
 
 
+def test_a_beam_that_jumps_with_no_move_commanded_is_flagged_and_not_acted_on(rig):
+    """A distractor or a swapped stripe every other frame: the beam's axis jumps far beyond
+    its sigma while nothing was commanded. The open proposal goes stale, none follows while
+    it jumps, and the status says which beam, by how much, between which frames; once it
+    holds still for a whole window, the flag goes and a proposal comes back."""
+    loop, link, feed, approve = rig
+    feed(3)
+    assert loop.current_proposal() is not None and loop.unsteady == ""
+    bumped = _bumped(link.world, dy_mm=20.0)
+    for _ in range(4):  # true, swapped, true, swapped, ...
+        feed(1, bumped)
+        feed(1)
+    assert loop.current_proposal() is None
+    why = loop.status()["unsteady"]
+    assert why.startswith("beam L moved 20.00 mm") and "no move commanded" in why, why
+    assert link.commands == []
+    feed(3)  # still again
+    assert loop.status()["unsteady"] == "" and loop.current_proposal() is not None
+
+
 def test_a_lost_beam_makes_the_proposal_stale(rig):
     loop, link, feed, approve = rig
     feed(3)
