@@ -12,9 +12,10 @@ source = "sim"            # "sim"; a device index ("0"); "/dev/video0"; a stream
                           # '.[genicam]', with producer = "<path of its .cti>")
 channel = "grey"          # or "red", "green", "blue": a colour camera's channel of the lasers
 rate_hz = 15.0
-background_subtraction = false   # alternate lit and dark frames, measure with the dark one:
-                          # in room light, and on dirty or textured beams (whose albedo the
-                          # dark frame shows, and the measurement divides out)
+background_subtraction = "auto"  # true: alternate lit and dark frames, measure with the dark
+                          # one (in room light, and on dirty or textured beams, whose albedo
+                          # the dark frame shows and the measurement divides out); "auto":
+                          # only while a beam needs them and the room has light; false: never
 record = ""               # folder to record every frame and its measurement to
 # trigger = "software"    # "free": the camera exposes on its own (OpenCV's way);
                           #   "software": when the station asks (GenICam's and the simulated
@@ -143,7 +144,7 @@ class CameraConfig(_Section):
     source: str = "sim"
     channel: Literal["grey", "red", "green", "blue"] = "grey"  # a colour camera's laser channel
     rate_hz: float = Field(default=15.0, ge=0.5, le=1000)
-    background_subtraction: bool = False
+    background_subtraction: bool | Literal["auto"] = "auto"  # app/darkframes.py
     record: str = ""
     trigger: Literal["free", "software", "hardware"] | None = None  # None: the source's own way
     queue: int = Field(default=4, ge=1, le=64)
@@ -297,6 +298,8 @@ class SimConfig(_Section):
     camera_exposure_ms: float = Field(default=10.0, gt=0, le=1000)
     camera_timestamps: bool = True
     projector_latency_ms: float = Field(default=20.0, ge=0, le=1000)
+    texture: float = Field(default=0.0, ge=0, le=0.5)  # the beams' albedo noise (0: clean matte paint)
+    room_light: float | None = Field(default=None, ge=0, le=1)  # the room's light on a white surface; None: the rig's
     faults: SimFaultsConfig = SimFaultsConfig()
 
 

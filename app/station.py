@@ -22,6 +22,7 @@ from typing import Callable, Protocol
 
 
 from app.audit import AuditLog
+from app.darkframes import AutoDark
 from app.guided_calibration import CalibrationSession
 from app.config import CameraConfig, LoopSettings, StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
@@ -240,6 +241,8 @@ class Station:
         self.frames = FramePipeline(self.camera, self._pipeline(self.method), on_error=self._record_error)
         self.loop = ApprovalLoop(self.controllers, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
+        if c.camera.background_subtraction == "auto" and isinstance(self.camera, LitFrames):
+            self.frames.subscribe(AutoDark(self.camera).on_frame)
         reconcile(self.controllers, self.audit, self.loop)
         if c.camera.record:
             self.recorder = Recorder(c.camera.record)
@@ -323,7 +326,7 @@ class Station:
             return ReplaySource(c.source[len("replay:"):], rate_hz=c.rate_hz, channel=c.channel)
         else:
             source = open_camera(c, config.trigger)
-        return LitFrames(source, self.lighting, background=c.background_subtraction,
+        return LitFrames(source, self.lighting, background=c.background_subtraction is True,
                          lit_state=frozenset(config.projectors.enabled))
 
     def _record_error(self, what: str) -> None:

@@ -245,6 +245,17 @@ def stripe_light(lit: np.ndarray, dark: np.ndarray) -> float:
     return float(cv2.mean(diff, mask)[0] * cv2.countNonZero(mask))
 
 
+def ambient_share(lit: np.ndarray, dark: np.ndarray) -> float:
+    """The room's light under the stripes against the stripes' own: the dark frame's mean
+    over the pixels the projectors lit by more than ``STRIPE_LEVEL``, over what they added
+    there (0 with no stripe in view)."""
+    diff = cv2.subtract(lit, dark)
+    _, mask = cv2.threshold(diff, STRIPE_LEVEL, 255, cv2.THRESH_BINARY)
+    if not cv2.countNonZero(mask):
+        return 0.0
+    return float(cv2.mean(dark, mask)[0] / max(cv2.mean(diff, mask)[0], 1e-9))
+
+
 class LitFrames:
     """A camera source whose frames carry what was lit, by evidence; uncertain ones dropped.
 
@@ -260,7 +271,9 @@ class LitFrames:
                  lit_state: frozenset[str] = frozenset(), max_drops: int = 200):
         self.source = source
         self.lighting = lighting
-        self.background = background
+        self._background = background
+        self._relight = False
+        self.background_why = ""  # why it is as it is, in auto mode
         self.lit_state = frozenset(lit_state)
         self.name = f"{source.name}+dark" if background else source.name
         self._max_drops = max_drops
@@ -270,11 +283,26 @@ class LitFrames:
         self._last: Frame | None = None  # the last frame returned for a lit state asked for
 
     @property
+    def background(self) -> bool:
+        """Whether lit and dark frames alternate (switched by ``app.darkframes.AutoDark`` in auto mode)."""
+        return self._background
+
+    @background.setter
+    def background(self, on: bool) -> None:
+        self._relight = self._background and not on
+        self._background = on
+
+    @property
     def trigger(self) -> str:
         return getattr(self.source, "trigger", "free")
 
     def read(self, timeout_s: float = 5.0) -> Frame:
-        if not self.background or self.lighting.held:
+        if self.lighting.held:  # a calibration capture switches the projectors itself
+            return self._next(None, timeout_s)
+        if not self.background:
+            if self._relight:  # dark frames just stopped: the projectors lit again first
+                self._relight = False
+                return self._next(self.lit_state, timeout_s)
             return self._next(None, timeout_s)
         deadline = time.monotonic() + timeout_s
         while True:
@@ -370,6 +398,7 @@ class LitFrames:
 
     def status(self) -> dict:
         return {**self.source.status(), "background_subtraction": self.background,
+                "background_why": self.background_why,
                 "dropped": dict(self.dropped), "dropped_total": sum(self.dropped.values()),
                 "projector_latency": self.lighting.status()}
 

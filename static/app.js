@@ -255,6 +255,9 @@ function render(meta) {
   const why = Object.entries(cam.dropped || {}).filter(([, n]) => n).map(([k, n]) => `${k} ${n}`).join(", ");
   $("camera-rate").textContent = `${fmt(st.frame_rate_hz, 1)} of ${fmt(cam.rate_hz, 1)} frames/s measured` +
     (cam.dropped_total ? ` · ${cam.dropped_total} dropped (${why})` : "");
+  // Dark frames: on or off, and in auto mode why (a beam needed them, the room is dark).
+  $("dark-frames").textContent = `dark frames ${cam.background_subtraction ? "on" : "off"}` +
+    (cam.background_why ? ` · ${cam.background_why}` : "");
   const warning = cam.exposure ? cam.exposure.warning : "";
   $("exposure-warning").hidden = !warning;
   $("exposure-warning").textContent = warning;

@@ -37,7 +37,9 @@ def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
     return np.split(camera.undistort(np.concatenate(point_sets)), counts)
 
 
-# What would make a beam measurable, said with each refusal.
+# What would make a beam measurable, said with each refusal. A remedy with DARK_FRAME in
+# it is one a dark frame may bring (``[camera] background_subtraction = "auto"`` acts on it).
+DARK_FRAME = "a dark frame"
 OTHER = "keep other objects (a wall, a bracket, a tube) out of the light planes, or give the beams' radius"
 MISFIT = ("dirt, texture or a glint under a stripe, or a stripe on something else; clean the beam, take a dark frame "
           "in room light ([camera] background_subtraction, measure --dark), or give the beams' radius")

@@ -19,7 +19,7 @@ from hardware.sim.arms import SimArms
 from hardware.sim.camera import FreeRunningCamera, Light, SimCamera
 from hardware.sim.controller import FirmwareLimits, SimController
 from vision.geometry import Transform, perpendicular_basis, rotation_about, unit
-from vision.render import Beam, Board, Scene
+from vision.render import Beam, Board, Scene, Surface
 from vision.rigs import Rig, camera_board, misaligned_beam, plane_board, reference_bar, station_rig
 
 # Running simulations by name, and their controllers by the name in their URL
@@ -62,6 +62,8 @@ class SimStation:
     name: str = "station"
     board: Board | None = None
     bar: Beam | None = None  # a reference bar laid across the planes (calibrate verify), in place of the beams
+    surface: Surface | None = None  # the beams' (a texture: ``[sim] texture``); None: clean matte paint
+    room_light: float | None = None  # the room's light (the scene's ambient); None: the rig's
 
     @property
     def controller(self) -> SimController:
@@ -117,7 +119,8 @@ class SimStation:
         if self.bar is not None:
             return self.rig.scene((self.bar,), wall=self.wall)
         if self.board is None:
-            return self.rig.scene(self.arms.beams_cam(), wall=self.wall)
+            beams = tuple(replace(b, surface=self.surface) for b in self.arms.beams_cam())
+            return self.rig.scene(beams, wall=self.wall, ambient=self.room_light)
         # Calibration is done with the beams out of the way and the room lights on.
         scene = self.rig.scene((), wall=self.wall)
         return replace(scene, board=self.board, ambient=max(scene.ambient, 0.5))
@@ -160,6 +163,7 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
                       controllers: dict[str, tuple[str, ...] | None] | None = None,
                       camera: str = "on-demand", camera_queue: int = 4, camera_exposure_ms: float = 10.0,
                       camera_timestamps: bool = True, projector_latency_ms: float = 20.0,
+                      texture: float = 0.0, room_light: float | None = None,
                       hardware_trigger: bool = False) -> SimStation:
     """Start the simulated station, visibly misaligned (seeded), and its pty.
 
@@ -186,6 +190,8 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
             camera: continuous exposures into a queue of ``camera_queue`` buffers, each
             ``camera_exposure_ms`` long, with or without ``camera_timestamps``).
         projector_latency_ms: The projectors' light changes this long after a command.
+        texture: The beams' albedo noise (a textured or dirty surface); 0: clean matte paint.
+        room_light: The room's light on a white surface (the scene's ambient); None: the rig's.
         hardware_trigger: The free-running camera exposes on the first controller's
             trigger pulses (``TRIG``) instead of on its own.
 
@@ -237,7 +243,9 @@ def start_sim_station(*, seed: int = 0, wall: bool = False, rate_hz: float = 15.
     first = next(iter(made.values()))
     if tcp_port is not None:
         first.start_tcp(tcp_port)
-    station = SimStation(rig, arms, made, None, wall, name)
+    station = SimStation(rig, arms, made, None, wall, name,
+                         surface=Surface(seed=seed, texture=texture, texture_mm=2.5) if texture else None,
+                         room_light=room_light)
     first.light = Light(tuple(first.projectors), projector_latency_ms / 1000.0)
     common = dict(scene_fn=station.scene, version_fn=lambda: arms.version, light=first.light, rate_hz=rate_hz,
                   seed=seed + 1, loss=None if loss_at is None else (time.time() + loss_at, time.time() + loss_at + loss_for))
