@@ -4,7 +4,8 @@ A lit/dark pair halves the measured rate, so the station takes dark frames only 
 that they help, and stops on evidence that they do not:
 
 - **on** when a beam is refused for a reason a dark frame may cure (its remedy names one:
-  texture or dirt under a stripe, a glint, room light; ``vision.measure.DARK_FRAME``);
+  texture or dirt under a stripe, a glint, room light; ``vision.measure.DARK_FRAME``),
+  while the station measures the beams (not during a calibration's captures or a move);
 - **off** when, over ``QUIET_PAIRS`` pairs, the room's light under the stripes stays below
   ``AMBIENT_SHARE`` of the stripes' own (``hardware.lighting.ambient_share``): in a dark
   room a dark frame divides out nothing. Off for that reason, it is not tried again for
@@ -36,8 +37,10 @@ class AutoDark:
 
     name = "dark frames"
 
-    def __init__(self, frames: LitFrames, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, frames: LitFrames, idle: Callable[[], bool] = lambda: True,
+                 clock: Callable[[], float] = time.monotonic):
         self.frames = frames
+        self.idle = idle  # whether the station measures the beams (not a calibration's board, not a move)
         self.clock = clock
         self._shares: deque[float] = deque(maxlen=QUIET_PAIRS)
         self._stopped_at = -math.inf
@@ -46,7 +49,7 @@ class AutoDark:
     def on_frame(self, measured: MeasuredFrame) -> None:
         m, frame = measured.measurement, measured.frame
         if not self.frames.background:
-            if m is None or self.clock() - self._stopped_at < RETRY_S:
+            if m is None or not self.idle() or self.clock() - self._stopped_at < RETRY_S:
                 return
             curable = next((b for b in m.beams if not b.found and DARK_FRAME in (b.reason or "")), None)
             if curable is not None:

@@ -69,6 +69,8 @@ class State(str, Enum):
     FAULT = "fault"
 
 
+IDLE = (State.MEASURING, State.PROPOSED, State.ALIGNED)  # measuring the beams, nothing moving or suspended
+
 class ApprovalLoop:
     """See the module docstring.
 
@@ -162,7 +164,7 @@ class ApprovalLoop:
             if jumped:
                 self._window.clear()
                 self._stale_if_proposed("the beams moved")
-                if self.state in (State.MEASURING, State.PROPOSED, State.ALIGNED):
+                if self.state in IDLE:
                     # No move commanded: a hand, a distractor, a stripe swapped between
                     # frames, or a beam knocked. Nothing is acted on until it holds still.
                     self.unsteady = (f"{jumped} between frames {self._last_id} and {measured.frame_id} with no move "
@@ -494,7 +496,7 @@ class ApprovalLoop:
             Conflict: unless the loop is idle (measuring, proposed or aligned).
         """
         with self._lock:
-            if self.state not in (State.MEASURING, State.PROPOSED, State.ALIGNED):
+            if self.state not in IDLE:
                 raise Conflict(f"the station is {self.state.value}; wait until it is idle")
             self.auto = False
             if self.proposal is not None:

@@ -26,7 +26,7 @@ from app.darkframes import AutoDark
 from app.guided_calibration import CalibrationSession
 from app.config import CameraConfig, LoopSettings, StationConfig, arm_transforms
 from app.frames import FramePipeline, MeasuredFrame
-from app.loop import ApprovalLoop, State
+from app.loop import IDLE, ApprovalLoop, State
 from hardware.camera import CameraSource, OpenCVCamera, Recorder, ReplaySource
 from hardware.controllers import Controller, Controllers
 from hardware.lighting import Lighting, LitFrames
@@ -242,7 +242,7 @@ class Station:
         self.loop = ApprovalLoop(self.controllers, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
         if c.camera.background_subtraction == "auto" and isinstance(self.camera, LitFrames):
-            self.frames.subscribe(AutoDark(self.camera).on_frame)
+            self.frames.subscribe(AutoDark(self.camera, idle=lambda: self.loop.state in IDLE).on_frame)
         reconcile(self.controllers, self.audit, self.loop)
         if c.camera.record:
             self.recorder = Recorder(c.camera.record)

@@ -394,7 +394,10 @@ class LitFrames:
             self.lighting.measured(late, max(0.0, switched))
 
     def making_s(self) -> float:
-        return self.source.making_s()
+        """The camera's own time to make the next frame so far, and while the brightness
+        check takes its reference, the two switches' margins a pair waits out by design."""
+        warming = 2 * REFERENCE_MARGIN_S if self.background and not self._warm else 0.0
+        return self.source.making_s() + warming
 
     def status(self) -> dict:
         return {**self.source.status(), "background_subtraction": self.background,

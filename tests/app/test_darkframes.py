@@ -40,6 +40,18 @@ def test_dark_frames_come_for_a_refusal_a_dark_frame_may_cure_and_stay_in_room_l
     assert frames.background
 
 
+def test_not_while_the_station_does_something_else():
+    """A calibration's board, a move: what the pipeline refuses then is no beam's."""
+    frames, busy = Frames(), [True]
+    auto = AutoDark(frames, idle=lambda: not busy[0])
+    refused = f"stripes on planes L1, L2 do not fit one cylinder (rms 2.1 mm): {MISFIT}"
+    auto.on_frame(_measured(1, refused=refused, room=40))
+    assert not frames.background
+    busy[0] = False
+    auto.on_frame(_measured(2, refused=refused, room=40))
+    assert frames.background
+
+
 def test_in_a_dark_room_they_stop_and_are_not_tried_again_at_once():
     frames, now = Frames(), [0.0]
     auto = AutoDark(frames, clock=lambda: now[0])

@@ -271,3 +271,23 @@ def test_without_background_every_frame_kept_is_labelled_as_its_pixels_show(free
             if NAMES - f.lit:
                 assert abs(truth.share(f.image, NAMES - f.lit)) < CLEAN
     assert len(seen) >= 2 and source.dropped["lighting uncertain"] > 0
+
+
+def test_while_the_check_takes_its_reference_a_pair_is_in_the_making_for_its_margins():
+    """The first pairs wait ``REFERENCE_MARGIN_S`` clear of each of their two switches by
+    design: the frame watchdog is told (``making_s``), so that dark frames starting on a
+    busy machine are no lost camera; once warm, only the camera's own time."""
+    from hardware.lighting import REFERENCE_MARGIN_S
+
+    class Source:
+        name = "fake"
+
+        def making_s(self):
+            return 0.25
+
+    frames = LitFrames(Source(), Lighting(lambda *_: None, NAMES, latency_s=0.0), background=True, lit_state=NAMES)
+    assert frames.making_s() == 0.25 + 2 * REFERENCE_MARGIN_S
+    frames._signal.extend([1.0, 1.0, 1.0])  # the reference taken
+    assert frames.making_s() == 0.25
+    frames.background = False
+    assert frames.making_s() == 0.25
