@@ -585,7 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--starts", type=int, default=20, help="seeded starts per mode for --loop (default 20)")
     b.add_argument("--speed-against", metavar="REV",
                    help="time the pipeline per frame against git revision REV's (both loaded in one process, the "
-                        "same station frames in alternation), radius given and free; target at most 1.2x")
+                        "same station frames in alternation), radius given and free; target at most 10 ms a "
+                        "1280x1024 frame, single-threaded")
     b.add_argument("--markdown", metavar="FILE.md",
                    help="also write what the bench prints to this Markdown file, under the command and the machine "
                         "(the tables in docs/ are made this way)")

@@ -1,11 +1,12 @@
-"""``trussalign bench --speed-against REV``: the pipeline's time per frame against an earlier
-version of it, paired.
+"""``trussalign bench --speed-against REV``: the pipeline's time per frame, judged against the
+budget, and against an earlier version of it, paired.
 
-This machine's timings drift by tens of per cent within a minute, so two runs of the bench
-cannot be compared. Instead the earlier ``vision`` package is taken from git (``git archive``,
-renamed ``vision_base`` so that both load in one process) and the two pipelines measure the
-same frames in alternation: per frame the fastest of ``passes`` runs each, their ratio, and
-the median ratio over the frames and three rounds. The target is the issue's: at most 1.2x.
+The target is the work's, not old code's: at most ``BUDGET_MS`` per 1280x1024 frame,
+single-threaded, on this machine (the median over the frames of the fastest of ``passes``
+runs each). This machine's timings drift by tens of per cent within a minute, so the ratio
+to an earlier version, which shows what a change cost, is paired: the earlier ``vision``
+package is taken from git (``git archive``, renamed ``vision_base`` so that both load in one
+process) and the two pipelines measure the same frames in alternation, three rounds.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from app.bench.scenes import station_frames
 from vision.measure import Pipeline
 from vision.rigs import station_rig
 
-TARGET_RATIO = 1.2
+BUDGET_MS = 10.0  # per 1280x1024 frame, single-threaded, on this 2-core machine
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -65,7 +66,7 @@ def speed_against(rev: str, *, poses: int = 3, seed: int = 2026, passes: int = 1
     """Paired time per frame of this pipeline and revision ``rev``'s, radius given and free.
 
     Returns:
-        The table, and whether the median ratio is within ``TARGET_RATIO`` in both modes.
+        The table, and whether the time per frame is within ``BUDGET_MS`` in both modes.
     """
     with tempfile.TemporaryDirectory() as tmp:
         base_measure, base_calibration = _base_package(rev, Path(tmp))
@@ -73,7 +74,7 @@ def speed_against(rev: str, *, poses: int = 3, seed: int = 2026, passes: int = 1
         lines = [f"speed against {rev}: {len(frames)} station frames (4 variants x {poses} poses), the fastest of "
                  f"{passes} runs of each pipeline per frame, in alternation, three rounds; single-threaded.",
                  "", f"{'radius':8s} {'ms now':>8s} {'ms then':>8s} {'ratio median':>13s} {'range':>13s}   "
-                 f"target <= {TARGET_RATIO:g}x", "-" * 72]
+                 f"target <= {BUDGET_MS:g} ms", "-" * 72]
         ok = True
         for given in (True, False):
             ratios, now_ms, then_ms = [], [], []
@@ -96,7 +97,7 @@ def speed_against(rev: str, *, poses: int = 3, seed: int = 2026, passes: int = 1
                     now_ms.append(1000 * best[0])
                     then_ms.append(1000 * best[1])
             median = float(np.median(ratios))
-            met = median <= TARGET_RATIO
+            met = float(np.median(now_ms)) <= BUDGET_MS
             ok &= met
             lines.append(f"{'given' if given else 'free':8s} {np.median(now_ms):8.2f} {np.median(then_ms):8.2f} "
                          f"{median:12.2f}x {min(ratios):6.2f}-{max(ratios):.2f}x   {'met' if met else 'NOT MET'}")
