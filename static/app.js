@@ -274,7 +274,7 @@ function render(meta) {
   if (!meta.proposal || !proposal || meta.proposal.id !== proposal.id) $("reject-form").hidden = true;
   proposal = meta.proposal;
   $("proposal").textContent = proposal
-    ? `${describeSteps(proposal)}${proposal.fraction < 1 ? `\n${Math.round(proposal.fraction * 100)} % of the whole move (a smaller step was asked for)` : ""}` +
+    ? `proposal ${proposal.id}\n${describeSteps(proposal)}${proposal.fraction < 1 ? `\n${Math.round(proposal.fraction * 100)} % of the whole move (a smaller step was asked for)` : ""}` +
       `\n${limitsLine(proposal)}\nmade ${fmt(meta.sent_at - proposal.created, 0)} s ago`
     : "none";
   $("limits").hidden = !proposal;
@@ -317,9 +317,9 @@ function noteChanges(meta, st) {
     const was = seenMoves.get(m.id);
     seenMoves.set(m.id, now);
     if (seenAuto === null || was === now || !(m.state === "failed" || m.result)) continue;
-    if (m.state === "failed") toast(`move ${m.id} failed: ${m.reason}`, "bad");
-    else if (m.result && m.result.surprise) toast(`move ${m.id} done, far from its prediction: measured ${fmt(m.result.measured.angle_deg, 3)} deg ${fmt(m.result.measured.offset_mm, 2)} mm, predicted ${fmt(m.result.predicted.angle_deg, 3)} deg ${fmt(m.result.predicted.offset_mm, 2)} mm`, "warn");
-    else if (m.result) toast(`move ${m.id} done: now ${fmt(m.result.measured.angle_deg, 3)} deg, ${fmt(m.result.measured.offset_mm, 2)} mm`, "good");
+    if (m.state === "failed") toast(`proposal ${m.proposal_id}'s move failed: ${m.reason}`, "bad");
+    else if (m.result && m.result.surprise) toast(`proposal ${m.proposal_id}'s move done, far from its prediction: measured ${fmt(m.result.measured.angle_deg, 3)} deg ${fmt(m.result.measured.offset_mm, 2)} mm, predicted ${fmt(m.result.predicted.angle_deg, 3)} deg ${fmt(m.result.predicted.offset_mm, 2)} mm`, "warn");
+    else if (m.result) toast(`proposal ${m.proposal_id}'s move done: now ${fmt(m.result.measured.angle_deg, 3)} deg, ${fmt(m.result.measured.offset_mm, 2)} mm`, "good");
   }
   if (seenAuto === true && !st.auto) toast(st.reason && st.reason.startsWith("auto mode stopped") ? st.reason : "auto mode off", "warn");
   seenAuto = st.auto;
@@ -331,7 +331,8 @@ function angles(d) {
 }
 
 function describeMove(m) {
-  let s = `move ${m.id}: ${m.state}, ${m.steps_done} of ${m.steps_total} steps done`;
+  // One id for the operator: the proposal's (each is executed at most once), as the audit log names it.
+  let s = `proposal ${m.proposal_id}'s move: ${m.state}, ${m.steps_done} of ${m.steps_total} steps done`;
   if (m.reason) s += `\n${m.reason}`;
   if (m.result) {
     const r = m.result;

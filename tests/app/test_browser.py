@@ -174,10 +174,12 @@ def test_operator_workflow(server, page, tmp_path):
         new MutationObserver(() => window.seen.push([q("angle").textContent, q("decided").textContent,
             q("state").textContent])).observe(q("decided"), {childList: true, characterData: true, subtree: true}); }""")
     before_text = page.text_content("[data-testid=angle]")
+    shown_id = page.text_content("[data-testid=proposal]").split()[1]  # "proposal <id>" heads the proposal
     page.click("[data-testid=approve]")
     page.wait_for_selector("[data-testid=progress]", state="visible", timeout=15000)  # executing: progress, ETA
     assert "s left" in page.text_content("[data-testid=eta]")
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes(': done')", timeout=60000)
+    assert page.text_content("[data-testid=move]").startswith(f"proposal {shown_id}'s move")  # one id for it
     assert not page.is_visible("[data-testid=progress]")
     page.wait_for_function("document.querySelector('[data-testid=move]').textContent.includes('measured')", timeout=60000)
     page.wait_for_selector("[data-testid=toast]:has-text('done')", timeout=5000)  # said where the eye is

@@ -83,34 +83,24 @@ def test_the_pairs_measure_as_a_clean_pair_does_and_as_the_truth_is(recorded):
             assert angle_between_deg(d, ref.direction) < 4 * sigma, (beam.label, e["id"])
 
 
-@pytest.mark.parametrize("room_light", [0.3, 0.0])
-def test_auto_dark_frames_on_textured_beams(tmp_path, room_light):
-    """Textured beams (albedo noise 0.3): refused on lit frames alone, each refusal naming a
-    dark frame. In room light the station takes dark frames by itself and measures them,
-    the truth's axes within the targets; in a dark room it stops (a dark frame divides out
-    nothing) and says why, the refusal standing."""
-    config = StationConfig.model_validate({"sim": {"seed": 3, "texture": 0.3, "room_light": room_light},
+def test_auto_dark_frames_on_textured_beams_in_room_light(tmp_path):
+    """Textured beams (albedo noise 0.3) in room light: refused on lit frames alone, each
+    refusal naming a dark frame; the station takes dark frames by itself and measures them,
+    the truth's axes within the targets. (Their stopping in a dark room: test_darkframes.py.)"""
+    config = StationConfig.model_validate({"sim": {"seed": 3, "texture": 0.3, "room_light": 0.3},
                                            "loop": {"stable_frames": 4}})
     station = Station(config, tmp_path / "data").start()
     try:
-        if room_light:
-            def found():
-                m = station.frames.latest
-                return m is not None and m.frame.dark is not None and all(b.found for b in m.measurement.beams) and m
-            m = wait_until(found, 30.0, "both beams found on a lit/dark pair")
-            assert station.camera.status()["background_subtraction"]
-            assert "on since frame" in station.camera.status()["background_why"]
-            beams = {b.label: b for b in m.measurement.beams}
-            for truth in station.sim.arms.beams_cam():
-                got = beams[truth.label]
-                assert angle_between_deg(truth.direction, got.direction) < 0.1
-                assert distance_to_line(got.axis_points_mm, truth.centre_mm, truth.direction).max() < 0.5
-        else:
-            wait_until(lambda: "off since frame" in station.camera.status()["background_why"], 30.0,
-                       "dark frames stopped in the dark room")
-            assert not station.camera.status()["background_subtraction"]
-            m = wait_until(lambda: (lambda x: x if x is not None and x.frame.dark is None else None)(
-                station.frames.latest), 10.0, "a lit frame alone again")
-            assert all(not b.found and "a dark frame" in b.reason for b in m.measurement.beams)
+        def found():
+            m = station.frames.latest
+            return m is not None and m.frame.dark is not None and all(b.found for b in m.measurement.beams) and m
+        m = wait_until(found, 30.0, "both beams found on a lit/dark pair")
+        assert station.camera.status()["background_subtraction"]
+        assert "on since frame" in station.camera.status()["background_why"]
+        beams = {b.label: b for b in m.measurement.beams}
+        for truth in station.sim.arms.beams_cam():
+            got = beams[truth.label]
+            assert angle_between_deg(truth.direction, got.direction) < 0.1
+            assert distance_to_line(got.axis_points_mm, truth.centre_mm, truth.direction).max() < 0.5
     finally:
         station.stop()
