@@ -192,11 +192,7 @@ def test_operator_workflow(server, page, tmp_path):
     assert latency > 0  # capture precedes display: zero or less is a clock or stamping error
     page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
 
-    assert not page.is_visible("#viser")  # the 3-D scene opens on request
-    page.click("[data-testid=show-scene]")
-    page.wait_for_selector("#viser", state="visible")
-    src = page.get_attribute("#viser", "src")
-    assert src.startswith("/viser/?websocket=") and "api%2Fv1%2Fviser%2Fws" in src  # through the one door
+    assert not page.is_visible("#viser")  # the 3-D scene opens on request (last: it takes the browser's time)
 
     page.click("[data-testid=estop]")
     page.wait_for_function("document.querySelector('[data-testid=state]').textContent === 'estopped'")
@@ -232,6 +228,10 @@ def test_operator_workflow(server, page, tmp_path):
         page.click("[data-testid=dl-audit]")
     audit_csv = Path(got.value.path()).read_text()
     assert audit_csv.startswith("time,id,ts,kind,") and re.match(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}\+00:00,", audit_csv.splitlines()[1])
+    page.click("[data-testid=show-scene]")
+    page.wait_for_selector("#viser", state="visible")
+    src = page.get_attribute("#viser", "src")
+    assert src.startswith("/viser/?websocket=") and "api%2Fv1%2Fviser%2Fws" in src  # through the one door
 
 
 SIZES = {"1920x1080": (1920, 1080), "1366x768": (1366, 768), "1024x768": (1024, 768), "phone": (390, 844)}
@@ -241,8 +241,8 @@ def test_the_console_fits_each_screen(server, page):
     """At each size the e-stop is on screen and nothing scrolls sideways; from 1024 px wide
     the image fits the viewport's height beside the sidebar and Approve is on the first
     screen, below 900 px one column; scrolled down, the banner still shows the state and the
-    two numbers. With
-    TRUSSALIGN_SCREENSHOTS=DIR the page is saved at each size (docs/screenshots/)."""
+    two numbers. With TRUSSALIGN_SCREENSHOTS=DIR the page is saved at each size
+    (docs/screenshots/)."""
     url, _ = server
     page.goto(f"{url}/?token=operator-token-0001")
     page.wait_for_function("!document.querySelector('[data-testid=approve]').disabled", timeout=30000)
