@@ -465,24 +465,35 @@ def test_the_calibrations_own_sigma_counts_in_every_uncertainty(rig):
     assert p.frame_sigma["angle_deg"] >= 0.004 and p.frame_sigma["offset_mm"] >= 0.03
 
 
+def _still(tmp_path):
+    """A loop on a clock of its own (``now[0]``, monotonic) over a world that holds still,
+    and ``frame(i, wall_offset_s)``: frame ``i`` captured now, stamped that far off the wall clock."""
+    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
+             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
+    now = [500.0]
+    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(), AuditLog(tmp_path / "audit.sqlite3"),
+                        clock=lambda: now[0])
+
+    def frame(i: int, wall_offset_s: float = 0.0) -> None:
+        loop.on_frame(MeasuredFrame(i, time.time() + wall_offset_s, world, {}, misalignment(world["L"], world["K"]),
+                                    captured=now[0]))
+    return loop, now, frame
+
+
 def test_the_first_frames_have_the_first_frames_time_then_the_watchdog_holds(tmp_path):
     """On a busy machine a camera, its renderer and the pipeline warm up: until the loop has
     had its first ``stable_frames`` frames (nothing can be proposed before) a frame may be
     as late as the first; after that, ``max_frame_age_s`` (and the camera's making time)."""
     from app.assess import FIRST_FRAME_S
 
-    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
-             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
-    now = [100.0]
-    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(), AuditLog(tmp_path / "audit.sqlite3"),
-                        clock=lambda: now[0])
+    loop, now, frame = _still(tmp_path)
     stable = loop.settings.loop.stable_frames
     for i in range(stable - 1):
-        loop.on_frame(MeasuredFrame(i, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+        frame(i)
         now[0] += FIRST_FRAME_S - 0.5  # each slow, none lost
         loop.check()
         assert loop.state != State.FAULT, loop.reason
-    loop.on_frame(MeasuredFrame(stable, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+    frame(stable)
     now[0] += loop.settings.loop.max_frame_age_s + 0.1
     loop.check()
     assert loop.state == State.FAULT and loop.reason.startswith("no frame for")
@@ -492,14 +503,9 @@ def test_the_first_frames_have_the_first_frames_time_then_the_watchdog_holds(tmp
 def test_a_lost_camera_faults_whatever_the_wall_clock_says(tmp_path, wall_offset_s):
     # Frames stamped an hour off the wall clock (the clock set back or forward since):
     # ages are reckoned on the monotonic clock, so the camera's silence still faults.
-    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
-             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
-    now = [500.0]
-    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
-                        AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
+    loop, now, frame = _still(tmp_path)
     for i in range(loop.settings.loop.stable_frames):  # past the warm-up
-        loop.on_frame(MeasuredFrame(i, time.time() + wall_offset_s, world, {}, misalignment(world["L"], world["K"]),
-                                    captured=now[0]))
+        frame(i, wall_offset_s)
     now[0] += loop.settings.loop.max_frame_age_s - 0.1
     loop.check()
     assert loop.state != State.FAULT
@@ -513,12 +519,8 @@ def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path)
     # exposing a new view past the frame watchdog's limit; a camera lost meanwhile still faults.
     from app.assess import SUSPENDED_FRAME_S
 
-    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
-             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
-    now = [500.0]
-    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
-                        AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
-    loop.on_frame(MeasuredFrame(1, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+    loop, now, frame = _still(tmp_path)
+    frame(1)
     with loop.suspended("calibration capture", "admin"):
         now[0] += 3 * loop.settings.loop.max_frame_age_s
         loop.check()
@@ -532,13 +534,9 @@ def test_a_calibration_capture_may_hold_the_camera_up_but_not_for_ever(tmp_path)
 def test_after_a_capture_the_cameras_silence_is_reckoned_from_its_end(tmp_path):
     """A capture took the camera's frames for longer than the frame limit: its end is no
     lost camera, but the camera silent ``max_frame_age_s`` after it still is."""
-    world = {"L": _axis("L", [-250.0, 4.0, 520.0], [1.0, 0.03, -0.02]),
-             "K": _axis("K", [250.0, 0.0, 520.0], [1.0, 0.0, 0.0])}
-    now = [500.0]
-    loop = ApprovalLoop(FakeLink(world), dict(T_CAM_BASE), LoopSettings(),
-                        AuditLog(tmp_path / "audit.sqlite3"), clock=lambda: now[0])
+    loop, now, frame = _still(tmp_path)
     for i in range(loop.settings.loop.stable_frames):  # past the warm-up
-        loop.on_frame(MeasuredFrame(i, time.time(), world, {}, misalignment(world["L"], world["K"]), captured=now[0]))
+        frame(i)
     with loop.suspended("calibration capture", "admin"):
         now[0] += 4 * loop.settings.loop.max_frame_age_s
     loop.check()
