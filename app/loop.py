@@ -71,6 +71,7 @@ class State(str, Enum):
 
 IDLE = (State.MEASURING, State.PROPOSED, State.ALIGNED)  # measuring the beams, nothing moving or suspended
 
+
 class ApprovalLoop:
     """See the module docstring.
 

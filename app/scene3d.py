@@ -395,7 +395,7 @@ class LiveScene(StationScene):
         totals: dict[str, list] = {}  # per beam: degrees, translation, where its path ends
         for i, (step, path) in enumerate(step_paths(plan)):
             lifted = ((path + _lift(step.beam, plan, radii)) * MM).astype(np.float32)
-            total = totals.setdefault(step.beam, [0.0, np.zeros(3), None])
+            total = totals.setdefault(step.beam, [0.0, None])
             if step.kind == "rotate":
                 segments = np.stack([lifted[:-1], lifted[1:]], axis=1)
                 self._plan_nodes.append(scene.add_line_segments(f"/plan/steps/{i}_arc", segments, (255, 60, 200),
@@ -406,10 +406,11 @@ class LiveScene(StationScene):
             else:
                 self._plan_nodes.append(scene.add_arrows(f"/plan/steps/{i}_move", lifted[None], (255, 140, 0),
                                                          shaft_radius=0.0015, head_radius=0.005, head_length=0.012))
-                total[1] = total[1] + step.vector_mm
-                total[2] = lifted[-1]  # the chained translations end where the beam's middle goes
-            total[2] = lifted[-1] if total[2] is None else total[2]
-        for label, (deg, move, at) in totals.items():  # one label per moving beam, as Approve says it
+                total[1] = lifted[-1]  # the chained translations end where the beam's middle goes
+            total[1] = lifted[-1] if total[1] is None else total[1]
+        moves = plan.translations_mm()
+        for label, (deg, at) in totals.items():  # one label per moving beam, as Approve says it
+            move = moves.get(label, np.zeros(3))
             text = ", ".join(([f"rotate {deg:.2f} deg"] if deg else []) +
                              ([f"move {float(np.linalg.norm(move)):.1f} mm"] if np.any(move) else []))
             self._plan_nodes.append(scene.add_label(f"/plan/steps/{label}_text", f"{label}: {text}", position=tuple(at)))

@@ -240,17 +240,22 @@ class Lighting:
 def stripe_light(lit: np.ndarray, dark: np.ndarray) -> float:
     """The stripe light of a lit/dark pair: the sum of lit minus dark over the pixels where
     it exceeds ``STRIPE_LEVEL`` grey levels (what the projectors added)."""
+    diff, mask = _stripe_pixels(lit, dark)
+    return float(cv2.mean(diff, mask)[0] * cv2.countNonZero(mask))
+
+
+def _stripe_pixels(lit: np.ndarray, dark: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lit minus dark, and the mask of the pixels where it exceeds ``STRIPE_LEVEL``."""
     diff = cv2.subtract(lit, dark)
     _, mask = cv2.threshold(diff, STRIPE_LEVEL, 255, cv2.THRESH_BINARY)
-    return float(cv2.mean(diff, mask)[0] * cv2.countNonZero(mask))
+    return diff, mask
 
 
 def ambient_share(lit: np.ndarray, dark: np.ndarray) -> float:
     """The room's light under the stripes against the stripes' own: the dark frame's mean
     over the pixels the projectors lit by more than ``STRIPE_LEVEL``, over what they added
     there (0 with no stripe in view)."""
-    diff = cv2.subtract(lit, dark)
-    _, mask = cv2.threshold(diff, STRIPE_LEVEL, 255, cv2.THRESH_BINARY)
+    diff, mask = _stripe_pixels(lit, dark)
     if not cv2.countNonZero(mask):
         return 0.0
     return float(cv2.mean(dark, mask)[0] / max(cv2.mean(diff, mask)[0], 1e-9))

@@ -44,7 +44,8 @@ def history_csv(station: StationDep, _: Viewer, table: Literal["steps", "audit"]
                 limit: int = Query(5000, ge=1, le=100000)) -> StreamingResponse:
     """The session's steps, or the newest audit-log events (oldest first), as a CSV file for a
     spreadsheet: the time first (ISO 8601, UTC; ``ts`` beside it in seconds since the epoch),
-    nested fields as dotted columns (``before.angle_deg``), an event's detail as JSON. Streamed a page at a time; a client that goes stops it."""
+    nested fields as dotted columns (``before.angle_deg``), an event's detail as JSON.
+    Streamed a page at a time; a client that goes stops it."""
     if table == "steps":
         rows = [{"time": _iso(r["ts"]), **_flat(r)} for r in station.loop.history]
         pages: Iterator[list[dict]] = iter([rows])

@@ -1,8 +1,8 @@
 from fastapi import APIRouter, Response
 
 from app.api.deps import Operator, StationDep, Viewer
-from app.refusals import Conflict
 from app.api.models import ApproveIn, ApproveOut, ProposalOut, RejectIn, RejectOut, refusals
+from app.refusals import Conflict
 
 router = APIRouter(tags=["proposal"])
 
