@@ -176,7 +176,14 @@ class CalibrationSession:
 
     def compute_inputs(self) -> tuple:
         """What ``calibrate_captures`` needs, as plain data (for the worker process): the
-        camera views, each plane's views, the target and the tolerances in force."""
+        camera views, each plane's views, the target and the tolerances in force.
+
+        Raises:
+            CalibrationRefused: no camera view captured.
+        """
+        if not any(c.kind == "camera" for c in self.captures.values()):
+            raise CalibrationRefused("no camera view captured yet: views of the board (15 or more advised) and each "
+                                     "plane's poses (3 or more) are needed first")
         cams = [(f"capture {c.id}", c.image) for c in self.captures.values() if c.kind == "camera"]
         plane_views = [(p.name, p.beam, [(f"capture {c.id}", c.image, c.dark) for c in self.captures.values()
                                          if c.kind == "plane" and c.plane == p.name]) for p in self.planes]
@@ -233,7 +240,8 @@ def calibrate_captures(cams: list[tuple[str, np.ndarray]], plane_views: list, ta
                     "inliers": f.inliers, "points": f.points} for f in pc.planes],
         "predicted": pc.quality["predicted"], "warnings": pc.warnings, "good_enough": pc.good_enough,
         "tolerance": {"angle_deg": tolerance.angle_deg, "offset_mm": tolerance.offset_mm},
-        "counts": {"camera_views": len(cams), "plane_poses": {f.plane.name: f.poses for f in pc.planes}},
+        "counts": {"camera_views": len(cams), "plane_poses": {f.plane.name: f.poses for f in pc.planes},
+                   "poses_needed": pc.quality.get("poses_needed")},
         "coverage": {**pc.quality["coverage"], "map": coverage_map(pc.quality["coverage"])}}
 
 

@@ -215,6 +215,7 @@ function render(meta) {
   while (shownAt.length && shownAt[0] < now - 2000) shownAt.shift();
   const rate = shownAt.length > 1 ? (shownAt.length - 1) / ((now - shownAt[0]) / 1000) : 0;
   $("display-rate").textContent = fmt(rate, 1);
+  paceScene(rate, st.frame_rate_hz, now);
   const age = now - meta.timestamp * 1000;
   $("latency").textContent = fmt(age, 0);
   $("lag").hidden = !(age > LAG_MS);
@@ -496,16 +497,41 @@ for (const link of document.querySelectorAll("[data-download]")) {
   });
 }
 
-// The 3-D view loads on demand (or with ?scene=1): without a GPU it costs the browser most
-// of its time and the live image would fall behind.
+// The 3-D view loads on demand (or with ?scene=1). Without a GPU each of its updates costs
+// this page a render on its own thread, and the live image falls behind: while the page
+// shows less than 90 % of the station's frames, the view's updates are slowed (its relay
+// batches them: every 0.5 s, then 1, 2, 4 s), and after 10 s at the full rate sped up again.
+const scene = { view: null, pace: 0, changedAt: 0, goodSince: 0 };
+function paceScene(rate, stationRate, now) {
+  if (!scene.view || !stationRate || now - scene.changedAt < 4000) return;  // the 2 s window refills first
+  let pace = scene.pace;
+  if (rate < 0.9 * stationRate) {
+    pace = Math.min(4, pace ? pace * 2 : 0.5);
+    scene.goodSince = now;
+  } else if (pace && now - scene.goodSince > 10000) {
+    pace = pace <= 0.5 ? 0 : pace / 2;
+    scene.goodSince = now;
+  }
+  if (pace === scene.pace) return;
+  scene.changedAt = now;
+  api("POST", "/viser/pace", { view: scene.view, seconds: pace }).then(() => {
+    scene.pace = pace;
+    $("scene-pace").textContent = pace ? `3-D view: updated every ${pace} s, slowed so that the live image keeps up ` +
+      "(this browser renders it without a GPU)" : "3-D view: live";
+  }).catch(() => {});
+}
 function showScene() {
   api("GET", "/viser").then((v) => {
     if (!v.page) return;
     const f = $("viser");
-    // viser listens on loopback only; its connection goes through this server, with the token.
-    const relay = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/viser/ws?token=${encodeURIComponent(token)}`;
+    // viser listens on loopback only; its connection goes through this server, with the
+    // token, and the id by which this page paces it.
+    scene.view = Array.from(crypto.getRandomValues(new Uint8Array(12)), (b) => b.toString(16).padStart(2, "0")).join("");
+    scene.changedAt = scene.goodSince = Date.now();
+    const relay = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/viser/ws?token=${encodeURIComponent(token)}&view=${scene.view}`;
     f.src = `${v.page}?websocket=${encodeURIComponent(relay)}`;
     f.hidden = false;
+    $("scene-pace").hidden = false;
     $("show-scene").hidden = true;
   }).catch(showError);
 }

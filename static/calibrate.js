@@ -117,8 +117,10 @@ async function refresh() {
 const ADVISED = { camera_views: 15, plane_poses: 3 };
 function showVerdict(r) {
   const t = r.tolerance;
+  const needed = r.counts.poses_needed;  // when not good enough: about how many per plane would be
   const checks = [`camera views: ${r.counts.camera_views} (${ADVISED.camera_views} or more advised)`,
-    ...Object.entries(r.counts.plane_poses).map(([p, n]) => `plane ${p}: ${n} poses (${ADVISED.plane_poses} or more)`)];
+    ...Object.entries(r.counts.plane_poses).map(([p, n]) => `plane ${p}: ${n} poses ` +
+      (needed && n < needed ? `(up to about ${needed} for these tolerances: add more, then compute again)` : `(${ADVISED.plane_poses} or more)`))];
   const empty = r.coverage.empty_zones || [];
   if (empty.length) checks.push(`no target yet in the image's ${empty.join(", ")}`);
   if (r.predicted) checks.push(`the calibration alone: ± ${r.predicted.angle_deg.toFixed(4)} deg, ± ${r.predicted.offset_mm.toFixed(4)} mm (at most ${(t.angle_deg / 3).toFixed(4)} deg, ${(t.offset_mm / 3).toFixed(4)} mm)`);

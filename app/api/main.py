@@ -61,6 +61,7 @@ def create_app(station: Station, tokens: Tokens, *, hosts: frozenset[str] | None
                               "admin (config). The e-stop accepts any valid token.")
     app.state.station, app.state.tokens, app.state.heavy, app.state.hub = station, tokens, heavy, hub
     app.state.limits = rate_limits()
+    app.state.viser_paces = {}  # each open 3-D view's pace, by its page's id (routes/scene.py)
     app.add_middleware(RateGuard, tokens=lambda: app.state.tokens, limits=lambda: app.state.limits)
     app.add_middleware(RequestGuard, tokens=lambda: app.state.tokens)
     app.add_middleware(SecurityHeaders)

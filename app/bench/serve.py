@@ -70,11 +70,13 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
         fps = (len(operator) - 1) / (operator[-1][0] - operator[0][0])
         return fps, float(np.median([l for _, l in operator])), float(np.percentile([l for _, l in operator], 95))
 
-    def browser(scene: bool) -> str:
-        """The page's own latency readout in Debian's Chromium, sampled for ``seconds``."""
+    def browser(scene: bool) -> tuple[str, float, str]:
+        """The page in Debian's Chromium, sampled for ``seconds``: its own latency readout,
+        the median of the frames/s it shows, and (3-D view open) the pace it set the view
+        to, once settled (the page slows the view in steps, 4 s apart)."""
         chromium = "/usr/bin/chromium"
         if not os.path.exists(chromium):
-            return "n/a (no /usr/bin/chromium)"
+            return "n/a (no /usr/bin/chromium)", float("nan"), ""
         from playwright.sync_api import sync_playwright
 
         with sync_playwright() as p:
@@ -82,14 +84,16 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
                 "--no-sandbox", "--disable-background-networking", "--disable-component-update", "--disable-sync"])
             page = b.new_page(viewport={"width": 1500, "height": 1000})
             page.goto(f"http://127.0.0.1:{port}/?token=bench-operator-token" + ("&scene=1" if scene else ""))
-            page.wait_for_timeout(3000)
-            values = []
+            page.wait_for_timeout(20000 if scene else 3000)
+            latency, shown = [], []
             stop = time.time() + seconds
             while time.time() < stop:
                 page.wait_for_timeout(200)
-                values.append(float(page.text_content("[data-testid=latency]")))
+                latency.append(float(page.text_content("[data-testid=latency]")))
+                shown.append(float(page.text_content("[data-testid=display-rate]")))
+            pace = page.text_content("[data-testid=scene-pace]") if scene else ""
             b.close()
-        return f"{np.median(values):.0f} ms median, {max(values):.0f} ms max"
+        return f"{np.median(latency):.0f} ms median, {max(latency):.0f} ms max", float(np.median(shown)), pace
 
     try:
         alone = asyncio.run(run(0))
@@ -104,6 +108,12 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
              f"operator alone     {alone[0]:>17.1f}  {alone[1]:>18.1f} {alone[2]:>8.1f}",
              f"+ {viewers} viewers       {crowd[0]:>17.1f}  {crowd[1]:>18.1f} {crowd[2]:>8.1f}",
              "",
-             f"capture to image shown, the page's own readout in Chromium: {page_plain} (the page as it opens), "
-             f"{page_scene} with the 3-D scene shown (software WebGL here)"]
+             f"capture to image shown, the page's own readout in Chromium: {page_plain[0]} (the page as it opens), "
+             f"{page_scene[0]} with the 3-D scene shown (software WebGL here)",
+             "",
+             "the page in Chromium      live image shown, frames/s (median)  target  met",
+             "------------------------  -----------------------------------  ------  ---",
+             f"3-D view closed           {page_plain[1]:>35.1f}",
+             f"3-D view open             {page_scene[1]:>35.1f}  >=0.9x  {'yes' if page_scene[1] >= 0.9 * page_plain[1] else 'NO'}",
+             f"  {page_scene[2] or 'the 3-D view did not open'}"]
     return "\n".join(lines)

@@ -232,6 +232,9 @@ def test_operator_workflow(server, page, tmp_path):
     page.wait_for_selector("#viser", state="visible")
     src = page.get_attribute("#viser", "src")
     assert src.startswith("/viser/?websocket=") and "api%2Fv1%2Fviser%2Fws" in src  # through the one door
+    # With the view id the page paces it by (slowed while the live image falls behind; the
+    # serve bench measures what that keeps of the frame rate).
+    assert re.search(r"view%3D[0-9a-f]{24}", src) and page.text_content("[data-testid=scene-pace]").startswith("3-D view:")
 
 
 SIZES = {"1920x1080": (1920, 1080), "1366x768": (1366, 768), "1024x768": (1024, 768), "phone": (390, 844)}
@@ -294,32 +297,68 @@ def test_a_late_image_is_said_to_be_late(server, page):
     assert float(page.text_content("[data-testid=display-rate]")) > 0
 
 
-def test_calibration_page(server, page):
+@pytest.mark.slow
+def test_a_calibration_session_at_the_page_s_minimum_counts(server, page):
+    # A calibration session at the page's own minimum counts (15 camera views, 3 poses per
+    # plane) through to a verdict, the station never in fault meanwhile; then the bar check.
     url, _ = server
     page.goto(f"{url}/calibrate?token=admin-token-000001")
     page.wait_for_selector("[data-testid=cap-L1]")
-    page.click("[data-testid=cap-camera]")
-    page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 1", timeout=30000)
-    assert "54 corners" in page.text_content("[data-testid=captures]")
-    page.click("[data-testid=cap-L1]")
-    page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 2", timeout=30000)
-    assert "stripe points" in page.text_content("[data-testid=captures]")
-    # The coverage map follows the captures: 8 x 6 cells, those the two boards' corners
-    # reached shaded, and the note names the zones not reached yet.
-    cells = page.locator("[data-testid=coverage] .cell")
-    assert cells.count() == 48
-    reached = 48 - page.locator("[data-testid=coverage] .cell.empty").count()
-    assert 0 < reached < 48 and "no target yet in the" in page.text_content("[data-testid=coverage-note]")
     page.click("[data-testid=compute]")
     page.wait_for_function("document.querySelector('[data-testid=error]').textContent.includes('needed')")
+    heading = page.text_content("h2")
+    views = int(re.search(r"capture (\d+) or more views", heading).group(1))
+    poses = int(re.search(r"(\d+) or more poses", page.text_content("main")).group(1))
+    planes = [b.get_attribute("data-testid")[4:] for b in page.locator("#plane-buttons button").all()]
+    assert views == 15 and poses == 3 and planes == ["L1", "L2", "K1", "K2"]
+
+    def capture(button: str, n: int) -> None:
+        page.click(f"[data-testid={button}]")
+        page.wait_for_function(f"document.querySelectorAll('[data-testid=captures] figure').length === {n}",
+                               timeout=30000)
+        assert page.text_content("[data-testid=error]") == ""
+        assert page.text_content("[data-testid=state]") != "fault" and page.is_hidden("[data-testid=station-reason]")
+
+    n = 0
+    for _ in range(views):
+        capture("cap-camera", n := n + 1)
+    assert "54 corners" in page.text_content("[data-testid=captures]")
+    # The coverage map follows the captures: 8 x 6 cells, those the boards' corners reached shaded.
+    cells = page.locator("[data-testid=coverage] .cell")
+    assert cells.count() == 48 and page.locator("[data-testid=coverage] .cell.empty").count() < 48
+    for plane in planes:
+        for _ in range(poses):
+            capture(f"cap-{plane}", n := n + 1)
+    assert "stripe points" in page.text_content("[data-testid=captures]")
+    page.click("[data-testid=compute]")
+    page.wait_for_selector("[data-testid=verdict]", state="visible", timeout=120000)
+    verdict = page.text_content("[data-testid=verdict]")
+    good = "GOOD ENOUGH" in verdict and "NOT GOOD ENOUGH" not in verdict
+    assert page.get_attribute("[data-testid=verdict]", "class") == f"verdict {'ok' if good else 'bad'}"
+    assert f"camera views: {views}" in verdict and all(f"plane {p}: {poses} poses" in verdict for p in planes)
+    if not good:  # the checklist says about how many poses the tolerances need
+        needed = int(re.search(r"up to about (\d+) for these tolerances", verdict).group(1))
+        assert needed > poses
+        # Saving a calibration not good enough asks first; dismissed, nothing is saved.
+        page.once("dialog", lambda d: d.dismiss())
+        page.click("[data-testid=save]")
+        page.wait_for_timeout(500)
+        assert "saved to" not in page.text_content("[data-testid=result]")
+    page.once("dialog", lambda d: d.accept())
+    page.click("[data-testid=save]")
+    page.wait_for_function("document.querySelector('[data-testid=result]').textContent.includes('saved to')")
+    assert page.text_content("[data-testid=state]") != "fault"
     # The gauge check: one pose of the bar across every plane, checked with its radius.
-    page.click("[data-testid=cap-bar]")
-    page.wait_for_function("document.querySelectorAll('[data-testid=captures] figure').length === 3", timeout=30000)
+    capture("cap-bar", n := n + 1)
     page.fill("[data-testid=bar-radius]", "25")
     page.click("[data-testid=check]")
     page.wait_for_function("document.querySelector('[data-testid=check-result]').textContent.includes('HEALTHY')",
                            timeout=30000)
     assert "radius L" in page.text_content("[data-testid=check-result]")
+
+
+def test_the_calibration_page_for_a_lesser_token(server, page):
+    url, _ = server
     page.goto(f"{url}/calibrate?token=viewer-token-00001")
     # A lesser token: the page says what it needs, and offers no command but the e-stop.
     page.wait_for_selector("[data-testid=role-note]", state="visible")

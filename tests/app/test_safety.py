@@ -326,7 +326,13 @@ def test_the_audit_csv_is_streamed_a_page_at_a_time(released):
     newest = audit.events(limit=1100)
     pages = list(audit.pages(1100, size=500))
     assert [len(p) for p in pages] == [500, 500, 100]
-    assert [e for p in pages for e in p] == newest[::-1]
+    # Oldest first, one run of consecutive ids, the same events (the running station may
+    # record one more between the two reads: the pages then end one later).
+    flat = [e for p in pages for e in p]
+    ids = [e["id"] for e in flat]
+    assert ids == list(range(ids[0], ids[0] + 1100)) and ids[-1] >= newest[0]["id"]
+    same = {e["id"]: e for e in newest}
+    assert all(e == same[e["id"]] for e in flat if e["id"] in same) and len(same.keys() & set(ids)) >= 1000
     r = released.get("/api/v1/history.csv?table=audit&limit=1100", headers=O)
     rows = list(csv.DictReader(io.StringIO(r.text)))
     ids = [int(row["id"]) for row in rows]
@@ -442,9 +448,21 @@ def test_the_3d_view_has_one_door(tmp_path):
                                          headers={"origin": "http://evil.example"}) as ws:
                     ws.receive_bytes()
             assert closed.value.code == 4403
-            with c.websocket_connect("/api/v1/viser/ws?token=v", subprotocols=proto,
+            with c.websocket_connect("/api/v1/viser/ws?token=v&view=page-1", subprotocols=proto,
                                      headers={"origin": "http://testserver"}) as ws:
                 assert len(ws.receive_bytes()) > 0  # viser's own messages, relayed
+                # The page paces its own view by the id it gave the relay; nothing else.
+                pace = lambda body: c.post("/api/v1/viser/pace", headers={**V, "Content-Type": "application/json"},
+                                           content=body)
+                assert pace('{"view": "page-1", "seconds": 2}').status_code == 204
+                assert c.app.state.viser_paces["page-1"] == 2.0
+                r = pace('{"view": "page-2", "seconds": 2}')
+                assert r.status_code == 404 and "page-2" in r.json()["detail"]
+                for bad in ("NaN", "-1", "1e9"):
+                    r = pace(f'{{"view": "page-1", "seconds": {bad}}}')
+                    assert r.status_code == 422 and "seconds" in r.text, bad
+                assert c.app.state.viser_paces["page-1"] == 2.0
+            assert c.post("/api/v1/viser/pace", headers=V, json={"view": "page-1", "seconds": 0}).status_code == 404
         # Straight to viser's port, as a page of any site could (a browser sets no header of
         # its own on a handshake): refused, its files and its WebSocket alike.
         import urllib.error

@@ -136,3 +136,41 @@ def _ends(plan):
         R, t = s.matrix()
         state[s.beam] = (R @ mid + t, R @ d, half)
     return out
+
+
+def test_a_paced_view_gets_every_message_in_order_in_batches():
+    # The relay's pacing, on a queue for viser and a list for the browser: the first message
+    # at once; while the pace is long, the next ones are held (none sent, none dropped);
+    # a pace set back to zero lets them all through at once, in order.
+    import asyncio
+
+    from app.api.routes.scene import _paced
+
+    async def run():
+        upstream, sent, pace = asyncio.Queue(), [], [0.0]
+
+        class Viser:
+            recv = upstream.get
+
+        async def send(m):
+            sent.append(m)
+
+        async def until(cond):
+            while not cond():
+                await asyncio.sleep(0.01)
+
+        task = asyncio.ensure_future(_paced(Viser, send, lambda: pace[0]))
+        upstream.put_nowait(b"1")
+        await asyncio.wait_for(until(lambda: sent == [b"1"]), 10)
+        pace[0] = 1000.0
+        for m in (b"2", "3", b"4"):
+            upstream.put_nowait(m)
+        await asyncio.wait_for(until(upstream.empty), 10)  # taken into the batch
+        await asyncio.sleep(0.3)  # past a re-read of the pace
+        assert sent == [b"1"]
+        pace[0] = 0.0
+        await asyncio.wait_for(until(lambda: len(sent) == 4), 10)
+        assert sent == [b"1", b"2", "3", b"4"]
+        task.cancel()
+
+    asyncio.run(run())

@@ -311,7 +311,9 @@ class PlanesCalibration:
         refinement: The joint refinement.
         quality: ``planes`` (per plane: residual RMS, views, points), ``target_rms_px``,
             ``views_used``, ``dropped``, ``distortion``, ``coverage``, ``predicted``
-            (the misalignment's standard deviations at beams of ``beam_radius_mm``).
+            (the misalignment's standard deviations at beams of ``beam_radius_mm``), and
+            when it is not good enough ``poses_needed`` (about how many poses per plane
+            would be, if its sigma falls as 1/sqrt(poses): an upper estimate from few).
         warnings: What the user must know (a beam with one plane, a calibration that is
             not good enough for the tolerances and what views to add).
         good_enough: Whether the station can hold the beams to the tolerances with it:
@@ -448,12 +450,19 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
                                   or predicted["offset_mm"] > tolerance.offset_mm / 3):
         good_enough = False
         empty = coverage_advice(cov)
+        # The planes' poses carry most of it (more camera views barely help): its sigma falls
+        # as 1/sqrt(poses), which from few poses overestimates what is needed; computing
+        # again with more gives a nearer figure.
+        excess = max(predicted["angle_deg"] / (tolerance.angle_deg / 3), predicted["offset_mm"] / (tolerance.offset_mm / 3))
+        most = max(f.poses for f in fits)
+        quality["poses_needed"] = math.ceil(most * excess ** 2)
         warnings.append(
             f"not good enough for the tolerances ({tolerance.angle_deg:g} deg, {tolerance.offset_mm:g} mm): the calibration alone "
             f"leaves the misalignment uncertain by {predicted['angle_deg']:.3f} deg and {predicted['offset_mm']:.3f} mm "
             f"(one standard deviation; at most a third of the tolerances is needed). Add views"
             + (f" with the target in the image's {', '.join(empty)}" if empty else "")
-            + " and more poses of each plane's target, tilted and at the depths where the beams are measured")
+            + f" and more poses of each plane's target (up to about {quality['poses_needed']} each; compute again as you "
+            "add them), tilted and at the depths where the beams are measured")
     extra = {"quality": quality}
     calibration = Calibration(ref.camera, ref.planes, extra)
     return PlanesCalibration(calibration, fits, ref, quality, warnings, good_enough)

@@ -1,13 +1,15 @@
 import asyncio
+import re
 from urllib.parse import urlsplit
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
 from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
-from app.api.models import ViserOut, refusals
+from app.api.models import PaceIn, ViserOut, refusals
 from app.scene3d import RELAY_HEADER
 
 router = APIRouter(tags=["scene"])
+VIEW_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 @router.get("/scene.glb", response_class=Response,
@@ -29,10 +31,42 @@ async def viser_info(station: StationDep, _: Viewer) -> ViserOut:
     return ViserOut(port=station.viser[1] if station.viser else None, page="/viser/" if station.viser else None)
 
 
+@router.post("/viser/pace", status_code=204, responses=refusals(404, 422))
+async def viser_pace(body: PaceIn, request: Request, _: Viewer) -> Response:
+    """Slow one open 3-D view's updates (``view``: the id its page gave the relay): the relay
+    then passes viser's messages on in one batch at most every ``seconds`` (0: as they come),
+    so that the browser renders the scene at most that often. A page without a GPU sets it
+    while its own live image falls behind the station's frame rate."""
+    paces = request.app.state.viser_paces
+    if body.view not in paces:
+        raise HTTPException(404, f"view {body.view!r}: no 3-D view of that id is open")
+    paces[body.view] = body.seconds
+    return Response(status_code=204)
+
+
+async def _paced(upstream, send, pace) -> None:
+    """Pass ``upstream``'s messages to ``send`` as they come, or, while ``pace()`` is above
+    zero, gathered into one batch at most every ``pace()`` seconds (none dropped, in order)."""
+    loop = asyncio.get_running_loop()
+    last = float("-inf")
+    while True:
+        batch = [await upstream.recv()]
+        # The pace is read again every quarter second: a faster one takes effect at once.
+        while (left := last + pace() - loop.time()) > 0:
+            try:
+                batch.append(await asyncio.wait_for(upstream.recv(), min(left, 0.25)))
+            except TimeoutError:
+                pass
+        for message in batch:
+            await send(message)
+        last = loop.time()
+
+
 @router.websocket("/viser/ws")
 async def viser_ws(ws: WebSocket) -> None:
     """The 3-D view's connection, relayed to viser on loopback: a viewer token, and a
-    browser's Origin the same as this server's Host (a page of another site is refused)."""
+    browser's Origin the same as this server's Host (a page of another site is refused).
+    ``view`` (optional): the id by which ``POST /viser/pace`` slows this view's updates."""
     import websockets
 
     protocols = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
@@ -58,13 +92,16 @@ async def viser_ws(ws: WebSocket) -> None:
         await ws_refuse(ws, 1011, f"3-D view unreachable: {exc}", asked)
         return
     await ws.accept(subprotocol=upstream.subprotocol)
+    paces = ws.app.state.viser_paces
+    view = ws.query_params.get("view") or f"relay-{id(ws)}"
+    view = view if VIEW_ID.fullmatch(view) and view not in paces else f"relay-{id(ws)}"
+    paces[view] = 0.0
+
+    async def send(message) -> None:
+        await (ws.send_bytes(message) if isinstance(message, bytes) else ws.send_text(message))
 
     async def down() -> None:
-        async for message in upstream:
-            if isinstance(message, bytes):
-                await ws.send_bytes(message)
-            else:
-                await ws.send_text(message)
+        await _paced(upstream, send, lambda: paces.get(view, 0.0))
 
     async def up() -> None:
         while True:
@@ -81,4 +118,5 @@ async def viser_ws(ws: WebSocket) -> None:
     finally:
         for t in tasks:
             t.cancel()
+        paces.pop(view, None)
         await upstream.close()
