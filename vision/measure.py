@@ -40,9 +40,23 @@ def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
 # What would make a beam measurable, said with each refusal. A remedy with DARK_FRAME in
 # it is one a dark frame may bring (``[camera] background_subtraction = "auto"`` acts on it).
 DARK_FRAME = "a dark frame"
-OTHER = "keep other objects (a wall, a bracket, a tube) out of the light planes, or give the beams' radius"
-MISFIT = ("dirt, texture or a glint under a stripe, or a stripe on something else; clean the beam, take a dark frame "
-          "in room light ([camera] background_subtraction, measure --dark), or give the beams' radius")
+
+
+def other_objects(radius_given: bool) -> str:
+    """The remedy for stripes that fell on something else."""
+    return ("keep other objects (a wall, a bracket, a tube) out of the light planes"
+            + ("" if radius_given else ", or give the beams' radius (beam_radius_mm, measure --radius)"))
+
+
+def surface_remedies(*, radius_given: bool, dark_given: bool) -> str:
+    """The remedies for stripes that dirt, texture, glints or faint light left unmeasured:
+    each one that this frame did not already have."""
+    ways = ["clean the beam", "brighten the stripes (exposure, projector power)"]
+    if not dark_given:
+        ways.append(f"take {DARK_FRAME} in room light ([camera] background_subtraction, measure --dark)")
+    if not radius_given:
+        ways.append("give the beams' radius (beam_radius_mm, measure --radius)")
+    return ", ".join(ways[:-1]) + " or " + ways[-1]
 
 
 def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | None, *, max_tilt_deg: float,
@@ -71,7 +85,7 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
     tilt = math.degrees(math.acos(min(1.0, abs(float(d @ normal)) / float(np.linalg.norm(normal)))))
     if tilt > max_tilt_deg:
         return (f"implausible direction: {tilt:.1f} deg from its light planes' normal (at most {max_tilt_deg:.0f}): "
-                f"the stripes fitted are not all this beam's; {OTHER}")
+                f"the stripes fitted are not all this beam's; {other_objects(radius_mm is not None)}")
     radius = radius_mm or fit.radius_mm
     acrosses = [(p.points_mm - fit.point_mm) - np.outer((p.points_mm - fit.point_mm) @ d, d) for p in parts]
     radii = [median(np.linalg.norm(a, axis=1)) for a in acrosses]
@@ -86,7 +100,7 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
         lo, hi = int(np.argmin(radii)), int(np.argmax(radii))
         return (f"implausible radius: the stripes of planes {parts[lo].plane.name} and {parts[hi].plane.name} lie "
                 f"{radii[lo]:.1f} and {radii[hi]:.1f} mm from the axis (one beam: within {100 * radius_tolerance:.0f} %): "
-                f"one is on something else; {OTHER}")
+                f"one is on something else; {other_objects(False)}")
     for p, across in zip(parts, acrosses):
         # The camera (the origin) sees the half of the surface whose normal faces it.
         axis_pt = line_plane_intersection(fit.point_mm, d, p.plane.normal, p.plane.offset_mm)
@@ -95,12 +109,13 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
         if facing < 0.9:
             return (f"implausible side: {100 * (1 - facing):.0f} % of the stripe of plane {p.plane.name} is on the "
                     "far side of the beam from the camera: a reflection or another object's stripe; a dark frame "
-                    "takes out glints ([camera] background_subtraction, measure --dark), or give the beams' radius")
+                    "takes out glints ([camera] background_subtraction, measure --dark)"
+                    + ("" if radius_mm is not None else ", or give the beams' radius"))
         centre = p.points_mm.mean(axis=0)
         if float(np.linalg.norm(centre - axis_pt)) > 1.2 * radius:
             return (f"implausible crossing: the axis meets plane {p.plane.name} "
                     f"{float(np.linalg.norm(centre - axis_pt)):.1f} mm from its stripe (radius {radius:.1f} mm): "
-                    f"the stripes fitted are not all this beam's; {OTHER}")
+                    f"the stripes fitted are not all this beam's; {other_objects(radius_mm is not None)}")
     return None
 
 
@@ -130,8 +145,10 @@ class Pipeline:
     radius_tolerance: float = 0.1
     # A beam is reported found only when its axis is known well enough to act on: at four
     # standard deviations, its direction within half a degree and its axis points within
-    # 2 mm (the bench's gross errors). A fit the data cannot support (dirt, texture, a free
-    # radius on a short arc) says so instead of giving a number.
+    # 2 mm (the bench's gross errors). A fit the data cannot support (dirt, texture, faint
+    # stripes, a free radius on a short arc) says so instead of giving a number, with what
+    # would make it measurable. (Half of 0.1 deg and 0.5 mm, a found beam right at two
+    # sigmas, refuses the 320x240 thesis frames and a sixth of the stress set's: docs/pipeline.md.)
     max_direction_sigma_deg: float = 0.125
     max_position_sigma_mm: float = 0.5
 
@@ -165,13 +182,14 @@ class Pipeline:
         candidates = self._candidates(curved, pieces, xy, stripes)
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
+        remedy = surface_remedies(radius_given=self.radius_mm is not None, dark_given=dark is not None)
         labels = self.calibration.beams
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
             best = None
             for label in pending:
-                choice = self._assign(label, candidates, used)
+                choice = self._assign(label, candidates, used, remedy)
                 if best is None or choice[0] < best[0]:
                     best = (choice[0], label, choice[1], choice[2])
             _, label, combo, reason = best
@@ -180,7 +198,7 @@ class Pipeline:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
             used.update(i for c in combo for i in c.pieces)
-            results[label] = self._measure_beam(label, combo, stripes, image, dark)
+            results[label] = self._measure_beam(label, combo, stripes, image, dark, remedy)
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
 
@@ -289,10 +307,12 @@ class Pipeline:
             return False
         return self.radius_mm is None or 0.5 * self.radius_mm < cand.radius_mm < 2.0 * self.radius_mm
 
-
-    def _assign(self, label: str, candidates: dict[str, list[Candidate]], used: set[int],
+    def _assign(self, label: str, candidates: dict[str, list[Candidate]], used: set[int], remedy: str,
                 ) -> tuple[float, tuple[Candidate, ...] | None, str | None]:
         """Choose one stripe per light plane of a beam: the set that best fits one cylinder.
+
+        Args:
+            remedy: What may make the beam measurable if its stripes fit no cylinder.
 
         Returns:
             ``(score, candidates, reason)``: the RMS of a quick cylinder fit (mm; 0 when
@@ -315,14 +335,14 @@ class Pipeline:
                   and max(c.radius_mm for c in combo) <= 1.6 * min(c.radius_mm for c in combo)]
         names = ", ".join(p.name for p in planes)
         if not combos:
-            return math.inf, None, f"no stripes on planes {names} that fit one cylinder"
+            return math.inf, None, f"no stripes on planes {names} that fit one cylinder: {remedy}"
         if len(combos) == 1:
             return 0.0, combos[0], None
         scored = sorted(((self._quick_rms(c), c) for c in combos), key=lambda sc: sc[0])
         fitting = [(score, c) for score, c in scored
                    if score <= self.max_rms_fraction * (self.radius_mm or float(np.mean([x.radius_mm for x in c])))]
         if not fitting:
-            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm): {MISFIT}"
+            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm): {remedy}"
         best_score, best = fitting[0]
         # Another set of stripes, none of them the best's, that fits a cylinder as well is
         # another cylinder across the same planes (a thinner tube beside the beam): which
@@ -433,7 +453,7 @@ class Pipeline:
 
 
     def _measure_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
-                      image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
+                      image: np.ndarray, dark: np.ndarray | None, remedy: str) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
         if self.method == "corners":
             return self._corners_beam(label, combo, stripes, image, dark)
@@ -451,7 +471,8 @@ class Pipeline:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
                 f"stripe of plane {short.plane.name} too short to measure ({len(short.points_mm)} points "
                 f"once its ends are dropped): something hides it, or the beam is at the edge of the image or of "
-                f"the light; clear the view of that stripe or bring the beam into the middle of the view"))
+                f"the light, or dirt or faint light breaks it up; clear the view of that stripe or bring the beam "
+                f"into the middle of the view; {remedy}"))
         fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
                            weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
                            # Free, the radius takes up a stripe's common offset (the radius and
@@ -461,7 +482,8 @@ class Pipeline:
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
-                f"stripes on planes {names} do not fit one cylinder (rms {fit.rms_mm:.2f} mm): {MISFIT}"))
+                f"stripes on planes {names} do not fit one cylinder (rms {fit.rms_mm:.2f} mm): a stripe on "
+                f"something else ({other_objects(fixed)}), or {remedy}"))
         why = plausibility(fit, parts, self.radius_mm, max_tilt_deg=self.max_tilt_deg,
                            radius_tolerance=self.radius_tolerance)
         if why is not None:
@@ -471,13 +493,10 @@ class Pipeline:
         at_planes = fit.sigma_at_mm(axis_points)
         sigma_points = float(at_planes.max())
         if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
-            hint = "give the beams' radius?" if not fixed else "dirt or texture on the stripes?"
-            if fixed and dark is None:  # a dark frame shows the albedo under the stripes
-                hint += " In room light a dark frame divides it out (measure --dark, [camera] background_subtraction)."
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
                 f"(at most {self.max_direction_sigma_deg:g}), axis sigma {sigma_points:.2f} mm at the planes "
-                f"(at most {self.max_position_sigma_mm:g}); {hint}"))
+                f"(at most {self.max_position_sigma_mm:g}): dirt, texture, glints or faint stripes; {remedy}"))
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction
         return BeamMeasurement(
             label, True, self.method, direction=direction, axis_points_mm=axis_points,

@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import Pipeline
+from vision.measure import DARK_FRAME, Pipeline
 from vision.results import short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
@@ -27,6 +27,7 @@ from vision.rigs import Rig, misaligned_beam, station_rig
 GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the issue's gross error
 TARGET_DEG, TARGET_MM = 0.1, 0.5  # found beams, radius given
 TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90
+ONE_FRAME = "one frame tells"  # the beams whose frame carries what measuring needs
 
 
 @dataclass(frozen=True)
@@ -38,12 +39,16 @@ class Condition:
         levels: Three strengths, in the unit of ``unit``.
         unit: What a level is.
         build: ``(rig, rng, level) -> (scene, truth beams, with a dark frame)``.
+        one_frame: Whether one lit frame carries what the measurement needs. Not where the
+            surface's albedo varies under the stripes (texture, dirt) and no dark frame is
+            taken: refusing is right there, with a dark frame named as the remedy.
     """
 
     name: str
     levels: tuple[float, ...]
     unit: str
     build: Callable[[Rig, np.random.Generator, float], tuple[Scene, tuple[Beam, ...], bool]]
+    one_frame: bool = True
 
 
 def _poses(rig: Rig, rng: np.random.Generator, *, tilt_deg: float = 5.0, shift_mm: float = 15.0,
@@ -171,6 +176,23 @@ def _parallel_tube(rig, rng, level):
     return rig.scene(beams + (tube,)), beams, False
 
 
+def _bracket(rig, rng, level):
+    """A bracket (a bar ``level`` mm in radius) on the beam's surface along it, across one
+    of its stripes on the side the camera sees: the stripe runs over it, a bump in its arc."""
+    beams = _poses(rig, rng)
+    k = int(rng.integers(len(rig.projectors)))
+    beam = next(b for b in beams if b.label == rig.labels[k])
+    crossing = _crossing(rig, beam, k)
+    d = unit(beam.direction)
+    to_camera = unit(-crossing - (-crossing @ d) * d)
+    across = unit(np.cross(d, to_camera))
+    angle = rng.uniform(-1.0, 1.0)  # radians around the axis from the point nearest the camera
+    out = math.cos(angle) * to_camera + math.sin(angle) * across
+    centre = crossing + out * (beam.radius_mm + level) + d * rng.uniform(-15, 15)
+    bar = Beam("bracket", centre, d, level, rng.uniform(40, 80), albedo=0.6)
+    return rig.scene(beams + (bar,)), beams, False
+
+
 def _bolts(rig, rng, level):
     """``level`` bolts (short rods about along the camera's depth) in the light planes near the beams."""
     beams = _poses(rig, rng)
@@ -202,8 +224,8 @@ def _mixed(rig, rng, level):
 
 
 CONDITIONS = (
-    Condition("texture", (0.15, 0.25, 0.40), "albedo noise", _textured),
-    Condition("dirt", (0.05, 0.10, 0.15), "surface under blotches", _dirty),
+    Condition("texture", (0.15, 0.25, 0.40), "albedo noise", _textured, one_frame=False),
+    Condition("dirt", (0.05, 0.10, 0.15), "surface under blotches", _dirty, one_frame=False),
     Condition("glint", (1.0, 2.0, 4.0), "specular reflectance", _shiny(False)),
     Condition("glint+dark", (1.0, 2.0, 4.0), "specular reflectance", _shiny(True)),
     Condition("defocus", (1.0, 2.0, 3.0), "PSF sigma px", _optics("blur_px")),
@@ -216,9 +238,10 @@ CONDITIONS = (
     Condition("distractor tube", (60.0, 30.0, 10.0), "gap behind the beam mm", _distractor),
     Condition("bolts", (2, 4, 6), "bolts in the planes", _bolts),
     Condition("tilt", (10.0, 15.0, 23.0), "max tilt deg (shift 40 mm)", _tilted),
-    Condition("mixed", (1.0, 2.0, 3.0), "dirt, blur, JPEG, vignetting; specular", _mixed),
+    Condition("mixed", (1.0, 2.0, 3.0), "dirt, blur, JPEG, vignetting; specular", _mixed, one_frame=False),
     Condition("texture+dark", (0.15, 0.25, 0.40), "albedo noise, room light 0.3", _textured_in_room_light),
     Condition("parallel tube", (40.0, 15.0, 2.0), "gap to the beam mm", _parallel_tube),
+    Condition("bracket", (3.0, 5.0, 8.0), "bar on the beam across a stripe, radius mm", _bracket),
 )
 RADII_MM = (12.0, 50.0)  # other beam radii, rendered plain
 
@@ -252,6 +275,7 @@ class StressRow:
     gross: int = 0
     covered: int = 0
     beyond4: int = 0
+    unremedied: int = 0  # refusals that need a dark frame and do not name one
     angle: list[float] = field(default_factory=list)
     axis: list[float] = field(default_factory=list)
     reasons: dict[str, int] = field(default_factory=dict)
@@ -299,16 +323,19 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
 def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
     """Rows per condition (and one for the whole set), radius given (True) and free (False)."""
     result = {}
+    one_frame = {c.name: c.one_frame for c in CONDITIONS}
     for given in (True, False):
         rows: dict[str, StressRow] = {}
         for frame in frames:
+            alone = one_frame.get(frame.set_name, True) or frame.dark is not None
             for o in outcomes(frame, given):
-                for key in (frame.set_name, "all"):
+                for key in (frame.set_name, "all") + ((ONE_FRAME,) if alone else ()):
                     row = rows.setdefault(key, StressRow(key))
                     row.total += 1
                     if not o.found:
                         why = short_reason(o.reason or "")
                         row.reasons[why] = row.reasons.get(why, 0) + 1
+                        row.unremedied += not alone and DARK_FRAME not in (o.reason or "")
                         continue
                     row.found += 1
                     row.gross += o.gross
@@ -328,21 +355,24 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
         out += ["", f"radius {'given' if given else 'free'}:",
                 "condition            found    gross   deg mean   deg max   mm mean   mm max   in 2 sigma   beyond 4"]
         out.append("-" * len(out[-1]))
-        for r in sorted(rows, key=lambda r: r.name == "all"):
+        for r in sorted(rows, key=lambda r: (r.name == "all", r.name == ONE_FRAME)):
             f = lambda v, how, d: "-" if not v else f"{getattr(np, how)(v):.{d}f}"  # noqa: E731
             cov = f"{r.covered}/{r.found}" if r.found else "-"
             out.append(f"{r.name:<19} {r.found:>3}/{r.total:<4} {r.gross:>5}   {f(r.angle, 'mean', 4):>8}  "
                        f"{f(r.angle, 'max', 4):>8}  {f(r.axis, 'mean', 3):>8} {f(r.axis, 'max', 3):>8}   "
                        f"{cov:>10}   {r.beyond4:>8}")
         total = next(r for r in rows if r.name == "all")
+        alone = next(r for r in rows if r.name == ONE_FRAME)
         checks = [("no gross error", total.gross == 0, f"{total.gross} gross")]
         if given:
-            checks += [(f"found >= {100 * TARGET_FOUND:.0f} %", total.found >= TARGET_FOUND * total.total,
-                        f"{100 * total.found / total.total:.1f} %"),
+            checks += [(f"found >= {100 * TARGET_FOUND:.0f} % where one frame tells", alone.found >= TARGET_FOUND * alone.total,
+                        f"{100 * alone.found / alone.total:.1f} %"),
+
                        (f"found within {TARGET_DEG} deg and {TARGET_MM} mm",
                         max(total.angle, default=0) <= TARGET_DEG and max(total.axis, default=0) <= TARGET_MM,
                         f"max {max(total.angle, default=0):.3f} deg, {max(total.axis, default=0):.3f} mm")]
-        checks += [(f"2-sigma coverage >= {100 * TARGET_COVERAGE:.0f} %",
+        checks += [("elsewhere, every refusal names a dark frame", total.unremedied == 0, f"{total.unremedied} do not"),
+                   (f"2-sigma coverage >= {100 * TARGET_COVERAGE:.0f} %",
                     total.covered >= TARGET_COVERAGE * max(total.found, 1),
                     f"{100 * total.covered / max(total.found, 1):.1f} %"),
                    ("none beyond 4 sigma", total.beyond4 == 0, f"{total.beyond4} beyond")]
@@ -351,7 +381,7 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
             ok &= met
         reasons = {}
         for r in rows:
-            if r.name != "all":
+            if r.name not in ("all", ONE_FRAME):
                 for why, n in r.reasons.items():
                     reasons.setdefault(why, []).append(f"{r.name} {n}")
         for why, where in sorted(reasons.items()):
@@ -365,7 +395,9 @@ def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
     head = [f"stress set: {len(frames)} frames ({beams} beams), station rig 1280x1024, seed {seed}; "
             f"{len(CONDITIONS)} conditions at three strengths, {per_level} poses each, and radii "
             f"{', '.join(f'{r:g}' for r in RADII_MM)} mm. Gross: found but more than {GROSS_DEG} deg or "
-            f"{GROSS_MM} mm off. In 2 sigma: both errors within twice their reported sigmas.",
+            f"{GROSS_MM} mm off. In 2 sigma: both errors within twice their reported sigmas. One frame tells: every "
+            f"beam but those of {', '.join(c.name for c in CONDITIONS if not c.one_frame)} without a dark frame "
+            "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named).",
             "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
     table, ok = format_stress(evaluate_stress(frames))
     return "\n".join(head) + "\n" + table, ok

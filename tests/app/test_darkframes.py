@@ -7,8 +7,10 @@ import numpy as np
 from app.darkframes import AMBIENT_SHARE, QUIET_PAIRS, RETRY_S, AutoDark
 from app.frames import MeasuredFrame
 from hardware.camera import Frame
-from vision.measure import MISFIT
+from vision.measure import surface_remedies
 from vision.results import BeamMeasurement, Measurement
+
+MISFIT = surface_remedies(radius_given=True, dark_given=False)
 
 
 class Frames:

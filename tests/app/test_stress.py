@@ -12,6 +12,7 @@ import pytest
 
 from app.bench.stress import CONDITIONS, GROSS_DEG, GROSS_MM, RADII_MM, TARGET_DEG, TARGET_MM, outcomes
 from app.bench.scenes import Frame
+from vision.measure import DARK_FRAME
 from vision.render import render
 from vision.rigs import station_rig
 
@@ -46,6 +47,10 @@ def test_each_condition_is_measured_right_or_refused_with_a_reason(cond, given):
         if not o.found:
             assert o.reason, where
             assert not (given and cond.name in MUST_MEASURE), (where, o.reason)
+            # Each refusal names its remedy: a dark frame where one lit frame cannot tell the
+            # albedo from the light; the radius only where it was not given.
+            assert cond.one_frame or frame.dark is not None or DARK_FRAME in o.reason, (where, o.reason)
+            assert not given or "give the beams' radius" not in o.reason, (where, o.reason)
             continue
         assert o.angle_deg <= GROSS_DEG and o.axis_mm <= GROSS_MM, (where, o)
         assert o.angle_sigmas <= 4 and o.axis_sigmas <= 4, (where, o)
