@@ -182,14 +182,13 @@ class Pipeline:
         candidates = self._candidates(curved, pieces, xy, stripes)
         used: set[int] = set()
         results: dict[str, BeamMeasurement] = {}
-        remedy = surface_remedies(radius_given=self.radius_mm is not None, dark_given=dark is not None)
         labels = self.calibration.beams
         # Beams whose best assignment is clearest go first and claim their stripes.
         pending = list(labels)
         while pending:
             best = None
             for label in pending:
-                choice = self._assign(label, candidates, used, remedy)
+                choice = self._assign(label, candidates, used, dark is not None)
                 if best is None or choice[0] < best[0]:
                     best = (choice[0], label, choice[1], choice[2])
             _, label, combo, reason = best
@@ -198,7 +197,7 @@ class Pipeline:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
             used.update(i for c in combo for i in c.pieces)
-            results[label] = self._measure_beam(label, combo, stripes, image, dark, remedy)
+            results[label] = self._measure_beam(label, combo, stripes, image, dark)
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
 
@@ -307,12 +306,12 @@ class Pipeline:
             return False
         return self.radius_mm is None or 0.5 * self.radius_mm < cand.radius_mm < 2.0 * self.radius_mm
 
-    def _assign(self, label: str, candidates: dict[str, list[Candidate]], used: set[int], remedy: str,
+    def _assign(self, label: str, candidates: dict[str, list[Candidate]], used: set[int], dark_given: bool,
                 ) -> tuple[float, tuple[Candidate, ...] | None, str | None]:
         """Choose one stripe per light plane of a beam: the set that best fits one cylinder.
 
         Args:
-            remedy: What may make the beam measurable if its stripes fit no cylinder.
+            dark_given: Whether the frame came with a dark frame (the refusals' remedies).
 
         Returns:
             ``(score, candidates, reason)``: the RMS of a quick cylinder fit (mm; 0 when
@@ -320,6 +319,7 @@ class Pipeline:
             candidates in plane order, or ``(inf, None, reason)``.
         """
         planes = self.calibration.planes_of(label)
+        remedy = surface_remedies(radius_given=self.radius_mm is not None, dark_given=dark_given)
         if len(planes) < 2:
             return math.inf, None, (f"beam {label!r} has {len(planes)} light plane in the calibration; two or more "
                                     "are needed to measure it")
@@ -350,18 +350,20 @@ class Pipeline:
         mine = {i for c in best for i in c.pieces}
         rivals = [c for _, c in fitting[1:] if mine.isdisjoint(i for x in c for i in x.pieces)]
         if rivals:
-            return math.inf, None, self._ambiguous(names, [best, *rivals])
+            return math.inf, None, self._ambiguous(names, [best, *rivals], dark_given)
         return best_score, best, None
 
-    def _ambiguous(self, names: str, combos: list[tuple[Candidate, ...]]) -> str:
+    def _ambiguous(self, names: str, combos: list[tuple[Candidate, ...]], dark_given: bool) -> str:
         """The refusal of a beam that more than one cylinder fits: each named, and what would decide."""
         said = "; ".join(
             f"radius {np.mean([c.radius_mm for c in combo]):.1f} mm at "
             f"({', '.join(f'{v:.0f}' for v in np.mean([c.centre_mm for c in combo], axis=0))}) mm" for combo in combos)
-        remedy = ("keep the other tube out of the light planes, or give the beams' radius if it differs"
-                  if self.radius_mm is not None else
+        remedy = ("keep the other tube out of the light planes" if self.radius_mm is not None else
                   "give the beams' radius (--radius, [station] beam_radius_mm), or keep the other tube out of the "
                   "light planes")
+        if not dark_given:  # pieces of a stripe broken up by dirt can make the other set
+            remedy += (f"; if dirt or texture broke the stripes up, take {DARK_FRAME} in room light "
+                       "([camera] background_subtraction, measure --dark)")
         return f"ambiguous: {len(combos)} cylinders fit the stripes of planes {names} ({said}): {remedy}"
 
     def _quick_rms(self, combo: tuple[Candidate, ...]) -> float:
@@ -453,8 +455,9 @@ class Pipeline:
 
 
     def _measure_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
-                      image: np.ndarray, dark: np.ndarray | None, remedy: str) -> BeamMeasurement:
+                      image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:
         planes = self.calibration.planes_of(label)
+        remedy = surface_remedies(radius_given=self.radius_mm is not None, dark_given=dark is not None)
         if self.method == "corners":
             return self._corners_beam(label, combo, stripes, image, dark)
         parts = [PlaneStripe(plane, c.stripe, c.points_mm, c.stripe.centre_px, None, None)

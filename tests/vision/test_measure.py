@@ -259,3 +259,14 @@ def test_a_red_laser_on_a_colour_camera_is_measured_on_its_channel(station, stat
         load_image(grey, channel="red")
     with pytest.raises(ImageError, match="channel: expected one of"):
         load_image(path, channel="violet")
+
+
+def test_a_refusal_names_only_the_remedies_the_frame_did_not_have():
+    from vision.measure import DARK_FRAME, other_objects, surface_remedies
+
+    radius = "give the beams' radius"
+    for given in (True, False):
+        for dark in (True, False):
+            said = surface_remedies(radius_given=given, dark_given=dark)
+            assert "clean the beam" in said and (DARK_FRAME in said) == (not dark) and (radius in said) == (not given)
+        assert (radius in other_objects(given)) == (not given)
