@@ -37,10 +37,12 @@ class AutoDark:
 
     name = "dark frames"
 
-    def __init__(self, frames: LitFrames, idle: Callable[[], bool] = lambda: True,
+    def __init__(self, frames: LitFrames, idle: Callable[[MeasuredFrame], bool] = lambda measured: True,
                  clock: Callable[[], float] = time.monotonic):
         self.frames = frames
-        self.idle = idle  # whether the station measures the beams (not a calibration's board, not a move)
+        # Whether the frame shows the station measuring the beams (not a calibration's
+        # board, even one still in the camera's queue once the capture ended; not a move).
+        self.idle = idle
         self.clock = clock
         self._shares: deque[float] = deque(maxlen=QUIET_PAIRS)
         self._stopped_at = -math.inf
@@ -49,7 +51,7 @@ class AutoDark:
     def on_frame(self, measured: MeasuredFrame) -> None:
         m, frame = measured.measurement, measured.frame
         if not self.frames.background:
-            if m is None or not self.idle() or self.clock() - self._stopped_at < RETRY_S:
+            if m is None or not self.idle(measured) or self.clock() - self._stopped_at < RETRY_S:
                 return
             curable = next((b for b in m.beams if not b.found and DARK_FRAME in (b.reason or "")), None)
             if curable is not None:

@@ -488,6 +488,12 @@ class ApprovalLoop:
         last = self._last_frame_at
         return None if last is None else self.clock() - last
 
+    @property
+    def resumed_at(self) -> float:
+        """When the last suspension (a calibration capture) ended, on the loop's clock
+        (``-inf`` before any): frames captured before it may show its board."""
+        return self._resumed_at
+
     @contextmanager
     def suspended(self, reason: str, who: str):
         """No proposals and no approvals while the station does something else with the

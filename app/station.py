@@ -242,7 +242,8 @@ class Station:
         self.loop = ApprovalLoop(self.controllers, arm_base_poses(c), loop_settings(c, self.calibration), self.audit)
         self.frames.subscribe(self.loop.on_frame)
         if c.camera.background_subtraction == "auto" and isinstance(self.camera, LitFrames):
-            self.frames.subscribe(AutoDark(self.camera, idle=lambda: self.loop.state in IDLE).on_frame)
+            self.frames.subscribe(AutoDark(self.camera, idle=lambda m: self.loop.state in IDLE
+                                           and m.captured > self.loop.resumed_at).on_frame)
         reconcile(self.controllers, self.audit, self.loop)
         if c.camera.record:
             self.recorder = Recorder(c.camera.record)

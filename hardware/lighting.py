@@ -105,6 +105,7 @@ class Lighting:
         self._history: deque[Switch] = deque(maxlen=HISTORY)
         self._lock = threading.Lock()
         self._holder = ""
+        self._switching = threading.Lock()  # one switch at a time, and a hold never begins mid-switch
 
     @property
     def state(self) -> frozenset[str] | None:
@@ -123,34 +124,40 @@ class Lighting:
         """Who holds the projectors (a calibration capture), or ""."""
         return self._holder
 
-    def set(self, on: frozenset[str]) -> Switch:
-        """Switch the projectors to ``on`` (the others off); returns the switch once confirmed.
+    def set(self, on: frozenset[str], *, unless_held: bool = False) -> Switch | None:
+        """Switch the projectors to ``on`` (the others off); returns the switch once confirmed,
+        or, ``unless_held``, None without switching while someone holds them (``hold``).
 
         A switch that fails half-way leaves the state unknown until the next one: every
         frame after its start is uncertain.
         """
         on = frozenset(on) & self.names
-        start = time.monotonic()
-        with self._lock:
-            # Until confirmed, everything from now on is uncertain.
-            self._history.append(Switch(frozenset(), start, math.inf))
-        counts = []
-        for name in sorted(self.names):
-            answer = self._switch(name, name in on) or {}
-            if "exposures" in answer:
-                counts.append(int(answer["exposures"]))
-        confirmed = time.monotonic()
-        pulses = (min(counts), max(counts)) if len(counts) == len(self.names) else None
-        switch = Switch(on, start, confirmed + self.latency_s, confirmed, pulses)
-        with self._lock:
-            self._history[-1] = switch
-        return switch
+        with self._switching:
+            if unless_held and self._holder:
+                return None
+            start = time.monotonic()
+            with self._lock:
+                # Until confirmed, everything from now on is uncertain.
+                self._history.append(Switch(frozenset(), start, math.inf))
+            counts = []
+            for name in sorted(self.names):
+                answer = self._switch(name, name in on) or {}
+                if "exposures" in answer:
+                    counts.append(int(answer["exposures"]))
+            confirmed = time.monotonic()
+            pulses = (min(counts), max(counts)) if len(counts) == len(self.names) else None
+            switch = Switch(on, start, confirmed + self.latency_s, confirmed, pulses)
+            with self._lock:
+                self._history[-1] = switch
+            return switch
 
     @contextmanager
     def hold(self, who: str) -> Iterator["Lighting"]:
         """The projectors belong to ``who`` (a calibration capture) until the block ends:
-        background subtraction leaves them alone meanwhile."""
-        self._holder = who
+        background subtraction leaves them alone meanwhile (it switches ``unless_held``,
+        and a hold begins only between two switches)."""
+        with self._switching:
+            self._holder = who
         try:
             yield self
         finally:
@@ -312,7 +319,11 @@ class LitFrames:
         deadline = time.monotonic() + timeout_s
         while True:
             lit = self._next(self.lit_state, max(0.0, deadline - time.monotonic()))
+            if lit.lit != self.lit_state:  # a capture took the projectors meanwhile: a frame as it is
+                return lit
             dark = self._next(frozenset(), max(0.0, deadline - time.monotonic()))
+            if dark.lit:
+                return dark
             if self._bright_enough(lit, dark):
                 return replace(lit, dark=dark.image, made_s=lit.made_s + dark.made_s)
             if time.monotonic() > deadline:
@@ -343,10 +354,13 @@ class LitFrames:
     def _next(self, want: frozenset[str] | None, timeout_s: float) -> Frame:
         """The next frame whose lighting is certain (and is ``want``, when given; the
         projectors are switched to it first). Until the brightness check has its reference,
-        the frames seen between a switch and the one returned measure the latency."""
+        the frames seen between a switch and the one returned measure the latency. While a
+        calibration capture holds the projectors, any frame whose lighting is certain: the
+        capture chooses what is lit, and its frames must not wait on this one's."""
         switch = None
         if want is not None and self.lighting.state != want:
-            switch = self.lighting.set(want)
+            switch = self.lighting.set(want, unless_held=True)
+            want = None if switch is None else want
         margin = 0.0 if want is None or self._warm else REFERENCE_MARGIN_S
         measuring = switch is not None and margin > 0 and self._last is not None and self._last.lit != want
         if self.trigger == "software" and not measuring:
@@ -359,6 +373,8 @@ class LitFrames:
         drops = 0
         while True:
             frame = self.source.read(max(0.0, deadline - time.monotonic()))
+            if want is not None and self.lighting.held:
+                want, measuring = None, False
             lit = self.lighting.lit(frame, margin)
             if lit is not None and (want is None or lit == want):
                 frame = replace(frame, lit=lit)

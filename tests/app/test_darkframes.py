@@ -27,7 +27,7 @@ def _measured(i: int, *, refused: str | None, room: int, stripe: int = 120) -> M
     lit[30:34, 10:70] = room + stripe
     beams = (BeamMeasurement("L", refused is None, "fit", reason=refused), BeamMeasurement("K", True, "fit"))
     frame = Frame(i, 0.0, frozenset({"L1"}), lit, dark)
-    return MeasuredFrame(i, 0.0, {}, frame=frame, measurement=Measurement(beams, (), 1.0))
+    return MeasuredFrame(i, 0.0, {}, frame=frame, measurement=Measurement(beams, (), 1.0), captured=float(i))
 
 
 def test_dark_frames_come_for_a_refusal_a_dark_frame_may_cure_and_stay_in_room_light():
@@ -43,14 +43,17 @@ def test_dark_frames_come_for_a_refusal_a_dark_frame_may_cure_and_stay_in_room_l
 
 
 def test_not_while_the_station_does_something_else():
-    """A calibration's board, a move: what the pipeline refuses then is no beam's."""
-    frames, busy = Frames(), [True]
-    auto = AutoDark(frames, idle=lambda: not busy[0])
+    """A calibration's board, a move: what the pipeline refuses then is no beam's; nor on a
+    frame captured before the capture ended (the board still in the camera's queue)."""
+    frames, busy, resumed = Frames(), [True], [-1.0]
+    auto = AutoDark(frames, idle=lambda measured: not busy[0] and measured.captured > resumed[0])
     refused = f"stripes on planes L1, L2 do not fit one cylinder (rms 2.1 mm): {MISFIT}"
     auto.on_frame(_measured(1, refused=refused, room=40))
     assert not frames.background
-    busy[0] = False
+    busy[0], resumed[0] = False, 2.5  # captured at 2: before the capture ended
     auto.on_frame(_measured(2, refused=refused, room=40))
+    assert not frames.background
+    auto.on_frame(_measured(3, refused=refused, room=40))
     assert frames.background
 
 

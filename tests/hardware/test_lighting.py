@@ -291,3 +291,52 @@ def test_while_the_check_takes_its_reference_a_pair_is_in_the_making_for_its_mar
     assert frames.making_s() == 0.25
     frames.background = False
     assert frames.making_s() == 0.25
+
+
+def test_a_capture_that_holds_the_projectors_never_waits_on_background_subtraction():
+    """Dark frames on, the frame thread waiting for a lit frame: a calibration capture takes
+    the projectors and switches them off. The thread does not switch them back while the
+    capture holds them, and hands on the capture's dark frames at once instead of
+    rejecting them until its timeout (a minute here: a stall, not a slow frame)."""
+    import threading
+
+    switched = []
+    lighting = Lighting(lambda name, on: switched.append((threading.current_thread().name, name, on)), NAMES,
+                        latency_s=0.0)
+
+    class Source:
+        name = "fake"
+
+        def read(self, timeout_s):
+            time.sleep(0.002)
+            t = time.monotonic()
+            return Frame(1, t, frozenset(), np.zeros((2, 2), np.uint8), exposed=(t, t + 1e-4))
+
+        def making_s(self):
+            return 0.0
+
+    frames = LitFrames(Source(), lighting, background=True, lit_state=NAMES, max_drops=10 ** 6)
+    frames._signal.extend([1.0, 1.0, 1.0])  # warm: no margins
+    lighting.set(NAMES)
+    got, stop = [], threading.Event()
+
+    def frame_thread():  # the station's: lit and dark frames in turn, switched by it
+        while not stop.is_set():
+            got.append(frames.read(timeout_s=60.0))
+
+    worker = threading.Thread(target=frame_thread, name="frames", daemon=True)
+    worker.start()
+    try:
+        with lighting.hold("calibration"):
+            held_from = len(switched)
+            lighting.set(frozenset())  # the capture's dark view
+            seen = len(got)
+            deadline = time.monotonic() + 30
+            while len(got) < seen + 3 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert len(got) >= seen + 3, "the frame thread stalled while the capture held the projectors"
+            assert all(f.lit == frozenset() for f in got[seen:])
+            assert all(who != "frames" for who, _, _ in switched[held_from:])
+    finally:
+        stop.set()
+        worker.join(timeout=70)
