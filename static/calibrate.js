@@ -97,10 +97,14 @@ function showCoverage(cov) {
     (cov.empty_zones.length ? `; no target yet in the ${cov.empty_zones.join(", ")}` : "");
 }
 
+// Each capture's thumbnail is fetched once (a capture never changes), newest first.
+const thumbs = new Map();
 async function refresh() {
   const s = await api("GET", "/calibration");
   showCoverage(s.coverage);
-  $("captures").replaceChildren(...(await Promise.all(s.captures.slice().reverse().map(thumb))));
+  for (const id of thumbs.keys()) if (!s.captures.some((c) => c.id === id)) thumbs.delete(id);
+  await Promise.all(s.captures.filter((c) => !thumbs.has(c.id)).map(async (c) => thumbs.set(c.id, await thumb(c))));
+  $("captures").replaceChildren(...s.captures.slice().reverse().map((c) => thumbs.get(c.id)));
   if (!$("plane-buttons").children.length) {
     for (const p of s.planes) {
       const b = document.createElement("button");
