@@ -37,7 +37,10 @@ def server(tmp_path_factory):
         f'data_dir = "{d / "data"}"\n[sim]\nseed = 2\nspeed_mm_s = 60.0\nspeed_deg_s = 15.0\n[loop]\nstable_frames = 4\n'
         # A busy machine may hold the simulated camera's frames up past 1.5 s: these tests
         # are about the page, not the frame watchdog (tests/app/test_safety.py has that).
-        'max_frame_age_s = 10.0\n')
+        'max_frame_age_s = 10.0\n'
+        # 10 frames/s, not 15: the page's tests need frames, not many, and the station and
+        # the browser take a third less of the cores from the tests running beside them.
+        '[camera]\nrate_hz = 10.0\n')
     port = free_port(with_next=True)  # serve puts viser on the next
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0001", TRUSSALIGN_VIEWER_TOKEN="viewer-token-00001",
                TRUSSALIGN_ADMIN_TOKEN="admin-token-000001")
