@@ -44,14 +44,16 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     assert client.post("/api/v1/calibration/capture", headers=O).status_code == 403
     assert client.post("/api/v1/calibration/capture?kind=plane&plane=Q9", headers=A).status_code == 422
     assert client.post("/api/v1/calibration/compute", headers=A).status_code == 422  # nothing captured
+    # Fewer than the page asks for (the browser test follows the page's counts): enough to
+    # check the result against the truth within the sigmas it claims.
     found = []
-    for _ in range(14):
+    for _ in range(10):
         r = client.post("/api/v1/calibration/capture?kind=camera", headers=A)
         assert r.status_code == 200, (r.text, client.station.loop.reason)
         found.append(r.json()["corners"])
-    assert found.count(54) >= 10 and set(found) <= {0, 54}  # a board partly out of view is not used
+    assert found.count(54) >= 7 and set(found) <= {0, 54}  # a board partly out of view is not used
     for plane in ("L1", "L2", "K1", "K2"):
-        for _ in range(4):
+        for _ in range(3):
             r = client.post(f"/api/v1/calibration/capture?kind=plane&plane={plane}", headers=A)
             assert r.json()["stripe_points"] > 50
     jpg = client.get(f"/api/v1/calibration/captures/{r.json()['id']}.jpg", headers=A)
@@ -76,7 +78,7 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
         angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
         assert angle < 4 * q["angle_sigma_deg"] and offset < 4 * q["offset_sigma_mm"], (got.name, angle, offset, q)
     # The page gets the predicted misalignment sigma, the coverage map, and a warning when
-    # four poses per plane are not enough for the tolerances.
+    # three poses per plane are not enough for the tolerances.
     body = result.json()
     assert body["predicted"]["angle_deg"] > 0 and body["coverage"]["map"].count("\n") == 5
     pred = body["predicted"]
@@ -86,11 +88,11 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
     # The verdict the page leads with: good enough exactly when the calibration alone leaves
     # at most a third of each tolerance (both beams have two planes here); with the counts.
     assert body["good_enough"] == (pred["angle_deg"] <= tol["angle_deg"] / 3 and pred["offset_mm"] <= tol["offset_mm"] / 3)
-    assert body["tolerance"] == tol and body["counts"]["camera_views"] >= 10
+    assert body["tolerance"] == tol and body["counts"]["camera_views"] == 10
     assert set(body["counts"]["plane_poses"]) == {p.name for p in client.station.calibration.planes}
     assert saved.predicted_sigma == {"angle_deg": pred["angle_deg"], "offset_mm": pred["offset_mm"]}
     live = client.get("/api/v1/calibration", headers=A).json()["coverage"]
-    assert sum(map(sum, live["grid"])) >= 54 * 10 and 0 < live["cells_covered"] <= 1
+    assert sum(map(sum, live["grid"])) >= 54 * 7 and 0 < live["cells_covered"] <= 1
     assert client.get("/api/v1/status", headers=V).json()["state"] in ("measuring", "proposed", "aligned"), \
         client.station.loop.reason
     assert client.station.sim.controller.projectors == {"L1": True, "L2": True, "K1": True, "K2": True}
