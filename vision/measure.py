@@ -40,12 +40,14 @@ def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
 # What would make a beam measurable, said with each refusal. A remedy with DARK_FRAME in
 # it is one a dark frame may bring (``[camera] background_subtraction = "auto"`` acts on it).
 DARK_FRAME = "a dark frame"
+TAKE_DARK = f"take {DARK_FRAME} in room light ([camera] background_subtraction, measure --dark)"
+GIVE_RADIUS = "give the beams' radius (beam_radius_mm, measure --radius)"
 
 
 def other_objects(radius_given: bool) -> str:
     """The remedy for stripes that fell on something else."""
-    return ("keep other objects (a wall, a bracket, a tube) out of the light planes"
-            + ("" if radius_given else ", or give the beams' radius (beam_radius_mm, measure --radius)"))
+    return "keep other objects (a wall, a bracket, a tube) out of the light planes" + (
+        "" if radius_given else f", or {GIVE_RADIUS}")
 
 
 def surface_remedies(*, radius_given: bool, dark_given: bool) -> str:
@@ -53,9 +55,9 @@ def surface_remedies(*, radius_given: bool, dark_given: bool) -> str:
     each one that this frame did not already have."""
     ways = ["clean the beam", "brighten the stripes (exposure, projector power)"]
     if not dark_given:
-        ways.append(f"take {DARK_FRAME} in room light ([camera] background_subtraction, measure --dark)")
+        ways.append(TAKE_DARK)
     if not radius_given:
-        ways.append("give the beams' radius (beam_radius_mm, measure --radius)")
+        ways.append(GIVE_RADIUS)
     return ", ".join(ways[:-1]) + " or " + ways[-1]
 
 
@@ -108,9 +110,8 @@ def plausibility(fit: CylinderFit, parts: list[PlaneStripe], radius_mm: float | 
         facing = float(np.mean(across @ to_camera > 0))
         if facing < 0.9:
             return (f"implausible side: {100 * (1 - facing):.0f} % of the stripe of plane {p.plane.name} is on the "
-                    "far side of the beam from the camera: a reflection or another object's stripe; a dark frame "
-                    "takes out glints ([camera] background_subtraction, measure --dark)"
-                    + ("" if radius_mm is not None else ", or give the beams' radius"))
+                    "far side of the beam from the camera: a reflection or another object's stripe; "
+                    f"{TAKE_DARK} (it takes out glints)" + ("" if radius_mm is not None else f", or {GIVE_RADIUS}"))
         centre = p.points_mm.mean(axis=0)
         if float(np.linalg.norm(centre - axis_pt)) > 1.2 * radius:
             return (f"implausible crossing: the axis meets plane {p.plane.name} "
@@ -359,11 +360,9 @@ class Pipeline:
             f"radius {np.mean([c.radius_mm for c in combo]):.1f} mm at "
             f"({', '.join(f'{v:.0f}' for v in np.mean([c.centre_mm for c in combo], axis=0))}) mm" for combo in combos)
         remedy = ("keep the other tube out of the light planes" if self.radius_mm is not None else
-                  "give the beams' radius (--radius, [station] beam_radius_mm), or keep the other tube out of the "
-                  "light planes")
+                  f"{GIVE_RADIUS}, or keep the other tube out of the light planes")
         if not dark_given:  # pieces of a stripe broken up by dirt can make the other set
-            remedy += (f"; if dirt or texture broke the stripes up, take {DARK_FRAME} in room light "
-                       "([camera] background_subtraction, measure --dark)")
+            remedy += f"; if dirt or texture broke the stripes up, {TAKE_DARK}"
         return f"ambiguous: {len(combos)} cylinders fit the stripes of planes {names} ({said}): {remedy}"
 
     def _quick_rms(self, combo: tuple[Candidate, ...]) -> float:

@@ -313,8 +313,11 @@ class ViserOut(BaseModel):
     page: str | None  # the 3-D view's page on this server
 
 
+VIEW_ID = r"[A-Za-z0-9_-]{1,64}"  # a 3-D view's id, as its page gives it to the relay
+
+
 class PaceIn(_In):
-    view: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="the id the 3-D view's page gave the relay")
+    view: str = Field(pattern=f"^{VIEW_ID}$", description="the id the 3-D view's page gave the relay")
     seconds: float = Field(ge=0.0, le=10.0, description="least time between two updates (0: as they come)")
 
 

@@ -5,11 +5,10 @@ from urllib.parse import urlsplit
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
 from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
-from app.api.models import PaceIn, ViserOut, refusals
+from app.api.models import VIEW_ID, PaceIn, ViserOut, refusals
 from app.scene3d import RELAY_HEADER
 
 router = APIRouter(tags=["scene"])
-VIEW_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 @router.get("/scene.glb", response_class=Response,
@@ -93,8 +92,8 @@ async def viser_ws(ws: WebSocket) -> None:
         return
     await ws.accept(subprotocol=upstream.subprotocol)
     paces = ws.app.state.viser_paces
-    view = ws.query_params.get("view") or f"relay-{id(ws)}"
-    view = view if VIEW_ID.fullmatch(view) and view not in paces else f"relay-{id(ws)}"
+    view = ws.query_params.get("view", "")
+    view = view if re.fullmatch(VIEW_ID, view) and view not in paces else f"relay-{id(ws)}"
     paces[view] = 0.0
 
     async def send(message) -> None:
