@@ -14,7 +14,6 @@ import numpy as np
 from vision.axis import variogram_model
 from vision.geometry import median
 from vision.results import PlaneStripe
-from vision.stripes import Stripe
 
 
 def arc_length(points: np.ndarray) -> np.ndarray:
@@ -56,8 +55,7 @@ def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur
     px, 0.9 to 1.3 times the product without that factor, and in its sense). The ends so
     moved turn the axis or push it back, which the residuals never show. ``sigma^2`` is not
     known (the stripe's width is the light sheet's and the blur's together):
-    ``blur_var_px``, the whole width taken as blur, bounds it, loosely where the blur is
-    slight.
+    ``blur_var_px`` bounds it (``blur_var_bound``).
 
     Args:
         centre_px: (N, 2) the stripe's centres, in order along it.
@@ -132,20 +130,19 @@ def texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarr
     return variance_px * slope_per_mm / scale
 
 
-def blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float) -> np.ndarray:
+def blur_bias_mm(centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float, blur_var_px: float) -> np.ndarray:
     """What blur may do to each point of a curved stripe, as a radial offset, mm.
 
-    Blurred by a point-spread function of variance ``sigma^2``, a curved line's centre
-    moves toward its centre of curvature by about ``kappa sigma^2 / 2`` (``kappa`` its
-    local curvature in the image: largest toward a beam's limbs), always to the same
-    side: a pattern the cylinder fit takes for a deeper axis or a larger radius, and
-    its residuals never show. The stripe's width across, taken all as blur
-    (``sigma = FWHM / 2.355``), bounds it; along the generator the shift is that over
-    ``cos``, and ``mm_per_px`` (the radial residual's change per pixel there) carries
-    it into millimetres.
+    Blurred by a point-spread function of variance ``sigma^2`` (``blur_var_px``, or a bound
+    of it: ``blur_var_bound``), a curved line's centre moves toward its centre of curvature
+    by about ``kappa sigma^2 / 2`` (``kappa`` its local curvature in the image: largest
+    toward a beam's limbs), always to the same side: a pattern the cylinder fit takes for a
+    deeper axis or a larger radius, and its residuals never show. Along the generator the
+    shift is that over ``cos``, and ``mm_per_px`` (the radial residual's change per pixel
+    there) carries it into millimetres.
     """
     n = len(centre_px)
-    if n < 8 or not np.isfinite(stripe.width_px):
+    if n < 8 or not np.isfinite(blur_var_px):
         return np.zeros(n)
     # The local curvature: the stripe as a cubic across its principal direction.
     mean = centre_px.mean(axis=0)
@@ -156,8 +153,35 @@ def blur_bias_mm(stripe: Stripe, centre_px: np.ndarray, mm_per_px: np.ndarray, c
     d1 = np.polyval(np.polyder(c, 1), along)
     d2 = np.polyval(np.polyder(c, 2), along)
     kappa = np.abs(d2) / (1 + d1 * d1) ** 1.5
-    sigma2 = (stripe.width_px / 2.355) ** 2
-    return 0.5 * sigma2 * kappa / cos * mm_per_px
+    return 0.5 * blur_var_px * kappa / cos * mm_per_px
+
+
+PIXEL_VAR_PX = 1.0 / 12  # a pixel's own width, as a variance: the least blur a sensor has
+
+
+def blur_var_bound(width_px: float, sheet_mm: float | None, spread_px2: np.ndarray, px_per_mm: np.ndarray,
+                   sheet_cos: float, cos: float) -> float:
+    """A bound of the blur's variance on one stripe, px^2 (across it).
+
+    A stripe's spread is the light sheet's and the blur's together (variances add as they
+    convolve). With the sheet's thickness from calibration (``LightPlane.sheet_lower_mm``,
+    two sigmas thin), the blur is what the stripe's spread exceeds it by: along the
+    generator the sheet spans ``px_per_mm * sheet / sheet_cos`` px (``sheet_cos`` the plane
+    normal's cosine with the axis), and the spread there is the one across over ``cos^2``.
+    Without it, the whole width is taken as blur (``sigma = FWHM / 2.355``). Never less than
+    a pixel's own width.
+
+    Args:
+        width_px: The stripe's width at half its peak, px across.
+        sheet_mm: The sheet's standard deviation across its plane, mm, or None.
+        spread_px2: (N,) the profiles' variances along the generator (``centroid_along``).
+        px_per_mm: (N,) the image's pixels per mm along the generator there.
+    """
+    if sheet_mm is None:
+        return (width_px / 2.355) ** 2 if np.isfinite(width_px) else math.nan
+    excess = spread_px2 - (px_per_mm * sheet_mm / max(sheet_cos, 1e-6)) ** 2
+    excess = excess[np.isfinite(excess)]
+    return max(PIXEL_VAR_PX, cos * cos * median(excess)) if len(excess) else math.nan
 
 
 def bias_patterns(parts: list[PlaneStripe]) -> np.ndarray:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from vision.axis import CylinderFit, find_corners, fit_cylinder, stripe_contour
-from vision.bias import away_from_ends, bias_patterns, blur_bias_mm, blur_slope_px, texture_shift_px
+from vision.bias import away_from_ends, bias_patterns, blur_bias_mm, blur_slope_px, blur_var_bound, texture_shift_px
 from vision.calibration import Calibration
 from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
 from vision.images import ImageError
@@ -27,6 +27,9 @@ from vision.results import BeamMeasurement, Measurement, PlaneStripe
 from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
 
 METHODS = ("fit", "corners")
+# How right a beam reported found must be: its direction within this many degrees, its axis
+# within this many mm at its light planes.
+ACCURACY_DEG, ACCURACY_MM = 0.1, 0.5
 
 
 def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
@@ -144,14 +147,14 @@ class Pipeline:
     max_tilt_deg: float = 45.0
     # ... and each stripe at the beam's radius from the axis, within this fraction.
     radius_tolerance: float = 0.1
-    # A beam is reported found only when its axis is known well enough to act on: at four
-    # standard deviations, its direction within half a degree and its axis points within
-    # 2 mm (the bench's gross errors). A fit the data cannot support (dirt, texture, faint
-    # stripes, a free radius on a short arc) says so instead of giving a number, with what
-    # would make it measurable. (Half of 0.1 deg and 0.5 mm, a found beam right at two
-    # sigmas, refuses the 320x240 thesis frames and a sixth of the stress set's: docs/pipeline.md.)
-    max_direction_sigma_deg: float = 0.125
-    max_position_sigma_mm: float = 0.5
+    # A beam is reported found only when it is right: within ``ACCURACY_DEG`` and
+    # ``ACCURACY_MM`` at two standard deviations (accuracy governs; being found comes
+    # second). A fit the data cannot support (dirt, texture, faint stripes, glints, a free
+    # radius on a short arc) says so instead of giving a number, with what would make it
+    # measurable. (At four sigmas within the bench's gross errors, 0.125 deg and 0.5 mm,
+    # it found more and let found beams be 0.2 deg off: docs/pipeline.md.)
+    max_direction_sigma_deg: float = ACCURACY_DEG / 2
+    max_position_sigma_mm: float = ACCURACY_MM / 2
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -403,7 +406,7 @@ class Pipeline:
         px_per_mm = np.linalg.norm(gens, axis=1)  # along the generator
         gens /= px_per_mm[:, None]
         counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
-        centres, peaks, dirs, cosines, skews = [], [], [], [], []
+        centres, peaks, dirs, cosines, skews, blurs = [], [], [], [], [], []
         for part, gen, scale in zip(parts, np.split(gens, counts), np.split(px_per_mm, counts)):
             stripe = part.stripe
             cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
@@ -413,8 +416,8 @@ class Pipeline:
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
             roi, seen = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
-            centre_px, widths, peak, skew, moved = centroid_along(roi, stripe.centre_px - (x0, y0), gen, half,
-                                                                  albedo=dark is None, albedo_image=seen)
+            centre_px, widths, peak, skew, moved, spread = centroid_along(
+                roi, stripe.centre_px - (x0, y0), gen, half, albedo=dark is None, albedo_image=seen)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
@@ -422,6 +425,8 @@ class Pipeline:
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
+            blurs.append(blur_var_bound(stripe.width_px, part.plane.sheet_lower_mm, spread[keep], scale[keep],
+                                        abs(float(part.plane.normal @ direction)), cos))
             # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
             # albedo moved its points (the ends it was read at need not be what lies under the
             # stripe, so it may be off by as much: its RMS) and by texture's common slope.
@@ -443,11 +448,11 @@ class Pipeline:
             weights = (peak / s) ** 2
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
         out = []
-        for part, p, c, w, k, sp, g, pk, cos, skew in zip(
-                parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews):
+        for part, p, c, w, k, sp, g, pk, cos, skew, var in zip(
+                parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews,
+                blurs):
             blur = None if self.radius_mm is not None else np.array([
-                blur_bias_mm(part.stripe, c[k], np.abs(sp[k]), cos),
-                blur_slope_px(c[k], g[k], pk[k], (part.stripe.width_px / 2.355) ** 2) * sp[k]])
+                blur_bias_mm(c[k], np.abs(sp[k]), cos, var), blur_slope_px(c[k], g[k], pk[k], var) * sp[k]])
             out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=blur,
                                skew_mm=skew * sp[k]))
         return out

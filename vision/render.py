@@ -103,6 +103,13 @@ class Projector:
     edge_mm: float = 0.4
     power: float = 0.8
 
+    @property
+    def sheet_sd_mm(self) -> float:
+        """The standard deviation of the slab's light across its plane, mm: the flat top with
+        logistic edges is a box of ``thickness_mm`` convolved with a logistic of scale
+        ``edge_mm`` (while the top is several edges wide), variance ``T^2/12 + pi^2 e^2/3``."""
+        return float(np.sqrt(self.thickness_mm ** 2 / 12 + np.pi ** 2 * self.edge_mm ** 2 / 3))
+
 
 @dataclass(frozen=True)
 class Lamp:

@@ -50,7 +50,8 @@ class Rig:
     def calibration(self) -> Calibration:
         """The rig's true calibration (what a perfect calibration procedure would find)."""
         planes = tuple(
-            LightPlane(p.name, label, unit(p.normal), np.array(p.position_mm, dtype=float))
+            LightPlane(p.name, label, unit(p.normal), np.array(p.position_mm, dtype=float),
+                       p.sheet_sd_mm)
             for p, label in zip(self.projectors, self.labels)
         )
         return Calibration(self.camera, planes)

@@ -503,7 +503,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         peaks above the baseline, (N,) how far each centroid lies from the middle of its
         profile's half-peak crossings, px (zero on a symmetric profile; a glint or a
         neighbour's light under the stripe moves the two apart), and (N,) what dividing by
-        the albedo moved each centroid, px (zero where nothing was divided).
+        the albedo moved each centroid, px (zero where nothing was divided), and (N,) the
+        profiles' variances, px^2 along the directions (``_spread``; with the skews only).
     """
     steps = np.arange(-half_width_px, half_width_px + 1e-9, 0.5, dtype=np.float32)
     sx = (points_px[:, 0:1] + steps[None, :] * directions[:, 0:1]).astype(np.float32)
@@ -542,7 +543,21 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
 
     middle = 0.5 * (crossing(first - 1, first) + crossing(last + 1, last))
     return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0],
-                   np.where(above.any(axis=1), shift - middle, 0.0), moved)
+                   np.where(above.any(axis=1), shift - middle, 0.0), moved, _spread(prof, steps, shift))
+
+
+def _spread(prof: np.ndarray, steps: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Each profile's variance about ``centre``, px^2 along it, NaN where it has no light:
+    the whole profile, unclipped (its noise averages out), less a baseline through a few
+    samples at each end. Unlike the width at half the peak, variances add as the light
+    sheet's profile and the lens' blur convolve."""
+    e = max(1, min(3, prof.shape[1] // 4))
+    x0, x1 = steps[:e].mean(), steps[-e:].mean()
+    lo, hi = prof[:, :e].mean(axis=1, keepdims=True), prof[:, -e:].mean(axis=1, keepdims=True)
+    p = prof - (lo + (hi - lo) * (steps - x0) / (x1 - x0))
+    total = p.sum(axis=1)
+    moment = (p * (steps[None, :] - centre[:, None]) ** 2).sum(axis=1)
+    return np.where(total > 0, moment / np.where(total > 0, total, 1.0), np.nan)
 
 
 def _centroid_shift(prof: np.ndarray, steps: np.ndarray, peak: np.ndarray) -> np.ndarray:
@@ -560,6 +575,7 @@ class Centred(NamedTuple):
     peaks: np.ndarray
     skews_px: np.ndarray
     albedo_shift_px: np.ndarray
+    spread_px2: np.ndarray | None = None  # the profiles' variances (with the skews only)
 
 
 SATURATED_SHARE = 0.1  # the exposure warns when more of the stripes' centre points saturate

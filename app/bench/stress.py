@@ -19,13 +19,12 @@ import numpy as np
 
 from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import DARK_FRAME, Pipeline
+from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, Pipeline
 from vision.results import short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
 
 GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the gross error
-TARGET_DEG, TARGET_MM = 0.1, 0.5  # found beams, radius given
 TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90
 ONE_FRAME = "one frame tells"  # the beams whose frame carries what measuring needs
 
@@ -368,8 +367,8 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
             checks += [(f"found >= {100 * TARGET_FOUND:.0f} % where one frame tells", alone.found >= TARGET_FOUND * alone.total,
                         f"{100 * alone.found / alone.total:.1f} %"),
 
-                       (f"found within {TARGET_DEG} deg and {TARGET_MM} mm",
-                        max(total.angle, default=0) <= TARGET_DEG and max(total.axis, default=0) <= TARGET_MM,
+                       (f"found within {ACCURACY_DEG} deg and {ACCURACY_MM} mm",
+                        max(total.angle, default=0) <= ACCURACY_DEG and max(total.axis, default=0) <= ACCURACY_MM,
                         f"max {max(total.angle, default=0):.3f} deg, {max(total.axis, default=0):.3f} mm")]
         checks += [("elsewhere, every refusal names a dark frame", total.unremedied == 0, f"{total.unremedied} do not"),
                    (f"2-sigma coverage >= {100 * TARGET_COVERAGE:.0f} %",

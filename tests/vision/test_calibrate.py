@@ -64,6 +64,24 @@ def test_a_light_plane_is_recovered(small_rig):
     assert result.plane.name == "L2" and result.poses == 3
 
 
+def test_the_light_sheet_s_thickness_is_measured_with_dark_views(small_rig):
+    """Five poses of one plane: the sheet's thickness (the renderer's slab, its standard
+    deviation across the plane) from the stripes' spread. The measurement bounds blur by
+    what a stripe's spread exceeds the sheet's, two sigmas thin: that must not be thicker
+    than the sheet (it would hide blur), and near it to be of use (the profile's window
+    cuts the slab's soft edges, so it reads a little thin). Without dark views the opened
+    background takes the stripe's wings: not measured."""
+    rng = np.random.default_rng(3)
+    truth = small_rig.projectors[1].sheet_sd_mm
+    views = plane_calibration_views(small_rig, 1, rng, 5)
+    plane = calibrate_plane(small_rig.camera, views, name="L2", beam="L", target=BOARD).plane
+    assert plane.sheet_lower_mm <= truth and plane.sheet_mm >= 0.85 * truth, (plane.sheet_mm, plane.sheet_sigma_mm)
+    assert 0 < plane.sheet_sigma_mm < 0.1 * truth
+    lit_only = calibrate_plane(small_rig.camera, [(n, lit, None) for n, lit, _ in views], name="L2", beam="L",
+                               target=BOARD).plane
+    assert lit_only.sheet_mm is None and lit_only.sheet_lower_mm is None
+
+
 def test_plane_refusals(small_rig):
     rng = np.random.default_rng(4)
     views = plane_calibration_views(small_rig, 2, rng, 3)

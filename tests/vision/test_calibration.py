@@ -34,6 +34,14 @@ def test_round_trip_keeps_extra_keys_and_normalises(tmp_path):
     again = json.loads(out.read_text())
     assert again["operator_notes"] == {"kept": True}
     assert Calibration.load(out).planes[1].point.tolist() == [-250, 5, 600]
+    # The light sheet's thickness, where calibration measured it, is kept with its sigma.
+    doc = _doc()
+    doc["planes"][0].update(sheet_mm=1.2, sheet_sigma_mm=0.05)
+    cal = Calibration.from_dict(doc)
+    assert (cal.planes[0].sheet_mm, cal.planes[0].sheet_sigma_mm, cal.planes[1].sheet_mm) == (1.2, 0.05, None)
+    assert cal.planes[0].sheet_lower_mm == pytest.approx(1.1)
+    back = cal.to_dict()["planes"]
+    assert back[0]["sheet_mm"] == 1.2 and "sheet_mm" not in back[1]
 
 
 @pytest.mark.parametrize("mutate, field", [
@@ -49,6 +57,10 @@ def test_round_trip_keeps_extra_keys_and_normalises(tmp_path):
     (lambda d: d.update(quality={"predicted": {"angle_deg": 0.01, "offset_mm": -1}}), "quality.predicted.offset_mm"),
     (lambda d: d.update(units="inch"), "units"),
     (lambda d: d["planes"][1].update(name="A1"), "planes"),
+    (lambda d: d["planes"][0].update(sheet_mm=-0.5), "planes[0].sheet_mm"),
+    (lambda d: d["planes"][0].update(sheet_mm=float("nan")), "planes[0].sheet_mm"),
+    (lambda d: d["planes"][1].update(sheet_mm="thin"), "planes[1].sheet_mm"),
+    (lambda d: d["planes"][1].update(sheet_sigma_mm=0.1), "planes[1].sheet_sigma_mm"),
 ])
 def test_bad_fields_are_named(mutate, field):
     doc = _doc()

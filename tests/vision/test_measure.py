@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vision.geometry import angle_between_deg, distance_to_line
-from vision.measure import Pipeline
+from vision.measure import GIVE_RADIUS, Pipeline
 from vision.render import render
 from vision.rigs import misaligned_beam, thesis_angles_deg
 
@@ -54,8 +54,14 @@ def test_a_walls_stripes_are_set_aside_untraced(station, station_frame):
 def test_thesis_frame_both_methods(thesis, thesis_frame):
     image, beams = thesis_frame
     truth_angles = thesis_angles_deg(beams[0].direction)
-    fit = Pipeline(thesis.calibration).measure(image).beam("L")
+    fit = Pipeline(thesis.calibration, radius_mm=thesis.beam_radius_mm).measure(image).beam("L")
     assert np.abs(np.subtract(thesis_angles_deg(fit.direction), truth_angles)).max() < 0.1
+    # With the radius free, 320x240 frames leave the axis too uncertain to act on: right
+    # if found, else the radius is asked for.
+    free = Pipeline(thesis.calibration).measure(image).beam("L")
+    assert free.found or GIVE_RADIUS in free.reason, free.reason
+    if free.found:
+        assert np.abs(np.subtract(thesis_angles_deg(free.direction), truth_angles)).max() < 0.1
     corners = Pipeline(thesis.calibration, method="corners").measure(image).beam("L")
     assert corners.found and corners.method == "corners"
     # The 1988 method's points lie on the lit surface, about a radius in front of the axis.

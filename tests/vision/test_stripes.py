@@ -234,3 +234,42 @@ def test_the_exposure_warning_reads_the_stripes_where_they_are(exposures, gain, 
     if want == "dim":
         assert refused  # dim is said only where a beam was refused
         assert exposure_of(image, m.stripes, refused=False)["warning"] == ""
+
+
+def test_the_blur_bound_is_what_a_stripe_s_spread_exceeds_the_sheet_s():
+    """A straight stripe oblique to the generator (cos 0.8): a flat-top sheet 6 px wide with
+    soft edges (1 px), integrated over each pixel, then blurred by 0, 1.5 and 2.5 px. With
+    the sheet's spread known (its variance on the fine profile, computed here), the bound
+    sharp is the sampling's own smoothing alone (a pixel's 1/12 px^2 and the linear
+    interpolation's 1/6 at most), and it grows by the blur's variance, within 15 %. The
+    whole width taken as blur is many times the sharp bound."""
+    from vision.bias import blur_var_bound
+    from vision.stripes import centroid_along
+
+    h, w, top, edge, s = 200, 260, 6.0, 1.0, 4
+    c = np.array([w / 2 + 0.3, h / 2 - 0.2])
+    t = np.array([0.8, 0.6])  # the stripe's direction; the generator's (0, 1): g . n = 0.8
+    n = np.array([-t[1], t[0]])
+    g = np.array([0.0, 1.0])
+    fine = (np.mgrid[0:h * s, 0:w * s].astype(np.float64) + 0.5) / s
+    across = (fine[1] - c[0]) * n[0] + (fine[0] - c[1]) * n[1]
+    sharp = (200.0 / (1 + np.exp((np.abs(across) - top / 2) / edge))).reshape(h, s, w, s).mean(axis=(1, 3))
+    a = np.linspace(-20, 20, 40001)
+    p = 1 / (1 + np.exp((np.abs(a) - top / 2) / edge))
+    sheet = math.sqrt(float((a * a * p).sum() / p.sum()))
+    pts = c + np.arange(-50.0, 51.0)[:, None] * t
+    dirs = np.tile(g, (len(pts), 1))
+    bounds, widths = [], []
+    for blur in (0.0, 1.5, 2.5):
+        image = sharp.astype(np.float32)
+        if blur:
+            image = cv2.GaussianBlur(image, (0, 0), blur, borderType=cv2.BORDER_REPLICATE)
+        # The measurement's window: 1.5 widths either side and a pixel, over cos.
+        width = 0.8 * float(np.median(centroid_along(image, pts, dirs, 20.0).widths_px))
+        spread = centroid_along(image, pts, dirs, (1.5 * width + 1.0) / 0.8).spread_px2
+        bounds.append(blur_var_bound(width, sheet, spread, np.ones(len(pts)), 0.8, 0.8))
+        widths.append(width)
+        if blur:
+            assert abs(bounds[-1] - bounds[0] - blur ** 2) <= 0.15 * blur ** 2, (blur, bounds)
+    assert 1 / 12 <= bounds[0] <= 1 / 12 + 1 / 6, bounds
+    assert blur_var_bound(widths[0], None, spread, np.ones(len(pts)), 0.8, 0.8) > 20 * bounds[0]

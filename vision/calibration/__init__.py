@@ -163,12 +163,24 @@ class LightPlane:
         beam: Label of the beam this plane's stripe falls on, e.g. ``"L"``.
         normal: (3,) unit normal in the camera frame.
         point: (3,) a point on the plane, camera frame, mm.
+        sheet_mm: The light sheet's thickness as the standard deviation of its light across
+            the plane, mm, measured at calibration (``vision.calibration.sheet``), or None
+            (not measured: a stripe's whole width is then taken as blur).
+        sheet_sigma_mm: That measurement's standard deviation, mm.
     """
 
     name: str
     beam: str  # the file's key "cylinder", kept as published
     normal: np.ndarray
     point: np.ndarray
+    sheet_mm: float | None = None
+    sheet_sigma_mm: float = 0.0
+
+    @property
+    def sheet_lower_mm(self) -> float | None:
+        """The sheet's thickness at two standard deviations below its measurement (at least
+        0), or None: what the blur's bound takes (a thinner sheet leaves more to blur)."""
+        return None if self.sheet_mm is None else max(0.0, self.sheet_mm - 2.0 * self.sheet_sigma_mm)
 
     @property
     def offset_mm(self) -> float:
@@ -211,6 +223,7 @@ class LightPlane:
             "cylinder": self.beam,
             "normal": self.normal.tolist(),
             "point": self.point.tolist(),
+            **({} if self.sheet_mm is None else {"sheet_mm": self.sheet_mm, "sheet_sigma_mm": self.sheet_sigma_mm}),
         }
 
 
@@ -299,7 +312,16 @@ class Calibration:
             if not norm > 1e-9:
                 raise fail(f"{where}.normal", "must not be the zero vector")
             point = _array(raw.get("point"), (3,), lambda m: fail(f"{where}.point", m))
-            plane = LightPlane(name, beam, normal / norm, point)
+            sheet = {}
+            for key in ("sheet_mm", "sheet_sigma_mm"):
+                if key in raw:
+                    v = raw[key]
+                    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                        raise fail(f"{where}.{key}", f"expected a finite number of mm, 0 or more, got {v!r}")
+                    sheet[key] = float(v)
+            if "sheet_sigma_mm" in sheet and "sheet_mm" not in sheet:
+                raise fail(f"{where}.sheet_sigma_mm", "given without sheet_mm")
+            plane = LightPlane(name, beam, normal / norm, point, **sheet)
             if abs(plane.offset_mm) < 1e-6:
                 raise fail(where, "the plane passes through the camera centre; it cannot be triangulated")
             planes.append(plane)

@@ -17,6 +17,7 @@ from vision.planner import Tolerance
 from vision.stripes import detect_stripes
 from vision.calibration.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
 from vision.calibration.refine import MODELS, Refinement, View, on_target, reach_fraction, refine
+from vision.calibration.sheet import fit_sheet, sheet_spread
 from vision.calibration.targets import CalibrationRefused, Target, read_circle_radius_mm
 
 
@@ -190,6 +191,14 @@ def _stripe_painted_out(lit: np.ndarray, line_px: np.ndarray, band_px: float) ->
     return painted, cv2.distanceTransform(255 - centre, cv2.DIST_L2, 5)
 
 
+def target_background(lit: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
+    """The target without the stripe: the dark view, or without one the lit view with its
+    thin bright lines opened away (the target's squares and circles, wider than the
+    opening, stay)."""
+    return dark if dark is not None else cv2.morphologyEx(
+        lit, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (LIT_ONLY_OPENING_PX,) * 2))
+
+
 def plane_view(camera: Camera, target: Target, view_name: str, plane: str, lit: np.ndarray,
                dark: np.ndarray | None) -> View | str:
     """One view of the target crossed by a plane's stripe, ready for the plane's fit: the
@@ -198,11 +207,7 @@ def plane_view(camera: Camera, target: Target, view_name: str, plane: str, lit: 
     and pulls the centre). With a dark view (projector off) the target is found on it and
     the stripe on the difference; without, both on the lit view, the stripe painted out for
     the target and the target points near it left out. Returns why, when it cannot be used."""
-    # Without a dark view, the lit one with its thin bright lines opened away stands in for it:
-    # the target's squares and circles, wider than the opening, stay.
-    background = dark if dark is not None else cv2.morphologyEx(
-        lit, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (LIT_ONLY_OPENING_PX,) * 2))
-    stripes = [s for s in detect_stripes(lit, background) if s.traced]
+    stripes = [s for s in detect_stripes(lit, target_background(lit, dark)) if s.traced]
     if not stripes:
         return f"{view_name}: no stripe"
     centre = np.concatenate([s.centre_px for s in stripes])
@@ -297,8 +302,14 @@ def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarra
     rms = float(np.sqrt(np.mean(dist[best] ** 2)))
     split = np.cumsum([len(p) for p in per_view])[:-1]
     views_in = [replace(v, stripe_px=v.stripe_px[m]) for v, m in zip(used, np.split(best, split)) if m.sum() >= 8]
-    return PlaneCalibration(LightPlane(name, beam, normal, mean), rms, int(best.sum()), len(pts), len(used),
-                            views_in, problems)
+    # The sheet's thickness from the views with a dark view: the lit view less an opened
+    # one keeps the stripe's core and loses its wings (measured: 0.5-0.9 of the sheet).
+    darks = {view_name: (lit, dark) for view_name, lit, dark in views if dark is not None}
+    spreads = [sheet_spread(camera, normal, v, darks[v.name][0].astype(np.float32) - darks[v.name][1])
+               for v in views_in if v.name in darks]
+    sheet = fit_sheet([s for s in spreads if s is not None])
+    plane = LightPlane(name, beam, normal, mean, *(sheet or (None,)))
+    return PlaneCalibration(plane, rms, int(best.sum()), len(pts), len(used), views_in, problems)
 
 
 @dataclass(frozen=True)
@@ -427,7 +438,7 @@ def calibrate_planes(camera: Camera, plane_views: list[tuple[str, str, list[tupl
         "planes": {p.name: {"rms_mm": ref.plane_rms_mm.get(p.name, 0.0),
                             "views": sum(v.plane == p.name for v in ref.views),
                             "points": int(sum(len(v.stripe_px) for v in ref.views if v.plane == p.name)),
-                            **plane_sigmas(p.name)}
+                            **plane_sigmas(p.name), "sheet_mm": p.sheet_mm, "sheet_sigma_mm": p.sheet_sigma_mm}
                    for p in ref.planes},
         "target_rms_px": ref.target_rms_px, "views_used": len(ref.views), "dropped": ref.dropped,
         "distortion": ref.model, "coverage": cov, "predicted": predicted,
