@@ -214,6 +214,7 @@ def _print_quality(quality: dict, warnings: list[str]) -> None:
 
 def _calibrate(args: argparse.Namespace) -> int:
     from vision.calibration.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes, camera_prior, camera_quality
+    from vision.calibration.sheet import describe_sheet
     from vision.calibration import camera_from_dict
     from vision.calibration.quality import coverage
     from vision.calibration.targets import MIN_CHARUCO_CORNERS
@@ -283,7 +284,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         for fit in result.planes:
             q = result.quality["planes"][fit.plane.name]
             print(f"plane {fit.plane.name} ({fit.plane.beam}): {fit.poses} poses, {fit.inliers}/{fit.points} points; "
-                  f"refined with the camera: RMS {q['rms_mm']:.3f} mm", file=sys.stderr)
+                  f"refined with the camera: RMS {q['rms_mm']:.3f} mm; {describe_sheet(fit.plane)}", file=sys.stderr)
             for problem in fit.problems:
                 print(f"  {problem} (not used)", file=sys.stderr)
         ref = result.refinement

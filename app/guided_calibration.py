@@ -26,6 +26,7 @@ from hardware.lighting import Lighting
 from vision.calibration import Calibration
 from vision.calibration.calibrate import CalibrationRefused, calibrate_camera, calibrate_planes
 from vision.calibration.quality import coverage_advice, coverage_map, coverage_of
+from vision.calibration.sheet import describe_sheet
 from vision.calibration.targets import Target
 from vision.calibration.verify import verify
 from vision.planner import Tolerance
@@ -237,7 +238,8 @@ def calibrate_captures(cams: list[tuple[str, np.ndarray]], plane_views: list, ta
                    "per_view_px": ref.view_rms, "dropped": ref.dropped,
                    "without_board": cam.views_without_target, "distortion_model": ref.model_note},
         "planes": [{"plane": f.plane.name, "poses": f.poses, "rms_mm": pc.quality["planes"][f.plane.name]["rms_mm"],
-                    "inliers": f.inliers, "points": f.points} for f in pc.planes],
+                    "inliers": f.inliers, "points": f.points, "sheet_mm": f.plane.sheet_mm,
+                    "sheet_sigma_mm": f.plane.sheet_sigma_mm, "sheet": describe_sheet(f.plane)} for f in pc.planes],
         "predicted": pc.quality["predicted"], "warnings": pc.warnings, "good_enough": pc.good_enough,
         "tolerance": {"angle_deg": tolerance.angle_deg, "offset_mm": tolerance.offset_mm},
         "counts": {"camera_views": len(cams), "plane_poses": {f.plane.name: f.poses for f in pc.planes},

@@ -146,7 +146,7 @@ function show(r) {
     c.distortion_model,
     ...Object.entries(c.per_view_px).map(([k, v]) => `  ${k}: ${v.toFixed(3)} px`),
     ...Object.entries(c.dropped).map(([k, why]) => `  ${k}: left out: ${why}`),
-    ...r.planes.map((p) => `plane ${p.plane}: ${p.poses} poses, RMS ${p.rms_mm.toFixed(3)} mm, ${p.inliers}/${p.points} points`),
+    ...r.planes.map((p) => `plane ${p.plane}: ${p.poses} poses, RMS ${p.rms_mm.toFixed(3)} mm, ${p.inliers}/${p.points} points, ${p.sheet}`),
     r.predicted ? `predicted misalignment sigma (calibration alone): angle ${r.predicted.angle_deg.toFixed(4)} deg, ` +
       `offset ${r.predicted.offset_mm.toFixed(4)} mm` : "no misalignment predicted (fewer than two beams of two planes)",
     ...r.warnings.map((w) => `WARNING: ${w}`)];

@@ -77,6 +77,9 @@ def test_guided_calibration_on_the_simulated_station(client, tmp_path):
         q = quality["planes"][got.name]
         angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
         assert angle < 4 * q["angle_sigma_deg"] and offset < 4 * q["offset_sigma_mm"], (got.name, angle, offset, q)
+    # Three poses per plane do not measure the light sheet (four are needed), and the page is told.
+    assert all(p.sheet_mm is None for p in saved.planes)
+    assert all(p["sheet"].startswith("light sheet not measured") for p in result.json()["planes"])
     # The page gets the predicted misalignment sigma, the coverage map, and a warning when
     # three poses per plane are not enough for the tolerances.
     body = result.json()

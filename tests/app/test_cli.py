@@ -180,6 +180,9 @@ def test_calibrate_camera_then_planes(tmp_path, small_rig, checkerboard_views):
         angle, offset = plane_error(got, truth, np.array([truth.point[0], 0.0, 520.0]))
         assert 0 < q["angle_sigma_deg"] and angle < 4 * q["angle_sigma_deg"], (angle, q)
         assert 0 < q["offset_sigma_mm"] and offset < 4 * q["offset_sigma_mm"], (offset, q)
+        # Three poses do not measure the light sheet (a line's scatter needs four), and it says so.
+        assert got.sheet_mm is None and q["sheet_mm"] is None
+    assert out.stderr.count("light sheet not measured (4 or more poses with dark views needed)") == 2
     assert quality["predicted"] is None  # one beam: no misalignment to predict
     assert "coverage of the image" in out.stderr and quality["coverage"]["cells_covered"] > 0
     # Refusals: a bad board, too few views (a view without its dark one is taken lit-only, and said so).

@@ -65,7 +65,7 @@ def test_a_light_plane_is_recovered(small_rig):
 
 
 def test_the_light_sheet_s_thickness_is_measured_with_dark_views(small_rig):
-    """Five poses of one plane: the sheet's thickness (the renderer's slab, its standard
+    """Five poses of one plane (four at least): the sheet's thickness (the renderer's slab, its standard
     deviation across the plane) from the stripes' spread. The measurement bounds blur by
     what a stripe's spread exceeds the sheet's, two sigmas thin: that must not be thicker
     than the sheet (it would hide blur), and near it to be of use (the profile's window
@@ -80,6 +80,8 @@ def test_the_light_sheet_s_thickness_is_measured_with_dark_views(small_rig):
     lit_only = calibrate_plane(small_rig.camera, [(n, lit, None) for n, lit, _ in views], name="L2", beam="L",
                                target=BOARD).plane
     assert lit_only.sheet_mm is None and lit_only.sheet_lower_mm is None
+    # Three poses: a line's scatter from one degree of freedom is no measure of it.
+    assert calibrate_plane(small_rig.camera, views[:3], name="L2", beam="L", target=BOARD).plane.sheet_mm is None
 
 
 def test_plane_refusals(small_rig):

@@ -18,7 +18,8 @@ import math
 
 import numpy as np
 
-from vision.calibration import Camera
+from vision.axis import student_factor
+from vision.calibration import Camera, LightPlane
 from vision.calibration.refine import View, on_target
 from vision.geometry import median, unit
 from vision.stripes import StripeParams, centroid_along
@@ -55,12 +56,17 @@ def sheet_spread(camera: Camera, normal: np.ndarray, view: View, signal: np.ndar
     return median(spread[ok]), median(k[ok] ** 2)
 
 
+MIN_POSES = 4  # a line's scatter from two degrees of freedom at least (from one, measured: 1.22 +- 0.006 mm for 1.16)
+
+
 def fit_sheet(spreads: list[tuple[float, float]]) -> tuple[float, float] | None:
     """The sheet's standard deviation across its plane, mm, and that estimate's standard
     deviation, from the poses' ``(variance, k^2)`` (``sheet_spread``): the slope of the line
-    ``variance = k^2 sheet^2 + blur^2`` through them. None with fewer than three poses, or
-    poses that all see the sheet at one scale (they cannot tell it from blur)."""
-    if len(spreads) < 3:
+    ``variance = k^2 sheet^2 + blur^2`` through them, its standard error from the line's
+    scatter, widened as Student's t for the few poses it rests on. None with fewer than
+    ``MIN_POSES`` poses, or poses that all see the sheet at one scale (they cannot tell it
+    from blur)."""
+    if len(spreads) < MIN_POSES:
         return None
     y, k2 = np.array(spreads, dtype=np.float64).T
     a = np.column_stack([k2, np.ones_like(k2)])
@@ -69,9 +75,16 @@ def fit_sheet(spreads: list[tuple[float, float]]) -> tuple[float, float] | None:
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)
     res = y - a @ coef
     cov = float(res @ res) / (len(y) - 2) * np.linalg.inv(a.T @ a)
-    var, var_sigma = float(coef[0]), math.sqrt(max(float(cov[0, 0]), 0.0))
+    var, var_sigma = float(coef[0]), math.sqrt(max(float(cov[0, 0]), 0.0)) * student_factor(len(y) - 2)
     if var <= 0:
         return 0.0, math.sqrt(var_sigma)
     sheet = math.sqrt(var)
     # d sqrt(v) = dv / (2 sqrt(v)), and no wider than sqrt(sigma) (a variance near zero).
     return sheet, min(var_sigma / (2 * sheet), math.sqrt(var_sigma))
+
+
+def describe_sheet(plane: LightPlane) -> str:
+    """The plane's light sheet as ``calibrate planes`` and the calibration page say it."""
+    if plane.sheet_mm is None:
+        return f"light sheet not measured ({MIN_POSES} or more poses with dark views needed)"
+    return f"light sheet {plane.sheet_mm:.2f} mm (sigma {plane.sheet_sigma_mm:.2f})"
