@@ -31,7 +31,12 @@ def _measure(args: argparse.Namespace) -> int:
         except ImageError as exc:
             print(f"trussalign measure: --dark: {exc}", file=sys.stderr)
             return 2
-    pipeline = Pipeline(calibration, method=args.method, radius_mm=args.radius)
+    try:
+        pipeline = Pipeline(calibration, method=args.method, radius_mm=args.radius,
+                            region_mm=None if args.region is None else (args.region[:3], args.region[3:]))
+    except ValueError as exc:
+        print(f"trussalign measure: --{exc}", file=sys.stderr)
+        return 2
     status = 0
     for path in args.images:
         try:
@@ -438,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--method", choices=METHODS, default="fit",
                    help="fit: robust cylinder fit (default); corners: the 1988 thesis' corner method")
     m.add_argument("--radius", type=float, metavar="MM", help="the beams' radius when known; the fit then holds it fixed")
+    m.add_argument("--region", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                   help="the box (camera frame, mm) the beams' middles lie in: a cylinder elsewhere is not one of "
+                        "them (it decides between cylinders the stripes fit)")
     m.add_argument("--channel", choices=CHANNELS, default="grey",
                    help="grey (default), or the colour of the line lasers: a colour camera's red, green or blue "
                         "channel, on which the stripes are measured")

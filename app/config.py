@@ -52,7 +52,9 @@ controller = ""           # this arm's own controller: a pyserial URL, "sim://NA
 [limits]
 max_step_deg = 5.0        # larger steps are split
 max_step_mm = 20.0
-workspace_min_mm = [-900.0, -500.0, 150.0]   # box (camera frame) a beam's middle stays in
+workspace_min_mm = [-900.0, -500.0, 150.0]   # box (camera frame) a beam's middle stays in (and the
+                                             #   measurement's beam region: a cylinder elsewhere
+                                             #   is not a beam)
 workspace_max_mm = [900.0, 500.0, 1500.0]
 
 [alignment]

@@ -292,7 +292,9 @@ class Station:
         return out
 
     def _pipeline(self, method: str) -> Pipeline:
-        return Pipeline(self.calibration, method=method, radius_mm=self.config.beam_radius_mm)
+        limits = self.config.limits
+        return Pipeline(self.calibration, method=method, radius_mm=self.config.beam_radius_mm,
+                        region_mm=(limits.workspace_min_mm, limits.workspace_max_mm))
 
     @property
     def _trigger_period_s(self) -> float | None:

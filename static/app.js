@@ -243,10 +243,11 @@ function render(meta) {
   $("beams").replaceChildren(...meta.measurement.cylinders.map((c) => {
     const tr = document.createElement("tr");
     const cells = c.found
-      ? [c.label, angles(c.direction), fmt(c.direction_sigma_deg, 4), fmt(c.radius_mm, 2),
+      ? [c.note ? `${c.label}*` : c.label, angles(c.direction), fmt(c.direction_sigma_deg, 4), fmt(c.radius_mm, 2),
          fmt(c.axis_points_sigma_mm ? Math.max(...c.axis_points_sigma_mm) : c.position_sigma_mm, 3)]
       : [c.label, `not found: ${c.reason}`, "", "", ""];
     for (const v of cells) { const td = document.createElement("td"); td.textContent = v; tr.append(td); }
+    if (c.note) tr.title = c.note;  // what decided between cylinders (the station's beam region): * and the row's tip
     return tr;
   }));
   $("camera-health").textContent = `camera ${st.camera.connected ? "ok" : "down"}${st.camera.error ? ": " + st.camera.error : ""}`;

@@ -47,6 +47,20 @@ TAKE_DARK = f"take {DARK_FRAME} in room light ([camera] background_subtraction, 
 GIVE_RADIUS = "give the beams' radius (beam_radius_mm, measure --radius)"
 
 
+REGION = "[limits] workspace_min_mm, workspace_max_mm; measure --region"
+
+
+def _middle(combo) -> np.ndarray:
+    """A candidate cylinder's middle: the mean of its stripes' circle centres, mm."""
+    return np.mean([c.centre_mm for c in combo], axis=0)
+
+
+def _cylinders(combos) -> str:
+    """Candidate cylinders as a refusal names them: radius and middle."""
+    return "; ".join(f"radius {np.mean([c.radius_mm for c in combo]):.1f} mm at "
+                     f"({', '.join(f'{v:.0f}' for v in _middle(combo))}) mm" for combo in combos)
+
+
 def other_objects(radius_given: bool) -> str:
     """The remedy for stripes that fell on something else."""
     return "keep other objects (a wall, a bracket, a tube) out of the light planes" + (
@@ -131,12 +145,17 @@ class Pipeline:
         calibration: Camera and light planes.
         method: ``"fit"`` (robust cylinder fit, default) or ``"corners"`` (the 1988 method).
         radius_mm: The beams' radius when known; the fit then holds it fixed.
+        region_mm: Where the station's beams are: ``(min, max)`` corners of a box in the
+            camera frame, mm, that each beam's middle lies in (the station's ``[limits]``
+            workspace), or None. A cylinder the stripes fit elsewhere is not one of them: the
+            box decides between cylinders, and the beam's measurement says when it did.
         stripe_params: Stripe detector settings.
     """
 
     calibration: Calibration
     method: str = "fit"
     radius_mm: float | None = None
+    region_mm: tuple[np.ndarray, np.ndarray] | None = None
     stripe_params: StripeParams = field(default_factory=StripeParams)
     # Stripes whose cylinder fit leaves an RMS above this fraction of the radius do not
     # belong to one beam (a wrong plane changes the apparent radius by the planes' depth
@@ -161,6 +180,12 @@ class Pipeline:
             raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {self.method!r}")
         if self.radius_mm is not None and not self.radius_mm > 0:
             raise ValueError(f"radius: expected a positive number of mm, got {self.radius_mm!r}")
+        if self.region_mm is not None:
+            lo, hi = (np.asarray(v, dtype=float) for v in self.region_mm)
+            if lo.shape != (3,) or hi.shape != (3,) or not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo < hi).all()):
+                raise ValueError(f"region: expected two corners (x, y, z) of finite mm, the first below the second on "
+                                 f"every axis, got {self.region_mm!r}")
+            self.region_mm = (lo, hi)
         self._f_px = float(np.sqrt(self.calibration.camera.matrix[0, 0] * self.calibration.camera.matrix[1, 1]))
 
     def measure(self, image: np.ndarray, dark: np.ndarray | None = None) -> Measurement:
@@ -194,14 +219,14 @@ class Pipeline:
             for label in pending:
                 choice = self._assign(label, candidates, used, dark is not None)
                 if best is None or choice[0] < best[0]:
-                    best = (choice[0], label, choice[1], choice[2])
-            _, label, combo, reason = best
+                    best = (choice[0], label, *choice[1:])
+            _, label, combo, reason, note = best
             pending.remove(label)
             if combo is None:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
             used.update(i for c in combo for i in c.pieces)
-            results[label] = self._measure_beam(label, combo, stripes, image, dark)
+            results[label] = replace(self._measure_beam(label, combo, stripes, image, dark), note=note)
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
 
@@ -318,35 +343,50 @@ class Pipeline:
             dark_given: Whether the frame came with a dark frame (the refusals' remedies).
 
         Returns:
-            ``(score, candidates, reason)``: the RMS of a quick cylinder fit (mm; 0 when
-            only one set is possible, which the full fit then checks) and the chosen
-            candidates in plane order, or ``(inf, None, reason)``.
+            ``(score, candidates, reason, note)``: the RMS of a quick cylinder fit (mm; 0
+            when only one set is possible, which the full fit then checks), the chosen
+            candidates in plane order and, when the region decided, what it set aside; or
+            ``(inf, None, reason, None)``.
         """
         planes = self.calibration.planes_of(label)
         remedy = surface_remedies(radius_given=self.radius_mm is not None, dark_given=dark_given)
         if len(planes) < 2:
             return math.inf, None, (f"beam {label!r} has {len(planes)} light plane in the calibration; two or more "
-                                    "are needed to measure it")
+                                    "are needed to measure it"), None
         per_plane = []
         for plane in planes:
             cands = [c for c in candidates[plane.name] if used.isdisjoint(c.pieces)]
             if not cands:
                 return math.inf, None, (f"stripe of plane {plane.name} not found: is projector {plane.name} on, "
-                                        "and the beam in its light and in the camera's view?")
+                                        "and the beam in its light and in the camera's view?"), None
             per_plane.append(cands)
         combos = [combo for combo in itertools.product(*per_plane)
                   if len({i for c in combo for i in c.pieces}) == sum(len(c.pieces) for c in combo)
                   and max(c.radius_mm for c in combo) <= 1.6 * min(c.radius_mm for c in combo)]
         names = ", ".join(p.name for p in planes)
         if not combos:
-            return math.inf, None, f"no stripes on planes {names} that fit one cylinder: {remedy}"
+            return math.inf, None, f"no stripes on planes {names} that fit one cylinder: {remedy}", None
+        note = None
+        if self.region_mm is not None:
+            lo, hi = self.region_mm
+            inside = [c for c in combos if ((lo <= _middle(c)) & (_middle(c) <= hi)).all()]
+            # Of the sets outside, those that fit a cylinder (the others are no object at all).
+            outside = [c for c in combos if not any(c is x for x in inside) and self._fits(c)]
+            if not inside:
+                return math.inf, None, (
+                    f"no stripes on planes {names} that fit one cylinder in the station's beam region"
+                    + (f" (outside it: {_cylinders(outside)})" if outside else "")
+                    + f": bring the beam into the region or widen it ({REGION}); {remedy}"), None
+            if outside:
+                note = f"cylinders outside the station's beam region set aside: {_cylinders(outside)}"
+            combos = inside
         if len(combos) == 1:
-            return 0.0, combos[0], None
+            return 0.0, combos[0], None, note
         scored = sorted(((self._quick_rms(c), c) for c in combos), key=lambda sc: sc[0])
-        fitting = [(score, c) for score, c in scored
-                   if score <= self.max_rms_fraction * (self.radius_mm or float(np.mean([x.radius_mm for x in c])))]
+        fitting = [(score, c) for score, c in scored if self._fits(c, score)]
         if not fitting:
-            return math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm): {remedy}"
+            return (math.inf, None, f"stripes on planes {names} do not fit one cylinder (rms {scored[0][0]:.2f} mm): "
+                    f"{remedy}", None)
         best_score, best = fitting[0]
         # Another set of stripes, none of them the best's, that fits a cylinder as well is
         # another cylinder across the same planes (a thinner tube beside the beam): which
@@ -354,19 +394,22 @@ class Pipeline:
         mine = {i for c in best for i in c.pieces}
         rivals = [c for _, c in fitting[1:] if mine.isdisjoint(i for x in c for i in x.pieces)]
         if rivals:
-            return math.inf, None, self._ambiguous(names, [best, *rivals], dark_given)
-        return best_score, best, None
+            return math.inf, None, self._ambiguous(names, [best, *rivals], dark_given), None
+        return best_score, best, None, note
 
     def _ambiguous(self, names: str, combos: list[tuple[Candidate, ...]], dark_given: bool) -> str:
         """The refusal of a beam that more than one cylinder fits: each named, and what would decide."""
-        said = "; ".join(
-            f"radius {np.mean([c.radius_mm for c in combo]):.1f} mm at "
-            f"({', '.join(f'{v:.0f}' for v in np.mean([c.centre_mm for c in combo], axis=0))}) mm" for combo in combos)
         remedy = ("keep the other tube out of the light planes" if self.radius_mm is not None else
                   f"{GIVE_RADIUS}, or keep the other tube out of the light planes")
+        remedy += f", or narrow the station's beam region to the beams ({REGION})"
         if not dark_given:  # pieces of a stripe broken up by dirt can make the other set
             remedy += f"; if dirt or texture broke the stripes up, {TAKE_DARK}"
-        return f"ambiguous: {len(combos)} cylinders fit the stripes of planes {names} ({said}): {remedy}"
+        return f"ambiguous: {len(combos)} cylinders fit the stripes of planes {names} ({_cylinders(combos)}): {remedy}"
+
+    def _fits(self, combo: tuple[Candidate, ...], rms_mm: float | None = None) -> bool:
+        """Whether a set of stripes fits one cylinder (``_quick_rms``, unless given)."""
+        rms_mm = self._quick_rms(combo) if rms_mm is None else rms_mm
+        return rms_mm <= self.max_rms_fraction * (self.radius_mm or float(np.mean([x.radius_mm for x in combo])))
 
     def _quick_rms(self, combo: tuple[Candidate, ...]) -> float:
         """RMS of a few-step cylinder fit to a subsample of the candidates' points."""

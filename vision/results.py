@@ -60,11 +60,13 @@ class BeamMeasurement:
     axis_points_sigma_mm: np.ndarray | None = None  # (k,) the axis' sigma where it crosses each plane
     stripes: tuple[PlaneStripe, ...] = ()
     fit: CylinderFit | None = None
+    note: str | None = None  # a found beam: what decided between cylinders, when the stripes alone could not
 
     def to_json(self) -> dict[str, Any]:
         if not self.found:
             return {"label": self.label, "found": False, "reason": self.reason}
         return {
+            **({"note": self.note} if self.note else {}),
             "label": self.label,
             "found": True,
             "method": self.method,

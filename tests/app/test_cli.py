@@ -81,6 +81,8 @@ def test_bad_calibration_and_arguments(files, tmp_path):
     assert out.returncode == 2 and "magic" in out.stderr
     out = _run("measure", "--calibration", cal, "--dark", tmp_path / "nodark.png", img)
     assert out.returncode == 2 and "--dark" in out.stderr
+    out = _run("measure", "--calibration", cal, "--region", "0", "0", "nan", "1", "1", "1", img)
+    assert out.returncode == 2 and "--region: expected two corners" in out.stderr and out.stdout == ""
 
 
 def test_dark_frame_path(files, station):
@@ -92,7 +94,8 @@ def test_dark_frame_path(files, station):
     scene = station.scene(beams, ambient=0.5)
     cv2.imwrite(str(d / "lit.png"), render(scene, rng))
     cv2.imwrite(str(d / "dark.png"), render(scene, rng, lit=frozenset()))
-    out = _run("measure", "--calibration", cal, "--dark", d / "dark.png", "--radius", "25", d / "lit.png")
+    out = _run("measure", "--calibration", cal, "--dark", d / "dark.png", "--radius", "25",
+               "--region", "-900", "-500", "150", "900", "500", "1500", d / "lit.png")
     assert out.returncode == 0
     for c, truth in zip(json.loads(out.stdout)["cylinders"], beams):
         assert c["found"] and angle_between_deg(np.array(c["direction"]), truth.direction) < 0.1

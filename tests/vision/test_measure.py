@@ -97,7 +97,8 @@ def test_missing_stripe_is_reported_not_guessed(station):
 def test_a_second_tube_across_a_beams_planes_is_an_ambiguity_not_a_choice(station, seed):
     """A thinner tube parallel to beam L, beside it and crossing both of its light planes:
     both are cylinders the stripes fit. Radius free, L is refused, the reason naming both
-    and what would decide; radius given, the tube does not fit it and L is found, right."""
+    and what would decide; radius given, the tube does not fit it and L is found, right;
+    the station's beam region decides too."""
     import re
     from dataclasses import replace
 
@@ -122,6 +123,23 @@ def test_a_second_tube_across_a_beams_planes_is_an_ambiguity_not_a_choice(statio
     for label, (angle, dist) in _errors(given, beams).items():
         assert angle < 0.1 and dist < 0.5, (label, angle, dist)
     assert free.beam("K").found, free.beam("K").reason
+    assert "narrow the station's beam region" in why
+    # The station's beam region decides, radius free: a box round the beams' middles that
+    # leaves the tube's out. L is found, right, and says what was set aside; a box that
+    # leaves L out refuses it, naming the cylinders outside.
+    middles = np.array([b.centre_mm for b in beams])
+    lo, hi = middles.min(axis=0) - 30.0, middles.max(axis=0) + 30.0
+    assert not ((lo <= tube.centre_mm) & (tube.centre_mm <= hi)).all()
+    boxed = Pipeline(station.calibration, region_mm=(lo, hi)).measure(image)
+    for label, (angle, dist) in _errors(boxed, beams).items():
+        assert angle < 0.1 and dist < 0.5, (label, angle, dist)
+    note = boxed.beam("L").note or ""
+    assert note.startswith("cylinders outside the station's beam region set aside: radius"), note
+    assert abs(float(re.search(r"radius ([0-9.]+) mm", note).group(1)) - 10.0) < 3.0, note
+    assert boxed.beam("L").to_json()["note"] == note and boxed.beam("K").note is None
+    far = np.array([L.centre_mm[0] + 2 * L.length_mm, -1e3, 1.0])
+    elsewhere = Pipeline(station.calibration, region_mm=(far, far + 1.0)).measure(image).beam("L")
+    assert not elsewhere.found and "in the station's beam region (outside it: radius" in elsewhere.reason
 
 
 def test_strong_ambient_with_dark_frame(station):
