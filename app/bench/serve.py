@@ -23,6 +23,83 @@ async def viewer_clients(url: str, n: int, stop: float) -> None:
     await asyncio.gather(*(one() for _ in range(n)))
 
 
+CAMERA_HZ = 30.0  # the camera the pipeline must keep up with while serving (issue 29)
+
+
+def _spawn_serve(port: int, config: str | None = None):
+    """``trussalign serve`` on ``port`` (with a config file), started: its process."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench-operator-token")
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port),
+                             *(("--config", config) if config else ())], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+        if "API documentation" in line:
+            break
+    return proc
+
+
+def camera_rate(seconds: float = 8.0) -> tuple[float, float]:
+    """The station serving an operator from a ``CAMERA_HZ`` camera: frames measured per
+    second (the station's own ``frame_rate_hz``, median of its readings) and frames the
+    operator's stream received per second. The camera replays rendered station frames
+    (uncompressed, so that reading them costs what a camera driver's buffer does: the
+    simulated camera's rendering, 50 ms a frame, would be the limit, not the pipeline)."""
+    import asyncio
+    import json
+    import tempfile
+    import urllib.request
+    from pathlib import Path
+
+    import cv2
+    import websockets
+
+    from app.serve import free_port
+    from vision.render import render
+    from vision.rigs import misaligned_beam, station_rig
+
+    rig = station_rig()
+    rng = np.random.default_rng(30)
+    with tempfile.TemporaryDirectory() as folder:
+        for k in range(4):
+            beams = tuple(misaligned_beam(rig, label, rng, max_tilt_deg=5.0, max_shift_mm=15.0) for label in rig.nominal)
+            cv2.imwrite(str(Path(folder) / f"frame{k}.bmp"), render(rig.scene(beams), rng))
+        config = Path(folder) / "station.toml"
+        config.write_text(f'data_dir = "{folder}/data"\n[camera]\nsource = "replay:{folder}"\n'
+                          f"rate_hz = {CAMERA_HZ}\nbackground_subtraction = false\n")
+        port = free_port(with_next=True)
+        proc = _spawn_serve(port, str(config))
+        try:
+            url = f"ws://127.0.0.1:{port}/api/v1/stream?token=bench-operator-token"
+            status = urllib.request.Request(f"http://127.0.0.1:{port}/api/v1/status",
+                                            headers={"Authorization": "Bearer bench-operator-token"})
+
+            async def run() -> tuple[float, float]:
+                rates, got = [], []
+                async with websockets.connect(url, max_size=None) as ws:
+                    await asyncio.sleep(2.0)
+                    stop = time.time() + seconds
+                    next_poll = time.time()
+                    while time.time() < stop:
+                        await ws.recv()
+                        await ws.recv()
+                        got.append(time.time())
+                        await ws.send("ack")
+                        if time.time() >= next_poll:
+                            next_poll += 0.5
+                            body = await asyncio.to_thread(lambda: urllib.request.urlopen(status, timeout=5).read())
+                            rates.append(json.loads(body)["frame_rate_hz"])
+                return float(np.median(rates)), (len(got) - 1) / (got[-1] - got[0])
+
+            return asyncio.run(run())
+        finally:
+            proc.terminate()
+            proc.wait(timeout=15)
+
+
 def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     """The served station: capture-to-client latency, and the operator's frame rate with
     ``viewers`` more clients on the stream (each showing every frame it gets)."""
@@ -37,12 +114,7 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     from app.serve import free_port
 
     port = free_port(with_next=True)  # serve puts viser on the next
-    env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="bench-operator-token")
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    for line in proc.stdout:
-        if "API documentation" in line:
-            break
+    proc = _spawn_serve(port)
     url = f"ws://127.0.0.1:{port}/api/v1/stream?token=bench-operator-token"
 
     async def client(stop: float, out: list | None):
@@ -103,6 +175,7 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
     finally:
         proc.terminate()
         proc.wait(timeout=15)
+    measured, streamed = camera_rate(seconds)
     lines = ["clients            operator frames/s   capture-to-client ms (median, p95)",
              "-----------------  -----------------  ------------------------------------",
              f"operator alone     {alone[0]:>17.1f}  {alone[1]:>18.1f} {alone[2]:>8.1f}",
@@ -115,5 +188,11 @@ def serve_bench(seconds: float = 8.0, viewers: int = 20) -> str:
              "------------------------  -----------------------------------  ------  ---",
              f"3-D view closed           {page_plain[1]:>35.1f}",
              f"3-D view open             {page_scene[1]:>35.1f}  >=0.9x  {'yes' if page_scene[1] >= 0.9 * page_plain[1] else 'NO'}",
-             f"  {page_scene[2] or 'the 3-D view did not open'}"]
+             f"  {page_scene[2] or 'the 3-D view did not open'}",
+             "",
+             f"a {CAMERA_HZ:g} Hz camera (rendered station frames replayed), the operator on the stream:",
+             "frames measured/s (station, median)  received/s (operator)  target        met",
+             "-----------------------------------  ---------------------  ------------  ---",
+             f"{measured:>35.1f}  {streamed:>21.1f}  >= {0.95 * CAMERA_HZ:.1f}/s   "
+             f"{'yes' if measured >= 0.95 * CAMERA_HZ else 'NO'}"]
     return "\n".join(lines)
