@@ -36,10 +36,13 @@ def _spawn_serve(port: int, config: str | None = None):
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port),
                              *(("--config", config) if config else ())], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    said = []
     for line in proc.stdout:
+        said.append(line)
         if "API documentation" in line:
-            break
-    return proc
+            return proc
+    proc.wait(timeout=15)
+    raise RuntimeError(f"trussalign serve did not start (exit {proc.returncode}):\n{''.join(said[-20:])}")
 
 
 def camera_rate(seconds: float = 8.0) -> tuple[float, float]:
@@ -79,7 +82,14 @@ def camera_rate(seconds: float = 8.0) -> tuple[float, float]:
 
             async def run() -> tuple[float, float]:
                 rates, got = [], []
-                async with websockets.connect(url, max_size=None) as ws:
+                # serve says where its page is as uvicorn starts: the port may open a moment later.
+                for _ in range(60):
+                    try:
+                        ws = await websockets.connect(url, max_size=None)
+                        break
+                    except OSError:
+                        await asyncio.sleep(0.5)
+                async with ws:
                     await asyncio.sleep(2.0)
                     stop = time.time() + seconds
                     next_poll = time.time()
