@@ -186,8 +186,8 @@ def blur_var_bound(width_px: float, sheet_mm: float | None, spread_px2: np.ndarr
 
 def bias_patterns(parts: list[PlaneStripe]) -> np.ndarray:
     """The systematic errors the fit's covariance takes in, one row each (K, N): each
-    stripe shifted alone (``PlaneStripe.skew_mm``), and with the radius free blur's
-    patterns over all of them (``PlaneStripe.blur_mm``)."""
+    stripe shifted alone (``PlaneStripe.skew_mm``), and blur's patterns over all of them
+    where they were bounded (``PlaneStripe.blur_mm``)."""
     sizes = [len(p.points_mm) for p in parts]
     rows = []
     for k, part in enumerate(parts):

@@ -491,10 +491,14 @@ class Pipeline:
             weights = (peak / s) ** 2
         ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
         out = []
+        # Blur's patterns with the radius free, and with it given where the planes' sheets are
+        # known (the whole width taken as blur is many times it on a sharp image: with the
+        # radius given it took a frame of the simulated station past the tolerances' sigma).
+        with_blur = self.radius_mm is None or all(p.plane.sheet_mm is not None for p in parts)
         for part, p, c, w, k, sp, g, pk, cos, skew, var in zip(
                 parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews,
                 blurs):
-            blur = None if self.radius_mm is not None else np.array([
+            blur = None if not with_blur else np.array([
                 blur_bias_mm(c[k], np.abs(sp[k]), cos, var), blur_slope_px(c[k], g[k], pk[k], var) * sp[k]])
             out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=blur,
                                skew_mm=skew * sp[k]))
