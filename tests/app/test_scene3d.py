@@ -115,7 +115,8 @@ def test_each_viewer_switches_its_own_view(station):
             clients[0].send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": switch._impl.uuid,
                                                     "updates": {"value": value}}))
         wait_until(lambda: a.show_camera.value and not a.show_planes.value, 10, "a's switches")
-        assert a.frustum.visible and not any(h.visible for h in a.planes)
+        # viser sets a switch's value, then calls its callbacks: their effect follows.
+        wait_until(lambda: a.frustum.visible and not any(h.visible for h in a.planes), 10, "a's view switched")
         assert not b.frustum.visible and all(h.visible for h in b.planes) and b.show_camera.value is False
         wait_until(lambda: a.frustum.image is not None, 10, "the live image in a's frustum")
     finally:
