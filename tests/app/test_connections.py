@@ -12,6 +12,7 @@ import uvicorn
 
 from app.api.connections import BROWSER_CONNECTIONS, Admission, GuardedServer, QuietRepeats
 from app.serve import free_port
+from tests.app.conftest import wait_until
 
 PARTIAL = b"GET /ok HTTP/1.1\r\nHost: station\r\nX-Slow: "  # headers never finished
 FLOOD = "127.0.0.2"  # loopback, not the address the real requests come from
@@ -80,7 +81,9 @@ def test_a_flood_is_closed_at_the_door_and_makes_room_for_a_real_request(server)
     flood = [half_open(port, FLOOD) for _ in range(60)]
     # At the cap, the flood's address holding them all: its next 40 closed as accepted.
     assert all(closed_by_server(s) for s in flood[20:])
-    assert admission.refused == 40 and len(admission.open) == 20
+    # The door counts at once; the 20 it let in reach the event loop when it gets to them.
+    assert admission.refused == 40
+    wait_until(lambda: len(admission.open) == 20 and not admission.arriving, 10, "the 20 let in, counted open")
     answer = get(port)  # another address's: let in, a flood's connection closed for it
     assert answer.startswith(b"HTTP/1.1 200") and answer.endswith(b"ok")
     assert closed_by_server(flood[0])  # the longest waiting
