@@ -226,7 +226,8 @@ class Pipeline:
                 results[label] = BeamMeasurement(label, False, self.method, reason=reason)
                 continue
             used.update(i for c in combo for i in c.pieces)
-            results[label] = replace(self._measure_beam(label, combo, stripes, image, dark), note=note)
+            beam = self._measure_beam(label, combo, stripes, image, dark)
+            results[label] = replace(beam, note=note) if note else beam
         elapsed_ms = (time.perf_counter() - t0) * 1000
         return Measurement(tuple(results[label] for label in labels), tuple(stripes), elapsed_ms)
 
@@ -369,9 +370,10 @@ class Pipeline:
         note = None
         if self.region_mm is not None:
             lo, hi = self.region_mm
-            inside = [c for c in combos if ((lo <= _middle(c)) & (_middle(c) <= hi)).all()]
+            within = [bool(((lo <= m) & (m <= hi)).all()) for m in map(_middle, combos)]
+            inside = [c for c, w in zip(combos, within) if w]
             # Of the sets outside, those that fit a cylinder (the others are no object at all).
-            outside = [c for c in combos if not any(c is x for x in inside) and self._fits(c)]
+            outside = [c for c, w in zip(combos, within) if not w and self._fits(c)]
             if not inside:
                 return math.inf, None, (
                     f"no stripes on planes {names} that fit one cylinder in the station's beam region"
