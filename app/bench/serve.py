@@ -89,6 +89,8 @@ def camera_rate(seconds: float = 8.0) -> tuple[float, float]:
                         break
                     except OSError:
                         await asyncio.sleep(0.5)
+                else:
+                    raise RuntimeError(f"the station's stream at port {port} did not open in 30 s")
                 async with ws:
                     await asyncio.sleep(2.0)
                     stop = time.time() + seconds
