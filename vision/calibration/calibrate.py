@@ -17,7 +17,7 @@ from vision.planner import Tolerance
 from vision.stripes import detect_stripes
 from vision.calibration.quality import coverage, coverage_advice, predicted_misalignment, stripe_points_mm
 from vision.calibration.refine import MODELS, Refinement, View, on_target, reach_fraction, refine
-from vision.calibration.sheet import fit_sheet, sheet_spread
+from vision.calibration.sheet import MIN_POSES, fit_sheet, sheet_spread
 from vision.calibration.targets import CalibrationRefused, Target, read_circle_radius_mm
 
 
@@ -305,8 +305,9 @@ def calibrate_plane(camera: Camera, views: list[tuple[str, np.ndarray, np.ndarra
     # The sheet's thickness from the views with a dark view: the lit view less an opened
     # one keeps the stripe's core and loses its wings (measured: 0.5-0.9 of the sheet).
     darks = {view_name: (lit, dark) for view_name, lit, dark in views if dark is not None}
+    with_dark = [v for v in views_in if v.name in darks]
     spreads = [sheet_spread(camera, normal, v, darks[v.name][0].astype(np.float32) - darks[v.name][1])
-               for v in views_in if v.name in darks]
+               for v in with_dark] if len(with_dark) >= MIN_POSES else []
     sheet = fit_sheet([s for s in spreads if s is not None])
     plane = LightPlane(name, beam, normal, mean, *(sheet or (None,)))
     return PlaneCalibration(plane, rms, int(best.sum()), len(pts), len(used), views_in, problems)
