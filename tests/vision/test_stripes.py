@@ -271,5 +271,5 @@ def test_the_blur_bound_is_what_a_stripe_s_spread_exceeds_the_sheet_s():
         widths.append(width)
         if blur:
             assert abs(bounds[-1] - bounds[0] - blur ** 2) <= 0.15 * blur ** 2, (blur, bounds)
-    assert 1 / 12 <= bounds[0] <= 1 / 12 + 1 / 6, bounds
+    assert bounds[0] >= 1 / 12 and bounds[0] <= 1 / 12 + 1 / 6, bounds  # a pixel, and linear interpolation
     assert blur_var_bound(widths[0], None, spread, np.ones(len(pts)), 0.8, 0.8) > 20 * bounds[0]
