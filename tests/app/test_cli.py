@@ -196,6 +196,10 @@ def test_calibrate_camera_then_planes(tmp_path, small_rig, checkerboard_views):
                "--plane", "L1:L", tmp_path / "lonely.png", "-o", tmp_path / "y.json")
     assert out.returncode == 2 and "no lonely.dark.png beside it" in out.stderr
     assert "3 or more target poses are needed" in out.stderr and not (tmp_path / "y.json").exists()
+    # The station config whose tolerances judge the calibration: a missing one is named at once.
+    out = _run("calibrate", "planes", "--camera", tmp_path / "camera.json", "--board", "9x6", "--square", "30",
+               "--config", tmp_path / "nowhere.toml", *args, "-o", tmp_path / "y.json")
+    assert out.returncode == 2 and "nowhere.toml" in out.stderr and not (tmp_path / "y.json").exists(), out.stderr
     out = _run("calibrate", "camera", "--board", "9x6", "--square", "30", *views[:2], "-o", tmp_path / "z.json")
     assert out.returncode == 2 and "4 or more are needed" in out.stderr
     # ChArUco: a malformed option, an unknown dictionary, a marker as large as the square.
