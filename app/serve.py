@@ -36,18 +36,9 @@ def _interrupt(signum, frame) -> None:
 
 
 def serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from serial import SerialException
-
-    from app.api.connections import GuardedServer, QuietRepeats
-    from app.api.deps import TokenError, Tokens
-    from app.api.guard import LOOPBACK_NAMES
-    from app.api.main import create_app
-    from app.station import Station
-    from hardware.camera import CameraError
-    from hardware.line import LinkError
-    from vision.calibration import CalibrationError
+    # The arguments, the config and the tokens are checked before the station's modules
+    # load (a second or two): a mistake is refused at once.
+    from app.api.tokens import TokenError, Tokens
 
     try:
         config = load_config(args.config)
@@ -72,6 +63,18 @@ def serve(args: argparse.Namespace) -> int:
         print(f"trussalign: WARNING: the station listens on {args.host}: anyone who reaches it with a token "
               "controls the arms" + ("" if args.tls_cert else "; without --tls-cert/--tls-key the tokens cross "
                                      "the network in clear text"), file=sys.stderr, flush=True)
+    import uvicorn
+
+    from serial import SerialException
+
+    from app.api.connections import GuardedServer, QuietRepeats
+    from app.api.guard import LOOPBACK_NAMES
+    from app.api.main import create_app
+    from app.station import Station
+    from hardware.camera import CameraError
+    from hardware.line import LinkError
+    from vision.calibration import CalibrationError
+
     station = Station(config, viser=(args.host, args.port + 1))
     try:
         station.start()  # on a failure it stops what it had started

@@ -18,7 +18,8 @@ from urllib.parse import parse_qs, urlsplit
 from fastapi import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.deps import Principal, Role, token_of
+from app.api.deps import token_of
+from app.api.tokens import Principal, Role
 
 # Body limits by path prefix (bytes); JSON bodies of the station are small.
 UPLOAD_BYTES = 3 * 32 * 2**20 + 2**20  # /measure: an image, a dark frame and a calibration

@@ -13,7 +13,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from app.api.deps import Tokens
+from app.api.tokens import Tokens
 from app.api.guard import HeavyWork, HostCheck, RateGuard, RequestGuard, SecurityHeaders, rate_limits
 from app.api.hub import FrameHub
 from app.api.models import refusals

@@ -78,13 +78,15 @@ class Light:
 
 
 class _Renderer:
-    """Radiance per (scene version, lit set), one version kept; fresh noise per frame."""
+    """Radiance per (scene version, lit set), one version kept, with its noise's sigma
+    (the exposure of a still scene is then its noise alone); fresh noise per frame."""
 
     def __init__(self, scene_fn: Callable[[], Scene], version_fn: Callable[[], int]):
         self._scene_fn = scene_fn
         self._version_fn = version_fn
         self._version = None
         self._cache: dict[frozenset[str], np.ndarray] = {}
+        self._sigma: dict[frozenset[str], np.ndarray] = {}
         self._scene: Scene | None = None
         self.renders = 0
         self._since: float | None = None  # monotonic start of the image in the making
@@ -104,15 +106,19 @@ class _Renderer:
     def _image(self, parts: list[tuple[frozenset[str], float]]) -> np.ndarray:
         version = self._version_fn()
         if version != self._version:
-            self._version, self._cache, self._scene = version, {}, self._scene_fn()
-        radiance = None
-        for lit, share in parts:
+            self._version, self._cache, self._sigma, self._scene = version, {}, {}, self._scene_fn()
+        sensor = self._scene.sensor
+        for lit, _ in parts:
             if lit not in self._cache:
                 self._cache[lit] = render_radiance(self._scene, lit)
                 self.renders += 1
-            term = self._cache[lit] * np.float32(share) if len(parts) > 1 else self._cache[lit]
-            radiance = term if radiance is None else radiance + term
-        return expose(radiance, self._scene.sensor, None, noise_sigma(radiance, self._scene.sensor))
+        if len(parts) == 1:  # one lit set throughout the exposure: the common case
+            lit = parts[0][0]
+            if lit not in self._sigma:
+                self._sigma[lit] = noise_sigma(self._cache[lit], sensor)
+            return expose(self._cache[lit], sensor, None, self._sigma[lit])
+        radiance = sum(self._cache[lit] * np.float32(share) for lit, share in parts)
+        return expose(radiance, sensor, None, noise_sigma(radiance, sensor))
 
 
 class SimCamera:

@@ -5,7 +5,7 @@ from contextlib import contextmanager
 
 from fastapi.testclient import TestClient
 
-from app.api.deps import Role, Tokens
+from app.api.tokens import Role, Tokens
 from app.api.main import create_app
 from app.config import StationConfig
 from app.station import Station

@@ -13,7 +13,7 @@ import zlib
 import numpy as np
 import pytest
 
-from app.api.deps import Principal, Role, TokenError, Tokens
+from app.api.tokens import Principal, Role, TokenError, Tokens
 from app.api.guard import JSON_BYTES, HeavyWork, RateLimit, RequestGuard
 from app.config import AuthConfig, StationConfig
 from app.loop import State
@@ -425,7 +425,7 @@ def test_the_3d_view_has_one_door(tmp_path):
 
     from app.serve import free_port
 
-    from app.api.deps import Tokens as T
+    from app.api.tokens import Tokens as T
     from fastapi.testclient import TestClient
     from app.api.main import create_app
     from starlette.websockets import WebSocketDisconnect

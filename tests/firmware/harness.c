@@ -139,6 +139,10 @@ static double wall(void) {
     return (double)ts.tv_sec + ts.tv_nsec * 1e-9;
 }
 
+/* simavr's own sleep (usleep for the cycles the AVR idles) would put the idle time on the
+ * wall clock twice: the main loop below already holds the AVR to real time. */
+static void no_wall_sleep(avr_t *a, avr_cycle_count_t how_long) { (void)a; (void)how_long; }
+
 int main(int argc, char **argv) {
     const char *elf = NULL, *pins_path = NULL;
     for (int i = 1; i < argc; i++) {
@@ -162,6 +166,7 @@ int main(int argc, char **argv) {
     fw.frequency = 16000000;
     avr_load_firmware(avr, &fw);
     avr->log = 0;
+    avr->sleep = no_wall_sleep;
     fflush(stdout);
     dup2(out, 1);
     close(out);
@@ -204,7 +209,7 @@ int main(int argc, char **argv) {
 
     double t0 = wall();
     avr_cycle_count_t c0 = avr->cycle;
-    avr_cycle_count_t next_byte = 0;
+    avr_cycle_count_t next_byte = 0, next_check = 0;
     while (!stop_asked) {
         int state = avr_run(avr);
         if (state == cpu_Done || state == cpu_Crashed) { fprintf(stderr, "the AVR stopped (%d)\n", state); return 1; }
@@ -223,7 +228,8 @@ int main(int argc, char **argv) {
                 next_byte = avr->cycle + 1389;
             }
         }
-        if ((avr->cycle & 0x3FFF) < 64) { /* every millisecond or so */
+        if (avr->cycle >= next_check) { /* every millisecond (a sleeping AVR skips cycles) */
+            next_check = avr->cycle + 16000;
             if (pins->hardstop != hardstop_was) {
                 hardstop_was = pins->hardstop;
                 avr_raise_irq(hardstop_irq, pins->hardstop ? 1 : 0);
@@ -234,7 +240,7 @@ int main(int argc, char **argv) {
                 avr_reset(avr);
                 t0 = wall(); /* its cycle count starts again from 0 */
                 c0 = avr->cycle;
-                next_byte = 0;
+                next_byte = next_check = 0;
                 /* Its pins read as at power-up: every input driven again, each through a
                  * change (simavr passes only changes on to the port). */
                 for (int i = 0; i < 4; i++) {

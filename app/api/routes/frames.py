@@ -2,7 +2,8 @@ import asyncio
 
 from fastapi import APIRouter, HTTPException, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import HubDep, Role, StationDep, Viewer, ws_principal, ws_refuse
+from app.api.deps import HubDep, StationDep, Viewer, ws_principal, ws_refuse
+from app.api.tokens import Role
 from app.api.models import refusals
 
 router = APIRouter(tags=["frames"])

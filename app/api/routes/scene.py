@@ -4,7 +4,8 @@ from urllib.parse import urlsplit
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
-from app.api.deps import Role, StationDep, Viewer, ws_principal, ws_refuse
+from app.api.deps import StationDep, Viewer, ws_principal, ws_refuse
+from app.api.tokens import Role
 from app.api.models import VIEW_ID, PaceIn, ViserOut, refusals
 from app.scene3d import RELAY_HEADER
 

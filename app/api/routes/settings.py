@@ -1,7 +1,8 @@
 from fastapi import APIRouter, HTTPException
 from pydantic import ValidationError
 
-from app.api.deps import Admin, Operator, Role, StationDep, Viewer
+from app.api.deps import Admin, Operator, StationDep, Viewer
+from app.api.tokens import Role
 from app.api.models import ConfigIn, ConfigOut, ModeIn, ModeOut, refusals
 from app.config import StationConfig, describe
 from app.loop import State

@@ -2,10 +2,12 @@
  * (board/pins_ramps.h). USART0 at 115200 baud: its receive interrupt hands each byte to
  * the core, which acts on "!" there and then; Timer1 ticks the stepping at TICK_HZ and
  * reads the hardware stop input first, every tick (100 us), in that interrupt: an open
- * stop loop halts the axes before the next step. Static memory only. */
+ * stop loop halts the axes before the next step. Between interrupts with nothing to send,
+ * the CPU idles (sleep mode idle). Static memory only. */
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/sleep.h>
 #include <avr/wdt.h>
 
 #include "../src/board.h"
@@ -54,6 +56,7 @@ void board_init(void) {
     TCCR1B = (uint8_t)((1 << WGM12) | (1 << CS11));
     OCR1A = (uint16_t)(F_CPU / 8 / TICK_HZ - 1);
     TIMSK1 = (uint8_t)(1 << OCIE1A);
+    set_sleep_mode(SLEEP_MODE_IDLE); /* the UART and the timers run on */
 }
 
 void board_tx_kick(void) {}
@@ -128,5 +131,8 @@ int main(void) {
     for (;;) {
         core_poll();
         while ((UCSR0A & (1 << UDRE0)) && core_tx_pending()) UDR0 = (uint8_t)core_tx_next();
+        /* Nothing to send: idle until the next interrupt (a byte in, or the tick within
+         * 100 us), whose work the next poll does. Every flag the poll reads is set by one. */
+        if (!core_tx_pending()) sleep_mode();
     }
 }
