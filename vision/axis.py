@@ -115,6 +115,9 @@ class CylinderFit:
             ``direction`` toward ``e1, e2 = perpendicular_basis(direction)`` (rad), two
             offsets of ``point_mm`` along them (mm), and the radius when free; None when
             not known.
+        noise_covariance: The part of ``covariance`` the residuals' own scatter gives,
+            taken as independent (``s^2 A^-1``): the least these points can say, whatever
+            the correlated errors and the bias patterns add to it; None when not known.
     """
 
     point_mm: np.ndarray
@@ -126,15 +129,23 @@ class CylinderFit:
     residuals_mm: np.ndarray
     radius_sigma_mm: float = 0.0
     covariance: np.ndarray | None = None
+    noise_covariance: np.ndarray | None = None
 
-    def sigma_at_mm(self, points_mm: np.ndarray) -> np.ndarray:
+    @property
+    def noise_direction_sigma_deg(self) -> float | None:
+        """The direction's standard deviation from the residuals' scatter alone."""
+        c = self.noise_covariance
+        return None if c is None else math.degrees(math.sqrt(max(0.0, c[0, 0] + c[1, 1])))
+
+    def sigma_at_mm(self, points_mm: np.ndarray, *, noise_only: bool = False) -> np.ndarray:
         """Standard deviation of the axis at points along it (N,), mm: the position's and
         the direction's over each point's lever from ``point_mm``, and their covariance
-        (which the two alone leave out: data on one side of the middle tie them)."""
+        (which the two alone leave out: data on one side of the middle tie them); with
+        ``noise_only``, from ``noise_covariance``."""
         t = (np.atleast_2d(points_mm) - self.point_mm) @ self.direction
-        if self.covariance is None:
+        c = self.noise_covariance if noise_only else self.covariance
+        if c is None:
             return np.hypot(self.position_sigma_mm, math.radians(self.direction_sigma_deg) * t)
-        c = self.covariance
         var = c[2, 2] + c[3, 3] + 2 * t * (c[0, 2] + c[1, 3]) + t * t * (c[0, 0] + c[1, 1])
         return np.sqrt(np.maximum(var, 0.0))
 
@@ -217,7 +228,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     dof = max(1, len(x) - n_par)
     s2 = float(np.sum(w * res * res)) / dof
     a_inv = cv2.invert((jac * w[:, None]).T @ jac, flags=cv2.DECOMP_SVD)[1]  # a pseudo-inverse
-    cov = s2 * a_inv
+    cov = noise = s2 * a_inv
     if runs is not None:
         # The larger of each variance, with the correlated errors' correlations between the
         # parameters; their scatter is known from few independent points: widened as
@@ -241,6 +252,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         residuals_mm=res,
         radius_sigma_mm=0.0 if radius_fixed else math.sqrt(max(0.0, var[4])),
         covariance=cov,
+        noise_covariance=noise,
     )
 
 

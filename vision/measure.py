@@ -45,6 +45,8 @@ def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
 DARK_FRAME = "a dark frame"
 TAKE_DARK = f"take {DARK_FRAME} in room light ([camera] background_subtraction, measure --dark)"
 GIVE_RADIUS = "give the beams' radius (beam_radius_mm, measure --radius)"
+BRIGHTEN = "brighten the stripes (exposure, projector power)"
+SCATTER_ALONE = "the stripes' own scatter alone gives"  # a refusal the frame's own data settle
 
 
 REGION = "[limits] workspace_min_mm, workspace_max_mm; measure --region"
@@ -70,7 +72,7 @@ def other_objects(radius_given: bool) -> str:
 def surface_remedies(*, radius_given: bool, dark_given: bool) -> str:
     """The remedies for stripes that dirt, texture, glints or faint light left unmeasured:
     each one that this frame did not already have."""
-    ways = ["clean the beam", "brighten the stripes (exposure, projector power)"]
+    ways = ["clean the beam", BRIGHTEN]
     if not dark_given:
         ways.append(TAKE_DARK)
     if not radius_given:
@@ -549,15 +551,31 @@ class Pipeline:
         at_planes = fit.sigma_at_mm(axis_points)
         sigma_points = float(at_planes.max())
         if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
+            why = self._uncertain_why(fit, axis_points, remedy, dark is not None)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
                 f"(at most {self.max_direction_sigma_deg:g}), axis sigma {sigma_points:.2f} mm at the planes "
-                f"(at most {self.max_position_sigma_mm:g}): dirt, texture, glints or faint stripes; {remedy}"))
+                f"(at most {self.max_position_sigma_mm:g}): {why}"))
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction
         return BeamMeasurement(
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
             radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
             position_sigma_mm=fit.position_sigma_mm, axis_points_sigma_mm=at_planes, stripes=tuple(parts), fit=fit)
+
+    def _uncertain_why(self, fit: CylinderFit, axis_points: np.ndarray, remedy: str, dark_given: bool) -> str:
+        """Why a fit is too uncertain, and its remedy. Where the stripes' own scatter alone
+        (``noise_covariance``: the least these points can say) passes the bounds, one frame
+        of these stripes cannot say enough however its errors are modelled: brighter
+        stripes would (faint stripes' noise is most of that scatter; on a lit-only frame,
+        texture may be, which a dark frame divides out). Else what the surface adds to it
+        (dirt, texture, glints, blur)."""
+        scatter_deg = fit.noise_direction_sigma_deg
+        scatter_mm = float(fit.sigma_at_mm(axis_points, noise_only=True).max())
+        if scatter_deg > self.max_direction_sigma_deg or scatter_mm > self.max_position_sigma_mm:
+            return (f"{SCATTER_ALONE} {scatter_deg:.3f} deg and {scatter_mm:.2f} mm, so one "
+                    f"frame of them cannot: {BRIGHTEN}" + ("" if self.radius_mm is not None else f", or {GIVE_RADIUS}")
+                    + ("" if dark_given else f"; if the beam is textured or dirty, {TAKE_DARK}"))
+        return f"dirt, texture, glints or blur; {remedy}"
 
     def _corners_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:

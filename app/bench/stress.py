@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, Pipeline
+from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, SCATTER_ALONE, Pipeline
 from vision.results import short_reason
 from vision.render import Beam, Lamp, Optics, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
@@ -27,6 +27,7 @@ from vision.rigs import Rig, misaligned_beam, station_rig
 GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the issue's gross error
 TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90
 ONE_FRAME = "one frame tells"  # the beams whose frame carries what measuring needs
+SCATTER = "and scatter allows"  # of those, the beams not refused on their stripes' own scatter
 
 
 @dataclass(frozen=True)
@@ -328,7 +329,9 @@ def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
         for frame in frames:
             alone = one_frame.get(frame.set_name, True) or frame.dark is not None
             for o in outcomes(frame, given):
-                for key in (frame.set_name, "all") + ((ONE_FRAME,) if alone else ()):
+                allows = alone and (o.found or SCATTER_ALONE not in (o.reason or ""))
+                keys = (frame.set_name, "all") + ((ONE_FRAME,) if alone else ()) + ((SCATTER,) if allows else ())
+                for key in keys:
                     row = rows.setdefault(key, StressRow(key))
                     row.total += 1
                     if not o.found:
@@ -354,7 +357,7 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
         out += ["", f"radius {'given' if given else 'free'}:",
                 "condition            found    gross   deg mean   deg max   mm mean   mm max   in 2 sigma   beyond 4"]
         out.append("-" * len(out[-1]))
-        for r in sorted(rows, key=lambda r: (r.name == "all", r.name == ONE_FRAME)):
+        for r in sorted(rows, key=lambda r: (r.name == "all", r.name == ONE_FRAME, r.name == SCATTER)):
             f = lambda v, how, d: "-" if not v else f"{getattr(np, how)(v):.{d}f}"  # noqa: E731
             cov = f"{r.covered}/{r.found}" if r.found else "-"
             out.append(f"{r.name:<19} {r.found:>3}/{r.total:<4} {r.gross:>5}   {f(r.angle, 'mean', 4):>8}  "
@@ -378,9 +381,13 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
         for what, met, figure in checks:
             out.append(f"  {what:<45} {figure:<28} {'met' if met else 'NOT MET'}")
             ok &= met
+        scatter = next((r for r in rows if r.name == SCATTER), None)
+        if given and scatter is not None:  # a figure, not a target: the issue's is the line above
+            out.append(f"  (found where one frame tells and the stripes' own scatter allows the bounds: "
+                       f"{scatter.found}/{scatter.total}, {100 * scatter.found / max(scatter.total, 1):.1f} %)")
         reasons = {}
         for r in rows:
-            if r.name not in ("all", ONE_FRAME):
+            if r.name not in ("all", ONE_FRAME, SCATTER):
                 for why, n in r.reasons.items():
                     reasons.setdefault(why, []).append(f"{r.name} {n}")
         for why, where in sorted(reasons.items()):
@@ -396,7 +403,9 @@ def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
             f"{', '.join(f'{r:g}' for r in RADII_MM)} mm. Gross: found but more than {GROSS_DEG} deg or "
             f"{GROSS_MM} mm off. In 2 sigma: both errors within twice their reported sigmas. One frame tells: every "
             f"beam but those of {', '.join(c.name for c in CONDITIONS if not c.one_frame)} without a dark frame "
-            "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named).",
+            "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named). "
+            "And scatter allows: of those, the beams not refused on their stripes' own scatter (faint stripes' noise: "
+            "no model of the errors lets one such frame say more).",
             "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
     table, ok = format_stress(evaluate_stress(frames))
     return "\n".join(head) + "\n" + table, ok

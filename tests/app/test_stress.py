@@ -5,6 +5,7 @@ the limits are the issue's targets."""
 from __future__ import annotations
 
 import functools
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -113,6 +114,30 @@ def test_a_glint_along_the_beam_through_its_stripes_is_not_a_stripe(station):
             assert o.angle_deg <= ACCURACY_DEG and o.axis_mm <= ACCURACY_MM, (truth.label, o)
         else:
             assert o.reason.startswith("too uncertain") and DARK_FRAME in o.reason, (truth.label, o.reason)
+
+
+@pytest.mark.parametrize("given", [True, False], ids=["radius given", "radius free"])
+def test_stripes_too_faint_for_one_frame_are_refused_as_such(given):
+    """Stripes 15 grey levels over 150 of room light (the stress set's faintest): the
+    sensor's noise alone, the least the frame can say, is past the found bounds. The
+    refusal says so with that figure, and names brighter stripes first; the dark frame it
+    names stays (a lit-only frame's scatter may be texture), and a frame with one taken
+    is not sent for another."""
+    from vision.measure import BRIGHTEN, Pipeline
+
+    for dark_taken in (False, True):
+        cond = next(c for c in CONDITIONS if c.name == ("low contrast+dark" if dark_taken else "low contrast"))
+        frame = _strongest(CONDITIONS.index(cond))
+        m = Pipeline(frame.rig.calibration, radius_mm=25.0 if given else None).measure(frame.image, frame.dark)
+        faint = [b for b in m.beams if b.fit is not None and not b.found]
+        assert faint, [b.reason for b in m.beams]
+        for b in faint:
+            said = re.search(r"own scatter alone gives ([0-9.]+) deg and ([0-9.]+) mm", b.reason)
+            assert said and BRIGHTEN in b.reason, b.reason
+            assert float(said[1]) == pytest.approx(b.fit.noise_direction_sigma_deg, abs=5e-4)
+            assert float(said[1]) > ACCURACY_DEG / 2 or float(said[2]) > ACCURACY_MM / 2, b.reason
+            assert (DARK_FRAME in b.reason) != dark_taken, b.reason
+            assert ("give the beams' radius" in b.reason) != given, b.reason
 
 
 def _reddish(bgr: np.ndarray) -> np.ndarray:

@@ -144,6 +144,43 @@ def test_sigmas_cover_errors_correlated_along_each_stripe(rho):
     assert np.sqrt(np.mean(ratio ** 2)) > 0.5, np.percentile(ratio, [50, 90])
 
 
+def test_the_noise_sigma_is_the_white_scatter_alone():
+    """``noise_covariance`` is what the residuals' scatter says taken as independent: with
+    independent errors it is the whole sigma and matches the spread over repeats; with
+    errors correlated along each stripe (0.9 between neighbours) it stays the white
+    figure, well below the spread, which the full sigma covers; a bias pattern leaves it
+    as it was."""
+    rng = np.random.default_rng(12)
+    d = unit(np.array([1.0, 0.0, 0.05]))
+    p0 = np.array([0.0, 0.0, 650.0])
+    n = 60
+    runs = np.repeat([0, 1], n)
+    white, corr = [], []
+    for _ in range(80):
+        pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, noise=0.1, planes=(-85.0, 85.0), n=n)
+        fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True)
+        assert fit.noise_direction_sigma_deg == pytest.approx(fit.direction_sigma_deg, rel=1e-9)
+        white.append((angle_between_deg(fit.direction, d), fit.noise_direction_sigma_deg))
+        pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, planes=(-85.0, 85.0), n=n)
+        e = rng.standard_normal(2 * n)
+        for i in range(1, 2 * n):
+            if i != n:
+                e[i] = 0.9 * e[i - 1] + math.sqrt(1 - 0.81) * e[i]
+        radial = pts - p0 - np.outer((pts - p0) @ d, d)
+        pts = pts + 0.1 * e[:, None] * radial / np.linalg.norm(radial, axis=1, keepdims=True)
+        fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, runs=runs)
+        biased = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, runs=runs, bias_mm=np.full(2 * n, 0.05))
+        assert biased.noise_direction_sigma_deg == pytest.approx(fit.noise_direction_sigma_deg, rel=1e-6)
+        corr.append((angle_between_deg(fit.direction, d), fit.noise_direction_sigma_deg, fit.direction_sigma_deg))
+    err, sig = np.array(white).T
+    assert np.sqrt(np.mean(err ** 2)) == pytest.approx(np.mean(sig), rel=0.3)
+    err, noise, full = np.array(corr).T
+    # Ten correlated neighbours hold about one independent point's worth: the scatter is
+    # some three times the white figure (sqrt(19) for an infinite run), covered by the full.
+    assert np.sqrt(np.mean(err ** 2)) > 2 * np.mean(noise)
+    assert np.mean(err <= 2 * full) >= 0.9
+
+
 def test_a_stripe_shifted_as_a_whole_is_in_the_sigma_by_its_size():
     """One stripe's points all moved outward by b (what a skewed profile may do): the fit's
     direction and position move by what the bias term adds to their variance (its response
