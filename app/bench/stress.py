@@ -357,7 +357,7 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
         out += ["", f"radius {'given' if given else 'free'}:",
                 "condition            found    gross   deg mean   deg max   mm mean   mm max   in 2 sigma   beyond 4"]
         out.append("-" * len(out[-1]))
-        for r in sorted(rows, key=lambda r: (r.name == "all", r.name == ONE_FRAME, r.name == SCATTER)):
+        for r in sorted(rows, key=lambda r: (r.name == "all", r.name in (ONE_FRAME, SCATTER), r.name == SCATTER)):
             f = lambda v, how, d: "-" if not v else f"{getattr(np, how)(v):.{d}f}"  # noqa: E731
             cov = f"{r.covered}/{r.found}" if r.found else "-"
             out.append(f"{r.name:<19} {r.found:>3}/{r.total:<4} {r.gross:>5}   {f(r.angle, 'mean', 4):>8}  "
