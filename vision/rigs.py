@@ -14,7 +14,8 @@ import numpy as np
 
 from vision.calibration import Calibration, Camera, LightPlane
 from vision.geometry import perpendicular_basis, rotation_about, unit
-from vision.render import Beam, Board, Projector, Scene, Sensor, Wall, render
+from vision.render import Beam, Board, Projector, Scene, Wall, render
+from vision.sensor import Sensor
 from vision.calibration.targets import Target
 
 

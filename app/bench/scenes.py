@@ -10,8 +10,9 @@ import numpy as np
 
 from vision.calibration import Calibration
 from vision.geometry import unit
-from vision.render import Beam, Projector, Sensor, render
+from vision.render import Beam, Projector, render
 from vision.rigs import Rig, misaligned_beam, thesis_direction, thesis_rig
+from vision.sensor import Sensor
 
 # The thesis' Table 1 settings (ALPHA, BETA), degrees.
 THESIS_POSES_DEG = ((0, 0), (0, -20), (0, 15), (-10, 0), (5, 0), (5, -8), (-10, -10), (-12, 15), (5, 17))

@@ -21,8 +21,9 @@ from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
 from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, SCATTER_ALONE, Pipeline
 from vision.results import short_reason
-from vision.render import Beam, Lamp, Optics, Scene, Surface, render
+from vision.render import Beam, Lamp, Scene, Surface, render
 from vision.rigs import Rig, misaligned_beam, station_rig
+from vision.sensor import Optics
 
 GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the gross error
 TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90

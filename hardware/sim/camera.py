@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from hardware.camera import CameraError, Frame, Pacer, ReadBound
-from vision.render import Scene, expose, noise_sigma, render_radiance
+from vision.render import Scene, render_radiance
+from vision.sensor import expose, noise_sigma
 
 
 class Light:

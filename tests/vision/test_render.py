@@ -8,7 +8,8 @@ import numpy as np
 
 from vision.calibration import Camera
 from vision.geometry import perpendicular_basis, unit
-from vision.render import Beam, Board, Lamp, Scene, Sensor, Surface, render_radiance, surface_albedo
+from vision.render import Beam, Board, Lamp, Scene, Surface, render_radiance, surface_albedo
+from vision.sensor import Sensor
 
 
 def test_a_board_edge_is_integrated_over_the_pixel():

@@ -214,7 +214,7 @@ def exposures(small_rig):
 @pytest.mark.parametrize("gain, want", [(3.0, "saturated"), (1.0, ""), (0.3, "dim"), (0.08, "faint")])
 def test_the_exposure_warning_reads_the_stripes_where_they_are(exposures, gain, want):
     from vision.measure import Pipeline
-    from vision.render import expose
+    from vision.sensor import expose
     from vision.stripes import SATURATED, exposure_of
 
     rig, scene, on, off = exposures
