@@ -115,9 +115,9 @@ class CylinderFit:
             ``direction`` toward ``e1, e2 = perpendicular_basis(direction)`` (rad), two
             offsets of ``point_mm`` along them (mm), and the radius when free; None when
             not known.
-        noise_covariance: The part of ``covariance`` the residuals' own scatter gives,
-            taken as independent (``s^2 A^-1``): the least these points can say, whatever
-            the correlated errors and the bias patterns add to it; None when not known.
+        scatter_covariance: The part of ``covariance`` the residuals give (their scatter,
+            and with ``runs`` its correlation along each stripe): what the points' own
+            scatter says, before the bias patterns no residual shows; None when not known.
     """
 
     point_mm: np.ndarray
@@ -129,21 +129,21 @@ class CylinderFit:
     residuals_mm: np.ndarray
     radius_sigma_mm: float = 0.0
     covariance: np.ndarray | None = None
-    noise_covariance: np.ndarray | None = None
+    scatter_covariance: np.ndarray | None = None
 
     @property
-    def noise_direction_sigma_deg(self) -> float | None:
-        """The direction's standard deviation from the residuals' scatter alone."""
-        c = self.noise_covariance
+    def scatter_direction_sigma_deg(self) -> float | None:
+        """The direction's standard deviation from the residuals alone."""
+        c = self.scatter_covariance
         return None if c is None else math.degrees(math.sqrt(max(0.0, c[0, 0] + c[1, 1])))
 
-    def sigma_at_mm(self, points_mm: np.ndarray, *, noise_only: bool = False) -> np.ndarray:
+    def sigma_at_mm(self, points_mm: np.ndarray, *, scatter_only: bool = False) -> np.ndarray:
         """Standard deviation of the axis at points along it (N,), mm: the position's and
         the direction's over each point's lever from ``point_mm``, and their covariance
         (which the two alone leave out: data on one side of the middle tie them); with
-        ``noise_only``, from ``noise_covariance``."""
+        ``scatter_only``, from ``scatter_covariance``."""
         t = (np.atleast_2d(points_mm) - self.point_mm) @ self.direction
-        c = self.noise_covariance if noise_only else self.covariance
+        c = self.scatter_covariance if scatter_only else self.covariance
         if c is None:
             return np.hypot(self.position_sigma_mm, math.radians(self.direction_sigma_deg) * t)
         var = c[2, 2] + c[3, 3] + 2 * t * (c[0, 2] + c[1, 3]) + t * t * (c[0, 0] + c[1, 1])
@@ -228,7 +228,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
     dof = max(1, len(x) - n_par)
     s2 = float(np.sum(w * res * res)) / dof
     a_inv = cv2.invert((jac * w[:, None]).T @ jac, flags=cv2.DECOMP_SVD)[1]  # a pseudo-inverse
-    cov = noise = s2 * a_inv
+    cov = s2 * a_inv
     if runs is not None:
         # The larger of each variance, with the correlated errors' correlations between the
         # parameters; their scatter is known from few independent points: widened as
@@ -237,6 +237,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         sd_runs = np.sqrt(np.maximum(np.diag(cov_runs), 1e-300))
         sd = np.sqrt(np.maximum(np.diag(cov), np.diag(cov_runs)))
         cov = cov_runs / np.outer(sd_runs, sd_runs) * np.outer(sd, sd) * student_factor(independent - n_par) ** 2
+    scatter = cov
     if bias_mm is not None:
         shifts = a_inv @ (jac.T @ (w * np.atleast_2d(bias_mm)).T)  # (n_par, K)
         cov = cov + shifts @ shifts.T
@@ -252,7 +253,7 @@ def fit_cylinder(points_mm: np.ndarray, point0_mm: np.ndarray, direction0: np.nd
         residuals_mm=res,
         radius_sigma_mm=0.0 if radius_fixed else math.sqrt(max(0.0, var[4])),
         covariance=cov,
-        noise_covariance=noise,
+        scatter_covariance=scatter,
     )
 
 

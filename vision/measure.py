@@ -563,14 +563,14 @@ class Pipeline:
             position_sigma_mm=fit.position_sigma_mm, axis_points_sigma_mm=at_planes, stripes=tuple(parts), fit=fit)
 
     def _uncertain_why(self, fit: CylinderFit, axis_points: np.ndarray, remedy: str, dark_given: bool) -> str:
-        """Why a fit is too uncertain, and its remedy. Where the stripes' own scatter alone
-        (``noise_covariance``: the least these points can say) passes the bounds, one frame
-        of these stripes cannot say enough however its errors are modelled: brighter
-        stripes would (faint stripes' noise is most of that scatter; on a lit-only frame,
-        texture may be, which a dark frame divides out). Else what the surface adds to it
-        (dirt, texture, glints, blur)."""
-        scatter_deg = fit.noise_direction_sigma_deg
-        scatter_mm = float(fit.sigma_at_mm(axis_points, noise_only=True).max())
+        """Why a fit is too uncertain, and its remedy. Where what the stripes' own scatter
+        says (``scatter_covariance``: their residuals, correlations along each stripe
+        included) passes the bounds, no model of the surface's biases would let one frame
+        of these stripes say more: brighter stripes would (faint stripes' noise is most of
+        that scatter; on a lit-only frame, texture may be, which a dark frame divides
+        out). Else what the bias patterns add to it (dirt, texture, glints, blur)."""
+        scatter_deg = fit.scatter_direction_sigma_deg
+        scatter_mm = float(fit.sigma_at_mm(axis_points, scatter_only=True).max())
         if scatter_deg > self.max_direction_sigma_deg or scatter_mm > self.max_position_sigma_mm:
             return (f"{SCATTER_ALONE} {scatter_deg:.3f} deg and {scatter_mm:.2f} mm, so one "
                     f"frame of them cannot: {BRIGHTEN}" + ("" if self.radius_mm is not None else f", or {GIVE_RADIUS}")

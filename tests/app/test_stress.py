@@ -118,11 +118,11 @@ def test_a_glint_along_the_beam_through_its_stripes_is_not_a_stripe(station):
 
 @pytest.mark.parametrize("given", [True, False], ids=["radius given", "radius free"])
 def test_stripes_too_faint_for_one_frame_are_refused_as_such(given):
-    """Stripes 15 grey levels over 150 of room light (the stress set's faintest): the
-    sensor's noise alone, the least the frame can say, is past the found bounds. The
-    refusal says so with that figure, and names brighter stripes first; the dark frame it
-    names stays (a lit-only frame's scatter may be texture), and a frame with one taken
-    is not sent for another."""
+    """Stripes 15 grey levels over 150 of room light (the stress set's faintest): what the
+    stripes' own scatter says (the sensor's noise, correlated where neighbouring profiles
+    share pixels) is past the found bounds. The refusal says so with that figure, and names
+    brighter stripes first; the dark frame it names stays (a lit-only frame's scatter may
+    be texture), and a frame with one taken is not sent for another."""
     from vision.measure import BRIGHTEN, Pipeline
 
     for dark_taken in (False, True):
@@ -134,7 +134,7 @@ def test_stripes_too_faint_for_one_frame_are_refused_as_such(given):
         for b in faint:
             said = re.search(r"own scatter alone gives ([0-9.]+) deg and ([0-9.]+) mm", b.reason)
             assert said and BRIGHTEN in b.reason, b.reason
-            assert float(said[1]) == pytest.approx(b.fit.noise_direction_sigma_deg, abs=5e-4)
+            assert float(said[1]) == pytest.approx(b.fit.scatter_direction_sigma_deg, abs=5e-4)
             assert float(said[1]) > ACCURACY_DEG / 2 or float(said[2]) > ACCURACY_MM / 2, b.reason
             assert (DARK_FRAME in b.reason) != dark_taken, b.reason
             assert ("give the beams' radius" in b.reason) != given, b.reason

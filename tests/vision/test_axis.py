@@ -144,12 +144,13 @@ def test_sigmas_cover_errors_correlated_along_each_stripe(rho):
     assert np.sqrt(np.mean(ratio ** 2)) > 0.5, np.percentile(ratio, [50, 90])
 
 
-def test_the_noise_sigma_is_the_white_scatter_alone():
-    """``noise_covariance`` is what the residuals' scatter says taken as independent: with
-    independent errors it is the whole sigma and matches the spread over repeats; with
-    errors correlated along each stripe (0.9 between neighbours) it stays the white
-    figure, well below the spread, which the full sigma covers; a bias pattern leaves it
-    as it was."""
+def test_the_scatter_sigma_is_what_the_residuals_say_and_no_bias_pattern():
+    """``scatter_covariance`` is what the points' own scatter says: with independent
+    errors the whole sigma, matching the spread over repeats; with errors correlated along
+    each stripe (0.9 between neighbours) their correlation taken in, covering the spread
+    as the whole sigma does (some three times the white figure); a bias pattern (one stripe
+    shifted as a whole, which no residual shows) leaves it as it was while the whole sigma
+    grows."""
     rng = np.random.default_rng(12)
     d = unit(np.array([1.0, 0.0, 0.05]))
     p0 = np.array([0.0, 0.0, 650.0])
@@ -159,8 +160,8 @@ def test_the_noise_sigma_is_the_white_scatter_alone():
     for _ in range(80):
         pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, noise=0.1, planes=(-85.0, 85.0), n=n)
         fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True)
-        assert fit.noise_direction_sigma_deg == pytest.approx(fit.direction_sigma_deg, rel=1e-9)
-        white.append((angle_between_deg(fit.direction, d), fit.noise_direction_sigma_deg))
+        assert fit.scatter_direction_sigma_deg == pytest.approx(fit.direction_sigma_deg, rel=1e-9)
+        white.append((angle_between_deg(fit.direction, d), fit.scatter_direction_sigma_deg))
         pts = _cylinder_points(rng, p0=p0, d=d, r=25.0, planes=(-85.0, 85.0), n=n)
         e = rng.standard_normal(2 * n)
         for i in range(1, 2 * n):
@@ -169,16 +170,17 @@ def test_the_noise_sigma_is_the_white_scatter_alone():
         radial = pts - p0 - np.outer((pts - p0) @ d, d)
         pts = pts + 0.1 * e[:, None] * radial / np.linalg.norm(radial, axis=1, keepdims=True)
         fit = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, runs=runs)
-        biased = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, runs=runs, bias_mm=np.full(2 * n, 0.05))
-        assert biased.noise_direction_sigma_deg == pytest.approx(fit.noise_direction_sigma_deg, rel=1e-6)
-        corr.append((angle_between_deg(fit.direction, d), fit.noise_direction_sigma_deg, fit.direction_sigma_deg))
+        independent = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True)
+        biased = fit_cylinder(pts, p0, d, 25.0, radius_fixed=True, runs=runs, bias_mm=np.repeat([0.05, 0.0], n))
+        assert biased.scatter_direction_sigma_deg == pytest.approx(fit.scatter_direction_sigma_deg, rel=1e-6)
+        assert biased.direction_sigma_deg > fit.direction_sigma_deg
+        corr.append((angle_between_deg(fit.direction, d), fit.scatter_direction_sigma_deg,
+                     independent.scatter_direction_sigma_deg))
     err, sig = np.array(white).T
     assert np.sqrt(np.mean(err ** 2)) == pytest.approx(np.mean(sig), rel=0.3)
-    err, noise, full = np.array(corr).T
-    # Ten correlated neighbours hold about one independent point's worth: the scatter is
-    # some three times the white figure (sqrt(19) for an infinite run), covered by the full.
-    assert np.sqrt(np.mean(err ** 2)) > 2 * np.mean(noise)
-    assert np.mean(err <= 2 * full) >= 0.9
+    err, scatter, white_only = np.array(corr).T
+    assert np.sqrt(np.mean(err ** 2)) > 2 * np.mean(white_only)  # taken as independent, far too small
+    assert np.mean(err <= 2 * scatter) >= 0.9
 
 
 def test_a_stripe_shifted_as_a_whole_is_in_the_sigma_by_its_size():
