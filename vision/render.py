@@ -358,10 +358,9 @@ def _circle_darkness(b: Board, xy_mm: np.ndarray, extent_mm: np.ndarray) -> np.n
     """A circle grid's darkness at the samples: the fraction of each footprint inside the
     nearest circle, as a linear ramp across the footprint's width (the box filter of a
     straight edge, which a circle's edge is on the scale of a sample)."""
-    centres = b.target().points()[:, :2]
-    nearest = np.empty(len(xy_mm))
-    for k in range(0, len(xy_mm), 16384):
-        nearest[k:k + 16384] = np.linalg.norm(xy_mm[k:k + 16384, None, :] - centres[None], axis=2).min(axis=1)
+    from scipy.spatial import cKDTree  # here: a quarter second to load, for circle grids alone
+
+    nearest = cKDTree(b.target().points()[:, :2]).query(xy_mm)[0]
     width = np.maximum(np.hypot(extent_mm[:, 0], extent_mm[:, 1]) / np.sqrt(2), 1e-6)
     return np.clip((b.circle_radius_mm - nearest) / width + 0.5, 0.0, 1.0)
 
