@@ -565,10 +565,10 @@ class Pipeline:
     def _uncertain_why(self, fit: CylinderFit, axis_points: np.ndarray, remedy: str, dark_given: bool) -> str:
         """Why a fit is too uncertain, and its remedy. Where what the stripes' own scatter
         says (``scatter_covariance``: their residuals, correlations along each stripe
-        included) passes the bounds, no model of the surface's biases would let one frame
-        of these stripes say more: brighter stripes would (faint stripes' noise is most of
-        that scatter; on a lit-only frame, texture may be, which a dark frame divides
-        out). Else what the bias patterns add to it (dirt, texture, glints, blur)."""
+        included) passes the bounds, no model of the surface's biases would let these
+        centres say more: brighter stripes would (faint stripes' noise is most of that
+        scatter; on a lit-only frame, texture may be, which a dark frame divides out).
+        Else what the bias patterns add to it (dirt, texture, glints, blur)."""
         scatter_deg = fit.scatter_direction_sigma_deg
         scatter_mm = float(fit.sigma_at_mm(axis_points, scatter_only=True).max())
         if scatter_deg > self.max_direction_sigma_deg or scatter_mm > self.max_position_sigma_mm:

@@ -406,7 +406,8 @@ def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
             f"beam but those of {', '.join(c.name for c in CONDITIONS if not c.one_frame)} without a dark frame "
             "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named). "
             "And scatter allows: of those, the beams not refused on their stripes' own scatter (faint stripes' noise: "
-            "no model of the errors lets one such frame say more).",
+            "no model of the errors lets these centres say more; brighter stripes, or a better estimator of the "
+            "centres, would).",
             "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
     table, ok = format_stress(evaluate_stress(frames))
     return "\n".join(head) + "\n" + table, ok
