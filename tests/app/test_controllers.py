@@ -54,6 +54,7 @@ def test_a_controller_per_arm_each_e_stopped_and_confirmed(tmp_path):
         st.stop()
 
 
+@pytest.mark.slow  # the station's whole way to coaxial, real-time motions and homing
 def test_a_joint_positioner_is_homed_then_reaches_coaxial(tmp_path):
     st = Station(_config(sim={"arm_kind": "joint"}), tmp_path).start()
     try:
