@@ -169,7 +169,9 @@ def blur_var_bound(width_px: float, sheet_mm: float | None, spread_px2: np.ndarr
     generator the sheet spans ``px_per_mm * sheet / sheet_cos`` px (``sheet_cos`` the plane
     normal's cosine with the axis), and the spread there is the one across over ``cos^2``.
     Without it, the whole width is taken as blur (``sigma = FWHM / 2.355``). Never less than
-    a pixel's own width.
+    a pixel's own width. With the sheet, it is as much an estimate as a bound: on renders
+    with 1.5 and 3 px of blur it read 0.81-1.12 of the true variance (the sheet's two
+    sigmas are less than the spread's own scatter; docs/pipeline.md).
 
     Args:
         width_px: The stripe's width at half its peak, px across.
