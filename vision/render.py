@@ -387,18 +387,19 @@ def _smoothed_texture(b: Board | None, grid: np.ndarray) -> np.ndarray | None:
 
 
 def _on_board(b: Board, rays: np.ndarray) -> np.ndarray:
-    """Board-frame points where ``rays`` (N, 3) from the camera meet the board's plane."""
+    """Board-frame points where ``rays`` (N, 3) from the camera meet the board's plane:
+    ``(rays t - b.t) R``, as ``(rays R) t - b.t R`` (one small matrix product on the rays
+    as they are, where the other form makes two (N, 3) temporaries first)."""
     n = b.R[:, 2]
-    return ((rays * ((n @ b.t) / (rays @ n))[:, None]) - b.t) @ b.R
+    return (rays @ b.R) * ((n @ b.t) / (rays @ n))[:, None] - b.t @ b.R
 
 
-def _footprint(b: Board, grid: np.ndarray, flat: np.ndarray) -> np.ndarray:
+def _footprint(b: Board, grid: np.ndarray, flat: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Board-frame extent (N, 2) of the step to the next sample along each image axis, for
-    the ray-grid samples ``flat`` (flat indices)."""
+    the ray-grid samples ``flat`` (flat indices) at board-frame points ``local``."""
     h, w = grid.shape[:2]
     rays = grid.reshape(-1, 3)
     row, col = np.divmod(flat, w)
-    local = _on_board(b, rays[flat])
     step_u = _on_board(b, rays[row * w + np.minimum(col + 1, w - 1)]) - local
     step_v = _on_board(b, rays[np.minimum(row + 1, h - 1) * w + col]) - local
     return np.abs(step_u[:, :2]) + np.abs(step_v[:, :2])
@@ -412,7 +413,7 @@ def _board_darkness(b: Board, grid: np.ndarray, flat: np.ndarray, texture: np.nd
     together integrate its area, as a sensor does, rather than point-sampling the edges
     (which biases the corners by up to a quarter of the sample spacing)."""
     local = _on_board(b, grid.reshape(-1, 3)[flat])
-    extent = _footprint(b, grid, flat)  # footprint's board-frame box
+    extent = _footprint(b, grid, flat, local)  # footprint's board-frame box
     if texture is not None:
         return _texture_darkness(b, local[:, :2], texture)
     if b.circles is not None:
@@ -484,14 +485,14 @@ def _radiance_band(scene: Scene, lit: frozenset[str] | None, grid: np.ndarray, r
     if scene.board is not None:
         b = scene.board
         n = b.R[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (n @ b.t) / (rays @ n)
-        ok = (t > 0) & (t < t_hit)
-        local = (rays[ok] * t[ok, None] - b.t) @ b.R
         w, h = b.target().size_mm()
-        inside = (local[:, 0] > -b.margin_mm) & (local[:, 0] < w + b.margin_mm) & \
-                 (local[:, 1] > -b.margin_mm) & (local[:, 1] < h + b.margin_mm)
-        sel = np.nonzero(ok)[0][inside]
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays along the board: no hit
+            t = (n @ b.t) / (rays @ n)
+            # Board-frame (x, y) of every ray's hit, as _on_board, without a masked copy first.
+            xy = (rays @ b.R)[:, :2] * t[:, None] - (b.t @ b.R)[:2]  # b.R whole: a slice of it is slow
+            inside = ((t > 0) & (t < t_hit) & (xy[:, 0] > -b.margin_mm) & (xy[:, 0] < w + b.margin_mm)
+                      & (xy[:, 1] > -b.margin_mm) & (xy[:, 1] < h + b.margin_mm))
+        sel = np.nonzero(inside)[0]
         t_hit[sel] = t[sel]
         hit_id[sel] = board_id
 
