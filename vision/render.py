@@ -382,7 +382,8 @@ def _smoothed_texture(b: Board | None, grid: np.ndarray) -> np.ndarray | None:
         (local[:, 1] > 0) & (local[:, 1] < height)
     if not on.any():
         return tex
-    sigma_px = 0.5 * float(np.median(_footprint(b, grid, flat[on]))) * tex.shape[1] / ((b.cols + 1) * b.square_mm)
+    extent = _footprint(b, grid, flat[on], local[on])
+    sigma_px = 0.5 * float(np.median(extent)) * tex.shape[1] / ((b.cols + 1) * b.square_mm)
     return cv2.GaussianBlur(tex, (0, 0), sigma_px) if sigma_px > 0.3 else tex
 
 
