@@ -489,8 +489,7 @@ def _radiance_band(scene: Scene, lit: frozenset[str] | None, grid: np.ndarray, r
         w, h = b.target().size_mm()
         with np.errstate(divide="ignore", invalid="ignore"):  # rays along the board: no hit
             t = (n @ b.t) / (rays @ n)
-            # Board-frame (x, y) of every ray's hit, as _on_board, without a masked copy first.
-            xy = (rays @ b.R)[:, :2] * t[:, None] - (b.t @ b.R)[:2]  # b.R whole: a slice of it is slow
+            xy = _on_board(b, rays)  # every ray's, not a masked copy's first
             inside = ((t > 0) & (t < t_hit) & (xy[:, 0] > -b.margin_mm) & (xy[:, 0] < w + b.margin_mm)
                       & (xy[:, 1] > -b.margin_mm) & (xy[:, 1] < h + b.margin_mm))
         sel = np.nonzero(inside)[0]
