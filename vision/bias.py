@@ -78,8 +78,8 @@ def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur
     return blur_var_px * np.einsum("ij,ij->i", gen, tangent) * slope
 
 
-def texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarray, px_per_mm: np.ndarray
-                      ) -> float:
+def texture_shift_px(points_mm: np.ndarray, light: np.ndarray, width_px: np.ndarray, px_per_mm: np.ndarray
+                     ) -> float:
     """How far texture on the surface may move a stripe's centre as a whole, px along the
     generator (one standard deviation).
 
@@ -87,39 +87,48 @@ def texture_shift_px(points_mm: np.ndarray, peak: np.ndarray, width_px: np.ndarr
     (per mm) across the stripe moves each profile's centroid by ``b`` times the profile's
     variance, and the fit never sees the part common to the whole stripe (it moves the axis
     instead; with a slow texture that part is most of it). Texture is as rough along the
-    stripe as across it, so the stripe's own peaks tell: their logarithm along the stripe,
-    less a smooth trend (the light's fall-off toward the limbs), is the sensor's white noise
-    plus texture of variance ``c`` correlated over ``l`` mm (``variogram_model``). Its
-    slopes are about ``sqrt(c) / l``, weighted by ``l^2 / (l^2 + w^2)`` (texture finer than
-    the profile's width ``w`` averages out within it, and the correlation that neighbouring
-    profiles' shared pixels give their noise is that fine), and their mean over the stripe's
-    ``n (1 - rho) / (1 + rho)`` independent stretches is what moves it as a whole. Where the
-    albedo was divided out (``centroid_along``) this bounds what is left.
+    stripe as across it, so the albedo along the stripe tells: its logarithm, less a smooth
+    trend (the light's fall-off toward the limbs), is the sensor's white noise plus texture
+    of variance ``c`` correlated over ``l`` mm (``variogram_model``). Its slopes are about
+    ``sqrt(c) / l``, weighted by ``l^2 / (l^2 + w^2)`` (texture finer than the profile's
+    width ``w`` averages out within it, and the correlation that neighbouring profiles'
+    shared pixels give their noise is that fine), and their mean over the stripe's
+    ``n (1 - rho) / (1 + rho)`` independent stretches is what moves it as a whole.
+
+    The albedo along the stripe is read from its own light, the profiles' peaks, unless a
+    dark frame shows the surface in room light (``room_light_along``): the peaks vary with
+    all of the stripe's light, and a glint of its projector is a bump many times that light
+    which varies with the surface's normal only, along the stripe and not across it (a
+    generator's normal is constant), so it moves no centroid; the room's light varies with
+    the albedo (and the room's own glints, which the bound then takes in), not with the
+    projector's. Where the albedo was divided out (``centroid_along``) the peaks bound what
+    is left.
 
     Args:
         points_mm: (N, 3) the stripe's points, in order along it.
-        peak: (N,) its profiles' peaks above their baselines.
-        width_px: (N,) their widths at half the peak, px along the generator.
+        light: (N,) the albedo's view at them: its profiles' peaks above their baselines, or
+            the room's light on the surface there.
+        width_px: (N,) the profiles' widths at half the peak, px along the generator.
         px_per_mm: (N,) the image's scale along the generator at each point.
     """
-    ok = peak > 0
+    ok = light > 0
     if not ok.all():
-        points_mm, peak, width_px, px_per_mm = points_mm[ok], peak[ok], width_px[ok], px_per_mm[ok]
-    n = len(peak)
+        points_mm, light, width_px, px_per_mm = points_mm[ok], light[ok], width_px[ok], px_per_mm[ok]
+    n = len(light)
     if n < 12:
         return 0.0
     arc = arc_length(points_mm)
-    log_peak = np.log(peak.astype(np.float64))
+    log_light = np.log(light.astype(np.float64))
     # Less its quadratic trend, by the normal equations (t in [0, 1]: well conditioned).
     t = arc / max(arc[-1], 1e-9)
     t2 = t * t
     s0, s1, s2, s3, s4 = float(n), float(t.sum()), float(t2.sum()), float(t2 @ t), float(t2 @ t2)
     ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
-                         np.array([[t2 @ log_peak], [t @ log_peak], [log_peak.sum()]]), flags=cv2.DECOMP_CHOLESKY)
+                         np.array([[t2 @ log_light], [t @ log_light], [log_light.sum()]]), flags=cv2.DECOMP_CHOLESKY)
     if not ok:
         return 0.0
     a, b, c0 = coef.ravel()
-    _, c, rho = variogram_model(log_peak - (a * t2 + b * t + c0))
+    _, c, rho = variogram_model(log_light - (a * t2 + b * t + c0))
     if not (c > 0 and 0 < rho < 1):
         return 0.0
     corr_mm = -(arc[-1] / (n - 1)) / math.log(rho)

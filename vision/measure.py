@@ -24,7 +24,7 @@ from vision.geometry import line_plane_intersection, median, perpendicular_basis
 from vision.images import ImageError
 from vision.joining import SHORT_PIECE_POINTS, Candidate, join
 from vision.results import BeamMeasurement, Measurement, PlaneStripe
-from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes
+from vision.stripes import Stripe, StripeParams, centring_signal, centroid_along, detect_stripes, room_light_along
 
 METHODS = ("fit", "corners")
 # How right a beam reported found must be: its direction within this many degrees, its axis
@@ -476,9 +476,13 @@ class Pipeline:
                                         abs(float(part.plane.normal @ direction)), cos))
             # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
             # albedo moved its points (the ends it was read at need not be what lies under the
-            # stripe, so it may be off by as much: its RMS) and by texture's common slope.
+            # stripe, so it may be off by as much: its RMS) and by texture's common slope (the
+            # albedo as the room shows it, where a dark frame does and nothing was divided).
+            room = (room_light_along(dark, centre_px[keep] + (x0, y0))
+                    if dark is not None and seen is None and keep.any() else None)
             skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2)),
-                                    texture_shift_px(part.points_mm[keep], peak[keep], widths[keep], scale[keep]))
+                                    texture_shift_px(part.points_mm[keep], peak[keep] if room is None else room,
+                                                     widths[keep], scale[keep]))
                          if keep.any() else 0.0)
         step_px = 0.5
         centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)

@@ -128,6 +128,20 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
     return out - ambient[inside], None
 
 
+def room_light_along(dark: np.ndarray, points_px: np.ndarray) -> np.ndarray | None:
+    """The room's light on the surface at points of a stripe, from a dark frame lightly
+    smoothed (0.7 px, as ``centring_signal``'s albedo), (N,) grey levels: the albedo under
+    the stripe as the room shows it, and only it (a glint of the projectors is not in it).
+    None where the room is too dim on the surface to read an albedo."""
+    r = 3
+    x0, y0 = np.maximum(np.floor(points_px.min(axis=0)).astype(int) - r, 0)
+    x1, y1 = np.minimum(np.ceil(points_px.max(axis=0)).astype(int) + r + 1, dark.shape[::-1])
+    window = cv2.GaussianBlur(dark[y0:y1, x0:x1].astype(np.float32), (0, 0), 0.7)
+    at = (points_px - (x0, y0)).astype(np.float32)
+    light = cv2.remap(window, at[:, :1], at[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+    return light if len(light) and median(light) >= 2 * ALBEDO_MIN_LIGHT else None
+
+
 def _reduction(shape: tuple[int, int]) -> int:
     """Factor by which candidate regions are searched at reduced resolution."""
     return max(1, int(round(max(shape) / 640)))

@@ -18,8 +18,9 @@ from vision.render import render
 from vision.rigs import station_rig
 
 # Conditions the station must measure, not only refuse: the issue found them sound, or
-# this issue made them so. (Glints with a dark frame are not: the stripes' own glint skews
-# their profiles, and at the strongest level the bound that skew sets refuses them.)
+# this issue made them so. (Glints with a dark frame are not always: where the room's own
+# glint crosses a stripe, the dark frame's view of the albedo varies too, and where the
+# projector's skews the profiles, the bound that skew sets refuses them.)
 MUST_MEASURE = {"vignetting", "jpeg", "tilt", "over-exposure", "distractor tube", "bolts", "texture+dark"}
 
 

@@ -164,6 +164,49 @@ def test_a_textured_stripes_whole_shift_is_foreseen_from_its_peaks(corr_px):
     assert math.sqrt(np.mean(plain ** 2)) < 0.2 * math.sqrt(np.mean(foreseen ** 2))
 
 
+def test_a_glint_is_not_taken_for_texture_where_the_room_light_shows_the_albedo():
+    """A glint of the projector brightens a stretch of the stripe many times over, but it
+    varies with the surface's normal only: along the stripe, not across it, so it moves no
+    centroid. The peaks take it for texture; a dark frame in room light shows the albedo
+    without it. Simulated as above (80 profiles, and a dark image of the same albedo at 40
+    grey levels with noise): read from the room's light, ``texture_shift_px`` of a plain
+    glinting stripe is no more than twice a plain stripe's from its peaks (the peaks give
+    many times it), and on a textured stripe, with the glint or without, it foresees the
+    real mean shift within a factor of two."""
+    from vision.bias import texture_shift_px
+    from vision.stripes import room_light_along
+
+    rng = np.random.default_rng(7)
+    sigma_px, px_per_mm = 4.0, 4.0
+    x = np.arange(64) - 32.0
+    glint = 1 + 6 * np.exp(-0.5 * ((np.arange(80) - 40) / 6.0) ** 2)  # along the stripe only
+    points_mm = np.column_stack([np.arange(80.0), np.zeros(80), np.zeros(80)])  # a profile each mm
+    centres_px = np.column_stack([np.full(80, 32.0), 4.0 * np.arange(80)])  # in the dark image
+
+    def one(amount, shine):
+        field = cv2.GaussianBlur(rng.standard_normal((384, 64)).astype(np.float32), (0, 0), 8.0)[32:-32]
+        albedo = np.exp(amount * field / field.std())
+        prof = ((glint if shine else np.ones(80))[:, None] * albedo[::4] * np.exp(-0.5 * (x / sigma_px) ** 2)
+                + 0.03 * rng.standard_normal((80, 64)))
+        w = np.clip(prof - 0.25 * prof.max(axis=1, keepdims=True), 0, None)
+        shift = float(((w * x).sum(axis=1) / w.sum(axis=1)).mean())
+        dark = np.clip(40 * albedo + rng.normal(0, 1.0, albedo.shape), 0, 255).astype(np.uint8)
+        widths, scales = np.full(80, 2.355 * sigma_px), np.full(80, px_per_mm)
+        return (shift, texture_shift_px(points_mm, prof.max(axis=1), widths, scales),
+                texture_shift_px(points_mm, room_light_along(dark, centres_px), widths, scales))
+
+    def rms(a):
+        return math.sqrt(np.mean(np.square(a)))
+
+    plain = np.array([one(0.0, False) for _ in range(20)])
+    shiny = np.array([one(0.0, True) for _ in range(20)])
+    assert rms(shiny[:, 1]) > 5 * rms(plain[:, 1])  # the peaks alone: the glint as texture
+    assert rms(shiny[:, 2]) < 2 * rms(plain[:, 1])
+    for shine in (False, True):
+        textured = np.array([one(0.25, shine) for _ in range(80)])
+        assert 0.5 < rms(textured[:, 2]) / rms(textured[:, 0]) < 2.0, shine
+
+
 def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     """Blur mixes into each centre the light of its neighbours across the generator; on a
     stripe oblique to the generator whose light fades along it (as toward a beam's limbs)
