@@ -83,20 +83,24 @@ def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
 
 def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int, int, int, int],
                     smooth_px: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """The light within a box for the fine centring of stripes, and the albedo of a textured
-    surface under it when a dark frame shows one.
+    """The light within a box for the fine centring of stripes, and the surface in room
+    light there when a dark frame shows it.
 
-    Without a dark frame: the frame itself, no albedo. With one: subtracting it as it is
-    would add its noise to every centre (on the station set in strong ambient light, 20 %
+    Without a dark frame: the frame itself, no room light. With one: subtracting it as it
+    is would add its noise to every centre (on the station set in strong ambient light, 20 %
     more direction error), so the frame minus its dark frame smoothed (Gaussian, sigma
     ``smooth_px``), which still takes off ambient light that varies over a stripe's width or
-    more; the centroid's straight baseline (``centroid_along``) takes off the rest. But the
-    stripe's light is scaled by the albedo, and on a textured surface the dark frame shows
-    it under the stripe itself: lightly smoothed (0.7 px: texture a few pixels across kept,
-    its noise halved) it is then both what is subtracted and the albedo returned, for
-    ``centroid_along(albedo_image=)`` to divide by. Textured means that the light smoothing
-    less the ``smooth_px`` one varies by more than three times what its noise would; on a
-    plain surface (or in a room too dark to tell) dividing would add noise, take nothing off.
+    more; the centroid's straight baseline (``centroid_along``) takes off the rest. On a
+    textured surface, though, the room's light under the stripe varies as finely as the
+    texture: there the dark frame lightly smoothed (0.7 px: texture a few pixels across
+    kept, its noise halved) is what is subtracted. Textured means that the light smoothing
+    less the ``smooth_px`` one varies by more than three times what its noise would (on a
+    plain surface, or in a room too dark to tell, it would add noise and take nothing off).
+
+    The room light returned is that lightly smoothed dark frame, wherever the room lights
+    the surface enough to read it (``ALBEDO_MIN_LIGHT``): the albedo, which scales the
+    stripe's light too (``centroid_along(albedo_image=)`` divides by it; ``room_light_along``
+    reads it along a stripe), and whether the surface is textured so.
 
     Args:
         image: (H, W) uint8 frame.
@@ -105,12 +109,12 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
         smooth_px: Smoothing of the dark frame.
 
     Returns:
-        ``(signal, albedo)``: (y1 - y0, x1 - x0) float32, and the same or None.
+        ``(signal, room, textured)``: (y1 - y0, x1 - x0) float32, the same or None, and a bool.
     """
     x0, y0, x1, y1 = bbox
     out = image[y0:y1, x0:x1].astype(np.float32)
     if dark is None:
-        return out, None
+        return out, None, False
     # Smooth over the box widened by the kernel's reach, so its border is not mirrored in.
     r = int(math.ceil(3 * smooth_px))
     wx0, wy0 = max(0, x0 - r), max(0, y0 - r)
@@ -118,27 +122,23 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
     inside = (slice(y0 - wy0, y1 - wy0), slice(x0 - wx0, x1 - wx0))
     ambient = cv2.GaussianBlur(window, (0, 0), smooth_px)
     lit = ambient[inside] > 2 * ALBEDO_MIN_LIGHT
-    if lit.sum() >= 64:
-        fine = cv2.GaussianBlur(window, (0, 0), 0.7)
-        noise = 1.4826 * median(np.abs((window - fine)[inside][lit]))  # one pixel's, nearly
-        texture = 1.4826 * median(np.abs((fine - ambient)[inside][lit]))
-        # A 0.7 px Gaussian leaves about 0.4 of white noise; what it takes off is about 0.9 of it.
-        if texture > 3 * 0.4 * noise / 0.9:
-            return out - fine[inside], fine[inside]
-    return out - ambient[inside], None
+    if lit.sum() < 64:
+        return out - ambient[inside], None, False
+    fine = cv2.GaussianBlur(window, (0, 0), 0.7)
+    noise = 1.4826 * median(np.abs((window - fine)[inside][lit]))  # one pixel's, nearly
+    texture = 1.4826 * median(np.abs((fine - ambient)[inside][lit]))
+    # A 0.7 px Gaussian leaves about 0.4 of white noise; what it takes off is about 0.9 of it.
+    textured = texture > 3 * 0.4 * noise / 0.9
+    return out - (fine if textured else ambient)[inside], fine[inside], textured
 
 
-def room_light_along(dark: np.ndarray, points_px: np.ndarray) -> np.ndarray | None:
-    """The room's light on the surface at points of a stripe, from a dark frame lightly
-    smoothed (0.7 px, as ``centring_signal``'s albedo), (N,) grey levels: the albedo under
-    the stripe as the room shows it, and only it (a glint of the projectors is not in it).
-    None where the room is too dim on the surface to read an albedo."""
-    r = 3
-    x0, y0 = np.maximum(np.floor(points_px.min(axis=0)).astype(int) - r, 0)
-    x1, y1 = np.minimum(np.ceil(points_px.max(axis=0)).astype(int) + r + 1, dark.shape[::-1])
-    window = cv2.GaussianBlur(dark[y0:y1, x0:x1].astype(np.float32), (0, 0), 0.7)
-    at = (points_px - (x0, y0)).astype(np.float32)
-    light = cv2.remap(window, at[:, :1], at[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+def room_light_along(room: np.ndarray, points_px: np.ndarray) -> np.ndarray | None:
+    """The room's light on the surface at points of a stripe (``centring_signal``'s, in its
+    box's pixels), (N,) grey levels: the albedo under the stripe as the room shows it, and
+    only it (a glint of the projectors is not in it), or None where the room is too dim
+    there to read an albedo."""
+    at = points_px.astype(np.float32)
+    light = cv2.remap(room, at[:, :1], at[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
     return light if len(light) and median(light) >= 2 * ALBEDO_MIN_LIGHT else None
 
 

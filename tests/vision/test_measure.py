@@ -156,7 +156,7 @@ def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
     """Textured beams (30 % albedo noise, 2 mm grain) in strong room light with a dark frame:
     the stripe's light is scaled by the albedo under it, which the dark frame shows; divided
     by it, every beam is measured within the issue's targets (0.1 deg, 0.5 mm). On the same
-    scene with plain beams the dark frame is not read as texture (nothing divided)."""
+    scene with plain beams the dark frame is not read as a fine texture."""
     from dataclasses import replace
 
     from vision.render import Surface
@@ -170,11 +170,36 @@ def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
         scene = station.scene(beams, ambient=0.3)
         image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
         m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
-        seen = [centring_signal(image, dark, s.bbox, 0.25 * Pipeline(station.calibration).stripe_params.max_width_px)[1]
-                for b in m.beams for s in (p.stripe for p in b.stripes)]
-        assert all((a is not None) == (texture > 0) for a in seen), texture
+        textured = [centring_signal(image, dark, s.bbox, 0.25 * Pipeline(station.calibration).stripe_params.max_width_px)[2]
+                    for b in m.beams for s in (p.stripe for p in b.stripes)]
+        assert all(t == (texture > 0) for t in textured), texture
         for label, (angle, dist) in _errors(m, beams).items():
             assert angle < 0.1 and dist < 0.5, (texture, label, angle, dist)
+
+
+def test_a_slow_texture_under_a_stripe_is_divided_out_too(station):
+    """Textured beams in room light with a dark frame, the texture's grain 6 mm: coarser
+    than the fine test of ``centring_signal`` sees, and the kind that moves a stripe most
+    (its slope is common to long stretches). The room's light along each stripe varies as
+    its peaks do, so the stripe is divided by it: over six poses every beam is found, within
+    the issue's accuracy (0.1 deg, 0.5 mm) and four of its sigmas. (Read from the room's
+    light but not divided, one was 0.126 deg off at 5.2 sigmas.)"""
+    from dataclasses import replace
+
+    from vision.render import Surface
+
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        beams = tuple(replace(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15),
+                              surface=Surface(texture=0.3, texture_mm=6.0, seed=40 + 7 * seed + i))
+                      for i, lab in enumerate(("L", "K")))
+        scene = station.scene(beams, ambient=0.3)
+        image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
+        m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
+        for label, (angle, dist) in _errors(m, beams).items():
+            got = m.beam(label)
+            assert angle < 0.1 and dist < 0.5, (seed, label, angle, dist)
+            assert angle <= 4 * got.direction_sigma_deg and dist <= 4 * got.axis_points_sigma_mm.max(), (seed, label)
 
 
 def test_no_beams_in_view(station):

@@ -72,7 +72,7 @@ def test_centring_signal_takes_off_ambient_light_but_not_the_dark_frames_noise()
     lit = np.clip(np.rint(ambient + 40 + 4 * rng.standard_normal(xs.shape)), 0, 255).astype(np.uint8)
     dark = np.clip(np.rint(ambient + 4 * rng.standard_normal(xs.shape)), 0, 255).astype(np.uint8)
     box = (100, 50, 200, 150)
-    roi, _ = centring_signal(lit, dark, box, 3.0)
+    roi, _, _ = centring_signal(lit, dark, box, 3.0)
     assert roi.shape == (100, 100) and roi.dtype == np.float32
     assert abs(float(roi.mean()) - 40) < 0.5  # the ambient light is gone
     # Its noise is the lit frame's (4 grey levels), not lit and dark together (5.7).
@@ -191,9 +191,10 @@ def test_a_glint_is_not_taken_for_texture_where_the_room_light_shows_the_albedo(
         w = np.clip(prof - 0.25 * prof.max(axis=1, keepdims=True), 0, None)
         shift = float(((w * x).sum(axis=1) / w.sum(axis=1)).mean())
         dark = np.clip(40 * albedo + rng.normal(0, 1.0, albedo.shape), 0, 255).astype(np.uint8)
+        room = cv2.GaussianBlur(dark.astype(np.float32), (0, 0), 0.7)  # as centring_signal gives it
         widths, scales = np.full(80, 2.355 * sigma_px), np.full(80, px_per_mm)
         return (shift, texture_shift_px(points_mm, prof.max(axis=1), widths, scales),
-                texture_shift_px(points_mm, room_light_along(dark, centres_px), widths, scales))
+                texture_shift_px(points_mm, room_light_along(room, centres_px), widths, scales))
 
     def rms(a):
         return math.sqrt(np.mean(np.square(a)))
