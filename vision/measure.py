@@ -24,8 +24,8 @@ from vision.geometry import line_plane_intersection, median, perpendicular_basis
 from vision.images import ImageError
 from vision.joining import SHORT_PIECE_POINTS, Candidate, join
 from vision.results import BeamMeasurement, Measurement, PlaneStripe
-from vision.stripes import (Centred, Stripe, StripeParams, centring_signal, centroid_along, detect_stripes,
-                            room_light_along)
+from vision.stripes import (Centred, RoomLight, Stripe, StripeParams, centring_signal, centroid_along,
+                            detect_stripes, room_light_along)
 
 METHODS = ("fit", "corners")
 # How right a beam reported found must be: its direction within this many degrees, its axis
@@ -463,13 +463,13 @@ class Pipeline:
             # it on both sides so that the baseline is taken off the stripe.
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
-            roi, room, textured = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
+            roi, room = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
             # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
             # off the stripe: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
             keep = away_from_ends(stripe.centre_px, reach, gap_px=max(3.0, reach))
             (centre_px, widths, peak, skew, moved, spread), texture = self._centred(
-                part, roi, room, textured, stripe.centre_px - (x0, y0), gen, half, keep, scale, dark is None)
+                part, roi, room, stripe.centre_px - (x0, y0), gen, half, keep, scale, dark is None)
             centres.append(centre_px[keep] + (x0, y0))
             peaks.append(peak[keep])
             dirs.append(gen[keep])
@@ -510,39 +510,42 @@ class Pipeline:
 
 
     @staticmethod
-    def _centred(part: PlaneStripe, roi: np.ndarray, room: np.ndarray | None, textured: bool, start_px: np.ndarray,
-                 gen: np.ndarray, half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool
-                 ) -> tuple[Centred, float]:
+    def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_px: np.ndarray, gen: np.ndarray,
+                 half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool) -> tuple[Centred, float]:
         """A stripe centred along the generator (``centroid_along``), divided by its albedo
         where a dark frame shows it, and how far texture may move it as a whole, px
         (``texture_shift_px``).
 
         The albedo's variation along the stripe is read from the stripe's peaks, and where
-        a dark frame shows the surface in room light, from that light too (``room``): the
-        peaks vary with all of the stripe's light (a projector's glint too, which varies
-        along the stripe only and moves no centroid), the room's light with the albedo
-        (and the room's own glints). The stripe is divided by the room's light where it is
-        textured finely (``centring_signal``), or where that light varies along it at least
-        half as much as its peaks do: their variation is then the albedo's (a slow texture,
-        which the fine test misses). What is left is bounded by the lesser of the two views.
-        Where the peaks vary far more (a glint), the stripe is not divided (dividing by the
-        room's own glint would move it) and the room's light bounds its albedo.
+        a dark frame shows the surface in room light, from that light too: the peaks vary
+        with all of the stripe's light (a projector's glint too, which varies along the
+        stripe only and moves no centroid), the room's light with the albedo (and the
+        room's own glints). A finely textured stripe is divided by the room's light as the
+        dark frame shows it (``RoomLight.fine``). Else, where that light varies along the
+        stripe at least half as much as its peaks do, their variation is the albedo's (a
+        slow texture, which the fine test misses): the stripe is divided by the room's light
+        smoothed (``RoomLight.smooth``: slow changes kept, and on a plain surface no noise
+        added). What is left is bounded by the lesser of the two views. Where the peaks vary
+        far more (a glint), the stripe is not divided (dividing by the room's own glint
+        would move it) and the room's light bounds its albedo.
         """
         def bound(light: np.ndarray) -> float:
             return texture_shift_px(part.points_mm[keep], light, centred.widths_px[keep], px_per_mm[keep])
 
-        centred = centroid_along(roi, start_px, gen, half_px, albedo=lit_only, albedo_image=room if textured else None)
+        divided = room is not None and room.textured
+        centred = centroid_along(roi, start_px, gen, half_px, albedo=lit_only,
+                                 albedo_image=room.fine if divided else None)
         if not keep.any():
             return centred, 0.0
         peaks = bound(centred.peaks[keep])
-        light = None if room is None else room_light_along(room, centred.points_px[keep])
+        light = None if room is None else room_light_along(room.fine, centred.points_px[keep])
         if light is None:
             return centred, peaks
         seen = bound(light)
-        if not textured and 0 < seen and peaks <= 2 * seen:
-            centred, textured = centroid_along(roi, start_px, gen, half_px, albedo_image=room), True
+        if not divided and 0 < seen and peaks <= 2 * seen:
+            centred, divided = centroid_along(roi, start_px, gen, half_px, albedo_image=room.smooth), True
             peaks = bound(centred.peaks[keep])
-        return centred, min(peaks, seen) if textured else seen
+        return centred, min(peaks, seen) if divided else seen
 
     def _measure_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
                       image: np.ndarray, dark: np.ndarray | None) -> BeamMeasurement:

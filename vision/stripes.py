@@ -81,10 +81,19 @@ def stripe_signal(image: np.ndarray, dark: np.ndarray | None) -> np.ndarray:
     return image if dark is None else cv2.subtract(image, dark)
 
 
+class RoomLight(NamedTuple):
+    """A dark frame's view of the surface within a box (``centring_signal``): the room's
+    light on it, which the albedo scales as it scales a stripe's."""
+
+    fine: np.ndarray  # lightly smoothed (0.7 px: texture a few pixels across kept, its noise halved)
+    smooth: np.ndarray  # smoothed over the dark frame's smoothing (slow changes kept, its noise gone)
+    textured: bool  # whether it is textured finely (the first varies beyond the second by far more than noise)
+
+
 def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int, int, int, int],
-                    smooth_px: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """The light within a box for the fine centring of stripes, and the surface in room
-    light there when a dark frame shows it.
+                    smooth_px: float) -> tuple[np.ndarray, RoomLight | None]:
+    """The light within a box for the fine centring of stripes, and the room's light on the
+    surface there when a dark frame shows it.
 
     Without a dark frame: the frame itself, no room light. With one: subtracting it as it
     is would add its noise to every centre (on the station set in strong ambient light, 20 %
@@ -92,15 +101,15 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
     ``smooth_px``), which still takes off ambient light that varies over a stripe's width or
     more; the centroid's straight baseline (``centroid_along``) takes off the rest. On a
     textured surface, though, the room's light under the stripe varies as finely as the
-    texture: there the dark frame lightly smoothed (0.7 px: texture a few pixels across
-    kept, its noise halved) is what is subtracted. Textured means that the light smoothing
-    less the ``smooth_px`` one varies by more than three times what its noise would (on a
-    plain surface, or in a room too dark to tell, it would add noise and take nothing off).
+    texture: there the dark frame lightly smoothed (0.7 px) is what is subtracted. Textured
+    means that the light smoothing less the ``smooth_px`` one varies by more than three
+    times what its noise would (on a plain surface, or in a room too dark to tell, it would
+    add noise and take nothing off).
 
-    The room light returned is that lightly smoothed dark frame, wherever the room lights
-    the surface enough to read it (``ALBEDO_MIN_LIGHT``): the albedo, which scales the
-    stripe's light too (``centroid_along(albedo_image=)`` divides by it; ``room_light_along``
-    reads it along a stripe), and whether the surface is textured so.
+    The room's light is returned wherever the room lights the surface enough to read it
+    (``ALBEDO_MIN_LIGHT``): the albedo, which scales the stripe's light too
+    (``centroid_along(albedo_image=)`` divides by it; ``room_light_along`` reads it along a
+    stripe).
 
     Args:
         image: (H, W) uint8 frame.
@@ -109,12 +118,12 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
         smooth_px: Smoothing of the dark frame.
 
     Returns:
-        ``(signal, room, textured)``: (y1 - y0, x1 - x0) float32, the same or None, and a bool.
+        ``(signal, room)``: (y1 - y0, x1 - x0) float32, and the room's light or None.
     """
     x0, y0, x1, y1 = bbox
     out = image[y0:y1, x0:x1].astype(np.float32)
     if dark is None:
-        return out, None, False
+        return out, None
     # Smooth over the box widened by the kernel's reach, so its border is not mirrored in.
     r = int(math.ceil(3 * smooth_px))
     wx0, wy0 = max(0, x0 - r), max(0, y0 - r)
@@ -123,17 +132,17 @@ def centring_signal(image: np.ndarray, dark: np.ndarray | None, bbox: tuple[int,
     ambient = cv2.GaussianBlur(window, (0, 0), smooth_px)
     lit = ambient[inside] > 2 * ALBEDO_MIN_LIGHT
     if lit.sum() < 64:
-        return out - ambient[inside], None, False
+        return out - ambient[inside], None
     fine = cv2.GaussianBlur(window, (0, 0), 0.7)
     noise = 1.4826 * median(np.abs((window - fine)[inside][lit]))  # one pixel's, nearly
     texture = 1.4826 * median(np.abs((fine - ambient)[inside][lit]))
     # A 0.7 px Gaussian leaves about 0.4 of white noise; what it takes off is about 0.9 of it.
-    textured = texture > 3 * 0.4 * noise / 0.9
-    return out - (fine if textured else ambient)[inside], fine[inside], textured
+    room = RoomLight(fine[inside], ambient[inside], bool(texture > 3 * 0.4 * noise / 0.9))
+    return out - (room.fine if room.textured else room.smooth), room
 
 
 def room_light_along(room: np.ndarray, points_px: np.ndarray) -> np.ndarray | None:
-    """The room's light on the surface at points of a stripe (``centring_signal``'s, in its
+    """The room's light on the surface at points of a stripe (``RoomLight.fine``, in its
     box's pixels), (N,) grey levels: the albedo under the stripe as the room shows it, and
     only it (a glint of the projectors is not in it), or None where the room is too dim
     there to read an albedo."""

@@ -72,7 +72,7 @@ def test_centring_signal_takes_off_ambient_light_but_not_the_dark_frames_noise()
     lit = np.clip(np.rint(ambient + 40 + 4 * rng.standard_normal(xs.shape)), 0, 255).astype(np.uint8)
     dark = np.clip(np.rint(ambient + 4 * rng.standard_normal(xs.shape)), 0, 255).astype(np.uint8)
     box = (100, 50, 200, 150)
-    roi, _, _ = centring_signal(lit, dark, box, 3.0)
+    roi, _ = centring_signal(lit, dark, box, 3.0)
     assert roi.shape == (100, 100) and roi.dtype == np.float32
     assert abs(float(roi.mean()) - 40) < 0.5  # the ambient light is gone
     # Its noise is the lit frame's (4 grey levels), not lit and dark together (5.7).
