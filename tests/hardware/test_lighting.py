@@ -122,12 +122,10 @@ def shares(truth, f):
 
 def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
     """Today's pairing before this change (switch, then the camera's next frame) on a
-    camera with a queue, and projectors that take 300 ms to switch (a projector's frame
-    buffers): the next frame was exposed before the switch (queued) or began within a few
-    periods (67 ms each) after it and ended before the light changed. The test can see it
-    fail. (At 100 ms, a busy machine that took that long between the switches and the read
-    made a pair right by chance: one run in a handful with three test workers.)"""
-    station, link = free_running(camera_queue=4, projector_latency_ms=300.0)
+    camera with a queue, and projectors that take 100 ms to switch (a projector's frame
+    buffers): the next frame was exposed before the switch (queued) or began within one
+    period (67 ms) after it and ended before the light changed. The test can see it fail."""
+    station, link = free_running(camera_queue=4, projector_latency_ms=100.0)
     truth = StripeTruth(station.scene())
     wrong = 0
     for _ in range(6):
@@ -138,7 +136,7 @@ def test_pairing_by_order_fails_on_a_free_running_camera(free_running):
             link.set_projector(n, False)
         dark = station.camera.read()
         wrong += truth.share(lit.image, NAMES) < 1 - CLEAN or truth.share(dark.image, NAMES) > CLEAN
-    assert wrong >= 5  # every pair, unless the machine stalled 300 ms between a switch and its read
+    assert wrong >= 5  # every pair, unless the machine stalled 100 ms between a switch and its read
 
 
 @pytest.mark.slow
