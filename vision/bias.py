@@ -95,14 +95,11 @@ def texture_shift_px(points_mm: np.ndarray, light: np.ndarray, width_px: np.ndar
     shared pixels give their noise is that fine), and their mean over the stripe's
     ``n (1 - rho) / (1 + rho)`` independent stretches is what moves it as a whole.
 
-    The albedo along the stripe is read from its own light, the profiles' peaks, unless a
-    dark frame shows the surface in room light (``room_light_along``): the peaks vary with
-    all of the stripe's light, and a glint of its projector is a bump many times that light
-    which varies with the surface's normal only, along the stripe and not across it (a
-    generator's normal is constant), so it moves no centroid; the room's light varies with
-    the albedo (and the room's own glints, which the bound then takes in), not with the
-    projector's. Where the albedo was divided out (``centroid_along``) the peaks bound what
-    is left.
+    The albedo along the stripe is seen in the stripe's own light, its profiles' peaks, and
+    where a dark frame shows the surface, in the room's light (``room_light_along``); which
+    view tells what is ``Pipeline._centred``'s (a projector's glint is in the peaks, not in
+    the room's light). Where the albedo was divided out (``centroid_along``) the peaks bound
+    what is left.
 
     Args:
         points_mm: (N, 3) the stripe's points, in order along it.

@@ -508,7 +508,6 @@ class Pipeline:
                                skew_mm=skew * sp[k]))
         return out
 
-
     @staticmethod
     def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_px: np.ndarray, gen: np.ndarray,
                  half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool) -> tuple[Centred, float]:
@@ -529,22 +528,22 @@ class Pipeline:
         far more (a glint), the stripe is not divided (dividing by the room's own glint
         would move it) and the room's light bounds its albedo.
         """
-        def bound(light: np.ndarray) -> float:
-            return texture_shift_px(part.points_mm[keep], light, centred.widths_px[keep], px_per_mm[keep])
+        def bound(light: np.ndarray, c: Centred) -> float:
+            return texture_shift_px(part.points_mm[keep], light, c.widths_px[keep], px_per_mm[keep])
 
         divided = room is not None and room.textured
         centred = centroid_along(roi, start_px, gen, half_px, albedo=lit_only,
                                  albedo_image=room.fine if divided else None)
         if not keep.any():
             return centred, 0.0
-        peaks = bound(centred.peaks[keep])
+        peaks = bound(centred.peaks[keep], centred)
         light = None if room is None else room_light_along(room.fine, centred.points_px[keep])
         if light is None:
             return centred, peaks
-        seen = bound(light)
+        seen = bound(light, centred)
         if not divided and 0 < seen and peaks <= 2 * seen:
             centred, divided = centroid_along(roi, start_px, gen, half_px, albedo_image=room.smooth), True
-            peaks = bound(centred.peaks[keep])
+            peaks = bound(centred.peaks[keep], centred)
         return centred, min(peaks, seen) if divided else seen
 
     def _measure_beam(self, label: str, combo: tuple[Candidate, ...], stripes: list[Stripe],
