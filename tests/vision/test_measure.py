@@ -177,6 +177,7 @@ def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
             assert angle < 0.1 and dist < 0.5, (texture, label, angle, dist)
 
 
+@pytest.mark.slow  # twelve renders
 def test_a_slow_texture_under_a_stripe_is_divided_out_too(station):
     """Textured beams in room light with a dark frame, the texture's grain 6 mm: coarser
     than the fine test of ``centring_signal`` sees, and the kind that moves a stripe most
