@@ -170,7 +170,8 @@ def test_a_dark_frame_shows_the_albedo_under_a_textured_stripe(station):
         scene = station.scene(beams, ambient=0.3)
         image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
         m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
-        textured = [centring_signal(image, dark, s.bbox, 0.25 * Pipeline(station.calibration).stripe_params.max_width_px)[1].textured
+        smooth_px = 0.25 * Pipeline(station.calibration).stripe_params.max_width_px
+        textured = [centring_signal(image, dark, s.bbox, smooth_px)[1].textured
                     for b in m.beams for s in (p.stripe for p in b.stripes)]
         assert all(t == (texture > 0) for t in textured), texture
         for label, (angle, dist) in _errors(m, beams).items():
