@@ -212,6 +212,7 @@ class ControllerLink:
 
     def close(self) -> None:
         self._closing.set()
+        self._reopened.set()  # wakes the keeper, which then sees the closing
         self._line.close()
         for thread in (self._heartbeat, self._keeper):
             if thread is not None:

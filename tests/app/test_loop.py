@@ -10,6 +10,7 @@ from app.config import LoopSettings, StationConfig
 from app.loop import RELEASE_HOLDOFF_S, State
 from app.refusals import Conflict, Locked, NotFound, Refused
 from app.station import Station
+from tests.app.conftest import wait_until
 from hardware.protocol import ERR_STEP
 from hardware.sim.controller import FirmwareLimits
 from vision.geometry import Transform
@@ -206,7 +207,8 @@ def test_a_restart_latches_the_controllers_estop_and_flags_an_interrupted_move(t
         audit.record("command", proposal_id="p1", move_id=m, step=0, arm="L", rotvec_deg=[0, 0, 0],
                      translation_mm=[30.0, 0, 0], boot=first.boot if m == "m1" else "0badb007")
         audit.record("ack", proposal_id="p1", move_id=m, step=0, seq=move.seq, state="accepted", reason="")
-    first.close()  # the host dies here; the motion goes on
+    first.close()  # the host dies here; the motion goes on, until the heartbeat's dead-man halts it
+    wait_until(lambda: ctl.alarm == "heartbeat", what="the controller's dead-man to halt the motion")
     try:
         second = Controllers([(ControllerLink(first.url, reply_timeout_s=0.3), ())])
         second.connect()

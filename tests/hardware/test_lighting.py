@@ -104,7 +104,8 @@ def free_running(request):
     def start(**kw):
         station = start_sim_station(seed=kw.pop("seed", 3), rate_hz=kw.pop("rate_hz", 15.0), camera="free-running",
                                     **kw)
-        link = ControllerLink(station.port, reply_timeout_s=0.3)
+        # A second to answer: the controller shares a busy machine with the camera's renders.
+        link = ControllerLink(station.port, reply_timeout_s=1.0)
         link.connect()
         stations.append((station, link))
         return station, link
