@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.bench.bound import Bound
 from vision.calibration import Calibration
 from vision.geometry import unit
 from vision.render import Beam, Projector, render
@@ -28,6 +29,9 @@ class Frame:
     beams: tuple[Beam, ...]
     image: np.ndarray
     dark: np.ndarray | None
+    # Each beam's information bound (``app.bench.bound``), radius given (True) and free, where
+    # the set computes it.
+    bounds: dict[str, dict[bool, Bound]] | None = None
 
 
 def thesis_frames(rng: np.random.Generator) -> list[Frame]:

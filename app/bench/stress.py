@@ -17,18 +17,19 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from app.bench.bound import Bound, information_bound
 from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, SCATTER_ALONE, Pipeline
+from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, Pipeline
 from vision.results import short_reason
-from vision.render import Beam, Lamp, Scene, Surface, render
+from vision.render import Beam, Lamp, Scene, Surface, render_radiance
 from vision.rigs import Rig, misaligned_beam, station_rig
-from vision.sensor import Optics
+from vision.sensor import Optics, expose, store
 
 GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the issue's gross error
 TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90
-ONE_FRAME = "one frame tells"  # the beams whose frame carries what measuring needs
-SCATTER = "and scatter allows"  # of those, the beams not refused on their stripes' own scatter
+ONE_FRAME = "one frame tells"  # the beams of conditions one frame can measure
+INFORMED = "information allows"  # of those, the beams whose frame carries the information a found beam needs
 
 
 @dataclass(frozen=True)
@@ -255,15 +256,31 @@ def stress_frames(rng: np.random.Generator, per_level: int, *, conditions=CONDIT
         for level in cond.levels:
             for _ in range(per_level):
                 scene, beams, dark = cond.build(rig, rng, level)
-                image = render(scene, rng)
-                dark_img = render(scene, rng, lit=frozenset()) if dark else None
-                frames.append(Frame(cond.name, f"{level:g}", rig, beams, image, dark_img))
+                frames.append(_frame(cond.name, f"{level:g}", rig, scene, beams, dark, rng))
     for radius in RADII_MM:
         r_rig = replace(rig, beam_radius_mm=radius)
         for _ in range(per_level * 3):
             beams = _poses(r_rig, rng)
-            frames.append(Frame(f"radius {radius:g} mm", "plain", r_rig, beams, render(r_rig.scene(beams), rng), None))
+            frames.append(_frame(f"radius {radius:g} mm", "plain", r_rig, r_rig.scene(beams), beams, False, rng))
     return frames
+
+
+def _frame(name: str, variant: str, rig: Rig, scene: Scene, beams: tuple[Beam, ...], dark: bool,
+           rng: np.random.Generator) -> Frame:
+    """A frame of a scene (and its dark frame), with each beam's information bound: as
+    ``render`` exposes them, from the noise-free renders the bound is read from."""
+    radiance, dark_radiance = render_radiance(scene), render_radiance(scene, frozenset())
+    image = store(expose(radiance, scene.sensor, rng), scene.sensor)
+    dark_img = store(expose(dark_radiance, scene.sensor, rng), scene.sensor) if dark else None
+    bounds = {b.label: {given: information_bound(b, rig.calibration, scene.sensor, radiance, dark_radiance,
+                                                 radius_given=given) for given in (True, False)} for b in beams}
+    return Frame(name, variant, rig, beams, image, dark_img, bounds)
+
+
+def informative(bound: Bound) -> bool:
+    """Whether a frame carries what a found beam needs: its information bound within the
+    accuracy at two sigmas, as the pipeline's own limits for a found beam are."""
+    return bound.direction_deg <= ACCURACY_DEG / 2 and bound.position_mm <= ACCURACY_MM / 2
 
 
 @dataclass
@@ -276,6 +293,7 @@ class StressRow:
     gross: int = 0
     covered: int = 0
     beyond4: int = 0
+    below_bound: int = 0  # found with a sigma below the information bound: a sigma no estimator could have
     unremedied: int = 0  # refusals that need a dark frame and do not name one
     angle: list[float] = field(default_factory=list)
     axis: list[float] = field(default_factory=list)
@@ -292,6 +310,8 @@ class BeamOutcome:
     axis_mm: float = math.nan
     angle_sigmas: float = math.nan
     axis_sigmas: float = math.nan
+    sigma_deg: float = math.nan  # the reported sigmas
+    sigma_mm: float = math.nan
 
     @property
     def gross(self) -> bool:
@@ -317,7 +337,7 @@ def outcomes(frame: Frame, radius_given: bool) -> list[BeamOutcome]:
         axis = float(distance_to_line(np.asarray(got.axis_points_mm), truth.centre_mm, truth.direction).max())
         sigma_axis = float(got.axis_points_sigma_mm.max())
         out.append(BeamOutcome(True, None, angle, axis, angle / max(got.direction_sigma_deg, 1e-12),
-                               axis / max(sigma_axis, 1e-12)))
+                               axis / max(sigma_axis, 1e-12), got.direction_sigma_deg, sigma_axis))
     return out
 
 
@@ -329,9 +349,10 @@ def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
         rows: dict[str, StressRow] = {}
         for frame in frames:
             alone = one_frame.get(frame.set_name, True) or frame.dark is not None
-            for o in outcomes(frame, given):
-                allows = alone and (o.found or SCATTER_ALONE not in (o.reason or ""))
-                keys = (frame.set_name, "all") + ((ONE_FRAME,) if alone else ()) + ((SCATTER,) if allows else ())
+            for truth, o in zip(frame.beams, outcomes(frame, given)):
+                bound = None if frame.bounds is None else frame.bounds[truth.label][given]
+                allows = alone and bound is not None and informative(bound)
+                keys = (frame.set_name, "all") + ((ONE_FRAME,) if alone else ()) + ((INFORMED,) if allows else ())
                 for key in keys:
                     row = rows.setdefault(key, StressRow(key))
                     row.total += 1
@@ -347,6 +368,8 @@ def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
                     worst = max(o.angle_sigmas, o.axis_sigmas)
                     row.covered += worst <= 2
                     row.beyond4 += worst > 4
+                    row.below_bound += bound is not None and (o.sigma_deg < bound.direction_deg
+                                                              or o.sigma_mm < bound.position_mm)
         result[given] = list(rows.values())
     return result
 
@@ -358,18 +381,19 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
         out += ["", f"radius {'given' if given else 'free'}:",
                 "condition            found    gross   deg mean   deg max   mm mean   mm max   in 2 sigma   beyond 4"]
         out.append("-" * len(out[-1]))
-        for r in sorted(rows, key=lambda r: (r.name == "all", r.name in (ONE_FRAME, SCATTER), r.name == SCATTER)):
+        for r in sorted(rows, key=lambda r: (r.name == "all", r.name in (ONE_FRAME, INFORMED), r.name == INFORMED)):
             f = lambda v, how, d: "-" if not v else f"{getattr(np, how)(v):.{d}f}"  # noqa: E731
             cov = f"{r.covered}/{r.found}" if r.found else "-"
             out.append(f"{r.name:<19} {r.found:>3}/{r.total:<4} {r.gross:>5}   {f(r.angle, 'mean', 4):>8}  "
                        f"{f(r.angle, 'max', 4):>8}  {f(r.axis, 'mean', 3):>8} {f(r.axis, 'max', 3):>8}   "
                        f"{cov:>10}   {r.beyond4:>8}")
         total = next(r for r in rows if r.name == "all")
-        alone = next(r for r in rows if r.name == ONE_FRAME)
+        informed = next((r for r in rows if r.name == INFORMED), StressRow(INFORMED))
         checks = [("no gross error", total.gross == 0, f"{total.gross} gross")]
         if given:
-            checks += [(f"found >= {100 * TARGET_FOUND:.0f} % where one frame tells", alone.found >= TARGET_FOUND * alone.total,
-                        f"{100 * alone.found / alone.total:.1f} %"),
+            checks += [(f"found >= {100 * TARGET_FOUND:.0f} % where the information allows",
+                        informed.total > 0 and informed.found >= TARGET_FOUND * informed.total,
+                        f"{100 * informed.found / max(informed.total, 1):.1f} %"),
 
                        (f"found within {ACCURACY_DEG} deg and {ACCURACY_MM} mm",
                         max(total.angle, default=0) <= ACCURACY_DEG and max(total.axis, default=0) <= ACCURACY_MM,
@@ -378,17 +402,18 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
                    (f"2-sigma coverage >= {100 * TARGET_COVERAGE:.0f} %",
                     total.covered >= TARGET_COVERAGE * max(total.found, 1),
                     f"{100 * total.covered / max(total.found, 1):.1f} %"),
-                   ("none beyond 4 sigma", total.beyond4 == 0, f"{total.beyond4} beyond")]
+                   ("none beyond 4 sigma", total.beyond4 == 0, f"{total.beyond4} beyond"),
+                   ("no sigma below its information bound", total.below_bound == 0, f"{total.below_bound} below")]
         for what, met, figure in checks:
             out.append(f"  {what:<45} {figure:<28} {'met' if met else 'NOT MET'}")
             ok &= met
-        scatter = next((r for r in rows if r.name == SCATTER), None)
-        if given and scatter is not None:  # a figure, not a target: the issue's is the line above
-            out.append(f"  (found where one frame tells and the stripes' own scatter allows the bounds: "
-                       f"{scatter.found}/{scatter.total}, {100 * scatter.found / max(scatter.total, 1):.1f} %)")
+        alone = next((r for r in rows if r.name == ONE_FRAME), None)
+        if given and alone is not None:  # a figure, not a target: the target is on the information's row
+            out.append(f"  (found where one frame tells, the information there or not: "
+                       f"{alone.found}/{alone.total}, {100 * alone.found / max(alone.total, 1):.1f} %)")
         reasons = {}
         for r in rows:
-            if r.name not in ("all", ONE_FRAME, SCATTER):
+            if r.name not in ("all", ONE_FRAME, INFORMED):
                 for why, n in r.reasons.items():
                     reasons.setdefault(why, []).append(f"{r.name} {n}")
         for why, where in sorted(reasons.items()):
@@ -405,9 +430,10 @@ def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
             f"{GROSS_MM} mm off. In 2 sigma: both errors within twice their reported sigmas. One frame tells: every "
             f"beam but those of {', '.join(c.name for c in CONDITIONS if not c.one_frame)} without a dark frame "
             "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named). "
-            "And scatter allows: of those, the beams not refused on their stripes' own scatter (faint stripes' noise: "
-            "no model of the errors lets these centres say more; brighter stripes, or a better estimator of the "
-            "centres, would).",
+            f"Information allows: of those, the beams whose information bound (the least sigmas any estimator of the "
+            f"stripes' positions could reach on that frame's noise-free light and its noise: app/bench/bound.py) is "
+            f"within the accuracy at two sigmas ({ACCURACY_DEG / 2:g} deg, {ACCURACY_MM / 2:g} mm): where it is not, no "
+            "estimator could find the beam right (brighter stripes would).",
             "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
     table, ok = format_stress(evaluate_stress(frames))
     return "\n".join(head) + "\n" + table, ok
