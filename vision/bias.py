@@ -1,8 +1,8 @@
 """What may bias a stripe's centre without its residuals showing it, as bounds the cylinder
 fit's covariance takes in (``fit_cylinder``'s ``bias_mm``): blur on a curved stripe
 (``blur_bias_mm``) and where its light changes along it (``blur_slope_px``), texture under it
-(``texture_shift_px``), and the stripe's ends and gaps where its profiles are cut
-(``away_from_ends``); ``bias_patterns`` gathers them per beam."""
+(``texture_shift_px``), and a broken stripe's gaps where its profiles are cut
+(``away_from_gaps``); ``bias_patterns`` gathers them per beam."""
 
 from __future__ import annotations
 
@@ -23,20 +23,25 @@ def arc_length(points: np.ndarray) -> np.ndarray:
     return arc
 
 
-def away_from_ends(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
+def away_from_gaps(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) -> np.ndarray:
     """Which points of a stripe (in order along it) lie at least ``reach_px`` along it from
-    its ends and from any gap (consecutive points more than ``gap_px`` apart)."""
+    any gap (consecutive points more than ``gap_px`` apart), where the profile along the
+    generator runs off the piece into what breaks the stripe (an occluder, dirt, a shadow).
+    Not from the stripe's own two ends: there the stripe ends where the surface turns away
+    from the camera or the projector, along a generator, and a profile along the generator
+    stays on the lit surface; and the points near the silhouette are the ones that tell the
+    axis most (``app/bench/bound.py``)."""
     step = np.sqrt((np.diff(centre_px, axis=0) ** 2).sum(axis=1))
     gap = step > gap_px
-    arc = np.zeros(len(centre_px))
     if not gap.any():  # one piece: the common case
-        np.cumsum(step, out=arc[1:])
-        return (arc >= reach_px) & (arc[-1] - arc >= reach_px)
+        return np.ones(len(centre_px), bool)
+    arc = np.zeros(len(centre_px))
     piece = np.concatenate([[0], np.cumsum(gap)])
     np.cumsum(np.where(gap, 0.0, step), out=arc[1:])
     first = np.searchsorted(piece, piece, side="left")
     last = np.searchsorted(piece, piece, side="right") - 1
-    return (arc - arc[first] >= reach_px) & (arc[last] - arc >= reach_px)
+    return (((piece == 0) | (arc - arc[first] >= reach_px))
+            & ((piece == piece[-1]) | (arc[last] - arc >= reach_px)))
 
 
 def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur_var_px: float,

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from vision.axis import CylinderFit, find_corners, fit_cylinder, stripe_contour
-from vision.bias import away_from_ends, bias_patterns, blur_bias_mm, blur_slope_px, blur_var_bound, texture_shift_px
+from vision.bias import away_from_gaps, bias_patterns, blur_bias_mm, blur_slope_px, blur_var_bound, texture_shift_px
 from vision.calibration import Calibration
 from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
 from vision.images import ImageError
@@ -464,10 +464,9 @@ class Pipeline:
             half = (1.5 * stripe.width_px + 1.0) / cos
             x0, y0 = stripe.bbox[:2]
             roi, room = centring_signal(image, dark, stripe.bbox, 0.25 * self.stripe_params.max_width_px)
-            # Near the stripe's ends (and a broken stripe's gaps) the sampled profile runs
-            # off the stripe: drop them.
+            # Near a broken stripe's gaps the sampled profile runs off the piece: drop them.
             reach = half * math.sqrt(1 - cos * cos) + 1.0
-            keep = away_from_ends(stripe.centre_px, reach, gap_px=max(3.0, reach))
+            keep = away_from_gaps(stripe.centre_px, reach, gap_px=max(3.0, reach))
             (centre_px, widths, peak, skew, moved, spread), texture = self._centred(
                 part, roi, room, stripe.centre_px - (x0, y0), gen, half, keep, scale, dark is None)
             centres.append(centre_px[keep] + (x0, y0))
