@@ -581,6 +581,8 @@ class Pipeline:
         why = plausibility(fit, parts, self.radius_mm, max_tilt_deg=self.max_tilt_deg,
                            radius_tolerance=self.radius_tolerance)
         if why is not None:
+            if dark is None and TAKE_DARK not in why:  # texture or dirt bend a lit-only frame's stripes too
+                why += f"; if the beam is textured or dirty, {TAKE_DARK}"
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])

@@ -28,6 +28,11 @@ from vision.sensor import Optics, expose, store
 
 GROSS_DEG, GROSS_MM = 0.5, 2.0  # found but this far off: the gross error
 TARGET_FOUND, TARGET_COVERAGE = 0.95, 0.90
+# A reported sigma is itself estimated, from the fit's residuals: at the fewest points a beam
+# is fitted from (two stripes of ``StripeParams.min_points``, four unknowns: 12 degrees of
+# freedom) it scatters by 1/sqrt(2 * 12), a fifth. Below its information bound by twice that
+# (0.6 of it), it claims a precision no estimator could have.
+BOUND_FLOOR = 0.6
 ONE_FRAME = "one frame tells"  # the beams of conditions one frame can measure
 INFORMED = "information allows"  # of those, the beams whose frame carries the information a found beam needs
 
@@ -293,7 +298,8 @@ class StressRow:
     gross: int = 0
     covered: int = 0
     beyond4: int = 0
-    below_bound: int = 0  # found with a sigma below the information bound: a sigma no estimator could have
+    below_bound: int = 0  # found with a sigma below ``BOUND_FLOOR`` of the information bound
+    to_bound: list[float] = field(default_factory=list)  # each found beam's sigma over its bound (the lesser)
     unremedied: int = 0  # refusals that need a dark frame and do not name one
     angle: list[float] = field(default_factory=list)
     axis: list[float] = field(default_factory=list)
@@ -368,8 +374,10 @@ def evaluate_stress(frames: list[Frame]) -> dict[bool, list[StressRow]]:
                     worst = max(o.angle_sigmas, o.axis_sigmas)
                     row.covered += worst <= 2
                     row.beyond4 += worst > 4
-                    row.below_bound += bound is not None and (o.sigma_deg < bound.direction_deg
-                                                              or o.sigma_mm < bound.position_mm)
+                    if bound is not None:
+                        ratio = min(o.sigma_deg / bound.direction_deg, o.sigma_mm / bound.position_mm)
+                        row.to_bound.append(ratio)
+                        row.below_bound += ratio < BOUND_FLOOR
         result[given] = list(rows.values())
     return result
 
@@ -403,7 +411,8 @@ def format_stress(result: dict[bool, list[StressRow]]) -> tuple[str, bool]:
                     total.covered >= TARGET_COVERAGE * max(total.found, 1),
                     f"{100 * total.covered / max(total.found, 1):.1f} %"),
                    ("none beyond 4 sigma", total.beyond4 == 0, f"{total.beyond4} beyond"),
-                   ("no sigma below its information bound", total.below_bound == 0, f"{total.below_bound} below")]
+                   (f"no sigma below {BOUND_FLOOR:g} of its information bound", total.below_bound == 0,
+                    f"{total.below_bound} below, least {min(total.to_bound, default=math.nan):.2f} of it")]
         for what, met, figure in checks:
             out.append(f"  {what:<45} {figure:<28} {'met' if met else 'NOT MET'}")
             ok &= met
