@@ -79,7 +79,9 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
             return Bound(math.inf, math.inf)
         at = _bilinear(light, uv[inside])
         lit = np.zeros(len(points), bool)
-        lit[np.flatnonzero(inside)] = at > 0.2 * at.max()  # in the plane's light, not shadowed or hidden
+        # In the plane's light, not shadowed or hidden: against the stripe's median light, not
+        # its brightest (a projector's glint may be many times the rest).
+        lit[np.flatnonzero(inside)] = at > 0.1 * max(float(np.median(at)), 1e-9)
         # Near the silhouette a stripe's light is cut by it (its pixels partly the background's
         # and its image's slope against the axis without bound): the centres are read off it.
         lit &= _clear_of_silhouette(cam, beam, uv, e1, e2)
