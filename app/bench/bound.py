@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -61,7 +62,7 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
     cam = calibration.camera
     d = beam.direction / np.linalg.norm(beam.direction)
     e1, e2 = perpendicular_basis(d)
-    light = radiance.astype(np.float64) - dark_radiance
+    light = (radiance - dark_radiance).astype(np.float32)
     # Saturated pixels tell nothing; each pixel's noise, quantisation's included.
     var = noise_sigma(radiance, sensor).astype(np.float64) ** 2 + (1.0 / (sensor.grey_levels - 1)) ** 2 / 12
     info_scale = np.where(radiance < 1.0, 1.0 / var, 0.0)
@@ -77,7 +78,8 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
         inside = seen & (uv[:, 0] >= 1) & (uv[:, 1] >= 1) & (uv[:, 0] < cam.width - 2) & (uv[:, 1] < cam.height - 2)
         if not inside.any():
             return Bound(math.inf, math.inf)
-        at = _bilinear(light, uv[inside])
+        seen_px = uv[inside].astype(np.float32)
+        at = cv2.remap(light, seen_px[:, :1], seen_px[:, 1:], cv2.INTER_LINEAR)[:, 0]
         lit = np.zeros(len(points), bool)
         # In the plane's light, not shadowed or hidden: against the stripe's median light, not
         # its brightest (a projector's glint may be many times the rest).
@@ -139,13 +141,6 @@ def _clear_of_silhouette(cam, beam: Beam, uv: np.ndarray, e1: np.ndarray, e2: np
         dist = np.abs(line[0] * rel[:, 1] - line[1] * rel[:, 0]) / np.linalg.norm(line)
         clear &= dist > SILHOUETTE_PX
     return clear
-
-
-def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    x0, y0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-    fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
-    return ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
-            + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
 
 
 def _information(light: np.ndarray, info_scale: np.ndarray, uv: np.ndarray, gen: np.ndarray) -> np.ndarray:

@@ -284,8 +284,8 @@ def _frame(name: str, variant: str, rig: Rig, scene: Scene, beams: tuple[Beam, .
 
 def informative(bound: Bound) -> bool:
     """Whether a frame carries what a found beam needs: its information bound within the
-    accuracy at two sigmas, as the pipeline's own limits for a found beam are."""
-    return bound.direction_deg <= ACCURACY_DEG / 2 and bound.position_mm <= ACCURACY_MM / 2
+    pipeline's own limits for a found beam (the accuracy at two sigmas)."""
+    return bound.direction_deg <= Pipeline.max_direction_sigma_deg and bound.position_mm <= Pipeline.max_position_sigma_mm
 
 
 @dataclass
@@ -441,7 +441,8 @@ def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
             "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named). "
             f"Information allows: of those, the beams whose information bound (the least sigmas any estimator of the "
             f"stripes' positions could reach on that frame's noise-free light and its noise: app/bench/bound.py) is "
-            f"within the accuracy at two sigmas ({ACCURACY_DEG / 2:g} deg, {ACCURACY_MM / 2:g} mm): where it is not, no "
+            f"within the accuracy at two sigmas ({Pipeline.max_direction_sigma_deg:g} deg, "
+            f"{Pipeline.max_position_sigma_mm:g} mm): where it is not, no "
             "estimator could find the beam right (brighter stripes would).",
             "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
     table, ok = format_stress(evaluate_stress(frames))
