@@ -17,10 +17,16 @@ from typing import Callable
 
 import serial
 
+try:
+    from termios import error as TermiosError  # a tty's drain on a closed descriptor (not an OSError)
+except ImportError:  # not POSIX: no termios
+    TermiosError = OSError
+
 BACKOFF_S = (0.1, 2.0)  # the first and the longest wait between attempts to reopen
 # A port closed under a read or a write fails with these, besides pyserial's own
-# (its select on a closed descriptor: ValueError, TypeError, AttributeError).
-PORT_FAILURES = (OSError, serial.SerialException, TypeError, ValueError, AttributeError)
+# (its select on a closed descriptor: ValueError, TypeError, AttributeError; its flush on
+# one: termios' error).
+PORT_FAILURES = (OSError, TermiosError, serial.SerialException, TypeError, ValueError, AttributeError)
 
 
 class LinkError(RuntimeError):

@@ -286,3 +286,23 @@ def test_restarted_host_continues_after_the_last_sequence_number(station):
         assert _completed(ctl) == [first.seq, move.seq]
     finally:
         fresh.close()
+
+
+def test_a_port_that_fails_under_the_heartbeat_does_not_end_it(station):
+    """A tty closed under a write fails in its drain with termios' error, which is not an
+    OSError: the heartbeat (and the e-stop byte, the same write) takes it as the port's
+    failure, and beats on."""
+    termios = pytest.importorskip("termios")
+    ctl, link, _ = station
+    port = link._line._port
+    failed = threading.Event()
+
+    def flush():
+        failed.set()
+        raise termios.error(9, "Bad file descriptor")
+
+    port.flush = flush
+    assert failed.wait(5.0), "no heartbeat reached the port"
+    del port.flush  # the port's own again
+    assert "heartbeat" in link.last_error and "Bad file descriptor" in link.last_error
+    assert link._heartbeat.is_alive()
