@@ -71,6 +71,7 @@ def _finite_difference_bound_deg(scene, beam) -> float:
     return math.degrees(math.sqrt(cov[0, 0] + cov[1, 1]))
 
 
+@pytest.mark.slow  # eighteen renders
 def test_the_bound_agrees_with_finite_differences_of_the_renderer(faint, station):
     scene, beams, radiance, dark = faint
     beam = beams[0]
