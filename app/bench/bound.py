@@ -43,9 +43,10 @@ class Bound(NamedTuple):
     position_mm: float  # of the axis at its light planes, the larger of the two
 
 
-def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radiance: np.ndarray,
-                      dark_radiance: np.ndarray, *, radius_given: bool) -> Bound:
-    """The Cramer-Rao bound of a beam's axis from its stripes' positions in one frame.
+def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, radiance: np.ndarray,
+                       dark_radiance: np.ndarray) -> dict[bool, Bound]:
+    """The Cramer-Rao bound of a beam's axis from its stripes' positions in one frame, with
+    its radius given (True) and free (False): one Fisher information, two unknowns' sets.
 
     Args:
         beam: The true beam.
@@ -54,11 +55,11 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
         radiance: (H, W) the frame's noise-free radiance, every projector on
             (``render_radiance``); its light less ``dark_radiance`` is the projectors'.
         dark_radiance: (H, W) the same with every projector off.
-        radius_given: Whether the radius is known (else it is one more unknown).
 
     Returns:
-        The bound; infinite where the stripes do not fix the axis (a plane's stripe unseen).
+        The bounds; infinite where the stripes do not fix the axis (a plane's stripe unseen).
     """
+    unbounded = {given: Bound(math.inf, math.inf) for given in (True, False)}
     cam = calibration.camera
     d = beam.direction / np.linalg.norm(beam.direction)
     e1, e2 = perpendicular_basis(d)
@@ -77,7 +78,7 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
         uv = cam.project(points)
         inside = seen & (uv[:, 0] >= 1) & (uv[:, 1] >= 1) & (uv[:, 0] < cam.width - 2) & (uv[:, 1] < cam.height - 2)
         if not inside.any():
-            return Bound(math.inf, math.inf)
+            return unbounded
         seen_px = uv[inside].astype(np.float32)
         at = cv2.remap(light, seen_px[:, :1], seen_px[:, 1:], cv2.INTER_LINEAR)[:, 0]
         lit = np.zeros(len(points), bool)
@@ -89,7 +90,7 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
         lit &= _clear_of_silhouette(cam, beam, uv, e1, e2)
         points, uv, radial_k, t = points[lit], uv[lit], radial[lit], t[lit]
         if len(points) < 3:
-            return Bound(math.inf, math.inf)
+            return unbounded
         # One point per pixel of image arc: the pixels' information is shared out among them.
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(uv, axis=0), axis=1))])
         pick = np.unique(np.searchsorted(arc, np.arange(0.0, arc[-1], 1.0)))
@@ -111,14 +112,17 @@ def information_bound(beam: Beam, calibration: Calibration, sensor: Sensor, radi
         levers.append(float(((plane.offset_mm - beam.centre_mm @ plane.normal) / (plane.normal @ d))))
     a = np.concatenate(rows)
     fisher = a.T @ a
-    n = 4 if radius_given else 5
-    try:
-        cov = np.linalg.inv(fisher[:n, :n])[:4, :4]
-    except np.linalg.LinAlgError:
-        return Bound(math.inf, math.inf)
     lever = np.array(levers)
-    pos = cov[2, 2] + cov[3, 3] + 2 * lever * (cov[0, 2] + cov[1, 3]) + lever ** 2 * (cov[0, 0] + cov[1, 1])
-    return Bound(math.degrees(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))), float(np.sqrt(np.maximum(pos, 0.0)).max()))
+    bounds = {}
+    for given, n in ((True, 4), (False, 5)):  # the radius is the fifth unknown
+        try:
+            cov = np.linalg.inv(fisher[:n, :n])[:4, :4]
+        except np.linalg.LinAlgError:
+            return unbounded
+        pos = cov[2, 2] + cov[3, 3] + 2 * lever * (cov[0, 2] + cov[1, 3]) + lever ** 2 * (cov[0, 0] + cov[1, 1])
+        bounds[given] = Bound(math.degrees(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
+                              float(np.sqrt(np.maximum(pos, 0.0)).max()))
+    return bounds
 
 
 def _clear_of_silhouette(cam, beam: Beam, uv: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from app.bench.bound import Bound, information_bound
+from app.bench.bound import Bound, information_bounds
 from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
 from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, Pipeline
@@ -277,8 +277,7 @@ def _frame(name: str, variant: str, rig: Rig, scene: Scene, beams: tuple[Beam, .
     radiance, dark_radiance = render_radiance(scene), render_radiance(scene, frozenset())
     image = store(expose(radiance, scene.sensor, rng), scene.sensor)
     dark_img = store(expose(dark_radiance, scene.sensor, rng), scene.sensor) if dark else None
-    bounds = {b.label: {given: information_bound(b, rig.calibration, scene.sensor, radiance, dark_radiance,
-                                                 radius_given=given) for given in (True, False)} for b in beams}
+    bounds = {b.label: information_bounds(b, rig.calibration, scene.sensor, radiance, dark_radiance) for b in beams}
     return Frame(name, variant, rig, beams, image, dark_img, bounds)
 
 

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.bench.bound import information_bound
+from app.bench.bound import information_bounds
 from vision.geometry import angle_between_deg, perpendicular_basis, unit
 from vision.measure import Pipeline
 from vision.render import render_radiance
@@ -75,7 +75,7 @@ def _finite_difference_bound_deg(scene, beam) -> float:
 def test_the_bound_agrees_with_finite_differences_of_the_renderer(faint, station):
     scene, beams, radiance, dark = faint
     beam = beams[0]
-    bound = information_bound(beam, station.calibration, scene.sensor, radiance, dark, radius_given=True)
+    bound = information_bounds(beam, station.calibration, scene.sensor, radiance, dark)[True]
     direct = _finite_difference_bound_deg(scene, beam)
     # Two ways to the same information (pixels shared among the stripe's points, against the
     # image's own change): within a fifth of each other.
@@ -95,7 +95,7 @@ def test_no_estimator_scatters_less_than_the_bound_and_the_pipeline_comes_near_i
                 d = got.fit.direction
                 errors[truth.label].append(math.radians(angle_between_deg(truth.direction, d if d @ truth.direction > 0 else -d)))
     for truth in beams:
-        bound = information_bound(truth, station.calibration, scene.sensor, radiance, dark, radius_given=True)
+        bound = information_bounds(truth, station.calibration, scene.sensor, radiance, dark)[True]
         e = np.array(errors[truth.label])
         assert len(e) == 40, truth.label
         spread = math.degrees(math.sqrt(np.mean(e ** 2)))  # the direction's RMS error, both tilts
