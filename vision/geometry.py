@@ -144,3 +144,34 @@ class Axis:
     def half_span_mm(self) -> float:
         """Half the distance between the axis' first and last light-plane crossings."""
         return 0.5 * float(np.linalg.norm(self.points_mm[-1] - self.points_mm[0]))
+
+
+def silhouette_distance_px(camera, centre_mm: np.ndarray, direction: np.ndarray, radius_mm: float,
+                           uv: np.ndarray) -> np.ndarray:
+    """How far image points lie from a cylinder's silhouette, px: from the nearer of the
+    images of its two generators whose surface the camera (at the origin) sees edge-on.
+
+    Edge-on where the outward normal ``n = cos e1 + sin e2`` is perpendicular to the ray
+    to its point: ``n . (c + r n) = 0``, i.e. ``cos (c . e1) + sin (c . e2) = -r``.
+    Infinite everywhere when the camera is inside the cylinder.
+
+    Args:
+        camera: Projects camera-frame points to distorted pixels (``Camera.project``).
+        centre_mm, direction, radius_mm: The cylinder (a point of its axis, its direction).
+        uv: (N, 2) distorted pixels.
+    """
+    d = unit(direction)
+    e1, e2 = perpendicular_basis(d)
+    a, b = float(centre_mm @ e1), float(centre_mm @ e2)
+    rho, base = math.hypot(a, b), math.atan2(b, a)
+    dist = np.full(len(uv), np.inf)
+    if rho <= radius_mm:
+        return dist
+    for sign in (1, -1):
+        phi = base + sign * math.acos(-radius_mm / rho)
+        edge = centre_mm + radius_mm * (math.cos(phi) * e1 + math.sin(phi) * e2)
+        ends = camera.project(np.array([edge - 200 * d, edge + 200 * d]))
+        line = ends[1] - ends[0]
+        rel = uv - ends[0]
+        dist = np.minimum(dist, np.abs(line[0] * rel[:, 1] - line[1] * rel[:, 0]) / np.linalg.norm(line))
+    return dist

@@ -20,7 +20,7 @@ import numpy as np
 from vision.axis import CylinderFit, find_corners, fit_cylinder, stripe_contour
 from vision.bias import away_from_gaps, bias_patterns, blur_bias_mm, blur_slope_px, blur_var_bound, texture_shift_px
 from vision.calibration import Calibration
-from vision.geometry import line_plane_intersection, median, perpendicular_basis, unit
+from vision.geometry import line_plane_intersection, median, perpendicular_basis, silhouette_distance_px, unit
 from vision.images import ImageError
 from vision.joining import SHORT_PIECE_POINTS, Candidate, join
 from vision.results import BeamMeasurement, Measurement, PlaneStripe
@@ -31,6 +31,14 @@ METHODS = ("fit", "corners")
 # How right a beam reported found must be: its direction within this many degrees, its axis
 # within this many mm at its light planes.
 ACCURACY_DEG, ACCURACY_MM = 0.1, 0.5
+# A stripe is followed past its detected ends along the fitted cylinder (``Pipeline._followed``)
+# while its profiles' peaks keep at least this share of its median peak, ...
+FOLLOW_LIGHT = 0.3
+# ... their centres lie within this of where the cylinder puts them, px, ...
+FOLLOW_MOVE_PX = 1.0
+# ... and this far from the cylinder's silhouette, px (nearer, its light is cut by it).
+FOLLOW_CLEAR_PX = 2.0
+FOLLOW_MAX_PX = 40.0  # at most this far past each end, px of image arc
 
 
 def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
@@ -62,6 +70,11 @@ def _cylinders(combos) -> str:
     """Candidate cylinders as a refusal names them: radius and middle."""
     return "; ".join(f"radius {np.mean([c.radius_mm for c in combo]):.1f} mm at "
                      f"({', '.join(f'{v:.0f}' for v in _middle(combo))}) mm" for combo in combos)
+
+
+def _leading(mask: np.ndarray) -> int:
+    """How many of ``mask``'s first elements are true, one after another."""
+    return len(mask) if mask.all() else int(np.argmin(mask))
 
 
 def other_objects(radius_given: bool) -> str:
@@ -507,6 +520,88 @@ class Pipeline:
                                skew_mm=skew * sp[k]))
         return out
 
+    def _followed(self, parts: list[PlaneStripe], fit: CylinderFit, image: np.ndarray, dark: np.ndarray | None
+                  ) -> list[PlaneStripe] | None:
+        """The stripes followed past their detected ends along the fitted cylinder, or None
+        where none goes further.
+
+        The detector loses a stripe's ends: where it fades toward the projector's grazing
+        light, and where it turns along the silhouette, within a few pixels of which its
+        ridge is no longer line-like. Those next to the silhouette tell the most of the axis
+        (there a shift along the generator moves the point across the line of sight). The
+        fitted cylinder puts each stripe's curve there (``_curve_past``); it is centred along
+        the generator as the rest, and kept from each end on while its light holds
+        (``FOLLOW_LIGHT``) and its centres stay on the curve (``FOLLOW_MOVE_PX``).
+        """
+        cam = self.calibration.camera
+        d = fit.direction
+        h, w = image.shape
+        out, grown = [], False
+        for part in parts:
+            stripe, plane = part.stripe, part.plane
+            ahead = [self._curve_past(part, end, fit, (h, w)) for end in (0, -1)]
+            candidates = np.concatenate(ahead)
+            if not len(candidates):
+                out.append(part)
+                continue
+            reach = (1.5 * stripe.width_px + 1.0) / 0.4 + 2.0  # the longest profile's half, and a margin
+            x0, y0, x1, y1 = stripe.bbox
+            lo, hi = candidates.min(axis=0) - reach, candidates.max(axis=0) + reach
+            bbox = (max(0, min(x0, int(lo[0]))), max(0, min(y0, int(lo[1]))),
+                    min(w, max(x1, int(hi[0]) + 1)), min(h, max(y1, int(hi[1]) + 1)))
+            roi, room = centring_signal(image, dark, bbox, 0.25 * self.stripe_params.max_width_px)
+            pts_px = np.concatenate([stripe.centre_px, candidates])
+            xy = cam.undistort(pts_px)
+            gen = cam.image_shift(xy, (d[:2] - xy * d[2]) / plane.triangulate(xy)[:, 2:])
+            gen /= np.linalg.norm(gen, axis=1, keepdims=True)
+            n = len(stripe.centre_px)
+            cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen[:n], stripe.normal_px))))
+            centred = centroid_along(roi, pts_px - bbox[:2], gen, (1.5 * stripe.width_px + 1.0) / cos, skews=False,
+                                     albedo_image=room.fine if room is not None and room.textured else None)
+            holds = ((centred.peaks >= FOLLOW_LIGHT * median(centred.peaks[:n]))
+                     & (np.linalg.norm(centred.points_px + bbox[:2] - pts_px, axis=1) <= FOLLOW_MOVE_PX))
+            k0 = _leading(holds[n:n + len(ahead[0])])
+            k1 = _leading(holds[n + len(ahead[0]):])
+            if k0 == 0 and k1 == 0:
+                out.append(part)
+                continue
+            grown = True
+            before, after = ahead[0][:k0][::-1], ahead[1][:k1]
+            centre = np.concatenate([before, stripe.centre_px, after])
+            tangent = np.gradient(centre, axis=0)
+            normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+            normal[k0:k0 + n] = stripe.normal_px
+            peaks = centred.peaks[n:]
+            peak = np.concatenate([peaks[:k0][::-1], stripe.peak, peaks[len(ahead[0]):len(ahead[0]) + k1]])
+            longer = replace(stripe, centre_px=centre, normal_px=normal, peak=peak, bbox=bbox)
+            out.append(replace(part, stripe=longer, centre_px=centre, points_mm=plane.triangulate(cam.undistort(centre))))
+        return out if grown else None
+
+    def _curve_past(self, part: PlaneStripe, end: int, fit: CylinderFit, shape: tuple[int, int]) -> np.ndarray:
+        """Where the fitted cylinder puts a stripe past one of its ends (``end`` 0 or -1):
+        its light plane's ellipse on the cylinder, a pixel of image arc apart, up to
+        ``FOLLOW_MAX_PX``, on the side the camera sees, in the image and ``FOLLOW_CLEAR_PX``
+        or more from the cylinder's silhouette. (M, 2) distorted pixels, nearest the end first."""
+        cam, plane, d = self.calibration.camera, part.plane, fit.direction
+        e1, e2 = perpendicular_basis(d)
+        h, w = shape
+        inner = min(4, len(part.points_mm) - 1) if end == 0 else max(-5, -len(part.points_mm))
+        q = part.points_mm[[end, inner]] - fit.point_mm
+        phi = np.arctan2(q @ e2, q @ e1)
+        # Steps of 0.2 deg (under a pixel of arc on the stations' beams) up to 60 deg on.
+        step = math.copysign(math.radians(0.2), math.remainder(float(phi[0] - phi[1]), 2 * math.pi))
+        radial = np.outer(np.cos(phi[0] + step * np.arange(1, 301)), e1) + np.outer(np.sin(phi[0] + step * np.arange(1, 301)), e2)
+        on = fit.point_mm + fit.radius_mm * radial
+        pts = on + ((plane.offset_mm - on @ plane.normal) / (plane.normal @ d))[:, None] * d
+        uv = cam.project(pts)
+        good = ((np.einsum("ij,ij->i", radial, -pts) > 0)
+                & (silhouette_distance_px(cam, fit.point_mm, d, fit.radius_mm, uv) > FOLLOW_CLEAR_PX)
+                & (uv[:, 0] >= 2) & (uv[:, 1] >= 2) & (uv[:, 0] < w - 3) & (uv[:, 1] < h - 3))
+        uv = np.concatenate([part.stripe.centre_px[[end]], uv[:_leading(good)]])
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(uv, axis=0), axis=1))])
+        return uv[np.unique(np.searchsorted(arc, np.arange(1.0, min(arc[-1], FOLLOW_MAX_PX) + 1e-9)))]
+
     @staticmethod
     def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_px: np.ndarray, gen: np.ndarray,
                  half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool) -> tuple[Centred, float]:
@@ -559,6 +654,7 @@ class Pipeline:
         centres = np.array([c.centre_mm for c in combo])
         d0, p0 = unit(centres[-1] - centres[0]), centres.mean(axis=0)
         fixed = self.radius_mm is not None
+        detected = parts
         parts = self._recentre(parts, p0, d0, image, dark)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)
         if short is not None:
@@ -567,12 +663,16 @@ class Pipeline:
                 f"once its ends are dropped): something hides it, or the beam is at the edge of the image or of "
                 f"the light, or dirt or faint light breaks it up; clear the view of that stripe or bring the beam "
                 f"into the middle of the view; {remedy}"))
-        fit = fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0, radius_fixed=fixed,
-                           weights=np.concatenate([p.weights for p in parts]), runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
-                           # Free, the radius takes up a stripe's common offset (the radius and
-                           # the depth trade off on an arc seen from the front) and blur's bias
-                           # grows many times; given, it stays a bias of its own size.
-                           bias_mm=bias_patterns(parts))
+        fit = self._fit(parts, p0, d0, r0)
+        if fit.rms_mm <= self.max_rms_fraction * fit.radius_mm and self._uncertain_at(fit, planes)[2]:
+            # Too uncertain from the stripes as detected: each followed on along the fitted
+            # cylinder, centred anew about its axis and fitted again.
+            longer = self._followed(detected, fit, image, dark)
+            if longer is not None:
+                grown = self._recentre(longer, fit.point_mm, fit.direction, image, dark)
+                refit = self._fit(grown, fit.point_mm, fit.direction, fit.radius_mm)
+                if refit.rms_mm <= self.max_rms_fraction * refit.radius_mm:
+                    parts, fit = grown, refit
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
@@ -584,11 +684,9 @@ class Pipeline:
             if dark is None and TAKE_DARK not in why:  # texture or dirt bend a lit-only frame's stripes too
                 why += f"; if the beam is textured or dirty, {TAKE_DARK}"
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
-        axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
-                                for p in planes])
-        at_planes = fit.sigma_at_mm(axis_points)
+        axis_points, at_planes, uncertain = self._uncertain_at(fit, planes)
         sigma_points = float(at_planes.max())
-        if fit.direction_sigma_deg > self.max_direction_sigma_deg or sigma_points > self.max_position_sigma_mm:
+        if uncertain:
             why = self._uncertain_why(fit, axis_points, remedy, dark is not None)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
@@ -599,6 +697,25 @@ class Pipeline:
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
             radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
             position_sigma_mm=fit.position_sigma_mm, axis_points_sigma_mm=at_planes, stripes=tuple(parts), fit=fit)
+
+    def _uncertain_at(self, fit: CylinderFit, planes) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Where the fitted axis crosses the light planes, its sigmas there, mm, and whether
+        the fit is too uncertain to act on (``max_direction_sigma_deg``, ``max_position_sigma_mm``)."""
+        axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
+                                for p in planes])
+        at_planes = fit.sigma_at_mm(axis_points)
+        return axis_points, at_planes, bool(fit.direction_sigma_deg > self.max_direction_sigma_deg
+                                            or at_planes.max() > self.max_position_sigma_mm)
+
+    def _fit(self, parts: list[PlaneStripe], p0: np.ndarray, d0: np.ndarray, r0: float) -> CylinderFit:
+        """The cylinder through the stripes' points, from the axis ``p0, d0`` and radius ``r0``."""
+        return fit_cylinder(np.concatenate([p.points_mm for p in parts]), p0, d0, r0,
+                            radius_fixed=self.radius_mm is not None, weights=np.concatenate([p.weights for p in parts]),
+                            runs=np.repeat(np.arange(len(parts)), [len(p.points_mm) for p in parts]),
+                            # Free, the radius takes up a stripe's common offset (the radius and
+                            # the depth trade off on an arc seen from the front) and blur's bias
+                            # grows many times; given, it stays a bias of its own size.
+                            bias_mm=bias_patterns(parts))
 
     def _uncertain_why(self, fit: CylinderFit, axis_points: np.ndarray, remedy: str, dark_given: bool) -> str:
         """Why a fit is too uncertain, and its remedy. Where what the stripes' own scatter

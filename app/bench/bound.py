@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vision.calibration import Calibration
-from vision.geometry import perpendicular_basis
+from vision.geometry import perpendicular_basis, silhouette_distance_px
 from vision.render import Beam
 from vision.sensor import Sensor, noise_sigma
 
@@ -87,7 +87,7 @@ def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, rad
         lit[np.flatnonzero(inside)] = at > 0.1 * max(float(np.median(at)), 1e-9)
         # Near the silhouette a stripe's light is cut by it (its pixels partly the background's
         # and its image's slope against the axis without bound): the centres are read off it.
-        lit &= _clear_of_silhouette(cam, beam, uv, e1, e2)
+        lit &= silhouette_distance_px(cam, beam.centre_mm, d, beam.radius_mm, uv) > SILHOUETTE_PX
         points, uv, radial_k, t = points[lit], uv[lit], radial[lit], t[lit]
         if len(points) < 3:
             return unbounded
@@ -123,28 +123,6 @@ def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, rad
         bounds[given] = Bound(math.degrees(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
                               float(np.sqrt(np.maximum(pos, 0.0)).max()))
     return bounds
-
-
-def _clear_of_silhouette(cam, beam: Beam, uv: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
-    """Which image points lie farther than ``SILHOUETTE_PX`` from both lines of the beam's
-    silhouette (the images of its generators whose surface is seen edge-on)."""
-    c, d, r = beam.centre_mm, beam.direction / np.linalg.norm(beam.direction), beam.radius_mm
-    # Edge-on where the outward normal is perpendicular to the ray from the camera (at the origin):
-    # n . (c + r n) = 0 with n = cos e1 + sin e2, i.e. cos (c . e1) + sin (c . e2) = -r.
-    a, b = float(c @ e1), float(c @ e2)
-    rho, base = math.hypot(a, b), math.atan2(b, a)
-    clear = np.ones(len(uv), bool)
-    if rho <= r:
-        return clear
-    for sign in (1, -1):
-        phi = base + sign * math.acos(-r / rho)
-        n = math.cos(phi) * e1 + math.sin(phi) * e2
-        ends = cam.project(np.array([c + r * n - 200 * d, c + r * n + 200 * d]))
-        line = ends[1] - ends[0]
-        rel = uv - ends[0]
-        dist = np.abs(line[0] * rel[:, 1] - line[1] * rel[:, 0]) / np.linalg.norm(line)
-        clear &= dist > SILHOUETTE_PX
-    return clear
 
 
 def _information(light: np.ndarray, info_scale: np.ndarray, uv: np.ndarray, gen: np.ndarray) -> np.ndarray:

@@ -1,12 +1,13 @@
 """Rendered scenes measured end to end; truth comes from the scene, never from the pipeline."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from vision.geometry import angle_between_deg, distance_to_line
-from vision.measure import GIVE_RADIUS, Pipeline
+from vision.geometry import angle_between_deg, distance_to_line, silhouette_distance_px
+from vision.measure import ACCURACY_DEG, FOLLOW_CLEAR_PX, GIVE_RADIUS, Pipeline
 from vision.render import render
 from vision.rigs import misaligned_beam, thesis_angles_deg
 
@@ -321,3 +322,69 @@ def test_a_refusal_names_only_the_remedies_the_frame_did_not_have():
             said = surface_remedies(radius_given=given, dark_given=dark)
             assert "clean the beam" in said and (DARK_FRAME in said) == (not dark) and (radius in said) == (not given)
         assert (radius in other_objects(given)) == (not given)
+
+
+def _followed_points(part, detected) -> int:
+    """How many of a fitted stripe's points lie past the detection it grew from (0 when it
+    is the detection itself)."""
+    grown = part.stripe.centre_px
+    for raw in detected:
+        n = len(raw.centre_px)
+        for k in range(len(grown) - n + 1):
+            if np.array_equal(grown[k:k + n], raw.centre_px):
+                return len(grown) - n
+    raise AssertionError("a fitted stripe that no detection is part of")
+
+
+def _off_curve_px(part, truth, camera) -> np.ndarray:
+    """Each fitted centre's distance from the true stripe along the generator, px: its
+    triangulated point's radial distance from the true surface, over how far a pixel's
+    shift there moves it (the true beam's geometry alone)."""
+    d = truth.direction / np.linalg.norm(truth.direction)
+
+    def off_axis(p):
+        q = p - truth.centre_mm
+        return np.linalg.norm(q - np.outer(q @ d, d), axis=1)
+
+    uv = part.centre_px
+    pts = part.plane.triangulate(camera.undistort(uv))
+    gen = camera.project(pts + d) - uv
+    gen /= np.linalg.norm(gen, axis=1, keepdims=True)
+    moved = part.plane.triangulate(camera.undistort(uv + 0.5 * gen))
+    return (off_axis(pts) - truth.radius_mm) / ((off_axis(moved) - off_axis(pts)) / 0.5)
+
+
+def test_faint_stripes_are_followed_toward_the_silhouette_and_stay_on_the_beam(station):
+    """Stripes some 20 grey levels over a bright room (the stress set's faintest measurable)
+    leave a fit too uncertain; followed along the fitted cylinder, they reach toward the
+    silhouette, every centre stays on the true stripe and what is found is right."""
+    pipeline = Pipeline(station.calibration, radius_mm=station.beam_radius_mm)
+    cam = station.calibration.camera
+    followed = 0
+    for seed in (4, 9, 16):
+        rng = np.random.default_rng(seed)
+        beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
+        scene = station.scene(beams, ambient=0.8)
+        scene = replace(scene, projectors=tuple(replace(p, power=20 / 255 / (0.8 * 0.7)) for p in scene.projectors))
+        m = pipeline.measure(render(scene, rng))
+        for truth in beams:
+            got = m.beam(truth.label)
+            for part in got.stripes:
+                followed += _followed_points(part, m.stripes)
+                # At this light a centre's noise is up to half a pixel at a stripe's faint end
+                # (its information bound there); a point followed off the beam would be off by
+                # many pixels.
+                assert np.abs(_off_curve_px(part, truth, cam)).max() < 2.0, (seed, truth.label, part.plane.name)
+                assert silhouette_distance_px(cam, truth.centre_mm, truth.direction, truth.radius_mm,
+                                              part.centre_px).min() > FOLLOW_CLEAR_PX - 0.5
+            if got.found:
+                angle = angle_between_deg(truth.direction, got.direction)
+                assert angle < ACCURACY_DEG and angle < 4 * got.direction_sigma_deg, (seed, truth.label, angle)
+    assert followed >= 24  # two points a stripe on average, twelve stripes
+
+
+def test_stripes_of_a_certain_fit_are_not_followed(station, station_frame):
+    image, _ = station_frame
+    m = Pipeline(station.calibration, radius_mm=station.beam_radius_mm).measure(image)
+    assert all(b.found for b in m.beams)
+    assert all(_followed_points(part, m.stripes) == 0 for b in m.beams for part in b.stripes)
