@@ -209,7 +209,7 @@ def camera_rays(camera: Camera, supersample: int) -> np.ndarray:
     return rays
 
 
-def _hit_beam(beam: Beam, origin: np.ndarray, rays: np.ndarray, t_max: np.ndarray) -> np.ndarray:
+def hit_beam(beam: Beam, origin: np.ndarray, rays: np.ndarray, t_max: np.ndarray) -> np.ndarray:
     """Nearest positive ray parameter where each ray meets the solid beam (inf: miss).
 
     Rays are ``origin + t * rays``; ``t_max`` bounds the search (e.g. 1 for shadow segments).
@@ -468,7 +468,7 @@ def _radiance_band(scene: Scene, lit: frozenset[str] | None, grid: np.ndarray, r
         if y1 <= y0 or x1 <= x0:
             continue
         block = band[y0:y1, x0:x1].reshape(-1, 3)
-        t = _hit_beam(beam, origin, block, np.full(len(block), np.inf)).reshape(y1 - y0, x1 - x0)
+        t = hit_beam(beam, origin, block, np.full(len(block), np.inf)).reshape(y1 - y0, x1 - x0)
         sub_t, sub_id = t_hit[y0:y1, x0:x1], hit_id[y0:y1, x0:x1]
         closer = t < sub_t
         sub_t[closer] = t[closer]
@@ -556,7 +556,7 @@ def _radiance_band(scene: Scene, lit: frozenset[str] | None, grid: np.ndarray, r
         start = pm + 1e-4 * nm
         seg = proj.position_mm - start
         for beam in scene.beams:
-            blocked = np.isfinite(_hit_beam(beam, start, seg, np.ones(len(seg))))
+            blocked = np.isfinite(hit_beam(beam, start, seg, np.ones(len(seg))))
             cos_in[blocked] = 0
         radiance[idx[m]] += proj.power * albedo[m] * profile * cos_in
         sm = shiny[m]

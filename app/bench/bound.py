@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from vision.calibration import Calibration
 from vision.geometry import perpendicular_basis, silhouette_distance_px
-from vision.render import Beam
+from vision.render import Beam, camera_rays, hit_beam
 from vision.sensor import Sensor, noise_sigma
 
 SAMPLES = 4096  # points around the beam's circumference at which each plane's stripe is sampled
@@ -44,7 +44,7 @@ class Bound(NamedTuple):
 
 
 def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, radiance: np.ndarray,
-                       dark_radiance: np.ndarray) -> dict[bool, Bound]:
+                       dark_radiance: np.ndarray, others: tuple[Beam, ...] = ()) -> dict[bool, Bound]:
     """The Cramer-Rao bound of a beam's axis from its stripes' positions in one frame, with
     its radius given (True) and free (False): one Fisher information, two unknowns' sets.
 
@@ -55,6 +55,9 @@ def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, rad
         radiance: (H, W) the frame's noise-free radiance, every projector on
             (``render_radiance``); its light less ``dark_radiance`` is the projectors'.
         dark_radiance: (H, W) the same with every projector off.
+        others: The scene's other solids (a finger, a tube, a bolt): the stripe's points
+            they hide from the camera tell nothing of it, nor do the pixels they fill, lit
+            by the same plane as they may be.
 
     Returns:
         The bounds; infinite where the stripes do not fix the axis (a plane's stripe unseen).
@@ -88,6 +91,8 @@ def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, rad
         # Near the silhouette a stripe's light is cut by it (its pixels partly the background's
         # and its image's slope against the axis without bound): the centres are read off it.
         lit &= silhouette_distance_px(cam, beam.centre_mm, d, beam.radius_mm, uv) > SILHOUETTE_PX
+        for other in others:  # the ray from the camera to the point meets the other first
+            lit &= ~np.isfinite(hit_beam(other, np.zeros(3), points, np.ones(len(points))))
         points, uv, radial_k, t = points[lit], uv[lit], radial[lit], t[lit]
         if len(points) < 3:
             return unbounded
@@ -102,7 +107,7 @@ def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, rad
         moved = plane.triangulate(cam.undistort(uv + 0.5 * gen))
         off = moved - beam.centre_mm
         mm_per_px = (np.linalg.norm(off - np.outer(off @ d, d), axis=1) - beam.radius_mm) / 0.5
-        info = _information(light, info_scale, uv, gen)
+        info = _information(light, info_scale, uv, gen, cam, beam, others)
         # The radial residual's change with each unknown: two tilts of the direction (about
         # the beam's centre), two offsets across it, and the radius.
         jac = np.stack([-t * (radial_k @ e1), -t * (radial_k @ e2), -(radial_k @ e1), -(radial_k @ e2),
@@ -125,10 +130,12 @@ def information_bounds(beam: Beam, calibration: Calibration, sensor: Sensor, rad
     return bounds
 
 
-def _information(light: np.ndarray, info_scale: np.ndarray, uv: np.ndarray, gen: np.ndarray) -> np.ndarray:
+def _information(light: np.ndarray, info_scale: np.ndarray, uv: np.ndarray, gen: np.ndarray, cam, beam: Beam,
+                 others: tuple[Beam, ...]) -> np.ndarray:
     """Each stripe point's Fisher information on its shift along the generator, 1/px^2:
-    over the pixels nearer it than any other point (within ``REACH_PX``), the light's slope
-    along its generator squared, over the pixel's noise variance."""
+    over the pixels nearer it than any other point (within ``REACH_PX``) whose ray meets the
+    beam before any of ``others``, the light's slope along its generator squared, over the
+    pixel's noise variance."""
     h, w = light.shape
     x0, y0 = (np.floor(uv.min(axis=0) - REACH_PX)).astype(int)
     x1, y1 = (np.ceil(uv.max(axis=0) + REACH_PX)).astype(int)
@@ -143,4 +150,9 @@ def _information(light: np.ndarray, info_scale: np.ndarray, uv: np.ndarray, gen:
     g = gen[nearest[near]]
     slope = gx.ravel()[near] * g[:, 0] + gy.ravel()[near] * g[:, 1]
     per_pixel = slope * slope * info_scale[y0:y1 + 1, x0:x1 + 1].ravel()[near]
+    if others:
+        rays = camera_rays(cam, 1)[y0:y1 + 1, x0:x1 + 1].reshape(-1, 3)[near]
+        t = hit_beam(beam, np.zeros(3), rays, np.full(len(rays), np.inf))
+        for other in others:
+            per_pixel[hit_beam(other, np.zeros(3), rays, t) < t] = 0.0
     return np.bincount(nearest[near], weights=per_pixel, minlength=len(uv))

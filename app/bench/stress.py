@@ -277,7 +277,8 @@ def _frame(name: str, variant: str, rig: Rig, scene: Scene, beams: tuple[Beam, .
     radiance, dark_radiance = render_radiance(scene), render_radiance(scene, frozenset())
     image = store(expose(radiance, scene.sensor, rng), scene.sensor)
     dark_img = store(expose(dark_radiance, scene.sensor, rng), scene.sensor) if dark else None
-    bounds = {b.label: information_bounds(b, rig.calibration, scene.sensor, radiance, dark_radiance) for b in beams}
+    bounds = {b.label: information_bounds(b, rig.calibration, scene.sensor, radiance, dark_radiance,
+                                          tuple(o for o in scene.beams if o.label != b.label)) for b in beams}
     return Frame(name, variant, rig, beams, image, dark_img, bounds)
 
 

@@ -15,7 +15,7 @@ import pytest
 from app.bench.bound import information_bounds
 from vision.geometry import angle_between_deg, perpendicular_basis, unit
 from vision.measure import Pipeline
-from vision.render import render_radiance
+from vision.render import Beam, render_radiance
 from vision.rigs import misaligned_beam
 from vision.sensor import expose, noise_sigma
 
@@ -71,14 +71,30 @@ def _finite_difference_bound_deg(scene, beam) -> float:
     return math.degrees(math.sqrt(cov[0, 0] + cov[1, 1]))
 
 
-@pytest.mark.slow  # eighteen renders
-def test_the_bound_agrees_with_finite_differences_of_the_renderer(faint, station):
-    scene, beams, radiance, dark = faint
+def _fingered(faint, station):
+    """The faint frame with a 5 mm rod (a gripper's finger) in front of the first beam's
+    first stripe, across it, in that stripe's light plane: lit by it, hiding part of the
+    stripe and shadowing more. The scene, its light and the finger."""
+    scene, beams, _, _ = faint
     beam = beams[0]
-    bound = information_bounds(beam, station.calibration, scene.sensor, radiance, dark)[True]
+    plane = station.calibration.planes_of(beam.label)[0]
+    crossing = beam.centre_mm + (plane.offset_mm - plane.normal @ beam.centre_mm) / (plane.normal @ beam.direction) * beam.direction
+    toward = unit(-unit(crossing) + (unit(crossing) @ plane.normal) * plane.normal)  # to the camera, in the plane
+    finger = Beam("finger", crossing + (beam.radius_mm + 5.0 + 10.0) * toward, plane.normal, 5.0, 60.0, albedo=0.7)
+    scene = replace(scene, beams=scene.beams + (finger,))
+    return scene, beams, render_radiance(scene), render_radiance(scene, frozenset()), (finger,)
+
+
+@pytest.mark.slow  # eighteen renders each
+@pytest.mark.parametrize("fingered", [False, True], ids=["clear", "a lit finger in front"])
+def test_the_bound_agrees_with_finite_differences_of_the_renderer(faint, station, fingered):
+    scene, beams, radiance, dark, others = _fingered(faint, station) if fingered else (*faint, ())
+    beam = beams[0]
+    bound = information_bounds(beam, station.calibration, scene.sensor, radiance, dark, others)[True]
     direct = _finite_difference_bound_deg(scene, beam)
     # Two ways to the same information (pixels shared among the stripe's points, against the
-    # image's own change): within a fifth of each other.
+    # image's own change, which a finger in front keeps as the beam moves): within a fifth
+    # of each other.
     assert 0.8 < bound.direction_deg / direct < 1.25, (bound, direct)
 
 
