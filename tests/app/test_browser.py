@@ -38,10 +38,10 @@ def server(tmp_path_factory):
         # A busy machine may hold the simulated camera's frames up past 1.5 s: these tests
         # are about the page, not the frame watchdog (tests/app/test_safety.py has that).
         'max_frame_age_s = 10.0\n'
-        # 6 frames/s, not 15: the page's tests need frames, not many, and the station takes
-        # less of the cores from the tests running beside them (at 10 it took 49 s of CPU
-        # over this module, at 6 41 s, the module 5 s quicker alone).
-        '[camera]\nrate_hz = 6.0\n')
+        # 3 frames/s, not 15: the page's tests need frames, not many, and the station takes
+        # less of the cores from the tests running beside them (the module alone, with its
+        # browser and server: 74 s of CPU at 6 frames/s, 52 s at 3, and 10 s quicker).
+        '[camera]\nrate_hz = 3.0\n')
     port = free_port(with_next=True)  # serve puts viser on the next
     env = dict(os.environ, TRUSSALIGN_OPERATOR_TOKEN="operator-token-0001", TRUSSALIGN_VIEWER_TOKEN="viewer-token-00001",
                TRUSSALIGN_ADMIN_TOKEN="admin-token-000001")
