@@ -102,7 +102,7 @@ def texture_shift_px(points_mm: np.ndarray, light: np.ndarray, width_px: np.ndar
 
     The albedo along the stripe is seen in the stripe's own light, its profiles' peaks, and
     where a dark frame shows the surface, in the room's light (``room_light_along``); which
-    view tells what is ``Pipeline._centred``'s (a projector's glint is in the peaks, not in
+    view tells what is ``vision.centring._centred``'s (a projector's glint is in the peaks, not in
     the room's light). Where the albedo was divided out (``centroid_along``) the peaks bound
     what is left.
 

@@ -39,7 +39,7 @@ class PlaneStripe:
     blur_mm: np.ndarray | None = None
     # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
     # its profiles' mean skew, what dividing by the albedo moved them and what texture may
-    # move it by (``Pipeline._recentre``, ``vision.bias.texture_shift_px``): a shift no residual shows.
+    # move it by (``vision.centring.recentre``, ``vision.bias.texture_shift_px``): a shift no residual shows.
     skew_mm: np.ndarray | None = None
 
 

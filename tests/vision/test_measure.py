@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from vision.geometry import angle_between_deg, distance_to_line, silhouette_distance_px
-from vision.measure import ACCURACY_DEG, FOLLOW_CLEAR_PX, GIVE_RADIUS, Pipeline
+from vision.centring import FOLLOW_CLEAR_PX
+from vision.measure import ACCURACY_DEG, GIVE_RADIUS, Pipeline
 from vision.render import render
 from vision.rigs import misaligned_beam, thesis_angles_deg
 
