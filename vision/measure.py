@@ -365,7 +365,8 @@ class Pipeline:
             cands = [c for c in candidates[plane.name] if used.isdisjoint(c.pieces)]
             if not cands:
                 return math.inf, None, (f"stripe of plane {plane.name} not found: is projector {plane.name} on, "
-                                        "and the beam in its light and in the camera's view?"), None
+                                        "the beam in its light and in the camera's view, and nothing in front of "
+                                        "the stripe or shading it (a gripper, a bracket)?"), None
             per_plane.append(cands)
         combos = [combo for combo in itertools.product(*per_plane)
                   if len({i for c in combo for i in c.pieces}) == sum(len(c.pieces) for c in combo)
