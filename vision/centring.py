@@ -18,7 +18,7 @@ from vision.axis import CylinderFit
 from vision.bias import away_from_gaps, blur_bias_mm, blur_slope_px, blur_var_bound, texture_shift_px
 from vision.geometry import median, perpendicular_basis, silhouette_distance_px
 from vision.results import PlaneStripe
-from vision.stripes import Centred, RoomLight, centring_signal, centroid_along, room_light_along
+from vision.stripes import Centred, RoomLight, Stripe, centring_signal, centroid_along, room_light_along
 
 # A stripe is followed past its detected ends along the fitted cylinder (``follow``)
 # while its profiles' peaks keep at least this share of its median peak, ...
@@ -28,6 +28,7 @@ FOLLOW_MOVE_PX = 1.0
 # ... and this far from the cylinder's silhouette, px (nearer, its light is cut by it).
 FOLLOW_CLEAR_PX = 2.0
 FOLLOW_MAX_PX = 40.0  # at most this far past each end, px of image arc
+MIN_COS = 0.4  # a stripe's profile along the generator at most 1 / MIN_COS times its width across
 
 
 def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarray, image: np.ndarray,
@@ -48,22 +49,13 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     generator (from the triangulation, about the starting axis ``point_mm, direction``).
     """
     cam = camera
-    x = np.concatenate([p.points_mm for p in parts])
-    # The generator's image direction at each point: the lens applied to the change of
-    # (x/z, y/z) along the axis direction.
-    xy = x[:, :2] / x[:, 2:]
-    gens = cam.image_shift(xy, (direction[:2] - xy * direction[2]) / x[:, 2:])
-    px_per_mm = np.linalg.norm(gens, axis=1)  # along the generator
-    gens /= px_per_mm[:, None]
+    gens, px_per_mm = _generators(cam, np.concatenate([p.points_mm for p in parts]), direction)
     counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
     centres, peaks, dirs, cosines, skews, blurs = [], [], [], [], [], []
     for part, gen, scale in zip(parts, np.split(gens, counts), np.split(px_per_mm, counts)):
         stripe = part.stripe
-        cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
+        cos, half = _profile(stripe, gen)
         cosines.append(cos)
-        # The profile along the generator spans the stripe's width over cos; reach past
-        # it on both sides so that the baseline is taken off the stripe.
-        half = (1.5 * stripe.width_px + 1.0) / cos
         x0, y0 = stripe.bbox[:2]
         roi, room = centring_signal(image, dark, stripe.bbox, 0.25 * max_width_px)
         # Near a broken stripe's gaps the sampled profile runs off the piece: drop them.
@@ -110,7 +102,7 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     return out
 
 def follow(parts: list[PlaneStripe], fit: CylinderFit, image: np.ndarray, dark: np.ndarray | None, *, camera,
-       max_width_px: float, radius_given: bool) -> list[PlaneStripe] | None:
+       max_width_px: float) -> list[PlaneStripe] | None:
     """The stripes followed past their detected ends along the fitted cylinder, or None
     where none goes further.
 
@@ -133,19 +125,16 @@ def follow(parts: list[PlaneStripe], fit: CylinderFit, image: np.ndarray, dark: 
         if not len(candidates):
             out.append(part)
             continue
-        reach = (1.5 * stripe.width_px + 1.0) / 0.4 + 2.0  # the longest profile's half, and a margin
+        reach = (1.5 * stripe.width_px + 1.0) / MIN_COS + 2.0  # the longest profile's half, and a margin
         x0, y0, x1, y1 = stripe.bbox
         lo, hi = candidates.min(axis=0) - reach, candidates.max(axis=0) + reach
         bbox = (max(0, min(x0, int(lo[0]))), max(0, min(y0, int(lo[1]))),
                 min(w, max(x1, int(hi[0]) + 1)), min(h, max(y1, int(hi[1]) + 1)))
         roi, room = centring_signal(image, dark, bbox, 0.25 * max_width_px)
         pts_px = np.concatenate([stripe.centre_px, candidates])
-        xy = cam.undistort(pts_px)
-        gen = cam.image_shift(xy, (d[:2] - xy * d[2]) / plane.triangulate(xy)[:, 2:])
-        gen /= np.linalg.norm(gen, axis=1, keepdims=True)
+        gen = _generators(cam, plane.triangulate(cam.undistort(pts_px)), d)[0]
         n = len(stripe.centre_px)
-        cos = max(0.4, median(np.abs(np.einsum("ij,ij->i", gen[:n], stripe.normal_px))))
-        centred = centroid_along(roi, pts_px - bbox[:2], gen, (1.5 * stripe.width_px + 1.0) / cos, skews=False,
+        centred = centroid_along(roi, pts_px - bbox[:2], gen, _profile(stripe, gen[:n])[1], skews=False,
                                  albedo_image=room.fine if room is not None and room.textured else None)
         holds = ((centred.peaks >= FOLLOW_LIGHT * median(centred.peaks[:n]))
                  & (np.linalg.norm(centred.points_px + bbox[:2] - pts_px, axis=1) <= FOLLOW_MOVE_PX))
@@ -227,6 +216,25 @@ def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_p
         centred, divided = centroid_along(roi, start_px, gen, half_px, albedo_image=room.smooth), True
         peaks = bound(centred.peaks[keep], centred)
     return centred, min(peaks, seen) if divided else seen
+
+
+def _generators(camera, points_mm: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image of the generator through each point: its unit direction (the lens applied
+    to the change of ``(x/z, y/z)`` along the axis direction) and the image's pixels per mm
+    along it."""
+    xy = points_mm[:, :2] / points_mm[:, 2:]
+    gens = camera.image_shift(xy, (direction[:2] - xy * direction[2]) / points_mm[:, 2:])
+    px_per_mm = np.linalg.norm(gens, axis=1)
+    return gens / px_per_mm[:, None], px_per_mm
+
+
+def _profile(stripe: Stripe, gen: np.ndarray) -> tuple[float, float]:
+    """A stripe's profiles along the generator: the cosine of the generator with the
+    stripe's normal (their median, at least ``MIN_COS``), and the profiles' half-length,
+    px: the stripe's width over that cosine, and a reach past it on both sides so that the
+    baseline is taken off the stripe."""
+    cos = max(MIN_COS, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
+    return cos, (1.5 * stripe.width_px + 1.0) / cos
 
 
 def _leading(mask: np.ndarray) -> int:

@@ -191,8 +191,7 @@ class Pipeline:
                                  f"every axis, got {self.region_mm!r}")
             self.region_mm = (lo, hi)
         self._f_px = float(np.sqrt(self.calibration.camera.matrix[0, 0] * self.calibration.camera.matrix[1, 1]))
-        self._centring = dict(camera=self.calibration.camera, max_width_px=self.stripe_params.max_width_px,
-                              radius_given=self.radius_mm is not None)
+        self._centring = dict(camera=self.calibration.camera, max_width_px=self.stripe_params.max_width_px)
 
     def measure(self, image: np.ndarray, dark: np.ndarray | None = None) -> Measurement:
         """Measure every beam of the calibration in one frame.
@@ -447,7 +446,7 @@ class Pipeline:
         d0, p0 = unit(centres[-1] - centres[0]), centres.mean(axis=0)
         fixed = self.radius_mm is not None
         detected = parts
-        parts = recentre(parts, p0, d0, image, dark, **self._centring)
+        parts = recentre(parts, p0, d0, image, dark, radius_given=fixed, **self._centring)
         short = next((p for p in parts if len(p.points_mm) < self.stripe_params.min_points), None)
         if short is not None:
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
@@ -461,7 +460,7 @@ class Pipeline:
             # cylinder, centred anew about its axis and fitted again.
             longer = follow(detected, fit, image, dark, **self._centring)
             if longer is not None:
-                grown = recentre(longer, fit.point_mm, fit.direction, image, dark, **self._centring)
+                grown = recentre(longer, fit.point_mm, fit.direction, image, dark, radius_given=fixed, **self._centring)
                 refit = self._fit(grown, fit.point_mm, fit.direction, fit.radius_mm)
                 if refit.rms_mm <= self.max_rms_fraction * refit.radius_mm:
                     parts, fit = grown, refit
