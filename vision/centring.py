@@ -101,6 +101,7 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
                            skew_mm=skew * sp[k]))
     return out
 
+
 def follow(parts: list[PlaneStripe], fit: CylinderFit, image: np.ndarray, dark: np.ndarray | None, *, camera,
        max_width_px: float) -> list[PlaneStripe] | None:
     """The stripes followed past their detected ends along the fitted cylinder, or None
@@ -156,6 +157,7 @@ def follow(parts: list[PlaneStripe], fit: CylinderFit, image: np.ndarray, dark: 
         out.append(replace(part, stripe=longer, centre_px=centre, points_mm=plane.triangulate(cam.undistort(centre))))
     return out if grown else None
 
+
 def _curve_past(part: PlaneStripe, end: int, fit: CylinderFit, camera, shape: tuple[int, int]) -> np.ndarray:
     """Where the fitted cylinder puts a stripe past one of its ends (``end`` 0 or -1):
     its light plane's ellipse on the cylinder, a pixel of image arc apart, up to
@@ -169,7 +171,8 @@ def _curve_past(part: PlaneStripe, end: int, fit: CylinderFit, camera, shape: tu
     phi = np.arctan2(q @ e2, q @ e1)
     # Steps of 0.2 deg (under a pixel of arc on the stations' beams) up to 60 deg on.
     step = math.copysign(math.radians(0.2), math.remainder(float(phi[0] - phi[1]), 2 * math.pi))
-    radial = np.outer(np.cos(phi[0] + step * np.arange(1, 301)), e1) + np.outer(np.sin(phi[0] + step * np.arange(1, 301)), e2)
+    angles = phi[0] + step * np.arange(1, 301)
+    radial = np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), e2)
     on = fit.point_mm + fit.radius_mm * radial
     pts = on + ((plane.offset_mm - on @ plane.normal) / (plane.normal @ d))[:, None] * d
     uv = cam.project(pts)
@@ -179,6 +182,7 @@ def _curve_past(part: PlaneStripe, end: int, fit: CylinderFit, camera, shape: tu
     uv = np.concatenate([part.stripe.centre_px[[end]], uv[:_leading(good)]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(uv, axis=0), axis=1))])
     return uv[np.unique(np.searchsorted(arc, np.arange(1.0, min(arc[-1], FOLLOW_MAX_PX) + 1e-9)))]
+
 
 def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_px: np.ndarray, gen: np.ndarray,
              half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool) -> tuple[Centred, float]:
