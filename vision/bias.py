@@ -1,8 +1,8 @@
 """What may bias a stripe's centre without its residuals showing it, as bounds the cylinder
 fit's covariance takes in (``fit_cylinder``'s ``bias_mm``): blur on a curved stripe
 (``blur_bias_mm``) and where its light changes along it (``blur_slope_px``), texture under it
-(``texture_shift_px``), and a broken stripe's gaps where its profiles are cut
-(``away_from_gaps``); ``bias_patterns`` gathers them per beam."""
+(``texture_shift_px``), a glint's lobe (``glint_lobes``: left out), and a broken stripe's
+gaps where its profiles are cut (``away_from_gaps``); ``bias_patterns`` gathers them per beam."""
 
 from __future__ import annotations
 
@@ -120,17 +120,10 @@ def texture_shift_px(points_mm: np.ndarray, light: np.ndarray, width_px: np.ndar
     if n < 12:
         return 0.0
     arc = arc_length(points_mm)
-    log_light = np.log(light.astype(np.float64))
-    # Less its quadratic trend, by the normal equations (t in [0, 1]: well conditioned).
-    t = arc / max(arc[-1], 1e-9)
-    t2 = t * t
-    s0, s1, s2, s3, s4 = float(n), float(t.sum()), float(t2.sum()), float(t2 @ t), float(t2 @ t2)
-    ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
-                         np.array([[t2 @ log_light], [t @ log_light], [log_light.sum()]]), flags=cv2.DECOMP_CHOLESKY)
-    if not ok:
+    residual = _less_trend(arc / max(arc[-1], 1e-9), np.log(light.astype(np.float64)), np.ones(n, bool))
+    if residual is None:
         return 0.0
-    a, b, c0 = coef.ravel()
-    _, c, rho = variogram_model(log_light - (a * t2 + b * t + c0))
+    _, c, rho = variogram_model(residual)
     if not (c > 0 and 0 < rho < 1):
         return 0.0
     corr_mm = -(arc[-1] / (n - 1)) / math.log(rho)
@@ -139,6 +132,85 @@ def texture_shift_px(points_mm: np.ndarray, light: np.ndarray, width_px: np.ndar
     slope_per_mm = (math.sqrt(c) / corr_mm * corr_mm ** 2 / (corr_mm ** 2 + variance_px / scale ** 2)
                     / math.sqrt(max(1.0, n * (1 - rho) / (1 + rho))))
     return variance_px * slope_per_mm / scale
+
+
+def _less_trend(t: np.ndarray, y: np.ndarray, use: np.ndarray) -> np.ndarray | None:
+    """``y`` less its quadratic trend in ``t`` (in [0, 1]: well conditioned) fitted to the
+    points ``use``, by the normal equations; None where they are singular."""
+    tu, yu = t[use], y[use]
+    t2 = tu * tu
+    s0, s1, s2, s3, s4 = float(len(tu)), float(tu.sum()), float(t2.sum()), float(t2 @ tu), float(t2 @ t2)
+    ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
+                         np.array([[t2 @ yu], [tu @ yu], [yu.sum()]]), flags=cv2.DECOMP_CHOLESKY)
+    if not ok:
+        return None
+    a, b, c = coef.ravel()
+    return y - (a * t * t + b * t + c)
+
+
+GLINT_RATIO = 2.0  # a stretch of a stripe this many times brighter than its trend is a glint's lobe ...
+GLINT_SHOULDER = GLINT_RATIO ** (1 / 3)  # ... with its shoulders, down to this many times it
+TREND_ABOVE = 1.3  # a stripe's trend is fitted to the points at most this many times above it
+
+
+def above_trend(centre_px: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """How far each point's light lies above the stripe's smooth trend, as the logarithm of
+    their ratio (N,): the trend is a quadratic in the length along the stripe, fitted again
+    to the points at most ``TREND_ABOVE`` times above it until they stay the same (so a
+    bright stretch does not lift it). Zeros where too few points are left to fit one."""
+    n = len(light)
+    arc = arc_length(centre_px)
+    t, y = arc / max(arc[-1], 1e-9), np.log(np.maximum(light.astype(np.float64), 1e-3))
+    use = np.ones(n, bool)
+    for _ in range(8):
+        residual = _less_trend(t, y, use) if use.sum() >= 6 else None
+        if residual is None:
+            return np.zeros(n)
+        below = residual < math.log(TREND_ABOVE)
+        if (below == use).all():
+            break
+        use = below
+    return residual
+
+
+def glint_lobes(centre_px: np.ndarray, peaks: np.ndarray, room_light: np.ndarray | None = None) -> np.ndarray:
+    """Which points of a stripe (in order along it) lie in a glint's lobe, (N,) bool.
+
+    A shiny beam mirrors the projector into the camera where its normal halves the angle
+    between them: a stretch of the stripe many times brighter than the rest (and often
+    saturated). The lobe varies with the normal, along the stripe, but also a little with
+    the position along the generator (the directions to the projector and the camera turn
+    with it), so it tilts each profile there, always to the same side, and its centres move
+    together: a bias the profiles' shape does not show and the texture bound, which takes
+    the lobe's change along the stripe for texture's across it, overstates many times. Its
+    points are left out: on the stress bench's shiny beams (three seeds, 72 fits) the
+    direction's RMS error fell from 0.024 to 0.020 deg and the worst from 0.054 to 0.048,
+    as their sigmas fell from 0.035 to 0.024 (docs/benchmarks-notes.md). A lobe lies where
+    the normal faces between camera and projector, not near the silhouette, where the
+    stripe tells the axis most.
+
+    A lobe is a run of points ``GLINT_SHOULDER`` or more times above the stripe's trend
+    (``above_trend``) holding one ``GLINT_RATIO`` or more times above it. Where a dark frame
+    shows the room's light along the stripe (``room_light``), a run that the room's light
+    follows point by point (its own excess over its trend leaves less than half of the
+    peaks' mean square) is the albedo's, not a glint's, and stays.
+    """
+    n = len(peaks)
+    if n < 12:
+        return np.zeros(n, bool)
+    excess = above_trend(centre_px, peaks)
+    wide = excess > math.log(GLINT_SHOULDER)
+    run = np.cumsum(np.diff(wide.astype(np.int8), prepend=0) == 1) * wide  # 0 off the runs
+    if not run.any():
+        return wide
+    holds = np.bincount(run, excess > math.log(GLINT_RATIO)) > 0
+    holds[0] = False
+    if room_light is not None and holds.any():
+        albedo = above_trend(centre_px, room_light)
+        left = np.bincount(run, (excess - albedo) ** 2)
+        total = np.bincount(run, excess ** 2)
+        holds &= ~(left < 0.5 * total)
+    return holds[run]
 
 
 def blur_bias_mm(centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float, blur_var_px: float) -> np.ndarray:

@@ -15,7 +15,8 @@ from dataclasses import replace
 import numpy as np
 
 from vision.axis import CylinderFit
-from vision.bias import away_from_gaps, blur_bias_mm, blur_slope_px, blur_var_bound, texture_shift_px
+from vision.bias import (away_from_gaps, blur_bias_mm, blur_slope_px, blur_var_bound, glint_lobes,
+                         texture_shift_px)
 from vision.geometry import median, perpendicular_basis, silhouette_distance_px
 from vision.results import PlaneStripe
 from vision.stripes import Centred, RoomLight, Stripe, centring_signal, centroid_along, room_light_along
@@ -28,6 +29,7 @@ FOLLOW_MOVE_PX = 1.0
 # ... and this far from the cylinder's silhouette, px (nearer, its light is cut by it).
 FOLLOW_CLEAR_PX = 2.0
 FOLLOW_MAX_PX = 40.0  # at most this far past each end, px of image arc
+MIN_LEFT = 12  # a glint's lobe is left out of a stripe where this many points or more stay
 MIN_COS = 0.4  # a stripe's profile along the generator at most 1 / MIN_COS times its width across
 
 
@@ -61,7 +63,7 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
         # Near a broken stripe's gaps the sampled profile runs off the piece: drop them.
         reach = half * math.sqrt(1 - cos * cos) + 1.0
         keep = away_from_gaps(stripe.centre_px, reach, gap_px=max(3.0, reach))
-        (centre_px, widths, peak, skew, moved, spread), texture = _centred(
+        (centre_px, widths, peak, skew, moved, spread), texture, keep = _centred(
             part, roi, room, stripe.centre_px - (x0, y0), gen, half, keep, scale, dark is None)
         centres.append(centre_px[keep] + (x0, y0))
         peaks.append(peak[keep])
@@ -185,16 +187,17 @@ def _curve_past(part: PlaneStripe, end: int, fit: CylinderFit, camera, shape: tu
 
 
 def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_px: np.ndarray, gen: np.ndarray,
-             half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool) -> tuple[Centred, float]:
+             half_px: float, keep: np.ndarray, px_per_mm: np.ndarray, lit_only: bool
+             ) -> tuple[Centred, float, np.ndarray]:
     """A stripe centred along the generator (``centroid_along``), divided by its albedo
-    where a dark frame shows it, and how far texture may move it as a whole, px
-    (``texture_shift_px``).
+    where a dark frame shows it, how far texture may move it as a whole, px
+    (``texture_shift_px``), and which of the points ``keep`` stay: all but a glint's lobe
+    (``glint_lobes``), where enough are left without it (``MIN_LEFT``).
 
     The albedo's variation along the stripe is read from the stripe's peaks, and where
     a dark frame shows the surface in room light, from that light too: the peaks vary
-    with all of the stripe's light (a projector's glint too, which varies along the
-    stripe only and moves no centroid), the room's light with the albedo (and the
-    room's own glints). A finely textured stripe is divided by the room's light as the
+    with all of the stripe's light (a projector's glint too: what is left of it once its
+    lobe is out), the room's light with the albedo (and the room's own glints). A finely textured stripe is divided by the room's light as the
     dark frame shows it (``RoomLight.fine``). Else, where that light varies along the
     stripe at least half as much as its peaks do, their variation is the albedo's (a
     slow texture, which the fine test misses): the stripe is divided by the room's light
@@ -210,16 +213,21 @@ def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_p
     centred = centroid_along(roi, start_px, gen, half_px, albedo=lit_only,
                              albedo_image=room.fine if divided else None)
     if not keep.any():
-        return centred, 0.0
-    peaks = bound(centred.peaks[keep], centred)
+        return centred, 0.0, keep
     light = None if room is None else room_light_along(room.fine, centred.points_px[keep])
+    lobe = glint_lobes(centred.points_px[keep], centred.peaks[keep], light)
+    if lobe.any() and (~lobe).sum() >= MIN_LEFT:
+        keep = keep.copy()
+        keep[np.nonzero(keep)[0][lobe]] = False
+        light = None if light is None else light[~lobe]
+    peaks = bound(centred.peaks[keep], centred)
     if light is None:
-        return centred, peaks
+        return centred, peaks, keep
     seen = bound(light, centred)
     if not divided and 0 < seen and peaks <= 2 * seen:
         centred, divided = centroid_along(roi, start_px, gen, half_px, albedo_image=room.smooth), True
         peaks = bound(centred.peaks[keep], centred)
-    return centred, min(peaks, seen) if divided else seen
+    return centred, min(peaks, seen) if divided else seen, keep
 
 
 def _generators(camera, points_mm: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

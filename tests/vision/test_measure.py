@@ -389,3 +389,36 @@ def test_stripes_of_a_certain_fit_are_not_followed(station, station_frame):
     m = Pipeline(station.calibration, radius_mm=station.beam_radius_mm).measure(image)
     assert all(b.found for b in m.beams)
     assert all(_followed_points(part, m.stripes) == 0 for b in m.beams for part in b.stripes)
+
+
+def test_a_shiny_beams_glint_is_left_out_and_what_is_found_is_right(station):
+    """A shiny beam mirrors the projector into the camera: a stretch of its stripe several
+    times brighter than the rest, whose centres the lobe moves together (the texture bound
+    took it for texture and refused these beams as too uncertain). Its lobe is left out:
+    each beam is found, within the accuracy and its own 4 sigma, and a stripe that glints
+    keeps none of its points where its light is more than twice the rest's."""
+    from vision.bias import GLINT_RATIO, above_trend
+    from vision.render import Lamp, Surface
+
+    pipeline = Pipeline(station.calibration, radius_mm=station.beam_radius_mm)
+    glinting = 0
+    for seed in (3, 8, 13):
+        rng = np.random.default_rng(seed)
+        beams = tuple(replace(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15), albedo=0.4,
+                              surface=Surface(seed=seed + k, specular=4.0, shininess=100.0))
+                      for k, lab in enumerate(("L", "K")))
+        scene = replace(station.scene(beams), lamps=(Lamp(np.array([200.0, -600.0, 100.0]), power=0.2),))
+        m = pipeline.measure(render(scene, rng))
+        for truth in beams:
+            got = m.beam(truth.label)
+            assert got.found, (seed, truth.label, got.reason)
+            angle = angle_between_deg(truth.direction, got.direction)
+            assert angle < ACCURACY_DEG and angle < 4 * got.direction_sigma_deg, (seed, truth.label, angle)
+            for part in got.stripes:
+                stripe = part.stripe  # as detected (and followed), before it was centred
+                bright = above_trend(stripe.centre_px, stripe.peak) > math.log(GLINT_RATIO)
+                if bright.any():
+                    glinting += 1
+                    kept_to_lobe = np.linalg.norm(part.centre_px[:, None] - stripe.centre_px[bright][None], axis=2)
+                    assert kept_to_lobe.min() > 1.0, (seed, truth.label, part.plane.name)
+    assert glinting >= 3

@@ -208,6 +208,31 @@ def test_a_glint_is_not_taken_for_texture_where_the_room_light_shows_the_albedo(
         assert 0.5 < rms(textured[:, 2]) / rms(textured[:, 0]) < 2.0, shine
 
 
+def test_a_glints_lobe_is_found_and_an_albedo_the_room_light_shows_is_not():
+    """``glint_lobes`` on a stripe's peaks falling off toward its ends (a quadratic trend
+    in its length, with 3 % noise): a lobe six times over its trend is found, from where it
+    is twice the trend to where it is again, whatever the trend does, and nothing else; a
+    plain stripe has none; a bright patch of albedo that the room's light shows as well is
+    not one, and the same patch without a dark frame is (one frame cannot tell them)."""
+    from vision.bias import GLINT_RATIO, glint_lobes
+
+    rng = np.random.default_rng(3)
+    u = np.arange(90.0)
+    centre = np.column_stack([3.0 * u, 0.5 * u])
+    trend = 80 * (1 - ((u - 35) / 70) ** 2)
+    bump = np.exp(-0.5 * ((u - 55) / 5.0) ** 2)
+    noise = lambda: 1 + 0.03 * rng.standard_normal(len(u))  # noqa: E731
+    glint = glint_lobes(centre, trend * (1 + 5 * bump) * noise())
+    assert glint[1 + 5 * bump >= GLINT_RATIO].all()
+    assert not glint[1 + 5 * bump < 1.1].any()
+    assert not glint_lobes(centre, trend * noise()).any()
+    patch = 1 + 2 * bump  # three times the albedo around it
+    room = 30 * patch * noise()
+    assert not glint_lobes(centre, trend * patch * noise(), room).any()
+    assert glint_lobes(centre, trend * patch * noise()).any()
+    assert glint_lobes(centre, trend * (1 + 5 * bump) * noise(), 30 * noise()).any()  # the room shows none
+
+
 def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     """Blur mixes into each centre the light of its neighbours across the generator; on a
     stripe oblique to the generator whose light fades along it (as toward a beam's limbs)
