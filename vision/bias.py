@@ -1,6 +1,6 @@
 """What may bias a stripe's centre without its residuals showing it, as bounds the cylinder
 fit's covariance takes in (``fit_cylinder``'s ``bias_mm``): blur on a curved stripe
-(``blur_bias_mm``) and where its light changes along it (``blur_slope_px``), texture under it
+(``blur_curve_px``) and where its light changes along it (``blur_slope_px``), texture under it
 (``texture_shift_px``), a glint's lobe (``glint_lobes``: left out), and a broken stripe's
 gaps where its profiles are cut (``away_from_gaps``); ``bias_patterns`` gathers them per beam."""
 
@@ -44,6 +44,13 @@ def away_from_gaps(centre_px: np.ndarray, reach_px: float, gap_px: float = 3.0) 
             & ((piece == piece[-1]) | (arc[last] - arc >= reach_px)))
 
 
+BLUR_LEFT = 0.6  # of blur's foreseen shifts along the generator, what may be left once they are undone
+# They are undone where the blur's variance is at least this, px^2: six times a sensor's own
+# (``PIXEL_VAR_PX``). On sharp frames the estimate is mostly its own scatter, and undoing
+# what it foresaw took the thesis set's axis error from 0.103 to 0.113 mm (mean).
+BLUR_UNDONE_PX2 = 0.5
+
+
 def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur_var_px: float,
                    span: int = 3) -> np.ndarray:
     """How far blur may move each centre of a stripe along the generator where the stripe's
@@ -60,7 +67,11 @@ def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur
     px, 0.9 to 1.3 times the product without that factor, and in its sense). The ends so
     moved turn the axis or push it back, which the residuals never show. ``sigma^2`` is not
     known (the stripe's width is the light sheet's and the blur's together):
-    ``blur_var_px`` bounds it (``blur_var_bound``).
+    ``blur_var_px`` bounds it (``blur_var_bound``). Where the light sheet's thickness was
+    measured, that is an estimate (0.81-1.12 of the true variance on renders), and where it
+    is at least ``BLUR_UNDONE_PX2``, ``vision.centring.recentre`` undoes the shift so
+    foreseen (with ``blur_curve_px``'s); the bias left is bounded by ``BLUR_LEFT`` of it (the true shift was 0.9-1.3 times the product, the variance read
+    0.81-1.12 of the truth: what is left lies within -0.2 and +0.6 of the shift undone).
 
     Args:
         centre_px: (N, 2) the stripe's centres, in order along it.
@@ -213,16 +224,16 @@ def glint_lobes(centre_px: np.ndarray, peaks: np.ndarray, room_light: np.ndarray
     return holds[run]
 
 
-def blur_bias_mm(centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float, blur_var_px: float) -> np.ndarray:
-    """What blur may do to each point of a curved stripe, as a radial offset, mm.
+def blur_curve_px(centre_px: np.ndarray, gen: np.ndarray, cos: float, blur_var_px: float) -> np.ndarray:
+    """How far blur moves each centre of a curved stripe along the generator, px (signed,
+    along ``gen``; zeros on fewer than 8 points).
 
     Blurred by a point-spread function of variance ``sigma^2`` (``blur_var_px``, or a bound
     of it: ``blur_var_bound``), a curved line's centre moves toward its centre of curvature
     by about ``kappa sigma^2 / 2`` (``kappa`` its local curvature in the image: largest
-    toward a beam's limbs), always to the same side: a pattern the cylinder fit takes for a
-    deeper axis or a larger radius, and its residuals never show. Along the generator the
-    shift is that over ``cos``, and ``mm_per_px`` (the radial residual's change per pixel
-    there) carries it into millimetres.
+    toward a beam's limbs): a pattern the cylinder fit takes for a deeper axis or another
+    radius, and its residuals never show. Along the generator the shift is that over
+    ``cos``, to the side of the generator that faces the centre of curvature.
     """
     n = len(centre_px)
     if n < 8 or not np.isfinite(blur_var_px):
@@ -235,8 +246,12 @@ def blur_bias_mm(centre_px: np.ndarray, mm_per_px: np.ndarray, cos: float, blur_
     c = np.polyfit(along, across, 3)
     d1 = np.polyval(np.polyder(c, 1), along)
     d2 = np.polyval(np.polyder(c, 2), along)
-    kappa = np.abs(d2) / (1 + d1 * d1) ** 1.5
-    return 0.5 * blur_var_px * kappa / cos * mm_per_px
+    kappa = d2 / (1 + d1 * d1) ** 1.5  # signed: toward +across where the curve bends that way
+    # The curve's unit normal toward +across, in the image; the centre of curvature lies
+    # along it for kappa > 0.
+    normal = (np.outer(-d1, (vx, vy)) + np.array([-vy, vx])) / np.sqrt(1 + d1 * d1)[:, None]
+    side = np.sign(np.einsum("ij,ij->i", normal, gen))
+    return 0.5 * blur_var_px * kappa * side / cos
 
 
 PIXEL_VAR_PX = 1.0 / 12  # a pixel's own width, as a variance: the least blur a sensor has

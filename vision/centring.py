@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 from vision.axis import CylinderFit
-from vision.bias import (away_from_gaps, blur_bias_mm, blur_slope_px, blur_var_bound, glint_lobes,
+from vision.bias import (BLUR_LEFT, BLUR_UNDONE_PX2, away_from_gaps, blur_curve_px, blur_slope_px, blur_var_bound, glint_lobes,
                          texture_shift_px)
 from vision.geometry import median, perpendicular_basis, silhouette_distance_px
 from vision.results import PlaneStripe
@@ -53,7 +53,7 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     cam = camera
     gens, px_per_mm = _generators(cam, np.concatenate([p.points_mm for p in parts]), direction)
     counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
-    centres, peaks, dirs, cosines, skews, blurs = [], [], [], [], [], []
+    centres, peaks, dirs, cosines, skews, blurs, undone = [], [], [], [], [], [], []
     for part, gen, scale in zip(parts, np.split(gens, counts), np.split(px_per_mm, counts)):
         stripe = part.stripe
         cos, half = _profile(stripe, gen)
@@ -68,8 +68,19 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
         centres.append(centre_px[keep] + (x0, y0))
         peaks.append(peak[keep])
         dirs.append(gen[keep])
+        sheet_cos = abs(float(part.plane.normal @ direction))
         blurs.append(blur_var_bound(stripe.width_px, part.plane.sheet_lower_mm, spread[keep], scale[keep],
-                                    abs(float(part.plane.normal @ direction)), cos))
+                                    sheet_cos, cos))
+        # With the sheet measured, the blur is estimated, not only bounded: where it is well
+        # over a sensor's own (``BLUR_UNDONE_PX2``), its shifts on a curved stripe and where
+        # the light changes along it are undone (``BLUR_LEFT`` of them is bounded).
+        estimate = (math.nan if part.plane.sheet_mm is None else
+                    blur_var_bound(stripe.width_px, part.plane.sheet_mm, spread[keep], scale[keep], sheet_cos, cos))
+        undone.append(estimate >= BLUR_UNDONE_PX2)
+        if undone[-1]:
+            c, g = centres[-1], dirs[-1]
+            shift = blur_curve_px(c, g, cos, estimate) + blur_slope_px(c, g, peaks[-1], estimate)
+            centres[-1] = c - shift[:, None] * g
         # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
         # albedo its ends showed moved its points (those ends need not be what lies under
         # the stripe, so it may be off by as much: its RMS) and by texture's common slope.
@@ -94,11 +105,11 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     # known (the whole width taken as blur is many times it on a sharp image: with the
     # radius given it took a frame of the simulated station past the tolerances' sigma).
     with_blur = not radius_given or all(p.plane.sheet_mm is not None for p in parts)
-    for part, p, c, w, k, sp, g, pk, cos, skew, var in zip(
+    for part, p, c, w, k, sp, g, pk, cos, skew, var, left in zip(
             parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews,
-            blurs):
-        blur = None if not with_blur else np.array([
-            blur_bias_mm(c[k], np.abs(sp[k]), cos, var), blur_slope_px(c[k], g[k], pk[k], var) * sp[k]])
+            blurs, (BLUR_LEFT if u else 1.0 for u in undone)):
+        blur = None if not with_blur else left * np.array([
+            blur_curve_px(c[k], g[k], cos, var) * sp[k], blur_slope_px(c[k], g[k], pk[k], var) * sp[k]])
         out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=blur,
                            skew_mm=skew * sp[k]))
     return out

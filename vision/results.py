@@ -34,8 +34,9 @@ class PlaneStripe:
     weights: np.ndarray | None = None  # (N,) relative inverse variances of the points' radial residuals
     # (2, N) what blur may do to the points' radial residuals, mm, a
     # pattern per row: the curved line's pull toward its centre of curvature
-    # (``vision.bias.blur_bias_mm``) and its shift where the stripe's light changes along it
-    # (``vision.bias.blur_slope_px``); None with the radius given and a plane's sheet not measured.
+    # (``vision.bias.blur_curve_px``) and its shift where the stripe's light changes along it
+    # (``vision.bias.blur_slope_px``), or where they were undone what may be left of them
+    # (``BLUR_LEFT``); None with the radius given and a sheet not measured.
     blur_mm: np.ndarray | None = None
     # (N,) what shifting this stripe as a whole does to its points' radial residuals, mm, by
     # its profiles' mean skew, what dividing by the albedo moved them and what texture may

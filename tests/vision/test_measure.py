@@ -422,3 +422,40 @@ def test_a_shiny_beams_glint_is_left_out_and_what_is_found_is_right(station):
                     kept_to_lobe = np.linalg.norm(part.centre_px[:, None] - stripe.centre_px[bright][None], axis=2)
                     assert kept_to_lobe.min() > 1.0, (seed, truth.label, part.plane.name)
     assert glinting >= 3
+
+
+def test_blurs_shifts_are_undone_where_the_light_sheet_was_measured(station, monkeypatch):
+    """Defocus (a point-spread function of 3 px) moves a curved stripe's centres toward its
+    centre of curvature and, where its light fades toward the limbs, along the generator, all
+    to one side (``vision.bias.blur_curve_px``, ``blur_slope_px``). With the light sheet's
+    thickness from calibration both are foreseen and undone, and at most ``BLUR_LEFT`` of
+    them is left: on noise-free renders of four poses, the radius free, the direction's RMS
+    error and the radius' are at most that share of what they are with the shifts left in."""
+    import vision.centring
+    from vision.bias import BLUR_LEFT
+    from vision.render import render_radiance
+    from vision.sensor import Optics, expose, store
+
+    assert all(p.sheet_mm is not None for p in station.calibration.planes)
+    scenes = []
+    for seed in (2, 3, 4, 5):
+        rng = np.random.default_rng(seed)
+        beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15) for lab in ("L", "K"))
+        scene = replace(station.scene(beams), optics=Optics(blur_px=3.0))
+        scenes.append((store(expose(render_radiance(scene), scene.sensor, rng, np.float32(0)), scene.sensor), beams))
+
+    def errors():
+        pipeline = Pipeline(station.calibration)
+        out = []
+        for image, beams in scenes:
+            m = pipeline.measure(image)
+            for truth in beams:
+                fit = m.beam(truth.label).fit
+                out.append((angle_between_deg(truth.direction, fit.direction), fit.radius_mm - truth.radius_mm))
+        return np.sqrt(np.mean(np.square(out), axis=0))
+
+    undone = errors()
+    for name in ("blur_curve_px", "blur_slope_px"):
+        monkeypatch.setattr(vision.centring, name, lambda c, *args: np.zeros(len(c)))
+    left_in = errors()
+    assert (undone <= BLUR_LEFT * left_in).all(), (undone, left_in)
