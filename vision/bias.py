@@ -70,8 +70,9 @@ def blur_slope_px(centre_px: np.ndarray, gen: np.ndarray, peak: np.ndarray, blur
     ``blur_var_px`` bounds it (``blur_var_bound``). Where the light sheet's thickness was
     measured, that is an estimate (0.81-1.12 of the true variance on renders), and where it
     is at least ``BLUR_UNDONE_PX2``, ``vision.centring.recentre`` undoes the shift so
-    foreseen (with ``blur_curve_px``'s); the bias left is bounded by ``BLUR_LEFT`` of it (the true shift was 0.9-1.3 times the product, the variance read
-    0.81-1.12 of the truth: what is left lies within -0.2 and +0.6 of the shift undone).
+    foreseen (with ``blur_curve_px``'s); the bias left is bounded by ``BLUR_LEFT`` of it
+    (the true shift was 0.9-1.3 times the product, the variance read 0.81-1.12 of the
+    truth: what is left lies within -0.2 and +0.6 of the shift undone).
 
     Args:
         centre_px: (N, 2) the stripe's centres, in order along it.
@@ -148,7 +149,7 @@ def texture_shift_px(points_mm: np.ndarray, light: np.ndarray, width_px: np.ndar
 def _less_trend(t: np.ndarray, y: np.ndarray, use: np.ndarray) -> np.ndarray | None:
     """``y`` less its quadratic trend in ``t`` (in [0, 1]: well conditioned) fitted to the
     points ``use``, by the normal equations; None where they are singular."""
-    tu, yu = t[use], y[use]
+    tu, yu = (t, y) if use.all() else (t[use], y[use])
     t2 = tu * tu
     s0, s1, s2, s3, s4 = float(len(tu)), float(tu.sum()), float(t2.sum()), float(t2 @ tu), float(t2 @ t2)
     ok, coef = cv2.solve(np.array([[s4, s3, s2], [s3, s2, s1], [s2, s1, s0]]),
@@ -210,10 +211,10 @@ def glint_lobes(centre_px: np.ndarray, peaks: np.ndarray, room_light: np.ndarray
     if n < 12:
         return np.zeros(n, bool)
     excess = above_trend(centre_px, peaks)
+    if not excess.max() > math.log(GLINT_RATIO):  # the common case: no lobe
+        return np.zeros(n, bool)
     wide = excess > math.log(GLINT_SHOULDER)
     run = np.cumsum(np.diff(wide.astype(np.int8), prepend=0) == 1) * wide  # 0 off the runs
-    if not run.any():
-        return wide
     holds = np.bincount(run, excess > math.log(GLINT_RATIO)) > 0
     holds[0] = False
     if room_light is not None and holds.any():

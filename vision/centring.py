@@ -15,8 +15,8 @@ from dataclasses import replace
 import numpy as np
 
 from vision.axis import CylinderFit
-from vision.bias import (BLUR_LEFT, BLUR_UNDONE_PX2, away_from_gaps, blur_curve_px, blur_slope_px, blur_var_bound, glint_lobes,
-                         texture_shift_px)
+from vision.bias import (BLUR_LEFT, BLUR_UNDONE_PX2, away_from_gaps, blur_curve_px, blur_slope_px, blur_var_bound,
+                         glint_lobes, texture_shift_px)
 from vision.geometry import median, perpendicular_basis, silhouette_distance_px
 from vision.results import PlaneStripe
 from vision.stripes import Centred, RoomLight, Stripe, centring_signal, centroid_along, room_light_along
@@ -53,11 +53,10 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     cam = camera
     gens, px_per_mm = _generators(cam, np.concatenate([p.points_mm for p in parts]), direction)
     counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
-    centres, peaks, dirs, cosines, skews, blurs, undone = [], [], [], [], [], [], []
+    centres, peaks, dirs, skews, blurs, shifts, undone = [], [], [], [], [], [], []
     for part, gen, scale in zip(parts, np.split(gens, counts), np.split(px_per_mm, counts)):
         stripe = part.stripe
         cos, half = _profile(stripe, gen)
-        cosines.append(cos)
         x0, y0 = stripe.bbox[:2]
         roi, room = centring_signal(image, dark, stripe.bbox, 0.25 * max_width_px)
         # Near a broken stripe's gaps the sampled profile runs off the piece: drop them.
@@ -71,16 +70,17 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
         sheet_cos = abs(float(part.plane.normal @ direction))
         blurs.append(blur_var_bound(stripe.width_px, part.plane.sheet_lower_mm, spread[keep], scale[keep],
                                     sheet_cos, cos))
-        # With the sheet measured, the blur is estimated, not only bounded: where it is well
-        # over a sensor's own (``BLUR_UNDONE_PX2``), its shifts on a curved stripe and where
-        # the light changes along it are undone (``BLUR_LEFT`` of them is bounded).
+        # Blur's shifts on a curved stripe and where its light changes along it, per unit of
+        # the blur's variance (both are linear in it). With the sheet measured, that variance
+        # is estimated, not only bounded: where it is well over a sensor's own
+        # (``BLUR_UNDONE_PX2``), the shifts are undone (``BLUR_LEFT`` of them is bounded).
+        c, g = centres[-1], dirs[-1]
+        shifts.append(np.stack([blur_curve_px(c, g, cos, 1.0), blur_slope_px(c, g, peaks[-1], 1.0)]))
         estimate = (math.nan if part.plane.sheet_mm is None else
                     blur_var_bound(stripe.width_px, part.plane.sheet_mm, spread[keep], scale[keep], sheet_cos, cos))
         undone.append(estimate >= BLUR_UNDONE_PX2)
         if undone[-1]:
-            c, g = centres[-1], dirs[-1]
-            shift = blur_curve_px(c, g, cos, estimate) + blur_slope_px(c, g, peaks[-1], estimate)
-            centres[-1] = c - shift[:, None] * g
+            centres[-1] = c - (estimate * shifts[-1].sum(axis=0))[:, None] * g
         # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
         # albedo its ends showed moved its points (those ends need not be what lies under
         # the stripe, so it may be off by as much: its RMS) and by texture's common slope.
@@ -105,11 +105,10 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     # known (the whole width taken as blur is many times it on a sharp image: with the
     # radius given it took a frame of the simulated station past the tolerances' sigma).
     with_blur = not radius_given or all(p.plane.sheet_mm is not None for p in parts)
-    for part, p, c, w, k, sp, g, pk, cos, skew, var, left in zip(
-            parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s, gen, peak)), cosines, skews,
-            blurs, (BLUR_LEFT if u else 1.0 for u in undone)):
-        blur = None if not with_blur else left * np.array([
-            blur_curve_px(c[k], g[k], cos, var) * sp[k], blur_slope_px(c[k], g[k], pk[k], var) * sp[k]])
+    for part, p, c, w, k, sp, skew, var, shift, u in zip(
+            parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)), skews, blurs, shifts, undone):
+        size = (BLUR_LEFT if u else 1.0) * (var if np.isfinite(var) else 0.0)
+        blur = None if not with_blur else size * shift[:, k] * sp[k]
         out.append(replace(part, points_mm=p[k], centre_px=c[k], weights=w[k], blur_mm=blur,
                            skew_mm=skew * sp[k]))
     return out
@@ -208,8 +207,9 @@ def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_p
     The albedo's variation along the stripe is read from the stripe's peaks, and where
     a dark frame shows the surface in room light, from that light too: the peaks vary
     with all of the stripe's light (a projector's glint too: what is left of it once its
-    lobe is out), the room's light with the albedo (and the room's own glints). A finely textured stripe is divided by the room's light as the
-    dark frame shows it (``RoomLight.fine``). Else, where that light varies along the
+    lobe is out), the room's light with the albedo (and the room's own glints). A finely
+    textured stripe is divided by the room's light as the dark frame shows it
+    (``RoomLight.fine``). Else, where that light varies along the
     stripe at least half as much as its peaks do, their variation is the albedo's (a
     slow texture, which the fine test misses): the stripe is divided by the room's light
     smoothed (``RoomLight.smooth``: slow changes kept, and on a plain surface no noise
