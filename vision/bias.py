@@ -244,14 +244,12 @@ def blur_curve_px(centre_px: np.ndarray, gen: np.ndarray, cos: float, blur_var_p
     vx, vy = cv2.fitLine(centre_px.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()[:2]
     along = (centre_px - mean) @ (vx, vy)
     across = (centre_px - mean) @ (-vy, vx)
-    c = np.polyfit(along, across, 3)
-    d1 = np.polyval(np.polyder(c, 1), along)
-    d2 = np.polyval(np.polyder(c, 2), along)
-    kappa = d2 / (1 + d1 * d1) ** 1.5  # signed: toward +across where the curve bends that way
-    # The curve's unit normal toward +across, in the image; the centre of curvature lies
-    # along it for kappa > 0.
-    normal = (np.outer(-d1, (vx, vy)) + np.array([-vy, vx])) / np.sqrt(1 + d1 * d1)[:, None]
-    side = np.sign(np.einsum("ij,ij->i", normal, gen))
+    a3, a2, a1, _ = np.polyfit(along, across, 3)
+    d1 = (3 * a3 * along + 2 * a2) * along + a1
+    kappa = (6 * a3 * along + 2 * a2) / (1 + d1 * d1) ** 1.5  # signed: toward +across where it bends so
+    # The centre of curvature lies along the curve's normal toward +across, ``(-d1, 1)`` in
+    # the (along, across) frame, for kappa > 0: the generator's side of it.
+    side = np.sign(gen @ np.array([-vy, vx]) - d1 * (gen @ np.array([vx, vy])))
     return 0.5 * blur_var_px * kappa * side / cos
 
 

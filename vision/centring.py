@@ -53,6 +53,10 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
     cam = camera
     gens, px_per_mm = _generators(cam, np.concatenate([p.points_mm for p in parts]), direction)
     counts = np.cumsum([len(p.points_mm) for p in parts])[:-1]
+    # Blur's patterns with the radius free, and with it given where the planes' sheets are
+    # known (the whole width taken as blur is many times it on a sharp image: with the
+    # radius given it took a frame of the simulated station past the tolerances' sigma).
+    with_blur = not radius_given or all(p.plane.sheet_mm is not None for p in parts)
     centres, peaks, dirs, skews, blurs, shifts, undone = [], [], [], [], [], [], []
     for part, gen, scale in zip(parts, np.split(gens, counts), np.split(px_per_mm, counts)):
         stripe = part.stripe
@@ -74,11 +78,12 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
         # the blur's variance (both are linear in it). With the sheet measured, that variance
         # is estimated, not only bounded: where it is well over a sensor's own
         # (``BLUR_UNDONE_PX2``), the shifts are undone (``BLUR_LEFT`` of them is bounded).
-        c, g = centres[-1], dirs[-1]
-        shifts.append(np.stack([blur_curve_px(c, g, cos, 1.0), blur_slope_px(c, g, peaks[-1], 1.0)]))
         estimate = (math.nan if part.plane.sheet_mm is None else
                     blur_var_bound(stripe.width_px, part.plane.sheet_mm, spread[keep], scale[keep], sheet_cos, cos))
         undone.append(estimate >= BLUR_UNDONE_PX2)
+        c, g = centres[-1], dirs[-1]
+        shifts.append(np.stack([blur_curve_px(c, g, cos, 1.0), blur_slope_px(c, g, peaks[-1], 1.0)])
+                      if with_blur or undone[-1] else None)
         if undone[-1]:
             centres[-1] = c - (estimate * shifts[-1].sum(axis=0))[:, None] * g
         # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
@@ -101,10 +106,6 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
         weights = (peak / s) ** 2
     ok = np.isfinite(weights) & (peak > 0) & ~np.isnan(points[:, 0])
     out = []
-    # Blur's patterns with the radius free, and with it given where the planes' sheets are
-    # known (the whole width taken as blur is many times it on a sharp image: with the
-    # radius given it took a frame of the simulated station past the tolerances' sigma).
-    with_blur = not radius_given or all(p.plane.sheet_mm is not None for p in parts)
     for part, p, c, w, k, sp, skew, var, shift, u in zip(
             parts, *(np.split(a, bounds) for a in (points, centre_px, weights, ok, s)), skews, blurs, shifts, undone):
         size = (BLUR_LEFT if u else 1.0) * (var if np.isfinite(var) else 0.0)
