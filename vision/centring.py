@@ -210,13 +210,13 @@ def _centred(part: PlaneStripe, roi: np.ndarray, room: RoomLight | None, start_p
     with all of the stripe's light (a projector's glint too: what is left of it once its
     lobe is out), the room's light with the albedo (and the room's own glints). A finely
     textured stripe is divided by the room's light as the dark frame shows it
-    (``RoomLight.fine``). Else, where that light varies along the
-    stripe at least half as much as its peaks do, their variation is the albedo's (a
-    slow texture, which the fine test misses): the stripe is divided by the room's light
-    smoothed (``RoomLight.smooth``: slow changes kept, and on a plain surface no noise
-    added). What is left is bounded by the lesser of the two views. Where the peaks vary
-    far more (a glint), the stripe is not divided (dividing by the room's own glint
-    would move it) and the room's light bounds its albedo.
+    (``RoomLight.fine``). Else, where that light varies along the stripe at least half as
+    much as its peaks do, their variation is the albedo's (a slow texture, which the fine
+    test misses): the stripe is divided by the room's light smoothed (``RoomLight.smooth``:
+    slow changes kept, and on a plain surface no noise added). What is left is bounded by
+    the lesser of the two views. Where the peaks vary far more (a glint), the stripe is not
+    divided (dividing by the room's own glint would move it) and the room's light bounds
+    its albedo. The texture bound is read on the points that stay.
     """
     def bound(light: np.ndarray, c: Centred) -> float:
         return texture_shift_px(part.points_mm[keep], light, c.widths_px[keep], px_per_mm[keep])
