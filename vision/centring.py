@@ -86,10 +86,11 @@ def recentre(parts: list[PlaneStripe], point_mm: np.ndarray, direction: np.ndarr
                       if with_blur or undone[-1] else None)
         if undone[-1]:
             centres[-1] = c - (estimate * shifts[-1].sum(axis=0))[:, None] * g
-        # The stripe shifted as a whole by its profiles' mean skew, by what dividing by the
-        # albedo its ends showed moved its points (those ends need not be what lies under
-        # the stripe, so it may be off by as much: its RMS) and by texture's common slope.
-        skews.append(math.hypot(np.mean(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2)), texture)
+        # The stripe shifted as a whole by its profiles' mean skew (what of it their noise
+        # does not explain), by what dividing by the albedo its ends showed moved its points
+        # (those ends need not be what lies under the stripe, so it may be off by as much:
+        # its RMS) and by texture's common slope.
+        skews.append(math.hypot(_mean_beyond_noise(skew[keep]), math.sqrt(np.mean(moved[keep] ** 2)), texture)
                      if keep.any() else 0.0)
     step_px = 0.5
     centre_px, peak, gen = np.concatenate(centres), np.concatenate(peaks), np.concatenate(dirs)
@@ -259,6 +260,19 @@ def _profile(stripe: Stripe, gen: np.ndarray) -> tuple[float, float]:
     baseline is taken off the stripe."""
     cos = max(MIN_COS, median(np.abs(np.einsum("ij,ij->i", gen, stripe.normal_px))))
     return cos, (1.5 * stripe.width_px + 1.0) / cos
+
+
+def _mean_beyond_noise(values: np.ndarray) -> float:
+    """How far the values' mean is off zero beyond what their own scatter explains: the
+    root of its square less the square's expectation under that scatter alone (its variance
+    over their number; neighbours' correlated errors make it larger, so less is taken off
+    than their scatter would put there), never below zero. Faint stripes' skews are mostly
+    their noise, which the fit's scatter already carries."""
+    n = len(values)
+    if n < 2:
+        return abs(float(values.mean())) if n else 0.0
+    mean = float(values.mean())
+    return math.sqrt(max(0.0, mean * mean - float(values.var(ddof=1)) / n))
 
 
 def _leading(mask: np.ndarray) -> int:

@@ -477,8 +477,7 @@ def _albedo_scale(prof: np.ndarray, steps: np.ndarray, signal: np.ndarray) -> np
     left, right = prof[:, :3].sum(axis=1) / 3, prof[:, -3:].sum(axis=1) / 3
     if len(prof) < 8 or min(median(left), median(right)) < ALBEDO_MIN_LIGHT:
         return None
-    near = np.concatenate([prof[:, 0] - prof[:, 2], prof[:, -1] - prof[:, -3]])
-    noise2 = (1.4826 * median(np.abs(near - median(near)))) ** 2 / 2  # one sample's variance
+    noise2 = _sample_noise(prof) ** 2
     diff = right - left
     spread2 = (1.4826 * median(np.abs(diff - median(diff)))) ** 2
 
@@ -547,6 +546,8 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         prof = prof * scale
     peak = prof.max(axis=1, keepdims=True)
     shift = _centroid_shift(prof, steps, peak)
+    if skews and len(prof) >= 4 and median(peak[:, 0]) < FIT_SNR * _sample_noise(prof):
+        shift = _gauss_centres(prof, steps, shift, peak[:, 0])
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
     # What that guess moved (a seen albedo's division is no guess).
@@ -588,6 +589,57 @@ def _centroid_shift(prof: np.ndarray, steps: np.ndarray, peak: np.ndarray) -> np
     wts = np.maximum(prof - 0.25 * peak, 0)
     total = wts.sum(axis=1)
     return np.where(total > 0, (wts * steps).sum(axis=1) / np.where(total > 0, total, 1), 0)
+
+
+# Where a stripe's profiles peak under this many times a sample's noise, the noise governs
+# their centres' errors (a centroid's is then 0.08 px or more, as much as the biases the
+# measurement bounds): each profile's centre is a Gaussian's fitted to it
+# (``_gauss_centres``). On a Gaussian profile that has 0.88 of the centroid's scatter (1.12
+# against 1.27 times the Cramer-Rao bound, simulated 2.5-7 px wide). Brighter, the centroid
+# stays: its biases are the ones the measurement bounds and undoes.
+FIT_SNR = 25.0
+FIT_STEPS = 6  # Gauss-Newton steps from the centroid
+
+
+def _sample_noise(prof: np.ndarray) -> float:
+    """One profile sample's noise, its standard deviation: from the differences of samples a
+    pixel apart at the profiles' ends, off the stripe (robustly: their MAD)."""
+    near = np.concatenate([prof[:, 0] - prof[:, 2], prof[:, -1] - prof[:, -3]])
+    return 1.4826 * median(np.abs(near - median(near))) / math.sqrt(2)
+
+
+def _gauss_centres(prof: np.ndarray, steps: np.ndarray, start: np.ndarray, peak: np.ndarray) -> np.ndarray:
+    """Each profile's centre as a Gaussian's on a straight baseline fitted to it by least
+    squares (height, centre, width and the baseline's two coefficients; Gauss-Newton from
+    its centroid ``start`` and ``peak``, its variance as the width). Where a fit fails (no
+    light, a width outside the profile, a centre more than a pixel from the centroid, not
+    converged) the centroid stays."""
+    x = steps.astype(np.float64)[None, :]
+    y = prof.astype(np.float64)
+    light = np.maximum(y, 0.0)
+    total = light.sum(axis=1)
+    var = (light * (x - start[:, None]) ** 2).sum(axis=1) / np.where(total > 0, total, 1.0)
+    span = float(steps[-1] - steps[0])
+    theta = np.stack([peak, start, np.clip(np.sqrt(np.maximum(var, 0.0)), 0.5, 0.25 * span),
+                      np.zeros(len(y)), np.zeros(len(y))], axis=1).astype(np.float64)
+    step = np.zeros_like(theta)
+    for _ in range(FIT_STEPS):
+        a, c, s = theta[:, :1], theta[:, 1:2], theta[:, 2:3]
+        u = (x - c) / s
+        g = np.exp(-0.5 * u * u)
+        res = y - (a * g + theta[:, 3:4] + theta[:, 4:5] * x)
+        jac = np.stack([g, a * g * u / s, a * g * u * u / s, np.ones_like(g), np.broadcast_to(x, g.shape)], axis=2)
+        normal = np.einsum("nki,nkj->nij", jac, jac) + 1e-9 * np.eye(5)
+        try:
+            step = np.linalg.solve(normal, np.einsum("nki,nk->ni", jac, res)[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return start
+        step[:, 1] = np.clip(step[:, 1], -1.0, 1.0)  # at most a pixel, and half the width, a step
+        step[:, 2] = np.clip(step[:, 2], -0.5 * theta[:, 2], 0.5 * theta[:, 2])
+        theta += step
+    ok = (np.isfinite(theta).all(axis=1) & (theta[:, 0] > 0) & (theta[:, 2] > 0.3) & (theta[:, 2] < 0.5 * span)
+          & (np.abs(theta[:, 1] - start) < 1.0) & (np.abs(step[:, 1]) < 0.01))
+    return np.where(ok, theta[:, 1], start)
 
 
 class Centred(NamedTuple):

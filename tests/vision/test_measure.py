@@ -459,3 +459,21 @@ def test_blurs_shifts_are_undone_where_the_light_sheet_was_measured(station, mon
         monkeypatch.setattr(vision.centring, name, lambda c, *args: np.zeros(len(c)))
     left_in = errors()
     assert (undone <= BLUR_LEFT * left_in).all(), (undone, left_in)
+
+
+def test_a_stripes_mean_skew_is_bounded_by_what_its_noise_does_not_explain():
+    """Each profile's skew is noisy on a faint stripe; the stripe's whole shift is bounded by
+    their mean less what their scatter alone would put there. Skews of pure noise (60 a
+    stripe, sd 0.2 px) leave a bound whose mean square is at most 0.6 of the plain mean's
+    (the floor at zero keeps 0.48 of it: E[(X - 1)+] of a chi-square of one degree, and the
+    scatter of 400 draws); a real 0.1 px common skew under the same noise is kept, its
+    median within 0.08-0.12 px."""
+    from vision.centring import _mean_beyond_noise
+
+    rng = np.random.default_rng(4)
+    noise = 0.2 * rng.standard_normal((400, 60))
+    plain = np.mean(noise.mean(axis=1) ** 2)
+    beyond = np.mean([_mean_beyond_noise(v) ** 2 for v in noise])
+    assert beyond <= 0.6 * plain, (beyond, plain)
+    real = np.median([_mean_beyond_noise(0.1 + v) for v in noise])
+    assert 0.08 <= real <= 0.12, real

@@ -267,6 +267,54 @@ def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     assert np.median(np.abs(moved[middle])) > 0.05  # a shift worth foreseeing (px)
 
 
+def test_a_faint_stripes_centres_are_a_fitted_gaussians_with_less_scatter(monkeypatch):
+    """Where the noise governs a stripe's centres (its peak 20 grey levels over 150 of room
+    light, the noise 3), each is a Gaussian's fitted to its profile. On a Gaussian stripe
+    4 px wide, oblique to the pixels, they scatter about the true line less than the
+    centroid's do (0.88 of it in the simulation ``FIT_SNR`` cites: at most 0.95 here); the
+    line they give (their mean) is within 1.25 times the Cramer-Rao bound of the stripe's
+    light (the simulation's 1.12, and twice the 6 % scatter of a deviation from 150 frames),
+    and unbiased. A bright stripe keeps the centroid."""
+    import vision.stripes as vs
+
+    h, w, width, sigma_n = 160, 220, 4.0, 3.0
+    c = np.array([w / 2 + 0.31, h / 2 - 0.17])
+    t = np.array([math.cos(math.radians(23.0)), math.sin(math.radians(23.0))])
+    n = np.array([-t[1], t[0]])
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    across = (xs - c[0]) * n[0] + (ys - c[1]) * n[1]
+    s = width / 2.355
+    stripe = np.exp(-0.5 * (across / s) ** 2)
+    pts = c + np.arange(-60.0, 61.0)[:, None] * t
+    dirs = np.tile(n, (len(pts), 1))
+    # The bound on the line's offset: each pixel's information is the light's slope across
+    # the stripe squared over the noise's variance, over the length the profiles span.
+    along = np.abs((xs - c[0]) * t[0] + (ys - c[1]) * t[1]) <= 61
+    bound = 1 / math.sqrt(((20.0 * across / s ** 2 * stripe) ** 2)[along].sum() / sigma_n ** 2)
+    rng = np.random.default_rng(3)
+
+    def errors(peak, fit, frames):  # (frames, points) errors across the true line, px
+        monkeypatch.setattr(vs, "FIT_SNR", vs.FIT_SNR if fit else 0.0)
+        out = []
+        for _ in range(frames):
+            frame = np.clip(np.rint(150.0 + peak * stripe + sigma_n * rng.standard_normal((h, w))), 0, 255)
+            out.append((vs.centroid_along(frame.astype(np.float32), pts, dirs, 8.0).points_px - c) @ n)
+        return np.array(out)
+
+    state = rng.bit_generator.state
+    fitted = errors(20.0, True, 150)
+    rng.bit_generator.state = state
+    centroid = errors(20.0, False, 150)
+    assert fitted.std() <= 0.95 * centroid.std(), (fitted.std(), centroid.std())
+    lines = fitted.mean(axis=1)
+    assert lines.std() <= 1.25 * bound, (lines.std(), bound)
+    assert abs(lines.mean()) < 3 * lines.std() / math.sqrt(len(lines))
+    state = rng.bit_generator.state
+    bright = errors(200.0, True, 2)
+    rng.bit_generator.state = state
+    np.testing.assert_array_equal(bright, errors(200.0, False, 2))
+
+
 @pytest.fixture(scope="module")
 def exposures(small_rig):
     """One scene's noise-free radiance with the projectors on and off: the stripes' light
