@@ -32,6 +32,17 @@ METHODS = ("fit", "corners")
 # How right a beam reported found must be: its direction within this many degrees, its axis
 # within this many mm at its light planes.
 ACCURACY_DEG, ACCURACY_MM = 0.1, 0.5
+# A point this many robust standard deviations off the fitted cylinder lies on something
+# else: a bracket or a finger that the stripe runs on to in line with it in the image. The
+# noise alone puts one point in 10^23 there; the fit's robust weights leave it nearly out,
+# but the covariance reads the stripe's correlations from every residual.
+STRAY_SIGMAS = 10.0
+
+
+def _points_of(part: PlaneStripe, keep: np.ndarray) -> PlaneStripe:
+    """A stripe with only its points ``keep``."""
+    return replace(part, points_mm=part.points_mm[keep], centre_px=part.centre_px[keep], weights=part.weights[keep],
+                   blur_mm=None if part.blur_mm is None else part.blur_mm[:, keep], skew_mm=part.skew_mm[keep])
 
 
 def _undistort_each(camera, point_sets: list[np.ndarray]) -> list[np.ndarray]:
@@ -464,6 +475,7 @@ class Pipeline:
                 refit = self._fit(grown, fit.point_mm, fit.direction, fit.radius_mm)
                 if refit.rms_mm <= self.max_rms_fraction * refit.radius_mm:
                     parts, fit = grown, refit
+        parts, fit = self._strays_out(parts, fit)
         if not fit.rms_mm <= self.max_rms_fraction * fit.radius_mm:
             names = ", ".join(p.name for p in planes)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=(
@@ -507,6 +519,21 @@ class Pipeline:
                             # the depth trade off on an arc seen from the front) and blur's bias
                             # grows many times; given, it stays a bias of its own size.
                             bias_mm=bias_patterns(parts))
+
+    def _strays_out(self, parts: list[PlaneStripe], fit: CylinderFit) -> tuple[list[PlaneStripe], CylinderFit]:
+        """The stripes without their points ``STRAY_SIGMAS`` or more off the fitted cylinder
+        (each residual in units of its own standard deviation, the scale their MAD's), and
+        the cylinder fitted again; as they are where there are none, or where a stripe would
+        be left with fewer than ``StripeParams.min_points``."""
+        weights = np.concatenate([p.weights for p in parts])
+        z = fit.residuals_mm * np.sqrt(weights / np.mean(weights))
+        stray = np.abs(z) > STRAY_SIGMAS * 1.4826 * median(np.abs(z))
+        if not stray.any():
+            return parts, fit
+        kept = [_points_of(p, ~s) for p, s in zip(parts, np.split(stray, np.cumsum([len(p.points_mm) for p in parts])[:-1]))]
+        if any(len(p.points_mm) < self.stripe_params.min_points for p in kept):
+            return parts, fit
+        return kept, self._fit(kept, fit.point_mm, fit.direction, fit.radius_mm)
 
     def _uncertain_why(self, fit: CylinderFit, axis_points: np.ndarray, remedy: str, dark_given: bool) -> str:
         """Why a fit is too uncertain, and its remedy. Where what the stripes' own scatter

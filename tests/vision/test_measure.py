@@ -477,3 +477,39 @@ def test_a_stripes_mean_skew_is_bounded_by_what_its_noise_does_not_explain():
     assert beyond <= 0.6 * plain, (beyond, plain)
     real = np.median([_mean_beyond_noise(0.1 + v) for v in noise])
     assert 0.08 <= real <= 0.12, real
+
+
+def test_points_on_what_a_stripe_runs_on_to_are_left_out(station, station_frame, monkeypatch):
+    """A stripe that runs on to a bracket in line with it in the image carries on its end
+    points far off the beam (3-6 mm on the stress bench's brackets). The robust fit nearly
+    ignores them, but they took the covariance ten times past the clean one's; eight such
+    points, 4 mm off, on the end of one stripe: the beam is measured as without them (its
+    direction within 0.005 deg of it, its sigma within 10 %)."""
+    import vision.measure
+
+    image, beams = station_frame
+    pipe = Pipeline(station.calibration, radius_mm=25.0)
+    clean = pipe.measure(image).beam("L")
+    recentre = vision.measure.recentre
+
+    def running_on(parts, *args, **kwargs):
+        out = recentre(parts, *args, **kwargs)
+        first = out[0]
+        d = clean.direction
+        radial = first.points_mm[-1] - clean.axis_points_mm[0]
+        radial -= (radial @ d) * d
+        radial /= np.linalg.norm(radial)
+        step = first.points_mm[-1] - first.points_mm[-2]
+        more = first.points_mm[-1] + np.outer(np.arange(1, 9), step) + 4.0 * radial
+        px = first.centre_px[-1] + np.outer(np.arange(1, 9), first.centre_px[-1] - first.centre_px[-2])
+        extra = replace(first, points_mm=np.vstack([first.points_mm, more]), centre_px=np.vstack([first.centre_px, px]),
+                        weights=np.concatenate([first.weights, np.repeat(first.weights[-1:], 8)]),
+                        blur_mm=None if first.blur_mm is None else np.hstack([first.blur_mm, np.zeros((len(first.blur_mm), 8))]),
+                        skew_mm=np.concatenate([first.skew_mm, np.repeat(first.skew_mm[-1:], 8)]))
+        return [extra, *out[1:]]
+
+    monkeypatch.setattr(vision.measure, "recentre", running_on)
+    got = pipe.measure(image).beam("L")
+    assert got.found, got.reason
+    assert angle_between_deg(got.direction, clean.direction) < 0.005
+    assert got.direction_sigma_deg == pytest.approx(clean.direction_sigma_deg, rel=0.1)
