@@ -19,7 +19,8 @@ from vision.bias import (BLUR_LEFT, BLUR_UNDONE_PX2, away_from_gaps, blur_curve_
                          glint_lobes, texture_shift_px)
 from vision.geometry import median, perpendicular_basis, silhouette_distance_px
 from vision.results import PlaneStripe
-from vision.stripes import Centred, RoomLight, Stripe, centring_signal, centroid_along, room_light_along
+from vision.profiles import Centred, centroid_along
+from vision.stripes import RoomLight, Stripe, centring_signal, room_light_along
 
 # A stripe is followed past its detected ends along the fitted cylinder (``follow``)
 # while its profiles' peaks keep at least this share of its median peak, ...

@@ -85,7 +85,7 @@ def test_a_skewed_profile_is_measured_as_skewed():
     stripe wherever it lies between pixels; with a shoulder on one side (a glint's or a
     neighbour's light under the stripe) what the continuous profile gives, to within the
     half-pixel sampling of an image's pixels."""
-    from vision.stripes import centroid_along
+    from vision.profiles import centroid_along
 
     x = np.arange(40, dtype=np.float32)
     rows = []
@@ -112,7 +112,7 @@ def test_room_light_on_a_textured_surface_is_divided_out_of_the_centre():
     also by the room: the albedo scales both. The centroid moves by the slope times the
     profile's variance; divided by the albedo read at the ends, the true centre comes back.
     On a plain surface with noise only, nothing is divided (the same centres)."""
-    from vision.stripes import centroid_along
+    from vision.profiles import centroid_along
 
     rng = np.random.default_rng(3)
     x = np.arange(40, dtype=np.float64)
@@ -243,7 +243,7 @@ def test_blurs_shift_where_a_stripes_light_changes_along_it_is_foreseen():
     one (blurred centres less sharp ones) and in its sense (the exact one here is 1.19 times
     it, ``1 / (1 - (g . t)^2)``)."""
     from vision.bias import blur_slope_px
-    from vision.stripes import centroid_along
+    from vision.profiles import centroid_along
 
     h, w, sigma = 240, 320, 2.5
     c = np.array([w / 2 + 0.3, h / 2 - 0.2])
@@ -275,7 +275,7 @@ def test_a_faint_stripes_centres_are_a_fitted_gaussians_with_less_scatter(monkey
     line they give (their mean) is within 1.25 times the Cramer-Rao bound of the stripe's
     light (the simulation's 1.12, and twice the 6 % scatter of a deviation from 150 frames),
     and unbiased. A bright stripe keeps the centroid."""
-    import vision.stripes as vs
+    import vision.profiles as vs
 
     h, w, width, sigma_n = 160, 220, 4.0, 3.0
     c = np.array([w / 2 + 0.31, h / 2 - 0.17])
@@ -361,7 +361,7 @@ def test_the_blur_bound_is_what_a_stripe_s_spread_exceeds_the_sheet_s():
     interpolation's 1/6 at most), and it grows by the blur's variance, within 15 %. The
     whole width taken as blur is many times the sharp bound."""
     from vision.bias import blur_var_bound
-    from vision.stripes import centroid_along
+    from vision.profiles import centroid_along
 
     h, w, top, edge, s = 200, 260, 6.0, 1.0, 4
     c = np.array([w / 2 + 0.3, h / 2 - 0.2])

@@ -22,7 +22,8 @@ from vision.axis import student_factor
 from vision.calibration import Camera, LightPlane
 from vision.calibration.refine import View, on_target
 from vision.geometry import median, unit
-from vision.stripes import StripeParams, centroid_along
+from vision.profiles import centroid_along
+from vision.stripes import StripeParams
 
 STEP_MM = 0.05  # the finite step through which the target's pose carries mm into pixels
 
