@@ -400,7 +400,7 @@ class Pipeline:
                 note = f"cylinders outside the station's beam region set aside: {_cylinders(outside)}"
             combos = inside
         if len(combos) == 1:
-            return 0.0, combos[0], None, note
+            return self._unless_beside(names, combos[0], per_plane, dark_given, 0.0, note)
         scored = sorted(((self._quick_rms(c), c) for c in combos), key=lambda sc: sc[0])
         fitting = [(score, c) for score, c in scored if self._fits(c, score)]
         if not fitting:
@@ -414,7 +414,34 @@ class Pipeline:
         rivals = [c for _, c in fitting[1:] if mine.isdisjoint(i for x in c for i in x.pieces)]
         if rivals:
             return math.inf, None, self._ambiguous(names, [best, *rivals], dark_given), None
-        return best_score, best, None, note
+        return self._unless_beside(names, best, per_plane, dark_given, best_score, note)
+
+    def _unless_beside(self, names: str, best: tuple[Candidate, ...], per_plane: list[list[Candidate]],
+                       dark_given: bool, score: float, note: str | None):
+        """``_assign``'s answer for the set ``best``, unless, with the radius free, a stripe
+        left on one of its planes tells of a larger cylinder beside it: a circle in that
+        plane that fits, ``1 + radius_tolerance`` to 2 times ``best``'s radius (the factor
+        ``_circle_fits`` allows a given radius), within 2.5 of its radii of ``best``'s
+        surface (the reach within which the joining takes pieces for one stripe's). Then
+        ``best`` may be a thinner tube in front of or behind the beam that hides or shades
+        most of the beam's own stripes (seed 4's stress bench: a tube taken for the beam, 86
+        mm off, on every one of 10 noise draws), and the stripes cannot tell which is the
+        beam: ambiguous. Larger circles are mostly a glint's or a bolt's pieces (about 4
+        times the beam's), smaller ones a finger's or a bolt's, which a thinner stripe set
+        does not hide; a bolt's piece can fall within the window too (seed 7: 44.7 mm beside
+        the 24.7 mm beam), and that beam is refused as well, its remedy the radius."""
+        if self.radius_mm is None:
+            mine = {i for c in best for i in c.pieces}
+            centres = np.array([c.centre_mm for c in best])
+            radius = float(np.mean([c.radius_mm for c in best]))
+            axis = unit(centres[-1] - centres[0])
+            for cand in (c for cands in per_plane for c in cands if mine.isdisjoint(c.pieces)):
+                offset = cand.centre_mm - centres[0]
+                clear = float(np.linalg.norm(offset - (offset @ axis) * axis)) - radius - cand.radius_mm
+                if ((1 + self.radius_tolerance) * radius < cand.radius_mm < 2.0 * radius
+                        and cand.rms_mm <= self.max_rms_fraction * cand.radius_mm and clear < 2.5 * cand.radius_mm):
+                    return math.inf, None, self._ambiguous(names, [best, (cand,)], dark_given), None
+        return score, best, None, note
 
     def _ambiguous(self, names: str, combos: list[tuple[Candidate, ...]], dark_given: bool) -> str:
         """The refusal of a beam that more than one cylinder fits: each named, and what would decide."""

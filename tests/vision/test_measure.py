@@ -513,3 +513,32 @@ def test_points_on_what_a_stripe_runs_on_to_are_left_out(station, station_frame,
     assert got.found, got.reason
     assert angle_between_deg(got.direction, clean.direction) < 0.005
     assert got.direction_sigma_deg == pytest.approx(clean.direction_sigma_deg, rel=0.1)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_thinner_tube_that_hides_a_beams_stripes_is_not_taken_for_the_beam(station, seed):
+    """The stress bench's seed 4 frame: a tube 13.7 mm in radius, 40 mm clear of beam K and
+    in front of it, across both of its planes, hides most of the beam's own stripes. With
+    the radius free the tube's stripes fit a cylinder and were reported as K, 86 mm off (every
+    one of 10 noise draws). What is left of the beam's stripe on one plane is a circle 1.1-2
+    times that radius, beside it: K is refused as ambiguous, naming both cylinders and the
+    radius as what decides. With the radius given, no K is found off the beam."""
+    import re
+
+    from vision.render import Beam
+
+    k_direction = np.array([0.9965911, 0.06532472, 0.05038712])
+    beams = (Beam("L", np.array([-210.0, -12.305919, 523.767827]), np.array([0.99996985, 0.0064563, 0.0043139]),
+                  25.0, 380.0),
+             Beam("K", np.array([210.0, -6.280161, 534.515911]), k_direction, 25.0, 380.0))
+    tube = Beam("tube", np.array([184.339095, -51.757563, 459.468587]), k_direction, 13.731284, 456.0, albedo=0.7)
+    image = render(station.scene(beams + (tube,)), np.random.default_rng(seed))
+    free = Pipeline(station.calibration).measure(image).beam("K")
+    why = free.reason or ""
+    assert not free.found and why.startswith("ambiguous: 2 cylinders"), (why, free.axis_points_mm)
+    radii = sorted(float(r) for r in re.findall(r"radius ([0-9.]+) mm at", why))
+    assert abs(radii[0] - 13.7) < 2.0 and abs(radii[1] - 25.0) < 5.0, why
+    assert "give the beams' radius" in why
+    given = Pipeline(station.calibration, radius_mm=25.0).measure(image).beam("K")
+    if given.found:
+        assert distance_to_line(given.axis_points_mm, beams[1].centre_mm, beams[1].direction).max() < 0.5
