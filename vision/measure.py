@@ -417,7 +417,8 @@ class Pipeline:
         return self._unless_beside(names, best, per_plane, dark_given, best_score, note)
 
     def _unless_beside(self, names: str, best: tuple[Candidate, ...], per_plane: list[list[Candidate]],
-                       dark_given: bool, score: float, note: str | None):
+                       dark_given: bool, score: float, note: str | None
+                       ) -> tuple[float, tuple[Candidate, ...] | None, str | None, str | None]:
         """``_assign``'s answer for the set ``best``, unless, with the radius free, a stripe
         left on one of its planes tells of a larger cylinder beside it: a circle in that
         plane that fits, ``1 + radius_tolerance`` to 2 times ``best``'s radius (the factor
@@ -557,7 +558,8 @@ class Pipeline:
         stray = np.abs(z) > STRAY_SIGMAS * 1.4826 * median(np.abs(z))
         if not stray.any():
             return parts, fit
-        kept = [_points_of(p, ~s) for p, s in zip(parts, np.split(stray, np.cumsum([len(p.points_mm) for p in parts])[:-1]))]
+        ends = np.cumsum([len(p.points_mm) for p in parts])[:-1]
+        kept = [_points_of(p, ~s) for p, s in zip(parts, np.split(stray, ends))]
         if any(len(p.points_mm) < self.stripe_params.min_points for p in kept):
             return parts, fit
         return kept, self._fit(kept, fit.point_mm, fit.direction, fit.radius_mm)

@@ -504,7 +504,8 @@ def test_points_on_what_a_stripe_runs_on_to_are_left_out(station, station_frame,
         px = first.centre_px[-1] + np.outer(np.arange(1, 9), first.centre_px[-1] - first.centre_px[-2])
         extra = replace(first, points_mm=np.vstack([first.points_mm, more]), centre_px=np.vstack([first.centre_px, px]),
                         weights=np.concatenate([first.weights, np.repeat(first.weights[-1:], 8)]),
-                        blur_mm=None if first.blur_mm is None else np.hstack([first.blur_mm, np.zeros((len(first.blur_mm), 8))]),
+                        blur_mm=None if first.blur_mm is None else np.hstack([first.blur_mm,
+                                                                              np.zeros((len(first.blur_mm), 8))]),
                         skew_mm=np.concatenate([first.skew_mm, np.repeat(first.skew_mm[-1:], 8)]))
         return [extra, *out[1:]]
 
