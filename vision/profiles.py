@@ -100,20 +100,17 @@ def centroid_along(signal: np.ndarray, points_px: np.ndarray, directions: np.nda
         seen = np.maximum(cv2.remap(albedo_image, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
                           ALBEDO_MIN_LIGHT)
         scale = seen.mean(axis=1, keepdims=True) / seen
-    prof = prof - base
-    plain_shift = None  # the centroid before a division guessed from the profile's ends
-    if scale is not None:
-        if albedo_image is None:
-            plain_shift = _centroid_shift(prof, steps, prof.max(axis=1, keepdims=True))
-        prof = prof * scale
+    plain = prof - base
+    prof = plain if scale is None else plain * scale
     peak = prof.max(axis=1, keepdims=True)
-    shift = _centroid_shift(prof, steps, peak)
-    if skews and len(prof) >= 4 and median(peak[:, 0]) < FIT_SNR * _sample_noise(prof):
-        shift = _gauss_centres(prof, steps, shift, peak[:, 0])
+    fitted = skews and len(prof) >= 4 and median(peak[:, 0]) < FIT_SNR * _sample_noise(prof)
+    shift = _centre(prof, steps, peak[:, 0], fitted)
+    # What a division guessed from the profiles' ends moved, the same estimator before it
+    # and after (a seen albedo's division is no guess).
+    moved = (shift - _centre(plain, steps, plain.max(axis=1), fitted) if scale is not None and albedo_image is None
+             else np.zeros(len(prof)))
     above = prof > 0.5 * peak
     widths = 0.5 * np.count_nonzero(above, axis=1)
-    # What that guess moved (a seen albedo's division is no guess).
-    moved = np.zeros(len(prof)) if plain_shift is None else shift - plain_shift
     if not skews:
         return Centred(points_px + shift[:, None] * directions, widths, peak[:, 0], np.zeros(len(prof)), moved)
     # The half-peak crossings nearest the ends, each interpolated between its two samples.
@@ -144,6 +141,13 @@ def _spread(prof: np.ndarray, steps: np.ndarray, centre: np.ndarray) -> np.ndarr
     total = p.sum(axis=1)
     moment = (p * (steps[None, :] - centre[:, None]) ** 2).sum(axis=1)
     return np.where(total > 0, moment / np.where(total > 0, total, 1.0), np.nan)
+
+
+def _centre(prof: np.ndarray, steps: np.ndarray, peak: np.ndarray, fitted: bool) -> np.ndarray:
+    """Each profile's centre along ``steps``: its centroid, or where ``fitted``, the
+    Gaussian's fitted from it (``_gauss_centres``)."""
+    shift = _centroid_shift(prof, steps, peak[:, None])
+    return _gauss_centres(prof, steps, shift, peak) if fitted else shift
 
 
 def _centroid_shift(prof: np.ndarray, steps: np.ndarray, peak: np.ndarray) -> np.ndarray:
