@@ -32,6 +32,27 @@ METHODS = ("fit", "corners")
 # How right a beam reported found must be: its direction within this many degrees, its axis
 # within this many mm at its light planes.
 ACCURACY_DEG, ACCURACY_MM = 0.1, 0.5
+# How far a found beam may be off (``expanded``): FOUND_SIGMAS of what its stripes' own
+# scatter says (the residuals' covariance) and BIAS_SIGMAS of what the bias patterns no
+# residual shows add to it (blur, skew, texture, glints), within the accuracy. The
+# scatter's error is normal (the sum of hundreds of points' noise): 2.576, its two-sided
+# 99 % quantile, leaves a chance of at most 1 % of a beam at the limit being off by more,
+# whatever the shape of its two-dimensional error (one direction alone is the worst case;
+# a circular error's chance is 0.13 %). At two sigmas that chance was up to 4.6 %, and
+# faint beams were found 0.128 deg and 0.534 mm off at 2.2-2.9 of their sigmas, which
+# were right for them (docs/benchmarks-notes.md). A bias pattern is a model's bound, one
+# standard deviation of a size it cannot know, not a normal error: two of it, the margin
+# it always had.
+FOUND_SIGMAS, BIAS_SIGMAS = 2.576, 2.0
+
+
+def expanded(scatter: float | np.ndarray, total: float | np.ndarray) -> float | np.ndarray:
+    """How far a beam's direction (or axis) may be off, from its standard deviations: the
+    scatter's alone and the total (the bias patterns' added in quadrature)."""
+    bias2 = np.maximum(np.square(total) - np.square(scatter), 0.0)
+    return np.sqrt(np.square(FOUND_SIGMAS * np.asarray(scatter)) + BIAS_SIGMAS ** 2 * bias2)
+
+
 # A point this many robust standard deviations off the fitted cylinder lies on something
 # else: a bracket or a finger that the stripe runs on to in line with it in the image. The
 # noise alone puts one point in 10^23 there; the fit's robust weights leave it nearly out,
@@ -181,14 +202,12 @@ class Pipeline:
     max_tilt_deg: float = 45.0
     # ... and each stripe at the beam's radius from the axis, within this fraction.
     radius_tolerance: float = 0.1
-    # A beam is reported found only when it is right: within ``ACCURACY_DEG`` and
-    # ``ACCURACY_MM`` at two standard deviations (accuracy governs; being found comes
-    # second). A fit the data cannot support (dirt, texture, faint stripes, glints, a free
-    # radius on a short arc) says so instead of giving a number, with what would make it
-    # measurable. (At four sigmas within the bench's gross errors, 0.125 deg and 0.5 mm,
-    # it found more and let found beams be 0.2 deg off: docs/pipeline.md.)
-    max_direction_sigma_deg: float = ACCURACY_DEG / 2
-    max_position_sigma_mm: float = ACCURACY_MM / 2
+    # A beam is reported found only when it is right: what it may be off by (``expanded``)
+    # within these (accuracy governs; being found comes second). A fit the data cannot
+    # support (dirt, texture, faint stripes, glints, a free radius on a short arc) says so
+    # instead of giving a number, with what would make it measurable.
+    accuracy_deg: float = ACCURACY_DEG
+    accuracy_mm: float = ACCURACY_MM
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -516,13 +535,13 @@ class Pipeline:
                 why += f"; if the beam is textured or dirty, {TAKE_DARK}"
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
         axis_points, at_planes, uncertain = self._uncertain_at(fit, planes)
-        sigma_points = float(at_planes.max())
         if uncertain:
+            off_deg, off_mm = self._off_by(fit, axis_points)
             why = self._uncertain_why(fit, axis_points, remedy, dark is not None)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
-                f"too uncertain to act on: direction sigma {fit.direction_sigma_deg:.3f} deg "
-                f"(at most {self.max_direction_sigma_deg:g}), axis sigma {sigma_points:.2f} mm at the planes "
-                f"(at most {self.max_position_sigma_mm:g}): {why}"))
+                f"too uncertain to act on: the direction may be {off_deg:.3f} deg off (at most "
+                f"{self.accuracy_deg:g}), the axis {off_mm:.2f} mm at the planes (at most {self.accuracy_mm:g}), "
+                f"at {FOUND_SIGMAS:g} sigmas of the stripes' scatter and {BIAS_SIGMAS:g} of their biases: {why}"))
         direction = fit.direction if (axis_points[-1] - axis_points[0]) @ fit.direction >= 0 else -fit.direction
         return BeamMeasurement(
             label, True, self.method, direction=direction, axis_points_mm=axis_points,
@@ -531,12 +550,19 @@ class Pipeline:
 
     def _uncertain_at(self, fit: CylinderFit, planes) -> tuple[np.ndarray, np.ndarray, bool]:
         """Where the fitted axis crosses the light planes, its sigmas there, mm, and whether
-        the fit is too uncertain to act on (``max_direction_sigma_deg``, ``max_position_sigma_mm``)."""
+        the fit is too uncertain to act on: what it may be off by (``_off_by``) past the
+        accuracy (``accuracy_deg``, ``accuracy_mm``)."""
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
-        at_planes = fit.sigma_at_mm(axis_points)
-        return axis_points, at_planes, bool(fit.direction_sigma_deg > self.max_direction_sigma_deg
-                                            or at_planes.max() > self.max_position_sigma_mm)
+        off_deg, off_mm = self._off_by(fit, axis_points)
+        return axis_points, fit.sigma_at_mm(axis_points), bool(off_deg > self.accuracy_deg or off_mm > self.accuracy_mm)
+
+    @staticmethod
+    def _off_by(fit: CylinderFit, axis_points: np.ndarray) -> tuple[float, float]:
+        """How far a fit's direction (deg) and its axis at ``axis_points`` (mm, the larger)
+        may be off (``expanded``)."""
+        return (float(expanded(fit.scatter_direction_sigma_deg, fit.direction_sigma_deg)),
+                float(np.max(expanded(fit.sigma_at_mm(axis_points, scatter_only=True), fit.sigma_at_mm(axis_points)))))
 
     def _fit(self, parts: list[PlaneStripe], p0: np.ndarray, d0: np.ndarray, r0: float) -> CylinderFit:
         """The cylinder through the stripes' points, from the axis ``p0, d0`` and radius ``r0``."""
@@ -573,7 +599,7 @@ class Pipeline:
         Else what the bias patterns add to it (dirt, texture, glints, blur)."""
         scatter_deg = fit.scatter_direction_sigma_deg
         scatter_mm = float(fit.sigma_at_mm(axis_points, scatter_only=True).max())
-        if scatter_deg > self.max_direction_sigma_deg or scatter_mm > self.max_position_sigma_mm:
+        if FOUND_SIGMAS * scatter_deg > self.accuracy_deg or FOUND_SIGMAS * scatter_mm > self.accuracy_mm:
             return (f"{SCATTER_ALONE} {scatter_deg:.3f} deg and {scatter_mm:.2f} mm, so one "
                     f"frame of them cannot: {BRIGHTEN}" + ("" if self.radius_mm is not None else f", or {GIVE_RADIUS}")
                     + ("" if dark_given else f"; if the beam is textured or dirty, {TAKE_DARK}"))

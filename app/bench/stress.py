@@ -20,7 +20,7 @@ import numpy as np
 from app.bench.bound import Bound, information_bounds
 from app.bench.scenes import Frame
 from vision.geometry import angle_between_deg, distance_to_line, perpendicular_basis, rotation_about, unit
-from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, Pipeline
+from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, FOUND_SIGMAS, Pipeline
 from vision.results import short_reason
 from vision.render import Beam, Lamp, Scene, Surface, render_radiance
 from vision.rigs import Rig, misaligned_beam, station_rig
@@ -284,8 +284,9 @@ def _frame(name: str, variant: str, rig: Rig, scene: Scene, beams: tuple[Beam, .
 
 def informative(bound: Bound) -> bool:
     """Whether a frame carries what a found beam needs: its information bound within the
-    pipeline's own limits for a found beam (the accuracy at two sigmas)."""
-    return bound.direction_deg <= Pipeline.max_direction_sigma_deg and bound.position_mm <= Pipeline.max_position_sigma_mm
+    pipeline's own limit for a found beam (the accuracy at ``FOUND_SIGMAS`` of a scatter,
+    the bound's kind of error)."""
+    return FOUND_SIGMAS * bound.direction_deg <= ACCURACY_DEG and FOUND_SIGMAS * bound.position_mm <= ACCURACY_MM
 
 
 @dataclass
@@ -441,8 +442,8 @@ def stress_bench(seed: int, per_level: int = 2) -> tuple[str, bool]:
             "(an albedo under the stripes that one lit frame cannot tell from their light; refused, a dark frame named). "
             f"Information allows: of those, the beams whose information bound (the least sigmas any estimator of the "
             f"stripes' positions could reach on that frame's noise-free light and its noise: app/bench/bound.py) is "
-            f"within the accuracy at two sigmas ({Pipeline.max_direction_sigma_deg:g} deg, "
-            f"{Pipeline.max_position_sigma_mm:g} mm): where it is not, no "
+            f"within the accuracy at {FOUND_SIGMAS:g} sigmas ({ACCURACY_DEG / FOUND_SIGMAS:.4f} deg, "
+            f"{ACCURACY_MM / FOUND_SIGMAS:.3f} mm): where it is not, no "
             "estimator could find the beam right (brighter stripes would).",
             "levels: " + "; ".join(f"{c.name} {'/'.join(f'{v:g}' for v in c.levels)} ({c.unit})" for c in CONDITIONS)]
     table, ok = format_stress(evaluate_stress(frames))

@@ -13,7 +13,7 @@ import pytest
 
 from app.bench.stress import CONDITIONS, GROSS_DEG, GROSS_MM, RADII_MM, outcomes
 from app.bench.scenes import Frame
-from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME
+from vision.measure import ACCURACY_DEG, ACCURACY_MM, DARK_FRAME, FOUND_SIGMAS
 from vision.render import render
 from vision.rigs import station_rig
 
@@ -136,7 +136,7 @@ def test_stripes_too_faint_for_one_frame_are_refused_as_such(given):
             said = re.search(r"own scatter alone gives ([0-9.]+) deg and ([0-9.]+) mm", b.reason)
             assert said and BRIGHTEN in b.reason, b.reason
             assert float(said[1]) == pytest.approx(b.fit.scatter_direction_sigma_deg, abs=5e-4)
-            assert float(said[1]) > ACCURACY_DEG / 2 or float(said[2]) > ACCURACY_MM / 2, b.reason
+            assert FOUND_SIGMAS * float(said[1]) > ACCURACY_DEG or FOUND_SIGMAS * float(said[2]) > ACCURACY_MM, b.reason
             assert (DARK_FRAME in b.reason) != dark_taken, b.reason
             assert ("give the beams' radius" in b.reason) != given, b.reason
 
@@ -155,7 +155,7 @@ def test_the_annotated_image_shows_a_rejected_beam_and_why(station):
     from vision.measure import Pipeline
 
     frame = _nominal_frame(station)
-    m = Pipeline(station.calibration, radius_mm=25.0, max_direction_sigma_deg=1e-9).measure(frame.image)
+    m = Pipeline(station.calibration, radius_mm=25.0, accuracy_deg=1e-9).measure(frame.image)
     assert all(not b.found and b.reason.startswith("too uncertain to act on") and b.fit is not None for b in m.beams)
     out = annotate(frame.image, m, station.camera)
     red = _reddish(out)

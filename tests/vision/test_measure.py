@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vision.geometry import angle_between_deg, distance_to_line, silhouette_distance_px
+from vision.geometry import angle_between_deg, distance_to_line, line_plane_intersection, silhouette_distance_px
 from vision.centring import FOLLOW_CLEAR_PX
 from vision.measure import ACCURACY_DEG, GIVE_RADIUS, Pipeline
 from vision.render import render
@@ -185,13 +185,15 @@ def test_a_slow_texture_under_a_stripe_is_divided_out_too(station):
     """Textured beams in room light with a dark frame, the texture's grain 6 mm: coarser
     than the fine test of ``centring_signal`` sees, and the kind that moves a stripe most
     (its slope is common to long stretches). The room's light along each stripe varies as
-    its peaks do, so the stripe is divided by it: over six poses every beam is found, within
-    the issue's accuracy (0.1 deg, 0.5 mm) and four of its sigmas. (Read from the room's
-    light but not divided, one was 0.126 deg off at 5.2 sigmas.)"""
+    its peaks do, so the stripe is divided by it: over six poses every beam's fit is within
+    the issue's accuracy (0.1 deg, 0.5 mm) and four of its sigmas, and all but one at most
+    are found (a beam at the found gate's limit is refused as too uncertain). (Read from the
+    room's light but not divided, one was 0.126 deg off at 5.2 sigmas.)"""
     from dataclasses import replace
 
     from vision.render import Surface
 
+    refused = 0
     for seed in range(6):
         rng = np.random.default_rng(100 + seed)
         beams = tuple(replace(misaligned_beam(station, lab, rng, max_tilt_deg=5, max_shift_mm=15),
@@ -200,10 +202,19 @@ def test_a_slow_texture_under_a_stripe_is_divided_out_too(station):
         scene = station.scene(beams, ambient=0.3)
         image, dark = render(scene, rng), render(scene, rng, lit=frozenset())
         m = Pipeline(station.calibration, radius_mm=25.0).measure(image, dark)
-        for label, (angle, dist) in _errors(m, beams).items():
-            got = m.beam(label)
-            assert angle < 0.1 and dist < 0.5, (seed, label, angle, dist)
-            assert angle <= 4 * got.direction_sigma_deg and dist <= 4 * got.axis_points_sigma_mm.max(), (seed, label)
+        for truth in beams:
+            got = m.beam(truth.label)
+            assert got.found or got.reason.startswith("too uncertain"), (seed, truth.label, got.reason)
+            refused += not got.found
+            fit = got.fit
+            angle = angle_between_deg(truth.direction, fit.direction)
+            ends = [line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
+                    for p in station.calibration.planes_of(truth.label)]
+            dist = float(distance_to_line(np.array(ends), truth.centre_mm, truth.direction).max())
+            assert angle < 0.1 and dist < 0.5, (seed, truth.label, angle, dist)
+            assert angle <= 4 * fit.direction_sigma_deg and dist <= 4 * fit.sigma_at_mm(np.array(ends)).max(), (
+                seed, truth.label)
+    assert refused <= 1
 
 
 def test_no_beams_in_view(station):
