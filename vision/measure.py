@@ -381,7 +381,8 @@ class Pipeline:
         Returns:
             ``(score, candidates, reason, note)``: the RMS of a quick cylinder fit (mm; 0
             when only one set is possible, which the full fit then checks), the chosen
-            candidates in plane order and, when the region decided, what it set aside; or
+            candidates in plane order and, when the region or the given radius decided, what
+            was set aside; or
             ``(inf, None, reason, None)``.
         """
         planes = self.calibration.planes_of(label)
@@ -432,7 +433,17 @@ class Pipeline:
         mine = {i for c in best for i in c.pieces}
         rivals = [c for _, c in fitting[1:] if mine.isdisjoint(i for x in c for i in x.pieces)]
         if rivals:
-            return math.inf, None, self._ambiguous(names, [best, *rivals], dark_given), None
+            sets = [best, *rivals]
+            # With the radius given it decides where one set alone has it: each of its
+            # circles within ``radius_tolerance`` of it (as ``plausibility`` holds the
+            # fitted beam to); the others are named as set aside.
+            at = [c for c in sets if self.radius_mm is not None
+                  and all(abs(x.radius_mm - self.radius_mm) <= self.radius_tolerance * self.radius_mm for x in c)]
+            if len(at) != 1:
+                return math.inf, None, self._ambiguous(names, sets, dark_given), None
+            aside = f"other cylinders set aside, not of the given radius: {_cylinders([c for c in sets if c is not at[0]])}"
+            note = aside if note is None else f"{note}; {aside}"
+            best_score, best = next((score, c) for score, c in fitting if c is at[0])
         return self._unless_beside(names, best, per_plane, dark_given, best_score, note)
 
     def _unless_beside(self, names: str, best: tuple[Candidate, ...], per_plane: list[list[Candidate]],

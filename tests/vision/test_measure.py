@@ -95,6 +95,38 @@ def test_missing_stripe_is_reported_not_guessed(station):
     assert not k.found and "K2" in k.reason
 
 
+@pytest.mark.parametrize("tube_mm", [15.0, 24.0])
+def test_with_the_radius_given_it_decides_between_two_tubes_only_where_one_alone_has_it(station, tube_mm):
+    """A tube parallel to beam L beside it across both of its planes, 15 mm in radius (within
+    the factor of two a candidate stripe's circle may be of the given 25 mm, so both sets of
+    stripes are candidates): with the radius given, L is found, right, and its note names
+    the 15 mm cylinder set aside. A tube of 24 mm (within the 10 % a beam's circles may be of
+    it) is as much the beam: refused as ambiguous, both named."""
+    import re
+    from dataclasses import replace
+
+    from vision.geometry import unit
+
+    rng = np.random.default_rng(21)
+    beams = tuple(misaligned_beam(station, lab, rng, max_tilt_deg=3, max_shift_mm=10) for lab in ("L", "K"))
+    L = next(b for b in beams if b.label == "L")
+    side = unit(np.cross(L.direction, unit(L.centre_mm)))
+    side *= 1 if side[1] > 0 else -1  # below it in the image, away from K
+    tube = replace(L, label="tube", radius_mm=tube_mm, centre_mm=L.centre_mm + side * (L.radius_mm + tube_mm + 30.0),
+                   length_mm=L.length_mm * 1.3, albedo=0.7)
+    m = Pipeline(station.calibration, radius_mm=25.0).measure(render(station.scene(beams + (tube,)), rng))
+    got = m.beam("L")
+    if tube_mm < 25.0 * 0.9:
+        assert got.found, got.reason
+        angle = angle_between_deg(L.direction, got.direction)
+        dist = distance_to_line(got.axis_points_mm, L.centre_mm, L.direction).max()
+        assert angle < ACCURACY_DEG and dist < 0.5, (angle, dist)
+        said = re.search(r"not of the given radius: radius ([0-9.]+) mm", got.note or "")
+        assert said and abs(float(said[1]) - tube_mm) < 3.0, got.note
+    else:
+        assert not got.found and got.reason.startswith("ambiguous: 2 cylinders"), got.reason
+
+
 @pytest.mark.parametrize("seed", [21, 22])
 def test_a_second_tube_across_a_beams_planes_is_an_ambiguity_not_a_choice(station, seed):
     """A thinner tube parallel to beam L, beside it and crossing both of its light planes:
