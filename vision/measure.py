@@ -441,7 +441,8 @@ class Pipeline:
                   and all(abs(x.radius_mm - self.radius_mm) <= self.radius_tolerance * self.radius_mm for x in c)]
             if len(at) != 1:
                 return math.inf, None, self._ambiguous(names, sets, dark_given), None
-            aside = f"other cylinders set aside, not of the given radius: {_cylinders([c for c in sets if c is not at[0]])}"
+            others = _cylinders([c for c in sets if c is not at[0]])
+            aside = f"other cylinders set aside, not of the given radius: {others}"
             note = aside if note is None else f"{note}; {aside}"
             best_score, best = next((score, c) for score, c in fitting if c is at[0])
         return self._unless_beside(names, best, per_plane, dark_given, best_score, note)
@@ -524,7 +525,8 @@ class Pipeline:
                 f"the light, or dirt or faint light breaks it up; clear the view of that stripe or bring the beam "
                 f"into the middle of the view; {remedy}"))
         fit = self._fit(parts, p0, d0, r0)
-        if fit.rms_mm <= self.max_rms_fraction * fit.radius_mm and self._uncertain_at(fit, planes)[2]:
+        if (fit.rms_mm <= self.max_rms_fraction * fit.radius_mm
+                and self._too_uncertain(*self._uncertain_at(fit, planes)[2:])):
             # Too uncertain from the stripes as detected: each followed on along the fitted
             # cylinder, centred anew about its axis and fitted again.
             longer = follow(detected, fit, image, dark, **self._centring)
@@ -545,9 +547,8 @@ class Pipeline:
             if dark is None and TAKE_DARK not in why:  # texture or dirt bend a lit-only frame's stripes too
                 why += f"; if the beam is textured or dirty, {TAKE_DARK}"
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), reason=why)
-        axis_points, at_planes, uncertain = self._uncertain_at(fit, planes)
-        if uncertain:
-            off_deg, off_mm = self._off_by(fit, axis_points)
+        axis_points, at_planes, off_deg, off_mm = self._uncertain_at(fit, planes)
+        if self._too_uncertain(off_deg, off_mm):
             why = self._uncertain_why(fit, axis_points, remedy, dark is not None)
             return BeamMeasurement(label, False, self.method, stripes=tuple(parts), fit=fit, reason=(
                 f"too uncertain to act on: the direction may be {off_deg:.3f} deg off (at most "
@@ -559,21 +560,18 @@ class Pipeline:
             radius_mm=fit.radius_mm, rms_mm=fit.rms_mm, direction_sigma_deg=fit.direction_sigma_deg,
             position_sigma_mm=fit.position_sigma_mm, axis_points_sigma_mm=at_planes, stripes=tuple(parts), fit=fit)
 
-    def _uncertain_at(self, fit: CylinderFit, planes) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Where the fitted axis crosses the light planes, its sigmas there, mm, and whether
-        the fit is too uncertain to act on: what it may be off by (``_off_by``) past the
-        accuracy (``accuracy_deg``, ``accuracy_mm``)."""
+    def _uncertain_at(self, fit: CylinderFit, planes) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """Where the fitted axis crosses the light planes, its sigmas there (mm), and how far
+        its direction (deg) and those crossings (mm, the larger) may be off (``expanded``)."""
         axis_points = np.array([line_plane_intersection(fit.point_mm, fit.direction, p.normal, p.offset_mm)
                                 for p in planes])
-        off_deg, off_mm = self._off_by(fit, axis_points)
-        return axis_points, fit.sigma_at_mm(axis_points), bool(off_deg > self.accuracy_deg or off_mm > self.accuracy_mm)
+        at_planes = fit.sigma_at_mm(axis_points)
+        return (axis_points, at_planes, float(expanded(fit.scatter_direction_sigma_deg, fit.direction_sigma_deg)),
+                float(np.max(expanded(fit.sigma_at_mm(axis_points, scatter_only=True), at_planes))))
 
-    @staticmethod
-    def _off_by(fit: CylinderFit, axis_points: np.ndarray) -> tuple[float, float]:
-        """How far a fit's direction (deg) and its axis at ``axis_points`` (mm, the larger)
-        may be off (``expanded``)."""
-        return (float(expanded(fit.scatter_direction_sigma_deg, fit.direction_sigma_deg)),
-                float(np.max(expanded(fit.sigma_at_mm(axis_points, scatter_only=True), fit.sigma_at_mm(axis_points)))))
+    def _too_uncertain(self, off_deg: float, off_mm: float) -> bool:
+        """Whether what a fit may be off by passes the accuracy (``accuracy_deg``, ``accuracy_mm``)."""
+        return off_deg > self.accuracy_deg or off_mm > self.accuracy_mm
 
     def _fit(self, parts: list[PlaneStripe], p0: np.ndarray, d0: np.ndarray, r0: float) -> CylinderFit:
         """The cylinder through the stripes' points, from the axis ``p0, d0`` and radius ``r0``."""
