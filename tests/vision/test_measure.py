@@ -103,7 +103,6 @@ def test_with_the_radius_given_it_decides_between_two_tubes_only_where_one_alone
     the 15 mm cylinder set aside. A tube of 24 mm (within the 10 % a beam's circles may be of
     it) is as much the beam: refused as ambiguous, both named."""
     import re
-    from dataclasses import replace
 
     from vision.geometry import unit
 
@@ -221,8 +220,6 @@ def test_a_slow_texture_under_a_stripe_is_divided_out_too(station):
     the issue's accuracy (0.1 deg, 0.5 mm) and four of its sigmas, and all but one at most
     are found (a beam at the found gate's limit is refused as too uncertain). (Read from the
     room's light but not divided, one was 0.126 deg off at 5.2 sigmas.)"""
-    from dataclasses import replace
-
     from vision.render import Surface
 
     refused = 0
